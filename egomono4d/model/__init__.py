@@ -1,0 +1,1 @@
+"""egomono4d.model"""

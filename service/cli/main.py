@@ -1,0 +1,79 @@
+"""Entry point of the `egomono4d` console script.
+
+Each command lives in its own module that exposes two functions:
+    add_arguments(parser: argparse.ArgumentParser) -> None
+    run(args: argparse.Namespace) -> int          # the process exit code
+Modules are imported only when their command runs, so `egomono4d --help` stays fast and
+a command's heavy imports (torch, ray) never slow down another's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# command words -> (module, one-line help). Nested commands use a tuple of words.
+COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
+    ("demo",): ("service.cli.cmd_demo", "run the bundled demo end to end and write a report"),
+    ("run",): ("service.cli.cmd_run", "run a job spec on a local Ray cluster"),
+    ("submit",): ("service.cli.cmd_jobs", "submit a job spec to a Ray cluster (Ray Jobs API)"),
+    ("status",): ("service.cli.cmd_jobs", "show the status of a submitted job"),
+    ("logs",): ("service.cli.cmd_jobs", "print the logs of a submitted job"),
+    ("stop",): ("service.cli.cmd_jobs", "stop a submitted job"),
+    ("shards", "make"): ("service.cli.cmd_shards", "make clip shards from frame folders or videos"),
+    ("eval",): ("service.cli.cmd_eval", "evaluate outputs against ground truth (paper tables)"),
+    ("view",): ("service.cli.cmd_view", "4D view of one clip of an output"),
+    ("export",): ("service.cli.cmd_export", "export outputs as COLMAP, PLY, TUM or depth PNGs"),
+    ("bench", "correspondence"): ("egomono4d.correspondence.bench", "flow/track/mask accuracy and speed"),
+    ("bench", "model"): ("egomono4d.model.bench", "forward_window speed and memory"),
+    ("bench", "pipeline"): ("service.bench", "pipeline efficiency, scaling, memory, bytes per frame"),
+}
+
+
+def _load(module_name: str):
+    return importlib.import_module(module_name)
+
+
+def build_parser(load_modules: tuple[str, ...] | None = None) -> argparse.ArgumentParser:
+    """Build the parser; only the command named by `load_modules` gets its full arguments."""
+    parser = argparse.ArgumentParser(prog="egomono4d", description=__doc__.splitlines()[0])
+    top = parser.add_subparsers(dest="command", metavar="COMMAND")
+    groups: dict[str, argparse._SubParsersAction] = {}
+    for words, (module_name, help_text) in COMMANDS.items():
+        if len(words) == 1:
+            sub = top.add_parser(words[0], help=help_text)
+        else:
+            if words[0] not in groups:
+                group_parser = top.add_parser(words[0], help=f"{words[0]} commands")
+                groups[words[0]] = group_parser.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+            sub = groups[words[0]].add_parser(words[1], help=help_text)
+        sub.set_defaults(_module=module_name, _words=words)
+        if load_modules is not None and words == load_modules:
+            module = _load(module_name)
+            if hasattr(module, "add_arguments"):
+                module.add_arguments(sub)
+    return parser
+
+
+def _command_words(argv: list[str]) -> tuple[str, ...] | None:
+    for words in COMMANDS:
+        if tuple(argv[: len(words)]) == words:
+            return words
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    words = _command_words(argv)
+    parser = build_parser(words)
+    args = parser.parse_args(argv)
+    if not getattr(args, "_module", None):
+        parser.print_help()
+        return 0 if not argv else 2
+    module = _load(args._module)
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

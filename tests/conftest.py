@@ -1,0 +1,50 @@
+"""Shared fixtures: the parity folder, the real-data folder, and one local Ray cluster per session."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("EGOMONO4D_SHARED", REPO_ROOT.parent / "shared"))
+
+
+@pytest.fixture(scope="session")
+def parity_dir() -> Path:
+    """`../shared/parity` (reference fixtures); tests that need it skip with a reason if absent."""
+    path = SHARED / "parity"
+    if not (path / "README.md").exists():
+        pytest.skip(f"parity fixtures not found at {path} (set EGOMONO4D_SHARED to the shared folder)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def shared_data_dir() -> Path:
+    """`../shared/data` (real Epic-Kitchens / HOI4D frames); skip if absent."""
+    path = SHARED / "data"
+    if not (path / "epic_kitchens_example").is_dir():
+        pytest.skip(f"real sample frames not found at {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """One local Ray cluster (2 CPUs, token auth on, dashboard off) shared by the whole session.
+
+    Uses address="local" so it never attaches to some other cluster on the machine.
+    """
+    ray = pytest.importorskip("ray")
+    if ray.is_initialized():
+        ray.shutdown()
+    ray.init(
+        address="local",
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        configure_logging=False,
+        object_store_memory=1_500_000_000,
+    )
+    yield ray
+    ray.shutdown()
