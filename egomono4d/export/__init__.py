@@ -1,0 +1,46 @@
+"""Exports of reconstructed clips to the formats other tools read.
+
+COLMAP text models, per-frame / merged PLY point clouds, TUM trajectories and 16-bit
+millimetre depth PNGs. Input: a `ReconstructedClip` (built from an output mapping with
+`ReconstructedClip.from_mapping`); pick a format with `make_export_config(name, **options)`
+and run `get_exporter(cfg)(clip, directory)`.
+"""
+
+from egomono4d.export.clip import ReconstructedClip, unproject_to_world
+from egomono4d.export.colmap import ColmapModel, read_colmap_text, write_colmap_text
+from egomono4d.export.depth_png import read_depth_png, write_depth_png
+from egomono4d.export.exporters import (
+    FORMATS,
+    ColmapExportConfig,
+    DepthPngExportConfig,
+    PlyExportConfig,
+    TumExportConfig,
+    get_exporter,
+    make_export_config,
+)
+from egomono4d.export.ply import read_ply, write_ply
+from egomono4d.export.rotation import quaternion_to_rotation, rotation_to_quaternion
+from egomono4d.export.tum import read_tum, write_tum
+
+__all__ = [
+    "FORMATS",
+    "ColmapExportConfig",
+    "ColmapModel",
+    "DepthPngExportConfig",
+    "PlyExportConfig",
+    "ReconstructedClip",
+    "TumExportConfig",
+    "get_exporter",
+    "make_export_config",
+    "quaternion_to_rotation",
+    "read_colmap_text",
+    "read_depth_png",
+    "read_ply",
+    "read_tum",
+    "rotation_to_quaternion",
+    "unproject_to_world",
+    "write_colmap_text",
+    "write_depth_png",
+    "write_ply",
+    "write_tum",
+]

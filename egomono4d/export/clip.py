@@ -1,0 +1,195 @@
+"""`ReconstructedClip`: one clip of an output as plain numpy arrays, what exporters and the viewer read.
+
+Built from whatever `egomono4d.io.open_output(url)` returns for a clip (a mapping of
+arrays) by `ReconstructedClip.from_mapping`, which accepts the output's column names and
+the `ClipReconstruction` attribute names alike, and checks every shape once so that the
+writers never meet a malformed array.
+
+Conventions (docs/conventions.md): depth is z-depth (metres, or up to scale when the output
+says so), intrinsics are **pixel** intrinsics with pixel centres at `i + 0.5`, poses are
+**camera-to-world** 4×4, tracks are world-frame `(T, N, 3)` with visibility `(T, N)`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+# name in a ReconstructedClip -> names it may carry in an output mapping, first match wins
+_ALIASES: dict[str, tuple[str, ...]] = {
+    "depths": ("depths", "depth"),
+    "intrinsics": ("intrinsics_pixels", "intrinsics", "K", "k_pixels"),
+    "extrinsics": ("extrinsics", "camera_to_world", "c2w", "poses"),
+    "confidence": ("confidence", "confidences", "conf"),
+    "flying": ("flying", "flying_mask", "fly"),
+    "dynamic": ("dynamic", "dynamic_mask"),
+    "frames": ("frames", "rgb", "images"),
+    "points": ("world_points", "points", "points_world"),
+    "tracks_3d": ("tracks_3d", "tracks3d", "tracks_world", "trajectories_world", "trajectories"),
+    "tracks_visible": ("tracks_visible", "visibility", "tracks_visibility", "visible"),
+    "tracks_2d": ("tracks_2d", "tracks2d"),
+    "timestamps": ("timestamps", "times"),
+}
+
+
+@dataclass
+class ReconstructedClip:
+    """One reconstructed clip of T frames at H×W.
+
+    depths:         (T, H, W) float32 z-depth (metres or up to scale, see `metric`)
+    intrinsics:     (T, 3, 3) float64 pixel intrinsics (centre of pixel i at i + 0.5)
+    extrinsics:     (T, 4, 4) float64 camera-to-world
+    confidence:     (T, H, W) float32 in [0, 1] or None
+    flying:         (T, H, W) bool flying-pixel mask (True = unreliable depth edge) or None
+    dynamic:        (T, H, W) bool dynamic-object mask or None
+    frames:         (T, H, W, 3) uint8 RGB or None (colours for point clouds)
+    points:         (T, H, W, 3) world points or None (computed from depth when absent)
+    tracks_3d:      (T, N, 3) world-frame 3D trajectories or None
+    tracks_visible: (T, N) bool or None
+    tracks_2d:      (T, N, 2) pixel positions (continuous coords) or None (projected when absent)
+    timestamps:     (T,) seconds or None (frame index / fps when absent)
+    """
+
+    key: str
+    depths: np.ndarray
+    intrinsics: np.ndarray
+    extrinsics: np.ndarray
+    confidence: np.ndarray | None = None
+    flying: np.ndarray | None = None
+    dynamic: np.ndarray | None = None
+    frames: np.ndarray | None = None
+    points: np.ndarray | None = None
+    tracks_3d: np.ndarray | None = None
+    tracks_visible: np.ndarray | None = None
+    tracks_2d: np.ndarray | None = None
+    timestamps: np.ndarray | None = None
+    fps: float = 30.0
+    metric: bool = True
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.depths = np.asarray(self.depths, dtype=np.float32)
+        if self.depths.ndim != 3:
+            raise ValueError(f"clip {self.key!r}: depths must be (T, H, W), got shape {self.depths.shape}")
+        t, h, w = self.depths.shape
+        self.intrinsics = np.asarray(self.intrinsics, dtype=np.float64)
+        if self.intrinsics.shape == (3, 3):
+            self.intrinsics = np.broadcast_to(self.intrinsics, (t, 3, 3)).copy()
+        self.extrinsics = np.asarray(self.extrinsics, dtype=np.float64)
+        _expect(self.key, "intrinsics", self.intrinsics, (t, 3, 3))
+        _expect(self.key, "extrinsics", self.extrinsics, (t, 4, 4))
+        for name, shape, dtype in (
+            ("confidence", (t, h, w), np.float32),
+            ("flying", (t, h, w), np.bool_),
+            ("dynamic", (t, h, w), np.bool_),
+            ("frames", (t, h, w, 3), np.uint8),
+            ("points", (t, h, w, 3), np.float32),
+            ("timestamps", (t,), np.float64),
+        ):
+            value = getattr(self, name)
+            if value is not None:
+                value = np.asarray(value).astype(dtype, copy=False)
+                _expect(self.key, name, value, shape)
+                setattr(self, name, value)
+        if self.tracks_3d is not None:
+            self.tracks_3d = np.asarray(self.tracks_3d, dtype=np.float64)
+            if self.tracks_3d.ndim != 3 or self.tracks_3d.shape[0] != t or self.tracks_3d.shape[2] != 3:
+                raise ValueError(f"clip {self.key!r}: tracks_3d must be ({t}, N, 3), got {self.tracks_3d.shape}")
+            n = self.tracks_3d.shape[1]
+            if self.tracks_visible is None:
+                self.tracks_visible = np.ones((t, n), dtype=bool)
+            self.tracks_visible = np.asarray(self.tracks_visible).astype(bool)
+            _expect(self.key, "tracks_visible", self.tracks_visible, (t, n))
+            if self.tracks_2d is not None:
+                self.tracks_2d = np.asarray(self.tracks_2d, dtype=np.float64)
+                _expect(self.key, "tracks_2d", self.tracks_2d, (t, n, 2))
+        if not np.all(np.isfinite(self.extrinsics)):
+            raise ValueError(f"clip {self.key!r}: extrinsics contain non-finite values")
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.depths.shape[0])
+
+    @property
+    def height(self) -> int:
+        return int(self.depths.shape[1])
+
+    @property
+    def width(self) -> int:
+        return int(self.depths.shape[2])
+
+    def times(self) -> np.ndarray:
+        """(T,) seconds: the stored timestamps, else frame index / fps."""
+        if self.timestamps is not None:
+            return self.timestamps
+        return np.arange(self.num_frames, dtype=np.float64) / float(self.fps)
+
+    def world_points(self) -> np.ndarray:
+        """(T, H, W, 3) float32 world points: the stored ones, else unprojected depth moved by the pose."""
+        if self.points is not None:
+            return self.points
+        return unproject_to_world(self.depths, self.intrinsics, self.extrinsics)
+
+    def valid_mask(self) -> np.ndarray:
+        """(T, H, W) bool: finite positive depth and not flying."""
+        valid = np.isfinite(self.depths) & (self.depths > 0)
+        if self.flying is not None:
+            valid &= ~self.flying
+        return valid
+
+    def projected_tracks_2d(self) -> np.ndarray | None:
+        """(T, N, 2) pixel positions of the 3D tracks in each frame (stored 2D tracks if any)."""
+        if self.tracks_3d is None:
+            return None
+        if self.tracks_2d is not None:
+            return self.tracks_2d
+        world_to_cam = np.linalg.inv(self.extrinsics)  # (T, 4, 4)
+        cam = np.einsum("tij,tnj->tni", world_to_cam[:, :3, :3], self.tracks_3d) + world_to_cam[:, None, :3, 3]
+        z = np.where(np.abs(cam[..., 2]) < 1e-12, 1e-12, cam[..., 2])
+        uvw = np.einsum("tij,tnj->tni", self.intrinsics, cam / z[..., None])
+        return uvw[..., :2]
+
+    @classmethod
+    def from_mapping(cls, key: str, arrays: Mapping[str, Any], **overrides: Any) -> ReconstructedClip:
+        """Build from an output mapping (column names or `ClipReconstruction` attribute names)."""
+        values: dict[str, Any] = {}
+        for name, aliases in _ALIASES.items():
+            for alias in aliases:
+                if alias in arrays and arrays[alias] is not None:
+                    values[name] = arrays[alias]
+                    break
+        missing = [name for name in ("depths", "intrinsics", "extrinsics") if name not in values]
+        if missing:
+            raise KeyError(
+                f"clip {key!r}: the output has no {', '.join(missing)} (has: {', '.join(sorted(arrays))})"
+            )
+        if arrays.get("fps") is not None:
+            values["fps"] = float(arrays["fps"])
+        if arrays.get("metric") is not None:
+            values["metric"] = bool(arrays["metric"])
+        values.update(overrides)
+        return cls(key=key, **values)
+
+
+def unproject_to_world(depths: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
+    """(T, H, W) z-depth, (T, 3, 3) pixel K, (T, 4, 4) camera-to-world → (T, H, W, 3) float32 world points.
+
+    Uses `egomono4d.geometry.unproject` (pixel centres at i + 0.5) so exports match training.
+    """
+    import torch
+
+    from egomono4d.geometry import transform_points, unproject
+
+    depth_t = torch.from_numpy(np.ascontiguousarray(depths, dtype=np.float64))
+    cam = unproject(depth_t, torch.from_numpy(np.ascontiguousarray(intrinsics)), normalized=False)
+    t, h, w, _ = cam.shape
+    world = transform_points(torch.from_numpy(np.ascontiguousarray(extrinsics)), cam.reshape(t, h * w, 3))
+    return world.reshape(t, h, w, 3).numpy().astype(np.float32)
+
+
+def _expect(key: str, name: str, value: np.ndarray, shape: tuple[int, ...]) -> None:
+    if tuple(value.shape) != tuple(shape):
+        raise ValueError(f"clip {key!r}: {name} must have shape {tuple(shape)}, got {tuple(value.shape)}")

@@ -1,0 +1,221 @@
+"""Clip-level exporters: one typed config per format, a registry and `get_exporter(cfg)`.
+
+Each exporter writes one `ReconstructedClip` under `directory` and returns the paths written.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from egomono4d.export.clip import ReconstructedClip
+from egomono4d.export.colmap import write_colmap_text
+from egomono4d.export.depth_png import write_depth_png
+from egomono4d.export.ply import write_ply
+from egomono4d.export.tum import write_tum
+
+
+@dataclass
+class ColmapExportConfig:
+    """COLMAP text model; 3D points from the static 3D tracks.
+
+    static_tolerance: a track is static when every visible position lies within this fraction
+    of the clip's median depth of its mean position (tracks of moving hands/objects are dropped).
+    min_observations: views a point needs to be kept (≥ 2 for bundle adjustment).
+    """
+
+    name: Literal["colmap"] = "colmap"
+    static_tolerance: float = 0.01
+    min_observations: int = 2
+    write_images: bool = True
+
+
+@dataclass
+class PlyExportConfig:
+    """Per-frame and merged PLY point clouds.
+
+    points: which pixels — all, static only or dynamic only (needs the dynamic mask).
+    stride: keep every stride-th pixel in x and y; min_confidence: drop pixels below it.
+    """
+
+    name: Literal["ply"] = "ply"
+    points: Literal["all", "static", "dynamic"] = "all"
+    per_frame: bool = True
+    merged: bool = True
+    stride: int = 1
+    merged_stride: int = 2
+    min_confidence: float = 0.0
+
+
+@dataclass
+class TumExportConfig:
+    """TUM trajectory `t x y z qx qy qz qw` (camera-to-world)."""
+
+    name: Literal["tum"] = "tum"
+
+
+@dataclass
+class DepthPngExportConfig:
+    """16-bit depth PNGs, `units_per_metre` per metre (1000 = millimetres), 0 = no depth.
+
+    mask_flying: write 0 at flying pixels.
+    """
+
+    name: Literal["depth-png"] = "depth-png"
+    units_per_metre: float = 1000.0
+    mask_flying: bool = False
+
+
+ExportConfig = ColmapExportConfig | PlyExportConfig | TumExportConfig | DepthPngExportConfig
+Exporter = Callable[[ReconstructedClip, Path], list[Path]]
+
+
+def export_tum(cfg: TumExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
+    return [write_tum(Path(directory) / f"{_safe(clip.key)}.tum.txt", clip.times(), clip.extrinsics)]
+
+
+def export_depth_png(cfg: DepthPngExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
+    folder = Path(directory) / _safe(clip.key) / "depth"
+    written = []
+    for index, depth in enumerate(clip.depths):
+        if cfg.mask_flying and clip.flying is not None:
+            depth = np.where(clip.flying[index], 0.0, depth)
+        written.append(write_depth_png(folder / f"{index:05d}.png", depth, cfg.units_per_metre))
+    meta = folder / "depth.json"
+    meta.write_text(
+        json.dumps({"units_per_metre": cfg.units_per_metre, "zero_means": "no depth", "metric": clip.metric,
+                    "depth": "z-depth", "frames": clip.num_frames}, indent=2)
+    )
+    return [*written, meta]
+
+
+def ply_selection(cfg: PlyExportConfig, clip: ReconstructedClip) -> np.ndarray:
+    """(T, H, W) bool: the pixels a PLY export keeps."""
+    keep = clip.valid_mask()
+    if cfg.points != "all":
+        if clip.dynamic is None:
+            raise ValueError(f"clip {clip.key!r}: --points {cfg.points} needs the dynamic mask, which the output lacks")
+        keep &= clip.dynamic if cfg.points == "dynamic" else ~clip.dynamic
+    if cfg.min_confidence > 0 and clip.confidence is not None:
+        keep &= clip.confidence >= cfg.min_confidence
+    return keep
+
+
+def export_ply(cfg: PlyExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
+    if cfg.stride < 1 or cfg.merged_stride < 1:
+        raise ValueError(f"ply export: stride and merged_stride must be ≥ 1, got {cfg.stride}, {cfg.merged_stride}")
+    points, keep, colors = clip.world_points(), ply_selection(cfg, clip), _colors(clip)
+    folder = Path(directory) / _safe(clip.key) / "ply"
+    written: list[Path] = []
+    merged_parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    for index in range(clip.num_frames):
+        for stride, per_frame in ((cfg.stride, True), (cfg.merged_stride, False)):
+            if (per_frame and not cfg.per_frame) or (not per_frame and not cfg.merged):
+                continue
+            sel = np.zeros_like(keep[index])
+            sel[::stride, ::stride] = keep[index, ::stride, ::stride]
+            part = (points[index][sel], colors[index][sel], np.full(int(sel.sum()), index, np.float32))
+            if per_frame:
+                written.append(write_ply(folder / f"frame_{index:05d}.ply", part[0], part[1]))
+            else:
+                merged_parts.append(part)
+    if cfg.merged:
+        pts, cols, frame = (np.concatenate([p[k] for p in merged_parts]) for k in range(3))
+        written.append(write_ply(folder / f"merged_{cfg.points}.ply", pts, cols, {"frame": frame}))
+    return written
+
+
+def colmap_points(
+    cfg: ColmapExportConfig, clip: ReconstructedClip
+) -> tuple[np.ndarray, np.ndarray, list[list[tuple[int, np.ndarray]]]]:
+    """Static tracks → ((P, 3) world points, (P, 3) colours, per point [(frame, xy pixels)])."""
+    if clip.tracks_3d is None:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), []
+    xy = clip.projected_tracks_2d()
+    tracks = clip.tracks_3d
+    world_to_cam = np.linalg.inv(clip.extrinsics)
+    z = np.einsum("tj,tnj->tn", world_to_cam[:, 2, :3], tracks) + world_to_cam[:, None, 2, 3]
+    inside = (xy[..., 0] >= 0) & (xy[..., 0] < clip.width) & (xy[..., 1] >= 0) & (xy[..., 1] < clip.height)
+    seen = clip.tracks_visible & inside & (z > 0) & np.isfinite(tracks).all(-1)
+    count = seen.sum(0)
+    mean = np.einsum("tn,tnc->nc", seen, np.nan_to_num(tracks)) / np.maximum(count, 1)[:, None]
+    spread = np.where(seen, np.linalg.norm(tracks - mean[None], axis=-1), 0.0).max(0)
+    scale = float(np.median(clip.depths[clip.valid_mask()])) if clip.valid_mask().any() else 1.0
+    keep = (count >= cfg.min_observations) & (spread <= cfg.static_tolerance * scale)
+    colors = _colors(clip)
+    points, cols, observations = [], [], []
+    for n in np.flatnonzero(keep):
+        frames = np.flatnonzero(seen[:, n])
+        observations.append([(int(f), xy[f, n]) for f in frames])
+        f0 = frames[0]
+        col, row = (int(v) for v in np.clip(np.floor(xy[f0, n]), 0, [clip.width - 1, clip.height - 1]))
+        cols.append(colors[f0, row, col])
+        points.append(mean[n])
+    return np.asarray(points).reshape(-1, 3), np.asarray(cols, np.uint8).reshape(-1, 3), observations
+
+
+def export_colmap(cfg: ColmapExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
+    import cv2
+
+    folder = Path(directory) / _safe(clip.key) / "colmap"
+    names = [f"{index:05d}.png" for index in range(clip.num_frames)]
+    points, colors, observations = colmap_points(cfg, clip)
+    written = write_colmap_text(
+        folder / "sparse" / "0", clip.intrinsics, clip.extrinsics, clip.width, clip.height, names,
+        points, colors, observations,
+    )  # fmt: skip
+    if cfg.write_images and clip.frames is not None:
+        (folder / "images").mkdir(parents=True, exist_ok=True)
+        for name, frame in zip(names, clip.frames):
+            path = folder / "images" / name
+            cv2.imwrite(str(path), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            written.append(path)
+    return written
+
+
+_REGISTRY: dict[str, tuple[type, Callable]] = {
+    "colmap": (ColmapExportConfig, export_colmap),
+    "ply": (PlyExportConfig, export_ply),
+    "tum": (TumExportConfig, export_tum),
+    "depth-png": (DepthPngExportConfig, export_depth_png),
+}
+FORMATS = tuple(_REGISTRY)
+
+
+def make_export_config(name: str, **options) -> ExportConfig:
+    """The config of format `name` with `options` (unknown format or option → ValueError)."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown export format {name!r}; choose one of {', '.join(FORMATS)}")
+    try:
+        return _REGISTRY[name][0](**options)
+    except TypeError as error:
+        raise ValueError(f"export format {name!r}: {error}") from None
+
+
+def get_exporter(cfg: ExportConfig) -> Exporter:
+    """The exporter for `cfg`: a callable `(clip, directory) -> written paths`."""
+    function = _REGISTRY[cfg.name][1]
+    return lambda clip, directory: function(cfg, clip, Path(directory))
+
+
+def _colors(clip: ReconstructedClip) -> np.ndarray:
+    """(T, H, W, 3) uint8 colours: the frames, else a depth colour map."""
+    if clip.frames is not None:
+        return clip.frames
+    import cv2
+
+    valid = clip.valid_mask()
+    lo, hi = (np.percentile(clip.depths[valid], (2, 98)) if valid.any() else (0.0, 1.0))
+    scaled = np.clip((clip.depths - lo) / max(hi - lo, 1e-9), 0, 1)
+    gray = (scaled * 255).astype(np.uint8).reshape(-1, clip.width)
+    return cv2.applyColorMap(gray, cv2.COLORMAP_TURBO)[..., ::-1].reshape((*clip.depths.shape, 3))
+
+
+def _safe(key: str) -> str:
+    """A clip key as a file-system-safe folder name."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in key)
