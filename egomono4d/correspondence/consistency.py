@@ -1,0 +1,33 @@
+"""Forward-backward consistency and the reference's photometric flow mask."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .sampling import warp_by_flow
+
+
+def forward_backward_valid(
+    flow: np.ndarray, reverse: np.ndarray, *, alpha: float = 0.01, beta: float = 0.5
+) -> np.ndarray:
+    """Consistency of `flow` (H, W, 2) pixels a -> b with `reverse` (H, W, 2) pixels b -> a.
+
+    A pixel p of frame a is valid when p + flow(p) lands inside frame b and
+    |flow(p) + reverse(p + flow(p))|² < alpha (|flow(p)|² + |reverse(p + flow(p))|²) + beta
+    (Sundaram et al. 2010; beta in px²). Returns (H, W) bool on frame a's pixels.
+    """
+    reverse_at_target, inside = warp_by_flow(reverse, flow, border="replicate")
+    error = np.square(flow + reverse_at_target).sum(axis=-1)
+    bound = alpha * (np.square(flow).sum(axis=-1) + np.square(reverse_at_target).sum(axis=-1)) + beta
+    return inside & (error < bound)
+
+
+def photometric_mask(source: np.ndarray, target: np.ndarray, flow: np.ndarray, *, power: float = 8.0) -> np.ndarray:
+    """The reference's flow mask on `source`'s pixels: (1 - max_c |source - target(p + flow)|)^power.
+
+    source, target: (H, W, 3) uint8 RGB (compared in [0, 1]); flow (H, W, 2) pixels source -> target.
+    Samples outside `target` read zero (the reference's grid_sample zero padding). -> (H, W) float32.
+    """
+    warped, _ = warp_by_flow(target, flow, border="zeros")
+    delta = np.abs(source.astype(np.float32) - warped).max(axis=-1) / 255.0
+    return np.power(np.clip(1.0 - delta, 0.0, 1.0), power).astype(np.float32)

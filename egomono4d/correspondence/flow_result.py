@@ -1,0 +1,106 @@
+"""`FlowResult`: bidirectional optical flow of one clip, plus its validity and photometric masks.
+
+Units and directions (docs/conventions.md): flows are in **pixels**, xy order, displacement of a
+pixel centre; `forward[t]` maps frame t → t+1 and lives on frame t's pixels, `backward[t]` maps
+frame t+1 → t and lives on frame t+1's pixels. The model consumes **normalized** flows (pixels
+divided by (W, H)); `to_model_inputs` converts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+
+def flow_to_normalized(flow, height: int, width: int):
+    """Pixel flow (..., 2) -> normalized flow (divided by (W, H)); numpy or torch in, same out."""
+    scale = (float(width), float(height))
+    if isinstance(flow, torch.Tensor):
+        return flow / flow.new_tensor(scale)
+    return (np.asarray(flow) / np.asarray(scale, dtype=np.float32)).astype(np.float32)
+
+
+def flow_to_pixels(flow_normalized, height: int, width: int):
+    """Normalized flow (..., 2) -> pixel flow (multiplied by (W, H)); numpy or torch in, same out."""
+    scale = (float(width), float(height))
+    if isinstance(flow_normalized, torch.Tensor):
+        return flow_normalized * flow_normalized.new_tensor(scale)
+    return (np.asarray(flow_normalized) * np.asarray(scale, dtype=np.float32)).astype(np.float32)
+
+
+@dataclass
+class FlowResult:
+    """Bidirectional flow of a clip of T frames at H×W (numpy arrays).
+
+    forward:               (T-1, H, W, 2) float32 pixels, frame t -> t+1, on frame t's pixels
+    backward:              (T-1, H, W, 2) float32 pixels, frame t+1 -> t, on frame t+1's pixels
+    forward_valid:         (T-1, H, W) bool, forward-backward consistent and landing inside the image
+    backward_valid:        (T-1, H, W) bool, the same for the backward flow
+    forward_photometric:   (T-1, H, W) float32 in [0, 1], (1 - max_c |I_t - warp(I_t+1)|)^8 (reference mask)
+    backward_photometric:  (T-1, H, W) float32 in [0, 1], (1 - max_c |I_t+1 - warp(I_t)|)^8
+    notes:                 reasons a consumer should distrust parts of the result (e.g. uniform frames)
+    """
+
+    forward: np.ndarray
+    backward: np.ndarray
+    forward_valid: np.ndarray
+    backward_valid: np.ndarray
+    forward_photometric: np.ndarray
+    backward_photometric: np.ndarray
+    notes: tuple[str, ...] = field(default=())
+
+    @property
+    def num_pairs(self) -> int:
+        return int(self.forward.shape[0])
+
+    @property
+    def num_frames(self) -> int:
+        return self.num_pairs + 1
+
+    @property
+    def height(self) -> int:
+        return int(self.forward.shape[1])
+
+    @property
+    def width(self) -> int:
+        return int(self.forward.shape[2])
+
+    def forward_normalized(self) -> np.ndarray:
+        """(T-1, H, W, 2) forward flow divided by (W, H)."""
+        return flow_to_normalized(self.forward, self.height, self.width)
+
+    def backward_normalized(self) -> np.ndarray:
+        """(T-1, H, W, 2) backward flow divided by (W, H)."""
+        return flow_to_normalized(self.backward, self.height, self.width)
+
+    def frames(self, start: int, stop: int) -> FlowResult:
+        """The flow of frames [start, stop) (pairs start .. stop-2), e.g. one window of the clip."""
+        if not 0 <= start < stop <= self.num_frames:
+            raise ValueError(f"frames({start}, {stop}): range outside the clip's {self.num_frames} frames")
+        pairs = slice(start, stop - 1)
+        return FlowResult(
+            self.forward[pairs],
+            self.backward[pairs],
+            self.forward_valid[pairs],
+            self.backward_valid[pairs],
+            self.forward_photometric[pairs],
+            self.backward_photometric[pairs],
+            self.notes,
+        )
+
+    def to_model_inputs(self, device: torch.device | str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(flows_forward, flows_backward) as torch (1, T-1, H, W, 2) **normalized**, for `forward_window`."""
+        fwd = torch.from_numpy(self.forward_normalized()).unsqueeze(0).to(device)
+        bwd = torch.from_numpy(self.backward_normalized()).unsqueeze(0).to(device)
+        return fwd, bwd
+
+    def masks_to_torch(self, device: torch.device | str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(forward_mask, backward_mask) (1, T-1, H, W) float: photometric mask × validity (loss weights)."""
+        fwd = self.forward_photometric * self.forward_valid
+        bwd = self.backward_photometric * self.backward_valid
+        return (
+            torch.from_numpy(fwd.astype(np.float32)).unsqueeze(0).to(device),
+            torch.from_numpy(bwd.astype(np.float32)).unsqueeze(0).to(device),
+        )

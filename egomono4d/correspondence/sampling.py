@@ -1,0 +1,100 @@
+"""Sub-pixel sampling of images and flow fields at continuous pixel coordinates.
+
+Coordinates follow `docs/conventions.md`: pixel (i, j) covers [i, i+1) × [j, j+1) and its
+centre is (i + 0.5, j + 0.5); xy order. OpenCV's `remap` puts centres at integers, so every
+call here converts with `- 0.5`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class BilinearTaps:
+    """The four neighbours (and weights) of N continuous pixel positions.
+
+    x0, x1: (N,) int column indices; y0, y1: (N,) int row indices (clamped into the image);
+    wx, wy: (N,) float weights of the x1 / y1 neighbours; inside: (N,) bool, the position lies in
+    the image span [0, W) × [0, H) and is finite.
+    """
+
+    x0: np.ndarray
+    x1: np.ndarray
+    y0: np.ndarray
+    y1: np.ndarray
+    wx: np.ndarray
+    wy: np.ndarray
+    inside: np.ndarray
+
+    def gather(self, image: np.ndarray) -> np.ndarray:
+        """Bilinear interpolation of `image` (H, W) or (H, W, C) -> (N,) or (N, C)."""
+        wx, wy = self.wx, self.wy
+        if image.ndim == 3:
+            wx, wy = wx[:, None], wy[:, None]
+        top = image[self.y0, self.x0] * (1 - wx) + image[self.y0, self.x1] * wx
+        bottom = image[self.y1, self.x0] * (1 - wx) + image[self.y1, self.x1] * wx
+        return top * (1 - wy) + bottom * wy
+
+    def corners(self, image: np.ndarray) -> np.ndarray:
+        """The four neighbours' values of a (H, W) image -> (N, 4) in order 00, 10, 01, 11 (x, y)."""
+        return np.stack(
+            [image[self.y0, self.x0], image[self.y0, self.x1], image[self.y1, self.x0], image[self.y1, self.x1]],
+            axis=-1,
+        )
+
+    def nearest(self, image: np.ndarray) -> np.ndarray:
+        """Value of the nearest pixel (the one whose centre is closest) -> (N,) or (N, C)."""
+        x = np.where(self.wx >= 0.5, self.x1, self.x0)
+        y = np.where(self.wy >= 0.5, self.y1, self.y0)
+        return image[y, x]
+
+
+def bilinear_taps(points: np.ndarray, height: int, width: int) -> BilinearTaps:
+    """Neighbours of `points` (N, 2) xy continuous pixel coordinates in an H×W image (edge-clamped)."""
+    points = np.asarray(points, dtype=np.float64)
+    finite = np.isfinite(points).all(axis=-1)
+    safe = np.where(finite[:, None], points, 0.0)
+    u = safe[:, 0] - 0.5
+    v = safe[:, 1] - 0.5
+    inside = finite & (safe[:, 0] >= 0) & (safe[:, 0] < width) & (safe[:, 1] >= 0) & (safe[:, 1] < height)
+    u = np.clip(u, 0.0, width - 1.0)
+    v = np.clip(v, 0.0, height - 1.0)
+    x0 = np.floor(u).astype(np.int64)
+    y0 = np.floor(v).astype(np.int64)
+    x1 = np.minimum(x0 + 1, width - 1)
+    y1 = np.minimum(y0 + 1, height - 1)
+    return BilinearTaps(x0, x1, y0, y1, u - x0, v - y0, inside)
+
+
+def bilinear_sample(image: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sample `image` (H, W) or (H, W, C) at `points` (N, 2) pixels -> (values (N[, C]), inside (N,))."""
+    taps = bilinear_taps(points, image.shape[0], image.shape[1])
+    return taps.gather(image), taps.inside
+
+
+def pixel_centres(height: int, width: int) -> np.ndarray:
+    """(H, W, 2) float32 xy coordinates of the pixel centres, (i + 0.5, j + 0.5)."""
+    xs = np.arange(width, dtype=np.float32) + 0.5
+    ys = np.arange(height, dtype=np.float32) + 0.5
+    return np.stack(np.meshgrid(xs, ys, indexing="xy"), axis=-1)
+
+
+def warp_by_flow(image: np.ndarray, flow: np.ndarray, *, border: str = "zeros") -> tuple[np.ndarray, np.ndarray]:
+    """Sample `image` (H, W[, C]) at every pixel centre displaced by `flow` (H, W, 2) pixels.
+
+    Returns (warped (H, W[, C]) float32, inside (H, W) bool: the displaced centre lies in the image).
+    `border`: "zeros" (the reference's grid_sample padding) or "replicate".
+    """
+    h, w = flow.shape[:2]
+    gx = np.arange(w, dtype=np.float32)[None, :]
+    gy = np.arange(h, dtype=np.float32)[:, None]
+    map_x = (flow[..., 0] + gx).astype(np.float32)
+    map_y = (flow[..., 1] + gy).astype(np.float32)
+    mode = cv2.BORDER_CONSTANT if border == "zeros" else cv2.BORDER_REPLICATE
+    warped = cv2.remap(image.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=mode, borderValue=0)
+    inside = (map_x >= -0.5) & (map_x < w - 0.5) & (map_y >= -0.5) & (map_y < h - 0.5)
+    return warped, inside
