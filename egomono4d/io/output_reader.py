@@ -1,0 +1,134 @@
+"""`open_output(url)`: read a job's committed outputs back as per-clip numpy arrays.
+
+Only shards with a manifest (committed) are visible. Arrays follow docs/conventions.md:
+depths (T,H,W) float32 z-depth, confidence (T,H,W) in [0,1], intrinsics (T,3,3) pixels,
+extrinsics (T,4,4) camera-to-world, flying/dynamic (T,H,W) bool, world_points (T,H,W,3).
+"""
+
+from __future__ import annotations
+
+import json
+
+import fsspec
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from egomono4d.io.outputs import (
+    JOB_FILE,
+    MANIFEST_DIR,
+    SUMMARY_FILE,
+    ClipResult,
+    decode_frames,
+    decode_tracks,
+)
+
+
+class OutputReader:
+    """A committed output root. `keys()` lists ok clips; `clip(key)` returns a `ClipResult`."""
+
+    def __init__(self, url: str):
+        self.url = url.rstrip("/")
+        self.fs, self._root = fsspec.core.url_to_fs(self.url)
+        self._root = self._root.rstrip("/")
+        if not self.fs.isdir(self._root):
+            raise FileNotFoundError(f"open_output: output root {url!r} does not exist")
+        self.manifests: dict[str, dict] = {}
+        mdir = f"{self._root}/{MANIFEST_DIR}"
+        if self.fs.isdir(mdir):
+            for path in sorted(self.fs.ls(mdir, detail=False)):
+                if path.endswith(".json"):
+                    with self.fs.open(path, "rb") as f:
+                        m = json.loads(f.read())
+                    self.manifests[m["shard_id"]] = m
+        self._key_to_shard: dict[str, str] = {}
+        for shard_id, m in self.manifests.items():
+            for key in m["clips_ok"]:
+                if key in self._key_to_shard:
+                    raise ValueError(
+                        f"open_output: clip {key!r} appears in shards {self._key_to_shard[key]} and {shard_id}"
+                    )
+                self._key_to_shard[key] = shard_id
+        self._cache: dict[tuple[str, str], pa.Table] = {}
+
+    @property
+    def job(self) -> dict | None:
+        path = f"{self._root}/{JOB_FILE}"
+        if not self.fs.exists(path):
+            return None
+        with self.fs.open(path, "rb") as f:
+            return json.loads(f.read())
+
+    @property
+    def summary(self) -> dict | None:
+        path = f"{self._root}/{SUMMARY_FILE}"
+        if not self.fs.exists(path):
+            return None
+        with self.fs.open(path, "rb") as f:
+            return json.loads(f.read())
+
+    def keys(self) -> list[str]:
+        """Keys of the successfully reconstructed clips of all committed shards (sorted)."""
+        return sorted(self._key_to_shard)
+
+    def failed_keys(self) -> list[str]:
+        return sorted(k for m in self.manifests.values() for k in m["clips_failed"])
+
+    def files(self, table: str) -> list[str]:
+        """Full URLs of one table's committed files."""
+        proto = self.url.split("://")[0] + "://" if "://" in self.url else ""
+        return [f"{proto}{self._root}/{m['files'][table]}" for m in self.manifests.values()]
+
+    def _table(self, shard_id: str, table: str) -> pa.Table:
+        ck = (shard_id, table)
+        if ck not in self._cache:
+            if len(self._cache) > 6:
+                self._cache.clear()
+            path = f"{self._root}/{self.manifests[shard_id]['files'][table]}"
+            with self.fs.open(path, "rb") as f:
+                self._cache[ck] = pq.read_table(f)
+        return self._cache[ck]
+
+    def table(self, table: str) -> pa.Table:
+        """One table over all committed shards (for small outputs; use DuckDB for large ones)."""
+        tables = [self._table(s, table) for s in self.manifests]
+        if not tables:
+            from egomono4d.io.outputs import SCHEMAS
+
+            return SCHEMAS[table].empty_table()
+        return pa.concat_tables(tables)
+
+    def metadata(self, table: str = "frames") -> dict[str, str]:
+        """The Parquet key-value metadata of the first committed file of `table`."""
+        for shard_id in self.manifests:
+            path = f"{self._root}/{self.manifests[shard_id]['files'][table]}"
+            with self.fs.open(path, "rb") as f:
+                meta = pq.read_schema(f).metadata or {}
+            return {k.decode(): v.decode() for k, v in meta.items()}
+        return {}
+
+    def clip(self, key: str) -> ClipResult:
+        if key not in self._key_to_shard:
+            raise KeyError(f"open_output: clip {key!r} not found among {len(self._key_to_shard)} committed clips")
+        shard = self._key_to_shard[key]
+        mask = lambda t: pc.equal(t["clip_key"], key)
+        frames_t = self._table(shard, "frames")
+        arrays = decode_frames(frames_t.filter(mask(frames_t)))
+        tracks_t = self._table(shard, "tracks3d")
+        tracks = decode_tracks(tracks_t.filter(mask(tracks_t)))
+        clips_t = self._table(shard, "clips")
+        rows = clips_t.filter(mask(clips_t)).to_pylist()
+        arrays.pop("frame_index")
+        return ClipResult(key=key, tracks=tracks, info=rows[0] if rows else {}, **arrays)
+
+    def __iter__(self):
+        for key in self.keys():
+            yield self.clip(key)
+
+    def __len__(self) -> int:
+        return len(self._key_to_shard)
+
+
+def open_output(url: str) -> OutputReader:
+    """Open a job's output root (local path or fsspec URL) for reading committed clips."""
+    return OutputReader(url)

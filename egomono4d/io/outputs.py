@@ -1,0 +1,268 @@
+"""The output format: per-shard Parquet tables `frames`, `tracks3d`, `clips` (docs/formats.md).
+
+Layout of an output root:
+    <root>/job.json                     the spec (JSON) and its hash; a changed spec refuses to mix in
+    <root>/frames/<shard>.parquet       one row per frame
+    <root>/tracks3d/<shard>.parquet     one row per 3D track
+    <root>/clips/<shard>.parquet        one row per clip (ok or failed, with the reason)
+    <root>/manifests/<shard>.json       written LAST: the shard is committed iff this exists
+    <root>/quarantine/<shard>.json      shards that failed N times (error + traceback)
+    <root>/summary.json                 the last run's summary
+
+Conventions: depth is z-depth (metres when `depth_units == "metric"`, else up to one scale
+per clip); intrinsics are **pixel** intrinsics of the output resolution; extrinsics are
+camera-to-world 4×4; world points and 3D tracks are in the clip's world frame (frame 0's
+camera = identity unless ground-truth-placed). Arrays are row-major little-endian.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+import pyarrow as pa
+
+SCHEMA_VERSION = "1.0"
+TABLES = ("frames", "tracks3d", "clips")
+MANIFEST_DIR = "manifests"
+QUARANTINE_DIR = "quarantine"
+JOB_FILE = "job.json"
+SUMMARY_FILE = "summary.json"
+
+CONVENTIONS = {
+    "depth": "z-depth along the optical axis, float16 bytes (H*W, row-major); units in depth_units",
+    "confidence": "uint8 bytes (H*W), confidence = value / 255, in [0, 1]",
+    "intrinsics": "pixel intrinsics [[fx,0,cx],[0,fy,cy],[0,0,1]] row-major, pixel centres at i+0.5",
+    "extrinsics": "camera-to-world 4x4 row-major, OpenCV camera (x right, y down, z forward)",
+    "masks": "numpy.packbits (big bit order) of the (H, W) bool mask, row-major",
+    "points": "float16 bytes (H*W*3) world-frame xyz, row-major; null when not requested",
+    "tracks": "xyz_world / xyz_camera0 float32 lists of length T*3 (frame-major), visible bool list of T",
+}
+
+FRAMES_SCHEMA = pa.schema(
+    [
+        ("clip_key", pa.string()),
+        ("frame_index", pa.int32()),
+        ("height", pa.int32()),
+        ("width", pa.int32()),
+        ("depth", pa.binary()),
+        ("confidence", pa.binary()),
+        ("intrinsics", pa.list_(pa.float64(), 9)),
+        ("extrinsics", pa.list_(pa.float64(), 16)),
+        ("flying_mask", pa.binary()),
+        ("dynamic_mask", pa.binary()),
+        ("points", pa.binary()),
+    ]
+)
+
+TRACKS_SCHEMA = pa.schema(
+    [
+        ("clip_key", pa.string()),
+        ("track_index", pa.int32()),
+        ("query_x", pa.float32()),
+        ("query_y", pa.float32()),
+        ("query_frame", pa.int32()),
+        ("num_frames", pa.int32()),
+        ("xyz_world", pa.list_(pa.float32())),
+        ("xyz_camera0", pa.list_(pa.float32())),
+        ("visible", pa.list_(pa.bool_())),
+        ("confidence", pa.float32()),
+    ]
+)
+
+CLIPS_SCHEMA = pa.schema(
+    [
+        ("clip_key", pa.string()),
+        ("shard", pa.string()),
+        ("status", pa.string()),  # "ok" | "failed"
+        ("error", pa.string()),
+        ("num_frames", pa.int32()),
+        ("height", pa.int32()),
+        ("width", pa.int32()),
+        ("fps", pa.float64()),
+        ("source_video", pa.string()),
+        ("start_frame", pa.int64()),
+        ("depth_source", pa.string()),  # "model" | "provided"
+        ("depth_units", pa.string()),  # "metric" | "up_to_scale"
+        ("intrinsics_source", pa.string()),  # "predicted" | "supplied"
+        ("window_start", pa.list_(pa.int32())),
+        ("window_stop", pa.list_(pa.int32())),
+        ("window_sim3", pa.list_(pa.list_(pa.float64(), 16))),
+        ("window_residual", pa.list_(pa.float64())),
+        ("window_drift", pa.list_(pa.bool_())),
+        ("model", pa.string()),
+        ("checkpoint_hash", pa.string()),
+        ("spec_hash", pa.string()),
+        ("timings_json", pa.string()),
+    ]
+)
+
+SCHEMAS = {"frames": FRAMES_SCHEMA, "tracks3d": TRACKS_SCHEMA, "clips": CLIPS_SCHEMA}
+
+
+def file_metadata(table: str, *, spec_hash: str, depth_units: str, extra: dict | None = None) -> dict[bytes, bytes]:
+    """Parquet key-value metadata for one of our files (schema version, units, conventions)."""
+    meta = {
+        "egomono4d.schema_version": SCHEMA_VERSION,
+        "egomono4d.table": table,
+        "egomono4d.spec_hash": spec_hash,
+        "egomono4d.depth_units": depth_units,
+        "egomono4d.conventions": json.dumps(CONVENTIONS, sort_keys=True),
+    }
+    meta.update(extra or {})
+    return {k.encode(): str(v).encode() for k, v in meta.items()}
+
+
+@dataclass
+class Tracks3D:
+    """3D tracks of one clip.
+
+    query_points: (N, 2) pixels (xy) at output resolution; query_frame: (N,) int.
+    xyz_world: (T, N, 3) world frame; xyz_camera0: (T, N, 3) in the first camera's frame.
+    visible: (T, N) bool; confidence: (N,) in [0, 1].
+    """
+
+    query_points: np.ndarray
+    query_frame: np.ndarray
+    xyz_world: np.ndarray
+    xyz_camera0: np.ndarray
+    visible: np.ndarray
+    confidence: np.ndarray
+
+
+@dataclass
+class ClipResult:
+    """Everything stored for one successfully reconstructed clip (output resolution H×W).
+
+    depths (T,H,W) z-depth; confidence (T,H,W) in [0,1]; intrinsics (T,3,3) pixels;
+    extrinsics (T,4,4) camera-to-world; flying (T,H,W) bool; dynamic (T,H,W) bool | None;
+    world_points (T,H,W,3) | None; tracks `Tracks3D` | None; info: the `clips` row fields.
+    """
+
+    key: str
+    depths: np.ndarray
+    confidence: np.ndarray
+    intrinsics: np.ndarray
+    extrinsics: np.ndarray
+    flying: np.ndarray
+    dynamic: np.ndarray | None = None
+    world_points: np.ndarray | None = None
+    tracks: Tracks3D | None = None
+    info: dict = field(default_factory=dict)
+
+
+def _pack_mask(mask: np.ndarray) -> bytes:
+    return np.packbits(np.asarray(mask, dtype=bool).reshape(-1)).tobytes()
+
+
+def _unpack_mask(data: bytes, height: int, width: int) -> np.ndarray:
+    bits = np.unpackbits(np.frombuffer(data, np.uint8), count=height * width)
+    return bits.astype(bool).reshape(height, width)
+
+
+def frames_batch(result: ClipResult, *, include_points: bool = False) -> pa.RecordBatch:
+    """The `frames` rows of one clip."""
+    T, H, W = result.depths.shape
+    depth16 = np.asarray(result.depths, dtype=np.float32).astype("<f2")
+    conf8 = np.clip(np.round(np.asarray(result.confidence, dtype=np.float32) * 255.0), 0, 255).astype(np.uint8)
+    points = None
+    if include_points and result.world_points is not None:
+        points = np.asarray(result.world_points, dtype=np.float32).astype("<f2")
+    cols = {
+        "clip_key": [result.key] * T,
+        "frame_index": list(range(T)),
+        "height": [H] * T,
+        "width": [W] * T,
+        "depth": [depth16[t].tobytes() for t in range(T)],
+        "confidence": [conf8[t].tobytes() for t in range(T)],
+        "intrinsics": [np.asarray(result.intrinsics[t], np.float64).reshape(9).tolist() for t in range(T)],
+        "extrinsics": [np.asarray(result.extrinsics[t], np.float64).reshape(16).tolist() for t in range(T)],
+        "flying_mask": [_pack_mask(result.flying[t]) for t in range(T)],
+        "dynamic_mask": [None if result.dynamic is None else _pack_mask(result.dynamic[t]) for t in range(T)],
+        "points": [None if points is None else points[t].tobytes() for t in range(T)],
+    }
+    return pa.RecordBatch.from_pydict(cols, schema=FRAMES_SCHEMA)
+
+
+def tracks_batch(result: ClipResult) -> pa.RecordBatch:
+    """The `tracks3d` rows of one clip (empty when it has no tracks)."""
+    tr = result.tracks
+    if tr is None or tr.query_points.shape[0] == 0:
+        return pa.RecordBatch.from_pylist([], schema=TRACKS_SCHEMA)
+    T, N = tr.visible.shape
+    world = np.asarray(tr.xyz_world, np.float32).transpose(1, 0, 2).reshape(N, T * 3)
+    cam0 = np.asarray(tr.xyz_camera0, np.float32).transpose(1, 0, 2).reshape(N, T * 3)
+    vis = np.asarray(tr.visible, bool).T
+    cols = {
+        "clip_key": [result.key] * N,
+        "track_index": list(range(N)),
+        "query_x": np.asarray(tr.query_points[:, 0], np.float32),
+        "query_y": np.asarray(tr.query_points[:, 1], np.float32),
+        "query_frame": np.broadcast_to(np.asarray(tr.query_frame, np.int32), (N,)),
+        "num_frames": [T] * N,
+        "xyz_world": list(world),
+        "xyz_camera0": list(cam0),
+        "visible": list(vis),
+        "confidence": np.asarray(tr.confidence, np.float32).reshape(N),
+    }
+    return pa.RecordBatch.from_pydict(cols, schema=TRACKS_SCHEMA)
+
+
+def clip_row(key: str, shard: str, status: str, **fields) -> dict:
+    """One `clips` row as a dict with every column (missing ones null)."""
+    row = dict.fromkeys(CLIPS_SCHEMA.names)
+    row.update(clip_key=key, shard=shard, status=status)
+    unknown = set(fields) - set(CLIPS_SCHEMA.names)
+    if unknown:
+        raise KeyError(f"clip_row: unknown clips columns {sorted(unknown)}")
+    row.update(fields)
+    return row
+
+
+def clips_batch(rows: list[dict]) -> pa.RecordBatch:
+    return pa.RecordBatch.from_pylist(rows, schema=CLIPS_SCHEMA)
+
+
+def decode_frames(table: pa.Table) -> dict[str, np.ndarray]:
+    """`frames` rows of ONE clip (any order) -> arrays sorted by frame index."""
+    d = table.sort_by("frame_index").to_pydict()
+    T = len(d["frame_index"])
+    if T == 0:
+        raise KeyError("decode_frames: no rows")
+    H, W = d["height"][0], d["width"][0]
+    out = {
+        "frame_index": np.asarray(d["frame_index"], np.int64),
+        "depths": np.stack([np.frombuffer(b, "<f2").reshape(H, W) for b in d["depth"]]).astype(np.float32),
+        "confidence": np.stack([np.frombuffer(b, np.uint8).reshape(H, W) for b in d["confidence"]]).astype(np.float32)
+        / 255.0,
+        "intrinsics": np.asarray(d["intrinsics"], np.float64).reshape(T, 3, 3),
+        "extrinsics": np.asarray(d["extrinsics"], np.float64).reshape(T, 4, 4),
+        "flying": np.stack([_unpack_mask(b, H, W) for b in d["flying_mask"]]),
+    }
+    if all(b is not None for b in d["dynamic_mask"]):
+        out["dynamic"] = np.stack([_unpack_mask(b, H, W) for b in d["dynamic_mask"]])
+    if all(b is not None for b in d["points"]):
+        out["world_points"] = np.stack([np.frombuffer(b, "<f2").reshape(H, W, 3) for b in d["points"]]).astype(
+            np.float32
+        )
+    return out
+
+
+def decode_tracks(table: pa.Table) -> Tracks3D | None:
+    """`tracks3d` rows of ONE clip -> `Tracks3D` (None when there are no rows)."""
+    if table.num_rows == 0:
+        return None
+    d = table.sort_by("track_index").to_pydict()
+    N = len(d["track_index"])
+    T = d["num_frames"][0]
+    world = np.asarray(d["xyz_world"], np.float32).reshape(N, T, 3).transpose(1, 0, 2)
+    cam0 = np.asarray(d["xyz_camera0"], np.float32).reshape(N, T, 3).transpose(1, 0, 2)
+    return Tracks3D(
+        query_points=np.stack([np.asarray(d["query_x"], np.float32), np.asarray(d["query_y"], np.float32)], -1),
+        query_frame=np.asarray(d["query_frame"], np.int64),
+        xyz_world=world,
+        xyz_camera0=cam0,
+        visible=np.asarray(d["visible"], bool).reshape(N, T).T,
+        confidence=np.asarray(d["confidence"], np.float32),
+    )

@@ -1,0 +1,118 @@
+"""The Parquet output format: round trip through open_output, commit protocol, third-party readers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from egomono4d.io import ClipResult, ShardOutputWriter, Tracks3D, clip_row, open_output
+from egomono4d.io.outputs import SCHEMA_VERSION
+
+
+def make_result(key: str, T: int = 4, H: int = 12, W: int = 16, N: int = 5) -> ClipResult:
+    rng = np.random.default_rng(len(key))
+    ext = np.tile(np.eye(4), (T, 1, 1))
+    ext[:, 0, 3] = np.arange(T) * 0.1
+    K = np.tile(np.array([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]]), (T, 1, 1))
+    tracks = Tracks3D(
+        query_points=rng.uniform(0, 10, (N, 2)).astype(np.float32),
+        query_frame=np.zeros(N, np.int64),
+        xyz_world=rng.normal(size=(T, N, 3)).astype(np.float32),
+        xyz_camera0=rng.normal(size=(T, N, 3)).astype(np.float32),
+        visible=rng.uniform(size=(T, N)) > 0.3,
+        confidence=rng.uniform(size=N).astype(np.float32),
+    )
+    return ClipResult(
+        key=key,
+        depths=rng.uniform(0.5, 4, (T, H, W)).astype(np.float32),
+        confidence=rng.uniform(0, 1, (T, H, W)).astype(np.float32),
+        intrinsics=K,
+        extrinsics=ext,
+        flying=rng.uniform(size=(T, H, W)) > 0.8,
+        dynamic=rng.uniform(size=(T, H, W)) > 0.5,
+        world_points=rng.normal(size=(T, H, W, 3)).astype(np.float32),
+        tracks=tracks,
+    )
+
+
+def write_shard(root, shard, keys, failed=(), points=True):
+    w = ShardOutputWriter(str(root), shard, spec_hash="abc123", depth_units="metric", include_points=points)
+    results = {}
+    for k in keys:
+        r = make_result(k)
+        results[k] = r
+        w.add_clip(r, clip_row(k, shard, "ok", num_frames=4, fps=10.0, window_start=[0], window_stop=[4]))
+    for k in failed:
+        w.add_failure(clip_row(k, shard, "failed", error="undecodable image"))
+    w.commit()
+    return results
+
+
+def test_round_trip_open_output(tmp_path):
+    results = write_shard(tmp_path, "s0", ["a", "b"], failed=["c"])
+    write_shard(tmp_path, "s1", ["d"])
+    out = open_output(str(tmp_path))
+    assert out.keys() == ["a", "b", "d"] and out.failed_keys() == ["c"]
+    a = out.clip("a")
+    ref = results["a"]
+    np.testing.assert_allclose(a.depths, ref.depths, rtol=1e-3)
+    np.testing.assert_allclose(a.confidence, ref.confidence, atol=1 / 255)
+    np.testing.assert_array_equal(a.flying, ref.flying)
+    np.testing.assert_array_equal(a.dynamic, ref.dynamic)
+    np.testing.assert_allclose(a.extrinsics, ref.extrinsics)
+    np.testing.assert_allclose(a.intrinsics, ref.intrinsics)
+    np.testing.assert_allclose(a.world_points, ref.world_points, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(a.tracks.xyz_world, ref.tracks.xyz_world)
+    np.testing.assert_array_equal(a.tracks.visible, ref.tracks.visible)
+    assert a.info["status"] == "ok" and a.info["spec_hash"] is None
+    meta = out.metadata("frames")
+    assert meta["egomono4d.schema_version"] == SCHEMA_VERSION
+    assert meta["egomono4d.depth_units"] == "metric" and "camera-to-world" in meta["egomono4d.conventions"]
+    with pytest.raises(KeyError, match="not found"):
+        out.clip("zzz")
+
+
+def test_uncommitted_shard_is_invisible(tmp_path):
+    write_shard(tmp_path, "s0", ["a"])
+    w = ShardOutputWriter(str(tmp_path), "s1", spec_hash="abc123", depth_units="metric")
+    w.add_clip(make_result("b"), clip_row("b", "s1", "ok"))
+    # never committed (driver died): no manifest, not visible
+    out = open_output(str(tmp_path))
+    assert out.keys() == ["a"]
+    with pytest.raises(ValueError, match="added twice"):
+        w.add_clip(make_result("b"), clip_row("b", "s1", "ok"))
+    w.abort()
+    assert not list((tmp_path / "_staging").iterdir())
+
+
+def test_third_party_readers(tmp_path):
+    write_shard(tmp_path, "s0", ["a", "b"], failed=["c"], points=False)
+    duckdb = pytest.importorskip("duckdb")
+    pd = pytest.importorskip("pandas")
+    pl = pytest.importorskip("polars")
+    con = duckdb.connect()
+    frames_glob = str(tmp_path / "frames" / "*.parquet")
+    n = con.execute(f"SELECT count(*) FROM read_parquet('{frames_glob}') WHERE clip_key = 'a'").fetchall()[0][0]
+    assert n == 4
+    e = con.execute(f"SELECT extrinsics FROM read_parquet('{frames_glob}') ORDER BY clip_key, frame_index").fetchall()
+    assert len(e) == 8 and len(e[1][0]) == 16 and abs(e[1][0][3] - 0.1) < 1e-9
+    df = pd.read_parquet(tmp_path / "clips" / "s0.parquet")
+    assert sorted(df["clip_key"]) == ["a", "b", "c"]
+    assert set(df.loc[df.clip_key == "c", "status"]) == {"failed"}
+    tr = pl.read_parquet(tmp_path / "tracks3d" / "s0.parquet")
+    assert tr.height == 10 and tr["xyz_world"].list.len().to_list() == [12] * 10
+
+
+def test_bytes_per_frame_at_model_resolution(tmp_path):
+    """Without points, one 288×384 frame (smooth depth) stays under the issue's 0.35 MB goal."""
+    T, H, W = 4, 288, 384
+    yy, xx = np.mgrid[0:H, 0:W]
+    r = make_result("a", T=T, H=H, W=W)
+    r.depths = np.broadcast_to(1.0 + 0.002 * xx + 0.001 * yy, (T, H, W)).astype(np.float32)
+    r.confidence = np.broadcast_to(np.clip(0.5 + 0.001 * xx, 0, 1), (T, H, W)).astype(np.float32)
+    r.flying = np.zeros((T, H, W), bool)
+    r.dynamic = np.zeros((T, H, W), bool)
+    w = ShardOutputWriter(str(tmp_path), "s", spec_hash="x", depth_units="up_to_scale")
+    w.add_clip(r, clip_row("a", "s", "ok"))
+    m = w.commit()
+    assert m["bytes"]["frames"] / T < 0.35e6
