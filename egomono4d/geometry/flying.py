@@ -1,0 +1,47 @@
+"""Flying pixels: depth discontinuities, where the absolute depth gradient is large.
+
+Matches the reference (`egomono4d/misc/fly.py`, `detect_flying_pixels`): the gradient is
+`numpy.gradient` of the depth map along rows and columns with unit (pixel) spacing — central
+differences (d[i+1] − d[i−1]) / 2 inside, one-sided differences at the borders — and a pixel is
+flying where sqrt(∂y² + ∂x²) > threshold. The threshold is absolute, in depth units per pixel
+(reference: 0.03 in the demo, 0.05 in training), applied to the depth as given (the reference
+applies it to each window's raw prediction, before any stitching scale).
+
+Deliberate addition: pixels with a non-finite depth, or whose gradient is not finite (a
+non-finite neighbour used by the difference), are flying too. An axis of length 1 has zero gradient.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["depth_gradient_magnitude", "flying_pixel_mask"]
+
+
+def _gradient(depth: Tensor, dim: int) -> Tensor:
+    size = depth.shape[dim]
+    if size < 2:
+        return torch.zeros_like(depth)
+    first = depth.narrow(dim, 1, 1) - depth.narrow(dim, 0, 1)
+    last = depth.narrow(dim, size - 1, 1) - depth.narrow(dim, size - 2, 1)
+    if size == 2:
+        return torch.cat([first, last], dim=dim)
+    inner = (depth.narrow(dim, 2, size - 2) - depth.narrow(dim, 0, size - 2)) / 2
+    return torch.cat([first, inner, last], dim=dim)
+
+
+def depth_gradient_magnitude(depth: Tensor) -> Tensor:
+    """|∇depth| (..., H, W) with numpy.gradient's differences (unit pixel spacing)."""
+    if depth.ndim < 2:
+        raise ValueError(f"depth must have shape (..., H, W), got {tuple(depth.shape)}")
+    grad_y = _gradient(depth, depth.ndim - 2)
+    grad_x = _gradient(depth, depth.ndim - 1)
+    return torch.sqrt(grad_y * grad_y + grad_x * grad_x)
+
+
+def flying_pixel_mask(depth: Tensor, threshold: float) -> Tensor:
+    """Bool (..., H, W): True where |∇depth| > threshold (absolute) or depth/gradient is not finite."""
+    if not threshold >= 0:
+        raise ValueError(f"threshold must be a non-negative number, got {threshold}")
+    return ~(depth_gradient_magnitude(depth) <= threshold) | ~torch.isfinite(depth)

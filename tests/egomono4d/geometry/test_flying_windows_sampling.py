@@ -1,0 +1,104 @@
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from egomono4d.geometry import (
+    depth_gradient_magnitude,
+    flying_pixel_mask,
+    pixel_grid,
+    plan_windows,
+    sample_bilinear,
+)
+
+
+def test_gradient_matches_numpy_gradient():
+    g = torch.Generator().manual_seed(0)
+    depth = torch.rand(2, 5, 7, generator=g, dtype=torch.float64)
+    ours = depth_gradient_magnitude(depth)
+    for i in range(2):
+        dy, dx = np.gradient(depth[i].numpy())
+        assert np.allclose(ours[i].numpy(), np.sqrt(dy**2 + dx**2))
+    two = torch.tensor([[1.0, 2.0], [3.0, 5.0]], dtype=torch.float64)
+    dy, dx = np.gradient(two.numpy())
+    assert np.allclose(depth_gradient_magnitude(two).numpy(), np.sqrt(dy**2 + dx**2))
+
+
+def test_flying_pixels_at_a_depth_step():
+    depth = torch.ones(1, 6, 8)
+    depth[:, :, 4:] = 2.0  # step between columns 3 and 4
+    mask = flying_pixel_mask(depth, threshold=0.03)
+    assert mask.dtype == torch.bool and mask.shape == depth.shape
+    assert mask[0, :, 3:5].all() and not mask[0, :, :3].any() and not mask[0, :, 5:].any()
+    # threshold is absolute: a smooth ramp of 0.02 per pixel is not flying at 0.03, is at 0.01
+    ramp = torch.arange(8, dtype=torch.float32).expand(6, 8) * 0.02
+    assert not flying_pixel_mask(ramp, 0.03).any() and flying_pixel_mask(ramp, 0.01).all()
+
+
+def test_flying_non_finite_and_thin_images():
+    depth = torch.ones(5, 5)
+    depth[2, 2] = float("nan")
+    mask = flying_pixel_mask(depth, 0.05)
+    assert mask[2, 2] and mask[1, 2] and mask[2, 1] and not mask[0, 0]
+    row = torch.tensor([[1.0, 1.0, 3.0]])
+    assert flying_pixel_mask(row, 0.5).tolist() == [[False, True, True]]
+    with pytest.raises(ValueError, match="threshold"):
+        flying_pixel_mask(depth, -1.0)
+    with pytest.raises(ValueError, match="depth must have shape"):
+        flying_pixel_mask(torch.ones(4), 0.1)
+
+
+@pytest.mark.parametrize(
+    ("num_frames", "window", "overlap", "expected"),
+    [
+        (1, 4, 1, [(0, 1)]),
+        (3, 4, 1, [(0, 3)]),
+        (4, 4, 1, [(0, 4)]),
+        (5, 4, 1, [(0, 4), (1, 5)]),
+        (7, 4, 1, [(0, 4), (3, 7)]),
+        (8, 4, 1, [(0, 4), (3, 7), (4, 8)]),
+        (10, 4, 1, [(0, 4), (3, 7), (6, 10)]),
+        (10, 4, 2, [(0, 4), (2, 6), (4, 8), (6, 10)]),
+        (6, 3, 0, [(0, 3), (3, 6)]),
+    ],
+)
+def test_plan_windows(num_frames, window, overlap, expected):
+    plan = plan_windows(num_frames, window, overlap)
+    assert plan == expected
+    covered = sorted({t for start, stop in plan for t in range(start, stop)})
+    assert covered == list(range(num_frames))
+
+
+def test_plan_windows_invariants_on_many_lengths():
+    for num_frames in range(5, 60):
+        plan = plan_windows(num_frames)
+        assert plan[-1][1] == num_frames and all(stop - start == 4 for start, stop in plan)
+        for (_s0, e0), (s1, _) in itertools.pairwise(plan):
+            assert e0 - s1 >= 1  # every window overlaps its predecessor by at least N_o
+
+
+def test_plan_windows_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="num_frames"):
+        plan_windows(0)
+    with pytest.raises(ValueError, match="overlap"):
+        plan_windows(10, 4, 4)
+    with pytest.raises(ValueError, match="window"):
+        plan_windows(10, 0, 0)
+    with pytest.raises(TypeError, match="num_frames"):
+        plan_windows(3.5)
+
+
+def test_sample_bilinear_at_centres_midpoints_and_outside():
+    image = torch.arange(12, dtype=torch.float64).reshape(1, 3, 4, 1)  # value = 4 row + col
+    centres = pixel_grid(3, 4, normalized=False, dtype=torch.float64).reshape(1, 12, 2)
+    values, inside = sample_bilinear(image, centres)
+    assert inside.all() and torch.allclose(values[0, :, 0], torch.arange(12, dtype=torch.float64))
+    xy = torch.tensor([[[1.0, 1.5], [1.5, 1.0], [-0.5, 1.0], [2.0, float("nan")], [4.0, 3.0]]], dtype=torch.float64)
+    values, inside = sample_bilinear(image, xy)
+    assert torch.allclose(values[0, 0, 0], torch.tensor(4.5, dtype=torch.float64))  # between cols 0 and 1
+    assert torch.allclose(values[0, 1, 0], torch.tensor(3.0, dtype=torch.float64))  # between rows 0 and 1 at col 1
+    assert inside.tolist() == [[True, True, False, False, True]]
+    assert values[0, 2, 0] == 0 and values[0, 3, 0] == 0
+    with pytest.raises(ValueError, match="leading dims differ"):
+        sample_bilinear(image, xy.expand(2, 5, 2))
