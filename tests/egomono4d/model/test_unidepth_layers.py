@@ -1,0 +1,58 @@
+"""Nyström attention (xFormers semantics) and UniDepth geometric helpers."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from egomono4d.model.unidepth_layers import (
+    _landmarks,
+    generate_rays,
+    iterative_pinv,
+    nystrom_attention,
+    spherical_zbuffer_to_euclidean,
+)
+
+
+def _softmax_attention(q, k, v):
+    return torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1]), dim=-1) @ v
+
+
+def test_short_sequences_take_the_exact_branch():
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, 5, 8, 16, generator=g) for _ in range(3))
+    torch.testing.assert_close(nystrom_attention(q, k, v, num_landmarks=128), _softmax_attention(q, k, v))
+
+
+def test_landmarks_are_segment_means_with_longer_tail():
+    x = torch.arange(10.0).reshape(1, 10, 1)
+    # 10 tokens, 4 landmarks: 2 segments of 2, then 2 segments of 3 (xFormers AvgPool)
+    assert _landmarks(x, 4).flatten().tolist() == [0.5, 2.5, 5.0, 8.0]
+
+
+def test_pinv_inverts_a_well_conditioned_softmax_matrix():
+    m = torch.softmax(torch.eye(6) * 4.0, dim=-1).unsqueeze(0)
+    torch.testing.assert_close(iterative_pinv(m, 20) @ m, torch.eye(6).unsqueeze(0), atol=1e-4, rtol=0)
+
+
+def test_long_sequences_approximate_softmax_attention():
+    g = torch.Generator().manual_seed(1)
+    q = 0.1 * torch.randn(1, 300, 8, generator=g)
+    k = 0.1 * torch.randn(1, 300, 8, generator=g)
+    v = torch.randn(1, 300, 8, generator=g)
+    approx = nystrom_attention(q, k, v, num_landmarks=32)
+    assert (approx - _softmax_attention(q, k, v)).abs().max() < 1e-2
+
+
+def test_rays_and_spherical_roundtrip_to_pinhole():
+    K = torch.tensor([[[100.0, 0, 40], [0, 120, 30], [0, 0, 1]]])
+    _, angles = generate_rays(K, (60, 80))
+    z = torch.full((1, 60 * 80, 1), 2.0)
+    pts = spherical_zbuffer_to_euclidean(torch.cat([angles, z], -1))
+    u = pts[..., 0] / pts[..., 2] * 100 + 40
+    v = pts[..., 1] / pts[..., 2] * 120 + 30
+    xs = (torch.arange(80) + 0.5).repeat(60)
+    ys = (torch.arange(60) + 0.5).repeat_interleave(80)
+    torch.testing.assert_close(u[0], xs, atol=1e-3, rtol=0)
+    torch.testing.assert_close(v[0], ys, atol=1e-3, rtol=0)
