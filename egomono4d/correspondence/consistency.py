@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from .sampling import warp_by_flow
+
+
+def _squared_norm(vectors: np.ndarray) -> np.ndarray:
+    """|v|² of (..., 2) vectors (slices, not a reduction over the short last axis: ~10× faster)."""
+    return vectors[..., 0] * vectors[..., 0] + vectors[..., 1] * vectors[..., 1]
 
 
 def forward_backward_valid(
@@ -17,8 +23,8 @@ def forward_backward_valid(
     (Sundaram et al. 2010; beta in px²). Returns (H, W) bool on frame a's pixels.
     """
     reverse_at_target, inside = warp_by_flow(reverse, flow, border="replicate")
-    error = np.square(flow + reverse_at_target).sum(axis=-1)
-    bound = alpha * (np.square(flow).sum(axis=-1) + np.square(reverse_at_target).sum(axis=-1)) + beta
+    error = _squared_norm(flow + reverse_at_target)
+    bound = alpha * (_squared_norm(flow) + _squared_norm(reverse_at_target)) + beta
     return inside & (error < bound)
 
 
@@ -29,5 +35,6 @@ def photometric_mask(source: np.ndarray, target: np.ndarray, flow: np.ndarray, *
     Samples outside `target` read zero (the reference's grid_sample zero padding). -> (H, W) float32.
     """
     warped, _ = warp_by_flow(target, flow, border="zeros")
-    delta = np.abs(source.astype(np.float32) - warped).max(axis=-1) / 255.0
-    return np.power(np.clip(1.0 - delta, 0.0, 1.0), power).astype(np.float32)
+    delta = cv2.absdiff(source.astype(np.float32), warped)
+    largest = np.maximum(np.maximum(delta[..., 0], delta[..., 1]), delta[..., 2]) * np.float32(1 / 255)
+    return np.power(np.clip(1.0 - largest, 0.0, 1.0), np.float32(power)).astype(np.float32)

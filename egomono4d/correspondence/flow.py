@@ -134,33 +134,24 @@ class DISFlowProvider(_PairwiseFlowProvider):
             cv2.setNumThreads(cfg.num_threads)
         self._dis = cv2.DISOpticalFlow_create(DIS_PRESETS[cfg.dis_preset])
 
+    #: OpenCV's DIS crashes the process (segfault) on images under 16 pixels high; refuse them.
+    MIN_SIZE = 16
+
     def _pair_flows(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h, w = frames.shape[1:3]
+        if h < self.MIN_SIZE or w < self.MIN_SIZE:
+            raise ValueError(f"frames: DIS flow needs images of at least {self.MIN_SIZE}×{self.MIN_SIZE} pixels, got {h}×{w}")
         gray = [cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) for frame in frames]
         forward = np.stack([self._dis.calc(gray[i], gray[i + 1], None) for i in range(len(gray) - 1)])
         backward = np.stack([self._dis.calc(gray[i + 1], gray[i], None) for i in range(len(gray) - 1)])
         return forward, backward
 
 
-def load_weights_file(path: str | Path) -> dict[str, torch.Tensor]:
-    """A state dict from .safetensors or a torch file (weights_only=True; unwraps {"model": ...})."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"weights file {path} does not exist")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        return load_file(str(path))
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
-        state = state["model"]
-    return state
-
-
 class GMFlowProvider(_PairwiseFlowProvider):
-    """GMFlow (`egomono4d.model.GMFlow`, imported lazily) with the reference's settings.
+    """GMFlow (`egomono4d.model.gmflow.GMFlow`, imported lazily) run on both directions of every pair.
 
-    Input frames go in as RGB in [0, 255] like the reference; output flow is in pixels.
-    Raises ValueError without `cfg.weights` ("weights required").
+    Raises ValueError without `cfg.weights` ("weights required"); a `model` may be passed directly
+    (e.g. the GMFlow inside a loaded EgoMono4D checkpoint). Output flow is in pixels.
     """
 
     def __init__(self, cfg: FlowConfig, model: torch.nn.Module | None = None) -> None:
@@ -169,26 +160,19 @@ class GMFlowProvider(_PairwiseFlowProvider):
             if not cfg.weights:
                 raise ValueError(
                     "GMFlow flow provider: weights required (set FlowConfig.weights to the GMFlow checkpoint, "
-                    "e.g. gmflow-scale1-mixdata-train320x576-4c3a6e9a.pth), or use name='dis' for CPU flow without weights"
+                    "e.g. gmflow-scale1-mixdata-train320x576-4c3a6e9a.pth, or the EgoMono4D Lightning "
+                    "checkpoint), or use name='dis' for CPU flow without weights"
                 )
             try:
-                from egomono4d.model import GMFlow
+                from egomono4d.model.gmflow import GMFlow
             except ImportError as error:  # the network package is optional for CPU-only users
-                raise RuntimeError(f"GMFlow flow provider: egomono4d.model.GMFlow is not available ({error})") from error
-            model = GMFlow()
-            model.load_state_dict(load_weights_file(cfg.weights), strict=True)
+                raise RuntimeError(f"GMFlow flow provider: egomono4d.model.gmflow is not available ({error})") from error
+            model = GMFlow.from_state_dict(Path(cfg.weights))
         self.model = model.to(cfg.device).eval()
 
-    @torch.no_grad()
-    def _flow(self, source: torch.Tensor, target: torch.Tensor) -> np.ndarray:
-        result = self.model(source, target)
-        if isinstance(result, dict):
-            result = result["flow_preds"][-1]
-        return result.permute(0, 2, 3, 1).float().cpu().numpy()
-
     def _pair_flows(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        video = torch.from_numpy(frames).to(self.cfg.device).permute(0, 3, 1, 2).float()
-        return self._flow(video[:-1], video[1:]), self._flow(video[1:], video[:-1])
+        forward, backward = self.model.compute_clip(torch.from_numpy(frames))
+        return forward.cpu().numpy(), backward.cpu().numpy()
 
 
 FLOW_PROVIDERS: dict[str, Callable[[FlowConfig], FlowProvider]] = {

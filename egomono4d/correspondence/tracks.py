@@ -1,0 +1,305 @@
+"""Long-term 2D point tracks for a query grid (or any queries), chosen by a typed `TrackConfig`.
+
+Positions are continuous pixel coordinates, xy, pixel centres at +0.5 (docs/conventions.md).
+Tracks run forward and backward in time from each query's frame. A track that fails a check
+(forward-backward inconsistency, leaving the image, a failed KLT status) is **lost**: it is
+invisible from then on (lost tracks are never re-found) and its position stays frozen at its
+last estimate, so positions where `visible` is False carry no information.
+
+Providers (`get_track_provider(cfg)`):
+- "flow_chain": chains dense flow (`FlowResult`, computed with `cfg.flow` when not given), with
+  bilinear sub-pixel sampling and a per-step forward-backward check at the track's position.
+- "klt":        pyramidal Lucas-Kanade (cv2.calcOpticalFlowPyrLK) frame to frame, with a
+  forward-backward check.
+- "cotracker":  the slot for CoTracker (the reference's tracker); it needs weights and the network,
+  which this build does not ship, so it raises a clear error.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import cv2
+import numpy as np
+
+from .flow import FlowConfig, get_flow_provider
+from .flow_result import FlowResult
+from .frames import as_clip_list, as_frames, uniform_frame_notes
+from .sampling import bilinear_sample
+
+
+@dataclass
+class Tracks2D:
+    """N tracks over T frames.
+
+    positions:     (T, N, 2) float32 pixels (xy); meaningless where not visible
+    visible:       (T, N) bool (tracked and not occluded)
+    query_points:  (N, 2) float32 pixels, where each track starts
+    query_frames:  (N,) int64, the frame of each query (positions[query_frames[n], n] = query_points[n])
+    notes:         reasons to distrust the result (e.g. uniform frames)
+    """
+
+    positions: np.ndarray
+    visible: np.ndarray
+    query_points: np.ndarray
+    query_frames: np.ndarray
+    notes: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        t, n = self.visible.shape
+        if self.positions.shape != (t, n, 2):
+            raise ValueError(f"Tracks2D: positions {self.positions.shape} do not match visible {self.visible.shape}")
+        if self.query_points.shape != (n, 2) or self.query_frames.shape != (n,):
+            raise ValueError(
+                f"Tracks2D: query_points {self.query_points.shape} / query_frames {self.query_frames.shape} "
+                f"do not match {n} tracks"
+            )
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.visible.shape[0])
+
+    @property
+    def num_tracks(self) -> int:
+        return int(self.visible.shape[1])
+
+    def select(self, index) -> Tracks2D:
+        """A subset of the tracks (index: slice, int array or bool mask over N)."""
+        return Tracks2D(
+            self.positions[:, index], self.visible[:, index], self.query_points[index], self.query_frames[index],
+            self.notes,
+        )
+
+
+def query_grid(height: int, width: int, grid_size: int = 35) -> np.ndarray:
+    """(grid_size², 2) float32 pixel positions of a uniform grid: centres of a G×G partition of the image."""
+    if grid_size < 1:
+        raise ValueError(f"grid_size must be ≥ 1, got {grid_size}")
+    xs = (np.arange(grid_size, dtype=np.float32) + 0.5) * (width / grid_size)
+    ys = (np.arange(grid_size, dtype=np.float32) + 0.5) * (height / grid_size)
+    gx, gy = np.meshgrid(xs, ys, indexing="xy")
+    return np.stack([gx.ravel(), gy.ravel()], axis=-1)
+
+
+@dataclass
+class TrackConfig:
+    """Which tracker and its settings.
+
+    name:          "flow_chain" (default) | "klt" | "cotracker" (needs weights; not shipped)
+    grid_size:     default queries: a grid_size × grid_size grid (35 like the reference)
+    query_frame:   frame of the default grid queries
+    fb_threshold:  pixels; a step is kept when |f + b|² < fb_alpha (|f|² + |b|²) + fb_threshold²
+                   (fb_alpha from `flow`), checked at the track's sub-pixel position
+    flow:          flow provider settings for "flow_chain" when flows are not passed in
+    klt_window, klt_levels: cv2.calcOpticalFlowPyrLK window size (pixels) and pyramid levels
+    weights:       CoTracker checkpoint
+    """
+
+    name: Literal["flow_chain", "klt", "cotracker"] = "flow_chain"
+    grid_size: int = 35
+    query_frame: int = 0
+    fb_threshold: float = 1.0
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    klt_window: int = 21
+    klt_levels: int = 3
+    weights: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.name not in TRACK_PROVIDERS:
+            raise ValueError(f"TrackConfig.name: unknown tracker {self.name!r}; choose from {sorted(TRACK_PROVIDERS)}")
+        if self.grid_size < 1 or self.fb_threshold <= 0:
+            raise ValueError(f"TrackConfig: grid_size ≥ 1 and fb_threshold > 0 required, got {self.grid_size}, {self.fb_threshold}")
+        if self.klt_window < 3 or self.klt_levels < 0:
+            raise ValueError(f"TrackConfig: klt_window ≥ 3 and klt_levels ≥ 0 required, got {self.klt_window}, {self.klt_levels}")
+
+
+class TrackProvider(Protocol):
+    cfg: TrackConfig
+
+    def track(self, frames, queries=None, query_frames=None, flows: FlowResult | None = None) -> Tracks2D:
+        """frames (T, H, W, 3) uint8 -> Tracks2D for `queries` (N, 2) pixels (default: the grid)."""
+        ...
+
+
+def _prepare_queries(cfg: TrackConfig, shape: tuple[int, ...], queries, query_frames) -> tuple[np.ndarray, np.ndarray]:
+    t, h, w = shape[:3]
+    if queries is None:
+        queries = query_grid(h, w, cfg.grid_size)
+        if query_frames is None:
+            query_frames = cfg.query_frame
+    queries = np.asarray(queries, dtype=np.float32)
+    if queries.ndim != 2 or queries.shape[1] != 2:
+        raise ValueError(f"queries: expected (N, 2) xy pixels, got shape {queries.shape}")
+    n = queries.shape[0]
+    if query_frames is None:
+        query_frames = 0
+    query_frames = np.broadcast_to(np.asarray(query_frames, dtype=np.int64), (n,)).copy()
+    if n and (query_frames.min() < 0 or query_frames.max() >= t):
+        raise ValueError(f"query_frames: must lie in [0, {t - 1}] for a clip of {t} frames, got {query_frames.min()}..{query_frames.max()}")
+    outside = ~np.isfinite(queries).all(axis=1) | (queries[:, 0] < 0) | (queries[:, 0] >= w) | (queries[:, 1] < 0) | (queries[:, 1] >= h)
+    if outside.any():
+        raise ValueError(f"queries: {int(outside.sum())} of {n} points lie outside the {w}×{h} image (e.g. {queries[outside][0].tolist()})")
+    return queries, query_frames
+
+
+def _init_tracks(t: int, queries: np.ndarray, query_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = queries.shape[0]
+    positions = np.repeat(queries[None], t, axis=0).astype(np.float32)
+    visible = np.zeros((t, n), bool)
+    visible[query_frames, np.arange(n)] = True
+    return positions, visible
+
+
+class _Stepper(Protocol):
+    def __call__(self, source: int, target: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def _propagate(t: int, queries: np.ndarray, query_frames: np.ndarray, step: _Stepper) -> tuple[np.ndarray, np.ndarray]:
+    """Run `step(source, target, points) -> (new_points, ok)` forward and backward from each query frame."""
+    positions, visible = _init_tracks(t, queries, query_frames)
+    for q in np.unique(query_frames):
+        idx = np.flatnonzero(query_frames == q)
+        for direction in (1, -1):
+            pos = queries[idx].astype(np.float64)
+            alive = np.ones(idx.size, bool)
+            frame = int(q)
+            while 0 <= frame + direction < t and alive.any():
+                nxt = frame + direction
+                new, ok = step(frame, nxt, pos[alive])
+                live = np.flatnonzero(alive)
+                pos[live[ok]] = new[ok]
+                alive[live[~ok]] = False
+                positions[nxt, idx] = pos
+                visible[nxt, idx] = alive
+                frame = nxt
+            # frames beyond the point where every track was lost keep the frozen positions
+            while 0 <= frame + direction < t:
+                frame += direction
+                positions[frame, idx] = pos
+    return positions, visible
+
+
+def _inside(points: np.ndarray, h: int, w: int) -> np.ndarray:
+    return np.isfinite(points).all(axis=1) & (points[:, 0] >= 0) & (points[:, 0] < w) & (points[:, 1] >= 0) & (points[:, 1] < h)
+
+
+class FlowChainTracker:
+    """Chains dense flow; each step samples forward (or backward) flow bilinearly at the track and
+    keeps it only if the reverse flow at the landing point brings it back (forward-backward check)."""
+
+    def __init__(self, cfg: TrackConfig) -> None:
+        self.cfg = cfg
+        self._flow_provider = None
+
+    def _flows(self, frames: np.ndarray, flows: FlowResult | None) -> FlowResult:
+        if flows is None:
+            if self._flow_provider is None:
+                self._flow_provider = get_flow_provider(self.cfg.flow)
+            return self._flow_provider.compute(frames)
+        if flows.num_frames != frames.shape[0] or (flows.height, flows.width) != frames.shape[1:3]:
+            raise ValueError(
+                f"flows: a FlowResult of {flows.num_frames} frames at {flows.height}×{flows.width} does not match "
+                f"frames {tuple(frames.shape[:3])}"
+            )
+        return flows
+
+    def track(self, frames, queries=None, query_frames=None, flows: FlowResult | None = None) -> Tracks2D:
+        frames = as_frames(frames, name="frames")
+        t, h, w = frames.shape[:3]
+        queries, query_frames = _prepare_queries(self.cfg, frames.shape, queries, query_frames)
+        flow = self._flows(frames, flows) if t > 1 else None
+        alpha, beta = self.cfg.flow.fb_alpha, self.cfg.fb_threshold**2
+
+        def step(source: int, target: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            if target == source + 1:
+                there, back = flow.forward[source], flow.backward[source]
+            else:
+                there, back = flow.backward[target], flow.forward[target]
+            f, _ = bilinear_sample(there, points)
+            moved = points + f
+            b, _ = bilinear_sample(back, moved)
+            error = np.square(f + b).sum(axis=1)
+            bound = alpha * (np.square(f).sum(axis=1) + np.square(b).sum(axis=1)) + beta
+            return moved, _inside(moved, h, w) & (error < bound)
+
+        positions, visible = _propagate(t, queries, query_frames, step)
+        notes = uniform_frame_notes(frames) + (flow.notes if flow is not None and flows is not None else ())
+        return Tracks2D(positions, visible, queries, query_frames, tuple(dict.fromkeys(notes)))
+
+    def track_batch(self, clips, queries=None, query_frames=None) -> list[Tracks2D]:
+        return [self.track(clip, queries, query_frames) for clip in as_clip_list(clips)]
+
+
+class KLTTracker:
+    """Pyramidal Lucas-Kanade frame to frame (OpenCV), forward-backward checked at every step."""
+
+    def __init__(self, cfg: TrackConfig) -> None:
+        self.cfg = cfg
+        self._criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+
+    def _lk(self, a: np.ndarray, b: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        size = (self.cfg.klt_window, self.cfg.klt_window)
+        # OpenCV puts pixel centres at integers: shift by half a pixel each way
+        moved, status, _ = cv2.calcOpticalFlowPyrLK(
+            a, b, (points - 0.5).astype(np.float32).reshape(-1, 1, 2), None,
+            winSize=size, maxLevel=self.cfg.klt_levels, criteria=self._criteria,
+        )
+        return moved.reshape(-1, 2).astype(np.float64) + 0.5, status.reshape(-1).astype(bool)
+
+    def track(self, frames, queries=None, query_frames=None, flows: FlowResult | None = None) -> Tracks2D:
+        frames = as_frames(frames, name="frames")
+        t, h, w = frames.shape[:3]
+        queries, query_frames = _prepare_queries(self.cfg, frames.shape, queries, query_frames)
+        gray = [cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) for frame in frames]
+
+        def step(source: int, target: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            if points.shape[0] == 0:
+                return points, np.zeros(0, bool)
+            moved, ok = self._lk(gray[source], gray[target], points)
+            back, ok_back = self._lk(gray[target], gray[source], moved)
+            consistent = np.linalg.norm(back - points, axis=1) < self.cfg.fb_threshold
+            return moved, ok & ok_back & consistent & _inside(moved, h, w)
+
+        positions, visible = _propagate(t, queries, query_frames, step)
+        return Tracks2D(positions, visible, queries, query_frames, uniform_frame_notes(frames))
+
+    def track_batch(self, clips, queries=None, query_frames=None) -> list[Tracks2D]:
+        return [self.track(clip, queries, query_frames) for clip in as_clip_list(clips)]
+
+
+class CoTrackerSlot:
+    """The place of CoTracker (the reference's tracker, grid 35 queried at frame 0).
+
+    Without `cfg.weights` it raises "weights required"; with weights it raises because the
+    network itself is not part of this build (use "flow_chain" or "klt").
+    """
+
+    def __init__(self, cfg: TrackConfig) -> None:
+        self.cfg = cfg
+        if not cfg.weights:
+            raise ValueError(
+                "CoTracker track provider: weights required (set TrackConfig.weights to a CoTracker v2 "
+                "checkpoint), or use name='flow_chain' / 'klt', which need no weights"
+            )
+        raise NotImplementedError(
+            f"CoTracker track provider: weights given ({cfg.weights}) but the CoTracker network is not part of "
+            "this build; use name='flow_chain' or 'klt'"
+        )
+
+    def track(self, frames, queries=None, query_frames=None, flows: FlowResult | None = None) -> Tracks2D:
+        raise NotImplementedError("CoTracker is not part of this build")
+
+
+TRACK_PROVIDERS: dict[str, Callable[[TrackConfig], TrackProvider]] = {
+    "flow_chain": FlowChainTracker,
+    "klt": KLTTracker,
+    "cotracker": CoTrackerSlot,
+}
+
+
+def get_track_provider(cfg: TrackConfig | None = None) -> TrackProvider:
+    """Build the track provider named by `cfg.name` (default: chained DIS flow)."""
+    cfg = cfg or TrackConfig()
+    return TRACK_PROVIDERS[cfg.name](cfg)
