@@ -36,6 +36,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from .camera import _broadcast_shapes
 from .transforms import make_transform
 
 __all__ = ["RigidFit", "Sim3Fit", "weighted_procrustes", "weighted_umeyama"]
@@ -93,7 +94,7 @@ def _prepare(src: Tensor, dst: Tensor, weights: Tensor | None) -> tuple[Tensor, 
                 f"weights must have shape (..., N) with N={src.shape[-2]}, got {tuple(weights.shape)}"
             )
         weights = weights.to(dtype)
-    batch = torch.broadcast_shapes(src.shape[:-2], dst.shape[:-2], weights.shape[:-1])
+    batch = _broadcast_shapes(src.shape[:-2], dst.shape[:-2], weights.shape[:-1])
     n = src.shape[-2]
     src = src.expand(*batch, n, 3)
     dst = dst.expand(*batch, n, 3)

@@ -13,6 +13,7 @@ both work without inserting singleton dimensions by hand (a K of shape (3, 3) se
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -25,6 +26,11 @@ __all__ = [
     "resize_intrinsics",
     "unproject",
 ]
+
+
+def _broadcast_shapes(*shapes: tuple[int, ...]) -> tuple[int, ...]:
+    """Broadcast shape of `shapes` (numpy rules; avoids torch.broadcast_shapes' slow first import)."""
+    return tuple(int(n) for n in np.broadcast_shapes(*(tuple(s) for s in shapes)))
 
 
 def _expand_right(matrix: Tensor, batch_ndim: int) -> Tensor:

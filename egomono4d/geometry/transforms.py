@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .camera import _check_matrix, _expand_right
+from .camera import _broadcast_shapes, _check_matrix, _expand_right
 
 __all__ = [
     "chain_relative_poses",
@@ -34,7 +34,7 @@ def make_transform(
     if scale is not None:
         scale = torch.as_tensor(scale, dtype=rotation.dtype, device=rotation.device)
         linear = rotation * scale[..., None, None]
-    batch = torch.broadcast_shapes(linear.shape[:-2], translation.shape[:-1])
+    batch = _broadcast_shapes(linear.shape[:-2], translation.shape[:-1])
     top = torch.cat([linear.expand(*batch, 3, 3), translation.expand(*batch, 3)[..., None]], dim=-1)
     bottom = torch.zeros(*batch, 1, 4, dtype=top.dtype, device=top.device)
     bottom[..., 0, 3] = 1

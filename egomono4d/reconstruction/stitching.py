@@ -1,0 +1,311 @@
+"""Sim(3) stitching of per-window predictions into one clip (the reference demo's sliding-window alignment).
+
+For windows in clip order (as `egomono4d.geometry.plan_windows` plans them), each WindowOutput holds
+depths, camera-space surfaces, normalized K, window-relative camera-to-world poses (window frame 0 =
+identity) and pair confidences. Window 0 defines the world frame and the scale. For every later window:
+  1. its points in its own frame-0 coordinates, `P = T_window(f) · surfaces(f)`, on the frames it shares
+     with what was stitched so far (the overlap, ≥ 1 frame) are aligned to the stitched world points of
+     those frames by a confidence-weighted Umeyama fit (`weighted_umeyama`): x_world ≈ s R P + t;
+  2. its depths are multiplied by s, its new frames' points mapped by (s, R, t), and its poses composed
+     with the Sim(3): `[s R, t] · T_window(f)` decomposed into scale · rigid pose (rotation blocks
+     re-orthonormalized by SVD);
+  3. its flying masks are OR-ed into the overlap frames; its new frames are appended (depth, K, pose,
+     confidence, flying mask, world points); the overlap frames keep the earlier window's values.
+Finally each frame's camera-to-world pose is re-solved by weighted Procrustes from its camera-space
+points (unproject of the scaled depth with its K) to its world points, weighted by 1 − flying (where
+that fit is degenerate the composed pose of step 2 is kept).
+
+Deliberate differences from the reference (`inference_demo.py` / `inference_video.py`):
+  * the scale is applied to the stored depths (inference_video.py multiplies a stale variable, so its
+    stored depths miss the scale);
+  * the alignment weights are the stitched confidence of the overlap frames (as the reference) times
+    1 − flying of both the stitched frame and the new window (the reference keeps flying pixels) and
+    0 for non-finite points; if those weights leave the fit degenerate, it is retried with uniform
+    weights on the finite points, and the window is flagged;
+  * the final pose re-solve is weighted by 1 − flying (inference_demo.py; inference_video.py is
+    unweighted) and falls back to the composed pose where degenerate;
+  * the 3D noise filter of the demo never runs there (swapped argument); it is not reproduced;
+  * frame 0 of the clip gets confidence 1 (the reference keeps T−1 confidences, none for frame 0);
+  * every window records its Sim(3) and overlap residual and a drift flag (the reference has none).
+
+Drift rule (per clip, after stitching): with r_k = residual_k / scene_extent for windows k ≥ 1,
+window k is flagged when r_k > `drift_max_relative` (absolute bound), or when
+r_k > `drift_min_relative` and r_k > median(r) + `drift_mad_k` · 1.4826 · MAD(r) (robust outlier among
+the clip's windows; used only with ≥ 3 aligned windows), or when its Umeyama fit was not valid.
+scene_extent is the diagonal of the 1%–99% per-axis quantile box of the non-flying world points.
+
+Flying pixels are detected on each window's raw depths (before the scale), like the reference, with
+`flying_pixel_mask(depth, fly_threshold)` (absolute |∇depth| threshold; 0.03 in the demo).
+Internally everything is computed in float64; outputs have the dtype of the window outputs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from egomono4d.geometry import (
+    decompose_sim3,
+    denormalize_intrinsics,
+    flying_pixel_mask,
+    make_transform,
+    transform_points,
+    unproject,
+    weighted_procrustes,
+    weighted_umeyama,
+)
+from egomono4d.model.output import WindowOutput
+
+from .types import ClipReconstruction, WindowAlignment
+
+__all__ = ["StitchConfig", "scene_extent", "stitch_windows", "validate_windows"]
+
+_MAX_QUANTILE_POINTS = 1_000_000
+
+
+@dataclass(frozen=True)
+class StitchConfig:
+    """Controls of `stitch_windows` (thresholds documented in the module docstring).
+
+    fly_threshold:       absolute |∇depth| per pixel above which a pixel is flying (window depth units)
+    drift_mad_k:         k of the median + k·MAD outlier rule on relative residuals
+    drift_min_relative:  relative residuals below this are never outliers (noise floor)
+    drift_max_relative:  relative residuals above this are always flagged
+    resolve_poses:       re-solve each frame's pose by Procrustes at the end (reference behaviour)
+    """
+
+    fly_threshold: float = 0.03
+    drift_mad_k: float = 5.0
+    drift_min_relative: float = 2e-3
+    drift_max_relative: float = 2e-2
+    resolve_poses: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.fly_threshold >= 0:
+            raise ValueError(f"StitchConfig.fly_threshold={self.fly_threshold!r}: must be >= 0")
+        if not self.drift_mad_k > 0:
+            raise ValueError(f"StitchConfig.drift_mad_k={self.drift_mad_k!r}: must be > 0")
+        if not 0 <= self.drift_min_relative <= self.drift_max_relative:
+            raise ValueError(
+                f"StitchConfig: need 0 <= drift_min_relative ({self.drift_min_relative}) <= "
+                f"drift_max_relative ({self.drift_max_relative})"
+            )
+
+
+def validate_windows(windows: Sequence[tuple[int, int]], num_frames: int | None = None) -> int:
+    """Check a window plan is stitchable and return the clip length T.
+
+    Windows must start at 0, move forward (start and stop strictly increasing), overlap their
+    predecessor by at least one frame, and the last must end at T (= num_frames if given).
+    """
+    if len(windows) == 0:
+        raise ValueError("windows is empty: nothing to stitch")
+    first = windows[0]
+    if first[0] != 0 or first[1] <= 0:
+        raise ValueError(f"windows[0] must start at frame 0 and be non-empty, got {tuple(first)}")
+    for k in range(1, len(windows)):
+        (s0, e0), (s1, e1) = windows[k - 1], windows[k]
+        if not (s1 > s0 and e1 > e0 and e1 > s1):
+            raise ValueError(f"windows[{k}]={(s1, e1)} must start and end after windows[{k - 1}]={(s0, e0)}")
+        if s1 >= e0:
+            raise ValueError(
+                f"windows[{k}]={(s1, e1)} does not overlap windows[{k - 1}]={(s0, e0)}: stitching needs "
+                "at least one shared frame (overlap >= 1)"
+            )
+    total = int(windows[-1][1])
+    if num_frames is not None and total != num_frames:
+        raise ValueError(f"the last window ends at frame {total} but the clip has {num_frames} frames")
+    return total
+
+
+def scene_extent(points: Tensor, mask: Tensor | None = None) -> float:
+    """Diagonal of the 1%–99% per-axis quantile box of points (..., 3) (finite, mask True); 0 if none."""
+    flat = points.reshape(-1, 3)
+    keep = torch.isfinite(flat).all(-1)
+    if mask is not None:
+        keep &= mask.reshape(-1)
+    flat = flat[keep]
+    if flat.shape[0] == 0:
+        return 0.0
+    if flat.shape[0] > _MAX_QUANTILE_POINTS:
+        step = -(-flat.shape[0] // _MAX_QUANTILE_POINTS)
+        flat = flat[::step]
+    q = torch.quantile(flat.to(torch.float64), torch.tensor([0.01, 0.99], dtype=torch.float64), dim=0)
+    return float(torch.linalg.norm(q[1] - q[0]))
+
+
+def _split(window_outputs: WindowOutput | Sequence[WindowOutput]) -> list[WindowOutput]:
+    """One WindowOutput (batch 1) per window, in order."""
+    if isinstance(window_outputs, WindowOutput):
+        window_outputs = [window_outputs]
+    singles: list[WindowOutput] = []
+    for out in window_outputs:
+        if not isinstance(out, WindowOutput):
+            raise TypeError(f"window_outputs must be WindowOutput objects, got {type(out).__name__}")
+        singles.extend(out.select(b) for b in range(out.depths.shape[0]))
+    return singles
+
+
+def _check_output(k: int, out: WindowOutput, frames: int, hw: tuple[int, int] | None) -> tuple[int, int]:
+    if out.depths.ndim != 4:
+        raise ValueError(f"window {k}: depths must have shape (1, F, H, W), got {tuple(out.depths.shape)}")
+    h, w = out.depths.shape[-2:]
+    expected = {
+        "depths": (1, frames, h, w),
+        "surfaces": (1, frames, h, w, 3),
+        "intrinsics": (1, frames, 3, 3),
+        "extrinsics": (1, frames, 4, 4),
+        "weights": (1, frames - 1, h, w),
+    }
+    for name, shape in expected.items():
+        got = tuple(getattr(out, name).shape)
+        if got != shape:
+            raise ValueError(f"window {k}: {name} has shape {got}, expected {shape} (window of {frames} frames)")
+    if hw is not None and (h, w) != hw:
+        raise ValueError(f"window {k}: image size {(h, w)} differs from window 0's {hw}")
+    return h, w
+
+
+def _drift_flags(relative: list[float], fit_valid: list[bool], config: StitchConfig) -> list[bool]:
+    flags = [not valid for valid in fit_valid]
+    flags[0] = False
+    aligned = relative[1:]
+    if not aligned:
+        return flags
+    values = torch.tensor(aligned, dtype=torch.float64)
+    outlier_bound = float("inf")
+    if len(aligned) >= 3:
+        median = values.median()
+        mad = (values - median).abs().median()
+        outlier_bound = float(median + config.drift_mad_k * 1.4826 * mad)
+    for k, r in enumerate(aligned, start=1):
+        if r > config.drift_max_relative or (r > config.drift_min_relative and r > outlier_bound):
+            flags[k] = True
+    return flags
+
+
+def stitch_windows(
+    window_outputs: WindowOutput | Sequence[WindowOutput],
+    windows: Sequence[tuple[int, int]],
+    *,
+    config: StitchConfig | None = None,
+    num_frames: int | None = None,
+) -> ClipReconstruction:
+    """Stitch per-window outputs (in `windows` order) into one `ClipReconstruction` (see module docstring).
+
+    window_outputs: a WindowOutput batched over the windows (B = len(windows)) or a sequence of
+    WindowOutputs whose batches, concatenated, are the windows. windows: (start, stop) per window.
+    """
+    config = config or StitchConfig()
+    windows = [(int(s), int(e)) for s, e in windows]
+    total = validate_windows(windows, num_frames)
+    outputs = _split(window_outputs)
+    if len(outputs) != len(windows):
+        raise ValueError(f"got {len(outputs)} window outputs for {len(windows)} windows")
+    out_dtype = outputs[0].depths.dtype
+    device = outputs[0].depths.device
+    f64 = torch.float64
+
+    hw: tuple[int, int] | None = None
+    depths: list[Tensor] = []  # per clip frame, (H, W), scaled
+    intrinsics: list[Tensor] = []  # normalized (3, 3)
+    poses: list[Tensor] = []  # composed c2w (4, 4)
+    confidence: list[Tensor] = []
+    flying: list[Tensor] = []
+    points: list[Tensor] = []
+    records: list[dict] = []
+
+    for k, ((start, stop), out) in enumerate(zip(windows, outputs)):
+        frames = stop - start
+        hw = _check_output(k, out, frames, hw)
+        o = out.to(device=device, dtype=f64)
+        depth = o.depths[0]
+        local_points = transform_points(o.extrinsics[0], o.surfaces[0])  # (F, H, W, 3) window frame-0 coords
+        fly = flying_pixel_mask(depth, config.fly_threshold)
+        ones = torch.ones_like(depth[:1])
+        local_conf = torch.cat([ones, o.weights[0]], dim=0)  # per local frame; frame 0 has no pair
+
+        if k == 0:
+            sim = torch.eye(4, dtype=f64, device=device)
+            scale, rotation, translation = 1.0, torch.eye(3, dtype=f64), torch.zeros(3, dtype=f64)
+            residual, fit_valid, overlap = 0.0, True, 0
+        else:
+            overlap = windows[k - 1][1] - start
+            src = local_points[:overlap].reshape(-1, 3)
+            dst = torch.stack(points[start : start + overlap]).reshape(-1, 3)
+            old_fly = torch.stack(flying[start : start + overlap])
+            old_conf = torch.stack(confidence[start : start + overlap])
+            finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1)
+            weight = (old_conf * (~old_fly).to(f64) * (~fly[:overlap]).to(f64)).reshape(-1)
+            weight = torch.where(finite & torch.isfinite(weight), weight, torch.zeros_like(weight))
+            fit = weighted_umeyama(src, dst, weight)
+            if not bool(fit.valid):
+                weight = finite.to(f64)
+                fit = weighted_umeyama(src, dst, weight)
+            fit_valid = bool(fit.valid) and bool(weight.sum() > 0)
+            sim = fit.matrix
+            scale, rotation, translation = float(fit.scale), fit.rotation, fit.translation
+            err = ((transform_points(sim, src) - dst) ** 2).sum(-1)
+            err = torch.where(weight > 0, err, torch.zeros_like(err))
+            residual = float(torch.sqrt((weight * err).sum() / weight.sum().clamp_min(1e-300)))
+            for j in range(overlap):
+                flying[start + j] = flying[start + j] | fly[j]
+
+        new = range(overlap, frames)
+        world_new = transform_points(sim, local_points[overlap:])
+        composed = sim @ o.extrinsics[0, overlap:]
+        _, pose_rot, pose_trans = decompose_sim3(composed)
+        rigid = make_transform(pose_rot, pose_trans)
+        for j in new:
+            depths.append(depth[j] * scale)
+            intrinsics.append(o.intrinsics[0, j])
+            poses.append(rigid[j - overlap])
+            confidence.append(local_conf[j])
+            flying.append(fly[j])
+            points.append(world_new[j - overlap])
+        records.append(
+            {
+                "start": start,
+                "stop": stop,
+                "overlap": overlap,
+                "scale": scale,
+                "rotation": torch.as_tensor(rotation, dtype=f64).cpu().tolist(),
+                "translation": torch.as_tensor(translation, dtype=f64).cpu().tolist(),
+                "residual": residual,
+                "fit_valid": fit_valid,
+            }
+        )
+
+    assert len(depths) == total
+    depth_t = torch.stack(depths)
+    k_norm = torch.stack(intrinsics)
+    pose_t = torch.stack(poses)
+    fly_t = torch.stack(flying)
+    world_t = torch.stack(points)
+    height, width = hw
+    if config.resolve_poses:
+        cam = unproject(depth_t, k_norm, normalized=True).reshape(total, -1, 3)
+        weight = (~fly_t).reshape(total, -1).to(f64)
+        fit = weighted_procrustes(cam, world_t.reshape(total, -1, 3), weight)
+        pose_t = torch.where(fit.valid[:, None, None], fit.matrix, pose_t)
+
+    extent = scene_extent(world_t, ~fly_t)
+    relative = [r["residual"] / extent if extent > 0 else 0.0 for r in records]
+    flags = _drift_flags(relative, [r["fit_valid"] for r in records], config)
+    alignments = [
+        WindowAlignment(**r, relative_residual=rel, drift=flag) for r, rel, flag in zip(records, relative, flags)
+    ]
+    return ClipReconstruction(
+        depths=depth_t.to(out_dtype),
+        intrinsics_normalized=k_norm.to(out_dtype),
+        intrinsics_pixels=denormalize_intrinsics(k_norm, height, width).to(out_dtype),
+        extrinsics=pose_t.to(out_dtype),
+        confidence=torch.stack(confidence).to(out_dtype),
+        flying=fly_t,
+        world_points=world_t.to(out_dtype),
+        windows=alignments,
+        scene_extent=extent,
+    )

@@ -1,0 +1,104 @@
+"""Result types of whole-clip reconstruction: `ClipReconstruction` and per-window `WindowAlignment`."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+@dataclass
+class WindowAlignment:
+    """How one window was placed in the clip's world frame.
+
+    start, stop:        clip frames [start, stop) of the window
+    overlap:            frames shared with what was stitched before it (0 for the first window)
+    scale, rotation (3×3 nested list), translation (3,): the Sim(3) x_world = s R x_window + t
+                        applied to the window (identity for the first window); its depths were
+                        multiplied by `scale`
+    residual:           confidence-weighted RMS distance (world units) between the aligned window's
+                        points and the stitched points on the overlap frames (0 for the first window)
+    relative_residual:  residual / scene extent of the clip
+    fit_valid:          the Umeyama fit was well posed (see egomono4d.geometry.alignment)
+    drift:              residual is an outlier (rule in egomono4d.reconstruction.stitching) or the fit
+                        was not valid: the window's scale/pose may be inconsistent with its neighbours
+    """
+
+    start: int
+    stop: int
+    overlap: int
+    scale: float
+    rotation: list[list[float]]
+    translation: list[float]
+    residual: float
+    relative_residual: float
+    fit_valid: bool
+    drift: bool
+
+    def matrix(self) -> np.ndarray:
+        """The 4×4 Sim(3) matrix [[s R, t], [0, 1]] (float64)."""
+        out = np.eye(4)
+        out[:3, :3] = self.scale * np.asarray(self.rotation, dtype=np.float64)
+        out[:3, 3] = self.translation
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class ClipReconstruction:
+    """A stitched clip of T frames at H×W in one world frame (frame 0's camera = identity).
+
+    depths:                (T, H, W) z-depth in the clip's (first window's) scale — window scales applied
+    intrinsics_normalized: (T, 3, 3) normalized intrinsics (fx/W, fy/H, cx/W, cy/H)
+    intrinsics_pixels:     (T, 3, 3) pixel intrinsics (pixel centres at i + 0.5)
+    extrinsics:            (T, 4, 4) camera-to-world, rigid (SE(3)) for the scaled depths
+    confidence:            (T, H, W) in [0, 1]: frame t ≥ 1 carries the window confidence of pair
+                           (t-1, t) (defined on frame t's pixels); frame 0 has no pair and is 1
+    flying:                (T, H, W) bool flying pixels (OR over the windows that saw the frame)
+    world_points:          (T, H, W, 3) world-frame points of every pixel
+    windows:               one WindowAlignment per window, in clip order
+    scene_extent:          robust diagonal of the non-flying world points' bounding box (world units)
+    """
+
+    depths: Tensor
+    intrinsics_normalized: Tensor
+    intrinsics_pixels: Tensor
+    extrinsics: Tensor
+    confidence: Tensor
+    flying: Tensor
+    world_points: Tensor
+    windows: list[WindowAlignment] = field(default_factory=list)
+    scene_extent: float = 0.0
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.depths.shape[0])
+
+    @property
+    def drift_flags(self) -> list[bool]:
+        return [w.drift for w in self.windows]
+
+    def to_numpy(self) -> dict[str, Any]:
+        """Plain numpy arrays (float32 maps, float64 K/poses, bool flying) plus `windows` as dicts.
+
+        Keys are the attribute names, which `egomono4d.export.ReconstructedClip.from_mapping` accepts.
+        """
+        def arr(x: Tensor, dtype: Any) -> np.ndarray:
+            return x.detach().to("cpu", torch.float64 if dtype == np.float64 else x.dtype).numpy().astype(dtype)
+
+        return {
+            "depths": arr(self.depths, np.float32),
+            "intrinsics_normalized": arr(self.intrinsics_normalized, np.float64),
+            "intrinsics_pixels": arr(self.intrinsics_pixels, np.float64),
+            "extrinsics": arr(self.extrinsics, np.float64),
+            "confidence": arr(self.confidence, np.float32),
+            "flying": self.flying.detach().cpu().numpy().astype(bool),
+            "world_points": arr(self.world_points, np.float32),
+            "windows": [w.to_dict() for w in self.windows],
+            "scene_extent": float(self.scene_extent),
+        }

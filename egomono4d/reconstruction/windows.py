@@ -1,0 +1,191 @@
+"""Cutting a clip into model inputs per window, and running a predictor over batches of windows.
+
+`make_windows` turns a clip (frames + pixel flows + optional per-frame / per-pair extras) into a
+`WindowBatch` of N windows with the model's input layout; `predict_windows` runs any
+`WindowPredictor` over it, several windows per forward call. The Ray service may concatenate
+`WindowBatch`es of several clips (same F, H, W) and split the outputs back per clip.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from egomono4d.geometry import plan_windows
+from egomono4d.model.output import WindowOutput
+
+__all__ = ["WindowBatch", "WindowPredictor", "as_tensor", "make_windows", "predict_windows"]
+
+
+@runtime_checkable
+class WindowPredictor(Protocol):
+    """Anything with the model's window signature (EgoMono4D, ProvidedDepthPredictor, test doubles).
+
+    videos (B, F, 3, H, W) float RGB in [0, 1]; flows_forward / flows_backward (B, F-1, H, W, 2)
+    **normalized** (pixels / (W, H)); extras: per-window tensors from `WindowBatch.extras`.
+    """
+
+    def forward_window(
+        self, videos: Tensor, flows_forward: Tensor, flows_backward: Tensor, **extras: Tensor
+    ) -> WindowOutput: ...
+
+
+def as_tensor(name: str, value: Any, dtype: torch.dtype | None = None) -> Tensor:
+    """numpy / torch / nested lists → tensor (no copy where possible); clear error naming the input."""
+    if isinstance(value, Tensor):
+        out = value
+    else:
+        try:
+            out = torch.from_numpy(np.ascontiguousarray(value))
+        except (TypeError, ValueError) as error:
+            raise TypeError(f"{name} must be a numpy array or torch tensor, got {type(value).__name__}") from error
+    return out if dtype is None else out.to(dtype)
+
+
+@dataclass
+class WindowBatch:
+    """Model inputs of N windows of F frames at H×W.
+
+    windows:         (start, stop) clip frames per window, length N
+    videos:          (N, F, 3, H, W) float32 RGB in [0, 1]
+    flows_forward:   (N, F-1, H, W, 2) float32 normalized, frame t → t+1
+    flows_backward:  (N, F-1, H, W, 2) float32 normalized, frame t+1 → t
+    extras:          name → (N, F, ...) per-frame or (N, F-1, ...) per-pair tensors, passed to the
+                     predictor as keyword arguments
+    """
+
+    windows: list[tuple[int, int]]
+    videos: Tensor
+    flows_forward: Tensor
+    flows_backward: Tensor
+    extras: dict[str, Tensor] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def select(self, index: slice) -> WindowBatch:
+        """The windows `index` (a slice) of the batch."""
+        return WindowBatch(
+            self.windows[index],
+            self.videos[index],
+            self.flows_forward[index],
+            self.flows_backward[index],
+            {name: value[index] for name, value in self.extras.items()},
+        )
+
+
+def _frames_to_videos(frames: Tensor) -> Tensor:
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"frames must have shape (T, H, W, 3), got {tuple(frames.shape)}")
+    if frames.dtype == torch.uint8:
+        video = frames.to(torch.float32) / 255.0
+    elif frames.dtype.is_floating_point:
+        video = frames.to(torch.float32)
+        if video.numel() and not (torch.isfinite(video).all() and video.min() >= 0 and video.max() <= 1):
+            raise ValueError("frames given as floats must be finite RGB in [0, 1]")
+    else:
+        raise TypeError(f"frames must be uint8 (0-255) or float in [0, 1], got {frames.dtype}")
+    return video.permute(0, 3, 1, 2)  # (T, 3, H, W)
+
+
+def make_windows(
+    frames: Any,
+    flows_forward: Any,
+    flows_backward: Any,
+    *,
+    window: int = 4,
+    overlap: int = 1,
+    extras: Mapping[str, Any] | None = None,
+    windows: Sequence[tuple[int, int]] | None = None,
+) -> WindowBatch:
+    """Cut a clip into windows of model inputs.
+
+    frames: (T, H, W, 3) uint8 or float in [0, 1]; flows_forward / flows_backward: (T-1, H, W, 2)
+    in **pixels** (converted to normalized here). extras: arrays whose first dimension is T (sliced
+    per window as frames [start, stop)) or T-1 (sliced as pairs [start, stop-1)). windows: an
+    explicit plan; by default `plan_windows(T, window, overlap)`.
+    """
+    frames_t = as_tensor("frames", frames)
+    videos = _frames_to_videos(frames_t)
+    num_frames, _, height, width = videos.shape
+    if num_frames < 1:
+        raise ValueError("frames is empty (T = 0)")
+    fwd = as_tensor("flows_forward", flows_forward, torch.float32)
+    bwd = as_tensor("flows_backward", flows_backward, torch.float32)
+    for name, flow in (("flows_forward", fwd), ("flows_backward", bwd)):
+        if tuple(flow.shape) != (num_frames - 1, height, width, 2):
+            raise ValueError(
+                f"{name} must have shape (T-1, H, W, 2) = {(num_frames - 1, height, width, 2)} for "
+                f"{num_frames} frames, got {tuple(flow.shape)}"
+            )
+        if not torch.isfinite(flow).all():
+            raise ValueError(f"{name} contains non-finite values (NaN/inf); mark bad flow with a validity mask")
+    scale = torch.tensor([float(width), float(height)])
+    fwd, bwd = fwd / scale, bwd / scale
+    plan = list(windows) if windows is not None else plan_windows(num_frames, window, overlap)
+    for start, stop in plan:
+        if not 0 <= start < stop <= num_frames:
+            raise ValueError(f"window {(start, stop)} is outside the clip's {num_frames} frames")
+    sizes = {stop - start for start, stop in plan}
+    if len(sizes) != 1:
+        raise ValueError(f"all windows must have the same number of frames, got sizes {sorted(sizes)}")
+
+    extras_t: dict[str, Tensor] = {}
+    for name, value in (extras or {}).items():
+        tensor = as_tensor(f"extras[{name!r}]", value)
+        if tensor.ndim >= 1 and tensor.shape[0] == num_frames:
+            extras_t[name] = torch.stack([tensor[start:stop] for start, stop in plan])
+        elif tensor.ndim >= 1 and tensor.shape[0] == num_frames - 1:
+            extras_t[name] = torch.stack([tensor[start : stop - 1] for start, stop in plan])
+        else:
+            raise ValueError(
+                f"extras[{name!r}] must have first dimension T={num_frames} (per frame) or "
+                f"T-1={num_frames - 1} (per pair), got shape {tuple(tensor.shape)}"
+            )
+    return WindowBatch(
+        windows=[(int(s), int(e)) for s, e in plan],
+        videos=torch.stack([videos[start:stop] for start, stop in plan]),
+        flows_forward=torch.stack([fwd[start : stop - 1] for start, stop in plan]),
+        flows_backward=torch.stack([bwd[start : stop - 1] for start, stop in plan]),
+        extras=extras_t,
+    )
+
+
+def predict_windows(
+    predictor: WindowPredictor,
+    batch: WindowBatch,
+    *,
+    windows_per_batch: int = 8,
+    device: torch.device | str | None = None,
+) -> WindowOutput:
+    """Run `predictor.forward_window` over the batch, `windows_per_batch` windows per call (no grad).
+
+    Inputs are moved to `device` (default: left where they are); outputs are returned on the CPU,
+    concatenated over all windows (B = len(batch)).
+    """
+    if not isinstance(windows_per_batch, int) or windows_per_batch < 1:
+        raise ValueError(f"windows_per_batch must be an int >= 1, got {windows_per_batch!r}")
+    if not callable(getattr(predictor, "forward_window", None)):
+        raise TypeError(f"predictor {type(predictor).__name__} has no forward_window(videos, flows_forward, flows_backward)")
+    results: list[WindowOutput] = []
+    with torch.no_grad():
+        for first in range(0, len(batch), windows_per_batch):
+            part = batch.select(slice(first, first + windows_per_batch))
+            move = (lambda x: x.to(device)) if device is not None else (lambda x: x)
+            out = predictor.forward_window(
+                move(part.videos),
+                move(part.flows_forward),
+                move(part.flows_backward),
+                **{name: move(value) for name, value in part.extras.items()},
+            )
+            if not isinstance(out, WindowOutput):
+                raise TypeError(f"{type(predictor).__name__}.forward_window returned {type(out).__name__}, not WindowOutput")
+            if out.depths.shape[0] != len(part):
+                raise ValueError(f"predictor returned {out.depths.shape[0]} windows for a batch of {len(part)}")
+            results.append(out.to("cpu"))
+    return WindowOutput.concatenate(results)
