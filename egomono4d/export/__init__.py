@@ -18,6 +18,7 @@ from egomono4d.export.exporters import (
     get_exporter,
     make_export_config,
 )
+from egomono4d.export.loading import fit_frames, from_result, load_clip
 from egomono4d.export.ply import read_ply, write_ply
 from egomono4d.export.rotation import quaternion_to_rotation, rotation_to_quaternion
 from egomono4d.export.tum import read_tum, write_tum
@@ -30,7 +31,10 @@ __all__ = [
     "PlyExportConfig",
     "ReconstructedClip",
     "TumExportConfig",
+    "fit_frames",
+    "from_result",
     "get_exporter",
+    "load_clip",
     "make_export_config",
     "quaternion_to_rotation",
     "read_colmap_text",

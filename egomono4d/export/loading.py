@@ -1,0 +1,82 @@
+"""Loading one output clip as a `ReconstructedClip`, optionally with its RGB frames from the input shards.
+
+The outputs hold geometry, not colours; `frames_from` (input shard URLs) adds the frames,
+brought to the output resolution (scale to cover, centre crop — the service's `crop` resize;
+unchanged when the sizes already match).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+from egomono4d.export.clip import ReconstructedClip
+
+
+def from_result(result, frames: np.ndarray | None = None) -> ReconstructedClip:
+    """An `egomono4d.io.ClipResult` (what `open_output(url).clip(key)` returns) → `ReconstructedClip`."""
+    tracks = result.tracks
+    info = result.info or {}
+    return ReconstructedClip(
+        key=result.key,
+        depths=result.depths,
+        intrinsics=result.intrinsics,
+        extrinsics=result.extrinsics,
+        confidence=result.confidence,
+        flying=result.flying,
+        dynamic=result.dynamic,
+        points=result.world_points,
+        frames=frames,
+        tracks_3d=None if tracks is None else tracks.xyz_world,
+        tracks_visible=None if tracks is None else tracks.visible,
+        fps=float(info.get("fps") or 30.0),
+        metric=info.get("depth_units", "metric") == "metric",
+        extra={"info": info, "query_points": None if tracks is None else tracks.query_points},
+    )
+
+
+def fit_frames(frames: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(T, h, w, 3) uint8 → (T, height, width, 3): scale to cover, centre crop (as the service's `crop` resize)."""
+    import cv2
+
+    if frames.shape[1:3] == (height, width):
+        return frames
+    h, w = frames.shape[1:3]
+    scale = max(height / h, width / w)
+    cover_h, cover_w = max(height, round(h * scale)), max(width, round(w * scale))
+    top, left = (cover_h - height) // 2, (cover_w - width) // 2
+    out = [cv2.resize(f, (cover_w, cover_h), interpolation=cv2.INTER_AREA)[top : top + height, left : left + width]
+           for f in frames]  # fmt: skip
+    return np.ascontiguousarray(np.stack(out))
+
+
+def find_input_frames(shard_urls: Iterable[str], key: str) -> np.ndarray | None:
+    """The (T, H, W, 3) uint8 frames of clip `key` from the first input shard that holds it, else None."""
+    from egomono4d.io import read_shard
+
+    for url in shard_urls:
+        for item in read_shard(url):
+            if item.key == key and hasattr(item, "frames"):
+                return item.frames
+    return None
+
+
+def load_clip(output_url: str, key: str | None = None, frames_from: list[str] | None = None) -> ReconstructedClip:
+    """Clip `key` (the first committed clip when None) of an output root, with frames if `frames_from` has them."""
+    from egomono4d.io import open_output
+
+    reader = open_output(output_url)
+    keys = reader.keys()
+    if not keys:
+        raise KeyError(f"{output_url}: the output has no committed clips")
+    if key is None:
+        key = keys[0]
+    if key not in keys:
+        shown = ", ".join(keys[:10]) + (" ..." if len(keys) > 10 else "")
+        raise KeyError(f"{output_url}: no committed clip {key!r}; clips are: {shown}")
+    result = reader.clip(key)
+    frames = find_input_frames(frames_from, key) if frames_from else None
+    if frames is not None:
+        frames = fit_frames(frames, result.depths.shape[1], result.depths.shape[2])
+    return from_result(result, frames)
