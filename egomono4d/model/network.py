@@ -1,0 +1,171 @@
+"""`EgoMono4D`: the whole network of the reference's default inference configuration.
+
+Per window of F ≥ 2 frames (B windows at once), as the reference `nvds_unidepth` backbone +
+`model` intrinsics + `procrustes_flow` extrinsics:
+1. ImageNet-normalize, resize to the UniDepth token budget (288×384 → 420×560), DINOv2 encoder.
+2. Video adapters (UNet3D per level, temporal transformers; `video_adapters.py`).
+3. UniDepth decoder → depth, confidence, per-pixel latents, pixel K; resized back to H×W.
+4. Confidence masks of each pair (t, t+1) from depth latents, projected adapter features and
+   UniDepth confidence (frame t sampled at xy + backward flow).
+5. Window-averaged **normalized** intrinsics (or the caller's), camera-space surfaces, and
+   camera-to-world poses chained from weighted Procrustes fits on `num_points` linspace pixels.
+
+State-dict names are the reference's (`backbone.unidepth.*`, `backbone.feature_fusion_unet_list.*`,
+`backbone.token_projector_list.*`, `backbone.global_token_projector_list.*`,
+`backbone.camera_token_projector_list.*`, `backbone.dino_projector.*`,
+`backbone.corr_weighter_perpoint.*`).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ..geometry import unproject
+from .confidence import correspondence_weights, make_correspondence_weighter, make_dino_projector
+from .config import EgoMono4DConfig, get_config
+from .output import WindowOutput
+from .pose_head import procrustes_poses
+from .unidepth import UniDepth
+from .video_adapters import VideoAdapters
+
+
+class NvdsUniDepthBackbone(VideoAdapters):
+    """The reference `backbone`: UniDepth + video adapters (inherited lists) + confidence-decoder layers."""
+
+    def __init__(self, cfg: EgoMono4DConfig) -> None:
+        super().__init__(cfg.adapters)
+        hidden = cfg.unidepth.decoder.hidden_dim
+        self.unidepth = UniDepth(cfg.unidepth)
+        self.dino_projector = make_dino_projector(
+            cfg.unidepth.encoder.embed_dim * cfg.adapters.num_levels, hidden
+        )
+        self.corr_weighter_perpoint = make_correspondence_weighter(hidden, tuple(cfg.weighter_dims))
+
+
+class EgoMono4D(nn.Module):
+    """EgoMono4D network; `forward_window` maps a window of frames + flows to a `WindowOutput`."""
+
+    def __init__(self, cfg: EgoMono4DConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = NvdsUniDepthBackbone(cfg)
+
+    @staticmethod
+    def _check_inputs(
+        videos: Tensor, flows_forward: Tensor, flows_backward: Tensor
+    ) -> tuple[int, int, int, int]:
+        if videos.ndim != 5 or videos.shape[2] != 3:
+            raise ValueError(f"videos must be (B, F, 3, H, W), got {tuple(videos.shape)}")
+        b, f, _, h, w = videos.shape
+        if f < 2:
+            raise ValueError(f"videos must have at least 2 frames per window, got F={f}")
+        for name, flow in (("flows_forward", flows_forward), ("flows_backward", flows_backward)):
+            if tuple(flow.shape) != (b, f - 1, h, w, 2):
+                raise ValueError(
+                    f"{name} must be (B, F-1, H, W, 2) = {(b, f - 1, h, w, 2)}, got {tuple(flow.shape)}"
+                )
+        vmin, vmax = float(videos.min()), float(videos.max())
+        if vmin < 0.0 or vmax > 1.0:
+            raise ValueError(f"videos must be RGB in [0, 1], got values in [{vmin:.3g}, {vmax:.3g}]")
+        return b, f, h, w
+
+    @staticmethod
+    def _supplied_intrinsics(intrinsics: Tensor, b: int, f: int) -> Tensor:
+        if intrinsics.shape[-2:] != (3, 3) or intrinsics.ndim not in (3, 4):
+            raise ValueError(
+                f"intrinsics must be normalized K (B, 3, 3) or (B, F, 3, 3), got {tuple(intrinsics.shape)}"
+            )
+        if intrinsics.ndim == 3:
+            intrinsics = intrinsics[:, None].expand(-1, f, -1, -1)
+        if tuple(intrinsics.shape[:2]) != (b, f):
+            raise ValueError(
+                f"intrinsics batch/frames {tuple(intrinsics.shape[:2])} do not match the videos' {(b, f)}"
+            )
+        if (
+            not torch.isfinite(intrinsics).all()
+            or (intrinsics[..., 0, 0] <= 0).any()
+            or (intrinsics[..., 1, 1] <= 0).any()
+        ):
+            raise ValueError("intrinsics must be finite with positive focal lengths")
+        return intrinsics
+
+    def forward_window(
+        self,
+        videos: Tensor,
+        flows_forward: Tensor,
+        flows_backward: Tensor,
+        intrinsics: Tensor | None = None,
+    ) -> WindowOutput:
+        """videos (B, F, 3, H, W) RGB in [0, 1]; flows (B, F-1, H, W, 2) **normalized** (pixels / (W, H)).
+
+        intrinsics: optional normalized K (B, 3, 3) or (B, F, 3, 3) used instead of the predicted
+        window-averaged K for the surfaces and the poses (recorded as `intrinsics_source`).
+        """
+        b, f, height, width = self._check_inputs(videos, flows_forward, flows_backward)
+        backbone = self.backbone
+        unidepth = backbone.unidepth
+        x, ratio = unidepth.to_network_input(videos.reshape(b * f, 3, height, width))
+        encoded = unidepth.encode(x)
+        adapted = VideoAdapters.forward(
+            backbone, encoded.features, encoded.tokens, encoded.global_tokens, encoded.camera_tokens, batch=b
+        )
+        outs = unidepth.pixel_decoder(
+            adapted.features, adapted.camera_tokens, adapted.global_tokens, tuple(x.shape[-2:])
+        )
+        depth = F.interpolate(outs["depth"], size=(height, width), mode="bilinear")
+        confidence = F.interpolate(outs["confidence"], size=(height, width), mode="bilinear", antialias=True)
+        depths = depth.reshape(b, f, height, width)
+
+        # Window-averaged intrinsics: pixel K at H×W (predicted at the network size / ratio), normalized.
+        K_pixels = outs["K"].reshape(b, f, 3, 3).mean(dim=1) / ratio
+        K_norm = torch.zeros(b, 3, 3, device=videos.device)
+        K_norm[:, 0, 0] = K_pixels[:, 0, 0] / width
+        K_norm[:, 1, 1] = K_pixels[:, 1, 1] / height
+        K_norm[:, 0, 2] = K_pixels[:, 0, 2] / width
+        K_norm[:, 1, 2] = K_pixels[:, 1, 2] / height
+        K_norm[:, 2, 2] = 1.0
+        K_norm = K_norm[:, None].expand(-1, f, -1, -1)
+        source = "predicted"
+        if intrinsics is not None:
+            K_norm = self._supplied_intrinsics(intrinsics.to(videos.device, torch.float32), b, f)
+            source = "supplied"
+
+        h, w = adapted.features[0].shape[1:3]
+        dino = backbone.dino_projector(torch.cat(adapted.features, dim=-1))  # (B·F, h, w, hidden)
+        weights = correspondence_weights(
+            backbone.corr_weighter_perpoint,
+            outs["depth_features"].reshape(b, f, h, w, -1),
+            dino.reshape(b, f, h, w, -1),
+            confidence.reshape(b, f, height, width, 1),
+            flows_backward,
+        )
+        surfaces = unproject(depths, K_norm, normalized=True)
+        pose_weights = weights if self.cfg.use_correspondence_weights else torch.ones_like(weights)
+        extrinsics = procrustes_poses(surfaces, flows_backward, pose_weights, num_points=self.cfg.num_points)
+        return WindowOutput(
+            depths, surfaces, K_norm.contiguous(), extrinsics, weights, intrinsics_source=source
+        )
+
+    def forward(self, videos: Tensor, flows_forward: Tensor, flows_backward: Tensor) -> WindowOutput:
+        return self.forward_window(videos, flows_forward, flows_backward)
+
+
+def build_model(
+    preset_or_config: str | EgoMono4DConfig = "vitl14", device: torch.device | str | None = None
+) -> EgoMono4D:
+    """`EgoMono4D` from a preset name (`tiny`, `vits14`, `vitl14`) or a config, in eval mode.
+
+    Random-initialized; load weights with `load_official_state_dict`. `device="meta"` builds
+    the structure without allocating memory (e.g. to check names and shapes).
+    """
+    cfg = get_config(preset_or_config)
+    if device is not None and str(device) == "meta":
+        with torch.device("meta"):
+            model = EgoMono4D(cfg)
+    else:
+        model = EgoMono4D(cfg)
+        if device is not None:
+            model = model.to(device)
+    return model.eval()
