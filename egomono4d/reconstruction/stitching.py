@@ -13,7 +13,8 @@ identity) and pair confidences. Window 0 defines the world frame and the scale. 
      confidence, flying mask, world points); the overlap frames keep the earlier window's values.
 Finally each frame's camera-to-world pose is re-solved by weighted Procrustes from its camera-space
 points (unproject of the scaled depth with its K) to its world points, weighted by 1 − flying (where
-that fit is degenerate the composed pose of step 2 is kept).
+that fit is degenerate the composed pose of step 2 is kept; frame 0 keeps window 0's frame-0 pose,
+the identity, exactly).
 
 Deliberate differences from the reference (`inference_demo.py` / `inference_video.py`):
   * the scale is applied to the stored depths (inference_video.py multiplies a stale variable, so its
@@ -290,7 +291,9 @@ def stitch_windows(
         cam = unproject(depth_t, k_norm, normalized=True).reshape(total, -1, 3)
         weight = (~fly_t).reshape(total, -1).to(f64)
         fit = weighted_procrustes(cam, world_t.reshape(total, -1, 3), weight)
-        pose_t = torch.where(fit.valid[:, None, None], fit.matrix, pose_t)
+        keep = ~fit.valid
+        keep[0] = True  # frame 0 defines the world frame: its pose stays the window's (identity)
+        pose_t = torch.where(keep[:, None, None], pose_t, fit.matrix)
 
     extent = scene_extent(world_t, ~fly_t)
     relative = [r["residual"] / extent if extent > 0 else 0.0 for r in records]
