@@ -1,8 +1,9 @@
 """A small exact scene for correspondence tests and the bench's fallback: a textured ground-truth
-world of two planes seen by a moving camera.
+world of planes seen by a moving camera.
 
-The background is the textured plane z = `background_depth` (world frame = camera 0's frame at
-the start); a textured square patch on the nearer plane z = `object_depth` slides with its own
+The background is the textured wall z = `background_depth` and the textured floor y =
+`floor_height` (world frame = camera 0's frame; y points down) — two planes, so the static scene
+is not a single homography (which would make the fundamental matrix degenerate); a textured square patch on the nearer plane z = `object_depth` slides with its own
 velocity (the dynamic object). Every quantity is analytic: z-depth (metres), pixel intrinsics,
 camera-to-world poses, flow in pixels (forward[t]: t → t+1), dynamic mask and 2D/3D tracks with
 occlusion-aware visibility. The field names match `egomono4d.synthetic.SyntheticClip`, so the
@@ -28,13 +29,14 @@ class PlanarSceneConfig:
     num_frames: int = 8
     focal: float | None = None  # pixels; default 0.8 × width
     background_depth: float = 4.0
+    floor_height: float | None = 0.8  # metres below camera 0 (world +y); None: no floor
     camera_velocity: tuple[float, float, float] = (0.03, 0.01, 0.02)  # metres per frame, world axes
     yaw_per_frame_deg: float = 0.15
     with_object: bool = True
     object_depth: float = 2.5
     object_size: float = 0.7  # side length, metres
     object_start: tuple[float, float] = (-0.2, 0.0)  # centre (x, y) in world metres
-    object_velocity: tuple[float, float] = (0.02, -0.01)  # metres per frame
+    object_velocity: tuple[float, float] = (0.05, -0.04)  # metres per frame
     texture_pixels_per_metre: float = 160.0
 
 
@@ -127,9 +129,20 @@ def _rays(intrinsics: np.ndarray, c2w: np.ndarray, pixels: np.ndarray) -> np.nda
 
 
 def _background_hit(cfg: PlanarSceneConfig, intrinsics, c2w, pixels) -> np.ndarray:
+    return _background_hit_planes(cfg, intrinsics, c2w, pixels)[0]
+
+
+def _background_hit_planes(cfg: PlanarSceneConfig, intrinsics, c2w, pixels) -> tuple[np.ndarray, np.ndarray]:
+    """World points (..., 3) where rays first meet the wall or the floor, and (...) bool on the floor."""
     rays, centre = _rays(intrinsics, c2w, pixels), c2w[:3, 3]
     lam = (cfg.background_depth - centre[2]) / rays[..., 2]
-    return centre + lam[..., None] * rays
+    on_floor = np.zeros(lam.shape, bool)
+    if cfg.floor_height is not None:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam_floor = (cfg.floor_height - centre[1]) / rays[..., 1]
+        on_floor = (rays[..., 1] > 0) & (lam_floor > 0) & (lam_floor < lam)
+        lam = np.where(on_floor, lam_floor, lam)
+    return centre + lam[..., None] * rays, on_floor
 
 
 def _object_hit(cfg: PlanarSceneConfig, intrinsics, c2w, pixels, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -170,11 +183,14 @@ def render_planar_scene(cfg: PlanarSceneConfig | None = None, seed: int = 0) -> 
     extrinsics = np.stack([_camera_pose(cfg, t) for t in range(n)])
     background = _texture(rng, 2048)
     patch = _texture(rng, 512)
+    floor = _texture(rng, 2048)
     grid = pixel_centres(h, w).astype(np.float64)
     frames, depth, dynamic, world = [], [], [], []
     for t in range(n):
-        x_bg = _background_hit(cfg, intrinsics, extrinsics[t], grid)
+        x_bg, on_floor = _background_hit_planes(cfg, intrinsics, extrinsics[t], grid)
         colour = _sample_texture(background, x_bg[..., :2], cfg.texture_pixels_per_metre)
+        floor_colour = _sample_texture(floor, x_bg[..., [0, 2]] - 2.0, cfg.texture_pixels_per_metre)
+        colour = np.where(on_floor[..., None], floor_colour, colour)
         points = x_bg
         hit = np.zeros((h, w), bool)
         if cfg.with_object:

@@ -1,0 +1,238 @@
+"""Static/dynamic masks: the reference's epipolar fallback, a flow residual against ego-motion,
+and the merge with an external hand-object segmenter's masks.
+
+All masks are (T, H, W) bool on each frame's pixels, True = **dynamic** (moves independently of
+the camera); `DynamicMasks.static` gives the static mask the losses use. Flying pixels come from
+`egomono4d.geometry.flying_pixel_mask` (one implementation for the whole project).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cv2
+import numpy as np
+import torch
+
+from egomono4d import geometry
+
+from .flow_result import FlowResult
+from .sampling import pixel_centres
+
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))  # skimage.morphology.disk(1)
+
+
+@dataclass
+class DynamicMasks:
+    """dynamic: (T, H, W) bool; determined: (T,) bool, False where a frame's mask could not be
+    estimated (it is then all False = static, and `notes` says why); method: how it was made."""
+
+    dynamic: np.ndarray
+    determined: np.ndarray
+    method: str
+    notes: tuple[str, ...] = field(default=())
+
+    @property
+    def static(self) -> np.ndarray:
+        """(T, H, W) float32, 1 = static (the reference's static-mask convention)."""
+        return (~self.dynamic).astype(np.float32)
+
+
+def _open(mask: np.ndarray) -> np.ndarray:
+    return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, _CROSS).astype(bool)
+
+
+def sampson_error(x1: np.ndarray, x2: np.ndarray, fundamental: np.ndarray) -> np.ndarray:
+    """Squared Sampson distance (N,) of correspondences x1 -> x2 (N, 2) under F (x2ᵀ F x1 = 0)."""
+    f = np.asarray(fundamental, dtype=np.float64)
+    u1, v1, u2, v2 = x1[:, 0], x1[:, 1], x2[:, 0], x2[:, 1]
+    # components written out: (N, 3) @ (3, 3) matmuls are ~20× slower in numpy
+    a0 = f[0, 0] * u1 + f[0, 1] * v1 + f[0, 2]  # F x1
+    a1 = f[1, 0] * u1 + f[1, 1] * v1 + f[1, 2]
+    a2 = f[2, 0] * u1 + f[2, 1] * v1 + f[2, 2]
+    b0 = f[0, 0] * u2 + f[1, 0] * v2 + f[2, 0]  # Fᵀ x2
+    b1 = f[0, 1] * u2 + f[1, 1] * v2 + f[2, 1]
+    numerator = np.square(u2 * a0 + v2 * a1 + a2)
+    return numerator / np.maximum(a0 * a0 + a1 * a1 + b0 * b0 + b1 * b1, 1e-20)
+
+
+def epipolar_dynamic_masks(
+    flows: FlowResult,
+    *,
+    quantile: float = 0.8,
+    binary_open_value: float = 5000.0,
+    fit_points: int = 5000,
+    min_motion_px: float = 0.05,
+    estimator: Literal["lmeds", "ransac"] = "lmeds",
+    ransac_threshold_px: float = 0.5,
+    seed: int = 0,
+) -> DynamicMasks:
+    """The reference's epipolar fallback (its `get_epipolar_error_masks`), per frame t:
+
+    for each neighbour (t-1 via backward[t-1], t+1 via forward[t]; both live on frame t's pixels)
+    fit a fundamental matrix by LMedS to the flow correspondences in [-1, 1] coordinates, take
+    the squared Sampson error × ((H + W) / 2)², the maximum over neighbours, zero it below its
+    `quantile` (0.8), and call dynamic what exceeds H·W / `binary_open_value` (5000 for
+    Epic-Kitchens in the reference), followed by a binary opening with a 3×3 cross.
+
+    Deliberate differences: the forward neighbour uses the forward flow (the reference reads the
+    backward flow of the next pair there), and F is fitted on up to `fit_points` forward-backward
+    valid pixels (the reference: all pixels) — far faster and not fooled by occlusions.
+    `estimator="ransac"` (threshold `ransac_threshold_px` pixels) is offered because LMedS is
+    unstable when the static flow is nearly noise-free and the baseline small (measured in the bench).
+    A frame is undetermined (all static, with a note) when it has no neighbour, too few valid
+    correspondences, the camera (almost) does not move (median flow < `min_motion_px`: F is then
+    degenerate), or LMedS finds no F.
+    """
+    t, h, w = flows.num_frames, flows.height, flows.width
+    dynamic = np.zeros((t, h, w), bool)
+    determined = np.zeros(t, bool)
+    notes: list[str] = []
+    if t < 2:
+        return DynamicMasks(dynamic, determined, "epipolar", (f"clip has {t} frame(s): no neighbours for the epipolar test",))
+    rng = np.random.default_rng(seed)
+    scale = np.array([2.0 / w, 2.0 / h])
+    x1_all = (pixel_centres(h, w).reshape(-1, 2) * scale - 1.0).astype(np.float64)
+    fac = (h + w) / 2
+    threshold = h * w / binary_open_value
+    for frame in range(t):
+        neighbours = []
+        if frame > 0:
+            neighbours.append((flows.backward[frame - 1], flows.backward_valid[frame - 1]))
+        if frame < t - 1:
+            neighbours.append((flows.forward[frame], flows.forward_valid[frame]))
+        errors, reasons = [], []
+        for flow, valid in neighbours:
+            flow_n = flow.reshape(-1, 2).astype(np.float64) * scale
+            x2_all = x1_all + flow_n
+            index = np.flatnonzero(valid.reshape(-1))
+            if index.size < 16:
+                reasons.append(f"{index.size} valid correspondences")
+                continue
+            moving = flow.reshape(-1, 2)[index]
+            if np.median(np.abs(moving[:, 0]) + np.abs(moving[:, 1])) < min_motion_px:
+                reasons.append("no camera motion (degenerate fundamental matrix)")
+                continue
+            if index.size > fit_points:
+                index = rng.choice(index, fit_points, replace=False)
+            if estimator == "ransac":
+                fundamental, _ = cv2.findFundamentalMat(
+                    x1_all[index], x2_all[index], cv2.FM_RANSAC, ransac_threshold_px * 2.0 / max(h, w), 0.999
+                )
+            else:
+                fundamental, _ = cv2.findFundamentalMat(x1_all[index], x2_all[index], cv2.FM_LMEDS)
+            if fundamental is None or fundamental.shape[0] < 3:
+                reasons.append("LMedS found no fundamental matrix")
+                continue
+            errors.append(sampson_error(x1_all, x2_all, fundamental[:3]).reshape(h, w) * fac**2)
+        if not errors:
+            notes.append(f"frame {frame}: epipolar mask undetermined ({'; '.join(reasons)})")
+            continue
+        error = errors[0] if len(errors) == 1 else np.maximum(errors[0], errors[1])
+        error = np.where(error <= np.quantile(error, quantile), 0.0, error)
+        dynamic[frame] = _open(error > threshold)
+        determined[frame] = True
+    return DynamicMasks(dynamic, determined, "epipolar", tuple(notes))
+
+
+def rigid_flow(depth, intrinsics, extrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The flow the camera motion alone would cause, from z-depth and poses.
+
+    depth (T, H, W) metres; intrinsics (3, 3) or (T, 3, 3) **pixels**; extrinsics (T, 4, 4)
+    camera-to-world. Returns (forward, backward) (T-1, H, W, 2) pixels and their validity
+    (T-1, H, W) bool (finite depth > 0, in front of the other camera). numpy in, numpy out.
+    """
+    depth_t = torch.as_tensor(np.asarray(depth), dtype=torch.float64)
+    k = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float64)
+    poses = torch.as_tensor(np.asarray(extrinsics), dtype=torch.float64)
+    t, h, w = depth_t.shape
+    if k.ndim == 2:
+        k = k.expand(t, 3, 3)
+    if poses.shape != (t, 4, 4) or k.shape != (t, 3, 3):
+        raise ValueError(
+            f"rigid_flow: depth {tuple(depth_t.shape)} needs extrinsics (T, 4, 4) and intrinsics (3, 3) or (T, 3, 3), "
+            f"got {tuple(poses.shape)} and {tuple(k.shape)}"
+        )
+    grid = geometry.pixel_grid(h, w, normalized=False, dtype=torch.float64)
+    points = geometry.unproject(depth_t, k, normalized=False)  # (T, H, W, 3) camera space
+
+    def move(src: slice, dst: slice) -> tuple[np.ndarray, np.ndarray]:
+        relative = geometry.relative_pose(poses[dst], poses[src])  # camera src -> camera dst
+        moved = geometry.transform_points(relative, points[src].reshape(-1, h * w, 3)).reshape(-1, h, w, 3)
+        xy, z = geometry.project(moved, k[dst], normalized=False)
+        ok = (z > 1e-6) & torch.isfinite(xy).all(-1) & (depth_t[src] > 0)
+        return (xy - grid).float().numpy(), ok.numpy()
+
+    forward, forward_ok = move(slice(0, t - 1), slice(1, t))
+    backward, backward_ok = move(slice(1, t), slice(0, t - 1))
+    return forward, backward, forward_ok, backward_ok
+
+
+def flow_residual_dynamic_masks(
+    flows: FlowResult,
+    depth,
+    intrinsics,
+    extrinsics,
+    *,
+    threshold_px: float = 1.0,
+    relative: float = 0.1,
+    opening: bool = True,
+) -> DynamicMasks:
+    """Dynamic where the measured flow disagrees with the ego-motion flow (`rigid_flow`).
+
+    A pixel of frame t is dynamic when, in either direction with a forward-backward valid measured
+    flow (to t-1 via backward[t-1], to t+1 via forward[t]), |measured − rigid| > threshold_px +
+    relative · |rigid|; then a 3×3-cross opening removes specks. depth (T, H, W) z-depth metres,
+    intrinsics pixels, extrinsics (T, 4, 4) camera-to-world (ground truth or reconstructed).
+    """
+    t, h, w = flows.num_frames, flows.height, flows.width
+    if np.shape(depth) != (t, h, w):
+        raise ValueError(f"depth: expected shape {(t, h, w)} to match the flows, got {np.shape(depth)}")
+    dynamic = np.zeros((t, h, w), bool)
+    determined = np.zeros(t, bool)
+    if t < 2:
+        return DynamicMasks(dynamic, determined, "flow_residual", (f"clip has {t} frame(s): no flow to compare",))
+    rigid_fwd, rigid_bwd, ok_fwd, ok_bwd = rigid_flow(depth, intrinsics, extrinsics)
+
+    def exceeds(measured, rigid, ok) -> np.ndarray:
+        residual = np.linalg.norm(measured - rigid, axis=-1)
+        return ok & (residual > threshold_px + relative * np.linalg.norm(rigid, axis=-1))
+
+    fwd = exceeds(flows.forward, rigid_fwd, ok_fwd & flows.forward_valid)  # on frames 0..T-2
+    bwd = exceeds(flows.backward, rigid_bwd, ok_bwd & flows.backward_valid)  # on frames 1..T-1
+    dynamic[:-1] |= fwd
+    dynamic[1:] |= bwd
+    if opening:
+        dynamic = np.stack([_open(m) for m in dynamic])
+    determined[:] = True
+    return DynamicMasks(dynamic, determined, "flow_residual")
+
+
+def merge_segmenter_masks(
+    estimated: DynamicMasks,
+    segmenter,
+    rule: Literal["prefer_segmenter", "union"] = "prefer_segmenter",
+) -> DynamicMasks:
+    """Merge an external hand-object segmenter's masks (T, H, W) bool (True = hands/held objects)
+    supplied with the input into estimated dynamic masks.
+
+    rule "prefer_segmenter" (the reference's: EgoHOS masks where hands are found, the epipolar
+    fallback otherwise): frame by frame, the segmenter's mask if it marks any pixel, else the
+    estimate. rule "union": dynamic wherever either says so. `segmenter=None` returns `estimated`.
+    """
+    if segmenter is None:
+        return estimated
+    segmenter = np.asarray(segmenter)
+    if segmenter.shape != estimated.dynamic.shape:
+        raise ValueError(f"segmenter masks: expected shape {estimated.dynamic.shape}, got {segmenter.shape}")
+    if segmenter.dtype != bool:
+        raise ValueError(f"segmenter masks: expected dtype bool (True = dynamic), got {segmenter.dtype}")
+    if rule == "union":
+        return DynamicMasks(estimated.dynamic | segmenter, np.ones_like(estimated.determined), f"{estimated.method}+segmenter")
+    if rule != "prefer_segmenter":
+        raise ValueError(f"merge rule: expected 'prefer_segmenter' or 'union', got {rule!r}")
+    found = segmenter.reshape(segmenter.shape[0], -1).any(axis=1)
+    dynamic = np.where(found[:, None, None], segmenter, estimated.dynamic)
+    notes = tuple(n for n in estimated.notes if not any(n.startswith(f"frame {i}:") for i in np.flatnonzero(found)))
+    return DynamicMasks(dynamic, estimated.determined | found, f"segmenter>{estimated.method}", notes)
