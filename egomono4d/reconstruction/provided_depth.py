@@ -142,4 +142,5 @@ class ProvidedDepthPredictor:
             intrinsics=normalize_intrinsics(k, h, w).to(out_dtype),
             extrinsics=extrinsics.to(out_dtype),
             weights=weights.to(out_dtype),
+            intrinsics_source="supplied",
         )

@@ -225,3 +225,24 @@ def test_reconstruct_clip_flow_sources():
         reconstruct_clip(frames, ProvidedDepthPredictor(), flows=Flow(), flow_provider=Provider(), extras=extras)
     with pytest.raises(TypeError, match="FlowResult or a"):
         reconstruct_clip(frames, ProvidedDepthPredictor(), flows=42, extras=extras)
+
+
+@pytest.mark.slow
+def test_reconstruct_clip_with_tiny_network_batched_equals_one_at_a_time():
+    """The real window network (random `tiny` weights): several windows per forward = one at a time."""
+    model_module = pytest.importorskip("egomono4d.model")
+    if not hasattr(model_module, "build_model"):
+        pytest.skip("egomono4d.model.build_model not available yet")
+    torch.manual_seed(0)
+    model = model_module.build_model("tiny").eval()
+    g = np.random.default_rng(2)
+    frames = g.integers(0, 256, size=(5, 28, 42, 3), dtype=np.uint8)
+    flows = (np.zeros((4, 28, 42, 2), np.float32), np.zeros((4, 28, 42, 2), np.float32))
+    batched = reconstruct_clip(frames, model, flows=flows, windows_per_batch=8)
+    single = reconstruct_clip(frames, model, flows=flows, windows_per_batch=1)
+    assert [(w.start, w.stop) for w in batched.windows] == [(0, 4), (1, 5)]
+    for name in ("depths", "extrinsics", "world_points", "confidence", "intrinsics_pixels"):
+        a, b = getattr(batched, name), getattr(single, name)
+        assert torch.isfinite(a).all(), name
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-4), name
+    assert torch.equal(batched.flying, single.flying)
