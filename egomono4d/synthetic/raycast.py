@@ -69,7 +69,9 @@ def bounding_radius(kind: str, size: np.ndarray) -> float:
     return float(size[0]) if kind == "sphere" else float(np.linalg.norm(size))
 
 
-def cast(scene: Scene, frame: int, origin: np.ndarray, directions: np.ndarray, *, surface: bool = True) -> Hits:
+def cast(
+    scene: Scene, frame: int, origin: np.ndarray, directions: np.ndarray, *, surface: bool = True
+) -> Hits:
     """Closest hit at `frame` of the rays `origin + s * directions` (origin (3,), directions (N, 3) world).
 
     Computed in float32 (depth error ~1e-7 relative). Rays that cannot reach a primitive's

@@ -144,7 +144,9 @@ def _observe(
     if idx.size:
         origin, directions = camera_rays(c2w, k, xy[idx])
         hits = cast(scene, frame, origin, directions, surface=False)
-        same = (hits.primitive == primitive[idx]) & (np.abs(hits.distance - z[idx]) <= VISIBILITY_RTOL * z[idx])
+        same = (hits.primitive == primitive[idx]) & (
+            np.abs(hits.distance - z[idx]) <= VISIBILITY_RTOL * z[idx]
+        )
         visible[idx] = same
     return xy, z, visible
 

@@ -150,7 +150,9 @@ def _static_primitives(config: SceneConfig, seed: int) -> list[Primitive]:
             half = objects.uniform(0.03, 0.09, size=3)
             rot = _rotation(np.array([0.0, 1.0, 0.0]), objects.uniform(0, np.pi))
             prims.append(
-                Primitive("box", half, -1, _pose(rot, np.array([x, TABLE_TOP_Y + half[1], z])), _texture(objects))
+                Primitive(
+                    "box", half, -1, _pose(rot, np.array([x, TABLE_TOP_Y + half[1], z])), _texture(objects)
+                )
             )
         else:
             radius = objects.uniform(0.03, 0.08)
@@ -204,7 +206,9 @@ def look_rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
     return np.stack([right, down, forward], axis=1)
 
 
-def _smooth_noise(rng: np.random.Generator, times: np.ndarray, freqs: tuple[float, float], n: int = 4) -> np.ndarray:
+def _smooth_noise(
+    rng: np.random.Generator, times: np.ndarray, freqs: tuple[float, float], n: int = 4
+) -> np.ndarray:
     """A smooth random signal of unit-ish amplitude: sum of n sinusoids with random Hz in `freqs`."""
     f = rng.uniform(*freqs, size=n)
     p = rng.uniform(0, 2 * np.pi, size=n)
@@ -224,11 +228,15 @@ def _camera_path(config: SceneConfig, seed: int, times: np.ndarray) -> np.ndarra
     yaw = m * np.deg2rad(12.0) * _smooth_noise(rng, times, (0.15, 0.4))
     pitch = np.deg2rad(CAMERA_PITCH_DEG) + m * np.deg2rad(6.0) * _smooth_noise(rng, times, (0.2, 0.5))
     roll = m * np.deg2rad(3.0) * _smooth_noise(rng, times, (0.2, 0.6))
-    rot_jitter = m * np.deg2rad(0.6) * np.stack([_smooth_noise(rng, times, (3.0, 6.0)) for _ in range(3)], axis=1)
+    rot_jitter = (
+        m * np.deg2rad(0.6) * np.stack([_smooth_noise(rng, times, (3.0, 6.0)) for _ in range(3)], axis=1)
+    )
     poses = np.zeros((len(times), 4, 4))
     for i in range(len(times)):
         position = CAMERA_START + drift[i] + jitter[i] + np.array([0.0, bob[i], 0.0])
-        rotation = look_rotation(yaw[i] + rot_jitter[i, 0], pitch[i] + rot_jitter[i, 1], roll[i] + rot_jitter[i, 2])
+        rotation = look_rotation(
+            yaw[i] + rot_jitter[i, 0], pitch[i] + rot_jitter[i, 1], roll[i] + rot_jitter[i, 2]
+        )
         poses[i] = _pose(rotation, position)
     return poses
 
