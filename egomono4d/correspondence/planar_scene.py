@@ -43,9 +43,10 @@ class PlanarSceneConfig:
 def _texture(rng: np.random.Generator, size: int) -> np.ndarray:
     """(size, size, 3) uint8 multi-scale noise with strong texture at every scale."""
     image = np.zeros((size, size, 3), np.float32)
-    for sigma, gain in ((1.5, 0.35), (5.0, 0.4), (15.0, 0.5)):
-        noise = rng.standard_normal((size, size, 3)).astype(np.float32)
-        layer = cv2.GaussianBlur(noise, (0, 0), sigma)
+    for step, gain in ((1, 0.35), (4, 0.4), (12, 0.5)):
+        small = rng.standard_normal((size // step + 2, size // step + 2, 3), dtype=np.float32)
+        small = cv2.GaussianBlur(small, (0, 0), 1.5)
+        layer = cv2.resize(small, (size + 2 * step, size + 2 * step), interpolation=cv2.INTER_CUBIC)[step:-step, step:-step]
         image += gain * layer / (layer.std() + 1e-6)
     image = (image - image.min()) / (image.max() - image.min())
     return (image * 255).astype(np.uint8)
@@ -181,9 +182,9 @@ def render_planar_scene(cfg: PlanarSceneConfig | None = None, seed: int = 0) -> 
     focal = cfg.focal or 0.8 * w
     intrinsics = np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1.0]])
     extrinsics = np.stack([_camera_pose(cfg, t) for t in range(n)])
-    background = _texture(rng, 2048)
+    background = _texture(rng, 1536)
     patch = _texture(rng, 512)
-    floor = _texture(rng, 2048)
+    floor = _texture(rng, 1536)
     grid = pixel_centres(h, w).astype(np.float64)
     frames, depth, dynamic, world = [], [], [], []
     for t in range(n):

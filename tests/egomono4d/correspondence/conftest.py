@@ -20,6 +20,12 @@ def static_scene():
     return render_planar_scene(PlanarSceneConfig(height=96, width=128, num_frames=10, with_object=False), seed=5)
 
 
+@pytest.fixture(scope="session")
+def moving_scene():
+    """192×256, 6 frames, the patch moving fast enough (≈4 px/frame against the background) to be seen."""
+    return render_planar_scene(PlanarSceneConfig(height=192, width=256, num_frames=6), seed=11)
+
+
 def translated_clip(shift: tuple[int, int], frames: int = 3, size: tuple[int, int] = (64, 80), seed: int = 0) -> np.ndarray:
     """(frames, H, W, 3) uint8: a smooth random texture moved by integer `shift` (dx, dy) px per frame."""
     import cv2
