@@ -61,7 +61,8 @@ def write_output_root(root, clips: list[ReconstructedClip], shard_id: str = "cli
             cam0 = np.einsum("ij,tnj->tni", np.linalg.inv(clip.extrinsics[0])[:3, :3], clip.tracks_3d)
             tracks = Tracks3D(np.zeros((n, 2)), np.zeros(n, np.int64), clip.tracks_3d, cam0, clip.tracks_visible,
                               np.ones(n))  # fmt: skip
-        result = ClipResult(key=clip.key, depths=clip.depths, confidence=clip.confidence, intrinsics=clip.intrinsics,
+        confidence = clip.confidence if clip.confidence is not None else np.ones_like(clip.depths)
+        result = ClipResult(key=clip.key, depths=clip.depths, confidence=confidence, intrinsics=clip.intrinsics,
                             extrinsics=clip.extrinsics, flying=clip.flying, dynamic=clip.dynamic, tracks=tracks)  # fmt: skip
         writer.add_clip(result, clip_row(clip.key, shard_id, "ok", num_frames=clip.num_frames, fps=clip.fps,
                                          depth_units="metric"))  # fmt: skip
