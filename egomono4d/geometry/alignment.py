@@ -100,11 +100,12 @@ def _prepare(src: Tensor, dst: Tensor, weights: Tensor | None) -> tuple[Tensor, 
     dst = dst.expand(*batch, n, 3)
     weights = weights.expand(*batch, n)
     finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1) & torch.isfinite(weights)
-    zero = torch.zeros((), dtype=dtype, device=src.device)
-    src = torch.where(finite[..., None], src, zero)
-    dst = torch.where(finite[..., None], dst, zero)
-    weights = torch.where(finite, weights, zero).clamp_min(0)
-    return src, dst, weights
+    if not bool(finite.all()):
+        zero = torch.zeros((), dtype=dtype, device=src.device)
+        src = torch.where(finite[..., None], src, zero)
+        dst = torch.where(finite[..., None], dst, zero)
+        weights = torch.where(finite, weights, zero)
+    return src, dst, weights.clamp_min(0)
 
 
 def _fit_core(src: Tensor, dst: Tensor, weights: Tensor) -> _Core:

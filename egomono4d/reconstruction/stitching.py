@@ -37,7 +37,8 @@ scene_extent is the diagonal of the 1%–99% per-axis quantile box of the non-fl
 
 Flying pixels are detected on each window's raw depths (before the scale), like the reference, with
 `flying_pixel_mask(depth, fly_threshold)` (absolute |∇depth| threshold; 0.03 in the demo).
-Internally everything is computed in float64; outputs have the dtype of the window outputs.
+Per-pixel work runs in the window outputs' dtype (float32 or float64); the Sim(3)s and poses are
+composed in float64; outputs have the dtype of the window outputs.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ from .types import ClipReconstruction, WindowAlignment
 
 __all__ = ["StitchConfig", "scene_extent", "stitch_windows", "validate_windows"]
 
-_MAX_QUANTILE_POINTS = 1_000_000
+_MAX_QUANTILE_POINTS = 200_000
 
 
 @dataclass(frozen=True)
@@ -207,93 +208,81 @@ def stitch_windows(
     if len(outputs) != len(windows):
         raise ValueError(f"got {len(outputs)} window outputs for {len(windows)} windows")
     out_dtype = outputs[0].depths.dtype
+    # per-pixel work in the outputs' precision (float64 stays float64), small matrices in float64
+    dtype = out_dtype if out_dtype in (torch.float32, torch.float64) else torch.float32
     device = outputs[0].depths.device
     f64 = torch.float64
 
-    hw: tuple[int, int] | None = None
-    depths: list[Tensor] = []  # per clip frame, (H, W), scaled
-    intrinsics: list[Tensor] = []  # normalized (3, 3)
-    poses: list[Tensor] = []  # composed c2w (4, 4)
-    confidence: list[Tensor] = []
-    flying: list[Tensor] = []
-    points: list[Tensor] = []
+    hw = _check_output(0, outputs[0], windows[0][1] - windows[0][0], None)
+    height, width = hw
+    depth_t = torch.empty(total, height, width, dtype=dtype, device=device)  # scaled z-depth
+    k_norm = torch.empty(total, 3, 3, dtype=f64, device=device)  # normalized K
+    pose_t = torch.empty(total, 4, 4, dtype=f64, device=device)  # composed camera-to-world
+    conf_t = torch.empty(total, height, width, dtype=dtype, device=device)
+    fly_t = torch.empty(total, height, width, dtype=torch.bool, device=device)
+    world_t = torch.empty(total, height, width, 3, dtype=dtype, device=device)
     records: list[dict] = []
 
     for k, ((start, stop), out) in enumerate(zip(windows, outputs)):
         frames = stop - start
-        hw = _check_output(k, out, frames, hw)
-        o = out.to(device=device, dtype=f64)
+        _check_output(k, out, frames, hw)
+        o = out.to(device=device, dtype=dtype)
         depth = o.depths[0]
         local_points = transform_points(o.extrinsics[0], o.surfaces[0])  # (F, H, W, 3) window frame-0 coords
         fly = flying_pixel_mask(depth, config.fly_threshold)
-        ones = torch.ones_like(depth[:1])
-        local_conf = torch.cat([ones, o.weights[0]], dim=0)  # per local frame; frame 0 has no pair
+        local_conf = torch.cat([torch.ones_like(depth[:1]), o.weights[0]], dim=0)  # local frame 0: no pair
 
         if k == 0:
+            overlap = 0
+            fit_valid, residual = True, 0.0
             sim = torch.eye(4, dtype=f64, device=device)
-            scale, rotation, translation = 1.0, torch.eye(3, dtype=f64), torch.zeros(3, dtype=f64)
-            residual, fit_valid, overlap = 0.0, True, 0
         else:
             overlap = windows[k - 1][1] - start
+            shared = slice(start, start + overlap)
             src = local_points[:overlap].reshape(-1, 3)
-            dst = torch.stack(points[start : start + overlap]).reshape(-1, 3)
-            old_fly = torch.stack(flying[start : start + overlap])
-            old_conf = torch.stack(confidence[start : start + overlap])
+            dst = world_t[shared].reshape(-1, 3)
             finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1)
-            weight = (old_conf * (~old_fly).to(f64) * (~fly[:overlap]).to(f64)).reshape(-1)
+            weight = (conf_t[shared] * ~(fly_t[shared] | fly[:overlap])).reshape(-1)
             weight = torch.where(finite & torch.isfinite(weight), weight, torch.zeros_like(weight))
             fit = weighted_umeyama(src, dst, weight)
             if not bool(fit.valid):
-                weight = finite.to(f64)
+                weight = finite.to(dtype)
                 fit = weighted_umeyama(src, dst, weight)
             fit_valid = bool(fit.valid) and bool(weight.sum() > 0)
-            sim = fit.matrix
-            scale, rotation, translation = float(fit.scale), fit.rotation, fit.translation
-            err = ((transform_points(sim, src) - dst) ** 2).sum(-1)
+            sim = fit.matrix.to(f64)
+            err = ((transform_points(fit.matrix, src) - dst) ** 2).sum(-1)
             err = torch.where(weight > 0, err, torch.zeros_like(err))
-            residual = float(torch.sqrt((weight * err).sum() / weight.sum().clamp_min(1e-300)))
-            for j in range(overlap):
-                flying[start + j] = flying[start + j] | fly[j]
+            residual = float(torch.sqrt((weight * err).sum().double() / weight.sum().double().clamp_min(1e-300)))
+            fly_t[shared] |= fly[:overlap]
 
-        new = range(overlap, frames)
-        world_new = transform_points(sim, local_points[overlap:])
-        composed = sim @ o.extrinsics[0, overlap:]
-        _, pose_rot, pose_trans = decompose_sim3(composed)
-        rigid = make_transform(pose_rot, pose_trans)
-        for j in new:
-            depths.append(depth[j] * scale)
-            intrinsics.append(o.intrinsics[0, j])
-            poses.append(rigid[j - overlap])
-            confidence.append(local_conf[j])
-            flying.append(fly[j])
-            points.append(world_new[j - overlap])
+        scale, rotation, translation = decompose_sim3(sim)
+        new = slice(start + overlap, stop)
+        depth_t[new] = depth[overlap:] * scale.to(dtype)
+        k_norm[new] = o.intrinsics[0, overlap:].to(f64)
+        _, pose_rot, pose_trans = decompose_sim3(sim @ o.extrinsics[0, overlap:].to(f64))
+        pose_t[new] = make_transform(pose_rot, pose_trans)
+        conf_t[new] = local_conf[overlap:]
+        fly_t[new] = fly[overlap:]
+        world_t[new] = transform_points(sim.to(dtype), local_points[overlap:])
         records.append(
             {
                 "start": start,
                 "stop": stop,
                 "overlap": overlap,
-                "scale": scale,
-                "rotation": torch.as_tensor(rotation, dtype=f64).cpu().tolist(),
-                "translation": torch.as_tensor(translation, dtype=f64).cpu().tolist(),
+                "scale": float(scale),
+                "rotation": rotation.cpu().tolist(),
+                "translation": translation.cpu().tolist(),
                 "residual": residual,
                 "fit_valid": fit_valid,
             }
         )
 
-    assert len(depths) == total
-    depth_t = torch.stack(depths)
-    k_norm = torch.stack(intrinsics)
-    pose_t = torch.stack(poses)
-    fly_t = torch.stack(flying)
-    world_t = torch.stack(points)
-    height, width = hw
     if config.resolve_poses:
-        cam = unproject(depth_t, k_norm, normalized=True).reshape(total, -1, 3)
-        weight = (~fly_t).reshape(total, -1).to(f64)
-        fit = weighted_procrustes(cam, world_t.reshape(total, -1, 3), weight)
+        cam = unproject(depth_t, k_norm.to(dtype), normalized=True).reshape(total, -1, 3)
+        fit = weighted_procrustes(cam, world_t.reshape(total, -1, 3), (~fly_t).reshape(total, -1).to(dtype))
         keep = ~fit.valid
         keep[0] = True  # frame 0 defines the world frame: its pose stays the window's (identity)
-        pose_t = torch.where(keep[:, None, None], pose_t, fit.matrix)
+        pose_t = torch.where(keep[:, None, None], pose_t, fit.matrix.to(f64))
 
     extent = scene_extent(world_t, ~fly_t)
     relative = [r["residual"] / extent if extent > 0 else 0.0 for r in records]
@@ -306,7 +295,7 @@ def stitch_windows(
         intrinsics_normalized=k_norm.to(out_dtype),
         intrinsics_pixels=denormalize_intrinsics(k_norm, height, width).to(out_dtype),
         extrinsics=pose_t.to(out_dtype),
-        confidence=torch.stack(confidence).to(out_dtype),
+        confidence=conf_t.to(out_dtype),
         flying=fly_t,
         world_points=world_t.to(out_dtype),
         windows=alignments,
