@@ -68,6 +68,32 @@ class WindowBatch:
     def __len__(self) -> int:
         return len(self.windows)
 
+    @staticmethod
+    def concatenate(batches: Sequence[WindowBatch]) -> WindowBatch:
+        """One batch of the windows of `batches` (e.g. of several clips), in order.
+
+        All must share F, H, W and the same extras names; `windows` then repeats clip-local ranges,
+        so split the predictions back with `len(batch)` of each part.
+        """
+        if not batches:
+            raise ValueError("WindowBatch.concatenate needs at least one batch")
+        names = set(batches[0].extras)
+        for i, b in enumerate(batches):
+            if set(b.extras) != names:
+                raise ValueError(f"batch {i} has extras {sorted(b.extras)}, batch 0 has {sorted(names)}")
+            if b.videos.shape[1:] != batches[0].videos.shape[1:]:
+                raise ValueError(
+                    f"batch {i} has windows of shape {tuple(b.videos.shape[1:])}, batch 0 "
+                    f"{tuple(batches[0].videos.shape[1:])}: only equal window sizes batch together"
+                )
+        return WindowBatch(
+            windows=[w for b in batches for w in b.windows],
+            videos=torch.cat([b.videos for b in batches]),
+            flows_forward=torch.cat([b.flows_forward for b in batches]),
+            flows_backward=torch.cat([b.flows_backward for b in batches]),
+            extras={n: torch.cat([b.extras[n] for b in batches]) for n in sorted(names)},
+        )
+
     def select(self, index: slice) -> WindowBatch:
         """The windows `index` (a slice) of the batch."""
         return WindowBatch(

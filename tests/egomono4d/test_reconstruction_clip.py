@@ -48,6 +48,21 @@ def test_make_windows_layout_and_extras():
     assert sub.windows == [(3, 7), (4, 8)] and sub.extras["depths"].shape[0] == 2
 
 
+def test_window_batches_of_several_clips_concatenate():
+    from egomono4d.reconstruction import WindowBatch
+
+    frames, depths, forward, backward = _sliding_plane_clip(7)
+    a = make_windows(frames, forward, backward, extras={"depths": depths})
+    b = make_windows(frames[:5], forward[:4], backward[:4], extras={"depths": depths[:5]})
+    both = WindowBatch.concatenate([a, b])
+    assert len(both) == len(a) + len(b) and both.windows == a.windows + b.windows
+    assert torch.equal(both.extras["depths"][len(a):], b.extras["depths"])
+    with pytest.raises(ValueError, match="extras"):
+        WindowBatch.concatenate([a, make_windows(frames, forward, backward)])
+    with pytest.raises(ValueError, match="equal window sizes"):
+        WindowBatch.concatenate([a, make_windows(frames[:3], forward[:2], backward[:2], extras={"depths": depths[:3]})])
+
+
 def test_make_windows_rejects_bad_input():
     frames, _depths, forward, backward = _sliding_plane_clip(6)
     with pytest.raises(ValueError, match="flows_forward must have shape"):
