@@ -147,6 +147,10 @@ def _split(window_outputs: WindowOutput | Sequence[WindowOutput]) -> list[Window
     for out in window_outputs:
         if not isinstance(out, WindowOutput):
             raise TypeError(f"window_outputs must be WindowOutput objects, got {type(out).__name__}")
+        if out.depths.ndim != 4:
+            raise ValueError(
+                f"window_outputs[{len(singles)}]: depths must have shape (B, F, H, W), got {tuple(out.depths.shape)}"
+            )
         singles.extend(out.select(b) for b in range(out.depths.shape[0]))
     return singles
 

@@ -102,3 +102,26 @@ def test_sample_bilinear_at_centres_midpoints_and_outside():
     assert values[0, 2, 0] == 0 and values[0, 3, 0] == 0
     with pytest.raises(ValueError, match="leading dims differ"):
         sample_bilinear(image, xy.expand(2, 5, 2))
+
+
+def _reference_window_starts(num_frames: int, window: int, overlap: int) -> list[int]:
+    """The reference's plan (inference_video.py), re-derived: multiples of the stride, then the snap."""
+    stride = window - overlap
+    starts = [i * stride for i in range((num_frames - window) // stride + 1)]
+    if starts[-1] + window < num_frames:
+        starts.append(num_frames - window)
+    return starts
+
+
+def test_plan_windows_matches_reference_plan():
+    for window, overlap in ((4, 1), (4, 2), (5, 1), (3, 0)):
+        for num_frames in range(window, 50):
+            plan = plan_windows(num_frames, window, overlap)
+            assert [s for s, _ in plan] == _reference_window_starts(num_frames, window, overlap)
+
+
+def test_sample_bilinear_shape_errors():
+    with pytest.raises(ValueError, match="image must have shape"):
+        sample_bilinear(torch.zeros(3, 4), torch.zeros(1, 2))
+    with pytest.raises(ValueError, match="xy must have shape"):
+        sample_bilinear(torch.zeros(3, 4, 1), torch.zeros(5, 3))

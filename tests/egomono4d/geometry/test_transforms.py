@@ -77,3 +77,12 @@ def test_decompose_sim3_and_orthonormalize():
     # a reflection is mapped to a proper rotation
     reflection = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64))
     assert torch.linalg.det(orthonormalize_rotation(reflection)) > 0
+
+
+def test_make_transform_shape_errors():
+    with pytest.raises(ValueError, match="rotation must have shape"):
+        make_transform(torch.eye(4), torch.zeros(3))
+    with pytest.raises(ValueError, match="translation must have shape"):
+        make_transform(torch.eye(3), torch.zeros(2))
+    with pytest.raises(ValueError, match="T must have shape"):
+        invert_transform(torch.eye(3))
