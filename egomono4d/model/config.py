@@ -11,7 +11,7 @@ Presets:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Literal
 
 from .dinov2 import ViTConfig, vit_config
@@ -88,3 +88,31 @@ def get_config(preset_or_config: str | EgoMono4DConfig) -> EgoMono4DConfig:
             raise ValueError(f"unknown model preset {preset_or_config!r}; expected one of {sorted(PRESETS)}")
         return PRESETS[preset_or_config]()
     raise TypeError(f"expected a preset name or an EgoMono4DConfig, got {type(preset_or_config).__name__}")
+
+
+def config_to_dict(cfg: EgoMono4DConfig) -> dict:
+    """JSON-ready dict of a config (nested dataclasses as dicts)."""
+    return asdict(cfg)
+
+
+def config_from_dict(raw: dict) -> EgoMono4DConfig:
+    """Inverse of `config_to_dict`; raises ValueError naming the bad field."""
+    try:
+        uni = dict(raw["unidepth"])
+        encoder = ViTConfig(**uni["encoder"])
+        decoder = DecoderConfig(**uni["decoder"])
+        unidepth = UniDepthConfig(
+            name=uni.get("name", "unidepth_v2"),
+            encoder=encoder,
+            decoder=decoder,
+            pixels_bounds=tuple(uni["pixels_bounds"]),
+        )
+        adapters_raw = dict(raw["adapters"])
+        adapters_raw["unet_channels"] = tuple(adapters_raw["unet_channels"])
+        adapters = VideoAdaptersConfig(**adapters_raw)
+        rest = {k: raw[k] for k in ("name", "preset", "num_points", "use_correspondence_weights") if k in raw}
+        return EgoMono4DConfig(
+            unidepth=unidepth, adapters=adapters, weighter_dims=tuple(raw["weighter_dims"]), **rest
+        )
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"invalid EgoMono4D config: {err}") from err

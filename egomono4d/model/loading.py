@@ -1,0 +1,189 @@
+"""Loading weights into `EgoMono4D` / `UniDepth` without ever unpickling code.
+
+Accepted sources (`load_official_state_dict(model, source)`):
+- an official-format state dict (the reference's names, e.g. `backbone.unidepth.pixel_encoder...`);
+- the released Lightning checkpoint (`.ckpt`: `{"state_dict": {...}}`): the network is under
+  `model.`, GMFlow under `flow_predictor.model.`; everything else (optimizer state, loss
+  buffers, ...) is ignored and reported in the returned `LoadReport`;
+- for a `UniDepth` model: a UniDepth `.bin` (names `pixel_encoder.*`, `pixel_decoder.*`) or an
+  EgoMono4D state dict (its `backbone.unidepth.` part is used);
+- a path to any of these as `.ckpt`/`.pth`/`.pt`/`.bin` (`torch.load(weights_only=True)`) or
+  `.safetensors`.
+Loading is strict: a `CheckpointError` lists missing, unexpected and mis-shaped keys. A
+malformed or truncated file raises `CheckpointError` naming the file.
+
+Our own checkpoints: `save_checkpoint(model, path)` writes `<path>.safetensors` + `<path>.json`
+(the config); `load_checkpoint(path)` rebuilds the model. `load_unidepth(bin, json)` builds the
+prior from a UniDepth `.bin` + `.json` pair.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import zipfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from .config import EgoMono4DConfig, config_from_dict, config_to_dict
+from .network import EgoMono4D
+from .unidepth import UniDepth, UniDepthConfig
+
+NETWORK_PREFIX = "model."
+GMFLOW_PREFIX = "flow_predictor.model."
+UNIDEPTH_PREFIX = "backbone.unidepth."
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded: unreadable file, or names/shapes that do not match the model."""
+
+
+@dataclass
+class LoadReport:
+    """What a load did: number of tensors loaded, keys ignored, and GMFlow weights found alongside."""
+
+    source: str
+    loaded: int
+    ignored: list[str] = field(default_factory=list)
+    gmflow_state_dict: dict[str, Tensor] | None = None
+
+
+def read_state_dict(path: str | Path) -> dict:
+    """Raw mapping stored in a `.safetensors` or torch file, read without executing pickled code."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {path} does not exist")
+    if path.suffix == ".safetensors":
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        try:
+            return load_file(str(path))
+        except (SafetensorError, OSError, ValueError, RuntimeError) as err:
+            raise CheckpointError(f"cannot read safetensors file {path}: {err}") from err
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        raise CheckpointError(
+            f"refusing {path}: it needs code to unpickle or is not a torch file ({err})"
+        ) from err
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError) as err:
+        raise CheckpointError(f"cannot read checkpoint {path} (malformed or truncated): {err}") from err
+    if not isinstance(data, Mapping):
+        raise CheckpointError(f"checkpoint {path} holds a {type(data).__name__}, not a state dict")
+    return dict(data)
+
+
+def _split_sources(raw: Mapping, source: str) -> tuple[dict, list[str], dict | None]:
+    """(network state dict, ignored keys, GMFlow state dict or None) of a raw checkpoint mapping."""
+    if "state_dict" in raw and isinstance(raw["state_dict"], Mapping):
+        ignored = [f"<top-level {k}>" for k in raw if k != "state_dict"]
+        raw = raw["state_dict"]
+    else:
+        ignored = []
+    if "model" in raw and isinstance(raw["model"], Mapping):
+        raw = raw["model"]
+    tensors = {k: v for k, v in raw.items() if isinstance(v, Tensor)}
+    ignored += sorted(k for k in raw if k not in tensors)
+    if any(k.startswith(NETWORK_PREFIX) for k in tensors):
+        network = {k[len(NETWORK_PREFIX) :]: v for k, v in tensors.items() if k.startswith(NETWORK_PREFIX)}
+        gmflow = {k[len(GMFLOW_PREFIX) :]: v for k, v in tensors.items() if k.startswith(GMFLOW_PREFIX)}
+        ignored += sorted(k for k in tensors if not k.startswith((NETWORK_PREFIX, GMFLOW_PREFIX)))
+        return network, ignored, gmflow or None
+    return tensors, ignored, None
+
+
+def _check_and_load(model: nn.Module, state: dict[str, Tensor], source: str) -> int:
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    misshaped = sorted(
+        f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(expected[k].shape)}"
+        for k in set(state) & set(expected)
+        if tuple(state[k].shape) != tuple(expected[k].shape)
+    )
+    if missing or unexpected or misshaped:
+
+        def listing(title: str, items: list[str]) -> str:
+            if not items:
+                return ""
+            head = "\n    ".join(items[:20])
+            more = f"\n    ... and {len(items) - 20} more" if len(items) > 20 else ""
+            return f"\n  {title} ({len(items)}):\n    {head}{more}"
+
+        raise CheckpointError(
+            f"state dict from {source} does not match {type(model).__name__}:"
+            + listing("missing", missing)
+            + listing("unexpected", unexpected)
+            + listing("mis-shaped", misshaped)
+        )
+    model.load_state_dict(state, strict=True)
+    return len(state)
+
+
+def load_official_state_dict(model: nn.Module, state_dict_or_path: Mapping | str | Path) -> LoadReport:
+    """Load official weights into an `EgoMono4D` or `UniDepth` (strict; see the module docstring)."""
+    if isinstance(state_dict_or_path, str | Path):
+        source = str(state_dict_or_path)
+        raw = read_state_dict(state_dict_or_path)
+    elif isinstance(state_dict_or_path, Mapping):
+        source = "<state dict>"
+        raw = state_dict_or_path
+    else:
+        raise TypeError(f"expected a state dict or a path, got {type(state_dict_or_path).__name__}")
+    network, ignored, gmflow = _split_sources(raw, source)
+    if isinstance(model, UniDepth) and any(k.startswith(UNIDEPTH_PREFIX) for k in network):
+        ignored += sorted(k for k in network if not k.startswith(UNIDEPTH_PREFIX))
+        network = {k[len(UNIDEPTH_PREFIX) :]: v for k, v in network.items() if k.startswith(UNIDEPTH_PREFIX)}
+    if not network:
+        raise CheckpointError(f"{source} contains no network tensors")
+    loaded = _check_and_load(model, network, source)
+    return LoadReport(source=source, loaded=loaded, ignored=ignored, gmflow_state_dict=gmflow)
+
+
+def load_unidepth(bin_path: str | Path, json_path: str | Path | None = None) -> UniDepth:
+    """The UniDepth prior from a UniDepth `.bin` (or `.safetensors`) and its `.json` (default: beside it)."""
+    bin_path = Path(bin_path)
+    json_path = Path(json_path) if json_path is not None else bin_path.with_suffix(".json")
+    if not json_path.is_file():
+        raise CheckpointError(f"UniDepth config {json_path} does not exist")
+    cfg = UniDepthConfig.from_unidepth_json(json_path)
+    model = UniDepth(cfg)
+    load_official_state_dict(model, bin_path)
+    return model.eval()
+
+
+def save_checkpoint(model: EgoMono4D, path: str | Path) -> tuple[Path, Path]:
+    """Write `<path>.safetensors` (weights) and `<path>.json` (config); returns both paths."""
+    from safetensors.torch import save_file
+
+    base = Path(path)
+    base = base.with_suffix("") if base.suffix in (".safetensors", ".json") else base
+    weights, config = base.with_suffix(".safetensors"), base.with_suffix(".json")
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    save_file(state, str(weights))
+    config.write_text(json.dumps({"format": "egomono4d", "config": config_to_dict(model.cfg)}, indent=1))
+    return weights, config
+
+
+def load_checkpoint(path: str | Path, device: torch.device | str | None = None) -> EgoMono4D:
+    """Rebuild an `EgoMono4D` saved by `save_checkpoint` (path with or without suffix)."""
+    from .network import build_model
+
+    base = Path(path)
+    base = base.with_suffix("") if base.suffix in (".safetensors", ".json") else base
+    weights, config = base.with_suffix(".safetensors"), base.with_suffix(".json")
+    if not config.is_file():
+        raise CheckpointError(f"checkpoint config {config} does not exist")
+    try:
+        raw = json.loads(config.read_text())
+        cfg: EgoMono4DConfig = config_from_dict(raw["config"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"checkpoint config {config} is malformed: {err}") from err
+    model = build_model(cfg)
+    load_official_state_dict(model, weights)
+    return model.to(device) if device is not None else model
