@@ -1,1 +1,60 @@
-"""egomono4d.correspondence"""
+"""egomono4d.correspondence: optical flow, long-term 2D tracks, static/dynamic masks and 3D flow labels.
+
+Units follow docs/conventions.md: flows and tracks in **pixels** (xy, pixel centres at +0.5),
+`forward[t]` frame t → t+1, `backward[t]` frame t+1 → t; the model's normalized flows come from
+`FlowResult.to_model_inputs()` (pixels divided by (W, H)). Poses are camera-to-world.
+
+- Flow:   `FlowConfig` (name "dis" | "gmflow") + `get_flow_provider(cfg).compute(frames) -> FlowResult`
+- Tracks: `TrackConfig` (name "flow_chain" | "klt" | "cotracker") + `get_track_provider(cfg).track(...) -> Tracks2D`
+- Masks:  `epipolar_dynamic_masks`, `flow_residual_dynamic_masks`, `merge_segmenter_masks` -> `DynamicMasks`
+          (flying pixels: `egomono4d.geometry.flying_pixel_mask`)
+- 3D flow labels: `lift_tracks_to_3d(tracks, world_points, extrinsics, ...) -> Tracks3D`
+- Bench:  `egomono4d bench correspondence` (`egomono4d.correspondence.bench`)
+"""
+
+from .flow import DISFlowProvider, FlowConfig, FlowProvider, GMFlowProvider, get_flow_provider
+from .flow_result import FlowResult, flow_to_normalized, flow_to_pixels
+from .lift import Tracks3D, lift_tracks_to_3d
+from .masks import (
+    DynamicMasks,
+    epipolar_dynamic_masks,
+    flow_residual_dynamic_masks,
+    merge_segmenter_masks,
+    rigid_flow,
+)
+from .tracks import (
+    CoTrackerSlot,
+    FlowChainTracker,
+    KLTTracker,
+    TrackConfig,
+    TrackProvider,
+    Tracks2D,
+    get_track_provider,
+    query_grid,
+)
+
+__all__ = [
+    "CoTrackerSlot",
+    "DISFlowProvider",
+    "DynamicMasks",
+    "FlowChainTracker",
+    "FlowConfig",
+    "FlowProvider",
+    "FlowResult",
+    "GMFlowProvider",
+    "KLTTracker",
+    "TrackConfig",
+    "TrackProvider",
+    "Tracks2D",
+    "Tracks3D",
+    "epipolar_dynamic_masks",
+    "flow_residual_dynamic_masks",
+    "flow_to_normalized",
+    "flow_to_pixels",
+    "get_flow_provider",
+    "get_track_provider",
+    "lift_tracks_to_3d",
+    "merge_segmenter_masks",
+    "query_grid",
+    "rigid_flow",
+]

@@ -122,25 +122,28 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / union) if union else float("nan")
 
 
-def time_pairs(frames: np.ndarray, cfg: FlowConfig, pairs: int) -> tuple[float, float]:
-    """(ms per pair of DIS forward + backward + FB check, ms per pair of the full `compute`)."""
+def time_pairs(frames: np.ndarray, cfg: FlowConfig, pairs: int) -> tuple[float, float, float]:
+    """Per frame pair: (wall ms of DIS forward + backward + FB check, process CPU ms of the same,
+    wall ms of the full `compute`). CPU ms shows the cost when the machine is shared (wall ms grows
+    with other processes' load; CPU ms does not, but sums over cv2's threads)."""
     pairs = max(1, min(pairs, frames.shape[0] - 1))
     clip = frames[: pairs + 1]
     provider = get_flow_provider(cfg)
     dis = cv2.DISOpticalFlow_create({"ultrafast": 0, "fast": 1, "medium": 2}[cfg.dis_preset])
     grey = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in clip]
     dis.calc(grey[0], grey[1], None)  # warm-up
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for i in range(pairs):
         fwd = dis.calc(grey[i], grey[i + 1], None)
         bwd = dis.calc(grey[i + 1], grey[i], None)
         forward_backward_valid(fwd, bwd, alpha=cfg.fb_alpha, beta=cfg.fb_beta)
         forward_backward_valid(bwd, fwd, alpha=cfg.fb_alpha, beta=cfg.fb_beta)
     dis_fb = (time.perf_counter() - start) * 1000 / pairs
+    dis_fb_cpu = (time.process_time() - cpu_start) * 1000 / pairs
     start = time.perf_counter()
     provider.compute(clip)
     full = (time.perf_counter() - start) * 1000 / pairs
-    return dis_fb, full
+    return dis_fb, dis_fb_cpu, full
 
 
 def track_figures(tracks: Tracks2D, scene: BenchScene, max_ade: float = 3.0) -> dict[str, float]:
@@ -172,7 +175,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
         "load_average_1min": os.getloadavg()[0], "dis_preset": args.preset,
     }
     cfg = FlowConfig(dis_preset=args.preset)
-    figures["pair_ms_dis_fb"], figures["pair_ms_full_compute"] = time_pairs(scene.frames, cfg, args.timing_pairs)
+    figures["pair_ms_dis_fb"], figures["pair_cpu_ms_dis_fb"], figures["pair_ms_full_compute"] = time_pairs(scene.frames, cfg, args.timing_pairs)
 
     flows = get_flow_provider(cfg).compute(scene.frames)
     error = np.linalg.norm(flows.forward - scene.flow_forward, axis=-1)
