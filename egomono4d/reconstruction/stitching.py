@@ -135,7 +135,8 @@ def scene_extent(points: Tensor, mask: Tensor | None = None) -> float:
     if flat.shape[0] > _MAX_QUANTILE_POINTS:
         step = -(-flat.shape[0] // _MAX_QUANTILE_POINTS)
         flat = flat[::step]
-    q = torch.quantile(flat.to(torch.float64), torch.tensor([0.01, 0.99], dtype=torch.float64), dim=0)
+    levels = torch.tensor([0.01, 0.99], dtype=torch.float64, device=flat.device)
+    q = torch.quantile(flat.to(torch.float64), levels, dim=0)
     return float(torch.linalg.norm(q[1] - q[0]))
 
 

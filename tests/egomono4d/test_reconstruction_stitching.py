@@ -221,3 +221,13 @@ def test_bad_plans_and_outputs_raise():
         stitch_windows([outs[0], "nope"], plan_windows(7))
     with pytest.raises(ValueError, match="fly_threshold"):
         StitchConfig(fly_threshold=-1)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_stitching_runs_on_cuda():
+    poses, depths = _trajectory(7), _depths(7)
+    plan = plan_windows(7)
+    outs = [o.to(device="cuda", dtype=torch.float32) for o in _windows_from_truth(poses, depths, plan, [1.0, 2.0])]
+    rec = stitch_windows(outs, plan)
+    assert rec.extrinsics.device.type == "cuda"
+    assert (rec.extrinsics.double().cpu() - poses).abs().max() < 1e-4
