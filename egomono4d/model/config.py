@@ -70,7 +70,7 @@ def _tiny() -> EgoMono4DConfig:
     )
     return EgoMono4DConfig(
         preset="tiny",
-        unidepth=UniDepthConfig(encoder=encoder, decoder=decoder, pixels_bounds=(300, 300)),
+        unidepth=UniDepthConfig(encoder=encoder, decoder=decoder, pixels_bounds=(192, 192)),
         adapters=adapters,
         weighter_dims=(32, 16),
     )
