@@ -1,0 +1,40 @@
+"""The bundled demo end to end on the shared local Ray cluster (small synthetic clips + the real sample frames)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from service.demo import DemoOptions, SyntheticSamples, run_demo
+
+
+@pytest.mark.slow
+@pytest.mark.ray
+def test_demo_end_to_end(tmp_path, ray_cluster, monkeypatch):
+    monkeypatch.delenv("EGOMONO4D_CHECKPOINT", raising=False)
+    samples = SyntheticSamples(num_clips=1, num_frames=8, height=96, width=128, track_grid=10)
+    result = run_demo(DemoOptions(workdir=tmp_path / "demo", synthetic=samples), log=lambda *_: None)
+    text = result.report.read_text()
+    assert "No EgoMono4D checkpoint was given" in text  # says so plainly
+    assert "provided" in text and "## Metrics" in text and "## Where the outputs are" in text
+    images = tmp_path / "demo" / "report" / "images"
+    for kind in ("previews", "flow3d", "trajectory", "snapshot"):
+        assert (images / f"synthetic-room-000-{kind}.png").stat().st_size > 1000
+    assert "](images/synthetic-room-000-trajectory.png)" in text
+    tables = json.loads((tmp_path / "demo" / "report" / "tables" / "evaluation.json").read_text())["tables"]
+    assert set(tables) == {"pointcloud", "flow3d", "camera", "depth"}
+    # provided depth on exact RGB-D: the cameras come back to a few mm on a ~5 m scene
+    assert tables["camera"][0]["ATE_mm"] < 20.0
+    assert tables["depth"][0]["AbsRel_pct"] < 1.0
+    assert result.synthetic_summary["clips_ok"] >= 1 and result.real_summary is None
+    if (tmp_path / "demo" / "shards" / "real").exists():  # ../shared/data present
+        assert "were **not reconstructed**: no checkpoint" in text
+        assert json.loads((tmp_path / "demo" / "shards" / "real" / "index.json").read_text())["num_clips"] > 0
+
+
+def test_demo_cli_rejects_bad_size(capsys):
+    from service.cli.main import main
+
+    assert main(["demo", "--size", "big"]) == 2
+    assert "error" in capsys.readouterr().err
