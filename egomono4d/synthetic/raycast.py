@@ -30,38 +30,41 @@ def _safe(d: np.ndarray) -> np.ndarray:
     return d + (d == 0) * np.float32(1e-12)
 
 
-def _intersect(kind: str, size: np.ndarray, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance (N,) (inf on miss) and local normal (N, 3) of rays o + s d against one local primitive."""
-    n = o.shape[0]
+def _intersect(
+    kind: str, size: np.ndarray, o: np.ndarray, d: np.ndarray
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Hit distance (N,) (inf on a miss) of rays o + s d (o (3,), d (N, 3), local frame) against one
+    primitive, and for boxes / the room the axis (N,) of the face that is hit (None for spheres)."""
     if kind == "sphere":
         r = float(size[0])
-        a = (d * d).sum(1)
-        b = (o * d).sum(1)
-        c = (o * o).sum(1) - r * r
-        disc = b * b - a * c
-        root = np.sqrt(np.maximum(disc, 0.0))
-        s = (-b - root) / a
-        s = np.where((disc >= 0) & (s > _EPS), s, np.inf)
-        normal = (o + np.where(np.isfinite(s), s, 0.0)[:, None] * d) / r
-        return s, normal
+        a = np.einsum("ij,ij->i", d, d)
+        b = d @ o
+        disc = b * b - a * (float(o @ o) - r * r)
+        s = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+        return np.where((disc >= 0) & (s > _EPS), s, np.inf), None
     inv = 1.0 / _safe(d)
-    t1 = (-size[None] - o) * inv
-    t2 = (size[None] - o) * inv
-    t_min = np.minimum(t1, t2)
-    t_max = np.maximum(t1, t2)
-    near_axis = t_min.argmax(1)
-    far_axis = t_max.argmin(1)
-    near = t_min[np.arange(n), near_axis]
-    far = t_max[np.arange(n), far_axis]
-    normal = np.zeros_like(o)
-    if kind == "room":  # seen from inside: the exit face, inward normal
-        s = np.where(far > _EPS, far, np.inf)
-        normal[np.arange(n), far_axis] = -np.sign(d[np.arange(n), far_axis])
-        return s, normal
-    hit = (near <= far) & (near > _EPS)
-    s = np.where(hit, near, np.inf)
-    normal[np.arange(n), near_axis] = -np.sign(d[np.arange(n), near_axis])
-    return s, normal
+    half = np.copysign(size[None], d)  # the face each axis' slab is left through
+    far3 = (half - o) * inv
+    far_axis = far3.argmin(1)
+    far = np.take_along_axis(far3, far_axis[:, None], 1)[:, 0]
+    if kind == "room":  # seen from inside: the exit face
+        return np.where(far > _EPS, far, np.inf), far_axis
+    near3 = (-half - o) * inv
+    near_axis = near3.argmax(1)
+    near = np.take_along_axis(near3, near_axis[:, None], 1)[:, 0]
+    return np.where((near <= far) & (near > _EPS), near, np.inf), near_axis
+
+
+def _local_normals(
+    kind: str, size: np.ndarray, points: np.ndarray, d: np.ndarray, axis: np.ndarray | None
+) -> np.ndarray:
+    """Local unit normals (N, 3) facing the ray at hit points (sphere: outward; box/room: ∓ face axis)."""
+    if kind == "sphere":
+        return points / float(size[0])
+    normals = np.zeros_like(points)
+    rows = np.arange(points.shape[0])
+    normals[rows, axis] = -np.sign(d[rows, axis])
+    return normals
 
 
 def bounding_radius(kind: str, size: np.ndarray) -> float:
@@ -70,21 +73,32 @@ def bounding_radius(kind: str, size: np.ndarray) -> float:
 
 
 def cast(
-    scene: Scene, frame: int, origin: np.ndarray, directions: np.ndarray, *, surface: bool = True
+    scene: Scene,
+    frame: int,
+    origin: np.ndarray,
+    directions: np.ndarray,
+    *,
+    surface: bool = True,
+    skip_room: bool = False,
 ) -> Hits:
     """Closest hit at `frame` of the rays `origin + s * directions` (origin (3,), directions (N, 3) world).
 
     Computed in float32 (depth error ~1e-7 relative). Rays that cannot reach a primitive's
     bounding sphere are culled before the exact test (the room, which contains the camera,
-    is tested with every ray). With `surface=False` only distance and primitive are filled."""
+    is tested with every ray). With `surface=False` only distance and primitive are filled.
+    `skip_room=True` leaves the room out (it encloses everything, so it never occludes: enough
+    for visibility tests); rays that would only hit the room then report a miss."""
     origin = np.asarray(origin, dtype=np.float32)
     directions = np.asarray(directions, dtype=np.float32)
     n = directions.shape[0]
     best = np.full(n, np.inf, dtype=np.float32)
     prim = np.full(n, -1, dtype=np.int64)
-    normals_local = np.zeros((n, 3), dtype=np.float32)
+    local_points = np.zeros((n, 3), dtype=np.float32)
+    normals = np.zeros((n, 3), dtype=np.float32)
     unit = directions / np.linalg.norm(directions, axis=1, keepdims=True)
     for index, p in enumerate(scene.primitives):
+        if skip_room and p.kind == "room":
+            continue
         pose = scene.primitive_pose(index, frame).astype(np.float32)
         rot, trans = pose[:3, :3], pose[:3, 3]
         to_centre = trans - origin
@@ -99,29 +113,22 @@ def cast(
             if idx.size == 0:
                 continue
             d = directions[idx]
-        o_local = np.broadcast_to((origin - trans) @ rot, d.shape)
-        s, normal = _intersect(p.kind, p.size.astype(np.float32), o_local, d @ rot)
-        if idx is None:
-            closer = s < best
-            best = np.where(closer, s, best)
-            prim[closer] = index
-            normals_local[closer] = normal[closer]
-        else:
-            closer = s < best[idx]
-            sub = idx[closer]
-            best[sub] = s[closer]
-            prim[sub] = index
-            normals_local[sub] = normal[closer]
-    local_points = np.zeros((n, 3), dtype=np.float32)
-    normals = np.zeros((n, 3), dtype=np.float32)
-    for index in np.unique(prim[prim >= 0]) if surface else ():
-        sel = prim == index
-        pose = scene.primitive_pose(int(index), frame).astype(np.float32)
-        rot, trans = pose[:3, :3], pose[:3, 3]
-        world = origin[None] + best[sel, None] * directions[sel]
-        local_points[sel] = (world - trans[None]) @ rot
-        nrm = normals_local[sel] @ rot.T
-        normals[sel] = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+        size = p.size.astype(np.float32)
+        o_local = (origin - trans) @ rot
+        d_local = d @ rot
+        s, axis = _intersect(p.kind, size, o_local, d_local)
+        closer = s < (best if idx is None else best[idx])
+        target = closer if idx is None else idx[closer]
+        s_c = s[closer]
+        best[target] = s_c
+        prim[target] = index
+        if surface:
+            d_c = d_local[closer]
+            points = o_local[None] + s_c[:, None] * d_c
+            local_points[target] = points
+            normals[target] = (
+                _local_normals(p.kind, size, points, d_c, None if axis is None else axis[closer]) @ rot.T
+            )
     return Hits(distance=best, primitive=prim, local_points=local_points, normals=normals)
 
 

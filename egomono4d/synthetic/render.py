@@ -104,8 +104,9 @@ def _shade(scene: Scene, hits: Hits, pixel_size: np.ndarray) -> np.ndarray:
         tex = scene.primitives[int(index)].texture
         freqs = tex.frequencies.astype(np.float32)
         phase = hits.local_points[sel] @ freqs.T + tex.phases[None].astype(np.float32)
-        footprint = (0.6 * pixel_size[sel, None]) * np.linalg.norm(freqs, axis=1)[None]
-        weight = tex.amplitudes[None].astype(np.float32) * np.exp(np.float32(-0.5) * footprint**2)
+        # Gaussian fade of the waves whose wavelength nears the pixel footprint (anti-aliasing)
+        arg = (0.6 * pixel_size[sel])[:, None] * np.linalg.norm(freqs, axis=1)[None]
+        weight = tex.amplitudes.astype(np.float32)[None] * np.exp(np.float32(-0.5) * arg * arg)
         offset = (np.sin(phase) * weight) @ tex.channel_mix.astype(np.float32)
         colour[sel] = tex.base[None] + TEXTURE_CONTRAST * offset
     lambert = np.clip(hits.normals @ LIGHT_DIRECTION, 0.0, 1.0)
@@ -143,11 +144,15 @@ def _observe(
     idx = np.flatnonzero(inside)
     if idx.size:
         origin, directions = camera_rays(c2w, k, xy[idx])
-        hits = cast(scene, frame, origin, directions, surface=False)
-        same = (hits.primitive == primitive[idx]) & (
-            np.abs(hits.distance - z[idx]) <= VISIBILITY_RTOL * z[idx]
-        )
-        visible[idx] = same
+        hits = cast(scene, frame, origin, directions, surface=False, skip_room=True)
+        z_idx = z[idx]
+        own = primitive[idx]
+        on_room = np.array([p.kind == "room" for p in scene.primitives])[own]
+        # a point on the room is visible iff nothing is hit before it; any other point iff the
+        # first non-room hit is its own primitive at its own depth (convex shapes self-occlude)
+        unobstructed = ~(hits.distance < z_idx * (1.0 - VISIBILITY_RTOL))
+        same = (hits.primitive == own) & (np.abs(hits.distance - z_idx) <= VISIBILITY_RTOL * z_idx)
+        visible[idx] = np.where(on_room, unobstructed, same)
     return xy, z, visible
 
 
