@@ -25,7 +25,8 @@ Degenerate input — defined results, never NaN, `valid=False`:
   * Umeyama with a (numerically) zero fitted scale: treated like coincident points.
 `tol` is 1000 · machine epsilon of the dtype. Planar (rank-2) configurations are well posed.
 
-The SVD path is differentiable (gradcheck-able in float64 for well-conditioned input); degenerate
+Inputs in float16/bfloat16 are fitted in float32 (torch.linalg has no low-precision SVD) and the
+results are float32. The SVD path is differentiable (gradcheck-able in float64 for well-conditioned input); degenerate
 batch elements run through the SVD on a safe stand-in matrix so their gradients are finite (zero).
 """
 
@@ -36,7 +37,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from .camera import _broadcast_shapes
+from .camera import _broadcast_shapes, _linalg_dtype
 from .transforms import make_transform
 
 __all__ = ["RigidFit", "Sim3Fit", "weighted_procrustes", "weighted_umeyama"]
@@ -85,6 +86,7 @@ def _prepare(src: Tensor, dst: Tensor, weights: Tensor | None) -> tuple[Tensor, 
         dtype = torch.promote_types(dtype, weights.dtype)
     if not dtype.is_floating_point:
         dtype = torch.get_default_dtype()
+    dtype = _linalg_dtype(dtype)  # half/bfloat16 inputs are fitted in float32
     src, dst = src.to(dtype), dst.to(dtype)
     if weights is None:
         weights = torch.ones(src.shape[:-1], dtype=dtype, device=src.device)

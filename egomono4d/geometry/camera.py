@@ -33,6 +33,11 @@ def _broadcast_shapes(*shapes: tuple[int, ...]) -> tuple[int, ...]:
     return tuple(int(n) for n in np.broadcast_shapes(*(tuple(s) for s in shapes)))
 
 
+def _linalg_dtype(dtype: torch.dtype) -> torch.dtype:
+    """float32 for half/bfloat16 (torch.linalg has no low-precision kernels), else `dtype`."""
+    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+
+
 def _expand_right(matrix: Tensor, batch_ndim: int) -> Tensor:
     """Insert singleton dims before the last two so `matrix` has `batch_ndim` batch dims (left-aligned)."""
     extra = batch_ndim - (matrix.ndim - 2)
@@ -85,7 +90,7 @@ def unproject(depth: Tensor, K: Tensor, *, normalized: bool) -> Tensor:
     dtype = torch.promote_types(depth.dtype, K.dtype)
     grid = pixel_grid(height, width, normalized=normalized, dtype=dtype, device=depth.device)
     homogeneous = torch.cat([grid, torch.ones_like(grid[..., :1])], dim=-1)  # (H, W, 3)
-    K_inv = _expand_right(torch.linalg.inv(K.to(dtype)), depth.ndim - 2)  # (..., 3, 3)
+    K_inv = _expand_right(torch.linalg.inv(K.to(_linalg_dtype(dtype))).to(dtype), depth.ndim - 2)  # (..., 3, 3)
     rays = torch.einsum("...ij,hwj->...hwi", K_inv, homogeneous)
     return rays * depth.to(dtype)[..., None]
 

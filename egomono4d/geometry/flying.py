@@ -32,12 +32,15 @@ def _gradient(depth: Tensor, dim: int) -> Tensor:
 
 
 def depth_gradient_magnitude(depth: Tensor) -> Tensor:
-    """|∇depth| (..., H, W) with numpy.gradient's differences (unit pixel spacing)."""
+    """|∇depth| (..., H, W) with numpy.gradient's differences (unit pixel spacing); differentiable (0 grad at 0)."""
     if depth.ndim < 2:
         raise ValueError(f"depth must have shape (..., H, W), got {tuple(depth.shape)}")
     grad_y = _gradient(depth, depth.ndim - 2)
     grad_x = _gradient(depth, depth.ndim - 1)
-    return torch.sqrt(grad_y * grad_y + grad_x * grad_x)
+    squared = grad_y * grad_y + grad_x * grad_x
+    positive = squared > 0  # sqrt has an infinite derivative at 0: keep gradients finite (0 there)
+    root = torch.sqrt(torch.where(positive, squared, torch.ones_like(squared)))
+    return torch.where(positive | torch.isnan(squared), root, torch.zeros_like(squared))
 
 
 def flying_pixel_mask(depth: Tensor, threshold: float) -> Tensor:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .camera import _broadcast_shapes, _check_matrix, _expand_right
+from .camera import _broadcast_shapes, _check_matrix, _expand_right, _linalg_dtype
 
 __all__ = [
     "chain_relative_poses",
@@ -91,12 +91,14 @@ def transform_points(T: Tensor, points: Tensor) -> Tensor:
 def orthonormalize_rotation(matrix: Tensor) -> Tensor:
     """Nearest proper rotation (Frobenius) to matrix (..., 3, 3): U diag(1, 1, det(U Vᵀ)) Vᵀ."""
     _check_matrix("matrix", matrix, 3)
+    dtype = matrix.dtype
+    matrix = matrix.to(_linalg_dtype(dtype))
     u, _, vt = torch.linalg.svd(matrix)
     sign = torch.sign(torch.linalg.det(u) * torch.linalg.det(vt)).detach()
     sign = torch.where(sign == 0, torch.ones_like(sign), sign)
     fix = torch.ones((*matrix.shape[:-2], 3), dtype=matrix.dtype, device=matrix.device)
     fix = torch.cat([fix[..., :2], sign[..., None]], dim=-1)
-    return (u * fix[..., None, :]) @ vt
+    return ((u * fix[..., None, :]) @ vt).to(dtype)
 
 
 def decompose_sim3(T: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -184,3 +184,12 @@ def test_bad_shapes_raise():
         weighted_umeyama(torch.zeros(4, 3), torch.zeros(5, 3))
     with pytest.raises(ValueError, match="weights must have shape"):
         weighted_procrustes(torch.zeros(4, 3), torch.zeros(4, 3), torch.ones(3))
+
+
+def test_low_precision_inputs_are_fitted_in_float32():
+    src, dst, w, R, _ = _problem(n=40, seed=14)
+    fit = weighted_procrustes(src.to(torch.bfloat16), dst.to(torch.bfloat16), w.to(torch.bfloat16))
+    assert fit.rotation.dtype == torch.float32 and fit.valid
+    assert (fit.rotation.double() - R).abs().max() < 5e-2  # bfloat16 has ~3 significant digits
+    sim = weighted_umeyama(src.half(), dst.half())
+    assert sim.scale.dtype == torch.float32 and torch.isfinite(sim.matrix).all()

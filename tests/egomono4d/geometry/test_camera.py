@@ -122,3 +122,10 @@ def test_unproject_gradients_flow():
     unproject(depth, K, normalized=False).sum().backward()
     assert torch.isfinite(depth.grad).all() and torch.isfinite(K.grad).all()
     assert np.abs(K.grad.numpy()).sum() > 0
+
+
+def test_half_precision_unproject():
+    K = pinhole(4, 5)
+    points = unproject(torch.full((4, 5), 2.0, dtype=torch.float16), K.half(), normalized=False)
+    assert points.dtype == torch.float16
+    assert torch.allclose(points.double(), unproject(torch.full((4, 5), 2.0, dtype=torch.float64), K, normalized=False), atol=1e-2)

@@ -125,3 +125,11 @@ def test_sample_bilinear_shape_errors():
         sample_bilinear(torch.zeros(3, 4), torch.zeros(1, 2))
     with pytest.raises(ValueError, match="xy must have shape"):
         sample_bilinear(torch.zeros(3, 4, 1), torch.zeros(5, 3))
+
+
+def test_gradient_magnitude_is_differentiable_on_flat_depth():
+    flat = torch.ones(4, 5, dtype=torch.float64, requires_grad=True)
+    depth_gradient_magnitude(flat).sum().backward()
+    assert torch.isfinite(flat.grad).all() and (flat.grad == 0).all()
+    ramp = torch.rand(4, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) + 1
+    assert torch.autograd.gradcheck(depth_gradient_magnitude, (ramp.requires_grad_(True),))
