@@ -76,10 +76,27 @@ def test_forward_backward_failure_loses_a_track_for_good():
     ones = np.ones((t - 1, h, w), bool)
     flows = FlowResult(forward, backward, ones, ones, ones.astype(np.float32), ones.astype(np.float32))
     frames = np.random.default_rng(0).integers(0, 255, (t, h, w, 3), dtype=np.uint8)
-    tracks = get_track_provider(TrackConfig()).track(frames, np.array([[5.5, 5.5]]), flows=flows)
+    tracker = get_track_provider(TrackConfig(appearance_threshold=None))  # random frames: colour check off
+    tracks = tracker.track(frames, np.array([[5.5, 5.5]]), flows=flows)
     assert tracks.visible[:, 0].tolist() == [True, True, False, False, False]
     # a lost track is not re-found even though pairs (2, 3), (3, 4) are consistent again
     assert np.allclose(tracks.positions[1:, 0], [6.5, 6.5])
+
+
+def test_appearance_check_loses_tracks_that_slide_onto_an_occluder():
+    # consistent flow everywhere (FB check passes), but from frame 2 a white block covers the track
+    t, h, w = 4, 24, 24
+    frames = np.full((t, h, w, 3), 60, np.uint8)
+    frames[2:, 4:16, 4:16] = 255
+    forward = np.ones((t - 1, h, w, 2), np.float32)
+    ones = np.ones((t - 1, h, w), bool)
+    flows = FlowResult(forward, -forward, ones, ones, ones.astype(np.float32), ones.astype(np.float32))
+    queries = np.array([[6.5, 6.5], [18.5, 20.5]], np.float32)
+    checked = get_track_provider(TrackConfig()).track(frames, queries, flows=flows)
+    assert checked.visible[:, 0].tolist() == [True, True, False, False]
+    assert checked.visible[:, 1].all()  # stays on the uniform background: same colour
+    unchecked = get_track_provider(TrackConfig(appearance_threshold=None)).track(frames, queries, flows=flows)
+    assert unchecked.visible.all()
 
 
 def test_degenerate_inputs(planar_scene, scene_flows):
@@ -103,6 +120,8 @@ def test_degenerate_inputs(planar_scene, scene_flows):
 def test_config_errors_and_cotracker_slot():
     with pytest.raises(ValueError, match="unknown tracker"):
         TrackConfig(name="pips")
+    with pytest.raises(ValueError, match="appearance_threshold"):
+        TrackConfig(appearance_threshold=0)
     with pytest.raises(ValueError, match="weights required"):
         get_track_provider(TrackConfig(name="cotracker"))
     with pytest.raises(NotImplementedError, match="not part of this build"):
