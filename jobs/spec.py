@@ -1,0 +1,287 @@
+"""The reconstruct job spec (pydantic v2): the single source of truth for a run.
+
+Load with `load_spec(path_or_dict)`; every error names the field and the value. The spec's
+hash (`spec_hash(spec)`) covers only the sections that change the outputs (model, depth,
+intrinsics, flow, tracks, windows, resolution, products, limits) — not inputs, output,
+resources or retries, so a rerun with more replicas or more shards continues the same output.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class SpecError(ValueError):
+    """A job spec is invalid; the message lists `field: value: problem` lines."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class InputsSpec(_Section):
+    """Input clip shards: fsspec URLs, globs (`/data/*.tar`) or brace ranges (`train-{000000..000099}.tar`).
+    Relative local paths are resolved against the spec file's folder."""
+
+    shards: list[str] = Field(min_length=1)
+
+
+class OutputSpec(_Section):
+    """Output root (local path or fsspec URL). `on_spec_change`: a rerun with a different spec hash
+    either refuses (default) or writes into `<url>/v-<spec hash>`."""
+
+    url: str = Field(min_length=1)
+    on_spec_change: Literal["refuse", "new_version"] = "refuse"
+
+
+class ModelSpec(_Section):
+    """The depth/pose predictor used when `depth.source == "model"`.
+
+    name: "egomono4d" (the network, `egomono4d.model.build_model(preset)`) or "stand_in"
+          (a fixed-latency predictor that uses no CPU: planes at 1 m, identity poses; for
+          pipeline tests and benchmarks only).
+    preset: network size; checkpoint: path/URL of weights (None: random init, says so in outputs).
+    device: "auto" picks cuda when the replica has a GPU; dtype: inference dtype.
+    stand_in_latency_s: the stand-in's latency per window (seconds).
+    batch_windows: windows per forward pass, gathered from several clips.
+    """
+
+    name: Literal["egomono4d", "stand_in"] = "egomono4d"
+    preset: Literal["tiny", "vits14", "vitl14"] = "vitl14"
+    checkpoint: str | None = None
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    dtype: Literal["float32", "float16", "bfloat16"] = "float32"
+    stand_in_latency_s: float = Field(default=0.1, ge=0.0, le=60.0)
+    batch_windows: int = Field(default=4, ge=1, le=256)
+
+
+class DepthSpec(_Section):
+    """`model`: depth and poses from the network (up to scale). `provided`: RGB-D clips; poses and
+    3D flow from each clip's own `{key}.depth.npy` (metric) — clips without depth fail."""
+
+    source: Literal["model", "provided"] = "model"
+
+
+class IntrinsicsSpec(_Section):
+    """`predicted` by the model, or `supplied` from the clip metadata (clips without them fail)."""
+
+    source: Literal["predicted", "supplied"] = "predicted"
+
+
+class FlowSpec(_Section):
+    """Optical flow provider (`egomono4d.correspondence.FlowConfig`); `none` only with the stand-in model."""
+
+    name: Literal["dis", "gmflow", "none"] = "dis"
+    dis_preset: Literal["ultrafast", "fast", "medium"] = "medium"
+    weights: str | None = None
+    device: Literal["cpu", "cuda"] = "cpu"
+
+
+class TracksSpec(_Section):
+    """3D flow labels: 2D tracks on a `grid × grid` lattice queried at `query_frame`, lifted to 3D."""
+
+    enabled: bool = True
+    grid: int = Field(default=35, ge=1, le=256)
+    query_frame: int = Field(default=0, ge=0)
+
+
+class WindowSpec(_Section):
+    """Sliding windows: `size` frames (N_w) overlapping by `overlap` (N_o)."""
+
+    size: int = Field(default=4, ge=2, le=64)
+    overlap: int = Field(default=1, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> WindowSpec:
+        if self.overlap >= self.size:
+            raise ValueError(f"overlap={self.overlap} must be smaller than size={self.size}")
+        return self
+
+
+class ResolutionSpec(_Section):
+    """Model resolution. `resize`: `crop` scales to cover then centre-crops (the reference's
+    300×400 → 288×384), `stretch` resizes to exactly H×W, `none` keeps the input size
+    (must already be height×width)."""
+
+    height: int = Field(default=288, ge=16, le=4096)
+    width: int = Field(default=384, ge=16, le=4096)
+    resize: Literal["crop", "stretch", "none"] = "crop"
+
+
+class ProductsSpec(_Section):
+    """What to store: frames (always), world `points` (float16, large), `tracks3d`, flying-pixel threshold."""
+
+    points: bool = False
+    tracks3d: bool = True
+    flying_threshold: float = Field(default=0.03, gt=0.0)
+
+
+class ResourcesSpec(_Section):
+    """Ray resources per stage.
+
+    model_replicas: long-lived inference actors; gpus_per_replica / cpus_per_replica their resources.
+    cpus_per_decode / cpus_per_correspond / cpus_per_finish: CPU per task of each CPU stage.
+    max_shards_in_flight / max_clips_in_flight: bounded queues (backpressure; memory flat).
+    recycle_replica_after_clips: replace a replica after this many clips (GPU memory leaks).
+    """
+
+    model_replicas: int = Field(default=1, ge=1, le=1024)
+    gpus_per_replica: float = Field(default=0.0, ge=0.0)
+    cpus_per_replica: float = Field(default=1.0, ge=0.0)
+    cpus_per_decode: float = Field(default=1.0, gt=0.0)
+    cpus_per_correspond: float = Field(default=1.0, gt=0.0)
+    cpus_per_finish: float = Field(default=1.0, gt=0.0)
+    max_shards_in_flight: int = Field(default=2, ge=1)
+    max_clips_in_flight: int = Field(default=8, ge=1)
+    recycle_replica_after_clips: int = Field(default=1000, ge=1)
+
+
+class RetriesSpec(_Section):
+    """A shard is retried up to `max_attempts` times (any stage or replica failure), then quarantined."""
+
+    max_attempts: int = Field(default=3, ge=1, le=100)
+
+
+class LimitsSpec(_Section):
+    """Per-clip sanity limits (`egomono4d.io.ClipLimits`)."""
+
+    min_frames: int = Field(default=2, ge=1)
+    max_frames: int = Field(default=4096, ge=2)
+    min_side: int = Field(default=16, ge=1)
+    max_side: int = Field(default=4096, ge=16)
+    max_member_bytes: int = Field(default=512 * 1024 * 1024, ge=1024)
+
+
+class ReconstructJob(_Section):
+    """A reconstruct job: inputs → outputs with every setting that matters."""
+
+    kind: Literal["reconstruct"] = "reconstruct"
+    version: Literal[1] = 1
+    name: str = "reconstruct"
+    inputs: InputsSpec
+    output: OutputSpec
+    model: ModelSpec = ModelSpec()
+    depth: DepthSpec = DepthSpec()
+    intrinsics: IntrinsicsSpec = IntrinsicsSpec()
+    flow: FlowSpec = FlowSpec()
+    tracks: TracksSpec = TracksSpec()
+    windows: WindowSpec = WindowSpec()
+    resolution: ResolutionSpec = ResolutionSpec()
+    products: ProductsSpec = ProductsSpec()
+    resources: ResourcesSpec = ResourcesSpec()
+    retries: RetriesSpec = RetriesSpec()
+    limits: LimitsSpec = LimitsSpec()
+
+    @model_validator(mode="after")
+    def _check(self) -> ReconstructJob:
+        if self.flow.name == "none":
+            if self.depth.source == "provided" or self.model.name != "stand_in":
+                raise ValueError("flow.name='none' is only allowed with model.name='stand_in' and depth.source='model'")
+            if self.tracks.enabled:
+                raise ValueError("tracks.enabled=True needs a flow provider (flow.name='none' given)")
+        if self.flow.name == "gmflow" and not self.flow.weights:
+            raise ValueError("flow.weights: GMFlow needs a weights file (flow.name='gmflow', weights=None)")
+        if self.depth.source == "provided" and self.intrinsics.source != "supplied":
+            raise ValueError(
+                "intrinsics.source must be 'supplied' with depth.source='provided' (metric depth needs the real camera)"
+            )
+        return self
+
+    @property
+    def depth_units(self) -> str:
+        return "metric" if self.depth.source == "provided" else "up_to_scale"
+
+
+HASHED_SECTIONS = ("kind", "version", "model", "depth", "intrinsics", "flow", "tracks", "windows", "resolution",
+                   "products", "limits")
+EXECUTION_ONLY_MODEL_FIELDS = ("device", "batch_windows")
+
+
+def hashed_content(spec: ReconstructJob) -> dict:
+    """The part of the spec that determines the outputs (what the hash covers)."""
+    data = spec.model_dump(mode="json")
+    content = {k: data[k] for k in HASHED_SECTIONS}
+    content["model"] = {k: v for k, v in content["model"].items() if k not in EXECUTION_ONLY_MODEL_FIELDS}
+    return content
+
+
+def spec_hash(spec: ReconstructJob) -> str:
+    """SHA-256 (hex, 16 chars) of the output-determining part of the spec."""
+    blob = json.dumps(hashed_content(spec), sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def format_validation_error(exc: ValidationError) -> str:
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "<root>"
+        value = err.get("input")
+        shown = json.dumps(value, default=str) if not isinstance(value, dict) else "{...}"
+        if len(shown) > 120:
+            shown = shown[:117] + "..."
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown field (not allowed)"
+        lines.append(f"{loc}: value {shown}: {msg}")
+    return "invalid job spec:\n  " + "\n  ".join(lines)
+
+
+def _resolve_relative(data: dict, base: Path) -> dict:
+    """Resolve relative local input/output paths against the spec file's folder."""
+
+    def fix(url: str) -> str:
+        if "://" in url or url.startswith("/"):
+            return url
+        return str((base / url).resolve()) if not url.startswith("{") else url
+
+    data = dict(data)
+    if isinstance(data.get("inputs"), dict) and isinstance(data["inputs"].get("shards"), list):
+        data["inputs"] = dict(data["inputs"], shards=[fix(s) if isinstance(s, str) else s for s in data["inputs"]["shards"]])
+    if isinstance(data.get("output"), dict) and isinstance(data["output"].get("url"), str):
+        data["output"] = dict(data["output"], url=fix(data["output"]["url"]))
+    return data
+
+
+def load_spec(source: str | Path | dict[str, Any], overrides: dict[str, Any] | None = None) -> ReconstructJob:
+    """Load and validate a spec from a YAML/JSON file or a dict; raise `SpecError` naming field and value.
+
+    overrides: dotted keys to set before validation, e.g. {"output.url": "/tmp/out"}.
+    """
+    if isinstance(source, dict):
+        data, base = dict(source), Path.cwd()
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise SpecError(f"job spec {str(path)!r}: file not found")
+        try:
+            text = path.read_text()
+            data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+        except (json.JSONDecodeError, yaml.YAMLError) as exc:
+            raise SpecError(f"job spec {str(path)!r}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {exc}") from exc
+        if not isinstance(data, dict):
+            raise SpecError(f"job spec {str(path)!r}: top level must be a mapping, got {type(data).__name__}")
+        base = path.resolve().parent
+    for dotted, value in (overrides or {}).items():
+        node = data
+        *parents, leaf = dotted.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise SpecError(f"override {dotted!r}: {p} is not a section")
+        node[leaf] = value
+    data = _resolve_relative(data, base)
+    try:
+        return ReconstructJob.model_validate(data)
+    except ValidationError as exc:
+        raise SpecError(format_validation_error(exc)) from exc
+
+
+def spec_json_schema() -> dict:
+    """JSON schema of the spec (for docs generation)."""
+    return ReconstructJob.model_json_schema()

@@ -1,0 +1,127 @@
+"""Window predictors the replica actors host: the network, the RGB-D (provided depth) path, a stand-in.
+
+Every predictor has the model's `forward_window(videos (B,F,3,H,W) in [0,1], flows_forward,
+flows_backward (B,F-1,H,W,2) normalized, **extras) -> WindowOutput` (docs/conventions.md: depths (B,F,H,W), intrinsics **normalized**, extrinsics camera-to-world
+with each window's frame 0 = identity, weights (B,F-1,H,W) in (0,1).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+
+import numpy as np
+import torch
+
+from egomono4d.geometry import unproject
+from egomono4d.model.output import WindowOutput
+from jobs.spec import ReconstructJob
+
+
+class StandInPredictor:
+    """Fixed latency per window, no CPU work worth the name: fronto-parallel planes at 1 m,
+    identity poses, the supplied (`intrinsics_pixels` extra) or a 60°-FOV camera, confidence 0.5.
+    For pipeline tests and the pipeline benchmark (an accelerator's stand-in).
+    `forward_window` has the model's signature (egomono4d.reconstruction.WindowPredictor)."""
+
+    name = "stand_in"
+    checkpoint_hash = "none"
+
+    def __init__(self, latency_s: float):
+        self.latency_s = float(latency_s)
+
+    def forward_window(self, videos: torch.Tensor, flows_forward, flows_backward, **extras) -> WindowOutput:
+        start = time.perf_counter()
+        B, F, _, H, W = videos.shape
+        K_pix = extras.get("intrinsics_pixels")
+        if K_pix is not None:
+            K = K_pix.to(torch.float32).clone()
+            K[..., 0, :] /= W
+            K[..., 1, :] /= H
+        else:
+            f = 0.5 * W / float(np.tan(np.radians(30.0)))
+            K = torch.tensor([[f / W, 0, 0.5], [0, f / H, 0.5], [0, 0, 1.0]]).expand(B, F, 3, 3).clone()
+        depths = torch.ones(B, F, H, W)
+        out = WindowOutput(
+            depths=depths,
+            surfaces=unproject(depths, K, normalized=True),
+            intrinsics=K,
+            extrinsics=torch.eye(4).expand(B, F, 4, 4).clone(),
+            weights=torch.full((B, F - 1, H, W), 0.5),
+        )
+        remaining = self.latency_s * B - (time.perf_counter() - start)
+        if remaining > 0:
+            time.sleep(remaining)  # the "accelerator" is busy; this process uses no CPU meanwhile
+        return out
+
+
+def _file_hash(path: str) -> str:
+    import fsspec
+
+    h = hashlib.sha256()
+    with fsspec.open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
+
+
+def _resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("model.device='cuda' but this replica sees no CUDA device (check gpus_per_replica)")
+    return device
+
+
+class NetworkPredictor:
+    """The EgoMono4D network (`egomono4d.model.build_model(preset)`), weights loaded once."""
+
+    def __init__(self, spec: ReconstructJob):
+        from egomono4d import model as model_lib
+
+        self.device = _resolve_device(spec.model.device)
+        self.dtype = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}[spec.model.dtype]
+        net = model_lib.build_model(spec.model.preset)
+        if spec.model.checkpoint:
+            model_lib.load_official_state_dict(net, spec.model.checkpoint)
+            self.checkpoint_hash = _file_hash(spec.model.checkpoint)
+        else:
+            self.checkpoint_hash = "random-init"
+        self.net = net.to(self.device).eval()
+        self.name = f"egomono4d-{spec.model.preset}"
+
+    @torch.inference_mode()
+    def forward_window(self, videos, flows_forward, flows_backward, **_extras) -> WindowOutput:
+        autocast = torch.autocast(
+            device_type=self.device.split(":")[0], dtype=self.dtype, enabled=self.dtype != torch.float32
+        )
+        with autocast:
+            out = self.net.forward_window(videos, flows_forward, flows_backward)
+        return out.to(device="cpu", dtype=torch.float32)
+
+
+class ProvidedDepthWindowPredictor:
+    """RGB-D path: `egomono4d.reconstruction.ProvidedDepthPredictor` (poses by weighted Procrustes
+    from each clip's own metric depth, supplied intrinsics and flow; extras `depths`,
+    `intrinsics_pixels`, `backward_weights`)."""
+
+    name = "provided_depth"
+    checkpoint_hash = "none"
+    device = "cpu"
+
+    def __init__(self, spec: ReconstructJob):
+        from egomono4d.reconstruction import ProvidedDepthPredictor
+
+        self.impl = ProvidedDepthPredictor()
+
+    def forward_window(self, videos, flows_forward, flows_backward, **extras) -> WindowOutput:
+        return self.impl.forward_window(videos, flows_forward, flows_backward, **extras)
+
+
+def get_predictor(spec: ReconstructJob):
+    """The predictor a replica hosts for this spec (has `forward_window`, `name`, `checkpoint_hash`)."""
+    if spec.depth.source == "provided":
+        return ProvidedDepthWindowPredictor(spec)
+    if spec.model.name == "stand_in":
+        return StandInPredictor(spec.model.stand_in_latency_s)
+    return NetworkPredictor(spec)

@@ -1,0 +1,405 @@
+"""The pipeline's stage functions (plain Python; `service.runtime` runs them as Ray tasks/actors).
+
+decode:     shard bytes of one sample -> validated `Clip` -> frames/depth/K at model resolution
+correspond: frames -> bidirectional flow (+ 2D tracks)               (egomono4d.correspondence)
+infer:      windows of several clips -> compact window outputs        (service.predictors, in a replica)
+finish:     window outputs -> stitched clip, 3D tracks -> `ClipResult` (egomono4d.reconstruction)
+Stages are thin adapters: no geometry or model code lives here.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import traceback
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from egomono4d.io import ClipLimits, ClipResult, ClipValidationError, Tracks3D, clip_row
+from egomono4d.io.clip import ClipMetadata
+from egomono4d.io.shard_codec import SampleRef, load_sample
+from jobs.spec import ReconstructJob
+
+
+class ClipStageError(RuntimeError):
+    """A clip-level, deterministic failure (bad input for this clip): the clip fails, the shard goes on."""
+
+
+@dataclass
+class PreparedClip:
+    """One clip at model resolution, ready for inference.
+
+    frames (T, H, W, 3) uint8; depth (T, H, W) float32 metres | None; K_pixels (3, 3) pixels at
+    H×W | None (supplied); flows: `FlowResult` (pixels) | None; tracks2d: `Tracks2D` | None;
+    windows: [(start, stop)] of `plan_windows`.
+    """
+
+    shard_id: str
+    key: str
+    frames: np.ndarray
+    metadata: ClipMetadata
+    windows: list[tuple[int, int]]
+    depth: np.ndarray | None = None
+    K_pixels: np.ndarray | None = None
+    flows: object | None = None
+    tracks2d: object | None = None
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.frames.shape[0])
+
+
+@dataclass
+class ClipFailed:
+    """A clip that failed in some stage, with the reason (goes into the `clips` table)."""
+
+    shard_id: str
+    key: str
+    reason: str
+    metadata: ClipMetadata | None = None
+
+
+@dataclass
+class CompactWindows:
+    """A clip's window outputs as numpy (shipped from a replica to the finish stage).
+
+    depths (n, F, H, W) float32; intrinsics (n, F, 3, 3) normalized; extrinsics (n, F, 4, 4) c2w;
+    weights (n, F-1, H, W) float16. Surfaces are recomputed as unproject(depths, K)."""
+
+    depths: np.ndarray
+    intrinsics: np.ndarray
+    extrinsics: np.ndarray
+    weights: np.ndarray
+    model: str
+    checkpoint_hash: str
+    infer_s: float = 0.0
+
+
+def limits_of(spec: ReconstructJob) -> ClipLimits:
+    return ClipLimits(**spec.limits.model_dump())
+
+
+# ----------------------------------------------------------------------------- decode
+
+
+def _preprocessing(spec: ReconstructJob, native_hw: tuple[int, int]):
+    from service.ingest.preprocess import Preprocessing
+
+    H, W = spec.resolution.height, spec.resolution.width
+    mode = spec.resolution.resize
+    if mode == "none":
+        if tuple(native_hw) != (H, W):
+            raise ClipStageError(
+                f"resolution.resize='none' but the clip is {native_hw[1]}x{native_hw[0]} (WxH), not {W}x{H}"
+            )
+        return Preprocessing(name="native")
+    if mode == "stretch":
+        return Preprocessing(name="reference", resize_hw=(H, W), crop_hw=(H, W))
+    scale = max(H / native_hw[0], W / native_hw[1])
+    cover = (max(H, round(native_hw[0] * scale)), max(W, round(native_hw[1] * scale)))
+    return Preprocessing(name="reference", resize_hw=cover, crop_hw=(H, W))
+
+
+def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) -> PreparedClip | ClipFailed:
+    """Read + validate + resize one sample. Bad input -> `ClipFailed` with the reason."""
+    from egomono4d.geometry import plan_windows
+
+    t0 = time.perf_counter()
+    try:
+        clip = load_sample(url, ref, limits_of(spec))
+    except ClipValidationError as exc:
+        return ClipFailed(shard_id, ref.key, str(exc))
+    try:
+        native_hw = (clip.height, clip.width)
+        pre = _preprocessing(spec, native_hw)
+        frames = np.stack([pre.image(f) for f in clip.frames])
+        depth = None
+        if spec.depth.source == "provided":
+            if clip.depth is None:
+                raise ClipStageError(f"depth.source='provided' but {clip.key}.depth.npy is missing")
+            depth = np.stack([pre.depth(d) for d in clip.depth])
+        K = None
+        if clip.metadata.intrinsics is not None:
+            K = pre.intrinsics(clip.metadata.intrinsics, native_hw)
+        elif spec.intrinsics.source == "supplied":
+            raise ClipStageError(f"intrinsics.source='supplied' but {clip.key}.json has no intrinsics")
+        windows = plan_windows(clip.num_frames, spec.windows.size, spec.windows.overlap)
+    except ClipStageError as exc:
+        return ClipFailed(shard_id, ref.key, str(exc), clip.metadata)
+    return PreparedClip(
+        shard_id=shard_id,
+        key=clip.key,
+        frames=frames,
+        metadata=clip.metadata,
+        windows=windows,
+        depth=depth,
+        K_pixels=K,
+        timings={"decode_s": time.perf_counter() - t0},
+    )
+
+
+# ----------------------------------------------------------------------------- correspond
+
+
+_PROVIDERS: dict = {}
+
+
+def _flow_provider(spec: ReconstructJob):
+    from egomono4d.correspondence.flow import FlowConfig, get_flow_provider
+
+    key = ("flow", spec.flow.model_dump_json())
+    if key not in _PROVIDERS:
+        cfg = FlowConfig(
+            name=spec.flow.name, dis_preset=spec.flow.dis_preset, weights=spec.flow.weights, device=spec.flow.device,
+            num_threads=1,
+        )
+        _PROVIDERS[key] = get_flow_provider(cfg)
+    return _PROVIDERS[key]
+
+
+def _track_provider(spec: ReconstructJob):
+    from egomono4d.correspondence.tracks import TrackConfig, get_track_provider
+
+    key = ("tracks", spec.tracks.model_dump_json())
+    if key not in _PROVIDERS:
+        _PROVIDERS[key] = get_track_provider(
+            TrackConfig(name="flow_chain", grid_size=spec.tracks.grid, query_frame=spec.tracks.query_frame)
+        )
+    return _PROVIDERS[key]
+
+
+def correspond_stage(spec: ReconstructJob, prepared: PreparedClip | ClipFailed) -> PreparedClip | ClipFailed:
+    """Flow (and 2D tracks) of one clip at model resolution."""
+    if isinstance(prepared, ClipFailed) or spec.flow.name == "none":
+        return prepared
+    t0 = time.perf_counter()
+    try:
+        prepared.flows = _flow_provider(spec).compute(prepared.frames)
+        if spec.tracks.enabled and spec.products.tracks3d:
+            if spec.tracks.query_frame >= prepared.num_frames:
+                raise ClipStageError(
+                    f"tracks.query_frame={spec.tracks.query_frame} but the clip has {prepared.num_frames} frames"
+                )
+            prepared.tracks2d = _track_provider(spec).track(prepared.frames, flows=prepared.flows)
+    except (ClipStageError, ValueError) as exc:
+        return ClipFailed(prepared.shard_id, prepared.key, f"correspondence: {exc}", prepared.metadata)
+    prepared.timings["correspond_s"] = time.perf_counter() - t0
+    return prepared
+
+
+# ----------------------------------------------------------------------------- infer (inside a replica)
+
+
+def window_batch(prepared: PreparedClip, predictor_name: str):
+    """The clip's `WindowBatch` (egomono4d.reconstruction.make_windows) with the predictor's extras."""
+    from egomono4d.reconstruction import ProvidedDepthPredictor, make_windows
+
+    T, H, W = prepared.frames.shape[:3]
+    f = prepared.flows
+    if f is None:
+        zeros = np.zeros((T - 1, H, W, 2), np.float32)
+        fwd, bwd = zeros, zeros
+    else:
+        fwd, bwd = f.forward, f.backward
+    extras = None
+    if predictor_name == "provided_depth":
+        weights = None if f is None else f.backward_valid.astype(np.float32)
+        extras = ProvidedDepthPredictor.clip_extras(prepared.depth, prepared.K_pixels, weights)
+    elif predictor_name == "stand_in" and prepared.K_pixels is not None:
+        extras = {"intrinsics_pixels": np.broadcast_to(prepared.K_pixels, (T, 3, 3)).astype(np.float32)}
+    return make_windows(prepared.frames, fwd, bwd, windows=prepared.windows, extras=extras)
+
+
+def _concatenate_batches(batches: list):
+    from egomono4d.reconstruction import WindowBatch
+
+    if len(batches) == 1:
+        return batches[0]
+    return WindowBatch(
+        windows=[w for b in batches for w in b.windows],
+        videos=torch.cat([b.videos for b in batches]),
+        flows_forward=torch.cat([b.flows_forward for b in batches]),
+        flows_backward=torch.cat([b.flows_backward for b in batches]),
+        extras={k: torch.cat([b.extras[k] for b in batches]) for k in batches[0].extras},
+    )
+
+
+def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> list[CompactWindows]:
+    """Run all windows of `clips` through `predictor`, `batch_windows` windows per forward, mixing
+    clips (`egomono4d.reconstruction.predict_windows`). Clips with different window lengths
+    (clips shorter than a window) go in separate forwards."""
+    from egomono4d.reconstruction import predict_windows
+
+    t0 = time.perf_counter()
+    device = getattr(predictor, "device", None)
+    groups: dict[int, list[int]] = {}
+    for i, c in enumerate(clips):
+        groups.setdefault(c.windows[0][1] - c.windows[0][0], []).append(i)
+    per_clip: dict[int, object] = {}
+    for members in groups.values():
+        batches = [window_batch(clips[i], predictor.name) for i in members]
+        out = predict_windows(predictor, _concatenate_batches(batches), windows_per_batch=batch_windows, device=device)
+        first = 0
+        for i, b in zip(members, batches):
+            per_clip[i] = out.select(slice(first, first + len(b)))
+            first += len(b)
+    elapsed = time.perf_counter() - t0
+    total = max(1, sum(len(c.windows) for c in clips))
+    compact = []
+    for i, c in enumerate(clips):
+        o = per_clip[i]
+        compact.append(
+            CompactWindows(
+                depths=o.depths.float().numpy(),
+                intrinsics=o.intrinsics.float().numpy(),
+                extrinsics=o.extrinsics.float().numpy(),
+                weights=o.weights.numpy().astype(np.float16),
+                model=predictor.name,
+                checkpoint_hash=predictor.checkpoint_hash,
+                infer_s=elapsed * len(c.windows) / total,
+            )
+        )
+    return compact
+
+
+# ----------------------------------------------------------------------------- finish
+
+
+def _window_outputs(windows: CompactWindows) -> list:
+    from egomono4d.geometry import unproject
+    from egomono4d.model.output import WindowOutput
+
+    outs = []
+    for i in range(windows.depths.shape[0]):
+        d = torch.from_numpy(windows.depths[i : i + 1])
+        K = torch.from_numpy(windows.intrinsics[i : i + 1])
+        outs.append(
+            WindowOutput(
+                depths=d,
+                surfaces=unproject(d, K, normalized=True),
+                intrinsics=K,
+                extrinsics=torch.from_numpy(windows.extrinsics[i : i + 1]),
+                weights=torch.from_numpy(windows.weights[i : i + 1].astype(np.float32)),
+            )
+        )
+    return outs
+
+
+def _as_np(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def finish_stage(
+    spec: ReconstructJob, spec_hash: str, prepared: PreparedClip, windows: CompactWindows
+) -> tuple[ClipResult, dict]:
+    """Stitch the windows of one clip, lift its tracks to 3D; returns (`ClipResult`, `clips` row)."""
+    from egomono4d.reconstruction import StitchConfig, stitch_windows
+
+    t0 = time.perf_counter()
+    recon = stitch_windows(
+        _window_outputs(windows),
+        prepared.windows,
+        config=StitchConfig(fly_threshold=spec.products.flying_threshold),
+        num_frames=prepared.num_frames,
+    )
+    H, W = prepared.frames.shape[1:3]
+    depths = _as_np(recon.depths).astype(np.float32)
+    K_pix = _as_np(recon.intrinsics_pixels).astype(np.float64)
+    if spec.intrinsics.source == "supplied" and prepared.K_pixels is not None and spec.depth.source == "model":
+        K_pix = np.broadcast_to(prepared.K_pixels, K_pix.shape).copy()
+    c2w = _as_np(recon.extrinsics).astype(np.float64)
+    world = _as_np(recon.world_points).astype(np.float32)
+    tracks = None
+    if prepared.tracks2d is not None:
+        tracks = lift_tracks(prepared, depths, K_pix, c2w)
+    result = ClipResult(
+        key=prepared.key,
+        depths=depths,
+        confidence=_as_np(recon.confidence).astype(np.float32),
+        intrinsics=K_pix,
+        extrinsics=c2w,
+        flying=_as_np(recon.flying).astype(bool),
+        dynamic=None,
+        world_points=world,
+        tracks=tracks,
+    )
+    timings = dict(prepared.timings, infer_s=windows.infer_s, finish_s=time.perf_counter() - t0)
+    win = recon.windows
+    row = clip_row(
+        prepared.key,
+        prepared.shard_id,
+        "ok",
+        num_frames=prepared.num_frames,
+        height=H,
+        width=W,
+        fps=prepared.metadata.fps,
+        source_video=prepared.metadata.source_video,
+        start_frame=prepared.metadata.start_frame,
+        depth_source=spec.depth.source,
+        depth_units=spec.depth_units,
+        intrinsics_source="supplied" if spec.depth.source == "provided" or spec.intrinsics.source == "supplied" else "predicted",
+        window_start=[int(s) for s, _ in prepared.windows],
+        window_stop=[int(e) for _, e in prepared.windows],
+        window_sim3=[w.matrix().reshape(16).tolist() for w in win],
+        window_residual=[float(w.residual) for w in win],
+        window_drift=[bool(w.drift) for w in win],
+        model=windows.model,
+        checkpoint_hash=windows.checkpoint_hash,
+        spec_hash=spec_hash,
+        timings_json=json.dumps({k: round(v, 4) for k, v in timings.items()}),
+    )
+    return result, row
+
+
+def lift_tracks(prepared: PreparedClip, depths: np.ndarray, K_pix: np.ndarray, c2w: np.ndarray) -> Tracks3D:
+    """2D tracks -> 3D tracks in the world and in the first camera's frame.
+
+    Uses `egomono4d.correspondence.lift_tracks_to_3d` when it is available; otherwise samples the
+    stitched depth at each track position (`egomono4d.geometry.sample_bilinear`), unprojects with
+    the frame's pixel K and moves the point by its camera-to-world pose.
+    """
+    from egomono4d import geometry
+
+    tr = prepared.tracks2d
+    T, N = tr.visible.shape
+    depth_t = torch.from_numpy(depths).double()[..., None]  # (T, H, W, 1)
+    xy = torch.from_numpy(np.asarray(tr.positions, np.float64))  # (T, N, 2)
+    z, inside = geometry.sample_bilinear(depth_t, xy)
+    z = z[..., 0]
+    Kt = torch.from_numpy(K_pix).double()
+    ones = torch.ones(T, N, 1, dtype=torch.float64)
+    rays = torch.einsum("tij,tnj->tni", torch.linalg.inv(Kt), torch.cat([xy, ones], -1))
+    cam = rays * z[..., None]
+    world = geometry.transform_points(torch.from_numpy(c2w).double(), cam)
+    cam0 = geometry.transform_points(geometry.invert_transform(torch.from_numpy(c2w[0]).double()), world)
+    visible = np.asarray(tr.visible, bool) & inside.numpy() & (z.numpy() > 0)
+    return Tracks3D(
+        query_points=np.asarray(tr.query_points, np.float32),
+        query_frame=np.asarray(tr.query_frames, np.int64),
+        xyz_world=world.float().numpy(),
+        xyz_camera0=cam0.float().numpy(),
+        visible=visible,
+        confidence=visible.mean(axis=0).astype(np.float32),
+    )
+
+
+def failure_row(spec_hash: str, failed: ClipFailed, spec: ReconstructJob) -> dict:
+    m = failed.metadata
+    return clip_row(
+        failed.key,
+        failed.shard_id,
+        "failed",
+        error=failed.reason,
+        fps=None if m is None else m.fps,
+        source_video=None if m is None else m.source_video,
+        start_frame=None if m is None else m.start_frame,
+        depth_source=spec.depth.source,
+        spec_hash=spec_hash,
+    )
+
+
+def describe_exception(exc: BaseException) -> dict:
+    return {"error": f"{type(exc).__name__}: {exc}", "traceback": "".join(traceback.format_exception(exc))}
