@@ -23,6 +23,7 @@ a time, so the peak is about three 512×H×W maps.
 
 from __future__ import annotations
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -120,16 +121,21 @@ def _pair_weights(
     """One pair: first-layer blocks (out, h, w), confidences (1, H, W), grid (H, W, 2) in [-1, 1] -> (H, W)."""
     height, width = grid.shape[:2]
 
-    def upsample(x: Tensor) -> Tensor:
-        return F.interpolate(x[None], (height, width), mode="bilinear", align_corners=True)
+    # Layouts measured on CPU: the upsampling is fastest channels-first, grid_sample on 512
+    # channels ~5× faster channels-last; the per-pixel MLP then reads contiguous (H·W, C) rows.
+    def upsample(x: Tensor) -> Tensor:  # (C, h, w) -> (1, C, H, W)
+        return F.interpolate(x[None].contiguous(), (height, width), mode="bilinear", align_corners=True)
 
-    def sample(x: Tensor) -> Tensor:
-        return F.grid_sample(x, grid[None], mode="bilinear", padding_mode="zeros", align_corners=False)
+    def sample(x: Tensor) -> Tensor:  # (1, C, H, W) -> (H, W, C)
+        x = x.contiguous(memory_format=torch.channels_last)
+        out = F.grid_sample(x, grid[None], mode="bilinear", padding_mode="zeros", align_corners=False)
+        return out[0].permute(1, 2, 0)
 
-    pre = sample(upsample(low_earlier))[0]  # (out, H, W)
-    pre += upsample(low_later)[0]
-    pre += w_conf[:, 0, None, None] * sample(conf_earlier[None])[0] + w_conf[:, 1, None, None] * conf_later
-    pre += weighter[0].bias[:, None, None]
-    x = pre.flatten(1).T.relu_()  # (H·W, out)
+    pre = sample(upsample(low_earlier)).contiguous()  # (H, W, out)
+    pre += upsample(low_later)[0].permute(1, 2, 0)
+    pre.addcmul_(sample(conf_earlier[None]), w_conf[:, 0])  # in place: no (H, W, out) temporaries
+    pre.addcmul_(conf_later.permute(1, 2, 0), w_conf[:, 1])
+    pre += weighter[0].bias
+    x = pre.reshape(height * width, -1).relu_()
     x = weighter[2:](x)  # [1] is the ReLU applied above
     return x.sigmoid().clip(min=0).reshape(height, width)
