@@ -250,10 +250,10 @@ def stitch_windows(
             weight = (conf_t[shared] * ~(fly_t[shared] | fly[:overlap])).reshape(-1)
             weight = torch.where(finite & torch.isfinite(weight), weight, torch.zeros_like(weight))
             fit = weighted_umeyama(src, dst, weight)
-            if not bool(fit.valid):
+            fit_valid = bool(fit.valid)  # False also when the uniform retry below succeeds: flagged
+            if not fit_valid:
                 weight = finite.to(dtype)
                 fit = weighted_umeyama(src, dst, weight)
-            fit_valid = bool(fit.valid) and bool(weight.sum() > 0)
             sim = fit.matrix.to(f64)
             err = ((transform_points(fit.matrix, src) - dst) ** 2).sum(-1)
             err = torch.where(weight > 0, err, torch.zeros_like(err))

@@ -22,7 +22,9 @@ class WindowAlignment:
     residual:           confidence-weighted RMS distance (world units) between the aligned window's
                         points and the stitched points on the overlap frames (0 for the first window)
     relative_residual:  residual / scene extent of the clip
-    fit_valid:          the Umeyama fit was well posed (see egomono4d.geometry.alignment)
+    fit_valid:          the confidence-weighted Umeyama fit was well posed (egomono4d.geometry.alignment);
+                        False when it was not (the window was then aligned with uniform weights on
+                        its finite points, or left at the identity if even that was degenerate)
     drift:              residual is an outlier (rule in egomono4d.reconstruction.stitching) or the fit
                         was not valid: the window's scale/pose may be inconsistent with its neighbours
     """

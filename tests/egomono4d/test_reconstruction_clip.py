@@ -261,3 +261,17 @@ def test_reconstruct_clip_with_tiny_network_batched_equals_one_at_a_time():
         assert torch.isfinite(a).all(), name
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-4), name
     assert torch.equal(batched.flying, single.flying)
+
+
+def test_reconstruct_clip_batched_equals_one_at_a_time_provided_depth():
+    frames, depths, forward, backward = _sliding_plane_clip(11)
+    depths = depths * (1 + 0.05 * np.sin(np.arange(W))[None, None, :])  # not a plane: a real fit
+    extras = ProvidedDepthPredictor.clip_extras(depths, K)
+    runs = [
+        reconstruct_clip(frames, ProvidedDepthPredictor(), flows=(forward, backward), extras=extras, windows_per_batch=n)
+        for n in (1, 3, 8)
+    ]
+    for other in runs[1:]:
+        for name in ("depths", "extrinsics", "world_points", "confidence", "flying"):
+            assert torch.allclose(getattr(runs[0], name).double(), getattr(other, name).double(), atol=1e-10), name
+        assert [w.scale for w in other.windows] == pytest.approx([w.scale for w in runs[0].windows], abs=1e-12)

@@ -231,3 +231,29 @@ def test_stitching_runs_on_cuda():
     rec = stitch_windows(outs, plan)
     assert rec.extrinsics.device.type == "cuda"
     assert (rec.extrinsics.double().cpu() - poses).abs().max() < 1e-4
+
+
+def test_zero_confidence_overlap_falls_back_to_uniform_weights_and_flags():
+    poses, depths = _trajectory(10, seed=6), _depths(10, seed=6)
+    plan = plan_windows(10)  # (0, 4), (3, 7), (6, 10)
+    outs = _windows_from_truth(poses, depths, plan, [1.0, 2.0, 1.0])
+    zero = outs[0].weights.clone()
+    zero[0, 2] = 0.0  # pair (2, 3): the confidence of clip frame 3, window 1's overlap
+    outs[0] = WindowOutput(outs[0].depths, outs[0].surfaces, outs[0].intrinsics, outs[0].extrinsics, zero)
+    rec = stitch_windows(outs, plan)
+    assert rec.drift_flags == [False, True, False]
+    assert not rec.windows[1].fit_valid and rec.windows[2].fit_valid
+    assert abs(rec.windows[1].scale - 0.5) < 1e-9  # still aligned correctly, with uniform weights
+    assert (rec.extrinsics - poses).abs().max() < 1e-6
+
+
+def test_all_non_finite_overlap_leaves_identity_and_flags():
+    poses, depths = _trajectory(7, seed=7), _depths(7, seed=7)
+    plan = plan_windows(7)
+    outs = _windows_from_truth(poses, depths, plan, [1.0, 1.0])
+    surfaces = outs[1].surfaces.clone()
+    surfaces[0, 0] = float("nan")  # window 1's overlap frame is unusable
+    outs[1] = WindowOutput(outs[1].depths, surfaces, outs[1].intrinsics, outs[1].extrinsics, outs[1].weights)
+    rec = stitch_windows(outs, plan)
+    assert rec.drift_flags == [False, True] and rec.windows[1].scale == 1.0
+    assert torch.isfinite(rec.extrinsics).all() and torch.isfinite(rec.world_points[4:]).all()
