@@ -7,7 +7,7 @@ Units follow docs/conventions.md: flows and tracks in **pixels** (xy, pixel cent
 - Flow:   `FlowConfig` (name "dis" | "gmflow") + `get_flow_provider(cfg).compute(frames) -> FlowResult`
 - Tracks: `TrackConfig` (name "flow_chain" | "klt" | "cotracker") + `get_track_provider(cfg).track(...) -> Tracks2D`
 - Masks:  `epipolar_dynamic_masks`, `flow_residual_dynamic_masks`, `merge_segmenter_masks` -> `DynamicMasks`
-          (flying pixels: `egomono4d.geometry.flying_pixel_mask`)
+          and `flying_pixel_masks` (numpy adapter of `egomono4d.geometry.flying_pixel_mask`)
 - 3D flow labels: `lift_tracks_to_3d(tracks, world_points, extrinsics, ...) -> Tracks3D`
 - Bench:  `egomono4d bench correspondence` (`egomono4d.correspondence.bench`)
 """
@@ -19,6 +19,7 @@ from .masks import (
     DynamicMasks,
     epipolar_dynamic_masks,
     flow_residual_dynamic_masks,
+    flying_pixel_masks,
     merge_segmenter_masks,
     rigid_flow,
 )
@@ -51,6 +52,7 @@ __all__ = [
     "flow_residual_dynamic_masks",
     "flow_to_normalized",
     "flow_to_pixels",
+    "flying_pixel_masks",
     "get_flow_provider",
     "get_track_provider",
     "lift_tracks_to_3d",

@@ -39,6 +39,16 @@ class DynamicMasks:
         return (~self.dynamic).astype(np.float32)
 
 
+def flying_pixel_masks(depth, threshold: float = 0.05) -> np.ndarray:
+    """(T, H, W) bool flying pixels of z-depth (T, H, W) (numpy or torch): |∇depth| > threshold.
+
+    A numpy adapter of `egomono4d.geometry.flying_pixel_mask` (the one implementation; reference
+    thresholds 0.05 in training, 0.03 in the demo, absolute depth units per pixel).
+    """
+    tensor = depth if isinstance(depth, torch.Tensor) else torch.from_numpy(np.asarray(depth, dtype=np.float32))
+    return geometry.flying_pixel_mask(tensor, threshold).cpu().numpy()
+
+
 def _open(mask: np.ndarray) -> np.ndarray:
     return cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, _CROSS).astype(bool)
 

@@ -6,6 +6,7 @@ import torch
 
 from egomono4d import geometry
 from egomono4d.correspondence.lift import lift_tracks_to_3d
+from egomono4d.correspondence.masks import flying_pixel_masks
 from egomono4d.correspondence.tracks import TrackConfig, Tracks2D, get_track_provider
 
 
@@ -52,8 +53,9 @@ def test_no_sampling_across_depth_edges():
     assert near.points_world[0, 0, 2] == 1.0 and near.points_world[0, 1, 2] == 3.0  # no blend (would be ~2)
     invalid = lift_tracks_to_3d(tracks, points, extrinsics, edge_policy="invalid")
     assert invalid.visible[0].tolist() == [False, False, True]
-    flying = geometry.flying_pixel_mask(torch.from_numpy(depth), 0.5).numpy()
-    assert flying[0, :, 3:5].all()
+    flying = flying_pixel_masks(depth, 0.5)
+    assert flying.dtype == bool and flying[0, :, 3:5].all() and not flying[0, :, :3].any()
+    assert np.array_equal(flying, geometry.flying_pixel_mask(torch.from_numpy(depth), 0.5).numpy())
     with_flying = lift_tracks_to_3d(tracks, points, extrinsics, flying=flying)
     assert with_flying.visible[0].tolist() == [False, False, True]
 
