@@ -96,6 +96,19 @@ class FlowResult:
         bwd = torch.from_numpy(self.backward_normalized()).unsqueeze(0).to(device)
         return fwd, bwd
 
+    @staticmethod
+    def batch_model_inputs(
+        results: list[FlowResult], device: torch.device | str | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Windows of equal length and size -> (flows_forward, flows_backward) (B, F-1, H, W, 2) normalized."""
+        if not results:
+            raise ValueError("batch_model_inputs: no FlowResults given")
+        shapes = {r.forward.shape for r in results}
+        if len(shapes) != 1:
+            raise ValueError(f"batch_model_inputs: windows differ in shape {sorted(shapes)}; batch equal windows only")
+        pairs = [r.to_model_inputs(device) for r in results]
+        return torch.cat([p[0] for p in pairs]), torch.cat([p[1] for p in pairs])
+
     def masks_to_torch(self, device: torch.device | str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(forward_mask, backward_mask) (1, T-1, H, W) float: photometric mask × validity (loss weights)."""
         fwd = self.forward_photometric * self.forward_valid

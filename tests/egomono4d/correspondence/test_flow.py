@@ -6,7 +6,7 @@ import torch
 
 from egomono4d.correspondence.consistency import forward_backward_valid, photometric_mask
 from egomono4d.correspondence.flow import FlowConfig, GMFlowProvider, get_flow_provider
-from egomono4d.correspondence.flow_result import flow_to_normalized, flow_to_pixels
+from egomono4d.correspondence.flow_result import FlowResult, flow_to_normalized, flow_to_pixels
 
 from .conftest import translated_clip
 
@@ -82,6 +82,10 @@ def test_normalized_conversions_and_model_inputs(dis):
     assert masks[0].shape == (1, 3, 64, 80) and float(masks[0].max()) <= 1.0
     with pytest.raises(ValueError, match="outside the clip"):
         result.frames(2, 9)
+    batch_fwd, batch_bwd = FlowResult.batch_model_inputs([result.frames(0, 2), result.frames(2, 4)])
+    assert batch_fwd.shape == (2, 1, 64, 80, 2) and torch.equal(batch_bwd[1, 0], bwd[0, 2])
+    with pytest.raises(ValueError, match="differ in shape"):
+        FlowResult.batch_model_inputs([result.frames(0, 2), result.frames(0, 3)])
 
 
 def test_batches_match_single_clips(dis):
