@@ -479,6 +479,14 @@ def extract_gmflow_state_dict(obj: Mapping[str, object], source: str = "state di
         obj = obj["model"]
     if any(k.startswith(LIGHTNING_PREFIX) for k in obj):
         obj = {k[len(LIGHTNING_PREFIX) :]: v for k, v in obj.items() if k.startswith(LIGHTNING_PREFIX)}
+    elif any(k.startswith("model.backbone.") for k in obj):
+        # the reference turns GMFlow's parameters into non-persistent buffers in some code paths,
+        # so an EgoMono4D checkpoint may not carry them
+        raise ValueError(
+            f"GMFlow weights ({source}): this EgoMono4D checkpoint has no GMFlow weights "
+            f"({LIGHTNING_PREFIX}*); load the GMFlow checkpoint instead "
+            "(gmflow-scale1-mixdata-train320x576-4c3a6e9a.pth)"
+        )
     return dict(obj)
 
 

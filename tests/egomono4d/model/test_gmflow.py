@@ -98,6 +98,8 @@ def test_loading_errors_name_the_problem(small_model, tmp_path):
     (tmp_path / "truncated.pth").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match=r"truncated\.pth"):
         load_gmflow_state_dict(GMFlow(), tmp_path / "truncated.pth")
+    with pytest.raises(ValueError, match="no GMFlow weights"):
+        load_gmflow_state_dict(GMFlow(), {"state_dict": {"model.backbone.x": torch.zeros(1)}})
     with pytest.raises(FileNotFoundError, match=r"absent\.pth"):
         load_gmflow_state_dict(GMFlow(), tmp_path / "absent.pth")
 
