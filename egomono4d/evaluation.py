@@ -99,12 +99,11 @@ def fit_ground_truth(gt: GroundTruthClip, height: int, width: int) -> GroundTrut
         return gt
     import cv2
 
+    from egomono4d.export.loading import cover_crop_plan
     from egomono4d.geometry import crop_intrinsics, resize_intrinsics
 
     h, w = gt.depth.shape[1:]
-    scale = max(height / h, width / w)
-    cover = (max(height, round(h * scale)), max(width, round(w * scale)))
-    top, left = (cover[0] - height) // 2, (cover[1] - width) // 2
+    cover, top, left = cover_crop_plan((h, w), (height, width))
     depth = np.stack([cv2.resize(d, cover[::-1], interpolation=cv2.INTER_NEAREST)[top : top + height, left : left + width]
                       for d in gt.depth])  # fmt: skip
     K = None
