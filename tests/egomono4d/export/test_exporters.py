@@ -170,3 +170,14 @@ def test_clip_shape_errors_name_the_array():
         ReconstructedClip(key="c", depths=np.ones((3, 4, 5)), intrinsics=np.eye(3), extrinsics=np.eye(4)[None])
     with pytest.raises(KeyError, match="no extrinsics"):
         ReconstructedClip.from_mapping("c", {"depths": np.ones((3, 4, 5)), "intrinsics": np.eye(3)})
+
+
+def test_fit_frames_scales_to_cover_and_centre_crops():
+    from egomono4d.export import fit_frames
+
+    frames = np.zeros((2, 40, 60, 3), np.uint8)
+    frames[:, :, 30:] = 200  # right half bright
+    out = fit_frames(frames, 20, 20)  # cover 20x30, crop columns 5..24
+    assert out.shape == (2, 20, 20, 3)
+    assert out[0, 10, 8, 0] == 0 and out[0, 10, 12, 0] == 200  # the edge at column 15 - 5 = 10
+    assert fit_frames(frames, 40, 60) is frames
