@@ -26,11 +26,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     clip = render_clip(
         SceneConfig(num_frames=args.frames, height=args.height, width=args.width), seed=args.seed
     )
-    print(f"render_clip {args.frames}x{args.height}x{args.width}: {time.perf_counter() - start:.2f} s")
+    print(
+        f"render_clip {args.frames}x{args.height}x{args.width}: {time.perf_counter() - start:.2f} s wall, "
+        f"{time.process_time() - cpu:.2f} s CPU"
+    )
 
     rng = np.random.default_rng(args.seed)
     depth = torch.from_numpy(clip.depth).double()
@@ -46,10 +49,12 @@ def main(argv: list[str] | None = None) -> int:
     pred_c2w[:, :3, 3] *= scale
 
     def timed(name: str, fn) -> None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = fn()
         values = ", ".join(f"{k}={v:.4g}" for k, v in result.as_dict().items())
-        print(f"{name}: {time.perf_counter() - t0:.2f} s  {values}")
+        print(
+            f"{name}: {time.perf_counter() - t0:.2f} s wall, {time.process_time() - c0:.2f} s CPU  {values}"
+        )
 
     n_points = int(valid.sum())
     timed(
