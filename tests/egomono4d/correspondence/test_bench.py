@@ -22,7 +22,7 @@ def test_bench_prints_and_writes_all_figures(tmp_path, capsys):
     printed = capsys.readouterr().out
     figures = json.loads(out.read_text())
     for key in (
-        "pair_ms_dis_fb", "epe_static_median", "epe_static_mean", "epe_dynamic_median", "epe_static_textured_median",
+        "pair_ms_dis_fb", "pair_cpu_ms_dis_fb", "pair_ms_dis_fb_unloaded_bound", "epe_static_median", "epe_static_mean", "epe_dynamic_median", "epe_static_textured_median",
         "tracks_survive_fraction", "klt_tracks_survive_fraction", "mask_iou_epipolar_lmeds", "mask_iou_flow_residual",
         "flow3d_ade_m", "flow3d_ade_fraction_of_extent",
     ):
