@@ -114,6 +114,25 @@ class EgoMono4D(nn.Module):
         outs = unidepth.pixel_decoder(
             adapted.features, adapted.camera_tokens, adapted.global_tokens, tuple(x.shape[-2:])
         )
+        # Per-pixel heads in float32 even under autocast (grid sampling, antialiased resizes, SVD).
+        with torch.autocast(videos.device.type, enabled=False):
+            return self._heads(videos, flows_backward, intrinsics, ratio, adapted.features, outs)
+
+    def _heads(
+        self,
+        videos: Tensor,
+        flows_backward: Tensor,
+        intrinsics: Tensor | None,
+        ratio: float,
+        adapted_features: list[Tensor],
+        outs: dict[str, Tensor],
+    ) -> WindowOutput:
+        """Resize back, window intrinsics, confidence masks, surfaces and poses, in float32."""
+        b, f, _, height, width = videos.shape
+        backbone = self.backbone
+        outs = {k: v.float() for k, v in outs.items()}
+        features = [x.float() for x in adapted_features]
+        flows_backward = flows_backward.float()
         depth = F.interpolate(outs["depth"], size=(height, width), mode="bilinear")
         confidence = F.interpolate(outs["confidence"], size=(height, width), mode="bilinear", antialias=True)
         depths = depth.reshape(b, f, height, width)
@@ -132,8 +151,8 @@ class EgoMono4D(nn.Module):
             K_norm = self._supplied_intrinsics(intrinsics.to(videos.device, torch.float32), b, f)
             source = "supplied"
 
-        h, w = adapted.features[0].shape[1:3]
-        dino = backbone.dino_projector(torch.cat(adapted.features, dim=-1))  # (B·F, h, w, hidden)
+        h, w = features[0].shape[1:3]
+        dino = backbone.dino_projector(torch.cat(features, dim=-1))  # (B·F, h, w, hidden)
         weights = correspondence_weights(
             backbone.corr_weighter_perpoint,
             outs["depth_features"].reshape(b, f, h, w, -1),

@@ -248,6 +248,11 @@ def flat_interpolate(
 
 def generate_rays(K_pixels: Tensor, shape: tuple[int, int]) -> tuple[Tensor, Tensor]:
     """Unit ray directions (B, H·W, 3) and angles (B, H·W, 2) = (atan2(x, z), acos(y)) at pixel centres."""
+    with torch.autocast(K_pixels.device.type, enabled=False):
+        return _generate_rays(K_pixels.float(), shape)
+
+
+def _generate_rays(K_pixels: Tensor, shape: tuple[int, int]) -> tuple[Tensor, Tensor]:
     height, width = shape
     device, dtype = K_pixels.device, K_pixels.dtype
     xs = torch.linspace(0, width - 1, width, device=device, dtype=dtype) + 0.5
