@@ -129,7 +129,7 @@ class ProvidedDepthPredictor:
                 weight = weight * torch.where(torch.isfinite(given), given.clamp(0, 1), torch.zeros_like(given))
             fit_weight = weight
             if self.config.num_points is not None:
-                index = torch.linspace(0, h * w - 1, self.config.num_points, device=depth.device).to(torch.int64)
+                index = torch.linspace(0, h * w - 1, self.config.num_points, dtype=torch.int64, device=depth.device)
                 fit_weight = torch.zeros_like(weight)
                 fit_weight[..., index] = weight[..., index]
             relative = weighted_procrustes(src, dst, fit_weight).matrix  # T_{t,t+1}
