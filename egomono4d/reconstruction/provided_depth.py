@@ -49,6 +49,14 @@ class ProvidedDepthConfig:
     edge_threshold: float | None = 0.05
     dtype: torch.dtype = torch.float64
 
+    def __post_init__(self) -> None:
+        if self.num_points is not None and not (isinstance(self.num_points, int) and self.num_points >= 3):
+            raise ValueError(f"ProvidedDepthConfig.num_points={self.num_points!r}: must be an int >= 3 or None")
+        if self.edge_threshold is not None and not self.edge_threshold > 0:
+            raise ValueError(f"ProvidedDepthConfig.edge_threshold={self.edge_threshold!r}: must be > 0 or None")
+        if self.dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"ProvidedDepthConfig.dtype={self.dtype!r}: must be torch.float32 or torch.float64")
+
 
 class ProvidedDepthPredictor:
     """A `WindowPredictor` that takes depth and pixel K as per-window extras.

@@ -69,6 +69,17 @@ def test_provided_depth_forward_window_shape_errors():
         p.forward_window(videos, flows, flows, depths=depths, intrinsics_pixels=K)
 
 
+def test_provided_depth_config_errors():
+    from egomono4d.reconstruction import ProvidedDepthConfig
+
+    with pytest.raises(ValueError, match="num_points"):
+        ProvidedDepthConfig(num_points=2)
+    with pytest.raises(ValueError, match="edge_threshold"):
+        ProvidedDepthConfig(edge_threshold=0.0)
+    with pytest.raises(ValueError, match="dtype"):
+        ProvidedDepthConfig(dtype=torch.float16)
+
+
 def test_resolve_flows_errors():
     frames = np.zeros((3, H, W, 3), np.uint8)
     with pytest.raises(ValueError, match="frames must have shape"):
