@@ -217,6 +217,10 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
     for estimator in ("lmeds", "ransac"):
         masks = epipolar_dynamic_masks(flows, estimator=estimator)
         figures[f"mask_iou_epipolar_{estimator}"] = _iou(masks.dynamic, scene.dynamic_mask)
+    # the reference's threshold (binary_open_value 5000) is tuned for Epic-Kitchens' large hands;
+    # small moving bodies are found with a lower threshold (H·W / 50000)
+    loose = epipolar_dynamic_masks(flows, binary_open_value=50000.0)
+    figures["mask_iou_epipolar_lmeds_open50000"] = _iou(loose.dynamic, scene.dynamic_mask)
     residual = flow_residual_dynamic_masks(flows, scene.depth, scene.intrinsics, scene.extrinsics)
     figures["mask_iou_flow_residual"] = _iou(residual.dynamic, scene.dynamic_mask)
     figures["dynamic_pixel_fraction"] = float(scene.dynamic_mask.mean())
