@@ -126,3 +126,13 @@ def test_config_errors_and_cotracker_slot():
         get_track_provider(TrackConfig(name="cotracker"))
     with pytest.raises(NotImplementedError, match="not part of this build"):
         get_track_provider(TrackConfig(name="cotracker", weights="cotracker2.pth"))
+
+
+@pytest.mark.parametrize("name", ["flow_chain", "klt"])
+def test_batches_of_clips(name):
+    clips = np.stack([translated_clip((2, 0), frames=4, seed=1), translated_clip((0, -2), frames=4, seed=2)])
+    queries = np.array([[40.5, 30.5]], np.float32)
+    batch = get_track_provider(TrackConfig(name=name)).track_batch(clips, queries)
+    assert len(batch) == 2
+    assert np.allclose(batch[0].positions[-1, 0], [46.5, 30.5], atol=0.3)
+    assert np.allclose(batch[1].positions[-1, 0], [40.5, 24.5], atol=0.3)
