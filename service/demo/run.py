@@ -108,8 +108,9 @@ def _run(spec_path: Path, shards: list[str], output: Path, overrides: dict, log)
 
     spec = load_spec(spec_path, overrides={"inputs.shards": shards, "output.url": str(output), **overrides})
     summary = run_job(spec)
+    skipped = f", {summary.shards_skipped} shard(s) already committed (skipped)" if summary.shards_skipped else ""
     log(f"  {spec.name}: {summary.clips_ok} clips ok, {summary.clips_failed} failed, {summary.frames} frames "
-        f"in {summary.wall_s:.1f} s ({summary.frames_per_s:.1f} frames/s) -> {summary.output}")  # fmt: skip
+        f"in {summary.wall_s:.1f} s ({summary.frames_per_s:.1f} frames/s){skipped} -> {summary.output}")  # fmt: skip
     if summary.shards_quarantined:
         log(f"  WARNING: {summary.shards_quarantined} shard(s) quarantined: {summary.quarantined}")
     return summary
@@ -127,8 +128,9 @@ def _write_report(report_dir, options, shard, synthetic_info, synthetic, real, r
         "**What is real here.** The synthetic clips were reconstructed in `provided` depth mode: their depth is the "
         "clips' own ground-truth depth, intrinsics are supplied, and the service solves the camera poses from DIS "
         "optical flow by confidence-weighted Procrustes, stitches the windows by Sim(3) and lifts 2D tracks to 3D "
-        "flow. So the camera and 3D-flow numbers measure that pipeline, and the depth / point-cloud numbers mostly "
-        "measure float16 storage and flying-pixel masking — none of it is a learned model's prediction."
+        "flow. So the camera and 3D-flow numbers measure that pipeline; the depth numbers measure float16 storage "
+        "and flying-pixel masking, and the point-cloud numbers both of those plus the pose error — none of it is a "
+        "learned model's prediction."
     ]
     if checkpoint and real is not None:
         honesty.append(f"The real frames were reconstructed by the EgoMono4D network with the checkpoint `{checkpoint}`.")
@@ -141,11 +143,12 @@ def _write_report(report_dir, options, shard, synthetic_info, synthetic, real, r
     sections.append("\n\n".join(honesty))
 
     rows = [("synthetic RGB-D (provided depth)", synthetic)] + ([("real frames (network)", real)] if real else [])
-    lines = ["## Jobs", "", "| job | clips ok | clips failed | frames | wall s | frames/s | quarantined | outputs |",
-             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["## Jobs (this run)", "",
+             "| job | clips ok | clips failed | frames | wall s | frames/s | shards skipped (done before) | quarantined | outputs |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for name, s in rows:
         lines.append(f"| {name} | {s.clips_ok} | {s.clips_failed} | {s.frames} | {s.wall_s:.1f} | {s.frames_per_s:.2f} | "
-                     f"{s.shards_quarantined} | `{s.output}` |")  # fmt: skip
+                     f"{s.shards_skipped} | {s.shards_quarantined} | `{s.output}` |")  # fmt: skip
     failed = _failed_clips(synthetic.output) + ([] if real is None else _failed_clips(real.output))
     if failed:
         lines += ["", "Failed clips:", *[f"- `{key}`: {error}" for key, error in failed]]
