@@ -26,6 +26,19 @@ class Hits:
     normals: np.ndarray
 
 
+_SINGLE_THREAD_MNK = 200_000  # below OpenBLAS' multithreading threshold for one GEMM call
+
+
+def rows_times(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`a (N, k) @ b (k, m)` (or `@ b (k,)`) in row chunks small enough that BLAS stays on one
+    thread: threading these thin products only slows them down and oversubscribes shared cores."""
+    cols = b.shape[1] if b.ndim == 2 else 1
+    rows = max(256, _SINGLE_THREAD_MNK // max(1, a.shape[1] * cols))
+    if a.shape[0] <= rows:
+        return a @ b
+    return np.concatenate([a[i : i + rows] @ b for i in range(0, a.shape[0], rows)])
+
+
 def _safe(d: np.ndarray) -> np.ndarray:
     return d + (d == 0) * np.float32(1e-12)
 
@@ -38,7 +51,7 @@ def _intersect(
     if kind == "sphere":
         r = float(size[0])
         a = np.einsum("ij,ij->i", d, d)
-        b = d @ o
+        b = rows_times(d, o)
         disc = b * b - a * (float(o @ o) - r * r)
         s = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
         return np.where((disc >= 0) & (s > _EPS), s, np.inf), None
@@ -107,7 +120,7 @@ def cast(
             idx = None
             d = directions
         else:
-            along = unit @ to_centre
+            along = rows_times(unit, to_centre)
             perp2 = float(to_centre @ to_centre) - along * along
             idx = np.flatnonzero((along > -radius) & (perp2 <= radius * radius))
             if idx.size == 0:
@@ -115,7 +128,7 @@ def cast(
             d = directions[idx]
         size = p.size.astype(np.float32)
         o_local = (origin - trans) @ rot
-        d_local = d @ rot
+        d_local = rows_times(d, rot)
         s, axis = _intersect(p.kind, size, o_local, d_local)
         closer = s < (best if idx is None else best[idx])
         target = closer if idx is None else idx[closer]
@@ -126,8 +139,8 @@ def cast(
             d_c = d_local[closer]
             points = o_local[None] + s_c[:, None] * d_c
             local_points[target] = points
-            normals[target] = (
-                _local_normals(p.kind, size, points, d_c, None if axis is None else axis[closer]) @ rot.T
+            normals[target] = rows_times(
+                _local_normals(p.kind, size, points, d_c, None if axis is None else axis[closer]), rot.T
             )
     return Hits(distance=best, primitive=prim, local_points=local_points, normals=normals)
 
@@ -139,5 +152,5 @@ def camera_rays(
     `pixels` (N, 2) xy; directions are scaled so that the hit distance is the z-depth."""
     fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
     d_cam = np.stack([(pixels[:, 0] - cx) / fx, (pixels[:, 1] - cy) / fy, np.ones(len(pixels))], axis=1)
-    directions = d_cam @ camera_to_world[:3, :3].T
+    directions = rows_times(d_cam, camera_to_world[:3, :3].T)
     return camera_to_world[:3, 3].copy(), directions

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from egomono4d.synthetic.config import SceneConfig
-from egomono4d.synthetic.raycast import Hits, camera_rays, cast
+from egomono4d.synthetic.raycast import Hits, camera_rays, cast, rows_times
 from egomono4d.synthetic.scene import Scene, build_scene, noise_rng
 
 LIGHT_DIRECTION = np.array([0.3, 1.0, -0.4]) / np.linalg.norm([0.3, 1.0, -0.4])  # towards the light, world
@@ -103,13 +103,13 @@ def _shade(scene: Scene, hits: Hits, pixel_size: np.ndarray) -> np.ndarray:
         sel = hits.primitive == index
         tex = scene.primitives[int(index)].texture
         freqs = tex.frequencies.astype(np.float32)
-        phase = hits.local_points[sel] @ freqs.T + tex.phases[None].astype(np.float32)
+        phase = rows_times(hits.local_points[sel], freqs.T) + tex.phases[None].astype(np.float32)
         # Gaussian fade of the waves whose wavelength nears the pixel footprint (anti-aliasing)
         arg = (0.6 * pixel_size[sel])[:, None] * np.linalg.norm(freqs, axis=1)[None]
         weight = tex.amplitudes.astype(np.float32)[None] * np.exp(np.float32(-0.5) * arg * arg)
-        offset = (np.sin(phase) * weight) @ tex.channel_mix.astype(np.float32)
+        offset = rows_times(np.sin(phase) * weight, tex.channel_mix.astype(np.float32))
         colour[sel] = tex.base[None] + TEXTURE_CONTRAST * offset
-    lambert = np.clip(hits.normals @ LIGHT_DIRECTION, 0.0, 1.0)
+    lambert = np.clip(rows_times(hits.normals, LIGHT_DIRECTION), 0.0, 1.0)
     return np.clip(colour * (0.6 + 0.4 * lambert)[:, None], 0.0, 1.0)
 
 
@@ -121,7 +121,7 @@ def _move(scene: Scene, hits: Hits, frame: int, select: np.ndarray | None = None
     for index in np.unique(prim[prim >= 0]):
         sel = prim == index
         pose = scene.primitive_pose(int(index), frame).astype(np.float32)
-        out[sel] = local[sel] @ pose[:3, :3].T + pose[:3, 3][None]
+        out[sel] = rows_times(local[sel], pose[:3, :3].T) + pose[:3, 3][None]
     return out
 
 
@@ -133,7 +133,7 @@ def _observe(
     Returns pixel xy (N, 2), z-depth (N,), visible (N,) = in front, inside the image and the ray
     through the projection hits the same primitive at the same depth (not occluded)."""
     c2w = scene.camera_poses[frame]
-    cam = (points.astype(np.float64) - c2w[:3, 3][None]) @ c2w[:3, :3]
+    cam = rows_times(points.astype(np.float64) - c2w[:3, 3][None], c2w[:3, :3])
     z = cam[:, 2]
     k = scene.intrinsics
     with np.errstate(divide="ignore", invalid="ignore"):
