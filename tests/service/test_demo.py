@@ -38,3 +38,16 @@ def test_demo_cli_rejects_bad_size(capsys):
 
     assert main(["demo", "--size", "big"]) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_demo_real_spec_takes_the_checkpoint(tmp_path):
+    from jobs.spec import load_spec
+    from service.demo.run import JOBS
+
+    spec = load_spec(JOBS / "demo-real.yaml", overrides={"inputs.shards": [str(tmp_path / "clips-000000.tar")],
+                                                         "output.url": str(tmp_path / "out"),
+                                                         "model.checkpoint": "/models/egomono4d.ckpt"})  # fmt: skip
+    assert spec.model.name == "egomono4d" and spec.model.checkpoint == "/models/egomono4d.ckpt"
+    assert spec.depth.source == "model" and (spec.resolution.height, spec.resolution.width) == (288, 384)
+    synthetic = load_spec(JOBS / "demo.yaml")
+    assert synthetic.depth.source == "provided" and synthetic.intrinsics.source == "supplied"

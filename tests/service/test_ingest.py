@@ -189,3 +189,17 @@ def test_ray_tasks_write_the_same_shards(epic, tmp_path, ray_cluster):
     for a, b in zip(on_ray.shards, local.shards):
         assert a["keys"] == b["keys"] and a["digest"] == b["digest"]
         assert (tmp_path / "ray" / a["name"]).read_bytes() == (tmp_path / "local" / b["name"]).read_bytes()
+
+
+def test_target_shard_size_groups_clips(epic, tmp_path):
+    from service.ingest.make import estimate_frame_bytes
+
+    sequences, _ = discover([epic])
+    native = Preprocessing("native")
+    per_frame = estimate_frame_bytes(sequences, IngestConfig(preprocessing=native))
+    assert 500 < per_frame < 50_000  # one small JPEG frame (+ header slack)
+    # room for ~2 clips of 4 frames per shard
+    cfg = IngestConfig(clip_length=4, preprocessing=native, target_shard_mb=2.5 * 4 * per_frame / 1e6)
+    report = make_shards(sequences, cfg, str(tmp_path / "out"), executor="local", log=lambda *_: None)
+    assert [s["clips"] for s in report.shards] == [2, 1]
+    assert all(s["bytes"] <= 2.5 * 4 * per_frame + 20_000 for s in report.shards)
