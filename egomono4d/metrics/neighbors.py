@@ -58,38 +58,43 @@ def _brute_nearest(queries: Tensor, points: Tensor) -> Tensor:
 
 
 def _grid_nearest(queries: Tensor, points: Tensor, cell: float) -> tuple[Tensor, Tensor]:
-    """Nearest distances via a uniform grid of `cell`-sized voxels, searching the 27 cells around
-    each query. Returns (distance (N,), certified (N,)): certified where the distance is < cell,
-    which proves no closer point exists outside the searched cells."""
+    """Nearest distances via a uniform grid of `cell`-sized voxels, searching the 3×3×3 cells around
+    each query's cell. Returns (distance (N,), certified (N,)): a distance is certified when it is
+    below the distance from the query to the outside of the searched block (≥ cell), which proves
+    that no closer point exists elsewhere."""
     low = torch.minimum(queries.min(0).values, points.min(0).values) - cell
     dims = ((torch.maximum(queries.max(0).values, points.max(0).values) - low) / cell).floor().long() + 3
     stride = torch.tensor([dims[1] * dims[2], dims[2], 1])
-
-    def key(cells: Tensor) -> Tensor:
-        return (cells * stride).sum(-1)
-
-    p_keys = key(((points - low) / cell).floor().long())
-    p_keys, order = torch.sort(p_keys)
+    p_keys, order = torch.sort((((points - low) / cell).floor().long() * stride).sum(-1))
     p_sorted = points[order]
-    best = torch.full((queries.shape[0],), float("inf"), dtype=torch.float64)
+    cells, counts = torch.unique_consecutive(p_keys, return_counts=True)
+    starts = torch.cumsum(counts, 0) - counts
+    q_scaled = (queries - low) / cell
+    q_cells = q_scaled.floor()
+    # how far the searched 3×3×3 block reaches beyond each query in every direction
+    reach = cell * (1.0 + torch.minimum(q_scaled - q_cells, 1.0 - (q_scaled - q_cells)).amin(1))
+    q_cells = q_cells.long()
+    q_order = torch.argsort((q_cells * stride).sum(-1))  # neighbouring queries together
+    best_sq = torch.full((queries.shape[0],), float("inf"), dtype=torch.float64)
+    offsets = (_OFFSETS * stride).sum(-1)
     for start in range(0, queries.shape[0], _QUERY_CHUNK):
-        q = queries[start : start + _QUERY_CHUNK]
-        q_cells = ((q - low) / cell).floor().long()
-        keys = key(q_cells[:, None, :] + _OFFSETS[None]).reshape(-1)  # (nq * 27,)
-        first = torch.searchsorted(p_keys, keys, side="left")
-        count = torch.searchsorted(p_keys, keys, side="right") - first
+        chunk = q_order[start : start + _QUERY_CHUNK]
+        keys = ((q_cells[chunk] * stride).sum(-1)[:, None] + offsets[None]).reshape(-1)  # (nq * 27,)
+        slot = torch.searchsorted(cells, keys).clamp_max(cells.numel() - 1)
+        count = torch.where(cells[slot] == keys, counts[slot], 0)
         total = int(count.sum())
         if total == 0:
             continue
         owner = torch.repeat_interleave(torch.arange(keys.shape[0]), count)
-        within = torch.arange(total) - torch.repeat_interleave(torch.cumsum(count, 0) - count, count)
-        point_index = first[owner] + within
+        first = torch.repeat_interleave(starts[slot] - (torch.cumsum(count, 0) - count), count)
+        point_index = first + torch.arange(total)
         query_index = owner // 27
-        distance = (q[query_index] - p_sorted[point_index]).square().sum(1).sqrt()
-        chunk_best = torch.full((q.shape[0],), float("inf"), dtype=torch.float64)
-        chunk_best.scatter_reduce_(0, query_index, distance, reduce="amin")
-        best[start : start + q.shape[0]] = chunk_best
-    return best, best < cell * (1.0 - 1e-9)
+        d2 = (queries[chunk][query_index] - p_sorted[point_index]).square().sum(1)
+        chunk_best = torch.full((chunk.shape[0],), float("inf"), dtype=torch.float64)
+        chunk_best.scatter_reduce_(0, query_index, d2, reduce="amin")
+        best_sq[chunk] = chunk_best
+    best = best_sq.sqrt()
+    return best, best < reach * (1.0 - 1e-9)
 
 
 def _torch_nearest(queries: Tensor, points: Tensor) -> Tensor:
@@ -99,7 +104,7 @@ def _torch_nearest(queries: Tensor, points: Tensor) -> Tensor:
     if diagonal == 0.0:
         return torch.zeros(queries.shape[0], dtype=torch.float64)
     # cell ~ a few point spacings of a surface sampled by M points; grown for uncertified queries
-    cell = max(diagonal / max(points.shape[0], 1) ** 0.5, diagonal * 1e-6)
+    cell = max(0.4 * diagonal / max(points.shape[0], 1) ** 0.5, diagonal * 1e-6)
     out = torch.empty(queries.shape[0], dtype=torch.float64)
     todo = torch.arange(queries.shape[0])
     while todo.numel() and cell < diagonal and todo.numel() * points.shape[0] > _BRUTE_FORCE_PAIRS:
