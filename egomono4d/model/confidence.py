@@ -92,10 +92,13 @@ def correspondence_weights(
         )
 
     w_depth_e, w_depth_l, w_dino_e, w_dino_l, w_conf = first.weight.split([hidden] * 4 + [2], dim=1)
-    # the first layer's blocks at patch resolution: (B, F, out, h, w) "as frame t" and "as frame t+1"
-    low_earlier = (depth_features @ w_depth_e.T + dino_features @ w_dino_e.T).permute(0, 1, 4, 2, 3)
-    low_later = (depth_features @ w_depth_l.T + dino_features @ w_dino_l.T).permute(0, 1, 4, 2, 3)
-    confidence = confidence.permute(0, 1, 4, 2, 3)  # (B, F, 1, H, W)
+    # the first layer's blocks at patch resolution, channels last: (B, F, h, w, out) "as frame t"
+    # and "as frame t+1" (the bias rides on the latter: the upsampling weights sum to one)
+    low_earlier = depth_features @ w_depth_e.T + dino_features @ w_dino_e.T
+    low_later = depth_features @ w_depth_l.T + dino_features @ w_dino_l.T + first.bias
+    h, w = depth_features.shape[2:4]
+    upsample_y = _interpolation_matrix(h, height, low_earlier)  # (H, h)
+    upsample_x = _interpolation_matrix(w, width, low_earlier)  # (W, w)
 
     xy = pixel_grid(height, width, normalized=True, dtype=flows_backward.dtype, device=flows_backward.device)
     grids = (xy + flows_backward) * 2 - 1  # (B, F-1, H, W, 2)
@@ -104,9 +107,19 @@ def correspondence_weights(
         for t in range(pairs):
             weights[i, t] = _pair_weights(
                 weighter, low_earlier[i, t], low_later[i, t + 1], confidence[i, t], confidence[i, t + 1],
-                grids[i, t], w_conf,
+                grids[i, t], w_conf, upsample_y, upsample_x,
             )  # fmt: skip
     return weights
+
+
+def _interpolation_matrix(size_in: int, size_out: int, like: Tensor) -> Tensor:
+    """(size_out, size_in) weights of 1-D linear resizing with align_corners=True.
+
+    Taken from `F.interpolate` applied to one-hot rows, so they are PyTorch's own weights.
+    """
+    one_hot = torch.eye(size_in, dtype=like.dtype, device=like.device)[:, None, None, :]
+    weights = F.interpolate(one_hot, size=(1, size_out), mode="bilinear", align_corners=True)
+    return weights[:, 0, 0, :].T.contiguous()
 
 
 def _pair_weights(
@@ -117,25 +130,34 @@ def _pair_weights(
     conf_later: Tensor,
     grid: Tensor,
     w_conf: Tensor,
+    upsample_y: Tensor,
+    upsample_x: Tensor,
 ) -> Tensor:
-    """One pair: first-layer blocks (out, h, w), confidences (1, H, W), grid (H, W, 2) in [-1, 1] -> (H, W)."""
+    """One pair -> weights (H, W).
+
+    low_*: first-layer blocks (h, w, out) at patch resolution; conf_*: (H, W, 1); grid (H, W, 2)
+    in [-1, 1]; upsample_y (H, h), upsample_x (W, w): bilinear align_corners=True as matrices.
+    Layouts chosen for CPU speed: frame t's map is upsampled by two matmuls straight into
+    channels-last memory (grid_sample on 512 channels is ~5× faster so), grid_sample returns
+    channels-first (out, H, W), where frame t+1's part accumulates in place (baddbmm_) and the
+    per-pixel MLP runs as (out, H·W) matmuls. Values are F.interpolate's up to float rounding.
+    """
     height, width = grid.shape[:2]
-
-    # Layouts measured on CPU: the upsampling is fastest channels-first, grid_sample on 512
-    # channels ~5× faster channels-last; the per-pixel MLP then reads contiguous (H·W, C) rows.
-    def upsample(x: Tensor) -> Tensor:  # (C, h, w) -> (1, C, H, W)
-        return F.interpolate(x[None].contiguous(), (height, width), mode="bilinear", align_corners=True)
-
-    def sample(x: Tensor) -> Tensor:  # (1, C, H, W) -> (H, W, C)
-        x = x.contiguous(memory_format=torch.channels_last)
-        out = F.grid_sample(x, grid[None], mode="bilinear", padding_mode="zeros", align_corners=False)
-        return out[0].permute(1, 2, 0)
-
-    pre = sample(upsample(low_earlier)).contiguous()  # (H, W, out)
-    pre += upsample(low_later)[0].permute(1, 2, 0)
-    pre.addcmul_(sample(conf_earlier[None]), w_conf[:, 0])  # in place: no (H, W, out) temporaries
-    pre.addcmul_(conf_later.permute(1, 2, 0), w_conf[:, 1])
-    pre += weighter[0].bias
-    x = pre.reshape(height * width, -1).relu_()
-    x = weighter[2:](x)  # [1] is the ReLU applied above
+    h, w, out = low_earlier.shape
+    earlier = upsample_y @ torch.matmul(upsample_x, low_earlier).reshape(h, width * out)  # (H, W·out)
+    pre = F.grid_sample(
+        earlier.view(height, width, out).permute(2, 0, 1)[None],  # channels-last (1, out, H, W)
+        grid[None], mode="bilinear", padding_mode="zeros", align_corners=False,
+    )[0]  # (out, H, W) contiguous  # fmt: skip
+    del earlier
+    later = (low_later.permute(2, 0, 1).reshape(out * h, w) @ upsample_x.T).view(out, h, width)  # one 2-D mm
+    pre.baddbmm_(upsample_y.expand(out, height, h), later)
+    conf_sampled = F.grid_sample(
+        conf_earlier.permute(2, 0, 1)[None], grid[None], mode="bilinear", padding_mode="zeros", align_corners=False
+    )[0]  # (1, H, W)  # fmt: skip
+    pre.addcmul_(conf_sampled, w_conf[:, 0, None, None])  # in place: no (out, H, W) temporaries
+    pre.addcmul_(conf_later.permute(2, 0, 1), w_conf[:, 1, None, None])
+    x = pre.view(out, height * width).relu_()
+    for layer in weighter[2:]:  # [1] is the ReLU applied above; Linear layers as W x + b on (C, N)
+        x = torch.addmm(layer.bias[:, None], layer.weight, x) if isinstance(layer, nn.Linear) else layer(x)
     return x.sigmoid().clip(min=0).reshape(height, width)
