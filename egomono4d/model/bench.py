@@ -5,6 +5,8 @@ frames/s, seconds per window, the ratio to the reference's ~23 s per window on t
 CI machines (ratio > 1 = faster), and peak memory (process peak RSS on CPU, peak allocated
 on CUDA). `--autocast bfloat16|float16` runs the same window under autocast and prints the
 largest error of every output against float32 (relative to the output's max |value|).
+CPU-seconds are printed too: on a shared machine wall time depends on the load, and
+CPU-s / threads estimates the wall time of an unloaded one.
 Weights: random (seeded) by default; `--parity-dir ../shared/parity` loads the deterministic
 parity weights of the preset's manifest (vits14/vitl14) and uses the parity window's frames.
 """
@@ -92,12 +94,14 @@ def _time(model, inputs, device, repeats: int, warmup: int, dtype: torch.dtype |
 
     for _ in range(warmup):
         once()
-    best, out = float("inf"), None
+    best, best_cpu, out = float("inf"), float("inf"), None
     for _ in range(max(1, repeats)):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         out = once()
-        best = min(best, time.perf_counter() - start)
-    return best, out
+        elapsed = time.perf_counter() - start
+        if elapsed < best:
+            best, best_cpu = elapsed, time.process_time() - start_cpu
+    return best, best_cpu, out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -126,18 +130,20 @@ def run(args: argparse.Namespace) -> int:
         inputs = _inputs(args, batch, device)
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
-        seconds, reference = _time(model, inputs, device, args.repeats, args.warmup, None)
+        seconds, cpu_seconds, reference = _time(model, inputs, device, args.repeats, args.warmup, None)
         row = {
             "batch": batch,
             "dtype": "float32",
             "seconds_per_forward": seconds,
+            "cpu_seconds_per_forward": cpu_seconds,
             "frames_per_second": batch * args.frames / seconds,
             "ratio_to_reference": args.reference_seconds * batch / seconds,
             "peak_memory_gb": _peak_memory_gb(device),
         }
         results.append(row)
         print(
-            f"  B={batch} float32: {seconds:.2f} s/forward, {row['frames_per_second']:.2f} frames/s, "
+            f"  B={batch} float32: {seconds:.2f} s/forward ({cpu_seconds:.1f} CPU-s), "
+            f"{row['frames_per_second']:.2f} frames/s, "
             f"ratio to reference ({args.reference_seconds:g} s/window) {row['ratio_to_reference']:.2f}, "
             f"peak memory {row['peak_memory_gb']:.2f} GB"
         )
@@ -145,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
             dtype = getattr(torch, args.autocast)
             if device.type == "cuda":
                 torch.cuda.reset_peak_memory_stats(device)
-            seconds_ac, out = _time(model, inputs, device, args.repeats, args.warmup, dtype)
+            seconds_ac, _, out = _time(model, inputs, device, args.repeats, args.warmup, dtype)
             errors = {}
             for name in OUTPUT_NAMES:
                 ref, got = getattr(reference, name).float(), getattr(out, name).float()
