@@ -206,6 +206,10 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
     )
     figures["track_s_flow_chain"] = round(time.perf_counter() - start, 3)
     figures.update({f"tracks_{k}" if not k.startswith("tracks_") else k: v for k, v in track_figures(tracks, scene).items()})
+    strict = get_track_provider(TrackConfig(grid_size=args.grid, appearance_reference="query")).track(
+        scene.frames, scene.query_points, scene.query_frame, flows=flows
+    )
+    figures.update({f"query_appearance_{k}": v for k, v in track_figures(strict, scene).items()})
     if args.klt:
         start = time.perf_counter()
         klt = get_track_provider(TrackConfig(name="klt", grid_size=args.grid)).track(

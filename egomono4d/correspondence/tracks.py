@@ -8,9 +8,11 @@ last estimate, so positions where `visible` is False carry no information.
 
 Providers (`get_track_provider(cfg)`):
 Every provider also applies an appearance check (unless `appearance_threshold` is None): a track
-is lost when its colour (Gaussian-blurred, σ = 1 px) differs from its colour at the query by more
-than the threshold in some channel — this catches tracks that slide onto an occluder, which the
-forward-backward check misses when the occluder's flow is smooth.
+is lost when its colour (Gaussian-blurred, σ = 1 px) jumps by more than the threshold in some
+channel — against the previous frame (default "previous", safe under the lighting and exposure
+changes of real video) or against the query frame ("query", stricter: it also catches slow
+slides onto an occluder, which the forward-backward check misses when the occluder's flow is
+smooth, but it loses most tracks of real egocentric clips).
 
 - "flow_chain": chains dense flow (`FlowResult`, computed with `cfg.flow` when not given), with
   bilinear sub-pixel sampling and a per-step forward-backward check at the track's position.
@@ -97,9 +99,12 @@ class TrackConfig:
     query_frame:   frame of the default grid queries
     fb_threshold:  pixels; a step is kept when |f + b|² < fb_alpha (|f|² + |b|²) + fb_threshold²
                    (fb_alpha from `flow`), checked at the track's sub-pixel position
-    appearance_threshold: grey levels (0..255); max_c |colour - colour at the query| above it loses
-                   the track (None: no appearance check). 30 raises the share of ground-truth
-                   occlusions flagged from 0.82 to 0.89 on the synthetic room, costing 1.5 % of survivors
+    appearance_threshold: grey levels (0..255); max_c |colour - reference colour| above it loses
+                   the track (None: no appearance check)
+    appearance_reference: "previous" (the track's colour one step before) or "query". Measured
+                   (threshold 30): share of ground-truth occlusions flagged on the synthetic room
+                   0.82 (off) / 0.83 (previous) / 0.89 (query), survivors 0.999 / 0.995 / 0.984;
+                   tracks kept over 40 real Epic-Kitchens frames 0.165 / 0.163 / 0.091
     flow:          flow provider settings for "flow_chain" when flows are not passed in
     klt_window, klt_levels: cv2.calcOpticalFlowPyrLK window size (pixels) and pyramid levels
     weights:       CoTracker checkpoint
@@ -110,6 +115,7 @@ class TrackConfig:
     query_frame: int = 0
     fb_threshold: float = 1.0
     appearance_threshold: float | None = 30.0
+    appearance_reference: Literal["previous", "query"] = "previous"
     flow: FlowConfig = field(default_factory=FlowConfig)
     klt_window: int = 21
     klt_levels: int = 3
@@ -122,6 +128,8 @@ class TrackConfig:
             raise ValueError(f"TrackConfig: grid_size ≥ 1 and fb_threshold > 0 required, got {self.grid_size}, {self.fb_threshold}")
         if self.appearance_threshold is not None and self.appearance_threshold <= 0:
             raise ValueError(f"TrackConfig.appearance_threshold must be > 0 or None, got {self.appearance_threshold}")
+        if self.appearance_reference not in ("previous", "query"):
+            raise ValueError(f"TrackConfig.appearance_reference: expected 'previous' or 'query', got {self.appearance_reference!r}")
         if self.klt_window < 3 or self.klt_levels < 0:
             raise ValueError(f"TrackConfig: klt_window ≥ 3 and klt_levels ≥ 0 required, got {self.klt_window}, {self.klt_levels}")
 
@@ -168,17 +176,24 @@ class _Stepper(Protocol):
 
 
 class AppearanceCheck:
-    """Colour constancy of a track: blurred colour within `threshold` grey levels of the query's."""
+    """Colour constancy of a track: blurred colour within `threshold` grey levels of its reference
+    (the query's colour, or the previous frame's when `follow` is set)."""
 
-    def __init__(self, frames: np.ndarray, threshold: float, sigma: float = 1.0) -> None:
+    def __init__(self, frames: np.ndarray, threshold: float, follow: bool, sigma: float = 1.0) -> None:
         self.threshold = threshold
+        self.follow = follow
         self.blurred = [cv2.GaussianBlur(frame.astype(np.float32), (0, 0), sigma) for frame in frames]
 
     def colours(self, frame: int, points: np.ndarray) -> np.ndarray:
         return bilinear_sample(self.blurred[frame], points)[0]
 
-    def ok(self, frame: int, points: np.ndarray, reference: np.ndarray) -> np.ndarray:
-        return np.abs(self.colours(frame, points) - reference).max(axis=1) <= self.threshold
+    def check(self, frame: int, points: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """(N,) bool colour within the threshold; updates `reference` (N, 3) in place when following."""
+        colours = self.colours(frame, points)
+        ok = np.abs(colours - reference).max(axis=1) <= self.threshold
+        if self.follow:
+            reference[ok] = colours[ok]
+        return ok
 
 
 def _propagate(
@@ -188,8 +203,8 @@ def _propagate(
     positions, visible = _init_tracks(t, queries, query_frames)
     for q in np.unique(query_frames):
         idx = np.flatnonzero(query_frames == q)
-        reference = appearance.colours(int(q), queries[idx]) if appearance is not None else None
         for direction in (1, -1):
+            reference = appearance.colours(int(q), queries[idx]) if appearance is not None else None
             pos = queries[idx].astype(np.float64)
             alive = np.ones(idx.size, bool)
             frame = int(q)
@@ -198,7 +213,10 @@ def _propagate(
                 live = np.flatnonzero(alive)
                 new, ok = step(frame, nxt, pos[live])
                 if appearance is not None and ok.any():
-                    ok[ok] &= appearance.ok(nxt, new[ok], reference[live[ok]])
+                    kept = live[ok]
+                    ref = reference[kept]
+                    ok[ok] &= appearance.check(nxt, new[ok], ref)
+                    reference[kept] = ref
                 pos[live[ok]] = new[ok]
                 alive[live[~ok]] = False
                 positions[nxt, idx] = pos
@@ -212,7 +230,9 @@ def _propagate(
 
 
 def _appearance(cfg: TrackConfig, frames: np.ndarray) -> AppearanceCheck | None:
-    return None if cfg.appearance_threshold is None else AppearanceCheck(frames, cfg.appearance_threshold)
+    if cfg.appearance_threshold is None:
+        return None
+    return AppearanceCheck(frames, cfg.appearance_threshold, follow=cfg.appearance_reference == "previous")
 
 
 def _inside(points: np.ndarray, h: int, w: int) -> np.ndarray:

@@ -99,6 +99,19 @@ def test_appearance_check_loses_tracks_that_slide_onto_an_occluder():
     assert unchecked.visible.all()
 
 
+def test_appearance_reference_previous_follows_slow_changes():
+    t, h, w = 4, 24, 24
+    frames = np.stack([np.full((h, w, 3), 60 + 20 * i, np.uint8) for i in range(t)])  # +20 grey levels per frame
+    zero = np.zeros((t - 1, h, w, 2), np.float32)
+    ones = np.ones((t - 1, h, w), bool)
+    flows = FlowResult(zero, zero, ones, ones, ones.astype(np.float32), ones.astype(np.float32))
+    queries = np.array([[10.5, 10.5]], np.float32)
+    previous = get_track_provider(TrackConfig()).track(frames, queries, flows=flows)
+    assert previous.visible.all()
+    query = get_track_provider(TrackConfig(appearance_reference="query")).track(frames, queries, flows=flows)
+    assert query.visible[:, 0].tolist() == [True, True, False, False]  # 40 > 30 from the query's colour
+
+
 def test_degenerate_inputs(planar_scene, scene_flows):
     tracker = get_track_provider(TrackConfig(grid_size=4))
     one = tracker.track(planar_scene.frames[:1])
@@ -122,6 +135,8 @@ def test_config_errors_and_cotracker_slot():
         TrackConfig(name="pips")
     with pytest.raises(ValueError, match="appearance_threshold"):
         TrackConfig(appearance_threshold=0)
+    with pytest.raises(ValueError, match="appearance_reference"):
+        TrackConfig(appearance_reference="first")
     with pytest.raises(ValueError, match="weights required"):
         get_track_provider(TrackConfig(name="cotracker"))
     with pytest.raises(NotImplementedError, match="not part of this build"):
