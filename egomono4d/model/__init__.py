@@ -25,6 +25,7 @@ _LAZY = {
     "load_unidepth": ".loading",
     "load_checkpoint": ".loading",
     "save_checkpoint": ".loading",
+    "load_released_checkpoint": ".loading",
     "CheckpointError": ".loading",
 }
 

@@ -187,3 +187,21 @@ def load_checkpoint(path: str | Path, device: torch.device | str | None = None) 
     model = build_model(cfg)
     load_official_state_dict(model, weights)
     return model.to(device) if device is not None else model
+
+
+def load_released_checkpoint(
+    path: str | Path, preset: str | EgoMono4DConfig = "vitl14"
+) -> tuple[EgoMono4D, object | None, LoadReport]:
+    """The released Lightning `.ckpt`: (EgoMono4D, GMFlow or None if absent, report of ignored keys)."""
+    from .gmflow import GMFlow
+    from .network import build_model
+
+    model = build_model(preset)
+    report = load_official_state_dict(model, path)
+    flow = None
+    if report.gmflow_state_dict is not None:
+        try:
+            flow = GMFlow.from_state_dict(report.gmflow_state_dict)
+        except (ValueError, RuntimeError) as err:
+            raise CheckpointError(f"GMFlow weights in {path} do not match GMFlow: {err}") from err
+    return model, flow, report

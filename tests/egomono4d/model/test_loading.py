@@ -128,3 +128,27 @@ def test_unidepth_bin_and_json_pair(tmp_path, parity_dir, parity_state_dict):
     other = UniDepth(UniDepthConfig.from_unidepth_json(tmp_path / "unidepth-v2-vits14.json"))
     report = load_official_state_dict(other, parity_state_dict)
     assert report.loaded == len(part) and "backbone.dino_projector.0.weight" in report.ignored
+
+
+def test_released_checkpoint_gives_network_and_gmflow(tmp_path, tiny_state):
+    from egomono4d.model import GMFlow, load_released_checkpoint
+
+    flow_state = GMFlow().state_dict()
+    ckpt = {
+        "state_dict": {
+            **{f"model.{k}": v for k, v in tiny_state.items()},
+            **{f"flow_predictor.model.{k}": v for k, v in flow_state.items()},
+        }
+    }
+    torch.save(ckpt, tmp_path / "ptr_all_350k.ckpt")
+    model, flow, report = load_released_checkpoint(tmp_path / "ptr_all_350k.ckpt", preset="tiny")
+    assert isinstance(flow, GMFlow) and report.ignored == [] and report.loaded == len(tiny_state)
+    assert torch.equal(
+        model.state_dict()["backbone.dino_projector.0.weight"], tiny_state["backbone.dino_projector.0.weight"]
+    )
+    name = next(iter(flow_state))
+    assert torch.equal(flow.state_dict()[name], flow_state[name])
+    ckpt["state_dict"]["flow_predictor.model.extra"] = torch.zeros(1)
+    torch.save(ckpt, tmp_path / "bad_flow.ckpt")
+    with pytest.raises(CheckpointError, match="GMFlow"):
+        load_released_checkpoint(tmp_path / "bad_flow.ckpt", preset="tiny")
