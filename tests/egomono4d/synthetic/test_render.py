@@ -225,3 +225,16 @@ def test_render_rejects_bad_arguments() -> None:
         render_clip({"num_frames": 3}, seed=0)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="seed"):
         render_clip(SMALL, seed=-1)
+
+
+def test_texture_is_trackable_everywhere(clip: SyntheticClip) -> None:
+    """Optical flow needs 2D texture: the 7×7 structure tensor's smaller eigenvalue is large almost
+    everywhere (an untextured or striped-only scene would give ~0)."""
+    import cv2
+
+    for frame in clip.frames[[0, -1]]:
+        g = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)
+        jxx, jyy, jxy = (cv2.boxFilter(v, -1, (7, 7)) for v in (gx * gx, gy * gy, gx * gy))
+        smaller = 0.5 * (jxx + jyy - np.sqrt((jxx - jyy) ** 2 + 4 * jxy**2))
+        assert np.mean(smaller > 100.0) > 0.9
