@@ -113,10 +113,9 @@ def _shade(scene: Scene, hits: Hits, pixel_size: np.ndarray) -> np.ndarray:
     return np.clip(colour * (0.6 + 0.4 * lambert)[:, None], 0.0, 1.0)
 
 
-def _move(scene: Scene, hits: Hits, frame: int, select: np.ndarray | None = None) -> np.ndarray:
+def _move(scene: Scene, hits: Hits, frame: int) -> np.ndarray:
     """(N, 3) world positions at `frame` of the surface points in `hits` (they move with their primitive)."""
-    prim = hits.primitive if select is None else hits.primitive[select]
-    local = hits.local_points if select is None else hits.local_points[select]
+    prim, local = hits.primitive, hits.local_points
     out = np.full((prim.shape[0], 3), np.nan, dtype=np.float32)
     for index in np.unique(prim[prim >= 0]):
         sel = prim == index
