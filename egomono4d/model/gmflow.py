@@ -350,8 +350,18 @@ class GMFlow(nn.Module):
         return up.permute(0, 1, 4, 2, 5, 3).reshape(b, 2, k * h, k * w)
 
     def forward(self, image0: Tensor, image1: Tensor) -> Tensor:
-        """image0, image1 (B, 3, H, W) RGB in [0, 1] -> flow (B, 2, H, W) in pixels (image0 -> image1)."""
+        """image0, image1 (B, 3, H, W) RGB in [0, 1] -> flow (B, 2, H, W) in pixels (image0 -> image1).
+
+        Runs in the parameters' dtype with autocast disabled: under bf16 autocast the global
+        matching (expected coordinates from a softmax) loses its precision — measured on the
+        parity fixture, a mean flow error of 8.7 px instead of 0.
+        """
         self._check_images(image0, image1)
+        with torch.autocast(image0.device.type, enabled=False):
+            dtype = self.upsampler[0].weight.dtype
+            return self._forward(image0.to(dtype), image1.to(dtype))
+
+    def _forward(self, image0: Tensor, image1: Tensor) -> Tensor:
         b = image0.shape[0]
         splits = self.config.attn_splits
         images = torch.cat((image0, image1), dim=0) * 255.0

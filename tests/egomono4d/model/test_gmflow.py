@@ -144,3 +144,14 @@ def test_flow_normalizations():
     assert torch.allclose(ref[..., 0], torch.tensor(8 / 7)) and torch.allclose(
         ref[..., 1], torch.tensor(4 / 3)
     )
+
+
+def test_autocast_does_not_change_the_flow(small_model):
+    torch.manual_seed(2)
+    image0, image1 = torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48)
+    with torch.no_grad():
+        plain = small_model(image0, image1)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            autocast = small_model(image0, image1)
+    assert autocast.dtype == torch.float32
+    torch.testing.assert_close(autocast, plain)
