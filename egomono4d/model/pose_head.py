@@ -64,6 +64,14 @@ def procrustes_relative_poses(
         raise ValueError(
             f"pose head: weights must be (B, F-1, H, W) = {(b, f - 1, h, w)}, got {tuple(weights.shape)}"
         )
+    # precision-critical and cheap: at least float32, whatever autocast or the inputs say
+    dtype = torch.promote_types(torch.promote_types(surfaces.dtype, backward_flows.dtype), torch.float32)
+    with torch.autocast(surfaces.device.type, enabled=False):
+        return _fit(surfaces.to(dtype), backward_flows.to(dtype), weights.to(dtype), num_points)
+
+
+def _fit(surfaces: Tensor, backward_flows: Tensor, weights: Tensor, num_points: int | None) -> Tensor:
+    b, f, h, w, _ = surfaces.shape
     indices = alignment_indices(h, w, num_points, surfaces.device)
     n = indices.numel()
 
@@ -86,4 +94,6 @@ def procrustes_poses(
     surfaces: Tensor, backward_flows: Tensor, weights: Tensor, num_points: int | None = 1000
 ) -> Tensor:
     """Camera-to-world poses (B, F, 4, 4) of the window, frame 0 = identity (inputs: `procrustes_relative_poses`)."""
-    return chain_relative_poses(procrustes_relative_poses(surfaces, backward_flows, weights, num_points))
+    relative = procrustes_relative_poses(surfaces, backward_flows, weights, num_points)
+    with torch.autocast(surfaces.device.type, enabled=False):  # chaining in float32 too
+        return chain_relative_poses(relative)

@@ -138,3 +138,16 @@ def test_rejects_mismatched_inputs():
         procrustes_poses(s, fl, wt[..., :-1])
     with pytest.raises(ValueError, match="num_points"):
         procrustes_poses(s, fl, wt, num_points=2)
+
+
+def test_runs_in_float32_under_autocast_and_for_half_inputs():
+    g = torch.Generator().manual_seed(4)
+    surfaces = torch.rand(1, 3, 8, 10, 3, generator=g) + torch.tensor([0.0, 0.0, 1.0])
+    flows = 0.02 * torch.randn(1, 2, 8, 10, 2, generator=g)
+    weights = torch.rand(1, 2, 8, 10, generator=g)
+    plain = procrustes_poses(surfaces, flows, weights)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        autocast = procrustes_poses(surfaces, flows, weights)
+    assert autocast.dtype == torch.float32
+    torch.testing.assert_close(autocast, plain)
+    assert procrustes_poses(surfaces.half(), flows.half(), weights.half()).dtype == torch.float32
