@@ -15,10 +15,15 @@ backbone, `compute_correspondence_weights`):
 
 Exact reordering (memory and speed): the first MLP layer is linear, and so are the bilinear
 upsampling and the bilinear sampling, so the first layer's 512-channel blocks are applied to
-each frame's features at *patch* resolution before upsampling/sampling. The result is the
-same function (float32 rounding differs at the ~1e-6 level); the 2050-channel per-pixel
-tensor (2.7 GB for a 4-frame 288×384 window) is never built, and pairs are processed one at
-a time, so the peak is about three 512×H×W maps.
+each frame's features at *patch* resolution before upsampling/sampling (its bias rides on
+frame t+1's block: the upsampling weights sum to one). The result is the same function
+(float32 rounding differs at the ~1e-6 level; window parity: 1.2e-6 × max); the
+2050-channel per-pixel tensor (2.7 GB for a 4-frame 288×384 window) is never built, and pairs
+are processed one at a time, so the peak is two 512×H×W maps (~0.45 GB at 288×384). The
+upsampling runs as two separable matmuls with PyTorch's own interpolation weights, writing
+the memory layouts that grid_sample and the per-pixel MLP are fast with on CPU.
+
+Dtype: everything runs in the weighter's dtype (float32) with autocast disabled.
 """
 
 from __future__ import annotations
@@ -91,6 +96,28 @@ def correspondence_weights(
             f"got {tuple(confidence.shape)}"
         )
 
+    # one dtype throughout (the weighter's), autocast off: the in-place accumulations below need it
+    dtype = first.weight.dtype
+    with torch.autocast(flows_backward.device.type, enabled=False):
+        return _weights(
+            weighter,
+            depth_features.to(dtype),
+            dino_features.to(dtype),
+            confidence.to(dtype),
+            flows_backward.to(dtype),
+        )
+
+
+def _weights(
+    weighter: nn.Sequential,
+    depth_features: Tensor,
+    dino_features: Tensor,
+    confidence: Tensor,
+    flows_backward: Tensor,
+) -> Tensor:
+    b, pairs, height, width, _ = flows_backward.shape
+    hidden = depth_features.shape[-1]
+    first = weighter[0]
     w_depth_e, w_depth_l, w_dino_e, w_dino_l, w_conf = first.weight.split([hidden] * 4 + [2], dim=1)
     # the first layer's blocks at patch resolution, channels last: (B, F, h, w, out) "as frame t"
     # and "as frame t+1" (the bias rides on the latter: the upsampling weights sum to one)

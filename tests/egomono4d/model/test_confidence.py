@@ -127,3 +127,16 @@ def test_rejects_mismatched_inputs():
         correspondence_weights(weighter, depth, dino, conf[:, :, :-1], flows)
     with pytest.raises(ValueError, match="weighter takes"):
         correspondence_weights(make_correspondence_weighter(HIDDEN + 1), depth, dino, conf, flows)
+
+
+def test_runs_under_autocast_in_the_weighter_dtype():
+    weighter = _weighter()
+    inputs = _inputs(1, 3)
+    with torch.no_grad():
+        plain = correspondence_weights(weighter, *inputs)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            autocast = correspondence_weights(weighter, *inputs)
+        half_inputs = correspondence_weights(weighter, *(x.to(torch.bfloat16) for x in inputs))
+    assert autocast.dtype == torch.float32
+    torch.testing.assert_close(autocast, plain)
+    assert half_inputs.dtype == torch.float32 and (half_inputs - plain).abs().max() < 0.05
