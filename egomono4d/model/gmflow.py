@@ -363,18 +363,28 @@ class GMFlow(nn.Module):
 
     def _forward(self, image0: Tensor, image1: Tensor) -> Tensor:
         b = image0.shape[0]
-        splits = self.config.attn_splits
-        images = torch.cat((image0, image1), dim=0) * 255.0
+        feature0, feature1 = self._encode(torch.cat((image0, image1), dim=0)).split(b, dim=0)
+        feature0, feature1 = self._attend(feature0, feature1)
+        return self._flow(feature0, feature1)
+
+    def _encode(self, images: Tensor) -> Tensor:
+        """(N, 3, H, W) RGB in [0, 1] -> CNN features (N, C, H/8, W/8); per image (instance norm)."""
+        images = images * 255.0
         images = (images / 255.0 - self._mean.to(images.dtype)) / self._std.to(images.dtype)
-        feature0, feature1 = self.backbone(images).split(b, dim=0)
+        return self.backbone(images)
 
+    def _attend(self, feature0: Tensor, feature1: Tensor) -> tuple[Tensor, Tensor]:
+        """Position embedding + the self/cross transformer; symmetric: swapping inputs swaps outputs."""
+        splits = self.config.attn_splits
         _, c, h, w = feature0.shape
-        position = _sine_position(c, h // splits, w // splits, feature0.device, feature0.dtype).repeat(
-            1, splits, splits
-        )
-        feature0, feature1 = self.transformer(feature0 + position, feature1 + position, splits)
+        position = _sine_position(c, h // splits, w // splits, feature0.device, feature0.dtype)
+        position = position.repeat(1, splits, splits)
+        return self.transformer(feature0 + position, feature1 + position, splits)
 
-        # global matching: softmax over image1's positions, expected coordinate minus own coordinate
+    def _flow(self, feature0: Tensor, feature1: Tensor) -> Tensor:
+        """Global matching of transformer features, flow propagation, convex upsampling -> (B, 2, H, W)."""
+        b, _, h, w = feature0.shape
+        # softmax over image1's positions, expected coordinate minus own coordinate
         ys, xs = torch.meshgrid(
             torch.arange(h, device=feature0.device, dtype=feature0.dtype),
             torch.arange(w, device=feature0.device, dtype=feature0.dtype),
@@ -385,7 +395,6 @@ class GMFlow(nn.Module):
             feature0.flatten(-2).transpose(1, 2), feature1.flatten(-2).transpose(1, 2), grid
         )
         flow = (correspondence - grid).transpose(1, 2).reshape(b, 2, h, w)
-
         flow = self.feature_flow_attn(feature0, flow)
         return self._upsample(flow, feature0)
 
@@ -400,20 +409,36 @@ class GMFlow(nn.Module):
 
     @torch.no_grad()
     def compute_clip(self, frames: Tensor) -> tuple[Tensor, Tensor]:
-        """Forward and backward flow of a clip, in pixels, as the reference computes them.
+        """Forward and backward flow of a clip, in pixels — the reference's numbers, with shared work.
 
         frames: (T, H, W, 3) uint8 RGB, or (T, 3, H, W) float RGB in [0, 1]; T >= 2.
         Returns (forward, backward), each (T-1, H, W, 2) float32 pixels: ``forward[t]`` moves
-        frame t's pixels to frame t+1, ``backward[t]`` moves frame t+1's pixels to frame t
-        (GMFlow run on the reversed pair, as the reference does; no bidirectional trick).
+        frame t's pixels to frame t+1, ``backward[t]`` moves frame t+1's pixels to frame t.
+
+        The reference runs GMFlow on every pair and again on the reversed video. The CNN
+        features are per image and the transformer is symmetric (it already computes both
+        images' features of a pair), so here each frame is encoded once and each pair goes
+        through the transformer once; only matching, propagation and upsampling run per
+        direction. Same computation as two separate passes (tested), about 2× faster.
         """
         videos = _frames_to_float(frames)
         if videos.shape[0] < 2:
             raise ValueError(f"GMFlow.compute_clip: need at least 2 frames, got {videos.shape[0]}")
-        videos = videos.to(device=self._mean.device)
-        forward = self.predict_pairs(videos[:-1], videos[1:])
-        backward = self.predict_pairs(videos[1:], videos[:-1])
-        return forward.float(), backward.float()
+        self._check_images(videos[:1], videos[:1])
+        n = self.config.pair_batch_size
+        dtype = self.upsampler[0].weight.dtype
+        videos = videos.to(device=self._mean.device, dtype=dtype)
+        forward, backward = [], []
+        with torch.autocast(videos.device.type, enabled=False):
+            for start in range(0, videos.shape[0] - 1, n):
+                stop = min(start + n, videos.shape[0] - 1)
+                features = self._encode(videos[start : stop + 1])  # frames start..stop, once each
+                feature0, feature1 = self._attend(features[:-1], features[1:])
+                forward.append(self._flow(feature0, feature1))
+                backward.append(self._flow(feature1, feature0))
+        forward_flow = torch.cat(forward, dim=0).permute(0, 2, 3, 1)
+        backward_flow = torch.cat(backward, dim=0).permute(0, 2, 3, 1)
+        return forward_flow.float(), backward_flow.float()
 
     # -- loading ----------------------------------------------------------------------------
 

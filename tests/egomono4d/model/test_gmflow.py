@@ -117,22 +117,25 @@ def test_rejects_bad_inputs_and_configs(small_model):
         GMFlowConfig(num_scales=2)
 
 
-def test_compute_clip_forward_and_backward_pairs(small_model):
+def test_compute_clip_equals_separate_passes_per_direction(small_model):
     torch.manual_seed(1)
-    frames = (torch.rand(3, 32, 48, 3) * 255).to(torch.uint8)
+    frames = (torch.rand(4, 32, 48, 3) * 255).to(torch.uint8)
     forward, backward = small_model.compute_clip(frames)
-    assert forward.shape == backward.shape == (2, 32, 48, 2)
+    assert forward.shape == backward.shape == (3, 32, 48, 2)
     videos = frames.permute(0, 3, 1, 2).float() / 255
     with torch.no_grad():
-        # backward[t] is GMFlow run from frame t+1 to frame t
-        expected = small_model(videos[2:3], videos[1:2])[0].permute(1, 2, 0)
-        expected_fw = small_model(videos[:1], videos[1:2])[0].permute(1, 2, 0)
-    torch.testing.assert_close(backward[1], expected, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(forward[0], expected_fw, rtol=1e-5, atol=1e-5)
-    # chunking pairs does not change the result
-    chunked = GMFlow(GMFlowConfig(pair_batch_size=1)).eval()
+        # the reference: forward[t] = GMFlow(t, t+1), backward[t] = GMFlow(t+1, t) (reversed video)
+        expected_fw = small_model(videos[:-1], videos[1:]).permute(0, 2, 3, 1)
+        expected_bw = small_model(videos[1:], videos[:-1]).permute(0, 2, 3, 1)
+    torch.testing.assert_close(forward, expected_fw, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(backward, expected_bw, rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(forward, -backward, atol=1e-3)  # really two directions
+    # chunking the pairs (chunks share their boundary frame) does not change the result
+    chunked = GMFlow(GMFlowConfig(pair_batch_size=2)).eval()
     chunked.load_state_dict(small_model.state_dict())
-    torch.testing.assert_close(chunked.compute_clip(frames)[0], forward, rtol=1e-5, atol=1e-5)
+    chunked_fw, chunked_bw = chunked.compute_clip(frames)
+    torch.testing.assert_close(chunked_fw, forward, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(chunked_bw, backward, rtol=1e-5, atol=1e-5)
 
 
 def test_flow_normalizations():
