@@ -21,6 +21,7 @@ Backend = Literal["auto", "kdtree", "torch"]
 
 _QUERY_CHUNK = 2048
 _BRUTE_CHUNK = 256
+_SAMPLE_QUERIES = 256
 _BRUTE_FORCE_PAIRS = 2e7  # below this many (query, point) pairs the direct search is used
 _OFFSETS = torch.stack(torch.meshgrid(*(torch.arange(-1, 2),) * 3, indexing="ij"), dim=-1).reshape(27, 3)
 
@@ -103,8 +104,13 @@ def _torch_nearest(queries: Tensor, points: Tensor) -> Tensor:
     diagonal = float((both_high - both_low).norm())
     if diagonal == 0.0:
         return torch.zeros(queries.shape[0], dtype=torch.float64)
-    # cell ~ a few point spacings of a surface sampled by M points; grown for uncertified queries
+    # cell: at least ~ the point spacing of a surface sampled by M points, and about the 75th
+    # percentile of the NN distance of a few sampled queries (found directly); it grows 4× for
+    # queries a pass could not certify
     cell = max(0.4 * diagonal / max(points.shape[0], 1) ** 0.5, diagonal * 1e-6)
+    if queries.shape[0] > 4 * _SAMPLE_QUERIES:
+        sample = queries[torch.linspace(0, queries.shape[0] - 1, _SAMPLE_QUERIES).long()]
+        cell = max(cell, float(torch.quantile(_brute_nearest(sample, points), 0.75)))
     out = torch.empty(queries.shape[0], dtype=torch.float64)
     todo = torch.arange(queries.shape[0])
     while todo.numel() and cell < diagonal and todo.numel() * points.shape[0] > _BRUTE_FORCE_PAIRS:
