@@ -69,3 +69,13 @@ def test_rejects_bad_input() -> None:
         nearest_neighbor_distances(good, np.full((2, 3), np.nan))
     with pytest.raises(ValueError, match="backend"):
         nearest_neighbor_distances(good, good, backend="faiss")  # type: ignore[arg-type]
+
+
+def test_torch_grid_path_with_sampled_cell_size(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Enough queries for the cell size to be estimated from a sample (and noise far above the spacing)."""
+    monkeypatch.setattr(nn_module, "_BRUTE_FORCE_PAIRS", 0)
+    rng = np.random.default_rng(3)
+    points = np.c_[rng.uniform(-1, 1, (800, 2)), np.zeros(800)]
+    queries = points[rng.integers(0, 800, 2000)] + rng.normal(scale=0.05, size=(2000, 3))
+    got = nearest_neighbor_distances(queries, points, backend="torch").numpy()
+    np.testing.assert_allclose(got, brute_nn(queries, points), rtol=0, atol=1e-12)
