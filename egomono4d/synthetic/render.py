@@ -82,6 +82,11 @@ class SyntheticClip:
         return self.frames.shape[2]
 
     @property
+    def dynamic_fraction(self) -> float:
+        """Share of all pixels of the clip that show a moving body."""
+        return float(self.dynamic_mask.mean())
+
+    @property
     def intrinsics_normalized(self) -> np.ndarray:
         """(3, 3) normalized intrinsics (fx/W, fy/H, cx/W, cy/H)."""
         k = self.intrinsics.astype(np.float64).copy()

@@ -46,7 +46,7 @@ def test_shapes_dtypes_and_published_fields(clip: SyntheticClip) -> None:
     assert np.isfinite(clip.depth).all() and (clip.depth > 0).all()
     # the scene is textured (flow needs texture) and has moving bodies in view
     assert clip.frames.std() > 15
-    assert 0.005 < clip.dynamic_mask.mean() < 0.6
+    assert 0.005 < clip.dynamic_fraction < 0.6
 
 
 def test_deterministic_given_seed(clip: SyntheticClip) -> None:
@@ -196,7 +196,7 @@ def test_controls_camera_motion_noise_and_query_frame() -> None:
     assert last.query_frame == 2 and last.tracks_visible[2].all()
     np.testing.assert_allclose(last.tracks_2d[2], last.query_points, atol=1e-3)
     more = render_clip(dataclasses.replace(base, num_moving_bodies=4), seed=0)
-    assert more.dynamic_mask.mean() > clean.dynamic_mask.mean()
+    assert more.dynamic_fraction > clean.dynamic_fraction
 
 
 @pytest.mark.parametrize(
