@@ -152,10 +152,12 @@ def run(args: argparse.Namespace) -> int:
             if device.type == "cuda":
                 torch.cuda.reset_peak_memory_stats(device)
             seconds_ac, _, out = _time(model, inputs, device, args.repeats, args.warmup, dtype)
-            errors = {}
+            errors, mean_errors = {}, {}
             for name in OUTPUT_NAMES:
                 ref, got = getattr(reference, name).float(), getattr(out, name).float()
-                errors[name] = float((got - ref).abs().max() / ref.abs().max().clamp_min(1e-12))
+                scale = ref.abs().max().clamp_min(1e-12)
+                errors[name] = float((got - ref).abs().max() / scale)
+                mean_errors[name] = float((got - ref).abs().mean() / scale)
             row_ac = {
                 "batch": batch,
                 "dtype": args.autocast,
@@ -164,9 +166,10 @@ def run(args: argparse.Namespace) -> int:
                 "ratio_to_reference": args.reference_seconds * batch / seconds_ac,
                 "peak_memory_gb": _peak_memory_gb(device),
                 "relative_error_vs_float32": errors,
+                "mean_relative_error_vs_float32": mean_errors,
             }
             results.append(row_ac)
-            err_text = ", ".join(f"{k} {v:.1e}" for k, v in errors.items())
+            err_text = ", ".join(f"{k} {v:.1e} (mean {mean_errors[k]:.1e})" for k, v in errors.items())
             print(
                 f"  B={batch} autocast {args.autocast}: {seconds_ac:.2f} s/forward, "
                 f"{row_ac['frames_per_second']:.2f} frames/s, peak memory {row_ac['peak_memory_gb']:.2f} GB; "

@@ -178,13 +178,15 @@ class DepthHead(nn.Module):
 
         def project(mlps: nn.ModuleList, conv: nn.Conv2d) -> Tensor:
             maps = [
-                F.interpolate(mlp(feat).permute(0, 3, 1, 2), size=original, mode="bilinear")
+                F.interpolate(mlp(feat.float()).permute(0, 3, 1, 2), size=original, mode="bilinear")
                 for mlp, feat in zip(mlps[::-1], out_features[::-1], strict=True)
             ]
             return conv(torch.cat(maps, dim=1))
 
-        logdepth = project(self.depth_mlp, self.to_depth)
-        confidence = torch.sigmoid(project(self.confidence_mlp, self.to_confidence))
+        # the per-pixel output projections stay float32 under autocast (log-depth is exponentiated)
+        with torch.autocast(out_features[0].device.type, enabled=False):
+            logdepth = project(self.depth_mlp, self.to_depth)
+            confidence = torch.sigmoid(project(self.confidence_mlp, self.to_confidence))
         return logdepth, confidence, depth_features
 
 
