@@ -515,8 +515,9 @@ def extract_gmflow_state_dict(obj: Mapping[str, object], source: str = "state di
     if any(k.startswith(LIGHTNING_PREFIX) for k in obj):
         obj = {k[len(LIGHTNING_PREFIX) :]: v for k, v in obj.items() if k.startswith(LIGHTNING_PREFIX)}
     elif any(k.startswith("model.backbone.") for k in obj):
-        # the reference turns GMFlow's parameters into non-persistent buffers in some code paths,
-        # so an EgoMono4D checkpoint may not carry them
+        # the reference's `get_flow_predictor` turns every GMFlow tensor into a non-persistent
+        # buffer (`convert_to_buffer(..., persistent=False)`), so its Lightning checkpoints most
+        # likely carry no GMFlow weights at all: they come from the separate GMFlow .pth
         raise ValueError(
             f"GMFlow weights ({source}): this EgoMono4D checkpoint has no GMFlow weights "
             f"({LIGHTNING_PREFIX}*); load the GMFlow checkpoint instead "
