@@ -25,6 +25,8 @@ TABLE_LOW = np.array([-0.65, TABLE_TOP_Y - 0.04, 0.15])
 TABLE_HIGH = np.array([0.65, TABLE_TOP_Y, 1.05])
 CAMERA_START = np.array([0.0, 1.5, -0.65])
 CAMERA_PITCH_DEG = 38.0
+DRIFT_PERIOD_S = 24.0
+MAX_DRIFT_M = 1.0
 
 _STREAM_TEXTURE, _STREAM_OBJECTS, _STREAM_CAMERA, _STREAM_BODIES, _STREAM_NOISE = range(5)
 
@@ -217,12 +219,16 @@ def _smooth_noise(
 
 
 def _camera_path(config: SceneConfig, seed: int, times: np.ndarray) -> np.ndarray:
-    """(T, 4, 4) camera-to-world: forward drift ~0.15 m/s, head yaw ±12°, pitch ±6°, roll ±3°,
+    """(T, 4, 4) camera-to-world: forward drift ~0.15 m/s (a slow back-and-forth of period
+    DRIFT_PERIOD_S or shorter, at most ±MAX_DRIFT_M from the start, so that clips of any length
+    stay inside the room), head yaw ±12°, pitch ±6°, roll ±3°,
     plus small fast jitter (±4 mm, ±0.6°), all scaled by `camera_motion`."""
     rng = _rng(seed, _STREAM_CAMERA)
     m = config.camera_motion
     drift_dir = np.array([rng.uniform(-0.4, 0.4), 0.0, 1.0])
-    drift = m * 0.15 * times[:, None] * drift_dir[None]
+    speed = m * 0.15
+    omega = max(2.0 * np.pi / DRIFT_PERIOD_S, speed / MAX_DRIFT_M)
+    drift = speed * (np.sin(omega * times) / omega)[:, None] * drift_dir[None]
     bob = m * 0.02 * _smooth_noise(rng, times, (0.8, 1.6))
     jitter = m * 0.004 * np.stack([_smooth_noise(rng, times, (3.0, 6.0)) for _ in range(3)], axis=1)
     yaw = m * np.deg2rad(12.0) * _smooth_noise(rng, times, (0.15, 0.4))

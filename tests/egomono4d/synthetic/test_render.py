@@ -238,3 +238,14 @@ def test_texture_is_trackable_everywhere(clip: SyntheticClip) -> None:
         jxx, jyy, jxy = (cv2.boxFilter(v, -1, (7, 7)) for v in (gx * gx, gy * gy, gx * gy))
         smaller = 0.5 * (jxx + jyy - np.sqrt((jxx - jyy) ** 2 + 4 * jxy**2))
         assert np.mean(smaller > 100.0) > 0.9
+
+
+def test_long_clip_with_strong_motion_stays_inside_the_room() -> None:
+    """50 s of strong head motion: the path is bounded, every ray hits the scene."""
+    from egomono4d.synthetic.scene import ROOM_HIGH, ROOM_LOW
+
+    config = SceneConfig(num_frames=200, fps=4.0, height=8, width=8, track_grid=2, camera_motion=5.0)
+    clip = render_clip(config, seed=0)
+    positions = clip.extrinsics[:, :3, 3]
+    assert (positions > ROOM_LOW + 0.3).all() and (positions < ROOM_HIGH - 0.3).all()
+    assert np.isfinite(clip.depth).all() and np.ptp(positions[:, 2]) > 1.0
