@@ -104,6 +104,7 @@ class EgoMono4D(nn.Module):
         window-averaged K for the surfaces and the poses (recorded as `intrinsics_source`).
         """
         b, f, height, width = self._check_inputs(videos, flows_forward, flows_backward)
+        videos, flows_backward = videos.float(), flows_backward.float()
         backbone = self.backbone
         unidepth = backbone.unidepth
         x, ratio = unidepth.to_network_input(videos.reshape(b * f, 3, height, width))

@@ -54,10 +54,11 @@ def test_batched_windows_equal_one_at_a_time(tiny, batch_output):
         torch.testing.assert_close(getattr(single, name), getattr(out, name)[1:], atol=1e-4, rtol=1e-4)
 
 
-def test_two_frame_window(tiny):
+def test_two_frame_window_float64_inputs(tiny):
     with torch.no_grad():
-        out = tiny.forward_window(*_window(1, 2, seed=3))
+        out = tiny.forward_window(*(x.double() for x in _window(1, 2, seed=3)))
     assert out.extrinsics.shape == (1, 2, 4, 4) and out.weights.shape == (1, 1, 96, 128)
+    assert out.depths.dtype == torch.float32 and torch.isfinite(out.depths).all()
 
 
 def test_supplied_intrinsics_drive_surfaces_and_are_recorded(tiny, batch_output):
