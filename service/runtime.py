@@ -314,6 +314,7 @@ class _Driver:
         self.busy_total = 0.0
         self.alive_total = 0.0
         self._inflight_calls: list[tuple[dict, object]] = []
+        self._idle_polls = 0
         self.summary_live = {"clips": 0, "frames": 0}
 
     # -- replicas
@@ -337,7 +338,7 @@ class _Driver:
     # -- events
     def _emit(self, kind: str, **info) -> None:
         try:
-            self.on_event(kind, dict(info, summary=self.summary))
+            self.on_event(kind, dict(info, summary=self.summary, driver=self))
         except Exception:
             traceback.print_exc()
 
@@ -478,7 +479,7 @@ class _Driver:
                     self.spec_ref, self.hash, task.prepared_ref, out
                 )
                 task.ack_ref = run.committer.add.remote(finished)
-            task.state = "finishing"
+                task.state = "finishing"
 
     def _poll(self, active: list[ShardRun]) -> list[tuple[ShardRun, str]]:
         watch = []
@@ -494,8 +495,13 @@ class _Driver:
                     watch.append(t.ack_ref)
         watch.extend(ref for _, ref in self._inflight_calls)
         if not watch:
+            self._idle_polls += 1
+            if self._idle_polls > max(100, int(30 / self.poll_s)) and not self.ready:
+                state = [(r.shard, {t.key: t.state for t in r.clips.values()}) for r in active]
+                raise RuntimeError(f"pipeline stalled: nothing in flight for 30 s; state {state}")
             time.sleep(self.poll_s)
             return []
+        self._idle_polls = 0
         ready, _ = ray.wait(watch, num_returns=len(watch), timeout=self.poll_s, fetch_local=False)
         ready_set = set(ready)
         # replica calls that finished free a slot

@@ -1,0 +1,112 @@
+"""`egomono4d submit SPEC --address URL`, `status JOB`, `logs JOB`, `stop JOB` — the Ray Jobs API.
+
+The submitted entrypoint is the same command as a local run (`egomono4d run SPEC --address auto`),
+so a job behaves identically on a laptop and on a cluster. With Ray's token auth on, the client
+sends `~/.ray/auth_token` (RAY_AUTH_MODE=token is set for you when that file exists).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+from pathlib import Path
+
+DEFAULT_ADDRESS = "http://127.0.0.1:8265"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    words = parser.get_default("_words") or ()
+    parser.add_argument("--address", default=os.environ.get("RAY_ADDRESS", DEFAULT_ADDRESS),
+                        help=f"Ray dashboard / Jobs API address (default $RAY_ADDRESS or {DEFAULT_ADDRESS})")
+    if words == ("submit",):
+        parser.add_argument("spec", help="job spec (YAML or JSON); uploaded with the working dir")
+        parser.add_argument("--working-dir", default=None,
+                            help="uploaded as the job's working dir (default: the spec's folder)")
+        parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="spec override")
+        parser.add_argument("--submission-id", default=None)
+        parser.add_argument("--no-wait", action="store_true", help="return after submitting")
+    else:
+        parser.add_argument("job", help="the submission id printed by `egomono4d submit`")
+        if words == ("logs",):
+            parser.add_argument("--follow", action="store_true", help="stream the logs until the job ends")
+
+
+def _client(address: str):
+    token = Path.home() / ".ray" / "auth_token"
+    if token.exists():
+        os.environ.setdefault("RAY_AUTH_MODE", "token")
+    from ray.job_submission import JobSubmissionClient
+
+    return JobSubmissionClient(address)
+
+
+def entrypoint(spec_path: str, overrides: list[str]) -> str:
+    """The command the cluster runs: the CLI's own `run`, attached to the cluster."""
+    parts = ["egomono4d", "run", spec_path, "--address", "auto", "--no-progress"]
+    for item in overrides:
+        parts += ["--set", item]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def _follow(client, job_id: str) -> None:
+    import asyncio
+
+    async def follow():
+        async for lines in client.tail_job_logs(job_id):
+            print(lines, end="", flush=True)
+
+    asyncio.run(follow())
+
+
+def run(args: argparse.Namespace) -> int:
+    words = tuple(args._words)
+    try:
+        client = _client(args.address)
+    except Exception as exc:  # connection refused, bad address, auth
+        print(f"error: cannot reach the Ray Jobs API at {args.address}: {exc}", file=sys.stderr)
+        return 2
+    if words == ("submit",):
+        from jobs.spec import SpecError, load_spec
+
+        try:
+            load_spec(args.spec)  # fail fast, locally, with field names
+        except SpecError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        spec_path = Path(args.spec).resolve()
+        working_dir = Path(args.working_dir).resolve() if args.working_dir else spec_path.parent
+        try:
+            relative = spec_path.relative_to(working_dir)
+        except ValueError:
+            print(f"error: spec {spec_path} is not inside --working-dir {working_dir}", file=sys.stderr)
+            return 2
+        job_id = client.submit_job(
+            entrypoint=entrypoint(str(relative), args.set),
+            runtime_env={"working_dir": str(working_dir)},
+            submission_id=args.submission_id,
+        )
+        print(job_id)
+        if args.no_wait:
+            return 0
+        _follow(client, job_id)
+        status = str(client.get_job_status(job_id))
+        print(f"job {job_id}: {status}")
+        return 0 if status.endswith("SUCCEEDED") else 1
+    if words == ("status",):
+        info = client.get_job_info(args.job)
+        print(f"{args.job}: {info.status}" + (f" ({info.message})" if info.message else ""))
+        return 0
+    if words == ("logs",):
+        if args.follow:
+            _follow(client, args.job)
+        else:
+            print(client.get_job_logs(args.job), end="")
+        return 0
+    if words == ("stop",):
+        stopped = client.stop_job(args.job)
+        print(f"{args.job}: {'stop requested' if stopped else 'not running'}")
+        return 0
+    print(f"error: unknown jobs command {words}", file=sys.stderr)
+    return 2

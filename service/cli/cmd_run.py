@@ -1,0 +1,91 @@
+"""`egomono4d run SPEC`: run a reconstruct job on a local Ray cluster (or `--address` an existing one).
+
+Exit codes: 0 all shards committed; 1 some shard was quarantined; 2 bad spec or inputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("spec", help="job spec (YAML or JSON)")
+    parser.add_argument("--dry-run", action="store_true", help="list shards, validate a sample, estimate; start nothing")
+    parser.add_argument("--output", help="override output.url")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a spec field, e.g. --set resources.model_replicas=2 (value parsed as YAML)")
+    parser.add_argument("--address", default=None,
+                        help="Ray cluster address (default: start a local cluster; 'auto' inside a Ray job)")
+    parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local cluster (default: all)")
+    parser.add_argument("--num-gpus", type=int, default=None, help="GPUs of the local cluster")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--dashboard", action="store_true", help="start the Ray dashboard (127.0.0.1) locally")
+
+
+def parse_overrides(items: list[str]) -> dict:
+    import yaml
+
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        key, value = item.split("=", 1)
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from jobs.spec import SpecError, load_spec
+
+    try:
+        overrides = parse_overrides(args.set)
+        if args.output:
+            overrides["output.url"] = args.output
+        spec = load_spec(args.spec, overrides)
+    except (SpecError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.dry_run:
+        from service.plan import dry_run
+
+        try:
+            report = dry_run(spec)
+        except FileNotFoundError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print("\n".join(report.lines()))
+        return 0 if not report.unreadable and not report.failed_clips else 1
+    return run_spec(spec, address=args.address, num_cpus=args.num_cpus, num_gpus=args.num_gpus,
+                    progress=not args.no_progress, dashboard=args.dashboard)
+
+
+def run_spec(spec, *, address=None, num_cpus=None, num_gpus=None, progress=True, dashboard=False) -> int:
+    import ray
+
+    from service.runtime import SpecChangedError, run_job
+
+    started_here = False
+    if not ray.is_initialized():
+        address = address or os.environ.get("RAY_ADDRESS") or "local"
+        kwargs = {"address": address, "log_to_driver": False}
+        if address == "local":
+            kwargs.update(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=dashboard,
+                          dashboard_host="127.0.0.1")
+        ray.init(**kwargs)
+        started_here = True
+    try:
+        summary = run_job(spec, progress=progress)
+    except (SpecChangedError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if started_here:
+            ray.shutdown()
+    print(json.dumps(summary.to_dict(), indent=2))
+    if summary.shards_quarantined:
+        print(f"{summary.shards_quarantined} shard(s) quarantined: see {summary.output}/quarantine/", file=sys.stderr)
+        return 1
+    return 0
