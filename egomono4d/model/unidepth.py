@@ -166,6 +166,10 @@ class UniDepth(nn.Module):
         K_net = None
         if intrinsics is not None:
             intrinsics = intrinsics.reshape(-1, 3, 3).to(device).float()
+            if intrinsics.shape[0] == 1:
+                intrinsics = intrinsics.expand(rgb.shape[0], 3, 3)
+            if intrinsics.shape[0] != rgb.shape[0]:
+                raise ValueError(f"intrinsics {tuple(intrinsics.shape)} do not match {rgb.shape[0]} images")
             K_net = intrinsics.clone()
             K_net[:, :2] = K_net[:, :2] * ratio
             K_net[:, 2] = intrinsics[:, 2]

@@ -56,3 +56,19 @@ def test_rays_and_spherical_roundtrip_to_pinhole():
     ys = (torch.arange(60) + 0.5).repeat_interleave(80)
     torch.testing.assert_close(u[0], xs, atol=1e-3, rtol=0)
     torch.testing.assert_close(v[0], ys, atol=1e-3, rtol=0)
+
+
+def test_prior_infer_shapes_and_supplied_intrinsics():
+    from egomono4d.model import get_config
+    from egomono4d.model.unidepth import UniDepth
+
+    torch.manual_seed(0)
+    prior = UniDepth(get_config("tiny").unidepth).eval()
+    rgb = torch.randint(0, 256, (2, 3, 48, 64), dtype=torch.uint8)
+    out = prior.infer(rgb)
+    assert out["depth"].shape == (2, 1, 48, 64) and out["points"].shape == (2, 3, 48, 64)
+    assert out["intrinsics"].shape == (2, 3, 3) and out["confidence"].shape == (2, 1, 48, 64)
+    K = torch.tensor([[50.0, 0, 32], [0, 55, 24], [0, 0, 1]])
+    pts = prior.infer(rgb, intrinsics=K)["points"]
+    u = pts[:, 0] / pts[:, 2] * 50 + 32
+    torch.testing.assert_close(u[:, 10, 20], torch.full((2,), 20.5), atol=1e-3, rtol=0)
