@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import numpy as np
@@ -19,15 +18,6 @@ from egomono4d.model.gmflow import (
 )
 
 
-def _deterministic_weights(parity_dir):
-    spec = importlib.util.spec_from_file_location(
-        "deterministic_weights", parity_dir / "deterministic_weights.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="module")
 def small_model() -> GMFlow:
     torch.manual_seed(0)
@@ -35,8 +25,8 @@ def small_model() -> GMFlow:
 
 
 @pytest.mark.parity
-def test_gmflow_matches_reference_fixture(parity_dir):
-    weights = _deterministic_weights(parity_dir).state_dict_from_manifest(
+def test_gmflow_matches_reference_fixture(parity_dir, deterministic_weights):
+    weights = deterministic_weights.state_dict_from_manifest(
         str(parity_dir / "gmflow_state_dict_manifest.json")
     )
     model = GMFlow.from_state_dict(weights)
