@@ -6,8 +6,10 @@ reference EgoMono4D code uses (`FlowPredictorGMFlow`): 128 feature channels, one
 ``attn_splits = 2``, FFN expansion 4, 6 transformer blocks, global matching
 (``corr_radius = -1``) and global flow propagation (``prop_radius = -1``). Parameter names
 are exactly the official ones (`backbone.*`, `transformer.layers.*`, `feature_flow_attn.*`,
-`upsampler.*`), so the GMFlow `.pth` (``{"model": ...}``) and the ``flow_predictor.model.``
-part of the released Lightning checkpoint load as they are.
+`upsampler.*`), so the GMFlow `.pth` (``{"model": ...}``) loads as it is, and so would a
+``flow_predictor.model.`` part of a Lightning checkpoint (the reference stores GMFlow as
+non-persistent buffers, so its checkpoints most likely have none: see
+`extract_gmflow_state_dict`).
 
 Conventions
 - Input images: float RGB in [0, 1], (B, 3, H, W); ImageNet normalization happens inside
@@ -16,6 +18,7 @@ Conventions
   `GMFlow.forward` gives (B, 2, H, W) (GMFlow's own layout); `GMFlow.predict_pairs` and
   `GMFlow.compute_clip` give our layout (..., H, W, 2).
 - H and W must be multiples of 16 (1/8 resolution split into 2×2 windows).
+- float32 always: autocast is disabled inside (bf16 ruins the global matching).
 
 Normalized flow: the reference's wrapper divides GMFlow's pixel flow by ``(W - 1, H - 1)``
 while its pixel grid is ``(i + 0.5) / W`` — a small inconsistency (about 0.3 % at 384 px).
