@@ -1,4 +1,4 @@
-"""Time the metrics on a synthetic sequence: `python -m egomono4d.metrics.bench [--frames 40] [--nn torch]`.
+"""Time the metrics on a synthetic sequence: `egomono4d bench metrics [--frames 40] [--nn torch]`.
 
 Renders a clip (default 40 frames at 288×384), builds a prediction equal to the ground truth up to
 a Sim(3) plus noise (depth noise, pose noise), and prints each metric's wall time and values.
@@ -17,14 +17,23 @@ from egomono4d.metrics import camera_metrics, flow3d_metrics, pointcloud_metrics
 from egomono4d.synthetic import SceneConfig, render_clip
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `egomono4d bench metrics`."""
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--height", type=int, default=288)
     parser.add_argument("--width", type=int, default=384)
     parser.add_argument("--nn", choices=["auto", "kdtree", "torch"], default="auto", help="NN backend")
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Render the clip, time every metric, print figures (asserts nothing)."""
 
     start, cpu = time.perf_counter(), time.process_time()
     clip = render_clip(
