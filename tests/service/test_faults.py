@@ -1,0 +1,144 @@
+"""Faults: poison inputs are quarantined or failed with reasons while the rest commits; a killed
+replica is replaced with identical outputs; a killed driver + rerun loses and duplicates nothing."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from egomono4d.io import open_output
+from egomono4d.io.shard_codec import add_tar_member, clip_members
+from jobs.spec import load_spec
+from service.runtime import run_job
+from tests.service.conftest import T, as_clip, render
+from tests.service.test_pipeline import assert_exactly_once, provided_spec
+
+pytestmark = [pytest.mark.ray]
+REPO = Path(__file__).resolve().parents[2]
+
+
+def stand_in_spec(inputs: str, output: str, latency: float = 0.01, **over) -> dict:
+    spec = {
+        "inputs": {"shards": [inputs]},
+        "output": {"url": output},
+        "model": {"name": "stand_in", "stand_in_latency_s": latency},
+        "flow": {"name": "none"},
+        "tracks": {"enabled": False},
+        "resolution": {"height": 96, "width": 128, "resize": "none"},
+        "resources": {"cpus_per_replica": 0, "max_clips_in_flight": 2},
+        "retries": {"max_attempts": 2},
+    }
+    spec.update(over)
+    return spec
+
+
+def test_poison_inputs(ray_cluster, synthetic_shards, tmp_path):
+    import tarfile
+
+    folder, clips = synthetic_shards(2, 2)
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    good = (folder / "shard-000000.tar").read_bytes()
+    (inputs / "a-good.tar").write_bytes(good)
+    (inputs / "b-truncated.tar").write_bytes(good[: len(good) // 2])
+    (inputs / "c-not-a-tar.tar").write_bytes(b"this is a text file, not a tar archive\n" * 50)
+    members = clip_members(as_clip("ok_clip", render(7)), "png")
+    bad_frame = [(n, b"\xff\xd8 not an image") if n.endswith(".0003.png") else (n, d)
+                 for n, d in clip_members(as_clip("bad_frame", render(8)), "png")]
+    empty = [(n, d) for n, d in clip_members(as_clip("empty_clip", render(9)), "png") if n.endswith(".json")]
+    with tarfile.open(inputs / "d-mixed.tar", "w") as tar:
+        for name, data in members + bad_frame + empty:
+            add_tar_member(tar, name, data)
+
+    out_dir = tmp_path / "out"
+    from service.cli.cmd_run import run_spec
+
+    spec = load_spec(stand_in_spec(f"{inputs}/*.tar", str(out_dir)))
+    assert run_spec(spec, progress=False) == 1  # non-zero: something was quarantined
+    summary = json.loads((out_dir / "summary.json").read_text())
+    assert summary["shards_committed"] == 2 and summary["shards_quarantined"] == 2
+    quarantine = {p.name.split("-")[0] + "-" + p.name.split("-")[1]: json.loads(p.read_text())
+                  for p in (out_dir / "quarantine").iterdir()}
+    assert set(quarantine) == {"b-truncated", "c-not"}
+    assert "truncated" in quarantine["b-truncated"]["error"]
+    assert "not a readable tar" in quarantine["c-not"]["error"] or "no members" in quarantine["c-not"]["error"]
+    assert quarantine["b-truncated"]["traceback"]
+
+    out = open_output(str(out_dir))
+    assert out.keys() == sorted(["clip000_00", "clip000_01", "ok_clip"])
+    assert out.failed_keys() == ["bad_frame", "empty_clip"]
+    rows = {r["clip_key"]: r for r in out.table("clips").to_pylist()}
+    assert "undecodable image" in rows["bad_frame"]["error"] and rows["bad_frame"]["status"] == "failed"
+    assert "empty clip" in rows["empty_clip"]["error"]
+
+
+@pytest.mark.slow
+def test_killed_replica_gives_identical_outputs(ray_cluster, synthetic_shards, tmp_path):
+    folder, clips = synthetic_shards(2, 2)
+    pattern = f"{folder}/*.tar"
+    clean = run_job(load_spec(provided_spec(pattern, str(tmp_path / "clean"))))
+    assert clean.clips_ok == 4
+
+    killed = []
+
+    def kill_replica(kind, info):
+        if kind == "clip" and not killed:
+            replica = info["driver"].replicas[0]["actor"]
+            pid = ray_cluster.get(replica.pid.remote())
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    spec = load_spec(provided_spec(pattern, str(tmp_path / "faulty"), resources={"cpus_per_replica": 0,
+                                                                                   "max_clips_in_flight": 1}))
+    summary = run_job(spec, on_event=kill_replica)
+    assert killed and summary.shards_committed == 2 and summary.shards_quarantined == 0
+    assert_exactly_once(tmp_path / "faulty", clips)
+    a, b = open_output(str(tmp_path / "clean")), open_output(str(tmp_path / "faulty"))
+    assert a.keys() == b.keys()
+    for key in a.keys():
+        ca, cb = a.clip(key), b.clip(key)
+        np.testing.assert_array_equal(ca.depths, cb.depths)
+        np.testing.assert_allclose(ca.extrinsics, cb.extrinsics, atol=1e-6)
+        np.testing.assert_allclose(ca.tracks.xyz_world, cb.tracks.xyz_world, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_killed_driver_then_rerun(ray_cluster, synthetic_shards, tmp_path):
+    folder, clips = synthetic_shards(4, 1)
+    out_dir = tmp_path / "out"
+    spec_dict = stand_in_spec(f"{folder}/*.tar", str(out_dir), latency=0.4)
+    spec_path = tmp_path / "job.yaml"
+    spec_path.write_text(yaml.safe_dump(spec_dict))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli.main", "run", str(spec_path), "--num-cpus", "1", "--no-progress"],
+        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None:
+            manifests = list((out_dir / "manifests").glob("*.json")) if (out_dir / "manifests").exists() else []
+            if manifests:
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None, "the job ended before it could be killed"
+        proc.send_signal(signal.SIGKILL)  # the driver dies mid-job
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    committed_before = len(list((out_dir / "manifests").glob("*.json")))
+    assert 1 <= committed_before < 4
+    summary = run_job(load_spec(spec_dict))
+    assert summary.shards_skipped == committed_before
+    assert summary.shards_committed == 4 - committed_before
+    assert_exactly_once(out_dir, clips)
+    assert len(open_output(str(out_dir))) == 4
