@@ -83,9 +83,33 @@ class AttentionBlock(nn.Module):
     def attn(
         self, x: Tensor, context: Tensor, pos_embed: Tensor | None, pos_embed_context: Tensor | None
     ) -> Tensor:
+        if pos_embed_context is None and 8 * x.shape[1] <= context.shape[1]:
+            return self._attn_few_queries(x, context, pos_embed)
         q, k, v = self._qkv(x, context, pos_embed, pos_embed_context)
         out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
         return self.out(out.transpose(1, 2).reshape(x.shape[0], x.shape[1], -1))
+
+    def _attn_few_queries(self, x: Tensor, context: Tensor, pos_embed: Tensor | None) -> Tensor:
+        """Same attention for few queries over a long context, without projecting every context token.
+
+        q·(W_k c + b_k) = (W_kᵀ q)·c + q·b_k, and q·b_k is constant over the keys (softmax-invariant);
+        Σ softmax · (W_v c + b_v) = W_v (Σ softmax · c) + b_v since the weights sum to one.
+        """
+        b, n, dim = x.shape
+        h = self.num_heads
+        d = dim // h
+        x = self.norm_attnx(x)
+        context = self.norm_attnctx(context)
+        q = self.q(x).reshape(b, n, h, d)
+        if pos_embed is not None:
+            q = q + pos_embed.reshape(pos_embed.shape[0], n, h, d)
+        w_k = self.kv.weight[:dim].reshape(h, d, -1)
+        w_v = self.kv.weight[dim:].reshape(h, d, -1)
+        q_ctx = torch.einsum("bnhd,hdc->bhnc", q, w_k) / math.sqrt(d)
+        attention = torch.softmax(q_ctx @ context.unsqueeze(1).transpose(-1, -2), dim=-1)  # (B, h, N, M)
+        pooled = attention @ context.unsqueeze(1)  # (B, h, N, C_ctx)
+        out = torch.einsum("bhnc,hdc->bnhd", pooled, w_v) + self.kv.bias[dim:].reshape(h, d)
+        return self.out(out.reshape(b, n, dim))
 
     def forward(
         self,

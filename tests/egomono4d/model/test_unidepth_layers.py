@@ -72,3 +72,20 @@ def test_prior_infer_shapes_and_supplied_intrinsics():
     pts = prior.infer(rgb, intrinsics=K)["points"]
     u = pts[:, 0] / pts[:, 2] * 50 + 32
     torch.testing.assert_close(u[:, 10, 20], torch.full((2,), 20.5), atol=1e-3, rtol=0)
+
+
+def test_few_query_attention_equals_projecting_every_context_token():
+    from egomono4d.model.unidepth_layers import AttentionBlock
+
+    torch.manual_seed(0)
+    block = AttentionBlock(32, num_heads=2, expansion=2)
+    for p in block.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    x, ctx, pos = torch.randn(3, 4, 32), torch.randn(3, 100, 32), torch.randn(3, 4, 32)
+    fast = block.attn(x, ctx, pos, None)  # 4 queries, 100 keys: the folded path
+    q, k, v = block._qkv(x, ctx, pos, None)
+    full = torch.nn.functional.scaled_dot_product_attention(
+        q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
+    )
+    full = block.out(full.transpose(1, 2).reshape(3, 4, 32))
+    torch.testing.assert_close(fast, full, atol=1e-5, rtol=1e-5)
