@@ -1,0 +1,78 @@
+"""The reconstruct job spec: validation errors name field and value, ready specs load, the hash."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from jobs.spec import ReconstructJob, SpecError, load_spec, spec_hash
+
+JOBS = Path(__file__).resolve().parents[2] / "jobs"
+BASE = {"inputs": {"shards": ["/data/a.tar"]}, "output": {"url": "/tmp/out"}}
+
+
+def with_(**sections) -> dict:
+    d = json.loads(json.dumps(BASE))
+    d.update(sections)
+    return d
+
+
+@pytest.mark.parametrize("name", ["ego4d-mp4.yaml", "epic-kitchens-frames.yaml", "rgbd-flow-labels.yaml", "demo.yaml"])
+def test_ready_specs_load(name):
+    spec = load_spec(JOBS / name)
+    assert isinstance(spec, ReconstructJob) and spec.inputs.shards
+
+
+@pytest.mark.parametrize(
+    "sections, needle",
+    [
+        ({"model": {"preset": "huge"}}, 'model.preset: value "huge"'),
+        ({"model": {"presett": "tiny"}}, "model.presett: value \"tiny\": unknown field"),
+        ({"resources": {"model_replicas": 0}}, "resources.model_replicas: value 0"),
+        ({"windows": {"size": 4, "overlap": 4}}, "overlap=4 must be smaller than size=4"),
+        ({"depth": {"source": "provided"}}, "intrinsics.source must be 'supplied'"),
+        ({"flow": {"name": "gmflow"}}, "flow.weights"),
+        ({"flow": {"name": "none"}}, "flow.name='none' is only allowed"),
+        ({"resolution": {"height": "tall"}}, 'resolution.height: value "tall"'),
+    ],
+)
+def test_errors_name_field_and_value(sections, needle):
+    with pytest.raises(SpecError) as err:
+        load_spec(with_(**sections))
+    assert needle in str(err.value)
+
+
+def test_missing_sections_and_files(tmp_path):
+    with pytest.raises(SpecError, match="inputs: value"):
+        load_spec({"output": {"url": "/x"}})
+    with pytest.raises(SpecError, match="file not found"):
+        load_spec(tmp_path / "nope.yaml")
+    (tmp_path / "bad.yaml").write_text("inputs: [unclosed")
+    with pytest.raises(SpecError, match="not valid YAML"):
+        load_spec(tmp_path / "bad.yaml")
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    with pytest.raises(SpecError, match="top level must be a mapping"):
+        load_spec(tmp_path / "list.yaml")
+
+
+def test_yaml_json_and_relative_paths(tmp_path):
+    (tmp_path / "job.yaml").write_text(yaml.safe_dump({"inputs": {"shards": ["shards/*.tar"]}, "output": {"url": "out"}}))
+    (tmp_path / "job.json").write_text(json.dumps({"inputs": {"shards": ["shards/*.tar"]}, "output": {"url": "out"}}))
+    a, b = load_spec(tmp_path / "job.yaml"), load_spec(tmp_path / "job.json")
+    assert a == b and a.inputs.shards == [str(tmp_path / "shards/*.tar")] and a.output.url == str(tmp_path / "out")
+    over = load_spec(tmp_path / "job.yaml", {"output.url": "s3://b/o", "resources.model_replicas": 3})
+    assert over.output.url == "s3://b/o" and over.resources.model_replicas == 3
+
+
+def test_hash_covers_outputs_not_execution():
+    base = spec_hash(load_spec(BASE))
+    assert base == spec_hash(load_spec(BASE))
+    assert spec_hash(load_spec(with_(resources={"model_replicas": 8}, retries={"max_attempts": 9}))) == base
+    assert spec_hash(load_spec(with_(inputs={"shards": ["/other/*.tar"]}, output={"url": "/elsewhere"}))) == base
+    assert spec_hash(load_spec(with_(model={"device": "cpu", "batch_windows": 32}))) == base
+    assert spec_hash(load_spec(with_(model={"preset": "tiny"}))) != base
+    assert spec_hash(load_spec(with_(windows={"size": 5, "overlap": 1}))) != base
+    assert spec_hash(load_spec(with_(products={"points": True}))) != base
