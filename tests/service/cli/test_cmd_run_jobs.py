@@ -18,7 +18,7 @@ def write_spec(tmp_path, shards: str, **extra) -> str:
 
 
 def test_dry_run_lists_validates_estimates(tmp_path, synthetic_shards, capsys):
-    folder, clips = synthetic_shards(2, 2)
+    folder, _clips = synthetic_shards(2, 2)
     spec = write_spec(tmp_path, f"{folder}/*.tar")
     assert main(["run", spec, "--dry-run"]) == 0
     out = capsys.readouterr().out
