@@ -294,7 +294,9 @@ def _generate_rays(K_pixels: Tensor, shape: tuple[int, int]) -> tuple[Tensor, Te
     k_inv[:, 1, 1] = 1.0 / K_pixels[:, 1, 1]
     k_inv[:, 0, 2] = -K_pixels[:, 0, 2] / K_pixels[:, 0, 0]
     k_inv[:, 1, 2] = -K_pixels[:, 1, 2] / K_pixels[:, 1, 1]
-    rays = F.normalize(k_inv @ coords.permute(2, 0, 1).flatten(1), dim=1).permute(0, 2, 1)
+    rays = k_inv @ coords.permute(2, 0, 1).flatten(1)  # (B, 3, H·W)
+    norm = (rays[:, 0] ** 2 + rays[:, 1] ** 2 + rays[:, 2] ** 2).sqrt().clamp_min(1e-12)
+    rays = (rays / norm[:, None]).permute(0, 2, 1)  # F.normalize(dim=1), without the slow strided norm
     angles = torch.stack([torch.atan2(rays[..., 0], rays[..., -1]), torch.acos(rays[..., 1])], dim=-1)
     return rays, angles
 
