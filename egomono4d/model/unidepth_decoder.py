@@ -30,6 +30,7 @@ from .unidepth_layers import (
     flat_interpolate,
     generate_fourier_features,
     generate_rays,
+    single_output_conv,
 )
 
 CAMERA_DIM = 96
@@ -181,7 +182,7 @@ class DepthHead(nn.Module):
                 F.interpolate(mlp(feat.float()).permute(0, 3, 1, 2), size=original, mode="bilinear")
                 for mlp, feat in zip(mlps[::-1], out_features[::-1], strict=True)
             ]
-            return conv(torch.cat(maps, dim=1))
+            return single_output_conv(torch.cat(maps, dim=1), conv)
 
         # the per-pixel output projections stay float32 under autocast (log-depth is exponentiated)
         with torch.autocast(out_features[0].device.type, enabled=False):

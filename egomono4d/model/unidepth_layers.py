@@ -180,6 +180,27 @@ class NystromBlock(AttentionBlock):
         return self.out(out.reshape(x.shape[0], x.shape[1], -1))
 
 
+def single_output_conv(x: Tensor, conv: nn.Conv2d) -> Tensor:
+    """`conv(x)` for a k×k, stride-1, 'same'-padded Conv2d with one output channel, computed as one
+    Conv2d with k outputs (one per kernel row, kernel 1×k) whose rows are summed with their shifts.
+
+    Same sum of products (CPU convolutions are slow for a single output channel); differs from
+    `conv(x)` only by float32 rounding.
+    """
+    k = conv.kernel_size[0]
+    pad = conv.padding[0]
+    if conv.out_channels != 1 or conv.kernel_size != (k, k) or conv.stride != (1, 1) or 2 * pad != k - 1:
+        return conv(x)
+    mode = conv.padding_mode if conv.padding_mode != "zeros" else "constant"
+    padded = F.pad(x, (pad, pad, pad, pad), mode=mode)
+    per_row = F.conv2d(padded, conv.weight[0].permute(1, 0, 2).unsqueeze(2))  # (B, k, H + 2p, W)
+    height = x.shape[-2]
+    out = per_row[:, 0, 0:height]
+    for r in range(1, k):
+        out = out + per_row[:, r, r : r + height]
+    return (out + conv.bias).unsqueeze(1) if conv.bias is not None else out.unsqueeze(1)
+
+
 class CvnxtBlock(nn.Module):
     """ConvNeXt block on (B, C, H, W): depthwise k×k conv, LayerNorm, MLP, layer scale, residual."""
 

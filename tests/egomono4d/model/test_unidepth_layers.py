@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from egomono4d.model.unidepth_layers import (
@@ -89,3 +90,13 @@ def test_few_query_attention_equals_projecting_every_context_token():
     )
     full = block.out(full.transpose(1, 2).reshape(3, 4, 32))
     torch.testing.assert_close(fast, full, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("padding_mode", ["reflect", "zeros"])
+def test_single_output_conv_equals_conv2d(padding_mode):
+    from egomono4d.model.unidepth_layers import single_output_conv
+
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(6, 1, 7, padding=3, padding_mode=padding_mode)
+    x = torch.randn(2, 6, 20, 30)
+    torch.testing.assert_close(single_output_conv(x, conv), conv(x), atol=1e-5, rtol=1e-5)
