@@ -41,18 +41,42 @@ class StandInPredictor:
         else:
             f = 0.5 * W / float(np.tan(np.radians(30.0)))
             K = torch.tensor([[f / W, 0, 0.5], [0, f / H, 0.5], [0, 0, 1.0]]).expand(B, F, 3, 3).clone()
-        depths = torch.ones(B, F, H, W)
+        depths = torch.ones(1).expand(B, F, H, W)  # views: no per-pixel work, like an accelerator's output
+        ones_surface = unproject(torch.ones(1, 1, H, W), K[:1, :1], normalized=True)
         out = WindowOutput(
             depths=depths,
-            surfaces=unproject(depths, K, normalized=True),
+            surfaces=ones_surface.expand(B, F, H, W, 3),
             intrinsics=K,
             extrinsics=torch.eye(4).expand(B, F, 4, 4).clone(),
-            weights=torch.full((B, F - 1, H, W), 0.5),
+            weights=torch.full((1,), 0.5).expand(B, F - 1, H, W),
         )
         remaining = self.latency_s * B - (time.perf_counter() - start)
         if remaining > 0:
             time.sleep(remaining)  # the "accelerator" is busy; this process uses no CPU meanwhile
         return out
+
+
+class SerializedPredictor:
+    """Wraps a predictor so that concurrent callers (replica threads) run `forward_window` one at
+    a time (one accelerator), while their host-side preparation overlaps."""
+
+    def __init__(self, inner):
+        import threading
+
+        self.inner = inner
+        self.name = inner.name
+        self.checkpoint_hash = inner.checkpoint_hash
+        self.device = getattr(inner, "device", None)
+        self._lock = threading.Lock()
+        self.busy_s = 0.0  # seconds spent inside forward_window
+
+    def forward_window(self, *args, **kwargs) -> WindowOutput:
+        with self._lock:
+            t0 = time.perf_counter()
+            try:
+                return self.inner.forward_window(*args, **kwargs)
+            finally:
+                self.busy_s += time.perf_counter() - t0
 
 
 def _file_hash(path: str) -> str:

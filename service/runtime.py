@@ -114,17 +114,21 @@ def _record_latency(stage: str, seconds: float) -> None:
         pass
 
 
-@ray.remote(max_restarts=-1, max_task_retries=2)
+@ray.remote(max_restarts=-1, max_task_retries=2, max_concurrency=2)
 class ModelReplica:
     """A long-lived inference actor: builds its predictor (loads weights) once, then serves
-    `infer(*prepared_clips)` calls, batching windows of all given clips per forward."""
+    `infer(*prepared_clips)` calls, batching windows of all given clips per forward.
+
+    Two calls run at once (threads) so that one call's host-side work (window tensors, output
+    copies) overlaps the other's forward; forwards themselves are serialized by a lock, as on
+    one accelerator."""
 
     def __init__(self, spec: ReconstructJob, index: int):
-        from service.predictors import get_predictor
+        from service.predictors import SerializedPredictor, get_predictor
 
         self.spec = spec
         self.index = index
-        self.predictor = get_predictor(spec)
+        self.predictor = SerializedPredictor(get_predictor(spec))
         self.started = time.perf_counter()
         self.busy_s = 0.0
         self.clips = 0
@@ -136,7 +140,7 @@ class ModelReplica:
         t0 = time.perf_counter()
         out = stages.infer_clips(self.predictor, list(clips), self.spec.model.batch_windows)
         dt = time.perf_counter() - t0
-        self.busy_s += dt
+        self.busy_s = self.predictor.busy_s
         self.clips += len(clips)
         try:
             _record_latency("infer", dt)
@@ -362,7 +366,7 @@ class _Driver:
         active: list[ShardRun] = []
         try:
             while pending or active:
-                while pending and len(active) < self.spec.resources.max_shards_in_flight:
+                while pending and self._may_start_shard(active):
                     run = pending.popleft()
                     self._start_shard(run)
                     active.append(run)
@@ -416,6 +420,14 @@ class _Driver:
             for p in fs.ls(path, detail=False):
                 if os.path.basename(p).startswith(shard + "."):
                     fs.rm(p, recursive=True)
+
+    def _may_start_shard(self, active: list[ShardRun]) -> bool:
+        """Open another shard while fewer than `max_shards_in_flight` are still feeding clips (shards
+        whose clips are all submitted only wait for their last clips and commit), with a hard cap
+        of 4x that many open shards. Memory is bounded by `max_clips_in_flight` either way."""
+        limit = self.spec.resources.max_shards_in_flight
+        feeding = sum(1 for r in active if r.refs is None or r.next_sample < len(r.refs))
+        return feeding < limit and len(active) < 4 * limit
 
     def _clips_in_flight(self, active: list[ShardRun]) -> int:
         return sum(len(r.clips) - r.acked for r in active)

@@ -1,0 +1,225 @@
+"""`egomono4d bench pipeline`: pipeline efficiency, replica scaling, memory vs shard count, bytes/frame.
+
+Uses a stand-in model of fixed latency per window that uses no CPU (an accelerator's stand-in)
+on JPEG-frame shards at 288×384 (procedural frames; flow off, so the CPU stages are decode,
+stitch and encode). Prints figures; asserts nothing.
+
+(a) efficiency = end-to-end frames/s ÷ the stand-in's own frames/s (frames / (windows × latency)),
+    at 100 ms per window; and at 20 ms per window against the slowest stage's own throughput
+    (min of the stand-in and the CPU stages: n_cpus × frames / Σ per-clip CPU-stage seconds).
+(b) 2 replicas vs 1 at 100 ms per window.
+(c) peak RSS of the driver and all Ray worker processes for 10 vs 100 (small) shards.
+(d) output bytes per frame (frames + tracks3d + clips files) at 288×384 without points.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import threading
+from pathlib import Path
+
+import numpy as np
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--shards", type=int, default=4, help="shards per efficiency run")
+    parser.add_argument("--clips-per-shard", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=40, help="frames per clip")
+    parser.add_argument("--height", type=int, default=288)
+    parser.add_argument("--width", type=int, default=384)
+    parser.add_argument("--num-cpus", type=int, default=2)
+    parser.add_argument("--memory-shards", type=int, nargs=2, default=(10, 100), metavar=("FEW", "MANY"))
+    parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d"], help="figures to skip")
+    parser.add_argument("--workdir", default=None, help="where shards/outputs go (default: a temp dir)")
+    parser.add_argument("--json", default=None, help="also write the figures as JSON here")
+
+
+def _frames(T: int, H: int, W: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    base = np.zeros((H, W, 3), np.float32)
+    for _ in range(6):
+        fx, fy, ph = rng.uniform(0.01, 0.08), rng.uniform(0.01, 0.08), rng.uniform(0, 6.3, 3)
+        for c in range(3):
+            base[..., c] += np.sin(fx * xx + fy * yy + ph[c])
+    base = (base - base.min()) / (np.ptp(base) + 1e-6) * 255
+    return np.stack([np.roll(base, 2 * t, axis=1) for t in range(T)]).astype(np.uint8)
+
+
+def make_shards(folder: Path, num_shards: int, clips_per_shard: int, T: int, H: int, W: int) -> str:
+    from egomono4d.io import Clip, ClipMetadata, ClipShardWriter
+
+    folder.mkdir(parents=True, exist_ok=True)
+    frames = _frames(T, H, W, 0)
+    K = np.array([[0.8 * W, 0, W / 2], [0, 0.8 * W, H / 2], [0, 0, 1.0]])
+    for s in range(num_shards):
+        path = folder / f"bench-{s:06d}.tar"
+        if path.exists():
+            continue
+        with ClipShardWriter(str(path), frame_format="jpg", quality=90) as w:
+            for c in range(clips_per_shard):
+                w.write(Clip(f"s{s:06d}c{c:03d}", frames, ClipMetadata(fps=30.0, intrinsics=K)))
+    return str(folder / "bench-*.tar")
+
+
+def _spec(inputs: str, output: str, latency: float, replicas: int, H: int, W: int, clips_in_flight: int = 6):
+    from jobs.spec import load_spec
+
+    return load_spec(
+        {
+            "inputs": {"shards": [inputs]},
+            "output": {"url": output},
+            "model": {"name": "stand_in", "stand_in_latency_s": latency, "batch_windows": 4},
+            "flow": {"name": "none"},
+            "tracks": {"enabled": False},
+            "resolution": {"height": H, "width": W, "resize": "none"},
+            "resources": {"model_replicas": replicas, "cpus_per_replica": 0, "max_clips_in_flight": clips_in_flight,
+                          "max_shards_in_flight": 2},
+        }
+    )
+
+
+def _cpu_stage_seconds(output: str) -> tuple[float, int]:
+    from egomono4d.io import open_output
+
+    out = open_output(output)
+    rows = out.table("clips").to_pylist()
+    cpu = sum(json.loads(r["timings_json"]).get("decode_s", 0) + json.loads(r["timings_json"]).get("finish_s", 0)
+              for r in rows if r["timings_json"])
+    return cpu, sum(r["num_frames"] or 0 for r in rows)
+
+
+def _rss_tree(root_pid: int) -> tuple[int, int]:
+    """(RSS of root_pid, summed RSS of root_pid and all its descendants) in bytes, from /proc."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/status") as f:
+                fields = dict(line.split(":", 1) for line in f if ":" in line)
+        except OSError:
+            continue
+        pid, ppid = int(entry), int(fields.get("PPid", "0").strip())
+        children.setdefault(ppid, []).append(pid)
+        rss[pid] = int(fields.get("VmRSS", "0 kB").split()[0]) * 1024
+    total, stack = 0, [root_pid]
+    while stack:
+        pid = stack.pop()
+        total += rss.get(pid, 0)
+        stack.extend(children.get(pid, []))
+    return rss.get(root_pid, 0), total
+
+
+class PeakRSS:
+    """Samples the RSS of this process and of all its descendants (the local Ray cluster)."""
+
+    def __init__(self, interval: float = 0.25):
+        self.interval = interval
+        self.peak_driver = 0
+        self.peak_total = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set():
+            driver, total = _rss_tree(os.getpid())
+            self.peak_driver = max(self.peak_driver, driver)
+            self.peak_total = max(self.peak_total, total)
+            self._stop.wait(self.interval)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_):
+        self._stop.set()
+        self._thread.join()
+
+
+def run(args: argparse.Namespace) -> int:
+    import ray
+
+    from egomono4d.geometry import plan_windows
+    from service.runtime import run_job
+
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="egomono4d-bench-"))
+    H, W, T = args.height, args.width, args.frames
+    figures: dict = {}
+    shards = make_shards(work / "shards", args.shards, args.clips_per_shard, T, H, W)
+    windows_per_clip = len(plan_windows(T, 4, 1))
+    ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
+    try:
+        def e2e(latency: float, replicas: int, tag: str):
+            out = str(work / f"out-{tag}")
+            s = run_job(_spec(shards, out, latency, replicas, H, W))
+            stand_in_fps = T / (windows_per_clip * latency) * replicas
+            cpu_s, frames = _cpu_stage_seconds(out)
+            cpu_fps = args.num_cpus * frames / cpu_s if cpu_s else float("inf")
+            return s, stand_in_fps, cpu_fps, out
+
+        # warm-up (worker start-up, imports) so timings measure the steady pipeline
+        run_job(_spec(make_shards(work / "warm", 1, 1, T, H, W), str(work / "out-warm"), 0.001, 1, H, W))
+        if "a" not in args.skip or "b" not in args.skip or "d" not in args.skip:
+            s100, own100, cpu100, out100 = e2e(0.1, 1, "100ms-1")
+            figures["a_100ms"] = {
+                "end_to_end_fps": round(s100.frames_per_s, 2),
+                "stand_in_fps": round(own100, 2),
+                "efficiency": round(s100.frames_per_s / own100, 3),
+                "cpu_stage_fps": round(cpu100, 2),
+                "replica_busy_fraction": round(s100.replica_busy_fraction, 3),
+            }
+            print(f"(a) 100 ms/window, 1 replica: {s100.frames_per_s:.2f} frames/s end to end, stand-in alone "
+                  f"{own100:.2f} -> efficiency {s100.frames_per_s / own100:.3f} (goal >= 0.95)")
+        if "a" not in args.skip:
+            s20, own20, cpu20, _ = e2e(0.02, 1, "20ms-1")
+            bound = min(own20, cpu20)
+            figures["a_20ms"] = {
+                "end_to_end_fps": round(s20.frames_per_s, 2),
+                "stand_in_fps": round(own20, 2),
+                "cpu_stage_fps": round(cpu20, 2),
+                "slowest_stage_fps": round(bound, 2),
+                "efficiency_vs_slowest": round(s20.frames_per_s / bound, 3),
+            }
+            print(f"(a) 20 ms/window: {s20.frames_per_s:.2f} frames/s; stand-in {own20:.2f}, CPU stages "
+                  f"{cpu20:.2f} -> efficiency vs slowest stage {s20.frames_per_s / bound:.3f} (goal >= 0.9)")
+        if "b" not in args.skip:
+            s2, _own2, _, _ = e2e(0.1, 2, "100ms-2")
+            ratio = s2.frames_per_s / s100.frames_per_s
+            figures["b_scaling"] = {"fps_1": round(s100.frames_per_s, 2), "fps_2": round(s2.frames_per_s, 2),
+                                    "speedup": round(ratio, 3)}
+            print(f"(b) 2 replicas vs 1 at 100 ms/window: {s2.frames_per_s:.2f} vs {s100.frames_per_s:.2f} frames/s "
+                  f"-> {ratio:.2f}x (goal >= 1.8x)")
+        if "c" not in args.skip:
+            mem = {}
+            for n in args.memory_shards:
+                small = make_shards(work / f"mem-{n}", n, 1, 8, 64, 96)
+                with PeakRSS() as peak:
+                    run_job(_spec(small, str(work / f"out-mem-{n}"), 0.001, 1, 64, 96))
+                mem[n] = (peak.peak_driver, peak.peak_total)
+            few, many = args.memory_shards
+            figures["c_memory_mb"] = {str(n): {"driver": round(d / 2**20, 1), "driver_and_workers": round(t / 2**20, 1)}
+                                      for n, (d, t) in mem.items()}
+            print(f"(c) peak RSS, {few} vs {many} shards: driver {mem[few][0] / 2**20:.0f} vs "
+                  f"{mem[many][0] / 2**20:.0f} MB; driver+workers {mem[few][1] / 2**20:.0f} vs "
+                  f"{mem[many][1] / 2**20:.0f} MB (goal: flat)")
+        if "d" not in args.skip:
+            from egomono4d.io import open_output
+
+            out = open_output(out100)
+            total = sum(sum(m["bytes"].values()) for m in out.manifests.values())
+            frames = sum(m["num_frames"] for m in out.manifests.values())
+            figures["d_bytes_per_frame"] = round(total / frames)
+            print(f"(d) output bytes per frame at {H}x{W} without points: {total / frames / 1e6:.3f} MB (goal <= 0.35; "
+                  "procedural frames with the stand-in's constant depth compress better than real outputs)")
+    finally:
+        ray.shutdown()
+    if args.json:
+        Path(args.json).write_text(json.dumps(figures, indent=2))
+    print(json.dumps(figures, indent=2))
+    print(f"(work dir: {work}; pid {os.getpid()})")
+    return 0
