@@ -52,8 +52,14 @@ class UniDepthConfig:
             model = raw["model"]
             enc = model["pixel_encoder"]
             size = enc["name"].removeprefix("dinov2_")
+            if model.get("name", "UniDepthV2") not in ("UniDepthV2", "UniDepthV2old"):
+                raise ValueError(f"model.name {model['name']!r} is not UniDepth V2 (bebc4b2)")
             encoder = vit_config(
-                size, output_idx=list(enc["output_idx"]), use_norm=bool(enc.get("use_norm", False))
+                size,
+                output_idx=list(enc["output_idx"]),
+                use_norm=bool(enc.get("use_norm", False)),
+                num_register_tokens=int(enc.get("num_register_tokens", 0)),
+                interpolate_offset=float(enc.get("interpolate_offset", 0.0)),
             )
             if enc.get("stacking_fn", "last") != "last":
                 raise ValueError(f"stacking_fn {enc['stacking_fn']!r} is not supported (only 'last')")

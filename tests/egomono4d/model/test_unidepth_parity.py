@@ -49,3 +49,14 @@ def test_config_from_json_reports_missing_field(tmp_path):
     path.write_text('{"model": {"pixel_encoder": {}}}')
     with pytest.raises(ValueError, match=r"bad\.json"):
         UniDepthConfig.from_unidepth_json(path)
+
+
+def test_config_from_json_rejects_other_models(parity_dir):
+    import json
+
+    raw = json.loads((parity_dir / "unidepth_configs" / "unidepth-v2-vitl14.json").read_text())
+    cfg = UniDepthConfig.from_unidepth_json(raw)
+    assert cfg.encoder.embed_dim == 1024 and cfg.encoder.output_idx == [21, 22, 23, 24]
+    raw["model"]["name"] = "UniDepthV1"
+    with pytest.raises(ValueError, match="not UniDepth V2"):
+        UniDepthConfig.from_unidepth_json(raw)
