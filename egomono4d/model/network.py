@@ -66,6 +66,13 @@ class EgoMono4D(nn.Module):
                 raise ValueError(
                     f"{name} must be (B, F-1, H, W, 2) = {(b, f - 1, h, w, 2)}, got {tuple(flow.shape)}"
                 )
+        for name, value in (
+            ("videos", videos),
+            ("flows_forward", flows_forward),
+            ("flows_backward", flows_backward),
+        ):
+            if not torch.isfinite(value).all():
+                raise ValueError(f"{name} contains NaN or infinite values")
         vmin, vmax = float(videos.min()), float(videos.max())
         if vmin < 0.0 or vmax > 1.0:
             raise ValueError(f"videos must be RGB in [0, 1], got values in [{vmin:.3g}, {vmax:.3g}]")

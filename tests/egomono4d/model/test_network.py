@@ -81,6 +81,7 @@ def test_supplied_intrinsics_drive_surfaces_and_are_recorded(tiny, batch_output)
         (lambda v, f, b: (v, f[:, :, :-1], b), "flows_forward must be"),
         (lambda v, f, b: (v * 255, f, b), r"RGB in \[0, 1\]"),
         (lambda v, f, b: (v[:, :, :2], f, b), r"videos must be \(B, F, 3, H, W\)"),
+        (lambda v, f, b: (v, f, b * float("nan")), "flows_backward contains NaN"),
     ],
 )
 def test_bad_inputs_are_named(tiny, change, message):
