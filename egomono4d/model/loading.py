@@ -10,7 +10,9 @@ Accepted sources (`load_official_state_dict(model, source)`):
 - a path to any of these as `.ckpt`/`.pth`/`.pt`/`.bin` (`torch.load(weights_only=True)`) or
   `.safetensors`.
 Loading is strict: a `CheckpointError` lists missing, unexpected and mis-shaped keys. A
-malformed or truncated file raises `CheckpointError` naming the file.
+malformed or truncated file raises `CheckpointError` naming the file. A model built with
+`build_model(..., device="meta")` is filled by assignment (no random init, no second copy of
+the weights in memory).
 
 Our own checkpoints: `save_checkpoint(model, path)` writes `<path>.safetensors` + `<path>.json`
 (the config); `load_checkpoint(path)` rebuilds the model. `load_unidepth(bin, json)` builds the
@@ -121,7 +123,9 @@ def _check_and_load(model: nn.Module, state: dict[str, Tensor], source: str) -> 
             + listing("unexpected", unexpected)
             + listing("mis-shaped", misshaped)
         )
-    model.load_state_dict(state, strict=True)
+    # a model built on the meta device (no memory, no random init) takes the checkpoint's tensors as they are
+    on_meta = any(t.is_meta for t in model.state_dict().values())
+    model.load_state_dict(state, strict=True, assign=on_meta)
     return len(state)
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from egomono4d.model import build_model
+from egomono4d.model import build_model, load_official_state_dict
 
 OUTPUTS = [
     ("depths", "depths"),
@@ -26,8 +26,8 @@ def window(parity_dir):
 
 @pytest.fixture(scope="module")
 def vits14(parity_state_dict):
-    model = build_model("vits14")
-    model.load_state_dict(parity_state_dict, strict=True)
+    model = build_model("vits14", device="meta")  # filled by assignment: no random init
+    load_official_state_dict(model, parity_state_dict)
     return model
 
 
