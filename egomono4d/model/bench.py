@@ -112,14 +112,16 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     torch.manual_seed(0)
-    model = build_model(args.preset)
     weights = "random (seed 0)"
     if args.parity_dir is not None:
         if args.preset not in MANIFESTS:
             print(f"bench model: no parity manifest for preset {args.preset!r}", file=sys.stderr)
             return 2
+        model = build_model(args.preset, device="meta")
         load_official_state_dict(model, _parity_weights(args.parity_dir, args.preset))
         weights = "deterministic parity weights"
+    else:
+        model = build_model(args.preset)
     model = model.to(device).eval()
     print(
         f"bench model: preset={args.preset} weights={weights} device={device} threads={torch.get_num_threads()} "

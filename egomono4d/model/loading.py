@@ -200,7 +200,7 @@ def load_released_checkpoint(
     from .gmflow import GMFlow
     from .network import build_model
 
-    model = build_model(preset)
+    model = build_model(preset, device="meta")  # filled by assignment: no random init of 500M parameters
     report = load_official_state_dict(model, path)
     flow = None
     if report.gmflow_state_dict is not None:
