@@ -154,7 +154,8 @@ class UniDepth(nn.Module):
 
     @torch.no_grad()
     def infer(self, rgb: Tensor, intrinsics: Tensor | None = None) -> dict[str, Tensor]:
-        """Per-frame prior. rgb (3, H, W) or (B, 3, H, W), uint8 (or float in [0, 1]); optional pixel K (B, 3, 3).
+        """Per-frame prior. rgb (3, H, W) or (B, 3, H, W): uint8, or float in [0, 1] (or [0, 255]);
+        optional pixel K (3, 3) or (B, 3, 3) at H×W, used for the rays instead of the predicted camera.
 
         Returns depth (B, 1, H, W) z-depth, points (B, 3, H, W) camera-space, intrinsics (B, 3, 3)
         predicted **pixel** K at H×W, confidence (B, 1, H, W).
@@ -177,8 +178,7 @@ class UniDepth(nn.Module):
             if intrinsics.shape[0] != rgb.shape[0]:
                 raise ValueError(f"intrinsics {tuple(intrinsics.shape)} do not match {rgb.shape[0]} images")
             K_net = intrinsics.clone()
-            K_net[:, :2] = K_net[:, :2] * ratio
-            K_net[:, 2] = intrinsics[:, 2]
+            K_net[:, :2] = K_net[:, :2] * ratio  # fx, cx, fy, cy to the network resolution
         enc = self.encode(x)
         outs = self.pixel_decoder(
             enc.features, enc.camera_tokens, enc.global_tokens, tuple(x.shape[-2:]), K_net
@@ -186,8 +186,7 @@ class UniDepth(nn.Module):
         depth = F.interpolate(outs["depth"], size=(height, width), mode="bilinear")
         confidence = F.interpolate(outs["confidence"], size=(height, width), mode="bilinear", antialias=True)
         K = outs["K"].clone()
-        K[:, :2] = K[:, :2] / ratio
-        K[:, 2] = outs["K"][:, 2]
+        K[:, :2] = K[:, :2] / ratio  # back to the input resolution
         angles = generate_rays(intrinsics if intrinsics is not None else K, (height, width))[1]
         angles = angles.transpose(1, 2).reshape(-1, 2, height, width)
         points = spherical_zbuffer_to_euclidean(
