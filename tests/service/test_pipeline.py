@@ -113,5 +113,8 @@ def test_model_mode_end_to_end(ray_cluster, synthetic_shards, tmp_path):
     assert r.depths.shape == (T, 64, 96) and np.isfinite(r.depths).all()
     np.testing.assert_allclose(r.extrinsics[0], np.eye(4), atol=1e-5)
     assert r.info["depth_units"] == "up_to_scale" and r.info["intrinsics_source"] == "predicted"
+    expected_model = "egomono4d-tiny" if model["name"] == "egomono4d" else "stand_in"
+    assert r.info["model"] == expected_model
+    assert r.info["checkpoint_hash"] == ("random-init" if model["name"] == "egomono4d" else "none")
     assert len(r.info["window_start"]) == len(r.info["window_sim3"]) >= 2
     assert out.metadata()["egomono4d.depth_units"] == "up_to_scale"
