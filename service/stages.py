@@ -312,16 +312,17 @@ def finish_stage(
         K_pix = np.broadcast_to(prepared.K_pixels, K_pix.shape).copy()
     c2w = _as_np(recon.extrinsics).astype(np.float64)
     world = _as_np(recon.world_points).astype(np.float32)
+    flying = _as_np(recon.flying).astype(bool)
     tracks = None
     if prepared.tracks2d is not None:
-        tracks = lift_tracks(prepared, depths, K_pix, c2w)
+        tracks = lift_tracks(prepared, world, c2w, depths, flying)
     result = ClipResult(
         key=prepared.key,
         depths=depths,
         confidence=_as_np(recon.confidence).astype(np.float32),
         intrinsics=K_pix,
         extrinsics=c2w,
-        flying=_as_np(recon.flying).astype(bool),
+        flying=flying,
         dynamic=None,
         world_points=world,
         tracks=tracks,
@@ -354,35 +355,20 @@ def finish_stage(
     return result, row
 
 
-def lift_tracks(prepared: PreparedClip, depths: np.ndarray, K_pix: np.ndarray, c2w: np.ndarray) -> Tracks3D:
-    """2D tracks -> 3D tracks in the world and in the first camera's frame.
+def lift_tracks(prepared: PreparedClip, world: np.ndarray, c2w: np.ndarray, depths: np.ndarray,
+                flying: np.ndarray) -> Tracks3D:
+    """2D tracks -> 3D tracks in the world and in the first camera's frame
+    (`egomono4d.correspondence.lift_tracks_to_3d`, visibility-aware, never across depth edges)."""
+    from egomono4d.correspondence import lift_tracks_to_3d
 
-    Uses `egomono4d.correspondence.lift_tracks_to_3d` when it is available; otherwise samples the
-    stitched depth at each track position (`egomono4d.geometry.sample_bilinear`), unprojects with
-    the frame's pixel K and moves the point by its camera-to-world pose.
-    """
-    from egomono4d import geometry
-
-    tr = prepared.tracks2d
-    T, N = tr.visible.shape
-    depth_t = torch.from_numpy(depths).double()[..., None]  # (T, H, W, 1)
-    xy = torch.from_numpy(np.asarray(tr.positions, np.float64))  # (T, N, 2)
-    z, inside = geometry.sample_bilinear(depth_t, xy)
-    z = z[..., 0]
-    Kt = torch.from_numpy(K_pix).double()
-    ones = torch.ones(T, N, 1, dtype=torch.float64)
-    rays = torch.einsum("tij,tnj->tni", torch.linalg.inv(Kt), torch.cat([xy, ones], -1))
-    cam = rays * z[..., None]
-    world = geometry.transform_points(torch.from_numpy(c2w).double(), cam)
-    cam0 = geometry.transform_points(geometry.invert_transform(torch.from_numpy(c2w[0]).double()), world)
-    visible = np.asarray(tr.visible, bool) & inside.numpy() & (z.numpy() > 0)
+    lifted = lift_tracks_to_3d(prepared.tracks2d, world, c2w, depth=depths, flying=flying)
     return Tracks3D(
-        query_points=np.asarray(tr.query_points, np.float32),
-        query_frame=np.asarray(tr.query_frames, np.int64),
-        xyz_world=world.float().numpy(),
-        xyz_camera0=cam0.float().numpy(),
-        visible=visible,
-        confidence=visible.mean(axis=0).astype(np.float32),
+        query_points=np.asarray(lifted.query_points, np.float32),
+        query_frame=np.asarray(lifted.query_frames, np.int64),
+        xyz_world=np.asarray(lifted.points_world, np.float32),
+        xyz_camera0=lifted.in_first_camera(),
+        visible=np.asarray(lifted.visible, bool),
+        confidence=np.asarray(lifted.confidence, np.float32),
     )
 
 
