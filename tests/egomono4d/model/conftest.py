@@ -18,7 +18,10 @@ def deterministic_weights(parity_dir):
     return module
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def parity_state_dict(parity_dir, deterministic_weights):
-    """Official-name state dict (ViT-S/14 EgoMono4D, 1042 tensors) under the weight rule."""
+    """Official-name state dict (ViT-S/14 EgoMono4D, 1042 tensors, 0.7 GB) under the weight rule.
+
+    Module-scoped: regenerated (about 3 s) per test module rather than held for the whole session.
+    """
     return deterministic_weights.state_dict_from_manifest(str(parity_dir / "state_dict_manifest.json"))
