@@ -9,7 +9,8 @@ stitch and encode). Prints figures; asserts nothing.
     (min of the stand-in and the CPU stages: n_cpus × frames / Σ per-clip CPU-stage seconds).
 (b) 2 replicas vs 1 at 100 ms per window.
 (c) peak RSS of the driver and all Ray worker processes for 10 vs 100 (small) shards.
-(d) output bytes per frame (frames + tracks3d + clips files) at 288×384 without points.
+(d) output bytes per frame (frames + tracks3d + clips files) at 288×384 without points, on rendered
+    synthetic RGB-D clips through the provided-depth path (real depth/confidence/mask content).
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--height", type=int, default=288)
     parser.add_argument("--width", type=int, default=384)
     parser.add_argument("--num-cpus", type=int, default=2)
+    parser.add_argument("--scaling-hw", type=int, nargs=2, default=(96, 128), metavar=("H", "W"),
+                        help="(b) is also measured at this CPU-light resolution")
     parser.add_argument("--memory-shards", type=int, nargs=2, default=(10, 100), metavar=("FEW", "MANY"))
     parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d"], help="figures to skip")
     parser.add_argument("--workdir", default=None, help="where shards/outputs go (default: a temp dir)")
@@ -78,6 +81,37 @@ def _spec(inputs: str, output: str, latency: float, replicas: int, H: int, W: in
             "resolution": {"height": H, "width": W, "resize": "none"},
             "resources": {"model_replicas": replicas, "cpus_per_replica": 0, "max_clips_in_flight": clips_in_flight,
                           "max_shards_in_flight": 2},
+        }
+    )
+
+
+def make_synthetic_rgbd_shard(folder: Path, T: int, H: int, W: int, clips: int = 2) -> str:
+    from egomono4d.io import Clip, ClipMetadata, ClipShardWriter
+    from egomono4d.synthetic import SceneConfig, render_clip
+
+    path = folder / "rgbd-000000.tar"
+    if not path.exists():
+        with ClipShardWriter(str(path), frame_format="jpg") as w:
+            for c in range(clips):
+                syn = render_clip(SceneConfig(num_frames=T, height=H, width=W), seed=c)
+                meta = ClipMetadata(fps=syn.fps, intrinsics=syn.intrinsics.astype(np.float64))
+                w.write(Clip(f"rgbd{c:03d}", syn.frames, meta, depth=syn.depth))
+    return str(path)
+
+
+def _rgbd_spec(inputs: str, output: str, H: int, W: int):
+    from jobs.spec import load_spec
+
+    return load_spec(
+        {
+            "inputs": {"shards": [inputs]},
+            "output": {"url": output},
+            "depth": {"source": "provided"},
+            "intrinsics": {"source": "supplied"},
+            "flow": {"dis_preset": "fast"},
+            "tracks": {"grid": 35},
+            "resolution": {"height": H, "width": W, "resize": "none"},
+            "resources": {"cpus_per_replica": 0},
         }
     )
 
@@ -154,9 +188,9 @@ def run(args: argparse.Namespace) -> int:
     windows_per_clip = len(plan_windows(T, 4, 1))
     ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
     try:
-        def e2e(latency: float, replicas: int, tag: str):
+        def e2e(latency: float, replicas: int, tag: str, inputs: str = shards, hw: tuple[int, int] = (H, W)):
             out = str(work / f"out-{tag}")
-            s = run_job(_spec(shards, out, latency, replicas, H, W))
+            s = run_job(_spec(inputs, out, latency, replicas, *hw))
             stand_in_fps = T / (windows_per_clip * latency) * replicas
             cpu_s, frames = _cpu_stage_seconds(out)
             cpu_fps = args.num_cpus * frames / cpu_s if cpu_s else float("inf")
@@ -164,8 +198,8 @@ def run(args: argparse.Namespace) -> int:
 
         # warm-up (worker start-up, imports) so timings measure the steady pipeline
         run_job(_spec(make_shards(work / "warm", 1, 1, T, H, W), str(work / "out-warm"), 0.001, 1, H, W))
-        if "a" not in args.skip or "b" not in args.skip or "d" not in args.skip:
-            s100, own100, cpu100, out100 = e2e(0.1, 1, "100ms-1")
+        if "a" not in args.skip or "b" not in args.skip:
+            s100, own100, cpu100, _ = e2e(0.1, 1, "100ms-1")
             figures["a_100ms"] = {
                 "end_to_end_fps": round(s100.frames_per_s, 2),
                 "stand_in_fps": round(own100, 2),
@@ -188,12 +222,22 @@ def run(args: argparse.Namespace) -> int:
             print(f"(a) 20 ms/window: {s20.frames_per_s:.2f} frames/s; stand-in {own20:.2f}, CPU stages "
                   f"{cpu20:.2f} -> efficiency vs slowest stage {s20.frames_per_s / bound:.3f} (goal >= 0.9)")
         if "b" not in args.skip:
-            s2, _own2, _, _ = e2e(0.1, 2, "100ms-2")
+            s2, _, _, _ = e2e(0.1, 2, "100ms-2")
             ratio = s2.frames_per_s / s100.frames_per_s
-            figures["b_scaling"] = {"fps_1": round(s100.frames_per_s, 2), "fps_2": round(s2.frames_per_s, 2),
-                                    "speedup": round(ratio, 3)}
-            print(f"(b) 2 replicas vs 1 at 100 ms/window: {s2.frames_per_s:.2f} vs {s100.frames_per_s:.2f} frames/s "
-                  f"-> {ratio:.2f}x (goal >= 1.8x)")
+            sh, sw = args.scaling_hw
+            light = make_shards(work / f"shards-{sh}x{sw}", args.shards, args.clips_per_shard, T, sh, sw)
+            l1, _, _, _ = e2e(0.1, 1, "light-1", light, (sh, sw))
+            l2, _, _, _ = e2e(0.1, 2, "light-2", light, (sh, sw))
+            figures["b_scaling"] = {
+                f"{H}x{W}": {"fps_1": round(s100.frames_per_s, 2), "fps_2": round(s2.frames_per_s, 2),
+                             "speedup": round(ratio, 3)},
+                f"{sh}x{sw}": {"fps_1": round(l1.frames_per_s, 2), "fps_2": round(l2.frames_per_s, 2),
+                               "speedup": round(l2.frames_per_s / l1.frames_per_s, 3)},
+            }
+            print(f"(b) 2 replicas vs 1 at 100 ms/window: {H}x{W}: {s2.frames_per_s:.2f} vs {s100.frames_per_s:.2f} "
+                  f"frames/s -> {ratio:.2f}x (CPU stages bound on {args.num_cpus} CPUs); {sh}x{sw}: "
+                  f"{l2.frames_per_s:.2f} vs {l1.frames_per_s:.2f} -> {l2.frames_per_s / l1.frames_per_s:.2f}x "
+                  "(goal >= 1.8x)")
         if "c" not in args.skip:
             mem = {}
             for n in args.memory_shards:
@@ -208,14 +252,20 @@ def run(args: argparse.Namespace) -> int:
                   f"{mem[many][0] / 2**20:.0f} MB; driver+workers {mem[few][1] / 2**20:.0f} vs "
                   f"{mem[many][1] / 2**20:.0f} MB (goal: flat)")
         if "d" not in args.skip:
+            # realistic content: rendered synthetic RGB-D clips (textured room, moving bodies) through the
+            # provided-depth path, so depth / confidence / masks are real, not the stand-in's constants
+            rgbd = make_synthetic_rgbd_shard(work / "rgbd", T=12, H=H, W=W)
+            out = str(work / "out-bytes")
+            run_job(_rgbd_spec(rgbd, out, H, W))
             from egomono4d.io import open_output
 
-            out = open_output(out100)
-            total = sum(sum(m["bytes"].values()) for m in out.manifests.values())
-            frames = sum(m["num_frames"] for m in out.manifests.values())
-            figures["d_bytes_per_frame"] = round(total / frames)
-            print(f"(d) output bytes per frame at {H}x{W} without points: {total / frames / 1e6:.3f} MB (goal <= 0.35; "
-                  "procedural frames with the stand-in's constant depth compress better than real outputs)")
+            manifests = open_output(out).manifests.values()
+            frames = sum(m["num_frames"] for m in manifests)
+            per_table = {t: sum(m["bytes"][t] for m in manifests) / frames for t in ("frames", "tracks3d", "clips")}
+            total = sum(per_table.values())
+            figures["d_bytes_per_frame"] = {k: round(v) for k, v in per_table.items()} | {"total": round(total)}
+            print(f"(d) output bytes per frame at {H}x{W} without points: {total / 1e6:.3f} MB "
+                  f"(frames {per_table['frames'] / 1e6:.3f}, tracks3d {per_table['tracks3d'] / 1e6:.4f}) (goal <= 0.35)")
     finally:
         ray.shutdown()
     if args.json:

@@ -1,7 +1,7 @@
 """The job runtime on Ray Core: stage tasks, long-lived model replicas, per-shard committers.
 
     list (task) -> decode (task, CPU) -> correspond (task, CPU/GPU) -> infer (replica actor)
-                -> finish (task, CPU) -> commit (one committer actor per in-flight shard)
+                -> finish (task, CPU) -> commit (a committer actor per open shard, reused across shards)
 
 Ray schedules every task and actor on its declared resources; this driver only decides what
 to submit next (bounded: `max_shards_in_flight` shards and `max_clips_in_flight` clips, so
@@ -157,15 +157,22 @@ class ModelReplica:
 
 @ray.remote(max_restarts=0)
 class ShardCommitter:
-    """Writes one shard attempt's Parquet files as its clips finish, then commits (manifest last)."""
+    """Writes one shard attempt's Parquet files as its clips finish, then commits (manifest last).
+    Reused for the next shard after a commit (`begin`), so shards cost no process start-up."""
 
-    def __init__(self, root: str, shard: str, url: str, hash_: str, depth_units: str, include_points: bool):
-        self.url = url
-        self.writer = ShardOutputWriter(root, shard, spec_hash=hash_, depth_units=depth_units,
-                                        include_points=include_points)
+    def __init__(self):
+        self.writer = None
+        self.url = None
 
     def pid(self) -> int:
         return os.getpid()
+
+    def begin(self, root: str, shard: str, url: str, hash_: str, depth_units: str, include_points: bool) -> None:
+        if self.writer is not None:
+            self.writer.abort()
+        self.url = url
+        self.writer = ShardOutputWriter(root, shard, spec_hash=hash_, depth_units=depth_units,
+                                        include_points=include_points)
 
     def add(self, finished) -> dict:
         if isinstance(finished, dict):  # a failure row
@@ -176,10 +183,14 @@ class ShardCommitter:
         return {"ok": True, "frames": int(result.depths.shape[0])}
 
     def commit(self, extra: dict) -> dict:
-        return self.writer.commit(dict(extra, input_url=self.url))
+        manifest = self.writer.commit(dict(extra, input_url=self.url))
+        self.writer = None
+        return manifest
 
     def abort(self) -> None:
-        self.writer.abort()
+        if self.writer is not None:
+            self.writer.abort()
+            self.writer = None
 
 
 # ----------------------------------------------------------------------------- driver
@@ -318,6 +329,7 @@ class _Driver:
         self.busy_total = 0.0
         self.alive_total = 0.0
         self._inflight_calls: list[tuple[dict, object]] = []
+        self.idle_committers: list = []
         self._idle_polls = 0
         self.summary_live = {"clips": 0, "frames": 0}
 
@@ -393,6 +405,8 @@ class _Driver:
         finally:
             for rep in self.replicas:
                 self._retire(rep)
+            for committer in self.idle_committers + [r.committer for r in active if r.committer is not None]:
+                ray.kill(committer, no_restart=True)
             if bar is not None:
                 bar.close()
         self.summary.wall_s = time.perf_counter() - t0
@@ -410,9 +424,9 @@ class _Driver:
         run.clips = {}
         run.acked = 0
         run.commit_ref = None
-        run.committer = ShardCommitter.options(num_cpus=0).remote(
-            self.root, run.shard, run.url, self.hash, self.spec.depth_units, self.spec.products.points
-        )
+        run.committer = self.idle_committers.pop() if self.idle_committers else ShardCommitter.options(num_cpus=0).remote()
+        run.committer.begin.remote(self.root, run.shard, run.url, self.hash, self.spec.depth_units,
+                                   self.spec.products.points)
 
     def _clean_staging(self, shard: str) -> None:
         fs, path = fsspec.core.url_to_fs(join_url(self.root, "_staging"))
@@ -570,7 +584,8 @@ class _Driver:
                 self._emit("clip", shard=run.shard, key=task.key, ok=ack["ok"])
         if run.commit_ref is not None and run.commit_ref in ready:
             manifest = ray.get(run.commit_ref)
-            ray.kill(run.committer, no_restart=True)
+            self.idle_committers.append(run.committer)  # healthy: reuse it for the next shard
+            run.committer = None
             self.summary.shards_committed += 1
             self.summary.clips_ok += len(manifest["clips_ok"])
             self.summary.clips_failed += len(manifest["clips_failed"])
@@ -596,9 +611,11 @@ class _Driver:
         """Forget this attempt's work: its queued clips and its committer (staging removed on restart)."""
         self.ready = collections.deque(item for item in self.ready if item[0] is not run)
         try:
-            ray.kill(run.committer, no_restart=True)
+            if run.committer is not None:
+                ray.kill(run.committer, no_restart=True)
         except Exception:
             pass
+        run.committer = None
 
     def _attempt_failed(self, run: ShardRun, exc: BaseException) -> str:
         info = stages.describe_exception(exc)
