@@ -20,6 +20,7 @@ import json
 import os
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -190,7 +191,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         def e2e(latency: float, replicas: int, tag: str, inputs: str = shards, hw: tuple[int, int] = (H, W)):
             out = str(work / f"out-{tag}")
-            s = run_job(_spec(inputs, out, latency, replicas, *hw))
+            times: list[float] = []
+            s = run_job(_spec(inputs, out, latency, replicas, *hw),
+                        on_event=lambda kind, info: times.append(time.perf_counter()) if kind == "clip" else None)
+            # steady state: clips after the first one, over the time since the first clip finished
+            s.steady_fps = (len(times) - 1) * T / (times[-1] - times[0]) if len(times) > 1 else float("nan")
             stand_in_fps = T / (windows_per_clip * latency) * replicas
             cpu_s, frames = _cpu_stage_seconds(out)
             cpu_fps = args.num_cpus * frames / cpu_s if cpu_s else float("inf")
@@ -204,11 +209,13 @@ def run(args: argparse.Namespace) -> int:
                 "end_to_end_fps": round(s100.frames_per_s, 2),
                 "stand_in_fps": round(own100, 2),
                 "efficiency": round(s100.frames_per_s / own100, 3),
+                "steady_state_efficiency": round(s100.steady_fps / own100, 3),
                 "cpu_stage_fps": round(cpu100, 2),
                 "replica_busy_fraction": round(s100.replica_busy_fraction, 3),
             }
             print(f"(a) 100 ms/window, 1 replica: {s100.frames_per_s:.2f} frames/s end to end, stand-in alone "
-                  f"{own100:.2f} -> efficiency {s100.frames_per_s / own100:.3f} (goal >= 0.95)")
+                  f"{own100:.2f} -> efficiency {s100.frames_per_s / own100:.3f} (steady state "
+                  f"{s100.steady_fps / own100:.3f}) (goal >= 0.95)")
         if "a" not in args.skip:
             s20, own20, cpu20, _ = e2e(0.02, 1, "20ms-1")
             bound = min(own20, cpu20)
@@ -218,9 +225,11 @@ def run(args: argparse.Namespace) -> int:
                 "cpu_stage_fps": round(cpu20, 2),
                 "slowest_stage_fps": round(bound, 2),
                 "efficiency_vs_slowest": round(s20.frames_per_s / bound, 3),
+                "steady_state_efficiency_vs_slowest": round(s20.steady_fps / bound, 3),
             }
             print(f"(a) 20 ms/window: {s20.frames_per_s:.2f} frames/s; stand-in {own20:.2f}, CPU stages "
-                  f"{cpu20:.2f} -> efficiency vs slowest stage {s20.frames_per_s / bound:.3f} (goal >= 0.9)")
+                  f"{cpu20:.2f} -> efficiency vs slowest stage {s20.frames_per_s / bound:.3f} (steady state "
+                  f"{s20.steady_fps / bound:.3f}) (goal >= 0.9)")
         if "b" not in args.skip:
             s2, _, _, _ = e2e(0.1, 2, "100ms-2")
             ratio = s2.frames_per_s / s100.frames_per_s
@@ -232,7 +241,8 @@ def run(args: argparse.Namespace) -> int:
                 f"{H}x{W}": {"fps_1": round(s100.frames_per_s, 2), "fps_2": round(s2.frames_per_s, 2),
                              "speedup": round(ratio, 3)},
                 f"{sh}x{sw}": {"fps_1": round(l1.frames_per_s, 2), "fps_2": round(l2.frames_per_s, 2),
-                               "speedup": round(l2.frames_per_s / l1.frames_per_s, 3)},
+                               "speedup": round(l2.frames_per_s / l1.frames_per_s, 3),
+                               "steady_state_speedup": round(l2.steady_fps / l1.steady_fps, 3)},
             }
             print(f"(b) 2 replicas vs 1 at 100 ms/window: {H}x{W}: {s2.frames_per_s:.2f} vs {s100.frames_per_s:.2f} "
                   f"frames/s -> {ratio:.2f}x (CPU stages bound on {args.num_cpus} CPUs); {sh}x{sw}: "
