@@ -376,6 +376,7 @@ class _Driver:
             bar = tqdm(total=len(urls), initial=self.summary.shards_skipped, unit="shard", desc="egomono4d run")
         self.replicas = [self._new_replica() for _ in range(self.spec.resources.model_replicas)] if pending else []
         active: list[ShardRun] = []
+        self.active_runs = active  # visible to on_event hooks (tests, progress UIs)
         try:
             while pending or active:
                 while pending and self._may_start_shard(active):

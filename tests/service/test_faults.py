@@ -19,7 +19,7 @@ from egomono4d.io import open_output
 from egomono4d.io.shard_codec import add_tar_member, clip_members
 from jobs.spec import load_spec
 from service.runtime import run_job
-from tests.service.conftest import T, as_clip, render
+from tests.service.conftest import as_clip, render
 from tests.service.test_pipeline import assert_exactly_once, provided_spec
 
 pytestmark = [pytest.mark.ray]
@@ -44,7 +44,7 @@ def stand_in_spec(inputs: str, output: str, latency: float = 0.01, **over) -> di
 def test_poison_inputs(ray_cluster, synthetic_shards, tmp_path):
     import tarfile
 
-    folder, clips = synthetic_shards(2, 2)
+    folder, _clips = synthetic_shards(2, 2)
     inputs = tmp_path / "in"
     inputs.mkdir()
     good = (folder / "shard-000000.tar").read_bytes()
@@ -142,3 +142,42 @@ def test_killed_driver_then_rerun(ray_cluster, synthetic_shards, tmp_path):
     assert summary.shards_committed == 4 - committed_before
     assert_exactly_once(out_dir, clips)
     assert len(open_output(str(out_dir))) == 4
+
+
+def test_dead_committer_retries_shard_and_recycled_replicas(ray_cluster, synthetic_shards, tmp_path):
+    """A stage actor lost mid-shard fails that attempt: the shard is retried and commits once;
+    replicas recycled after every clip still serve every window."""
+    folder, clips = synthetic_shards(2, 2)
+    killed = []
+
+    def kill_committer(kind, info):
+        if kind == "clip" and not killed:
+            run = next(r for r in info["driver"].active_runs if r.committer is not None)
+            ray_cluster.kill(run.committer, no_restart=True)
+            killed.append(run.shard)
+
+    spec = load_spec(stand_in_spec(f"{folder}/*.tar", str(tmp_path / "out"),
+                                   resources={"cpus_per_replica": 0, "recycle_replica_after_clips": 1,
+                                              "max_clips_in_flight": 2}))
+    summary = run_job(spec, on_event=kill_committer)
+    assert killed and summary.shard_retries >= 1
+    assert summary.shards_committed == 2 and summary.shards_quarantined == 0 and summary.clips_ok == 4
+    assert_exactly_once(tmp_path / "out", clips)
+    manifest = json.loads((tmp_path / "out" / "manifests" / f"{killed[0]}.json").read_text())
+    assert manifest["attempt_number"] >= 2
+
+
+def test_repeated_failures_quarantine_with_traceback(ray_cluster, synthetic_shards, tmp_path):
+    folder, _ = synthetic_shards(2, 2)
+
+    def kill_always(kind, info):
+        if kind == "listed":
+            for r in info["driver"].active_runs:
+                if r.shard == info["shard"] and r.committer is not None:
+                    ray_cluster.kill(r.committer, no_restart=True)
+
+    spec = load_spec(stand_in_spec(f"{folder}/shard-000000.tar", str(tmp_path / "out")))
+    summary = run_job(spec, on_event=kill_always)
+    assert summary.shards_quarantined == 1 and summary.shards_committed == 0
+    (record,) = [json.loads(p.read_text()) for p in (tmp_path / "out" / "quarantine").iterdir()]
+    assert record["attempts"] == 2 and "Actor" in record["error"] and record["traceback"]
