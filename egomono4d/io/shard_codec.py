@@ -430,3 +430,65 @@ def read_shard(url: str, limits: ClipLimits = DEFAULT_LIMITS) -> Iterator[Clip |
         yield from iter_shard(f, limits, source=url)
     finally:
         f.close()
+
+
+# ----------------------------------------------------------------------------- random access (parallel decode)
+
+
+@dataclass(frozen=True)
+class SampleRef:
+    """Where one sample's members lie in a shard: (suffix, data offset, size) each, or the
+    structural error that already fails the clip. Small and picklable: a shard's listing is
+    read once, then each clip is read and decoded independently (in parallel)."""
+
+    key: str
+    members: tuple[tuple[str, int, int], ...]
+    error: str | None = None
+
+
+def list_shard(url: str) -> list[SampleRef]:
+    """The samples of a shard (headers only). Raises `ShardFormatError` (not a tar, truncated, missing)."""
+    import fsspec
+
+    try:
+        f = fsspec.open(url, "rb").open()
+    except FileNotFoundError as exc:
+        raise ShardFormatError(f"{url}: shard not found") from exc
+    try:
+        _tar, listings = list_samples(f, source=url)
+    finally:
+        f.close()
+    refs = []
+    for listing in listings:
+        error = listing.error
+        members = []
+        seen: set[str] = set()
+        for info in listing.members:
+            _, suffix = split_member_name(info.name)
+            if suffix in seen and error is None:
+                error = f"{info.name}: duplicate member"
+            seen.add(suffix)
+            members.append((suffix, int(info.offset_data), int(info.size)))
+        refs.append(SampleRef(listing.key, tuple(members), error))
+    return refs
+
+
+def load_sample(url: str, ref: SampleRef, limits: ClipLimits = DEFAULT_LIMITS) -> Clip:
+    """Read and decode one sample of a shard by its byte ranges. Raises `ClipValidationError`."""
+    import fsspec
+
+    if ref.error:
+        raise ClipValidationError(ref.error)
+    members: dict[str, bytes] = {}
+    with fsspec.open(url, "rb") as f:
+        for suffix, offset, size in ref.members:
+            if size > limits.max_member_bytes:
+                raise ClipValidationError(
+                    f"{ref.key}.{suffix}: {size} bytes exceeds max_member_bytes={limits.max_member_bytes}"
+                )
+            f.seek(offset)
+            data = f.read(size)
+            if len(data) != size:
+                raise ShardFormatError(f"{url}: truncated member {ref.key}.{suffix}")
+            members[suffix] = data
+    return decode_clip(ref.key, members, limits)
