@@ -148,3 +148,18 @@ def test_writer_refuses_duplicate_key_and_dotted_key(tmp_path):
             w.write(make_clip("a"))
         with pytest.raises(ValueError, match="contain no"):
             w.write(make_clip("a.b"))
+
+
+def test_random_access_listing_and_loading(tmp_path):
+    from egomono4d.io.shard_codec import ClipValidationError, list_shard, load_sample
+
+    a, b = _members("a"), _members("b")
+    write_members(tmp_path / "s.tar", a + b + [a[1]])  # a's frame 0 again, after b: not adjacent
+    refs = {r.key: r for r in list_shard(str(tmp_path / "s.tar"))}
+    assert refs["a"].error and "not adjacent" in refs["a"].error and refs["b"].error is None
+    clip = load_sample(str(tmp_path / "s.tar"), refs["b"])
+    assert clip.key == "b" and clip.frames.shape == (3, 24, 32, 3)
+    with pytest.raises(ClipValidationError, match="not adjacent"):
+        load_sample(str(tmp_path / "s.tar"), refs["a"])
+    with pytest.raises(ShardFormatError, match="not found"):
+        list_shard(str(tmp_path / "nope.tar"))
