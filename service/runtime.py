@@ -403,6 +403,10 @@ class _Driver:
                           [(x["index"], x["inflight"]) for x in self.replicas], flush=True)
                 self.metrics.set("fps", self.summary.frames_per_s)
                 self.metrics.set("queue", len(self.ready), stage="infer")
+                states = collections.Counter(t.state for r in active for t in r.clips.values())
+                self.metrics.set("queue", states["preparing"], stage="decode_correspond")
+                self.metrics.set("queue", states["finishing"], stage="finish_commit")
+                self.metrics.set("queue", sum(1 for r in active if r.commit_ref is not None), stage="commit")
         finally:
             for rep in self.replicas:
                 self._retire(rep)
@@ -445,7 +449,7 @@ class _Driver:
         return feeding < limit and len(active) < 4 * limit
 
     def _clips_in_flight(self, active: list[ShardRun]) -> int:
-        return sum(len(r.clips) - r.acked for r in active)
+        return sum(len(r.clips) for r in active)  # acked clips leave `clips`
 
 
 
@@ -562,6 +566,7 @@ class _Driver:
                 raise
             run.list_ref = None
             self._emit("listed", shard=run.shard, clips=len(run.refs))
+        acked_now = []
         for task in run.clips.values():
             if task.state == "preparing" and task.status_ref in ready:
                 status = ray.get(task.status_ref)
@@ -580,9 +585,12 @@ class _Driver:
                 task.state = "acked"
                 task.prepared_ref = task.ack_ref = None
                 run.acked += 1
+                acked_now.append(task.key)
                 self.summary_live["clips"] += 1
                 self.summary_live["frames"] += ack["frames"]
                 self._emit("clip", shard=run.shard, key=task.key, ok=ack["ok"])
+        for key in acked_now:  # done clips leave the attempt's table: per-poll work stays O(clips in flight)
+            del run.clips[key]
         if run.commit_ref is not None and run.commit_ref in ready:
             manifest = ray.get(run.commit_ref)
             self.idle_committers.append(run.committer)  # healthy: reuse it for the next shard
@@ -602,7 +610,7 @@ class _Driver:
             run.refs is not None
             and run.commit_ref is None
             and run.next_sample == len(run.refs)
-            and run.acked == len(run.clips)
+            and not run.clips
         ):
             extra = {"attempt_number": run.attempt, "wall_s": time.perf_counter() - run.started}
             run.commit_ref = run.committer.commit.remote(extra)
