@@ -24,6 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from egomono4d.model.dinov2 import LayerScale
+
 
 class MLP(nn.Module):
     def __init__(self, input_dim: int, expansion: int = 4, output_dim: int | None = None) -> None:
@@ -36,15 +38,6 @@ class MLP(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.proj2(self.act(self.proj1(self.norm(x))))
-
-
-class LayerScale(nn.Module):
-    def __init__(self, dim: int, init_values: float = 1.0) -> None:
-        super().__init__()
-        self.gamma = nn.Parameter(init_values * torch.ones(dim))
-
-    def forward(self, x: Tensor) -> Tensor:
-        return x * self.gamma
 
 
 class AttentionBlock(nn.Module):
