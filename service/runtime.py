@@ -396,11 +396,6 @@ class _Driver:
                         bar.set_postfix(clips=self.summary_live["clips"], quarantined=self.summary.shards_quarantined,
                                         fps=f"{fps:.1f}")
                 self.summary.wall_s = time.perf_counter() - t0
-                if os.environ.get("EGOMONO4D_DEBUG") and int(self.summary.wall_s * 2) % 20 == 0:
-                    print("DEBUG", [(r.shard, r.refs is not None, r.next_sample, r.acked,
-                                     {t.key: t.state for t in r.clips.values()}, r.commit_ref is not None)
-                                    for r in active], len(self.ready),
-                          [(x["index"], x["inflight"]) for x in self.replicas], flush=True)
                 self.metrics.set("fps", self.summary.frames_per_s)
                 self.metrics.set("queue", len(self.ready), stage="infer")
                 states = collections.Counter(t.state for r in active for t in r.clips.values())
