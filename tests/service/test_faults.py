@@ -181,3 +181,16 @@ def test_repeated_failures_quarantine_with_traceback(ray_cluster, synthetic_shar
     assert summary.shards_quarantined == 1 and summary.shards_committed == 0
     (record,) = [json.loads(p.read_text()) for p in (tmp_path / "out" / "quarantine").iterdir()]
     assert record["attempts"] == 2 and "Actor" in record["error"] and record["traceback"]
+
+
+def test_changed_spec_new_version_directory(ray_cluster, synthetic_shards, tmp_path):
+    folder, _ = synthetic_shards(2, 2)
+    out_dir = tmp_path / "out"
+    first = run_job(load_spec(stand_in_spec(f"{folder}/shard-000000.tar", str(out_dir))))
+    changed = stand_in_spec(f"{folder}/shard-000000.tar", str(out_dir), windows={"size": 5, "overlap": 2})
+    changed["output"]["on_spec_change"] = "new_version"
+    second = run_job(load_spec(changed))
+    assert second.spec_hash != first.spec_hash
+    assert second.output == f"{out_dir}/v-{second.spec_hash}" and second.shards_committed == 1
+    assert open_output(str(out_dir)).keys() == open_output(second.output).keys() == ["clip000_00", "clip000_01"]
+    assert open_output(second.output).clip("clip000_00").info["window_stop"][0] == 5
