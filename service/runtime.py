@@ -171,19 +171,30 @@ class ShardCommitter:
         if self.writer is not None:
             self.writer.abort()
         self.url = url
-        self.writer = ShardOutputWriter(root, shard, spec_hash=hash_, depth_units=depth_units,
-                                        include_points=include_points)
+        self.writer = None
+        try:
+            self.writer = ShardOutputWriter(root, shard, spec_hash=hash_, depth_units=depth_units,
+                                            include_points=include_points)
+            self.begin_error = None
+        except Exception as exc:  # e.g. an unwritable output: reported by the next add/commit
+            self.begin_error = f"cannot open the output files of {shard} under {root}: {type(exc).__name__}: {exc}"
+            raise
+
+    def _writer(self) -> ShardOutputWriter:
+        if self.writer is None:
+            raise RuntimeError(getattr(self, "begin_error", None) or "committer used before begin()")
+        return self.writer
 
     def add(self, finished) -> dict:
         if isinstance(finished, dict):  # a failure row
-            self.writer.add_failure(finished)
+            self._writer().add_failure(finished)
             return {"ok": False, "frames": 0}
         result, row = finished
-        self.writer.add_clip(result, row)
+        self._writer().add_clip(result, row)
         return {"ok": True, "frames": int(result.depths.shape[0])}
 
     def commit(self, extra: dict) -> dict:
-        manifest = self.writer.commit(dict(extra, input_url=self.url))
+        manifest = self._writer().commit(dict(extra, input_url=self.url))
         self.writer = None
         return manifest
 
