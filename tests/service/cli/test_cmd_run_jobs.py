@@ -44,9 +44,17 @@ def test_bad_spec_and_missing_inputs_exit_2(tmp_path, capsys):
     assert main(["run", spec, "--set", "novalue"]) == 2
 
 
-def test_jobs_commands_unreachable_cluster(tmp_path, capsys):
-    assert main(["status", "raysubmit_x", "--address", "http://127.0.0.1:9"]) == 2
-    assert "cannot reach the Ray Jobs API" in capsys.readouterr().err
+def test_jobs_commands_unreachable_cluster():
+    # in a subprocess: the Jobs client sets process-wide auth state that breaks later in-process clusters
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "service.cli.main", "status", "raysubmit_x", "--address", "http://127.0.0.1:9"],
+        cwd=Path(__file__).resolve().parents[3], capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2 and "cannot reach the Ray Jobs API" in proc.stderr
 
 
 def test_submit_entrypoint_is_the_cli():
