@@ -97,18 +97,12 @@ def fit_ground_truth(gt: GroundTruthClip, height: int, width: int) -> GroundTrut
     """GT depth / K at the output resolution (scale to cover, centre crop; depth nearest-neighbour)."""
     if gt.depth is None or gt.depth.shape[1:] == (height, width):
         return gt
-    import cv2
-
-    from egomono4d.export.loading import cover_crop_plan
-    from egomono4d.geometry import crop_intrinsics, resize_intrinsics
+    from egomono4d.io.preprocess import Preprocessing
 
     h, w = gt.depth.shape[1:]
-    cover, top, left = cover_crop_plan((h, w), (height, width))
-    depth = np.stack([cv2.resize(d, cover[::-1], interpolation=cv2.INTER_NEAREST)[top : top + height, left : left + width]
-                      for d in gt.depth])  # fmt: skip
-    K = None
-    if gt.intrinsics is not None:
-        K = crop_intrinsics(resize_intrinsics(torch.as_tensor(gt.intrinsics), (h, w), cover), top, left).numpy()
+    pre = Preprocessing.to_resolution((h, w), (height, width), "crop")
+    depth = np.stack([pre.depth(d) for d in gt.depth])
+    K = None if gt.intrinsics is None else pre.intrinsics(gt.intrinsics, (h, w))
     return GroundTruthClip(gt.key, gt.extrinsics, depth.astype(np.float32), K)
 
 

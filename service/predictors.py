@@ -49,6 +49,7 @@ class StandInPredictor:
             intrinsics=K,
             extrinsics=torch.eye(4).expand(B, F, 4, 4).clone(),
             weights=torch.full((1,), 0.5).expand(B, F - 1, H, W),
+            intrinsics_source="predicted" if K_pix is None else "supplied",
         )
         remaining = self.latency_s * B - (time.perf_counter() - start)
         if remaining > 0:
@@ -115,12 +116,14 @@ class NetworkPredictor:
         self.name = f"egomono4d-{spec.model.preset}"
 
     @torch.inference_mode()
-    def forward_window(self, videos, flows_forward, flows_backward, **_extras) -> WindowOutput:
+    def forward_window(self, videos, flows_forward, flows_backward, intrinsics=None, **_extras) -> WindowOutput:
+        """`intrinsics`: optional normalized K (B, F, 3, 3) or (B, 3, 3) — the clip's supplied camera,
+        used instead of the predicted one for unprojection and poses (`intrinsics_source="supplied"`)."""
         autocast = torch.autocast(
             device_type=self.device.split(":")[0], dtype=self.dtype, enabled=self.dtype != torch.float32
         )
         with autocast:
-            out = self.net.forward_window(videos, flows_forward, flows_backward)
+            out = self.net.forward_window(videos, flows_forward, flows_backward, intrinsics=intrinsics)
         return out.to(device="cpu", dtype=torch.float32)
 
 

@@ -32,7 +32,9 @@ class PreparedClip:
     """One clip at model resolution, ready for inference.
 
     frames (T, H, W, 3) uint8; depth (T, H, W) float32 metres | None; K_pixels (3, 3) pixels at
-    H×W | None (supplied); flows: `FlowResult` (pixels) | None; tracks2d: `Tracks2D` | None;
+    H×W | None (from the clip's JSON); intrinsics_source: "supplied" when K_pixels goes to the
+    predictor (spec `intrinsics.source`), else "predicted"; dynamic_supplied (T, H, W) bool | None
+    (the clip's `{key}.dynamic.npy` hand-object masks at H×W); flows: `FlowResult` (pixels) | None; tracks2d: `Tracks2D` | None;
     windows: [(start, stop)] of `plan_windows`.
     """
 
@@ -43,6 +45,8 @@ class PreparedClip:
     windows: list[tuple[int, int]]
     depth: np.ndarray | None = None
     K_pixels: np.ndarray | None = None
+    intrinsics_source: str = "predicted"
+    dynamic_supplied: np.ndarray | None = None
     flows: object | None = None
     tracks2d: object | None = None
     timings: dict = field(default_factory=dict)
@@ -67,7 +71,8 @@ class CompactWindows:
     """A clip's window outputs as numpy (shipped from a replica to the finish stage).
 
     depths (n, F, H, W) float32; intrinsics (n, F, 3, 3) normalized; extrinsics (n, F, 4, 4) c2w;
-    weights (n, F-1, H, W) float16. Surfaces are recomputed as unproject(depths, K)."""
+    weights (n, F-1, H, W) float16. Surfaces are recomputed as unproject(depths, K).
+    intrinsics_source: the windows' `WindowOutput.intrinsics_source` ("predicted" | "supplied")."""
 
     depths: np.ndarray
     intrinsics: np.ndarray
@@ -76,6 +81,7 @@ class CompactWindows:
     model: str
     checkpoint_hash: str
     infer_s: float = 0.0
+    intrinsics_source: str = "predicted"
 
 
 def limits_of(spec: ReconstructJob) -> ClipLimits:
@@ -86,21 +92,15 @@ def limits_of(spec: ReconstructJob) -> ClipLimits:
 
 
 def _preprocessing(spec: ReconstructJob, native_hw: tuple[int, int]):
-    from service.ingest.preprocess import Preprocessing
+    """`egomono4d.io.preprocess.Preprocessing` for the spec's `resolution` (one implementation)."""
+    from egomono4d.io.preprocess import Preprocessing
 
-    H, W = spec.resolution.height, spec.resolution.width
-    mode = spec.resolution.resize
-    if mode == "none":
-        if tuple(native_hw) != (H, W):
-            raise ClipStageError(
-                f"resolution.resize='none' but the clip is {native_hw[1]}x{native_hw[0]} (WxH), not {W}x{H}"
-            )
-        return Preprocessing(name="native")
-    if mode == "stretch":
-        return Preprocessing(name="reference", resize_hw=(H, W), crop_hw=(H, W))
-    scale = max(H / native_hw[0], W / native_hw[1])
-    cover = (max(H, round(native_hw[0] * scale)), max(W, round(native_hw[1] * scale)))
-    return Preprocessing(name="reference", resize_hw=cover, crop_hw=(H, W))
+    try:
+        return Preprocessing.to_resolution(
+            native_hw, (spec.resolution.height, spec.resolution.width), spec.resolution.resize
+        )
+    except ValueError as exc:
+        raise ClipStageError(f"resolution: {exc}") from exc
 
 
 def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) -> PreparedClip | ClipFailed:
@@ -126,6 +126,9 @@ def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) 
             K = pre.intrinsics(clip.metadata.intrinsics, native_hw)
         elif spec.intrinsics.source == "supplied":
             raise ClipStageError(f"intrinsics.source='supplied' but {clip.key}.json has no intrinsics")
+        dynamic = None
+        if clip.dynamic is not None:
+            dynamic = np.stack([pre.mask(m) for m in clip.dynamic])
         windows = plan_windows(clip.num_frames, spec.windows.size, spec.windows.overlap)
     except ClipStageError as exc:
         return ClipFailed(shard_id, ref.key, str(exc), clip.metadata)
@@ -137,6 +140,8 @@ def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) 
         windows=windows,
         depth=depth,
         K_pixels=K,
+        intrinsics_source=spec.intrinsics.source,
+        dynamic_supplied=dynamic,
         timings={"decode_s": time.perf_counter() - t0},
     )
 
@@ -194,7 +199,12 @@ def correspond_stage(spec: ReconstructJob, prepared: PreparedClip | ClipFailed) 
 
 
 def window_batch(prepared: PreparedClip, predictor_name: str):
-    """The clip's `WindowBatch` (egomono4d.reconstruction.make_windows) with the predictor's extras."""
+    """The clip's `WindowBatch` (egomono4d.reconstruction.make_windows) with the predictor's extras.
+
+    provided_depth: depths + pixel K + flow weights; stand_in: pixel K when the clip has one;
+    the network (`egomono4d-*`): `intrinsics` = the clip's normalized K (T, 3, 3) when
+    `prepared.intrinsics_source == "supplied"` (used for unprojection and poses)."""
+    from egomono4d.geometry import normalize_intrinsics
     from egomono4d.reconstruction import ProvidedDepthPredictor, make_windows
 
     T, H, W = prepared.frames.shape[:3]
@@ -210,6 +220,11 @@ def window_batch(prepared: PreparedClip, predictor_name: str):
         extras = ProvidedDepthPredictor.clip_extras(prepared.depth, prepared.K_pixels, weights)
     elif predictor_name == "stand_in" and prepared.K_pixels is not None:
         extras = {"intrinsics_pixels": np.broadcast_to(prepared.K_pixels, (T, 3, 3)).astype(np.float32)}
+    elif predictor_name.startswith("egomono4d") and prepared.intrinsics_source == "supplied":
+        if prepared.K_pixels is None:
+            raise ClipStageError(f"{prepared.key}: intrinsics.source='supplied' but the clip has no intrinsics")
+        K = normalize_intrinsics(torch.as_tensor(np.asarray(prepared.K_pixels, np.float64)), H, W)
+        extras = {"intrinsics": K.to(torch.float32).expand(T, 3, 3).contiguous()}
     return make_windows(prepared.frames, fwd, bwd, windows=prepared.windows, extras=extras)
 
 
@@ -260,6 +275,7 @@ def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> lis
                 model=predictor.name,
                 checkpoint_hash=predictor.checkpoint_hash,
                 infer_s=elapsed * len(c.windows) / total,
+                intrinsics_source=o.intrinsics_source,
             )
         )
     return compact
@@ -283,6 +299,7 @@ def _window_outputs(windows: CompactWindows) -> list:
                 intrinsics=K,
                 extrinsics=torch.from_numpy(windows.extrinsics[i : i + 1]),
                 weights=torch.from_numpy(windows.weights[i : i + 1].astype(np.float32)),
+                intrinsics_source=windows.intrinsics_source,
             )
         )
     return outs
@@ -308,14 +325,13 @@ def finish_stage(
     H, W = prepared.frames.shape[1:3]
     depths = _as_np(recon.depths).astype(np.float32)
     K_pix = _as_np(recon.intrinsics_pixels).astype(np.float64)
-    if spec.intrinsics.source == "supplied" and prepared.K_pixels is not None and spec.depth.source == "model":
-        K_pix = np.broadcast_to(prepared.K_pixels, K_pix.shape).copy()
     c2w = _as_np(recon.extrinsics).astype(np.float64)
     world = _as_np(recon.world_points).astype(np.float32)
     flying = _as_np(recon.flying).astype(bool)
     tracks = None
     if prepared.tracks2d is not None:
         tracks = lift_tracks(prepared, world, c2w, depths, flying)
+    dynamic, dynamic_source = dynamic_masks(prepared, depths, K_pix, c2w)
     result = ClipResult(
         key=prepared.key,
         depths=depths,
@@ -323,7 +339,7 @@ def finish_stage(
         intrinsics=K_pix,
         extrinsics=c2w,
         flying=flying,
-        dynamic=None,
+        dynamic=dynamic,
         world_points=world,
         tracks=tracks,
     )
@@ -341,7 +357,8 @@ def finish_stage(
         start_frame=prepared.metadata.start_frame,
         depth_source=spec.depth.source,
         depth_units=spec.depth_units,
-        intrinsics_source="supplied" if spec.depth.source == "provided" or spec.intrinsics.source == "supplied" else "predicted",
+        intrinsics_source=windows.intrinsics_source,
+        dynamic_source=dynamic_source,
         window_start=[int(s) for s, _ in prepared.windows],
         window_stop=[int(e) for _, e in prepared.windows],
         window_sim3=[w.matrix().reshape(16).tolist() for w in win],
@@ -353,6 +370,30 @@ def finish_stage(
         timings_json=json.dumps({k: round(v, 4) for k, v in timings.items()}),
     )
     return result, row
+
+
+def dynamic_masks(
+    prepared: PreparedClip, depths: np.ndarray, K_pixels: np.ndarray, c2w: np.ndarray
+) -> tuple[np.ndarray | None, str]:
+    """(T, H, W) bool dynamic masks of a stitched clip and how they were made (`clips.dynamic_source`).
+
+    Estimate: the measured flow's residual against the ego-motion flow implied by the stitched
+    z-depth (T, H, W), pixel K (T, 3, 3) and camera-to-world poses (T, 4, 4)
+    (`egomono4d.correspondence.flow_residual_dynamic_masks`). The clip's supplied
+    `{key}.dynamic.npy` masks take precedence frame by frame wherever they mark any pixel
+    (`merge_segmenter_masks`, rule "prefer_segmenter"): "supplied>flow_residual". Without flow
+    the supplied masks alone ("supplied"), else no mask (None, "none").
+    """
+    from egomono4d.correspondence import flow_residual_dynamic_masks, merge_segmenter_masks
+
+    supplied = prepared.dynamic_supplied
+    if prepared.flows is None:
+        return (None, "none") if supplied is None else (np.asarray(supplied, bool), "supplied")
+    estimated = flow_residual_dynamic_masks(prepared.flows, depths, K_pixels, c2w)
+    if supplied is None:
+        return estimated.dynamic, estimated.method
+    merged = merge_segmenter_masks(estimated, np.asarray(supplied, bool), rule="prefer_segmenter")
+    return merged.dynamic, f"supplied>{estimated.method}"
 
 
 def lift_tracks(prepared: PreparedClip, world: np.ndarray, c2w: np.ndarray, depths: np.ndarray,

@@ -36,24 +36,15 @@ def from_result(result, frames: np.ndarray | None = None) -> ReconstructedClip:
     )
 
 
-def cover_crop_plan(native_hw: tuple[int, int], out_hw: tuple[int, int]) -> tuple[tuple[int, int], int, int]:
-    """((cover_h, cover_w), top, left): resize (H, W) to cover `out_hw` keeping the aspect, then centre-crop."""
-    (h, w), (height, width) = native_hw, out_hw
-    scale = max(height / h, width / w)
-    cover = (max(height, round(h * scale)), max(width, round(w * scale)))
-    return cover, (cover[0] - height) // 2, (cover[1] - width) // 2
-
-
 def fit_frames(frames: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(T, h, w, 3) uint8 → (T, height, width, 3): scale to cover, centre crop (as the service's `crop` resize)."""
-    import cv2
+    """(T, h, w, 3) uint8 → (T, height, width, 3): scale to cover, centre crop (the service's `crop` resize,
+    `egomono4d.io.preprocess.Preprocessing.to_resolution`)."""
+    from egomono4d.io.preprocess import Preprocessing
 
     if frames.shape[1:3] == (height, width):
         return frames
-    (cover_h, cover_w), top, left = cover_crop_plan(frames.shape[1:3], (height, width))
-    out = [cv2.resize(f, (cover_w, cover_h), interpolation=cv2.INTER_AREA)[top : top + height, left : left + width]
-           for f in frames]  # fmt: skip
-    return np.ascontiguousarray(np.stack(out))
+    pre = Preprocessing.to_resolution(frames.shape[1:3], (height, width), "crop")
+    return np.ascontiguousarray(np.stack([pre.image(f) for f in frames]))
 
 
 def find_input_frames(shard_urls: Iterable[str], key: str) -> np.ndarray | None:

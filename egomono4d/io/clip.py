@@ -98,6 +98,7 @@ class Clip:
     metadata: `ClipMetadata` (pixel intrinsics optional).
     depth: optional (T, H, W) float32 z-depth in metres (RGB-D input).
     ground_truth: optional `GroundTruth` for evaluation.
+    dynamic: optional (T, H, W) bool externally supplied hand-object masks (True = dynamic).
     """
 
     key: str
@@ -105,6 +106,7 @@ class Clip:
     metadata: ClipMetadata
     depth: np.ndarray | None = None
     ground_truth: GroundTruth | None = None
+    dynamic: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyarrow as pa
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"  # 1.1: clips.dynamic_source
 TABLES = ("frames", "tracks3d", "clips")
 MANIFEST_DIR = "manifests"
 QUARANTINE_DIR = "quarantine"
@@ -86,6 +86,9 @@ CLIPS_SCHEMA = pa.schema(
         ("depth_source", pa.string()),  # "model" | "provided"
         ("depth_units", pa.string()),  # "metric" | "up_to_scale"
         ("intrinsics_source", pa.string()),  # "predicted" | "supplied"
+        # how the frames' dynamic_mask was made: "flow_residual" | "supplied>flow_residual" |
+        # "supplied" | "none" (no flow and no supplied masks: dynamic_mask is null)
+        ("dynamic_source", pa.string()),
         ("window_start", pa.list_(pa.int32())),
         ("window_stop", pa.list_(pa.int32())),
         ("window_sim3", pa.list_(pa.list_(pa.float64(), 16))),

@@ -5,6 +5,7 @@ One sample = one clip with a unique key. Members of a sample (docs/formats.md):
     {key}.mp4               frames as a video, or
     {key}.0000.jpg, ...     ordered image members (jpg/jpeg/png), indices 0..T-1
     {key}.depth.npy         optional (T, H, W) float32 z-depth in metres
+    {key}.dynamic.npy       optional (T, H, W) bool/uint8 (0/1) hand-object masks, True = dynamic
     {key}.gt.npz            optional ground truth: extrinsics (T,4,4) c2w, depth, intrinsics
 
 The reader does its own key-validated tar iteration (Ray Data's `read_webdataset` silently
@@ -33,7 +34,7 @@ from egomono4d.io.clip import Clip, ClipFailure, ClipLimits, ClipMetadata, ClipV
 IMAGE_EXTENSIONS = ("jpg", "jpeg", "png")
 VIDEO_EXTENSIONS = ("mp4",)
 _FRAME_RE = re.compile(r"^(\d+)\.(jpg|jpeg|png)$")
-KNOWN_SUFFIXES = ("json", "depth.npy", "gt.npz", *VIDEO_EXTENSIONS)
+KNOWN_SUFFIXES = ("json", "depth.npy", "dynamic.npy", "gt.npz", *VIDEO_EXTENSIONS)
 DEFAULT_LIMITS = ClipLimits()
 
 
@@ -104,6 +105,8 @@ def clip_members(clip: Clip, frame_format: str = "jpg", quality: int = 95) -> li
         raise ValueError(f"frame_format {frame_format!r}: expected one of jpg, jpeg, png, mp4")
     if clip.depth is not None:
         members.append((f"{clip.key}.depth.npy", _npy_bytes(np.asarray(clip.depth, dtype=np.float32))))
+    if clip.dynamic is not None:
+        members.append((f"{clip.key}.dynamic.npy", _npy_bytes(np.asarray(clip.dynamic, dtype=bool))))
     if clip.ground_truth is not None:
         gt = {k: np.asarray(v) for k, v in vars(clip.ground_truth).items() if v is not None}
         buf = io.BytesIO()
@@ -367,6 +370,10 @@ def decode_clip(key: str, members: dict[str, bytes], limits: ClipLimits = DEFAUL
         if np.isnan(depth).all():
             raise ClipValidationError(f"{key}.depth.npy: all values are NaN")
 
+    dynamic = None
+    if "dynamic.npy" in members:
+        dynamic = _load_dynamic_masks(members["dynamic.npy"], f"{key}.dynamic.npy", (T, H, W))
+
     gt = None
     if "gt.npz" in members:
         try:
@@ -384,7 +391,21 @@ def decode_clip(key: str, members: dict[str, bytes], limits: ClipLimits = DEFAUL
             raise ClipValidationError(f"{key}.gt.npz: depth shape {gt.depth.shape}, expected {(T, H, W)}")
         if gt.intrinsics is not None and gt.intrinsics.shape not in ((3, 3), (T, 3, 3)):
             raise ClipValidationError(f"{key}.gt.npz: intrinsics shape {gt.intrinsics.shape}, expected (3,3) or (T,3,3)")
-    return Clip(key=key, frames=frames, metadata=metadata, depth=depth, ground_truth=gt)
+    return Clip(key=key, frames=frames, metadata=metadata, depth=depth, ground_truth=gt, dynamic=dynamic)
+
+
+def _load_dynamic_masks(data: bytes, member: str, shape: tuple[int, int, int]) -> np.ndarray:
+    """`{key}.dynamic.npy`: (T, H, W) bool, or an integer array of 0/1 -> (T, H, W) bool."""
+    mask = _load_npy(data, member)
+    if mask.shape != shape:
+        raise ClipValidationError(f"{member}: shape {mask.shape} does not match frames (T,H,W)={shape}")
+    if mask.dtype == bool:
+        return mask
+    if not np.issubdtype(mask.dtype, np.integer):
+        raise ClipValidationError(f"{member}: dtype {mask.dtype} is not bool or uint8 (0/1)")
+    if mask.size and (mask.min() < 0 or mask.max() > 1):
+        raise ClipValidationError(f"{member}: values must be 0 or 1 (True = dynamic), found {mask.min()}..{mask.max()}")
+    return mask.astype(bool)
 
 
 def iter_shard(

@@ -1,9 +1,11 @@
 """Ingestion: frame folders and video files → clip shards in the service's input format.
 
 `discover` finds sequences, `make_shards` plans clips/shards deterministically and writes
-them with the io codec on Ray tasks; `Preprocessing` is the reference resize + crop.
+them with the io codec on Ray tasks; `Preprocessing` (re-exported from `egomono4d.io.preprocess`)
+is the reference resize + crop.
 """
 
+from egomono4d.io.preprocess import Preprocessing
 from service.ingest.make import (
     ClipPlan,
     IngestConfig,
@@ -15,7 +17,6 @@ from service.ingest.make import (
     plan_shards,
     read_index,
 )
-from service.ingest.preprocess import Preprocessing
 from service.ingest.sources import Sequence, UnreadableInput, discover, load_intrinsics
 
 __all__ = [

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.ingest.preprocess import Preprocessing
+from egomono4d.io.preprocess import Preprocessing
 from service.ingest.sources import Sequence, UnreadableInput, read_depth, read_image, read_video_frames
 
 INDEX_FILE = "index.json"
