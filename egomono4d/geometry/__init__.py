@@ -15,6 +15,7 @@ from .camera import (
     resize_intrinsics,
     unproject,
 )
+from .finite import all_finite
 from .flying import depth_gradient_magnitude, flying_pixel_mask
 from .sampling import sample_bilinear
 from .transforms import (
@@ -31,6 +32,7 @@ from .windows import plan_windows
 __all__ = [
     "RigidFit",
     "Sim3Fit",
+    "all_finite",
     "chain_relative_poses",
     "crop_intrinsics",
     "decompose_sim3",

@@ -5,6 +5,8 @@ Both solve `dst ≈ [s] R src + t` in the weighted least-squares sense, batched 
      (and are replaced by 0 so no NaN reaches the sums);
   2. normalized weights ŵ = w / Σw; centroids p̄ = Σ ŵ src, q̄ = Σ ŵ dst;
   3. cross-covariance C = Σ ŵ (dst − q̄)(src − p̄)ᵀ; SVD C = U S Vᵀ;
+     (computed in one pass as weighted moments of points shifted by their largest-weight point:
+     C = E_ŵ[q′ p′ᵀ] − q̄′ p̄′ᵀ, exact in real arithmetic, round-off like the centered form);
   4. R = U diag(1, 1, sign(det U · det Vᵀ)) Vᵀ (determinant fix; sign 0 → +1);
   5. (Umeyama) s = trace(diag(S) D) / Σ ŵ |src − p̄|²;   t = q̄ − s R p̄.
 
@@ -38,6 +40,7 @@ import torch
 from torch import Tensor
 
 from .camera import _broadcast_shapes, _linalg_dtype
+from .finite import all_finite
 from .transforms import make_transform
 
 __all__ = ["RigidFit", "Sim3Fit", "weighted_procrustes", "weighted_umeyama"]
@@ -101,8 +104,8 @@ def _prepare(src: Tensor, dst: Tensor, weights: Tensor | None) -> tuple[Tensor, 
     src = src.expand(*batch, n, 3)
     dst = dst.expand(*batch, n, 3)
     weights = weights.expand(*batch, n)
-    finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1) & torch.isfinite(weights)
-    if not bool(finite.all()):
+    if not all_finite(src, dst, weights):  # one reduction per input; the mask only when something is not finite
+        finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1) & torch.isfinite(weights)
         zero = torch.zeros((), dtype=dtype, device=src.device)
         src = torch.where(finite[..., None], src, zero)
         dst = torch.where(finite[..., None], dst, zero)
@@ -113,20 +116,30 @@ def _prepare(src: Tensor, dst: Tensor, weights: Tensor | None) -> tuple[Tensor, 
 def _fit_core(src: Tensor, dst: Tensor, weights: Tensor) -> _Core:
     dtype = src.dtype
     eps = torch.finfo(dtype).eps
-    total = weights.sum(-1)
     count = (weights > 0).sum(-1)
+    # All weighted moments from one matmul over the points: A = [p − c, q − c', 1] (..., N, 7), M = Aᵀ diag(w) A.
+    # The shift (c, c') is the point pair of largest weight (detached: the fit is exactly shift-invariant);
+    # it keeps the uncentered moments free of cancellation (points are within the data's spread of it).
+    with torch.no_grad():
+        anchor = weights.argmax(-1)[..., None, None].expand(*weights.shape[:-1], 1, 3)
+        src_shift = src.gather(-2, anchor)  # (..., 1, 3)
+        dst_shift = dst.gather(-2, anchor)
+    stacked = torch.cat([src - src_shift, dst - dst_shift, torch.ones_like(src[..., :1])], dim=-1)
+    moments = (stacked * weights[..., None]).transpose(-1, -2) @ stacked  # (..., 7, 7)
+    total = moments[..., 6, 6]
     underdetermined = (count < 3) | ~(total > 0)
-    w = weights / torch.where(underdetermined, torch.ones_like(total), total)[..., None]
-    src_centroid = (w[..., None] * src).sum(-2)
-    dst_centroid = (w[..., None] * dst).sum(-2)
-    src_c = src - src_centroid[..., None, :]
-    dst_c = dst - dst_centroid[..., None, :]
-    covariance = torch.einsum("...n,...ni,...nj->...ij", w, dst_c, src_c)
-    src_variance = (w * (src_c * src_c).sum(-1)).sum(-1)
+    norm = moments / torch.where(underdetermined, torch.ones_like(total), total)[..., None, None]
+    src_mean, dst_mean = norm[..., 0:3, 6], norm[..., 3:6, 6]  # shifted centroids
+    src_centroid = src_mean + src_shift[..., 0, :]
+    dst_centroid = dst_mean + dst_shift[..., 0, :]
+    covariance = norm[..., 3:6, 0:3] - dst_mean[..., :, None] * src_mean[..., None, :]  # Σ ŵ (q − q̄)(p − p̄)ᵀ
+    src_variance = (torch.diagonal(norm[..., 0:3, 0:3], dim1=-2, dim2=-1).sum(-1) - (src_mean * src_mean).sum(-1))
+    src_variance = src_variance.clamp_min(0)
+    dst_variance = (torch.diagonal(norm[..., 3:6, 3:6], dim1=-2, dim2=-1).sum(-1) - (dst_mean * dst_mean).sum(-1))
 
     with torch.no_grad():
         singular_nograd = torch.linalg.svdvals(covariance)
-        spread = torch.sqrt(src_variance * (w * (dst_c * dst_c).sum(-1)).sum(-1))
+        spread = torch.sqrt(src_variance * dst_variance.clamp_min(0))
         coincident = ~underdetermined & ~(singular_nograd[..., 0] > 1e3 * eps * spread)
         collinear = ~underdetermined & ~coincident & ~(singular_nograd[..., 1] > 1e3 * eps * singular_nograd[..., 0])
 

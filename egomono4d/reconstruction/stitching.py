@@ -50,6 +50,7 @@ import torch
 from torch import Tensor
 
 from egomono4d.geometry import (
+    all_finite,
     decompose_sim3,
     denormalize_intrinsics,
     flying_pixel_mask,
@@ -124,17 +125,21 @@ def validate_windows(windows: Sequence[tuple[int, int]], num_frames: int | None 
 
 
 def scene_extent(points: Tensor, mask: Tensor | None = None) -> float:
-    """Diagonal of the 1%–99% per-axis quantile box of points (..., 3) (finite, mask True); 0 if none."""
+    """Diagonal of the 1%–99% per-axis quantile box of points (..., 3) (finite, mask True); 0 if none.
+
+    Above `_MAX_QUANTILE_POINTS` kept points, every ceil(n / max)-th kept point (in memory order) is used.
+    """
     flat = points.reshape(-1, 3)
-    keep = torch.isfinite(flat).all(-1)
-    if mask is not None:
-        keep &= mask.reshape(-1)
-    flat = flat[keep]
-    if flat.shape[0] == 0:
+    keep = mask.reshape(-1) if mask is not None else None
+    if not all_finite(flat):
+        finite = torch.isfinite(flat).all(-1)
+        keep = finite if keep is None else keep & finite
+    index = keep.nonzero().squeeze(-1) if keep is not None else None
+    count = flat.shape[0] if index is None else index.shape[0]
+    if count == 0:
         return 0.0
-    if flat.shape[0] > _MAX_QUANTILE_POINTS:
-        step = -(-flat.shape[0] // _MAX_QUANTILE_POINTS)
-        flat = flat[::step]
+    step = -(-count // _MAX_QUANTILE_POINTS) if count > _MAX_QUANTILE_POINTS else 1
+    flat = flat[::step] if index is None else flat[index[::step]]
     levels = torch.tensor([0.01, 0.99], dtype=torch.float64, device=flat.device)
     q = torch.quantile(flat.to(torch.float64), levels, dim=0)
     return float(torch.linalg.norm(q[1] - q[0]))
@@ -246,13 +251,17 @@ def stitch_windows(
             shared = slice(start, start + overlap)
             src = local_points[:overlap].reshape(-1, 3)
             dst = world_t[shared].reshape(-1, 3)
-            finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1)
             weight = (conf_t[shared] * ~(fly_t[shared] | fly[:overlap])).reshape(-1)
-            weight = torch.where(finite & torch.isfinite(weight), weight, torch.zeros_like(weight))
+            finite = None  # None: every point is finite (the common case, one reduction per tensor)
+            if not all_finite(src, dst):
+                finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1)
+            if finite is not None or not all_finite(weight):
+                usable = torch.isfinite(weight) if finite is None else finite & torch.isfinite(weight)
+                weight = torch.where(usable, weight, torch.zeros_like(weight))
             fit = weighted_umeyama(src, dst, weight)
             fit_valid = bool(fit.valid)  # False also when the uniform retry below succeeds: flagged
             if not fit_valid:
-                weight = finite.to(dtype)
+                weight = torch.ones_like(weight) if finite is None else finite.to(dtype)
                 fit = weighted_umeyama(src, dst, weight)
             sim = fit.matrix.to(f64)
             err = ((transform_points(fit.matrix, src) - dst) ** 2).sum(-1)

@@ -96,3 +96,17 @@ def test_reconstruct_clip_rejects_non_overlapping_plan():
     extras = ProvidedDepthPredictor.clip_extras(np.full((8, H, W), 2.0), K.numpy())
     with pytest.raises(ValueError, match="does not overlap"):
         reconstruct_clip(frames, ProvidedDepthPredictor(), flows=(flows, flows), extras=extras, window=4, overlap=0)
+
+
+def test_scene_extent_skips_non_finite_and_masked_points():
+    from egomono4d.reconstruction.stitching import scene_extent
+
+    grid = torch.stack(torch.meshgrid(*[torch.linspace(0, 1, 21)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    clean = scene_extent(grid)
+    q = torch.quantile(grid.double(), torch.tensor([0.01, 0.99], dtype=torch.float64), dim=0)
+    assert abs(clean - float(torch.linalg.norm(q[1] - q[0]))) < 1e-9 and clean > 1.5
+    dirty = torch.cat([grid, torch.tensor([[float("nan"), 0, 0], [float("inf"), 5, 5], [1e9, 1e9, 1e9]])])
+    mask = torch.ones(dirty.shape[0], dtype=torch.bool)
+    mask[-1] = False  # masked out; the two non-finite rows are dropped by the finiteness test
+    assert abs(scene_extent(dirty, mask) - clean) < 1e-6
+    assert scene_extent(torch.full((4, 3), float("nan"))) == 0.0

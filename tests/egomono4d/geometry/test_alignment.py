@@ -193,3 +193,36 @@ def test_low_precision_inputs_are_fitted_in_float32():
     assert (fit.rotation.double() - R).abs().max() < 5e-2  # bfloat16 has ~3 significant digits
     sim = weighted_umeyama(src.half(), dst.half())
     assert sim.scale.dtype == torch.float32 and torch.isfinite(sim.matrix).all()
+
+
+def test_all_finite_fast_path_and_exact_fallback():
+    from egomono4d.geometry import all_finite
+
+    x = torch.randn(100, 3)
+    assert all_finite(x, x.double(), torch.zeros(0), torch.ones(3, dtype=torch.int64))
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        y = x.clone()
+        y[17, 2] = bad
+        assert not all_finite(x, y)
+    big = torch.full((10,), 3e38)  # finite elements whose float32 sum overflows: the exact test decides
+    assert bool(torch.isinf(big.sum())) and all_finite(big)
+
+
+@pytest.mark.parametrize("fitter", [weighted_procrustes, weighted_umeyama])
+def test_fit_far_from_origin_float32_matches_float64(fitter):
+    """Points 1000 units from the origin with unit spread: the shifted-moment sums do not cancel in float32."""
+    src, dst, w, R, _ = _problem(seed=7, n=2000)
+    src, dst = src + 1000.0, dst - 1000.0
+    exact = fitter(src, dst, w)
+    single = fitter(src.float(), dst.float(), w.float())
+    assert single.valid and exact.valid
+    assert (single.rotation.double() - exact.rotation).abs().max() < 1e-4
+    assert (single.rotation.double() - R).abs().max() < 1e-4
+
+
+def test_fit_shift_point_is_a_weighted_point():
+    """Zero-weight points far away (e.g. masked outliers) do not become the moment shift."""
+    src, dst, w, R, _ = _problem(seed=8, n=200)
+    src[0], dst[0], w[0] = 1e6, -1e6, 0.0
+    fit = weighted_procrustes(src.float(), dst.float(), w.float())
+    assert fit.valid and (fit.rotation.double() - R).abs().max() < 1e-4
