@@ -163,3 +163,33 @@ def test_random_access_listing_and_loading(tmp_path):
         load_sample(str(tmp_path / "s.tar"), refs["a"])
     with pytest.raises(ShardFormatError, match="not found"):
         list_shard(str(tmp_path / "nope.tar"))
+
+
+def _npy(array) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array)
+    return buf.getvalue()
+
+
+def test_dynamic_mask_member_round_trip_and_validation(tmp_path):
+    clip = make_clip("m")
+    mask = np.zeros((3, 24, 32), bool)
+    mask[1, 2:5, 3:9] = True
+    clip.dynamic = mask
+    with ClipShardWriter(str(tmp_path / "ok.tar"), frame_format="png") as w:
+        w.write(clip)
+    (back,) = read_all(tmp_path / "ok.tar")
+    assert back.dynamic.dtype == bool
+    np.testing.assert_array_equal(back.dynamic, mask)
+    # uint8 0/1 is accepted as bool
+    write_members(tmp_path / "u8.tar", [*_members("k"), ("k.dynamic.npy", _npy(mask.astype(np.uint8)))])
+    (back,) = read_all(tmp_path / "u8.tar")
+    np.testing.assert_array_equal(back.dynamic, mask)
+    for name, bad, reason in [
+        ("shape", np.zeros((3, 24, 31), bool), "k.dynamic.npy: shape (3, 24, 31) does not match frames"),
+        ("dtype", np.zeros((3, 24, 32), np.float32), "k.dynamic.npy: dtype float32 is not bool or uint8"),
+        ("values", np.full((3, 24, 32), 2, np.uint8), "k.dynamic.npy: values must be 0 or 1"),
+    ]:
+        write_members(tmp_path / f"{name}.tar", [*_members("k"), ("k.dynamic.npy", _npy(bad))])
+        (fail,) = read_all(tmp_path / f"{name}.tar")
+        assert reason in fail.reason, (name, fail.reason)
