@@ -153,9 +153,11 @@ def rigid_flow(depth, intrinsics, extrinsics) -> tuple[np.ndarray, np.ndarray, n
     camera-to-world. Returns (forward, backward) (T-1, H, W, 2) pixels and their validity
     (T-1, H, W) bool (finite depth > 0, in front of the other camera). numpy in, numpy out.
     """
-    depth_t = torch.as_tensor(np.asarray(depth), dtype=torch.float64)
-    k = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float64)
-    poses = torch.as_tensor(np.asarray(extrinsics), dtype=torch.float64)
+    # Points and projections in float32 (pixel error ~1e-4 px at these sizes); the relative
+    # poses are formed in float64 so long camera paths do not lose precision.
+    depth_t = torch.tensor(np.asarray(depth), dtype=torch.float32)
+    k = torch.tensor(np.asarray(intrinsics), dtype=torch.float32)
+    poses = torch.tensor(np.asarray(extrinsics), dtype=torch.float64)
     t, h, w = depth_t.shape
     if k.ndim == 2:
         k = k.expand(t, 3, 3)
@@ -164,15 +166,15 @@ def rigid_flow(depth, intrinsics, extrinsics) -> tuple[np.ndarray, np.ndarray, n
             f"rigid_flow: depth {tuple(depth_t.shape)} needs extrinsics (T, 4, 4) and intrinsics (3, 3) or (T, 3, 3), "
             f"got {tuple(poses.shape)} and {tuple(k.shape)}"
         )
-    grid = geometry.pixel_grid(h, w, normalized=False, dtype=torch.float64)
+    grid = geometry.pixel_grid(h, w, normalized=False, dtype=torch.float32)
     points = geometry.unproject(depth_t, k, normalized=False)  # (T, H, W, 3) camera space
 
     def move(src: slice, dst: slice) -> tuple[np.ndarray, np.ndarray]:
-        relative = geometry.relative_pose(poses[dst], poses[src])  # camera src -> camera dst
+        relative = geometry.relative_pose(poses[dst], poses[src]).float()  # camera src -> camera dst
         moved = geometry.transform_points(relative, points[src].reshape(-1, h * w, 3)).reshape(-1, h, w, 3)
         xy, z = geometry.project(moved, k[dst], normalized=False)
         ok = (z > 1e-6) & torch.isfinite(xy).all(-1) & (depth_t[src] > 0)
-        return (xy - grid).float().numpy(), ok.numpy()
+        return (xy - grid).numpy(), ok.numpy()
 
     forward, forward_ok = move(slice(0, t - 1), slice(1, t))
     backward, backward_ok = move(slice(1, t), slice(0, t - 1))
