@@ -5,8 +5,6 @@ Both solve `dst ≈ [s] R src + t` in the weighted least-squares sense, batched 
      (and are replaced by 0 so no NaN reaches the sums);
   2. normalized weights ŵ = w / Σw; centroids p̄ = Σ ŵ src, q̄ = Σ ŵ dst;
   3. cross-covariance C = Σ ŵ (dst − q̄)(src − p̄)ᵀ; SVD C = U S Vᵀ;
-     (computed in one pass as weighted moments of points shifted by their largest-weight point:
-     C = E_ŵ[q′ p′ᵀ] − q̄′ p̄′ᵀ, exact in real arithmetic, round-off like the centered form);
   4. R = U diag(1, 1, sign(det U · det Vᵀ)) Vᵀ (determinant fix; sign 0 → +1);
   5. (Umeyama) s = trace(diag(S) D) / Σ ŵ |src − p̄|²;   t = q̄ − s R p̄.
 
@@ -116,26 +114,28 @@ def _prepare(src: Tensor, dst: Tensor, weights: Tensor | None) -> tuple[Tensor, 
 def _fit_core(src: Tensor, dst: Tensor, weights: Tensor) -> _Core:
     dtype = src.dtype
     eps = torch.finfo(dtype).eps
-    count = (weights > 0).sum(-1)
-    # All weighted moments from one matmul over the points: A = [p − c, q − c', 1] (..., N, 7), M = Aᵀ diag(w) A.
-    # The shift (c, c') is the point pair of largest weight (detached: the fit is exactly shift-invariant);
-    # it keeps the uncentered moments free of cancellation (points are within the data's spread of it).
-    with torch.no_grad():
-        anchor = weights.argmax(-1)[..., None, None].expand(*weights.shape[:-1], 1, 3)
-        src_shift = src.gather(-2, anchor)  # (..., 1, 3)
-        dst_shift = dst.gather(-2, anchor)
-    stacked = torch.cat([src - src_shift, dst - dst_shift, torch.ones_like(src[..., :1])], dim=-1)
-    moments = (stacked * weights[..., None]).transpose(-1, -2) @ stacked  # (..., 7, 7)
-    total = moments[..., 6, 6]
+    count = torch.count_nonzero(weights, dim=-1)  # weights are ≥ 0 here
+    total = weights.sum(-1)
     underdetermined = (count < 3) | ~(total > 0)
-    norm = moments / torch.where(underdetermined, torch.ones_like(total), total)[..., None, None]
-    src_mean, dst_mean = norm[..., 0:3, 6], norm[..., 3:6, 6]  # shifted centroids
-    src_centroid = src_mean + src_shift[..., 0, :]
-    dst_centroid = dst_mean + dst_shift[..., 0, :]
-    covariance = norm[..., 3:6, 0:3] - dst_mean[..., :, None] * src_mean[..., None, :]  # Σ ŵ (q − q̄)(p − p̄)ᵀ
-    src_variance = (torch.diagonal(norm[..., 0:3, 0:3], dim1=-2, dim2=-1).sum(-1) - (src_mean * src_mean).sum(-1))
-    src_variance = src_variance.clamp_min(0)
-    dst_variance = (torch.diagonal(norm[..., 3:6, 3:6], dim1=-2, dim2=-1).sum(-1) - (dst_mean * dst_mean).sum(-1))
+    w = weights / torch.where(underdetermined, torch.ones_like(total), total)[..., None]
+    # Weighted sums over the points as (1 × N) @ (N × 3) and (3 × N) @ (N × 3) matmuls (one pass each).
+    # Matmuls accumulate in the input precision, so the points are first centred on a rough centroid c
+    # (detached: everything below is exactly invariant to c) and the exact centroid is c + Σ ŵ (p − c).
+    with torch.no_grad():
+        src_rough = (w[..., None, :] @ src).detach()  # (..., 1, 3)
+        dst_rough = (w[..., None, :] @ dst).detach()
+    src_c = src - src_rough
+    dst_c = dst - dst_rough
+    src_mean = (w[..., None, :] @ src_c)[..., 0, :]  # ≈ 0: centroid offset from c
+    dst_mean = (w[..., None, :] @ dst_c)[..., 0, :]
+    src_centroid = src_rough[..., 0, :] + src_mean
+    dst_centroid = dst_rough[..., 0, :] + dst_mean
+    weighted_dst = dst_c * w[..., None]
+    covariance = weighted_dst.transpose(-1, -2) @ src_c - dst_mean[..., :, None] * src_mean[..., None, :]
+    src_variance = torch.diagonal((src_c * w[..., None]).transpose(-1, -2) @ src_c, dim1=-2, dim2=-1).sum(-1)
+    src_variance = (src_variance - (src_mean * src_mean).sum(-1)).clamp_min(0)
+    dst_variance = torch.diagonal(weighted_dst.transpose(-1, -2) @ dst_c, dim1=-2, dim2=-1).sum(-1)
+    dst_variance = dst_variance - (dst_mean * dst_mean).sum(-1)
 
     with torch.no_grad():
         singular_nograd = torch.linalg.svdvals(covariance)

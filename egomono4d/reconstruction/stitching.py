@@ -67,6 +67,7 @@ from .types import ClipReconstruction, WindowAlignment
 __all__ = ["StitchConfig", "scene_extent", "stitch_windows", "validate_windows"]
 
 _MAX_QUANTILE_POINTS = 200_000
+_RESOLVE_CHUNK_POINTS = 1 << 18  # points per batch of the final per-frame pose fits (cache-sized)
 
 
 @dataclass(frozen=True)
@@ -140,9 +141,17 @@ def scene_extent(points: Tensor, mask: Tensor | None = None) -> float:
         return 0.0
     step = -(-count // _MAX_QUANTILE_POINTS) if count > _MAX_QUANTILE_POINTS else 1
     flat = flat[::step] if index is None else flat[index[::step]]
-    levels = torch.tensor([0.01, 0.99], dtype=torch.float64, device=flat.device)
-    q = torch.quantile(flat.to(torch.float64), levels, dim=0)
-    return float(torch.linalg.norm(q[1] - q[0]))
+    flat = flat.to(torch.float64)
+    return float(torch.linalg.norm(_quantile(flat, 0.99) - _quantile(flat, 0.01)))
+
+
+def _quantile(values: Tensor, level: float) -> Tensor:
+    """torch.quantile(values, level, dim=0) ('linear' interpolation) by selection instead of a full sort."""
+    position = level * (values.shape[0] - 1)
+    low, high = int(position // 1), -int(-position // 1)
+    v_low = torch.kthvalue(values, low + 1, dim=0).values
+    v_high = v_low if high == low else torch.kthvalue(values, high + 1, dim=0).values
+    return torch.lerp(v_low, v_high, position - low)
 
 
 def _split(window_outputs: WindowOutput | Sequence[WindowOutput]) -> list[WindowOutput]:
@@ -292,11 +301,18 @@ def stitch_windows(
         )
 
     if config.resolve_poses:
-        cam = unproject(depth_t, k_norm.to(dtype), normalized=True).reshape(total, -1, 3)
-        fit = weighted_procrustes(cam, world_t.reshape(total, -1, 3), (~fly_t).reshape(total, -1).to(dtype))
-        keep = ~fit.valid
+        # per-frame fits, a few frames at a time so each fit's passes over the points stay in cache
+        step = max(1, _RESOLVE_CHUNK_POINTS // (height * width))
+        resolved, valid = [], []
+        for first in range(0, total, step):
+            chunk = slice(first, first + step)
+            cam = unproject(depth_t[chunk], k_norm[chunk].to(dtype), normalized=True).flatten(1, 2)
+            fit = weighted_procrustes(cam, world_t[chunk].flatten(1, 2), (~fly_t[chunk]).flatten(1).to(dtype))
+            resolved.append(fit.matrix.to(f64))
+            valid.append(fit.valid)
+        keep = ~torch.cat(valid)
         keep[0] = True  # frame 0 defines the world frame: its pose stays the window's (identity)
-        pose_t = torch.where(keep[:, None, None], pose_t, fit.matrix.to(f64))
+        pose_t = torch.where(keep[:, None, None], pose_t, torch.cat(resolved))
 
     extent = scene_extent(world_t, ~fly_t)
     relative = [r["residual"] / extent if extent > 0 else 0.0 for r in records]

@@ -110,3 +110,6 @@ def test_scene_extent_skips_non_finite_and_masked_points():
     mask[-1] = False  # masked out; the two non-finite rows are dropped by the finiteness test
     assert abs(scene_extent(dirty, mask) - clean) < 1e-6
     assert scene_extent(torch.full((4, 3), float("nan"))) == 0.0
+    cloud = torch.randn(5001, 3, dtype=torch.float64) * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    q = torch.quantile(cloud, torch.tensor([0.01, 0.99], dtype=torch.float64), dim=0)  # selection == full sort
+    assert abs(scene_extent(cloud) - float(torch.linalg.norm(q[1] - q[0]))) < 1e-12

@@ -210,7 +210,7 @@ def test_all_finite_fast_path_and_exact_fallback():
 
 @pytest.mark.parametrize("fitter", [weighted_procrustes, weighted_umeyama])
 def test_fit_far_from_origin_float32_matches_float64(fitter):
-    """Points 1000 units from the origin with unit spread: the shifted-moment sums do not cancel in float32."""
+    """Points 1000 units from the origin with unit spread: centered sums do not cancel in float32."""
     src, dst, w, R, _ = _problem(seed=7, n=2000)
     src, dst = src + 1000.0, dst - 1000.0
     exact = fitter(src, dst, w)
@@ -220,8 +220,8 @@ def test_fit_far_from_origin_float32_matches_float64(fitter):
     assert (single.rotation.double() - R).abs().max() < 1e-4
 
 
-def test_fit_shift_point_is_a_weighted_point():
-    """Zero-weight points far away (e.g. masked outliers) do not become the moment shift."""
+def test_fit_ignores_far_zero_weight_points_in_float32():
+    """Zero-weight points far away (e.g. masked outliers) do not disturb the float32 sums."""
     src, dst, w, R, _ = _problem(seed=8, n=200)
     src[0], dst[0], w[0] = 1e6, -1e6, 0.0
     fit = weighted_procrustes(src.float(), dst.float(), w.float())
