@@ -39,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d"], help="figures to skip")
     parser.add_argument("--workdir", default=None, help="where shards/outputs go (default: a temp dir)")
     parser.add_argument("--json", default=None, help="also write the figures as JSON here")
+    parser.add_argument("--cold", action="store_true",
+                        help="start the model replicas inside each measured job (default: warm replicas from a "
+                             "WarmPool, started before the measured window, as a long-running service keeps them)")
 
 
 def _frames(T: int, H: int, W: int, seed: int) -> np.ndarray:
@@ -180,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
     import ray
 
     from egomono4d.geometry import plan_windows
-    from service.runtime import run_job
+    from service.runtime import WarmPool, run_job
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="egomono4d-bench-"))
     H, W, T = args.height, args.width, args.frames
@@ -188,11 +191,15 @@ def run(args: argparse.Namespace) -> int:
     shards = make_shards(work / "shards", args.shards, args.clips_per_shard, T, H, W)
     windows_per_clip = len(plan_windows(T, 4, 1))
     ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
+    pool = WarmPool()  # replicas outlive a job (a long-running service): start-up is paid before the window
     try:
         def e2e(latency: float, replicas: int, tag: str, inputs: str = shards, hw: tuple[int, int] = (H, W)):
             out = str(work / f"out-{tag}")
             times: list[float] = []
-            s = run_job(_spec(inputs, out, latency, replicas, *hw),
+            spec = _spec(inputs, out, latency, replicas, *hw)
+            if not args.cold:
+                pool.warm(spec)
+            s = run_job(spec, warm_pool=None if args.cold else pool,
                         on_event=lambda kind, info: times.append(time.perf_counter()) if kind == "clip" else None)
             # steady state: clips after the first one, over the time since the first clip finished
             s.steady_fps = (len(times) - 1) * T / (times[-1] - times[0]) if len(times) > 1 else float("nan")
@@ -277,6 +284,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"(d) output bytes per frame at {H}x{W} without points: {total / 1e6:.3f} MB "
                   f"(frames {per_table['frames'] / 1e6:.3f}, tracks3d {per_table['tracks3d'] / 1e6:.4f}) (goal <= 0.35)")
     finally:
+        pool.shutdown()
         ray.shutdown()
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2))

@@ -114,21 +114,86 @@ def _record_latency(stage: str, seconds: float) -> None:
         pass
 
 
+class _ForwardOrder:
+    """Replica calls forward in arrival order: call k's forwards wait until every earlier call has made
+    all its forwards (or returned). One call's host-side work (window tensors before, output copies
+    after) then overlaps the other call's forwards, instead of two calls sharing the accelerator in
+    lockstep and preparing at the same moments (when the accelerator would idle)."""
+
+    def __init__(self):
+        import threading
+
+        self._cond = threading.Condition()
+        self._next = 0
+        self._remaining: dict[int, int] = {}  # ticket -> forwards still to make
+
+    def open(self, forwards: int) -> int:
+        with self._cond:
+            ticket = self._next
+            self._next += 1
+            self._remaining[ticket] = max(1, forwards)
+            return ticket
+
+    def wait_turn(self, ticket: int) -> None:
+        with self._cond:
+            self._cond.wait_for(lambda: min(self._remaining, default=ticket) >= ticket)
+
+    def forwarded(self, ticket: int) -> None:
+        with self._cond:
+            if ticket in self._remaining:
+                self._remaining[ticket] -= 1
+                if self._remaining[ticket] <= 0:
+                    del self._remaining[ticket]
+                    self._cond.notify_all()
+
+    def close(self, ticket: int) -> None:
+        with self._cond:
+            if self._remaining.pop(ticket, None) is not None:
+                self._cond.notify_all()
+
+
+class _TurnPredictor:
+    """The replica's predictor as seen by one call: each forward waits for the call's turn."""
+
+    def __init__(self, inner, order: _ForwardOrder, ticket: int):
+        self.inner, self.order, self.ticket = inner, order, ticket
+        self.name, self.checkpoint_hash = inner.name, inner.checkpoint_hash
+        self.device = getattr(inner, "device", None)
+
+    def forward_window(self, *args, **kwargs):
+        self.order.wait_turn(self.ticket)
+        try:
+            return self.inner.forward_window(*args, **kwargs)
+        finally:
+            self.order.forwarded(self.ticket)
+
+
+def _forward_calls(clips, batch_windows: int) -> int:
+    """Forwards `stages.infer_clips` makes for clips: windows grouped by window length, batch_windows each."""
+    per_length = collections.Counter()
+    for c in clips:
+        windows = getattr(c, "windows", None) or [(0, 1)]
+        per_length[windows[0][1] - windows[0][0]] += len(windows)
+    return sum(-(-n // max(1, batch_windows)) for n in per_length.values())
+
+
 @ray.remote(max_restarts=-1, max_task_retries=2, max_concurrency=2)
 class ModelReplica:
     """A long-lived inference actor: builds its predictor (loads weights) once, then serves
     `infer(*prepared_clips)` calls, batching windows of all given clips per forward.
 
     Two calls run at once (threads) so that one call's host-side work (window tensors, output
-    copies) overlaps the other's forward; forwards themselves are serialized by a lock, as on
-    one accelerator."""
+    copies) overlaps the other's forwards; forwards are serialized by a lock, as on one
+    accelerator, and taken call by call in arrival order (`_ForwardOrder`)."""
 
     def __init__(self, spec: ReconstructJob, index: int):
+        from egomono4d.reconstruction import predict_windows  # noqa: F401  (imports paid at start-up, not in a job)
         from service.predictors import SerializedPredictor, get_predictor
 
         self.spec = spec
         self.index = index
         self.predictor = SerializedPredictor(get_predictor(spec))
+        self.order = _ForwardOrder()
         self.started = time.perf_counter()
         self.busy_s = 0.0
         self.clips = 0
@@ -138,7 +203,12 @@ class ModelReplica:
 
     def infer(self, *clips):
         t0 = time.perf_counter()
-        out = stages.infer_clips(self.predictor, list(clips), self.spec.model.batch_windows)
+        batch_windows = self.spec.model.batch_windows
+        ticket = self.order.open(_forward_calls(clips, batch_windows))
+        try:
+            out = stages.infer_clips(_TurnPredictor(self.predictor, self.order, ticket), list(clips), batch_windows)
+        finally:
+            self.order.close(ticket)
         dt = time.perf_counter() - t0
         self.busy_s = self.predictor.busy_s
         self.clips += len(clips)
@@ -202,6 +272,73 @@ class ShardCommitter:
         if self.writer is not None:
             self.writer.abort()
             self.writer = None
+
+
+# ----------------------------------------------------------------------------- replica pool
+
+
+def replica_key(spec: ReconstructJob) -> str:
+    """What a replica depends on: the spec without its inputs, output, retries and queue limits."""
+    r = spec.resources
+    return json.dumps(
+        {
+            "content": spec.model_dump(mode="json", exclude={"inputs", "output", "retries", "resources", "name"}),
+            "resources": [r.cpus_per_replica, r.gpus_per_replica],
+        },
+        sort_keys=True,
+    )
+
+
+class WarmPool:
+    """Warm actors — model replicas and shard committers — kept alive across `run_job` calls, so a
+    service (or a benchmark) that runs several jobs pays the actors' start-up (process, imports,
+    weights) once instead of inside every job.
+
+    `run_job(spec, warm_pool=pool)` takes idle replicas built for the same `replica_key(spec)`
+    (creating the missing ones) and idle committers, and hands the healthy ones back at the end;
+    replicas of other keys stay parked. The caller owns the pool: `shutdown()` kills every parked
+    actor (parked replicas keep their resources, e.g. a GPU). Without a pool, `run_job` starts and
+    kills its own actors."""
+
+    def __init__(self):
+        self._idle: dict[str, list] = {}
+        self.committers: list = []
+
+    def take(self, spec: ReconstructJob) -> object | None:
+        idle = self._idle.get(replica_key(spec))
+        return idle.pop() if idle else None
+
+    def give(self, spec: ReconstructJob, actor) -> None:
+        self._idle.setdefault(replica_key(spec), []).append(actor)
+
+    def warm(self, spec: ReconstructJob, count: int | None = None, timeout_s: float = 300) -> float:
+        """Make `count` (default: spec.resources.model_replicas) replicas for spec ready; returns seconds taken."""
+        t0 = time.perf_counter()
+        count = spec.resources.model_replicas if count is None else count
+        key = replica_key(spec)
+        idle = self._idle.setdefault(key, [])
+        r = spec.resources
+        seq = len(idle)
+        while len(idle) < count:
+            seq += 1
+            idle.append(ModelReplica.options(num_cpus=r.cpus_per_replica, num_gpus=r.gpus_per_replica).remote(spec, seq))
+        while len(self.committers) < spec.resources.max_shards_in_flight + 1:
+            self.committers.append(ShardCommitter.options(num_cpus=0).remote())
+        ray.get([a.pid.remote() for a in idle[:count] + self.committers], timeout=timeout_s)
+        return time.perf_counter() - t0
+
+    def shutdown(self) -> None:
+        for actors in [*self._idle.values(), self.committers]:
+            for actor in actors:
+                try:
+                    ray.kill(actor, no_restart=True)
+                except Exception:
+                    pass
+        self._idle.clear()
+        self.committers = []
+
+    def __len__(self) -> int:
+        return sum(len(v) for v in self._idle.values()) + len(self.committers)
 
 
 # ----------------------------------------------------------------------------- driver
@@ -314,16 +451,21 @@ def run_job(
     progress: bool = False,
     on_event: Callable[[str, dict], None] | None = None,
     poll_s: float = 0.05,
+    warm_pool: WarmPool | None = None,
 ) -> JobSummary:
-    """Run a reconstruct job on the connected Ray cluster; returns the summary (also `summary.json`)."""
+    """Run a reconstruct job on the connected Ray cluster; returns the summary (also `summary.json`).
+
+    warm_pool: reuse (and hand back) warm model replicas and committers across jobs (`WarmPool`)."""
     if not ray.is_initialized():
         raise RuntimeError("run_job needs a connected Ray cluster (ray.init(...) first)")
-    return _Driver(spec, progress=progress, on_event=on_event, poll_s=poll_s).run()
+    return _Driver(spec, progress=progress, on_event=on_event, poll_s=poll_s, warm_pool=warm_pool).run()
 
 
 class _Driver:
-    def __init__(self, spec: ReconstructJob, *, progress: bool, on_event, poll_s: float):
+    def __init__(self, spec: ReconstructJob, *, progress: bool, on_event, poll_s: float,
+                 warm_pool: WarmPool | None = None):
         self.spec = spec
+        self.pool = warm_pool
         self.hash = spec_hash(spec)
         self.root = resolve_output_root(spec, self.hash)
         self.summary = JobSummary(output=self.root, spec_hash=self.hash)
@@ -340,26 +482,41 @@ class _Driver:
         self.busy_total = 0.0
         self.alive_total = 0.0
         self._inflight_calls: list[tuple[dict, object]] = []
-        self.idle_committers: list = []
+        self.idle_committers: list = list(warm_pool.committers) if warm_pool is not None else []
+        if warm_pool is not None:
+            warm_pool.committers = []  # this job's now; the healthy ones go back at the end
         self._idle_polls = 0
         self.summary_live = {"clips": 0, "frames": 0}
 
     # -- replicas
-    def _new_replica(self) -> dict:
+    def _new_replica(self, *, from_pool: bool = False) -> dict:
         r = self.spec.resources
         self.replica_seq += 1
-        actor = ModelReplica.options(
-            num_cpus=r.cpus_per_replica, num_gpus=r.gpus_per_replica, name=None,
-        ).remote(self.spec_ref, self.replica_seq)
-        return {"actor": actor, "index": self.replica_seq, "inflight": 0, "clips": 0, "draining": False}
+        actor = self.pool.take(self.spec) if from_pool and self.pool is not None else None
+        base = {"busy_s": 0.0, "alive_s": 0.0}
+        if actor is not None:
+            try:  # a parked replica: count only this job's share of its busy/alive time
+                base = ray.get(actor.stats.remote(), timeout=30)
+            except Exception:
+                actor = None
+        if actor is None:
+            # the spec by value (small): a restarted replica must not depend on this driver's object refs
+            actor = ModelReplica.options(
+                num_cpus=r.cpus_per_replica, num_gpus=r.gpus_per_replica, name=None,
+            ).remote(self.spec, self.replica_seq)
+        return {"actor": actor, "index": self.replica_seq, "inflight": 0, "clips": 0, "draining": False,
+                "base": base}
 
-    def _retire(self, rep: dict) -> None:
+    def _retire(self, rep: dict, *, park: bool = False) -> None:
         try:
             st = ray.get(rep["actor"].stats.remote(), timeout=30)
-            self.busy_total += st["busy_s"]
-            self.alive_total += st["alive_s"]
+            self.busy_total += st["busy_s"] - rep["base"]["busy_s"]
+            self.alive_total += st["alive_s"] - rep["base"]["alive_s"]
         except Exception:
-            pass
+            park = False  # an unresponsive replica is not handed back
+        if park and self.pool is not None and not rep["draining"]:
+            self.pool.give(self.spec, rep["actor"])
+            return
         ray.kill(rep["actor"], no_restart=True)
 
     # -- events
@@ -385,7 +542,9 @@ class _Driver:
             from tqdm import tqdm
 
             bar = tqdm(total=len(urls), initial=self.summary.shards_skipped, unit="shard", desc="egomono4d run")
-        self.replicas = [self._new_replica() for _ in range(self.spec.resources.model_replicas)] if pending else []
+        self.replicas = (
+            [self._new_replica(from_pool=True) for _ in range(self.spec.resources.model_replicas)] if pending else []
+        )
         active: list[ShardRun] = []
         self.active_runs = active  # visible to on_event hooks (tests, progress UIs)
         try:
@@ -415,9 +574,14 @@ class _Driver:
                 self.metrics.set("queue", sum(1 for r in active if r.commit_ref is not None), stage="commit")
         finally:
             for rep in self.replicas:
-                self._retire(rep)
-            for committer in self.idle_committers + [r.committer for r in active if r.committer is not None]:
-                ray.kill(committer, no_restart=True)
+                self._retire(rep, park=True)
+            for committer in [r.committer for r in active if r.committer is not None]:
+                ray.kill(committer, no_restart=True)  # mid-attempt: its writer state belongs to this job
+            if self.pool is not None:
+                self.pool.committers.extend(self.idle_committers)
+            else:
+                for committer in self.idle_committers:
+                    ray.kill(committer, no_restart=True)
             if bar is not None:
                 bar.close()
         self.summary.wall_s = time.perf_counter() - t0

@@ -9,7 +9,7 @@ from .clip import reconstruct_clip, resolve_flows
 from .provided_depth import ProvidedDepthConfig, ProvidedDepthPredictor
 from .stitching import StitchConfig, scene_extent, stitch_windows, validate_windows
 from .types import ClipReconstruction, WindowAlignment
-from .windows import WindowBatch, WindowPredictor, make_windows, predict_windows
+from .windows import WindowBatch, WindowPredictor, make_windows, model_videos, predict_windows
 
 __all__ = [
     "ClipReconstruction",
@@ -20,6 +20,7 @@ __all__ = [
     "WindowBatch",
     "WindowPredictor",
     "make_windows",
+    "model_videos",
     "predict_windows",
     "reconstruct_clip",
     "resolve_flows",

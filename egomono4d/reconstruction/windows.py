@@ -16,10 +16,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from egomono4d.geometry import plan_windows
+from egomono4d.geometry import all_finite, plan_windows
 from egomono4d.model.output import WindowOutput
 
-__all__ = ["WindowBatch", "WindowPredictor", "as_tensor", "make_windows", "predict_windows"]
+__all__ = ["WindowBatch", "WindowPredictor", "as_tensor", "make_windows", "model_videos", "predict_windows"]
 
 
 @runtime_checkable
@@ -52,7 +52,9 @@ class WindowBatch:
     """Model inputs of N windows of F frames at H×W.
 
     windows:         (start, stop) clip frames per window, length N
-    videos:          (N, F, 3, H, W) float32 RGB in [0, 1]
+    videos:          (N, F, 3, H, W) uint8 RGB 0–255 (from uint8 frames; possibly a channel-last view) or
+                     float32 RGB in [0, 1]; `predict_windows` hands the model contiguous float32 in [0, 1]
+                     (`model_videos`)
     flows_forward:   (N, F-1, H, W, 2) float32 normalized, frame t → t+1
     flows_backward:  (N, F-1, H, W, 2) float32 normalized, frame t+1 → t
     extras:          name → (N, F, ...) per-frame or (N, F-1, ...) per-pair tensors, passed to the
@@ -105,18 +107,30 @@ class WindowBatch:
         )
 
 
-def _frames_to_videos(frames: Tensor) -> Tensor:
+def _check_frames(frames: Tensor) -> Tensor:
+    """frames (T, H, W, 3) uint8 (kept) or float in [0, 1] (as float32)."""
     if frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"frames must have shape (T, H, W, 3), got {tuple(frames.shape)}")
     if frames.dtype == torch.uint8:
-        video = frames.to(torch.float32) / 255.0
-    elif frames.dtype.is_floating_point:
-        video = frames.to(torch.float32)
-        if video.numel() and not (torch.isfinite(video).all() and video.min() >= 0 and video.max() <= 1):
+        return frames
+    if frames.dtype.is_floating_point:
+        frames = frames.to(torch.float32)
+        if frames.numel() and not (all_finite(frames) and frames.min() >= 0 and frames.max() <= 1):
             raise ValueError("frames given as floats must be finite RGB in [0, 1]")
-    else:
-        raise TypeError(f"frames must be uint8 (0-255) or float in [0, 1], got {frames.dtype}")
-    return video.permute(0, 3, 1, 2)  # (T, 3, H, W)
+        return frames
+    raise TypeError(f"frames must be uint8 (0-255) or float in [0, 1], got {frames.dtype}")
+
+
+def model_videos(videos: Tensor, device: torch.device | str | None = None) -> Tensor:
+    """A `WindowBatch.videos` slice as the model takes it: contiguous float32 RGB in [0, 1] on `device`.
+
+    uint8 videos travel as bytes and are converted after the move (on the accelerator, if any).
+    """
+    if device is not None:
+        videos = videos.to(device)
+    if videos.dtype == torch.uint8:
+        return videos.to(torch.float32, memory_format=torch.contiguous_format).div_(255.0)
+    return videos.to(torch.float32, memory_format=torch.contiguous_format)
 
 
 def make_windows(
@@ -136,9 +150,8 @@ def make_windows(
     per window as frames [start, stop)) or T-1 (sliced as pairs [start, stop-1)). windows: an
     explicit plan; by default `plan_windows(T, window, overlap)`.
     """
-    frames_t = as_tensor("frames", frames)
-    videos = _frames_to_videos(frames_t)
-    num_frames, _, height, width = videos.shape
+    frames_t = _check_frames(as_tensor("frames", frames))
+    num_frames, height, width = frames_t.shape[:3]
     if num_frames < 1:
         raise ValueError("frames is empty (T = 0)")
     fwd = as_tensor("flows_forward", flows_forward, torch.float32)
@@ -149,10 +162,9 @@ def make_windows(
                 f"{name} must have shape (T-1, H, W, 2) = {(num_frames - 1, height, width, 2)} for "
                 f"{num_frames} frames, got {tuple(flow.shape)}"
             )
-        if not torch.isfinite(flow).all():
+        if not all_finite(flow):
             raise ValueError(f"{name} contains non-finite values (NaN/inf); mark bad flow with a validity mask")
     scale = torch.tensor([float(width), float(height)])
-    fwd, bwd = fwd / scale, bwd / scale
     plan = list(windows) if windows is not None else plan_windows(num_frames, window, overlap)
     for start, stop in plan:
         if not 0 <= start < stop <= num_frames:
@@ -173,11 +185,13 @@ def make_windows(
                 f"extras[{name!r}] must have first dimension T={num_frames} (per frame) or "
                 f"T-1={num_frames - 1} (per pair), got shape {tuple(tensor.shape)}"
             )
+    # frames are stacked in their own dtype (uint8: 4x less to copy and to ship) and viewed channel-first;
+    # flows are stacked (one copy) and normalized in place
     return WindowBatch(
         windows=[(int(s), int(e)) for s, e in plan],
-        videos=torch.stack([videos[start:stop] for start, stop in plan]),
-        flows_forward=torch.stack([fwd[start : stop - 1] for start, stop in plan]),
-        flows_backward=torch.stack([bwd[start : stop - 1] for start, stop in plan]),
+        videos=torch.stack([frames_t[start:stop] for start, stop in plan]).permute(0, 1, 4, 2, 3),
+        flows_forward=torch.stack([fwd[start : stop - 1] for start, stop in plan]).div_(scale),
+        flows_backward=torch.stack([bwd[start : stop - 1] for start, stop in plan]).div_(scale),
         extras=extras_t,
     )
 
@@ -204,7 +218,7 @@ def predict_windows(
             part = batch.select(slice(first, first + windows_per_batch))
             move = (lambda x: x.to(device)) if device is not None else (lambda x: x)
             out = predictor.forward_window(
-                move(part.videos),
+                model_videos(part.videos, device),
                 move(part.flows_forward),
                 move(part.flows_backward),
                 **{name: move(value) for name, value in part.extras.items()},

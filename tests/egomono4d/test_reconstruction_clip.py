@@ -11,6 +11,7 @@ from egomono4d.reconstruction import (
     ProvidedDepthPredictor,
     WindowPredictor,
     make_windows,
+    model_videos,
     predict_windows,
     reconstruct_clip,
 )
@@ -38,8 +39,13 @@ def test_make_windows_layout_and_extras():
     weights = np.random.default_rng(1).random((7, H, W))
     batch = make_windows(frames, forward, backward, extras={"depths": depths, "backward_weights": weights})
     assert batch.windows == [(0, 4), (3, 7), (4, 8)] and len(batch) == 3
-    assert batch.videos.shape == (3, 4, 3, H, W) and batch.videos.dtype == torch.float32
-    assert torch.allclose(batch.videos[1, 0].permute(1, 2, 0), torch.from_numpy(frames[3]).float() / 255)
+    assert batch.videos.shape == (3, 4, 3, H, W) and batch.videos.dtype == torch.uint8  # bytes until the forward
+    assert torch.equal(batch.videos[1, 0].permute(1, 2, 0), torch.from_numpy(frames[3]))
+    model_in = model_videos(batch.videos[1:2])
+    assert model_in.dtype == torch.float32 and model_in.is_contiguous() and model_in.shape == (1, 4, 3, H, W)
+    assert torch.allclose(model_in[0, 0].permute(1, 2, 0), torch.from_numpy(frames[3]).float() / 255)
+    floats = make_windows(frames.astype(np.float32) / 255, forward, backward)
+    assert floats.videos.dtype == torch.float32 and torch.allclose(model_videos(floats.videos), model_videos(batch.videos))
     assert batch.flows_backward.shape == (3, 3, H, W, 2)
     assert torch.allclose(batch.flows_backward[0, 0, 0, 0], torch.tensor([FX * 0.1 / 2 / W, 0.0]))  # normalized
     assert torch.equal(batch.extras["depths"][2], torch.from_numpy(depths[4:8]))  # per frame
@@ -92,6 +98,7 @@ class _CountingPredictor:
         self.calls: list[int] = []
 
     def forward_window(self, videos, flows_forward, flows_backward, **extras):
+        assert videos.dtype == torch.float32 and videos.is_contiguous() and float(videos.max()) <= 1.0
         self.calls.append(videos.shape[0])
         b, f, _, h, w = videos.shape
         depth = 1.0 + videos.mean(dim=2)  # (B, F, H, W), differs per window
