@@ -4,6 +4,11 @@ Uses a stand-in model of fixed latency per window that uses no CPU (an accelerat
 on JPEG-frame shards at 288×384 (procedural frames; flow off, so the CPU stages are decode,
 stitch and encode). Prints figures; asserts nothing.
 
+Each measured job runs on warm actors: its model replicas and shard committers are started before
+the job (`service.runtime.WarmPool`, as a long-running service keeps them between jobs); task workers
+are warmed by one small job first. The job's own wall clock (listing, decode, inference, stitching,
+encoding, commits) is the measured window. `--cold` starts the actors inside each measured job.
+
 (a) efficiency = end-to-end frames/s ÷ the stand-in's own frames/s (frames / (windows × latency)),
     at 100 ms per window; and at 20 ms per window against the slowest stage's own throughput
     (min of the stand-in and the CPU stages: n_cpus × frames / Σ per-clip CPU-stage seconds).
