@@ -213,12 +213,17 @@ def predict_windows(
     if not callable(getattr(predictor, "forward_window", None)):
         raise TypeError(f"predictor {type(predictor).__name__} has no forward_window(videos, flows_forward, flows_backward)")
     results: list[WindowOutput] = []
+    starts = range(0, len(batch), windows_per_batch)
+    # on the host, every part's videos are converted before the first forward (so no forward waits on
+    # a conversion); on an accelerator each part is moved as bytes and converted there, part by part
+    on_host = device is None or torch.device(device).type == "cpu"
+    host_videos = [model_videos(batch.videos[first : first + windows_per_batch]) for first in starts] if on_host else []
     with torch.no_grad():
-        for first in range(0, len(batch), windows_per_batch):
+        for index, first in enumerate(starts):
             part = batch.select(slice(first, first + windows_per_batch))
             move = (lambda x: x.to(device)) if device is not None else (lambda x: x)
             out = predictor.forward_window(
-                model_videos(part.videos, device),
+                host_videos[index] if on_host else model_videos(part.videos, device),
                 move(part.flows_forward),
                 move(part.flows_backward),
                 **{name: move(value) for name, value in part.extras.items()},
