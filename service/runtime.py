@@ -74,23 +74,14 @@ def _correspond_task(spec: ReconstructJob, prepared):
 
 
 @ray.remote(max_retries=3)
-def _finish_task(spec: ReconstructJob, hash_: str, prepared, windows, threads: int = 0):
-    """threads > 0: run the clip's torch work on that many threads (the job's last clips, when the
-    other CPUs have nothing left to do), restoring the worker's setting afterwards."""
-    import torch
-
+def _finish_task(spec: ReconstructJob, hash_: str, prepared, windows):
     t0 = time.perf_counter()
-    previous = torch.get_num_threads()
-    if threads > 0:
-        torch.set_num_threads(threads)
     try:
         out = stages.finish_stage(spec, hash_, prepared, windows)
     except Exception as exc:  # a clip the library cannot reconstruct fails alone, with the reason
         failed = stages.ClipFailed(prepared.shard_id, prepared.key, f"reconstruction: {type(exc).__name__}: {exc}",
                                    prepared.metadata)
         return stages.failure_row(hash_, failed, spec)
-    finally:
-        torch.set_num_threads(previous)
     _record_latency("finish", time.perf_counter() - t0)
     return out
 
@@ -539,7 +530,6 @@ class _Driver:
         t0 = time.perf_counter()
         urls = list_shards(list(self.spec.inputs.shards))
         pending: collections.deque[ShardRun] = collections.deque()
-        self.pending = pending
         self.summary.shards_total = len(urls)
         for url in urls:
             sid = shard_id(url)
@@ -685,28 +675,12 @@ class _Driver:
             if rep["clips"] >= self.spec.resources.recycle_replica_after_clips:
                 rep["draining"] = True
             self._inflight_calls.append((rep, outs[-1]))
-            threads = self._tail_threads()
             for (run, task), out in zip(group, outs):
                 finished = _finish_task.options(num_cpus=self.spec.resources.cpus_per_finish).remote(
-                    self.spec_ref, self.hash, task.prepared_ref, out, threads
+                    self.spec_ref, self.hash, task.prepared_ref, out
                 )
                 task.ack_ref = run.committer.add.remote(finished)
                 task.state = "finishing"
-
-    def _tail_threads(self) -> int:
-        """Torch threads per finishing clip once nothing is left to decode or to infer (the job's tail):
-        the cluster's CPUs shared by the replicas (each replica's calls finish one after another);
-        0 (the task's own setting) before that."""
-        if self.ready or getattr(self, "pending", None):
-            return 0
-        for run in self.active_runs:
-            if run.refs is None or run.next_sample < len(run.refs):
-                return 0
-            if any(t.state == "preparing" for t in run.clips.values()):
-                return 0
-        if not hasattr(self, "_cluster_cpus"):
-            self._cluster_cpus = int(ray.cluster_resources().get("CPU", 1))
-        return max(1, self._cluster_cpus // max(1, len(self.replicas)))  # replicas' last clips finish together
 
     def _poll(self, active: list[ShardRun]) -> list[tuple[ShardRun, str]]:
         watch = []
