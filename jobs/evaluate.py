@@ -7,14 +7,12 @@ paths are resolved against the spec file's folder.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from jobs.spec import SpecError, format_validation_error
+from jobs.spec import SpecError, format_validation_error, read_spec_source
 
 
 class _Section(BaseModel):
@@ -112,20 +110,7 @@ def _resolve(url: str, base: Path) -> str:
 
 def load_evaluate_spec(source: str | Path | dict[str, Any]) -> EvaluateJob:
     """Load and validate an evaluate spec from YAML/JSON or a dict; `SpecError` names field and value."""
-    if isinstance(source, dict):
-        data, base = dict(source), Path.cwd()
-    else:
-        path = Path(source)
-        if not path.is_file():
-            raise SpecError(f"evaluate spec {str(path)!r}: file not found")
-        try:
-            text = path.read_text()
-            data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
-        except (json.JSONDecodeError, yaml.YAMLError) as error:
-            raise SpecError(f"evaluate spec {str(path)!r}: not valid YAML/JSON: {error}") from error
-        if not isinstance(data, dict):
-            raise SpecError(f"evaluate spec {str(path)!r}: top level must be a mapping, got {type(data).__name__}")
-        base = path.resolve().parent
+    data, base = read_spec_source(source, "evaluate spec")
     data = dict(data)
     if isinstance(data.get("datasets"), list):
         fixed = []

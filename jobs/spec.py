@@ -248,25 +248,32 @@ def _resolve_relative(data: dict, base: Path) -> dict:
     return data
 
 
+def read_spec_source(source: str | Path | dict[str, Any], what: str) -> tuple[dict[str, Any], Path]:
+    """The raw mapping of a spec (YAML/JSON file or dict) and the folder its relative paths are
+    resolved against (the file's folder; the working directory for a dict). `what` names the
+    kind of spec in errors ("job spec", "evaluate spec")."""
+    if isinstance(source, dict):
+        return dict(source), Path.cwd()
+    path = Path(source)
+    if not path.is_file():
+        raise SpecError(f"{what} {str(path)!r}: file not found")
+    try:
+        text = path.read_text()
+        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as exc:
+        kind = "JSON" if path.suffix == ".json" else "YAML"
+        raise SpecError(f"{what} {str(path)!r}: not valid {kind}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise SpecError(f"{what} {str(path)!r}: top level must be a mapping, got {type(data).__name__}")
+    return data, path.resolve().parent
+
+
 def load_spec(source: str | Path | dict[str, Any], overrides: dict[str, Any] | None = None) -> ReconstructJob:
     """Load and validate a spec from a YAML/JSON file or a dict; raise `SpecError` naming field and value.
 
     overrides: dotted keys to set before validation, e.g. {"output.url": "/tmp/out"}.
     """
-    if isinstance(source, dict):
-        data, base = dict(source), Path.cwd()
-    else:
-        path = Path(source)
-        if not path.is_file():
-            raise SpecError(f"job spec {str(path)!r}: file not found")
-        try:
-            text = path.read_text()
-            data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
-        except (json.JSONDecodeError, yaml.YAMLError) as exc:
-            raise SpecError(f"job spec {str(path)!r}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {exc}") from exc
-        if not isinstance(data, dict):
-            raise SpecError(f"job spec {str(path)!r}: top level must be a mapping, got {type(data).__name__}")
-        base = path.resolve().parent
+    data, base = read_spec_source(source, "job spec")
     for dotted, value in (overrides or {}).items():
         node = data
         *parents, leaf = dotted.split(".")
