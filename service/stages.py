@@ -228,25 +228,11 @@ def window_batch(prepared: PreparedClip, predictor_name: str):
     return make_windows(prepared.frames, fwd, bwd, windows=prepared.windows, extras=extras)
 
 
-def _concatenate_batches(batches: list):
-    from egomono4d.reconstruction import WindowBatch
-
-    if len(batches) == 1:
-        return batches[0]
-    return WindowBatch(
-        windows=[w for b in batches for w in b.windows],
-        videos=torch.cat([b.videos for b in batches]),
-        flows_forward=torch.cat([b.flows_forward for b in batches]),
-        flows_backward=torch.cat([b.flows_backward for b in batches]),
-        extras={k: torch.cat([b.extras[k] for b in batches]) for k in batches[0].extras},
-    )
-
-
 def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> list[CompactWindows]:
     """Run all windows of `clips` through `predictor`, `batch_windows` windows per forward, mixing
     clips (`egomono4d.reconstruction.predict_windows`). Clips with different window lengths
     (clips shorter than a window) go in separate forwards."""
-    from egomono4d.reconstruction import predict_windows
+    from egomono4d.reconstruction import WindowBatch, predict_windows
 
     t0 = time.perf_counter()
     device = getattr(predictor, "device", None)
@@ -256,7 +242,7 @@ def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> lis
     per_clip: dict[int, object] = {}
     for members in groups.values():
         batches = [window_batch(clips[i], predictor.name) for i in members]
-        out = predict_windows(predictor, _concatenate_batches(batches), windows_per_batch=batch_windows, device=device)
+        out = predict_windows(predictor, WindowBatch.concatenate(batches), windows_per_batch=batch_windows, device=device)
         first = 0
         for i, b in zip(members, batches):
             per_clip[i] = out.select(slice(first, first + len(b)))
