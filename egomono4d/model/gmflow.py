@@ -39,6 +39,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .checkpoint_io import read_state_dict, state_dict_mismatches
+
 #: Prefix of GMFlow's parameters inside the released EgoMono4D Lightning checkpoint.
 LIGHTNING_PREFIX = "flow_predictor.model."
 
@@ -496,14 +498,7 @@ def reference_normalized_flow(flow_pixels: Tensor) -> Tensor:
 def _read_weights_file(path: Path) -> Mapping[str, Tensor]:
     if not path.is_file():
         raise FileNotFoundError(f"GMFlow weights: no such file {path}")
-    try:
-        if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
-            return load_file(str(path))
-        return torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as error:  # truncated, not a checkpoint, or pickled code
-        raise ValueError(f"GMFlow weights: cannot read {path}: {type(error).__name__}: {error}") from error
+    return read_state_dict(path)
 
 
 def extract_gmflow_state_dict(obj: Mapping[str, object], source: str = "state dict") -> dict[str, Tensor]:
@@ -541,13 +536,11 @@ def load_gmflow_state_dict(model: GMFlow, state_dict: Mapping[str, Tensor] | str
         state_dict = _read_weights_file(Path(state_dict))
     weights = extract_gmflow_state_dict(state_dict, source)
     expected = model.state_dict()
-    missing = sorted(set(expected) - set(weights))
-    unexpected = sorted(set(weights) - set(expected))
-    misshaped = sorted(
+    missing, unexpected, misshaped_keys = state_dict_mismatches(expected, weights)
+    misshaped = [
         f"{k}: expected {tuple(expected[k].shape)}, got {tuple(getattr(weights[k], 'shape', ()))}"
-        for k in set(expected) & set(weights)
-        if not isinstance(weights[k], Tensor) or weights[k].shape != expected[k].shape
-    )
+        for k in misshaped_keys
+    ]
     if missing or unexpected or misshaped:
 
         def show(items: list[str]) -> str:

@@ -22,8 +22,6 @@ prior from a UniDepth `.bin` + `.json` pair.
 from __future__ import annotations
 
 import json
-import pickle
-import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +29,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from .checkpoint_io import CheckpointError, read_state_dict, state_dict_mismatches
 from .config import EgoMono4DConfig, config_from_dict, config_to_dict
 from .network import EgoMono4D
 from .unidepth import UniDepth, UniDepthConfig
@@ -38,10 +37,6 @@ from .unidepth import UniDepth, UniDepthConfig
 NETWORK_PREFIX = "model."
 GMFLOW_PREFIX = "flow_predictor.model."
 UNIDEPTH_PREFIX = "backbone.unidepth."
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be loaded: unreadable file, or names/shapes that do not match the model."""
 
 
 @dataclass
@@ -52,32 +47,6 @@ class LoadReport:
     loaded: int
     ignored: list[str] = field(default_factory=list)
     gmflow_state_dict: dict[str, Tensor] | None = None
-
-
-def read_state_dict(path: str | Path) -> dict:
-    """Raw mapping stored in a `.safetensors` or torch file, read without executing pickled code."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint file {path} does not exist")
-    if path.suffix == ".safetensors":
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
-        try:
-            return load_file(str(path))
-        except (SafetensorError, OSError, ValueError, RuntimeError) as err:
-            raise CheckpointError(f"cannot read safetensors file {path}: {err}") from err
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        raise CheckpointError(
-            f"refusing {path}: it needs code to unpickle or is not a torch file ({err})"
-        ) from err
-    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError) as err:
-        raise CheckpointError(f"cannot read checkpoint {path} (malformed or truncated): {err}") from err
-    if not isinstance(data, Mapping):
-        raise CheckpointError(f"checkpoint {path} holds a {type(data).__name__}, not a state dict")
-    return dict(data)
 
 
 def _split_sources(raw: Mapping, source: str) -> tuple[dict, list[str], dict | None]:
@@ -101,13 +70,10 @@ def _split_sources(raw: Mapping, source: str) -> tuple[dict, list[str], dict | N
 
 def _check_and_load(model: nn.Module, state: dict[str, Tensor], source: str) -> int:
     expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    misshaped = sorted(
-        f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(expected[k].shape)}"
-        for k in set(state) & set(expected)
-        if tuple(state[k].shape) != tuple(expected[k].shape)
-    )
+    missing, unexpected, misshaped_keys = state_dict_mismatches(expected, state)
+    misshaped = [
+        f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(expected[k].shape)}" for k in misshaped_keys
+    ]
     if missing or unexpected or misshaped:
 
         def listing(title: str, items: list[str]) -> str:
