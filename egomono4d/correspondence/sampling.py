@@ -11,6 +11,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
+
+from egomono4d.geometry import pixel_grid
 
 
 @dataclass(frozen=True)
@@ -77,10 +80,9 @@ def bilinear_sample(image: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, 
 
 
 def pixel_centres(height: int, width: int) -> np.ndarray:
-    """(H, W, 2) float32 xy coordinates of the pixel centres, (i + 0.5, j + 0.5)."""
-    xs = np.arange(width, dtype=np.float32) + 0.5
-    ys = np.arange(height, dtype=np.float32) + 0.5
-    return np.stack(np.meshgrid(xs, ys, indexing="xy"), axis=-1)
+    """(H, W, 2) float32 xy coordinates of the pixel centres, (i + 0.5, j + 0.5) — numpy view of
+    `egomono4d.geometry.pixel_grid`."""
+    return pixel_grid(height, width, normalized=False, dtype=torch.float32).numpy()
 
 
 def warp_by_flow(image: np.ndarray, flow: np.ndarray, *, border: str = "zeros") -> tuple[np.ndarray, np.ndarray]:

@@ -12,7 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
+from egomono4d.geometry import pixel_grid
 from egomono4d.synthetic.config import SceneConfig
 from egomono4d.synthetic.raycast import Hits, camera_rays, cast, rows_times
 from egomono4d.synthetic.scene import Scene, build_scene, noise_rng
@@ -95,11 +97,6 @@ class SyntheticClip:
         return k.astype(np.float32)
 
 
-def _pixel_centres(height: int, width: int) -> np.ndarray:
-    ys, xs = np.meshgrid(np.arange(height) + 0.5, np.arange(width) + 0.5, indexing="ij")
-    return np.stack([xs.ravel(), ys.ravel()], axis=1)
-
-
 def _shade(scene: Scene, hits: Hits, pixel_size: np.ndarray) -> np.ndarray:
     """(N, 3) linear RGB in [0, 1]: band-limited texture (high frequencies faded by the pixel
     footprint `pixel_size` (N,) metres, against aliasing) times Lambert + ambient lighting."""
@@ -170,7 +167,7 @@ def render_clip(config: SceneConfig | None = None, seed: int = 0) -> SyntheticCl
     seed = int(seed)
     scene = build_scene(config, seed)
     t_count, h, w = config.num_frames, config.height, config.width
-    pixels = _pixel_centres(h, w)
+    pixels = pixel_grid(h, w, normalized=False, dtype=torch.float64).reshape(-1, 2).numpy()  # (H·W, 2) xy
     fx = scene.intrinsics[0, 0]
     body_of_prim = np.array([p.body for p in scene.primitives] + [-1], dtype=np.int64)
 
