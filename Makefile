@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --disable-pip-version-check --upgrade pip
 	$(PY) -m pip install -q --disable-pip-version-check "$(TORCH)"
-	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,metrics]" "$(TORCH)"
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev,metrics,test]" "$(TORCH)"
 	touch $(STAMP)
 
 setup: $(STAMP)
