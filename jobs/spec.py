@@ -16,6 +16,8 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from jobs.secrets import refuse_embedded_secrets
+
 
 class SpecError(ValueError):
     """A job spec is invalid; the message lists `field: value: problem` lines."""
@@ -253,6 +255,7 @@ def read_spec_source(source: str | Path | dict[str, Any], what: str) -> tuple[di
     resolved against (the file's folder; the working directory for a dict). `what` names the
     kind of spec in errors ("job spec", "evaluate spec")."""
     if isinstance(source, dict):
+        refuse_embedded_secrets(source, what)  # jobs/secrets.py: credentials never come from a spec
         return dict(source), Path.cwd()
     path = Path(source)
     if not path.is_file():
@@ -265,6 +268,7 @@ def read_spec_source(source: str | Path | dict[str, Any], what: str) -> tuple[di
         raise SpecError(f"{what} {str(path)!r}: not valid {kind}: {exc}") from exc
     if not isinstance(data, dict):
         raise SpecError(f"{what} {str(path)!r}: top level must be a mapping, got {type(data).__name__}")
+    refuse_embedded_secrets(data, f"{what} {str(path)!r}")
     return data, path.resolve().parent
 
 
@@ -282,6 +286,8 @@ def load_spec(source: str | Path | dict[str, Any], overrides: dict[str, Any] | N
             if not isinstance(node, dict):
                 raise SpecError(f"override {dotted!r}: {p} is not a section")
         node[leaf] = value
+    if overrides:
+        refuse_embedded_secrets(data, "job spec (with --set overrides)")
     data = _resolve_relative(data, base)
     try:
         return ReconstructJob.model_validate(data)
