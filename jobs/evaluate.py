@@ -21,11 +21,23 @@ class _Section(BaseModel):
 
 class DatasetSpec(_Section):
     """One dataset row group of the tables: a reconstruct job's output root and the shards with its
-    ground truth (`{key}.gt.npz`: extrinsics, depth, intrinsics; clips are matched by key)."""
+    ground truth (`{key}.gt.npz`: extrinsics, depth, intrinsics; clips are matched by key).
+    `ground_truth` takes URLs, globs (`/data/gt/*.tar`) and brace ranges, like `inputs.shards`."""
 
     name: str = Field(min_length=1)
     outputs: str = Field(min_length=1)
     ground_truth: list[str] = Field(min_length=1)
+
+    def ground_truth_urls(self) -> list[str]:
+        """`ground_truth` expanded like `inputs.shards` (globs `*.tar` listed through fsspec, brace ranges
+        `gt-{000..009}.tar`), sorted per pattern, de-duplicated. `FileNotFoundError` names the dataset and
+        the pattern that matches no file."""
+        from service.shards import list_shards
+
+        try:
+            return list_shards(self.ground_truth)
+        except FileNotFoundError as error:
+            raise FileNotFoundError(str(error).replace("inputs.shards", f"datasets[{self.name}].ground_truth")) from None
 
 
 class PointCloudMetricsSpec(_Section):

@@ -45,7 +45,9 @@ def run(args: argparse.Namespace) -> int:
     for dataset in spec.datasets:
         print(f"evaluating {dataset.name}: outputs {dataset.outputs}")
         try:
-            found, issues = evaluate_dataset(dataset.name, dataset.outputs, dataset.ground_truth, config)
+            ground_truth = dataset.ground_truth_urls()  # globs and brace ranges, like inputs.shards
+            print(f"  ground truth: {len(ground_truth)} shard(s)")
+            found, issues = evaluate_dataset(dataset.name, dataset.outputs, ground_truth, config)
         except FileNotFoundError as error:
             problems.append(f"{dataset.name}: {error}")
             print(f"warning: {dataset.name}: {error}", file=sys.stderr)
