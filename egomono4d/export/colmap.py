@@ -1,9 +1,10 @@
 """COLMAP text models (`cameras.txt`, `images.txt`, `points3D.txt`) from a reconstructed clip.
 
-COLMAP conventions differ from ours in two places, both converted here:
-- poses are **world-to-camera** (`QW QX QY QZ TX TY TZ` of `x_cam = R x_world + t`);
-- pixel centres are at **integers**, so `cx_colmap = cx - 0.5` and every 2D observation is
-  shifted by −0.5 too.
+COLMAP's poses differ from ours and are converted here: they are **world-to-camera**
+(`QW QX QY QZ TX TY TZ` of `x_cam = R x_world + t`). Its pixel coordinates are ours: the
+upper-left corner of the image is (0, 0) and the centre of the first pixel is (0.5, 0.5)
+(COLMAP's documentation, "Camera models"), so principal points and 2D observations are
+written as they are, unshifted.
 Points: each static 3D track becomes one 3D point (its mean world position over the frames
 where it is visible, in front of the camera and inside the image), observed in every such
 frame at its 2D track position, so bundle adjustment can run on the model.
@@ -73,8 +74,8 @@ def write_colmap_text(
         image_camera[index] = match
     camera_lines = ["# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[] (PINHOLE: fx fy cx cy)"]
     for c, k in enumerate(cameras):
-        params = (k[0, 0], k[1, 1], k[0, 2] - 0.5, k[1, 2] - 0.5)
-        camera_lines.append(f"{c + 1} PINHOLE {width} {height} " + " ".join(f"{v:.10g}" for v in params))
+        params = (k[0, 0], k[1, 1], k[0, 2], k[1, 2])
+        camera_lines.append(f"{c + 1} PINHOLE {width} {height} " + " ".join(f"{v:.17g}" for v in params))
 
     points = np.zeros((0, 3)) if points is None else np.asarray(points, dtype=np.float64).reshape(-1, 3)
     colors = np.full((len(points), 3), 128, np.uint8) if colors is None else np.asarray(colors, np.uint8)
@@ -87,7 +88,7 @@ def write_colmap_text(
         track = []
         for image, xy in obs:
             track.append((int(image) + 1, len(per_image[image])))
-            per_image[image].append((float(xy[0]) - 0.5, float(xy[1]) - 0.5, p + 1))
+            per_image[image].append((float(xy[0]), float(xy[1]), p + 1))
         point_tracks.append(track)
 
     world_to_camera = np.linalg.inv(poses)
@@ -95,21 +96,21 @@ def write_colmap_text(
     image_lines = [
         "# Image list with two lines of data per image:",
         "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME  (world-to-camera)",
-        "#   POINTS2D[] as (X, Y, POINT3D_ID)  (pixel centres at integers)",
+        "#   POINTS2D[] as (X, Y, POINT3D_ID)  (pixels, first pixel centre at (0.5, 0.5))",
     ]
     for i in range(t):
         qx, qy, qz, qw = quats[i]
         tx, ty, tz = world_to_camera[i, :3, 3]
-        values = " ".join(f"{v:.12g}" for v in (qw, qx, qy, qz, tx, ty, tz))
+        values = " ".join(f"{v:.17g}" for v in (qw, qx, qy, qz, tx, ty, tz))
         image_lines.append(f"{i + 1} {values} {image_camera[i] + 1} {names[i]}")
-        image_lines.append(" ".join(f"{x:.6f} {y:.6f} {pid}" for x, y, pid in per_image[i]))
+        image_lines.append(" ".join(f"{x:.10f} {y:.10f} {pid}" for x, y, pid in per_image[i]))
 
     point_lines = ["# 3D point list: POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
     for p in range(len(points)):
         x, y, z = points[p]
         r, g, b = (int(v) for v in colors[p])
         track = " ".join(f"{image} {idx}" for image, idx in point_tracks[p])
-        point_lines.append(f"{p + 1} {x:.9g} {y:.9g} {z:.9g} {r} {g} {b} 0 {track}")
+        point_lines.append(f"{p + 1} {x:.17g} {y:.17g} {z:.17g} {r} {g} {b} 0 {track}")
 
     written = []
     for name, lines in (("cameras.txt", camera_lines), ("images.txt", image_lines), ("points3D.txt", point_lines)):
@@ -139,7 +140,7 @@ def read_colmap_text(directory: str | Path) -> ColmapModel:
         else:
             raise ValueError(f"{directory / 'cameras.txt'}: camera model {model} not supported")
         camera_ids[int(words[0])] = len(intrinsics)
-        intrinsics.append([[fx, 0, cx + 0.5], [0, fy, cy + 0.5], [0, 0, 1]])
+        intrinsics.append([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
     image_lines = [line for line in (directory / "images.txt").read_text().splitlines() if not line.startswith("#")]
     image_ids: dict[int, int] = {}
     poses, names, cams, points2d = [], [], [], []
@@ -154,7 +155,7 @@ def read_colmap_text(directory: str | Path) -> ColmapModel:
         cams.append(camera_ids[int(words[8])])
         names.append(words[9])
         values = obs.split()
-        points2d.append([(float(values[k]) + 0.5, float(values[k + 1]) + 0.5) for k in range(0, len(values), 3)])
+        points2d.append([(float(values[k]), float(values[k + 1])) for k in range(0, len(values), 3)])
     pts, cols, observations = [], [], []
     for line in _data_lines(directory / "points3D.txt"):
         words = line.split()

@@ -76,11 +76,11 @@ Exporter = Callable[[ReconstructedClip, Path], list[Path]]
 
 
 def export_tum(cfg: TumExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
-    return [write_tum(Path(directory) / f"{_safe(clip.key)}.tum.txt", clip.times(), clip.extrinsics)]
+    return [write_tum(Path(directory) / f"{_safe(clip.key, Path(directory))}.tum.txt", clip.times(), clip.extrinsics)]
 
 
 def export_depth_png(cfg: DepthPngExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
-    folder = Path(directory) / _safe(clip.key) / "depth"
+    folder = Path(directory) / _safe(clip.key, Path(directory)) / "depth"
     written = []
     for index, depth in enumerate(clip.depths):
         if cfg.mask_flying and clip.flying is not None:
@@ -110,7 +110,7 @@ def export_ply(cfg: PlyExportConfig, clip: ReconstructedClip, directory: Path) -
     if cfg.stride < 1 or cfg.merged_stride < 1:
         raise ValueError(f"ply export: stride and merged_stride must be ≥ 1, got {cfg.stride}, {cfg.merged_stride}")
     points, keep, colors = clip.world_points(), ply_selection(cfg, clip), _colors(clip)
-    folder = Path(directory) / _safe(clip.key) / "ply"
+    folder = Path(directory) / _safe(clip.key, Path(directory)) / "ply"
     written: list[Path] = []
     merged_parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for index in range(clip.num_frames):
@@ -162,7 +162,7 @@ def colmap_points(
 def export_colmap(cfg: ColmapExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
     import cv2
 
-    folder = Path(directory) / _safe(clip.key) / "colmap"
+    folder = Path(directory) / _safe(clip.key, Path(directory)) / "colmap"
     names = [f"{index:05d}.png" for index in range(clip.num_frames)]
     points, colors, observations = colmap_points(cfg, clip)
     written = write_colmap_text(
@@ -216,6 +216,51 @@ def _colors(clip: ReconstructedClip) -> np.ndarray:
     return cv2.applyColorMap(gray, cv2.COLORMAP_TURBO)[..., ::-1].reshape((*clip.depths.shape, 3))
 
 
-def _safe(key: str) -> str:
-    """A clip key as a file-system-safe folder name."""
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in key)
+INDEX_FILE = "export_index.json"
+_MAX_NAME = 200  # bytes; file systems allow 255 per path component
+
+
+def folder_name(key: str) -> str:
+    """A clip key as a file-system-safe name, distinct for distinct keys (escaped, never folded).
+
+    ASCII letters, digits, `-`, `_` and `.` stay; every other byte of the UTF-8 key (`/`, `%`,
+    spaces, `~` ...) becomes `%XX` (URL percent-encoding), so `a/b` → `a%2Fb` and `a_b` → `a_b`;
+    a leading `.` becomes `%2E`, so `.` / `..` never name this folder or its parent. Percent-escaping is injective; a name longer than 200 bytes is
+    cut and suffixed with `~` + 16 hex digits of the key's SHA-256 (`~` never appears in an
+    escaped name; the empty key is `~empty`). The key of every folder is recorded in `export_index.json`.
+    """
+    import hashlib
+    from urllib.parse import quote
+
+    name = quote(key, safe="").replace("~", "%7E")
+    if name.startswith("."):
+        name = "%2E" + name[1:]  # `.` and `..` must not name this folder or its parent
+    if not name:
+        return "~empty"  # `~` never appears in an escaped key
+    if len(name) > _MAX_NAME:
+        cut = name[: _MAX_NAME - 17]
+        if "%" in cut[-2:]:  # do not end inside an escape
+            cut = cut[: cut.rindex("%")]
+        name = cut + "~" + hashlib.sha256(key.encode()).hexdigest()[:16]
+    return name
+
+
+def record_folder(directory: Path, key: str) -> str:
+    """`folder_name(key)`, recorded as `{name: key}` in `<directory>/export_index.json`."""
+    name = folder_name(key)
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    index_path = directory / INDEX_FILE
+    index = json.loads(index_path.read_text()) if index_path.is_file() else {}
+    if index.get(name, key) != key:
+        raise ValueError(f"export folder {name!r} already holds clip {index[name]!r}, not {key!r}")
+    if index.get(name) != key:
+        index[name] = key
+        tmp = index_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(index, indent=1, sort_keys=True, ensure_ascii=False))
+        tmp.replace(index_path)
+    return name
+
+
+def _safe(key: str, directory: Path | None = None) -> str:
+    return folder_name(key) if directory is None else record_folder(directory, key)

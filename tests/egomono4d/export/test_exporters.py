@@ -125,9 +125,9 @@ def test_colmap_round_trip(clip, tmp_path):
     assert len(model.intrinsics) == 1  # constant K -> one shared camera
     np.testing.assert_allclose(model.intrinsics[model.image_camera], clip.intrinsics, atol=1e-8)
     np.testing.assert_allclose(model.camera_to_world, clip.extrinsics, atol=1e-8)
-    # the file itself is world-to-camera with integer pixel centres
+    # the file itself is world-to-camera; COLMAP's pixel centres are ours (first at 0.5): cx unshifted
     cam_line = (sparse / "cameras.txt").read_text().splitlines()[1].split()
-    assert float(cam_line[6]) == pytest.approx(clip.intrinsics[0, 0, 2] - 0.5)
+    assert float(cam_line[6]) == pytest.approx(clip.intrinsics[0, 0, 2])
     image_line = (sparse / "images.txt").read_text().splitlines()[5].split()  # image 2
     w2c = np.linalg.inv(clip.extrinsics[1])
     np.testing.assert_allclose([float(v) for v in image_line[5:8]], w2c[:3, 3], atol=1e-9)
