@@ -74,12 +74,23 @@ class IngestConfig:
 
 @dataclass
 class ClipPlan:
-    """One clip to write: key, its sequence and the source frame indices it takes."""
+    """One clip to write: key, its sequence, the positions of the frames it takes in the sequence
+    (`indices`, 0-based) and their source frame numbers (`numbers`: from the file names where they have
+    them, e.g. Epic-Kitchens `frame_0000015420.jpg` → 15420; else the positions)."""
 
     key: str
     sequence: str
     indices: list[int]
     fps: float
+    numbers: list[int] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.numbers:
+            self.numbers = list(self.indices)
+
+    @property
+    def start_frame(self) -> int:
+        return self.numbers[0]
 
 
 @dataclass
@@ -92,7 +103,8 @@ class ShardPlan:
         payload = {
             "config": _config_dict(config),
             "clips": [
-                {"key": c.key, "indices": c.indices, "fps": c.fps, "source": _source_names(sequences[c.sequence], c)}
+                {"key": c.key, "indices": c.indices, "numbers": c.numbers, "fps": c.fps,
+                 "source": _source_names(sequences[c.sequence], c)}
                 for c in self.clips
             ],
         }
@@ -120,7 +132,8 @@ class IngestReport:
 
 
 def clip_key(sequence_name: str, first_index: int) -> str:
-    """Deterministic, shard-safe key: the sequence path with '/' → '-', then the first source frame."""
+    """Deterministic, shard-safe key: the sequence path with '/' → '-', then the first source frame number
+    (`P01/P01_01` starting at `frame_0000015420.jpg` → `P01-P01_01-0015420`)."""
     safe = "".join(c if c.isalnum() or c in "-_" else ("-" if c in "/\\" else "_") for c in sequence_name)
     return f"{safe}-{first_index:07d}"
 
@@ -136,7 +149,8 @@ def plan_clips(sequences: list[Sequence], config: IngestConfig) -> list[ClipPlan
             indices = kept[start : start + config.clip_length]
             if len(indices) < min(config.min_clip_frames, config.clip_length):
                 break
-            clips.append(ClipPlan(clip_key(seq.name, indices[0]), seq.name, indices, seq.fps / step))
+            numbers = [seq.frame_number(i) for i in indices]
+            clips.append(ClipPlan(clip_key(seq.name, numbers[0]), seq.name, indices, seq.fps / step, numbers))
             if start + config.clip_length >= len(kept):
                 break
     keys = [c.key for c in clips]
@@ -197,7 +211,7 @@ def write_shard(
             frames, depth, K, extra = clip
             metadata = ClipMetadata(
                 fps=plan.fps, source_video=str(sequences[plan.sequence].video or plan.sequence),
-                start_frame=plan.indices[0], intrinsics=K, extra=extra,
+                start_frame=plan.start_frame, intrinsics=K, extra=extra,
             )  # fmt: skip
             writer.write(Clip(key=plan.key, frames=frames, metadata=metadata, depth=depth))
             keys.append(plan.key)
@@ -330,8 +344,9 @@ def _read_clip(plan: ClipPlan, seq: Sequence, config: IngestConfig, problems: li
                         "clip skipped")  # fmt: skip
         return None
     K = None if seq.intrinsics is None else pre.intrinsics(seq.intrinsics, native_hw)
-    extra = {"frame_indices": used, "native_hw": list(native_hw), "preprocessing": pre.name,
-             "sequence": seq.name}  # fmt: skip
+    # frame_indices: source frame numbers (file names' numbers, else positions) of the frames kept
+    extra = {"frame_indices": [seq.frame_number(i) for i in used], "native_hw": list(native_hw),
+             "preprocessing": pre.name, "sequence": seq.name}  # fmt: skip
     if dropped:
         extra["dropped_frames"] = dropped
     depth_array = np.stack(depths).astype(np.float32) if seq.depth is not None else None

@@ -1,8 +1,9 @@
 """Finding the sequences of an input tree and reading their frames.
 
 A *sequence* is one ordered run of frames: a folder of images (sorted by the numbers in
-their names, e.g. Epic-Kitchens `rgb_frames/P01/P01_01/frame_0000000001.jpg`) or one
-video file (mp4/mkv/webm/avi/mov, decoded with OpenCV). Any folder tree works: every folder
+their names, e.g. Epic-Kitchens `rgb_frames/P01/P01_01/frame_0000000001.jpg`; those numbers are
+the frames' source numbers, used in clip keys and `start_frame`) or one video file
+(mp4/mkv/webm/avi/mov, decoded with OpenCV; frame numbers are positions). Any folder tree works: every folder
 holding images is a sequence, named by its path relative to the input root.
 
 Optional per-sequence extras:
@@ -15,6 +16,7 @@ Optional per-sequence extras:
 
 from __future__ import annotations
 
+import itertools
 import json
 import re
 from dataclasses import dataclass, field
@@ -42,6 +44,9 @@ class Sequence:
     num_frames: frames in the source; fps: of the source.
     depth: per-frame depth paths aligned with `frames` (None entries where missing), or None.
     intrinsics: (3, 3) pixel K of the native frames, or None.
+    numbers: the source frame number of each of `frames`, read from the file names
+        (`frame_0000015420.jpg` → 15420, see `frame_numbers`), or None: a video, or names that do
+        not number the frames — then a frame's number is its position.
     """
 
     name: str
@@ -51,6 +56,27 @@ class Sequence:
     video: Path | None = None
     depth: list[Path | None] | None = None
     intrinsics: np.ndarray | None = None
+    numbers: list[int] | None = None
+
+    def frame_number(self, position: int) -> int:
+        """Source frame number of the frame at `position` (0-based place in the sequence)."""
+        return self.numbers[position] if self.numbers is not None else position
+
+
+def frame_numbers(images: list[Path]) -> list[int] | None:
+    """The frame numbers in the file names, in the given (temporal) order, or None when they do not number
+    the frames. A name's number is the last run of digits in its stem (`frame_0000015420.jpg` → 15420,
+    `P01_01_000042.png` → 42); they must be strictly increasing along the sequence (every file numbered,
+    no repeats), otherwise positions are the frame numbers."""
+    numbers = []
+    for image in images:
+        digits = _NUMBER.findall(image.stem)
+        if not digits:
+            return None
+        numbers.append(int(digits[-1]))
+    if any(b <= a for a, b in itertools.pairwise(numbers)):
+        return None
+    return numbers
 
 
 def natural_key(path: Path) -> tuple:
@@ -109,7 +135,7 @@ def discover(
                 )
                 rel = folder.relative_to(root)
                 name = str(rel) if str(rel) != "." else root.name
-                seq = Sequence(name=name, num_frames=len(images), fps=fps, frames=images)
+                seq = Sequence(name=name, num_frames=len(images), fps=fps, frames=images, numbers=frame_numbers(images))
                 seq.intrinsics = _sequence_intrinsics(folder / "intrinsics.json", intrinsics, problems)
                 if depth_root is not None:
                     seq.depth = _depth_files(Path(depth_root) / rel, images)

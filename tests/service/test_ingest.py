@@ -55,12 +55,12 @@ def test_epic_layout_native(epic, tmp_path):
     clips = _clips(tmp_path / "out")
     # P01: 11 frames, step 2 -> kept 0,2,..,10 (6) -> clip [0,2,4,6] + tail [8,10] (< 4, dropped)
     # P02: 6 frames, step 2 -> [0,2,4] (< 4) dropped
-    assert sorted(clips) == ["P01-P01_01-0000000"]
-    clip = clips["P01-P01_01-0000000"]
+    assert sorted(clips) == ["P01-P01_01-0000001"]  # key: the first frame's number in its file name
+    clip = clips["P01-P01_01-0000001"]
     assert clip.frames.shape == (4, H, W, 3)
     np.testing.assert_allclose(clip.frames[:, :, :, 0].mean((1, 2)), [0, 20, 40, 60], atol=3)
-    assert clip.metadata.fps == pytest.approx(30.0) and clip.metadata.start_frame == 0
-    assert clip.metadata.extra["frame_indices"] == [0, 2, 4, 6]
+    assert clip.metadata.fps == pytest.approx(30.0) and clip.metadata.start_frame == 1
+    assert clip.metadata.extra["frame_indices"] == [1, 3, 5, 7]  # frame_0000000001.jpg, …3, …5, …7
     index = read_index(tmp_path / "out")
     assert index["num_clips"] == 1 and index["num_frames"] == 4 and index["shards"][0]["name"] == "clips-000000.tar"
     assert report.num_clips == 1
@@ -75,9 +75,9 @@ def test_reference_preprocessing_and_intrinsics(epic, tmp_path):
     cfg = IngestConfig(clip_length=5, clip_stride=3, min_clip_frames=5)
     make_shards(sequences, cfg, str(tmp_path / "out"), executor="local", log=lambda *_: None)
     clips = _clips(tmp_path / "out")
-    # 11 frames, length 5, stride 3 -> starts 0, 3, 6 (6..10 is the last full clip)
-    assert sorted(clips) == ["P01_01-0000000", "P01_01-0000003", "P01_01-0000006"]
-    clip = clips["P01_01-0000003"]
+    # 11 frames, length 5, stride 3 -> starts at positions 0, 3, 6 = frames numbered 1, 4, 7
+    assert sorted(clips) == ["P01_01-0000001", "P01_01-0000004", "P01_01-0000007"]
+    clip = clips["P01_01-0000004"]
     assert clip.frames.shape == (5, 288, 384, 3)
     sx, sy = 400 / W, 300 / H
     expected = np.array([[K[0, 0] * sx, 0, K[0, 2] * sx - 8], [0, K[1, 1] * sy, K[1, 2] * sy - 6], [0, 0, 1]])
@@ -120,7 +120,7 @@ def test_depth_folder_npy_and_png(epic, tmp_path):
     p02 = [s for s in sequences if s.name == "P02/P02_03"]
     cfg = IngestConfig(clip_length=6, preprocessing=Preprocessing("native"))
     make_shards(p02, cfg, str(tmp_path / "out"), executor="local", log=lambda *_: None)
-    clip = _clips(tmp_path / "out")["P02-P02_03-0000000"]
+    clip = _clips(tmp_path / "out")["P02-P02_03-0000100"]
     np.testing.assert_allclose(clip.depth[:, 0, 0], 1.0 + 0.25 * np.arange(6), atol=1e-6)
 
 
@@ -135,9 +135,9 @@ def test_broken_inputs_are_reported_by_name_and_skipped(epic, tmp_path):
                          log=lambda *_: None)  # fmt: skip
     assert any(str(broken) in p for p in report.problems)
     clips = _clips(tmp_path / "out")
-    first = clips["P01-P01_01-0000000"]
+    first = clips["P01-P01_01-0000001"]
     assert first.num_frames == 3 and first.metadata.extra["dropped_frames"] == [str(broken)]
-    assert "P02-P02_03-0000000" in clips  # the other sequence goes on
+    assert "P02-P02_03-0000100" in clips  # the other sequence goes on
     assert any("bad.mp4" in p for p in read_index(tmp_path / "out")["problems"])
 
 
@@ -161,7 +161,7 @@ def test_plan_is_deterministic_and_validates(epic):
     a = plan_clips(sequences, IngestConfig(clip_length=4))
     b = plan_clips(discover([epic])[0], IngestConfig(clip_length=4))
     assert [c.key for c in a] == [c.key for c in b] == [
-        "P01-P01_01-0000000", "P01-P01_01-0000004", "P02-P02_03-0000000",  # 11 frames: tail 8..10 < 4 dropped
+        "P01-P01_01-0000001", "P01-P01_01-0000005", "P02-P02_03-0000100",  # 11 frames: tail 8..10 < 4 dropped
     ]  # fmt: skip
     swapped = discover([epic / "P02", epic / "P01"])[0]  # sequences come out sorted by name
     assert [s.name for s in swapped] == ["P01_01", "P02_03"]
@@ -203,3 +203,25 @@ def test_target_shard_size_groups_clips(epic, tmp_path):
     report = make_shards(sequences, cfg, str(tmp_path / "out"), executor="local", log=lambda *_: None)
     assert [s["clips"] for s in report.shards] == [2, 1]
     assert all(s["bytes"] <= 2.5 * 4 * per_frame + 20_000 for s in report.shards)
+
+
+def test_frame_numbers_come_from_file_names(tmp_path):
+    """Epic-Kitchens names `frame_0000015420.jpg` → key `…-0015420`, start_frame 15420 (not the folder position 0)."""
+    from service.ingest.sources import frame_numbers
+
+    _write_folder(tmp_path / "epic" / "P01" / "P01_01", 12, start=15420)
+    sequences, _ = discover([tmp_path / "epic"])
+    assert sequences[0].numbers == list(range(15420, 15432))
+    cfg = IngestConfig(clip_length=4, frame_step=2, min_clip_frames=2, preprocessing=Preprocessing("native"))
+    make_shards(sequences, cfg, str(tmp_path / "out"), executor="local", log=lambda *_: None)
+    clips = _clips(tmp_path / "out")
+    # step 2 keeps positions 0,2,..,10 -> clips [0,2,4,6] and the tail [8,10] = frames 15420… and 15428…
+    assert sorted(clips) == ["P01-P01_01-0015420", "P01-P01_01-0015428"]
+    assert clips["P01-P01_01-0015428"].metadata.start_frame == 15428
+    assert clips["P01-P01_01-0015420"].metadata.extra["frame_indices"] == [15420, 15422, 15424, 15426]
+    # the frames are the right files: the mean colour encodes the position written
+    np.testing.assert_allclose(clips["P01-P01_01-0015428"].frames[:, :, :, 0].mean((1, 2)), [80, 100], atol=3)
+    # names that do not number the frames (repeats, missing digits) fall back to positions
+    assert frame_numbers([Path("a_1_cam3.jpg"), Path("a_2_cam3.jpg")]) is None
+    assert frame_numbers([Path("x.jpg"), Path("y.jpg")]) is None
+    assert frame_numbers([Path("P01_01_000042.png"), Path("P01_01_000043.png")]) == [42, 43]
