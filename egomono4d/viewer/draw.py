@@ -81,11 +81,24 @@ def draw_tracks(frame: np.ndarray, tracks_2d: np.ndarray, visible: np.ndarray, *
     return out
 
 
-def trajectory_plot(paths: dict[str, np.ndarray], size: tuple[int, int] = (360, 480), title: str = "") -> np.ndarray:
+def scale_bar(extent: float, unit: str) -> tuple[float, str]:
+    """(length, label) of a plot's scale bar: the largest 1/2/5 × 10^k not above half the `extent`
+    (in the positions' unit), labelled with its `unit` (`"0.2 m"`, `"5 units (up to scale)"`)."""
+    half = max(float(extent) / 2, 1e-12)
+    power = 10.0 ** np.floor(np.log10(half))
+    length = max(m * power for m in (1.0, 2.0, 5.0) if m * power <= half * (1 + 1e-9))
+    return length, f"{length:.3g} {unit}".strip()
+
+
+def trajectory_plot(
+    paths: dict[str, np.ndarray], size: tuple[int, int] = (360, 480), title: str = "", unit: str = "units"
+) -> np.ndarray:
     """Top view of camera paths {name: (T, 3) positions} on their two main axes (shared scale).
 
     Axes come from a PCA of all positions together, so the largest motion spans the plot.
-    Start of each path: a circle; end: a square. Returns (H, W, 3) uint8 RGB.
+    Start of each path: a circle; end: a square. The scale bar (bottom left) says its length in
+    `unit`, the unit of the positions: `"m"` for metric poses, `"units (up to scale)"` for a
+    monocular reconstruction. Returns (H, W, 3) uint8 RGB.
     """
     h, w = size
     canvas = np.full((h, w, 3), 255, np.uint8)
@@ -98,8 +111,9 @@ def trajectory_plot(paths: dict[str, np.ndarray], size: tuple[int, int] = (360, 
     margin = 40
     scale = (min(h, w) / 2 - margin) / extent
     to_px = lambda xy: (round(w / 2 + xy[0] * scale), round(h / 2 - xy[1] * scale))
-    cv2.line(canvas, (margin // 2, h - 16), (margin // 2 + int(scale * extent / 2), h - 16), (0, 0, 0), 1)
-    cv2.putText(canvas, f"{extent / 2:.3g}", (margin // 2, h - 22), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    bar, bar_label = scale_bar(extent, unit)
+    cv2.line(canvas, (margin // 2, h - 16), (margin // 2 + round(scale * bar), h - 16), (0, 0, 0), 1)
+    cv2.putText(canvas, bar_label, (margin // 2, h - 22), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     for k, (name, xy) in enumerate(flat.items()):
         color = PALETTE[k % len(PALETTE)]
         pts = [to_px(p) for p in xy]

@@ -140,7 +140,8 @@ def snapshot(clip: ReconstructedClip, *, width: int = 640, max_points: int = 150
     if clip.confidence is not None:  # frame 0 has no pair (t-1, t): show frame 1's confidence then
         cf = frame if frame > 0 or clip.num_frames == 1 else 1
         panels.append(label(big(confidence_preview(clip.confidence[cf])), f"confidence (frame {cf})"))
-    panels.append(trajectory_plot({"camera": clip.extrinsics[:, :3, 3]}, size=panel_hw, title="top view"))
+    unit = "m" if clip.metric else "units (up to scale)"
+    panels.append(trajectory_plot({"camera": clip.extrinsics[:, :3, 3]}, size=panel_hw, title="top view", unit=unit))
     side = grid(panels, columns=2)
     side = cv2.resize(side, (int(side.shape[1] * height / side.shape[0]), height), interpolation=cv2.INTER_AREA)
     return np.concatenate([scene, side], axis=1)

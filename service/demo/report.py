@@ -62,9 +62,12 @@ def clip_pictures(clip, gt_extrinsics: np.ndarray | None, directory: Path) -> Cl
         fit = camera_metrics(clip.extrinsics, gt_extrinsics)
         aligned = transform_points(torch.as_tensor(fit.alignment), torch.as_tensor(clip.extrinsics[:, :3, 3])).numpy()
         paths = {"ground truth": gt_extrinsics[:, :3, 3], "reconstructed (Sim(3)-aligned)": aligned}
+        unit = "m"  # aligned onto the ground truth's metric poses
     else:
         paths = {"reconstructed": clip.extrinsics[:, :3, 3]}
-    write_png(directory / f"{safe}-trajectory.png", trajectory_plot(paths, size=(360, 480), title="camera path, top view"))
+        unit = "m" if clip.metric else "units (up to scale)"
+    write_png(directory / f"{safe}-trajectory.png",
+              trajectory_plot(paths, size=(360, 480), title="camera path, top view", unit=unit))
     pictures.files["trajectory"] = f"{safe}-trajectory.png"
     write_png(directory / f"{safe}-snapshot.png", snapshot(clip, width=560))
     pictures.files["snapshot"] = f"{safe}-snapshot.png"
