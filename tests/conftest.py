@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.s3_fixtures import s3_bucket, s3_server  # noqa: F401  (moto S3 server fixtures, shared)
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("EGOMONO4D_SHARED", REPO_ROOT.parent / "shared"))
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Literal, Protocol
 
 import cv2
@@ -167,7 +166,7 @@ class GMFlowProvider(_PairwiseFlowProvider):
                 from egomono4d.model.gmflow import GMFlow
             except ImportError as error:  # the network package is optional for CPU-only users
                 raise RuntimeError(f"GMFlow flow provider: egomono4d.model.gmflow is not available ({error})") from error
-            model = GMFlow.from_state_dict(Path(cfg.weights))
+            model = GMFlow.from_state_dict(cfg.weights)  # a path or an fsspec URL
         self.model = model.to(cfg.device).eval()
 
     def _pair_flows(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -495,8 +495,11 @@ def reference_normalized_flow(flow_pixels: Tensor) -> Tensor:
 # ----------------------------------------------------------------------------- loading
 
 
-def _read_weights_file(path: Path) -> Mapping[str, Tensor]:
-    if not path.is_file():
+def _read_weights_file(path: str | Path) -> Mapping[str, Tensor]:
+    """A local path or an fsspec URL (`s3://...`)."""
+    from .checkpoint_io import source_exists
+
+    if not source_exists(path):
         raise FileNotFoundError(f"GMFlow weights: no such file {path}")
     return read_state_dict(path)
 
@@ -533,7 +536,7 @@ def load_gmflow_state_dict(model: GMFlow, state_dict: Mapping[str, Tensor] | str
     source = "state dict"
     if isinstance(state_dict, str | Path):
         source = str(state_dict)
-        state_dict = _read_weights_file(Path(state_dict))
+        state_dict = _read_weights_file(state_dict)
     weights = extract_gmflow_state_dict(state_dict, source)
     expected = model.state_dict()
     missing, unexpected, misshaped_keys = state_dict_mismatches(expected, weights)
