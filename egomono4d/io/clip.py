@@ -11,20 +11,36 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from egomono4d.io.failures import ClipFailure, ClipValidationError
 
-class ClipValidationError(ValueError):
-    """A clip sample is malformed; the message names the member/field and the problem."""
+__all__ = ["Clip", "ClipFailure", "ClipLimits", "ClipMetadata", "ClipValidationError", "GroundTruth"]
+
+FLOAT16_MAX = 65504.0
 
 
 @dataclass(frozen=True)
 class ClipLimits:
-    """Sanity limits on one clip sample (the job spec's `limits` section sets them)."""
+    """Sanity limits on one clip sample (the job spec's `limits` section sets them).
+
+    Sizes are checked from the members' headers BEFORE anything is decoded or allocated:
+    max_decoded_bytes bounds T*H*W*3 of the native frames (images or video: duration x size),
+    max_npz_bytes the decompressed size of `gt.npz`, max_members_per_shard the tar's member
+    count. fps must lie in [min_fps, max_fps]; pixel focal lengths in
+    [min_focal_ratio, max_focal_ratio] x max(H, W) of the stored frames.
+    """
 
     min_frames: int = 2
     max_frames: int = 4096
     min_side: int = 16
     max_side: int = 4096
     max_member_bytes: int = 512 * 1024 * 1024
+    max_decoded_bytes: int = 2 * 1024**3
+    max_npz_bytes: int = 1024**3
+    max_members_per_shard: int = 1_000_000
+    min_fps: float = 0.01
+    max_fps: float = 10000.0
+    min_focal_ratio: float = 0.05
+    max_focal_ratio: float = 100.0
 
 
 @dataclass
@@ -52,7 +68,7 @@ class ClipMetadata:
         return out
 
     @staticmethod
-    def from_json_dict(data: object, *, member: str = "json") -> ClipMetadata:
+    def from_json_dict(data: object, *, member: str = "json", limits: ClipLimits | None = None) -> ClipMetadata:
         if not isinstance(data, dict):
             raise ClipValidationError(f"{member}: expected a JSON object, got {type(data).__name__}")
         data = dict(data)
@@ -61,8 +77,14 @@ class ClipMetadata:
             start = int(data.pop("start_frame", 0))
         except (TypeError, ValueError) as exc:
             raise ClipValidationError(f"{member}: fps/start_frame must be numbers ({exc})") from exc
+        lim = limits or ClipLimits()
         if not np.isfinite(fps) or fps <= 0:
-            raise ClipValidationError(f"{member}: fps must be a positive number, got {fps}")
+            raise ClipValidationError(f"{member}: fps must be a finite positive number, got {fps}", member=member)
+        if not lim.min_fps <= fps <= lim.max_fps:
+            raise ClipValidationError(
+                f"{member}: fps={fps} outside the sane range [min_fps={lim.min_fps}, max_fps={lim.max_fps}]",
+                member=member,
+            )
         if start < 0:
             raise ClipValidationError(f"{member}: start_frame must be >= 0, got {start}")
         source = str(data.pop("source_video", ""))
@@ -74,7 +96,8 @@ class ClipMetadata:
                 raise ClipValidationError(f"{member}: intrinsics must be a 3x3 list of numbers ({exc})") from exc
             if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
                 raise ClipValidationError(
-                    f"{member}: intrinsics must be a finite 3x3 pixel matrix with fx, fy > 0, got {K.tolist()}"
+                    f"{member}: intrinsics must be a finite 3x3 pixel matrix with fx, fy > 0, got {K.tolist()}",
+                    member=member,
                 )
         return ClipMetadata(fps=fps, source_video=source, start_frame=start, intrinsics=K, extra=data)
 
@@ -99,6 +122,11 @@ class Clip:
     depth: optional (T, H, W) float32 z-depth in metres (RGB-D input).
     ground_truth: optional `GroundTruth` for evaluation.
     dynamic: optional (T, H, W) bool externally supplied hand-object masks (True = dynamic).
+    intrinsics: (3, 3) pixel intrinsics of `frames` (None when the JSON has none). Equal to
+        `metadata.intrinsics` unless the clip was decoded with `resize=` (then frames, depth, dynamic
+        and intrinsics are at the model resolution and `metadata.intrinsics` stays the JSON's).
+    native_hw: (H, W) of the stored frames before any resize.
+    Depth values: 0 or NaN = no depth at that pixel; valid depths are finite and > 0.
     """
 
     key: str
@@ -107,6 +135,14 @@ class Clip:
     depth: np.ndarray | None = None
     ground_truth: GroundTruth | None = None
     dynamic: np.ndarray | None = None
+    intrinsics: np.ndarray | None = None
+    native_hw: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        if self.intrinsics is None and self.metadata.intrinsics is not None and self.native_hw is None:
+            self.intrinsics = np.asarray(self.metadata.intrinsics, dtype=np.float64)
+        if self.native_hw is None and np.ndim(self.frames) == 4:
+            self.native_hw = (int(self.frames.shape[1]), int(self.frames.shape[2]))
 
     @property
     def num_frames(self) -> int:
@@ -120,10 +156,3 @@ class Clip:
     def width(self) -> int:
         return int(self.frames.shape[2])
 
-
-@dataclass
-class ClipFailure:
-    """A sample that could not become a `Clip`: its key and the reason."""
-
-    key: str
-    reason: str

@@ -1,6 +1,10 @@
 """`open_output(url)`: read a job's committed outputs back as per-clip numpy arrays.
 
-Only shards with a manifest (committed) are visible. Arrays follow docs/conventions.md:
+Only shards with a valid manifest (committed) are visible; manifests are read in parallel, and an
+empty/corrupt one is reported (`reader.problems`, a warning) and its shard skipped, never a crash.
+A clip key committed by two shards (outputs written before keys were checked at commit) is seen
+once, from the earlier commit, and reported. Tables are read lazily (`dataset(table)`: a pyarrow
+dataset over the committed files). Arrays follow docs/conventions.md:
 depths (T,H,W) float32 z-depth, confidence (T,H,W) in [0,1], intrinsics (T,3,3) pixels,
 extrinsics (T,4,4) camera-to-world, flying/dynamic (T,H,W) bool, world_points (T,H,W,3).
 """
@@ -8,6 +12,7 @@ extrinsics (T,4,4) camera-to-world, flying/dynamic (T,H,W) bool, world_points (T
 from __future__ import annotations
 
 import json
+import warnings
 
 import fsspec
 import pyarrow as pa
@@ -16,7 +21,6 @@ import pyarrow.parquet as pq
 
 from egomono4d.io.outputs import (
     JOB_FILE,
-    MANIFEST_DIR,
     SUMMARY_FILE,
     ClipResult,
     decode_frames,
@@ -33,22 +37,23 @@ class OutputReader:
         self._root = self._root.rstrip("/")
         if not self.fs.isdir(self._root):
             raise FileNotFoundError(f"open_output: output root {url!r} does not exist")
-        self.manifests: dict[str, dict] = {}
-        mdir = f"{self._root}/{MANIFEST_DIR}"
-        if self.fs.isdir(mdir):
-            for path in sorted(self.fs.ls(mdir, detail=False)):
-                if path.endswith(".json"):
-                    with self.fs.open(path, "rb") as f:
-                        m = json.loads(f.read())
-                    self.manifests[m["shard_id"]] = m
+        from egomono4d.io.sink import read_manifests
+
+        manifests, self.problems = read_manifests(self.url)
+        order = sorted(manifests.items(), key=lambda kv: (kv[1].get("committed_at", 0), kv[0]))
+        self.manifests: dict[str, dict] = dict(order)
         self._key_to_shard: dict[str, str] = {}
         for shard_id, m in self.manifests.items():
             for key in m["clips_ok"]:
                 if key in self._key_to_shard:
-                    raise ValueError(
-                        f"open_output: clip {key!r} appears in shards {self._key_to_shard[key]} and {shard_id}"
+                    self.problems.append(
+                        f"clip {key!r} appears in shards {self._key_to_shard[key]} and {shard_id}: "
+                        f"reading it from {self._key_to_shard[key]} (the earlier commit)"
                     )
+                    continue
                 self._key_to_shard[key] = shard_id
+        for problem in self.problems:
+            warnings.warn(f"open_output({url!r}): {problem}", stacklevel=3)
         self._cache: dict[tuple[str, str], pa.Table] = {}
 
     @property
@@ -89,14 +94,19 @@ class OutputReader:
                 self._cache[ck] = pq.read_table(f)
         return self._cache[ck]
 
-    def table(self, table: str) -> pa.Table:
-        """One table over all committed shards (for small outputs; use DuckDB for large ones)."""
-        tables = [self._table(s, table) for s in self.manifests]
-        if not tables:
-            from egomono4d.io.outputs import SCHEMAS
+    def dataset(self, table: str):
+        """A lazy `pyarrow.dataset.Dataset` over one table's committed files (filter/scan it; nothing is
+        read until then)."""
+        import pyarrow.dataset as ds
 
-            return SCHEMAS[table].empty_table()
-        return pa.concat_tables(tables)
+        from egomono4d.io.outputs import SCHEMAS
+
+        paths = [f"{self._root}/{m['files'][table]}" for m in self.manifests.values()]
+        return ds.dataset(paths, schema=SCHEMAS[table], format="parquet", filesystem=self.fs)
+
+    def table(self, table: str) -> pa.Table:
+        """One table over all committed shards, materialized (small outputs; else `dataset(table)`)."""
+        return self.dataset(table).to_table()
 
     def metadata(self, table: str = "frames") -> dict[str, str]:
         """The Parquet key-value metadata of the first committed file of `table`."""

@@ -1,22 +1,34 @@
 """Write one input shard's outputs (three Parquet files) and commit them exactly once.
 
-Protocol (docs/formats.md, "Commit"): every attempt writes under `<root>/_staging/<shard>.<attempt>/`;
-`commit()` renames the three files to `<root>/<table>/<shard>.parquet` and then writes
-`<root>/manifests/<shard>.json` (temp name + rename) LAST. A shard is committed iff its
-manifest exists; readers (`open_output`) only read committed shards, and a rerun overwrites
-any files an interrupted attempt renamed before its manifest.
+Commit protocol (docs/formats.md, "Commit"); the manifest `<root>/manifests/<shard>.json` is the
+single commit point, written LAST; a shard is committed iff it holds a valid manifest:
+
+- local disk: the attempt writes `<root>/_staging/<shard>.<attempt>/<table>.parquet`; `commit()`
+  fsyncs each file, renames it to `<root>/<table>/<shard>.parquet` (atomic), fsyncs the table
+  folders, then writes the manifest (temporary file, fsync, rename, fsync `manifests/`).
+- object stores (s3, gs, abfs, ...): the attempt streams straight to `<root>/<table>/<shard>.parquet`
+  with fsspec's `autocommit=False` (a multipart upload that is invisible until completed); `commit()`
+  completes the three uploads (no copy) and then PUTs the manifest. `abort()` discards them.
+- other filesystems (e.g. `memory://`): staging objects moved into place at commit.
+
+Rows are buffered per table and flushed as row groups by bytes: at most `max_buffer_bytes` in all
+(default `row_group_bytes`) are held at once (`buffered_bytes`; `memory_bytes()` for a committer's
+declared memory).
 """
 
 from __future__ import annotations
 
-import json
+import os
+import shutil
 import time
 import uuid
+from typing import TYPE_CHECKING
 
 import fsspec
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from egomono4d.io.failures import ClipFailure, ClipValidationError
 from egomono4d.io.outputs import (
     MANIFEST_DIR,
     SCHEMA_VERSION,
@@ -28,6 +40,15 @@ from egomono4d.io.outputs import (
     frames_batch,
     tracks_batch,
 )
+from egomono4d.io.storage import fsync_dir, is_local, read_json, write_json_atomic
+
+if TYPE_CHECKING:
+    from egomono4d.io.sink import OutputSink
+
+__all__ = ["ShardOutputWriter", "join_url", "manifest_url", "read_manifest", "write_json_atomic"]
+
+DEFERRED_PROTOCOLS = ("s3", "s3a", "gs", "gcs", "abfs", "az", "adl", "oci", "r2")
+STAGING_DIR = "_staging"
 
 
 def join_url(root: str, *parts: str) -> str:
@@ -39,30 +60,30 @@ def manifest_url(root: str, shard_id: str) -> str:
 
 
 def read_manifest(root: str, shard_id: str) -> dict | None:
-    fs, path = fsspec.core.url_to_fs(manifest_url(root, shard_id))
-    if not fs.exists(path):
-        return None
-    with fs.open(path, "rb") as f:
-        return json.loads(f.read())
+    """The committed manifest of a shard, or None when absent OR unreadable (empty, corrupt JSON):
+    an unreadable manifest means "not committed" (`OutputSink.manifest_state` gives the reason)."""
+    obj, _err = read_json(manifest_url(root, shard_id))
+    return obj if isinstance(obj, dict) and "shard_id" in obj else None
 
 
-def write_json_atomic(url: str, obj: object) -> None:
-    """Write JSON to `url` via a temporary name and a rename."""
-    fs, path = fsspec.core.url_to_fs(url)
-    parent = path.rsplit("/", 1)[0]
-    fs.makedirs(parent, exist_ok=True)
-    tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
-    with fs.open(tmp, "wb") as f:
-        f.write(json.dumps(obj, indent=2, sort_keys=True, default=str).encode())
-    fs.mv(tmp, path)
+def _protocol(fs) -> str:
+    return fs.protocol if isinstance(fs.protocol, str) else fs.protocol[0]
+
+
+def commit_mode(fs) -> str:
+    """`local` (stage + fsync + rename) | `deferred` (invisible upload completed at commit) | `staged`."""
+    if is_local(fs):
+        return "local"
+    return "deferred" if _protocol(fs) in DEFERRED_PROTOCOLS else "staged"
 
 
 class ShardOutputWriter:
-    """Accumulate one shard's clips into its three Parquet files (buffered row groups).
+    """Accumulate one shard's clips into its three Parquet files; `commit()` once (or `abort()`).
 
-    root: output root URL; shard_id: the shard's output name; spec_hash / depth_units go
-    into each file's metadata. Call `add_clip` / `add_failure` per clip, then `commit()`
-    (or `abort()`).
+    root: output root URL; shard_id: the shard's output name (`egomono4d.io.identity.shard_id`);
+    spec_hash / depth_units go into each file's metadata. sink: the `OutputSink` holding the
+    output's lease (commit then checks the lease and job-wide clip-key uniqueness); input_url /
+    fingerprint: the input shard's canonical URL and `shard_fingerprint` (recorded in the manifest).
     """
 
     def __init__(
@@ -74,89 +95,170 @@ class ShardOutputWriter:
         depth_units: str,
         include_points: bool = False,
         row_group_bytes: int = 64 * 1024 * 1024,
+        max_buffer_bytes: int | None = None,
         compression: str = "zstd",
         extra_metadata: dict | None = None,
+        sink: OutputSink | None = None,
+        input_url: str = "",
+        fingerprint: str = "",
     ):
         self.root = root.rstrip("/")
         self.shard_id = shard_id
         self.spec_hash = spec_hash
         self.include_points = include_points
         self.row_group_bytes = row_group_bytes
+        self.max_buffer_bytes = max_buffer_bytes or row_group_bytes
+        self.sink = sink
+        self.input_url = input_url
+        self.fingerprint = fingerprint
         self.attempt = uuid.uuid4().hex[:12]
         self.fs, root_path = fsspec.core.url_to_fs(self.root)
         self._root_path = root_path.rstrip("/")
-        self._staging = f"{self._root_path}/_staging/{shard_id}.{self.attempt}"
-        self.fs.makedirs(self._staging, exist_ok=True)
+        self.mode = commit_mode(self.fs)
+        self._staging = f"{self._root_path}/{STAGING_DIR}/{shard_id}.{self.attempt}"
+        self._final = {t: f"{self._root_path}/{t}/{shard_id}.parquet" for t in TABLES}
         self._writers: dict[str, pq.ParquetWriter] = {}
-        self._files = {}
+        self._files: dict[str, object] = {}
+        if self.mode == "local":
+            os.makedirs(self._staging, exist_ok=True)
+        elif self.mode == "staged":
+            self.fs.makedirs(self._staging, exist_ok=True)
         for table in TABLES:
             schema = SCHEMAS[table].with_metadata(
                 file_metadata(table, spec_hash=spec_hash, depth_units=depth_units, extra=extra_metadata)
             )
-            f = self.fs.open(f"{self._staging}/{table}.parquet", "wb")
+            if self.mode == "local":
+                f = open(f"{self._staging}/{table}.parquet", "wb")
+            elif self.mode == "deferred":
+                self.fs.makedirs(f"{self._root_path}/{table}", exist_ok=True)
+                f = self.fs.open(self._final[table], "wb", autocommit=False)
+            else:
+                f = self.fs.open(f"{self._staging}/{table}.parquet", "wb")
             self._files[table] = f
             self._writers[table] = pq.ParquetWriter(f, schema, compression=compression)
         self._buffers: dict[str, list[pa.RecordBatch]] = {t: [] for t in TABLES}
-        self._buffered_bytes: dict[str, int] = dict.fromkeys(TABLES, 0)
+        self._buffered: dict[str, int] = dict.fromkeys(TABLES, 0)
         self.rows: dict[str, int] = dict.fromkeys(TABLES, 0)
         self.keys_ok: list[str] = []
         self.keys_failed: list[str] = []
+        self._keys: set[str] = set()
         self.num_frames = 0
+        self.closed = False
+
+    # -- memory
+    @property
+    def buffered_bytes(self) -> int:
+        """Arrow bytes held in memory now (flushed as row groups beyond `max_buffer_bytes`)."""
+        return sum(self._buffered.values())
+
+    @staticmethod
+    def memory_bytes(row_group_bytes: int = 64 * 1024 * 1024, max_buffer_bytes: int | None = None) -> int:
+        """Peak memory of one writer: its buffers, one encoded row group and an upload block."""
+        return int((max_buffer_bytes or row_group_bytes) * 2 + 64 * 1024 * 1024)
 
     def _append(self, table: str, batch: pa.RecordBatch) -> None:
         if batch.num_rows == 0:
             return
         self._buffers[table].append(batch)
-        self._buffered_bytes[table] += batch.nbytes
+        self._buffered[table] += batch.nbytes
         self.rows[table] += batch.num_rows
-        if self._buffered_bytes[table] >= self.row_group_bytes:
+        if self._buffered[table] >= self.row_group_bytes:
             self._flush(table)
+        while self.buffered_bytes > self.max_buffer_bytes:
+            self._flush(max(self._buffered, key=self._buffered.get))
 
     def _flush(self, table: str) -> None:
         if self._buffers[table]:
             tbl = pa.Table.from_batches(self._buffers[table])
             self._writers[table].write_table(tbl, row_group_size=max(1, tbl.num_rows))
         self._buffers[table] = []
-        self._buffered_bytes[table] = 0
+        self._buffered[table] = 0
 
-    def add_clip(self, result: ClipResult, row: dict) -> None:
-        """One reconstructed clip: its frames and tracks rows, and its `clips` row (`clip_row(...)`)."""
-        if result.key in self.keys_ok or result.key in self.keys_failed:
-            raise ValueError(f"clip {result.key!r} added twice to shard {self.shard_id}")
-        self._append("frames", frames_batch(result, include_points=self.include_points))
-        self._append("tracks3d", tracks_batch(result))
+    def _claim(self, key: str) -> None:
+        if key in self._keys:
+            raise ValueError(f"clip {key!r} added twice to shard {self.shard_id}")
+        self._keys.add(key)
+
+    def add_clip(self, result: ClipResult, row: dict) -> ClipFailure | None:
+        """One reconstructed clip: its frames and tracks rows, and its `clips` row (`clip_row(...)`).
+
+        Returns None when stored, or the clip's `ClipFailure` when its values cannot be stored
+        (e.g. depth beyond float16 range): then its `clips` row is written as failed instead."""
+        try:
+            frames = frames_batch(result, include_points=self.include_points)
+            tracks = tracks_batch(result)
+        except ClipValidationError as exc:
+            failure = ClipFailure.from_exception(result.key, exc, stage="commit", shard_id=self.shard_id)
+            self.add_failure(dict(row, status="failed", error=failure.reason))
+            return failure
+        self._claim(result.key)
+        self._append("frames", frames)
+        self._append("tracks3d", tracks)
         self._append("clips", clips_batch([row]))
         self.keys_ok.append(result.key)
         self.num_frames += int(result.depths.shape[0])
+        return None
 
     def add_failure(self, row: dict) -> None:
         """A clip that failed validation or reconstruction: only its `clips` row (status failed)."""
-        key = row["clip_key"]
-        if key in self.keys_ok or key in self.keys_failed:
-            raise ValueError(f"clip {key!r} added twice to shard {self.shard_id}")
+        self._claim(row["clip_key"])
         self._append("clips", clips_batch([row]))
-        self.keys_failed.append(key)
+        self.keys_failed.append(row["clip_key"])
 
+    # -- commit
     def _close_files(self) -> None:
         for table in TABLES:
             self._flush(table)
             self._writers[table].close()
-            self._files[table].close()
+            f = self._files[table]
+            if self.mode == "local":
+                f.flush()
+                os.fsync(f.fileno())  # data durable before it is renamed into place
+            f.close()  # deferred mode: uploads the last part, the object stays invisible
 
     def commit(self, manifest_extra: dict | None = None) -> dict:
-        """Rename the files into place, then write the manifest (last). Returns the manifest."""
+        """Publish the three files, then write the manifest (last). Returns the manifest.
+
+        Raises `DuplicateClipError` (a clip key already committed by another shard; nothing is
+        committed) or `LeaseLostError` (another driver took the output over)."""
+        if self.closed:
+            raise RuntimeError(f"shard {self.shard_id}: writer already committed or aborted")
         self._close_files()
-        sizes = {}
-        for table in TABLES:
-            final_dir = f"{self._root_path}/{table}"
-            self.fs.makedirs(final_dir, exist_ok=True)
-            src = f"{self._staging}/{table}.parquet"
-            sizes[table] = int(self.fs.size(src))
-            self.fs.mv(src, f"{final_dir}/{self.shard_id}.parquet")
+        self.closed = True
         try:
-            self.fs.rm(self._staging, recursive=True)
-        except FileNotFoundError:
-            pass
+            if self.sink is not None:
+                self.sink.check_unique(self.shard_id, self.keys_ok + self.keys_failed)
+                self.sink.verify_lease()
+        except BaseException:
+            self._discard()
+            raise
+        sizes = {}
+        if self.mode == "local":
+            for table in TABLES:
+                src = f"{self._staging}/{table}.parquet"
+                sizes[table] = os.path.getsize(src)
+                os.makedirs(os.path.dirname(self._final[table]), exist_ok=True)
+                os.replace(src, self._final[table])
+            for table in TABLES:
+                fsync_dir(os.path.dirname(self._final[table]))
+            shutil.rmtree(self._staging, ignore_errors=True)
+        elif self.mode == "deferred":
+            for table in TABLES:
+                self._files[table].commit()  # completes the upload: the object appears whole
+            for table in TABLES:
+                sizes[table] = int(self.fs.size(self._final[table]))
+        else:
+            for table in TABLES:
+                src = f"{self._staging}/{table}.parquet"
+                sizes[table] = int(self.fs.size(src))
+                self.fs.makedirs(os.path.dirname(self._final[table]), exist_ok=True)
+                self.fs.mv(src, self._final[table])
+            try:
+                self.fs.rm(self._staging, recursive=True)
+            except FileNotFoundError:
+                pass
+        from egomono4d import __version__
+
         manifest = {
             "schema_version": SCHEMA_VERSION,
             "shard_id": self.shard_id,
@@ -169,20 +271,45 @@ class ShardOutputWriter:
             "num_frames": self.num_frames,
             "clips_ok": list(self.keys_ok),
             "clips_failed": list(self.keys_failed),
+            "input_url": self.input_url,
+            "fingerprint": self.fingerprint,
+            "writer": self.sink.owner if self.sink is not None else "",
+            "commit_mode": self.mode,
+            "egomono4d_version": __version__,
         }
         manifest.update(manifest_extra or {})
         write_json_atomic(manifest_url(self.root, self.shard_id), manifest)
+        if self.sink is not None:
+            self.sink.committed(self.shard_id, manifest)
         return manifest
 
+    def _discard(self) -> None:
+        if self.mode == "deferred":
+            for f in self._files.values():
+                try:
+                    f.discard()
+                except Exception:
+                    pass
+        elif self.mode == "local":
+            shutil.rmtree(self._staging, ignore_errors=True)
+        else:
+            try:
+                self.fs.rm(self._staging, recursive=True)
+            except FileNotFoundError:
+                pass
+
     def abort(self) -> None:
-        """Drop this attempt's staging files."""
-        try:
+        """Drop this attempt: nothing of it becomes visible."""
+        if not self.closed:
+            self.closed = True
             for table in TABLES:
-                self._writers[table].close()
-                self._files[table].close()
-        except Exception:
-            pass
-        try:
-            self.fs.rm(self._staging, recursive=True)
-        except FileNotFoundError:
-            pass
+                try:
+                    self._writers[table].close()
+                except Exception:
+                    pass
+                if self.mode != "deferred":
+                    try:
+                        self._files[table].close()
+                    except Exception:
+                        pass
+        self._discard()

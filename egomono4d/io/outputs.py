@@ -165,13 +165,20 @@ def _unpack_mask(data: bytes, height: int, width: int) -> np.ndarray:
 
 
 def frames_batch(result: ClipResult, *, include_points: bool = False) -> pa.RecordBatch:
-    """The `frames` rows of one clip."""
+    """The `frames` rows of one clip. Raises `ClipValidationError` (naming the clip) when a depth or
+    point value lies beyond float16 range (storing it would silently give inf)."""
+    from egomono4d.io.validate import check_float16_range
+
     T, H, W = result.depths.shape
-    depth16 = np.asarray(result.depths, dtype=np.float32).astype("<f2")
+    depth32 = np.asarray(result.depths, dtype=np.float32)
+    check_float16_range("depth", result.key, depth32)
+    depth16 = depth32.astype("<f2")
     conf8 = np.clip(np.round(np.asarray(result.confidence, dtype=np.float32) * 255.0), 0, 255).astype(np.uint8)
     points = None
     if include_points and result.world_points is not None:
-        points = np.asarray(result.world_points, dtype=np.float32).astype("<f2")
+        points32 = np.asarray(result.world_points, dtype=np.float32)
+        check_float16_range("world point", result.key, points32)
+        points = points32.astype("<f2")
     cols = {
         "clip_key": [result.key] * T,
         "frame_index": list(range(T)),

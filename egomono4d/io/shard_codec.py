@@ -19,7 +19,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import re
 import tarfile
 import tempfile
 from collections.abc import Iterator
@@ -29,13 +28,15 @@ from typing import IO
 import cv2
 import numpy as np
 
-from egomono4d.io.clip import Clip, ClipFailure, ClipLimits, ClipMetadata, ClipValidationError, GroundTruth
-
-IMAGE_EXTENSIONS = ("jpg", "jpeg", "png")
-VIDEO_EXTENSIONS = ("mp4",)
-_FRAME_RE = re.compile(r"^(\d+)\.(jpg|jpeg|png)$")
-KNOWN_SUFFIXES = ("json", "depth.npy", "dynamic.npy", "gt.npz", *VIDEO_EXTENSIONS)
-DEFAULT_LIMITS = ClipLimits()
+from egomono4d.io.clip import Clip, ClipFailure, ClipLimits, ClipValidationError
+from egomono4d.io.decode import (  # noqa: F401  (re-exported: the codec's public names)
+    DEFAULT_LIMITS,
+    IMAGE_EXTENSIONS,
+    KNOWN_SUFFIXES,
+    VIDEO_EXTENSIONS,
+    Resize,
+    decode_clip,
+)
 
 
 class ShardFormatError(OSError):
@@ -200,11 +201,14 @@ class SampleListing:
     error: str | None = None
 
 
-def list_samples(fileobj: IO[bytes], *, source: str = "shard") -> tuple[tarfile.TarFile, list[SampleListing]]:
+def list_samples(
+    fileobj: IO[bytes], *, source: str = "shard", limits: ClipLimits = DEFAULT_LIMITS
+) -> tuple[tarfile.TarFile, list[SampleListing]]:
     """Read a tar's headers and group its members by key, flagging structural problems.
 
-    Raises `ShardFormatError` when the file is not a tar or is truncated (a member's data
-    runs past the end of the file).
+    Raises `ShardFormatError` when the file is not a tar, is truncated (a member's data
+    runs past the end of the file) or has more than `limits.max_members_per_shard` members
+    (counted while reading the headers, before the listing grows past it).
     """
     try:
         fileobj.seek(0, os.SEEK_END)
@@ -216,7 +220,16 @@ def list_samples(fileobj: IO[bytes], *, source: str = "shard") -> tuple[tarfile.
         raise ShardFormatError(f"{source}: empty file, not a tar archive")
     try:
         tar = tarfile.open(fileobj=fileobj, mode="r:")
-        infos = tar.getmembers()
+        infos = []
+        while True:
+            info = tar.next()
+            if info is None:
+                break
+            infos.append(info)
+            if len(infos) > limits.max_members_per_shard:
+                raise ShardFormatError(
+                    f"{source}: more than max_members_per_shard={limits.max_members_per_shard} tar members"
+                )
     except (tarfile.TarError, EOFError, OSError) as exc:
         raise ShardFormatError(f"{source}: not a readable tar archive ({type(exc).__name__}: {exc})") from exc
     if not infos:
@@ -249,165 +262,6 @@ def list_samples(fileobj: IO[bytes], *, source: str = "shard") -> tuple[tarfile.
     return tar, groups
 
 
-def _decode_image(data: bytes, member: str) -> np.ndarray:
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ClipValidationError(f"{member}: undecodable image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def _decode_video(data: bytes, member: str, limits: ClipLimits) -> np.ndarray:
-    with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "clip.mp4")
-        with open(path, "wb") as f:
-            f.write(data)
-        cap = cv2.VideoCapture(path)
-        frames = []
-        try:
-            if not cap.isOpened():
-                raise ClipValidationError(f"{member}: undecodable video")
-            while True:
-                ok, frame = cap.read()
-                if not ok:
-                    break
-                frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
-                if len(frames) > limits.max_frames:
-                    raise ClipValidationError(f"{member}: more than max_frames={limits.max_frames} frames")
-        finally:
-            cap.release()
-    if not frames:
-        raise ClipValidationError(f"{member}: undecodable video (no frame could be read)")
-    return np.stack(frames)
-
-
-def _load_npy(data: bytes, member: str) -> np.ndarray:
-    try:
-        return np.load(io.BytesIO(data), allow_pickle=False)
-    except Exception as exc:
-        raise ClipValidationError(f"{member}: not a readable .npy array ({exc})") from exc
-
-
-def decode_clip(key: str, members: dict[str, bytes], limits: ClipLimits = DEFAULT_LIMITS) -> Clip:
-    """Turn one sample's members ({suffix: bytes}) into a validated `Clip`.
-
-    Raises `ClipValidationError` naming the member and the problem.
-    """
-    for suffix, data in members.items():
-        if len(data) > limits.max_member_bytes:
-            raise ClipValidationError(
-                f"{key}.{suffix}: {len(data)} bytes exceeds max_member_bytes={limits.max_member_bytes}"
-            )
-    if "json" in members:
-        try:
-            meta_obj = json.loads(members["json"].decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ClipValidationError(f"{key}.json: not valid JSON ({exc})") from exc
-        metadata = ClipMetadata.from_json_dict(meta_obj, member=f"{key}.json")
-    else:
-        raise ClipValidationError(f"{key}: missing {key}.json metadata member")
-
-    frame_members: dict[int, str] = {}
-    videos = [s for s in members if s in VIDEO_EXTENSIONS]
-    unknown = []
-    for suffix in members:
-        m = _FRAME_RE.match(suffix)
-        if m:
-            index = int(m.group(1))
-            if index in frame_members:
-                raise ClipValidationError(
-                    f"{key}: duplicate frame {index} ({key}.{frame_members[index]} and {key}.{suffix})"
-                )
-            frame_members[index] = suffix
-        elif suffix not in KNOWN_SUFFIXES:
-            unknown.append(suffix)
-    if unknown:
-        raise ClipValidationError(f"{key}: unknown members {[f'{key}.{u}' for u in sorted(unknown)]}")
-    if videos and frame_members:
-        raise ClipValidationError(f"{key}: has both a video ({key}.{videos[0]}) and image frames")
-    if videos:
-        frames = _decode_video(members[videos[0]], f"{key}.{videos[0]}", limits)
-    elif frame_members:
-        count = len(frame_members)
-        if count > limits.max_frames:
-            raise ClipValidationError(f"{key}: {count} frames exceeds max_frames={limits.max_frames}")
-        missing = sorted(set(range(count)) - set(frame_members))
-        if missing:
-            raise ClipValidationError(
-                f"{key}: missing frames {missing[:10]} (frame indices must be 0..T-1; found "
-                f"{sorted(frame_members)[:10]}...)"
-            )
-        images = [_decode_image(members[frame_members[t]], f"{key}.{frame_members[t]}") for t in range(count)]
-        shapes = {im.shape for im in images}
-        if len(shapes) > 1:
-            first = images[0].shape
-            bad = next(t for t, im in enumerate(images) if im.shape != first)
-            raise ClipValidationError(
-                f"{key}: mismatched frame sizes: frame 0 is {first[1]}x{first[0]}, frame {bad} is "
-                f"{images[bad].shape[1]}x{images[bad].shape[0]} (WxH)"
-            )
-        frames = np.stack(images)
-    else:
-        raise ClipValidationError(f"{key}: empty clip (no frames: neither {key}.mp4 nor {key}.0000.jpg ...)")
-
-    T, H, W = frames.shape[:3]
-    if T < limits.min_frames:
-        raise ClipValidationError(f"{key}: {T} frames is fewer than min_frames={limits.min_frames}")
-    if T > limits.max_frames:
-        raise ClipValidationError(f"{key}: {T} frames exceeds max_frames={limits.max_frames}")
-    if min(H, W) < limits.min_side or max(H, W) > limits.max_side:
-        raise ClipValidationError(
-            f"{key}: frame size {W}x{H} (WxH) outside [min_side={limits.min_side}, max_side={limits.max_side}]"
-        )
-
-    depth = None
-    if "depth.npy" in members:
-        depth = _load_npy(members["depth.npy"], f"{key}.depth.npy")
-        if depth.shape != (T, H, W):
-            raise ClipValidationError(f"{key}.depth.npy: shape {depth.shape} does not match frames (T,H,W)={(T, H, W)}")
-        if not np.issubdtype(depth.dtype, np.floating):
-            raise ClipValidationError(f"{key}.depth.npy: dtype {depth.dtype} is not floating point (metres)")
-        depth = depth.astype(np.float32, copy=False)
-        if np.isnan(depth).all():
-            raise ClipValidationError(f"{key}.depth.npy: all values are NaN")
-
-    dynamic = None
-    if "dynamic.npy" in members:
-        dynamic = _load_dynamic_masks(members["dynamic.npy"], f"{key}.dynamic.npy", (T, H, W))
-
-    gt = None
-    if "gt.npz" in members:
-        try:
-            npz = np.load(io.BytesIO(members["gt.npz"]), allow_pickle=False)
-            arrays = {k: npz[k] for k in npz.files}
-        except Exception as exc:
-            raise ClipValidationError(f"{key}.gt.npz: not a readable .npz archive ({exc})") from exc
-        unknown_gt = set(arrays) - {"extrinsics", "depth", "intrinsics"}
-        if unknown_gt:
-            raise ClipValidationError(f"{key}.gt.npz: unknown arrays {sorted(unknown_gt)}")
-        gt = GroundTruth(**arrays)
-        if gt.extrinsics is not None and gt.extrinsics.shape != (T, 4, 4):
-            raise ClipValidationError(f"{key}.gt.npz: extrinsics shape {gt.extrinsics.shape}, expected {(T, 4, 4)}")
-        if gt.depth is not None and gt.depth.shape != (T, H, W):
-            raise ClipValidationError(f"{key}.gt.npz: depth shape {gt.depth.shape}, expected {(T, H, W)}")
-        if gt.intrinsics is not None and gt.intrinsics.shape not in ((3, 3), (T, 3, 3)):
-            raise ClipValidationError(f"{key}.gt.npz: intrinsics shape {gt.intrinsics.shape}, expected (3,3) or (T,3,3)")
-    return Clip(key=key, frames=frames, metadata=metadata, depth=depth, ground_truth=gt, dynamic=dynamic)
-
-
-def _load_dynamic_masks(data: bytes, member: str, shape: tuple[int, int, int]) -> np.ndarray:
-    """`{key}.dynamic.npy`: (T, H, W) bool, or an integer array of 0/1 -> (T, H, W) bool."""
-    mask = _load_npy(data, member)
-    if mask.shape != shape:
-        raise ClipValidationError(f"{member}: shape {mask.shape} does not match frames (T,H,W)={shape}")
-    if mask.dtype == bool:
-        return mask
-    if not np.issubdtype(mask.dtype, np.integer):
-        raise ClipValidationError(f"{member}: dtype {mask.dtype} is not bool or uint8 (0/1)")
-    if mask.size and (mask.min() < 0 or mask.max() > 1):
-        raise ClipValidationError(f"{member}: values must be 0 or 1 (True = dynamic), found {mask.min()}..{mask.max()}")
-    return mask.astype(bool)
-
-
 def iter_shard(
     fileobj: IO[bytes], limits: ClipLimits = DEFAULT_LIMITS, *, source: str = "shard"
 ) -> Iterator[Clip | ClipFailure]:
@@ -415,7 +269,7 @@ def iter_shard(
 
     Raises `ShardFormatError` (before yielding anything) when the file is not a tar or is truncated.
     """
-    tar, listings = list_samples(fileobj, source=source)
+    tar, listings = list_samples(fileobj, source=source, limits=limits)
     for listing in listings:
         if listing.error:
             yield ClipFailure(listing.key, listing.error)
@@ -428,13 +282,14 @@ def iter_shard(
                     raise ClipValidationError(f"{info.name}: duplicate member")
                 if info.size > limits.max_member_bytes:
                     raise ClipValidationError(
-                        f"{info.name}: {info.size} bytes exceeds max_member_bytes={limits.max_member_bytes}"
+                        f"{info.name}: {info.size} bytes exceeds max_member_bytes={limits.max_member_bytes}",
+                        member=info.name,
                     )
                 handle = tar.extractfile(info)
                 members[suffix] = handle.read() if handle is not None else b""
             yield decode_clip(listing.key, members, limits)
         except ClipValidationError as exc:
-            yield ClipFailure(listing.key, str(exc))
+            yield ClipFailure.from_exception(listing.key, exc)
         except (tarfile.TarError, OSError, EOFError) as exc:
             raise ShardFormatError(f"{source}: error reading members of {listing.key}: {exc}") from exc
 
@@ -467,8 +322,9 @@ class SampleRef:
     error: str | None = None
 
 
-def list_shard(url: str) -> list[SampleRef]:
-    """The samples of a shard (headers only). Raises `ShardFormatError` (not a tar, truncated, missing)."""
+def list_shard(url: str, limits: ClipLimits = DEFAULT_LIMITS) -> list[SampleRef]:
+    """The samples of a shard (headers only). Raises `ShardFormatError` (not a tar, truncated, missing,
+    more than `limits.max_members_per_shard` members)."""
     import fsspec
 
     try:
@@ -476,7 +332,7 @@ def list_shard(url: str) -> list[SampleRef]:
     except FileNotFoundError as exc:
         raise ShardFormatError(f"{url}: shard not found") from exc
     try:
-        _tar, listings = list_samples(f, source=url)
+        _tar, listings = list_samples(f, source=url, limits=limits)
     finally:
         f.close()
     refs = []
@@ -494,22 +350,31 @@ def list_shard(url: str) -> list[SampleRef]:
     return refs
 
 
-def load_sample(url: str, ref: SampleRef, limits: ClipLimits = DEFAULT_LIMITS) -> Clip:
-    """Read and decode one sample of a shard by its byte ranges. Raises `ClipValidationError`."""
+def load_sample(
+    url: str,
+    ref: SampleRef,
+    limits: ClipLimits = DEFAULT_LIMITS,
+    *,
+    resize: Resize | None = None,
+    depth_required: bool = False,
+) -> Clip:
+    """Read and decode one sample of a shard by its byte ranges (`decode_clip` for `resize` and
+    `depth_required`). Raises `ClipValidationError` naming the member (also for any decoder error)."""
     import fsspec
 
     if ref.error:
-        raise ClipValidationError(ref.error)
+        raise ClipValidationError(ref.error, member=ref.key)
     members: dict[str, bytes] = {}
     with fsspec.open(url, "rb") as f:
         for suffix, offset, size in ref.members:
             if size > limits.max_member_bytes:
                 raise ClipValidationError(
-                    f"{ref.key}.{suffix}: {size} bytes exceeds max_member_bytes={limits.max_member_bytes}"
+                    f"{ref.key}.{suffix}: {size} bytes exceeds max_member_bytes={limits.max_member_bytes}",
+                    member=f"{ref.key}.{suffix}",
                 )
             f.seek(offset)
             data = f.read(size)
             if len(data) != size:
                 raise ShardFormatError(f"{url}: truncated member {ref.key}.{suffix}")
             members[suffix] = data
-    return decode_clip(ref.key, members, limits)
+    return decode_clip(ref.key, members, limits, resize=resize, depth_required=depth_required)
