@@ -198,18 +198,28 @@ class OutputSink:
         return {s.shard_id: s for s in states}
 
     def committed_manifests(self) -> dict[str, dict]:
-        """Every valid manifest of the root ({shard_id: manifest}), read in parallel; corrupt ones skipped."""
-        return read_manifests(self.root, max_workers=self.max_workers)[0]
+        """Every valid manifest of the root ({shard_id: manifest}), read in parallel; corrupt ones skipped
+        (and logged by name). Also (re)builds the clip-key index."""
+        manifests, problems = read_manifests(self.root, max_workers=self.max_workers)
+        for problem in problems:
+            log.warning("output %s: %s", self.root, problem)
+        self._index = None
+        self._build_index(manifests)
+        return manifests
 
     def committed_keys(self) -> dict[str, str]:
         """{clip key: shard_id} of every committed clip (ok or failed), built once per sink."""
         if self._index is None:
+            self.committed_manifests()
+        return self._index
+
+    def _build_index(self, manifests: dict[str, dict]) -> None:
+        if self._index is None:
             index: dict[str, str] = {}
-            for sid, m in sorted(self.committed_manifests().items(), key=lambda kv: kv[1].get("committed_at", 0)):
+            for sid, m in sorted(manifests.items(), key=lambda kv: kv[1].get("committed_at", 0)):
                 for key in [*m.get("clips_ok", []), *m.get("clips_failed", [])]:
                     index.setdefault(key, sid)
             self._index = index
-        return self._index
 
     def claim_keys(self, shard_id: str, keys: list[str]) -> None:
         """Reserve `keys` for `shard_id` (at listing). Raises `DuplicateClipError` naming each key and
@@ -279,8 +289,8 @@ class OutputSink:
 
     def sweep(self) -> dict[str, int]:
         """Remove what a crashed driver left (only while holding the lease): every staging attempt, and
-        table files without a valid manifest (a crash between publishing data and the manifest).
-        Returns counts."""
+        table files without a valid manifest (a crash between publishing data and the manifest, or a
+        corrupt manifest: its shard is redone). Returns counts."""
         fs, root = self._fs()
         removed = {"staging": 0, "orphans": 0}
         staging = f"{root}/{STAGING_DIR}"
@@ -288,11 +298,7 @@ class OutputSink:
             for p in fs.ls(staging, detail=False):
                 fs.rm(p, recursive=True)
                 removed["staging"] += 1
-        try:
-            manifests = {os.path.basename(n)[: -len(".json")] for n in fs.ls(f"{root}/{MANIFEST_DIR}", detail=False)
-                         if n.endswith(".json")}
-        except FileNotFoundError:
-            manifests = set()
+        manifests = set(self.committed_manifests())  # valid ones: files of corrupt manifests go too
         for table in TABLES:
             try:
                 names = fs.ls(f"{root}/{table}", detail=False)
