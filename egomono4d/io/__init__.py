@@ -75,3 +75,12 @@ __all__ = [
     "write_clip_sample",
     "write_json_atomic",
 ]
+
+
+def __getattr__(name: str):
+    """`LabelDataset` (egomono4d.io.labels, a torch IterableDataset) is imported on first use."""
+    if name == "LabelDataset":
+        from egomono4d.io.labels import LabelDataset
+
+        return LabelDataset
+    raise AttributeError(f"module 'egomono4d.io' has no attribute {name!r}")

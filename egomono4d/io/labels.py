@@ -1,0 +1,214 @@
+"""`LabelDataset`: a PyTorch `IterableDataset` of 3D flow labels over a committed output.
+
+For training policies on the labels (General Flow, ATM, Track2Act-style): one sample per clip,
+or per fixed-length window of `window` frames every `stride` frames. Reads only committed
+shards (`open_output`), and the RGB frames from the input shards when asked.
+
+Sample (a dict; numpy arrays become tensors with `as_tensors=True`, the default), L frames:
+    key: str, start: int (first frame of the window in the clip), shard: str (output shard id)
+    frames:            (L, H, W, 3) uint8 RGB at output resolution (only with `rgb=True`)
+    depths:            (L, H, W) float32 z-depth (metres when `depth_units == "metric"`)
+    confidence:        (L, H, W) float32 in [0, 1]
+    intrinsics:        (L, 3, 3) float64 pixel intrinsics (pixel centres at i + 0.5)
+    extrinsics:        (L, 4, 4) float64 camera-to-world (the clip's world frame)
+    dynamic:           (L, H, W) bool dynamic-object mask (all False where the output has none;
+                       `has_dynamic` says which)
+    flying:            (L, H, W) bool flying-pixel mask
+    tracks_world:      (L, N, 3) float32 3D tracks in the clip's world frame
+    tracks_first_camera: (L, N, 3) float32 the same tracks in the camera frame of the window's
+                       FIRST frame (= the output's `xyz_camera0` for a whole clip)
+    tracks_visible:    (L, N) bool
+    query_points:      (N, 2) float32 pixels at the query frame; query_frame: (N,) int64
+    (N = 0 when the output has no tracks.)
+
+Sharding: the clips (sorted by output shard, then key) are cut into contiguous blocks, one per
+(DDP rank, DataLoader worker) — rank and world size from the arguments, else from an
+initialised `torch.distributed`, else (0, 1) — so every window is yielded exactly once across
+all of them and each worker opens as few Parquet files and input shards as possible.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+
+class LabelDataset(IterableDataset):
+    """3D flow labels of a committed output root (local path or fsspec URL).
+
+    output:     the reconstruct job's output root
+    window:     frames per sample; None = the whole clip (clips shorter than `window` are skipped)
+    stride:     frames between window starts (default: `window`, i.e. no overlap)
+    rgb:        also yield `frames`, decoded from the input shards (found through each manifest's
+                `input_url`, or among `shards`); a clip whose RGB cannot be found raises KeyError
+    shards:     input shard URLs to look for RGB in when the manifests do not name them
+    keys:       only these clips (KeyError for a key that is not committed)
+    rank, world_size: DDP placement (default: torch.distributed when initialised, else 0 of 1)
+    """
+
+    def __init__(
+        self,
+        output: str,
+        *,
+        window: int | None = None,
+        stride: int | None = None,
+        rgb: bool = False,
+        shards: Sequence[str] | None = None,
+        keys: Sequence[str] | None = None,
+        rank: int | None = None,
+        world_size: int | None = None,
+        as_tensors: bool = True,
+    ) -> None:
+        from egomono4d.io import open_output
+
+        super().__init__()
+        if window is not None and window < 1:
+            raise ValueError(f"LabelDataset: window must be ≥ 1 frames, got {window}")
+        if stride is not None and stride < 1:
+            raise ValueError(f"LabelDataset: stride must be ≥ 1 frames, got {stride}")
+        self.output, self.window, self.stride = output, window, stride or window
+        self.rgb, self.shards, self.as_tensors = rgb, list(shards or []), as_tensors
+        self._rank, self._world_size = rank, world_size
+        reader = open_output(output)
+        committed = reader.keys()
+        if keys is not None:
+            missing = sorted(set(keys) - set(committed))
+            if missing:
+                raise KeyError(f"{output}: clips not committed: {', '.join(missing[:10])}")
+            committed = sorted(set(keys))
+        shard_of = {key: reader._key_to_shard[key] for key in committed}
+        frames_of = _num_frames(reader, committed)
+        self.input_urls = {sid: m.get("input_url") or None for sid, m in reader.manifests.items()}
+        job = reader.job or {}
+        self.resize = ((job.get("spec") or job).get("resolution") or {}).get("resize", "crop")
+        self.clips: list[tuple[str, str, int]] = sorted(
+            ((shard_of[k], k, frames_of[k]) for k in committed), key=lambda c: (c[0], c[1])
+        )
+        self._reader = None
+        self._refs: dict[str, dict] = {}
+
+    # -- placement
+    def windows(self, num_frames: int) -> list[int]:
+        """Start frames of the samples of a clip of `num_frames` frames."""
+        if self.window is None:
+            return [0]
+        return list(range(0, num_frames - self.window + 1, self.stride))
+
+    def __len__(self) -> int:
+        """Samples over ALL ranks and workers (this rank/worker yields its share of them)."""
+        return sum(len(self.windows(t)) for _, _, t in self.clips)
+
+    def placement(self) -> tuple[int, int]:
+        """(index, count) of this (rank, worker) among all consumers."""
+        rank, world = self._rank, self._world_size
+        if rank is None or world is None:
+            if torch.distributed.is_available() and torch.distributed.is_initialized():
+                rank = torch.distributed.get_rank() if rank is None else rank
+                world = torch.distributed.get_world_size() if world is None else world
+            else:
+                rank, world = rank or 0, world or 1
+        if not 0 <= rank < world:
+            raise ValueError(f"LabelDataset: rank {rank} outside world_size {world}")
+        info = get_worker_info()
+        worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
+        return rank * workers + worker, world * workers
+
+    def my_clips(self) -> list[tuple[str, str, int]]:
+        """The contiguous block of (shard, key, num_frames) this rank/worker reads."""
+        index, count = self.placement()
+        n = len(self.clips)
+        return self.clips[math.floor(index * n / count) : math.floor((index + 1) * n / count)]
+
+    # -- reading
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        from egomono4d.io import open_output
+
+        if self._reader is None:
+            self._reader = open_output(self.output)
+        for shard, key, num_frames in self.my_clips():
+            starts = self.windows(num_frames)
+            if not starts:
+                continue
+            result = self._reader.clip(key)
+            frames = self._frames(shard, key, result.depths.shape[1:3]) if self.rgb else None
+            for start in starts:
+                sample = _window(result, shard, start, self.window or num_frames, frames)
+                yield _to_tensors(sample) if self.as_tensors else sample
+
+    def _frames(self, shard: str, key: str, out_hw: tuple[int, int]) -> np.ndarray:
+        from egomono4d.io.preprocess import Preprocessing
+        from egomono4d.io.shard_codec import list_shard, load_sample
+
+        candidates = [self.input_urls.get(shard)] if self.input_urls.get(shard) else []
+        candidates += [url for url in self.shards if url not in candidates]
+        for url in candidates:
+            if url not in self._refs:
+                self._refs[url] = {ref.key: ref for ref in list_shard(url)}
+            ref = self._refs[url].get(key)
+            if ref is not None:
+                def resize(native_hw):
+                    return Preprocessing.to_resolution(native_hw, out_hw, self.resize)
+
+                return load_sample(url, ref, resize=resize).frames
+        raise KeyError(
+            f"LabelDataset: no RGB for clip {key!r} (output shard {shard}): its manifest names no input_url "
+            f"holding it and it is not in shards={self.shards[:3]}{' ...' if len(self.shards) > 3 else ''}"
+        )
+
+
+def _num_frames(reader, keys: list[str]) -> dict[str, int]:
+    """Frames per committed clip, from the `clips` table (one small read per shard)."""
+    table = reader.table("clips").select(["clip_key", "status", "num_frames"]).to_pydict()
+    frames = {k: int(t) for k, s, t in zip(table["clip_key"], table["status"], table["num_frames"]) if s == "ok"}
+    missing = [k for k in keys if k not in frames]
+    if missing:
+        raise ValueError(f"{reader.url}: clips table has no ok row for {', '.join(missing[:5])}")
+    return frames
+
+
+def _window(result, shard: str, start: int, length: int, frames: np.ndarray | None) -> dict[str, Any]:
+    sl = slice(start, start + length)
+    t, h, w = result.depths[sl].shape
+    tracks = result.tracks
+    if tracks is None:
+        world = np.zeros((t, 0, 3), np.float32)
+        visible = np.zeros((t, 0), bool)
+        query_points, query_frame = np.zeros((0, 2), np.float32), np.zeros(0, np.int64)
+    else:
+        world = np.asarray(tracks.xyz_world[sl], np.float32)
+        visible = np.asarray(tracks.visible[sl], bool)
+        query_points = np.asarray(tracks.query_points, np.float32)
+        query_frame = np.asarray(tracks.query_frame, np.int64)
+    world_to_first = np.linalg.inv(result.extrinsics[start])
+    first = (np.einsum("ij,tnj->tni", world_to_first[:3, :3], world) + world_to_first[:3, 3]).astype(np.float32)
+    if start == 0 and tracks is not None:
+        first = np.asarray(tracks.xyz_camera0[sl], np.float32)  # the stored values, bit for bit
+    sample = {
+        "key": result.key,
+        "shard": shard,
+        "start": start,
+        "depths": np.asarray(result.depths[sl], np.float32),
+        "confidence": np.asarray(result.confidence[sl], np.float32),
+        "intrinsics": np.asarray(result.intrinsics[sl], np.float64),
+        "extrinsics": np.asarray(result.extrinsics[sl], np.float64),
+        "flying": np.asarray(result.flying[sl], bool),
+        "dynamic": np.zeros((t, h, w), bool) if result.dynamic is None else np.asarray(result.dynamic[sl], bool),
+        "has_dynamic": result.dynamic is not None,
+        "tracks_world": world,
+        "tracks_first_camera": first,
+        "tracks_visible": visible,
+        "query_points": query_points,
+        "query_frame": query_frame,
+    }
+    if frames is not None:
+        sample["frames"] = np.ascontiguousarray(frames[sl])
+    return sample
+
+
+def _to_tensors(sample: dict[str, Any]) -> dict[str, Any]:
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v for k, v in sample.items()}
