@@ -1,7 +1,7 @@
 """Exports of reconstructed clips to the formats other tools read.
 
-COLMAP text models, per-frame / merged PLY point clouds, TUM trajectories and 16-bit
-millimetre depth PNGs. Input: a `ReconstructedClip` (built from an output mapping with
+COLMAP text models, per-frame / merged PLY point clouds, TUM trajectories, 16-bit
+millimetre depth PNGs and 3D flow labels in General Flow's dataset layout. Input: a `ReconstructedClip` (built from an output mapping with
 `ReconstructedClip.from_mapping`); pick a format with `make_export_config(name, **options)`
 and run `get_exporter(cfg)(clip, directory)`.
 """
@@ -13,6 +13,7 @@ from egomono4d.export.exporters import (
     FORMATS,
     ColmapExportConfig,
     DepthPngExportConfig,
+    GeneralFlowExportConfig,
     PlyExportConfig,
     TumExportConfig,
     get_exporter,
@@ -28,6 +29,7 @@ __all__ = [
     "ColmapExportConfig",
     "ColmapModel",
     "DepthPngExportConfig",
+    "GeneralFlowExportConfig",
     "PlyExportConfig",
     "ReconstructedClip",
     "TumExportConfig",

@@ -16,6 +16,7 @@ import numpy as np
 from egomono4d.export.clip import ReconstructedClip
 from egomono4d.export.colmap import write_colmap_text
 from egomono4d.export.depth_png import write_depth_png
+from egomono4d.export.general_flow import GeneralFlowExportConfig, export_general_flow
 from egomono4d.export.ply import write_ply
 from egomono4d.export.tum import write_tum
 
@@ -71,7 +72,9 @@ class DepthPngExportConfig:
     mask_flying: bool = False
 
 
-ExportConfig = ColmapExportConfig | PlyExportConfig | TumExportConfig | DepthPngExportConfig
+ExportConfig = (
+    ColmapExportConfig | PlyExportConfig | TumExportConfig | DepthPngExportConfig | GeneralFlowExportConfig
+)
 Exporter = Callable[[ReconstructedClip, Path], list[Path]]
 
 
@@ -183,6 +186,7 @@ _REGISTRY: dict[str, tuple[type, Callable]] = {
     "ply": (PlyExportConfig, export_ply),
     "tum": (TumExportConfig, export_tum),
     "depth-png": (DepthPngExportConfig, export_depth_png),
+    "general-flow": (GeneralFlowExportConfig, export_general_flow),
 }
 FORMATS = tuple(_REGISTRY)
 
