@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyarrow as pa
 
-SCHEMA_VERSION = "1.1"  # 1.1: clips.dynamic_source
+SCHEMA_VERSION = "1.2"  # 1.1: clips.dynamic_source; 1.2: clips.fit_json, clips.refine_json
 TABLES = ("frames", "tracks3d", "clips")
 MANIFEST_DIR = "manifests"
 QUARANTINE_DIR = "quarantine"
@@ -98,6 +98,9 @@ CLIPS_SCHEMA = pa.schema(
         ("checkpoint_hash", pa.string()),
         ("spec_hash", pa.string()),
         ("timings_json", pa.string()),
+        # schema >= 1.2, null unless used: depth.source == "fit" residuals (egomono4d.fitting), refinement report
+        ("fit_json", pa.string()),
+        ("refine_json", pa.string()),
     ]
 )
 
