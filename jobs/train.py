@@ -128,7 +128,7 @@ class TrainJob(_Section):
     name: str = Field(default="train", pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
     seed: int = 0
     data: TrainDataSpec
-    model: TrainModelSpec = TrainModelSpec()
+    model: TrainModelSpec
     optim: OptimSpec = OptimSpec()
     scaling: ScalingSpec = ScalingSpec()
     checkpoints: CheckpointSpec

@@ -64,3 +64,28 @@ def train_step(
         return StepOutcome(values, grad_norm, applied=False)
     optimizer.step()
     return StepOutcome(values, grad_norm, applied=True)
+
+
+class NonFiniteGuard:
+    """Counts skipped (non-finite) steps; `update(applied)` raises `NonFiniteLossError` after `max_in_row`
+    consecutive skipped steps. `total` counts every skipped step."""
+
+    def __init__(self, max_in_row: int, total: int = 0):
+        if max_in_row < 1:
+            raise ValueError(f"max_in_row must be >= 1, got {max_in_row}")
+        self.max_in_row = max_in_row
+        self.in_row = 0
+        self.total = total
+
+    def update(self, outcome: StepOutcome, step: int) -> None:
+        if outcome.applied:
+            self.in_row = 0
+            return
+        self.in_row += 1
+        self.total += 1
+        if self.in_row >= self.max_in_row:
+            raise NonFiniteLossError(
+                f"{self.in_row} consecutive steps had a non-finite loss or gradient (last at step {step}, losses "
+                f"{outcome.losses}, grad norm {outcome.grad_norm}); stopping (optim.max_nonfinite_in_row="
+                f"{self.max_in_row})"
+            )

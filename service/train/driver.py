@@ -1,0 +1,161 @@
+"""The driver of a `kind: train` job: Ray Train V2 `TorchTrainer` over `scaling.num_workers` ranks.
+
+Storage: `checkpoints.storage` (local path or any fsspec URL, through pyarrow's
+`PyFileSystem(FSSpecHandler(fs))`); the run's folder is `<storage>/<name>/`. Resume is rerunning the same
+spec: Ray Train V2 finds the run's checkpoints under the same storage path + name and the loop restores the
+newest (`ray.train.get_checkpoint()`). A failed worker group restarts from the last checkpoint up to
+`faults.max_failures` times (`FailureConfig`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+from jobs.train import TrainJob
+
+
+class TrainSpecChanged(RuntimeError):
+    """The run folder holds a run of a different spec (other than `optim.steps` / scaling / faults)."""
+
+
+RESUMABLE_CHANGES = ("scaling", "faults", "validation")
+
+
+def _identity(spec: TrainJob) -> dict:
+    data = spec.model_dump(mode="json")
+    data["optim"].pop("steps", None)
+    for key in RESUMABLE_CHANGES:
+        data.pop(key, None)
+    return data
+
+
+def _storage(spec: TrainJob):
+    """(storage_path, storage_filesystem or None) for RunConfig."""
+    url = spec.checkpoints.storage
+    if "://" not in url or url.startswith("file://"):
+        return url.removeprefix("file://"), None
+    import fsspec
+    from pyarrow.fs import FSSpecHandler, PyFileSystem
+
+    fs, path = fsspec.core.url_to_fs(url)
+    return path, PyFileSystem(FSSpecHandler(fs))
+
+
+def _check_run_spec(spec: TrainJob) -> None:
+    """Write `<run>/train_spec.json` on the first run; refuse a rerun whose spec changed what it trains."""
+    from service.train.loop import run_fs, run_url
+
+    fs, path = run_fs(run_url(spec))
+    file = f"{path}/train_spec.json"
+    if fs.exists(file):
+        with fs.open(file, "rb") as f:
+            old = json.loads(f.read())
+        if old.get("identity") != _identity(spec):
+            raise TrainSpecChanged(
+                f"{run_url(spec)} holds a run of a different train spec; only optim.steps, scaling, validation and "
+                "faults may change on a rerun (use a new `name` to start another run)"
+            )
+        return
+    fs.makedirs(path, exist_ok=True)
+    fs.pipe_file(file, json.dumps({"identity": _identity(spec), "spec": spec.model_dump(mode="json")},
+                                  indent=1).encode())  # fmt: skip
+
+
+@dataclass
+class DryRunReport:
+    train_clips: int
+    val_clips: int
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    steps: int = 0
+    samples: int = 0
+    epochs: float = 0.0
+    problems: list[str] = field(default_factory=list)
+
+    def lines(self, spec: TrainJob) -> list[str]:
+        out = [
+            f"train spec {spec.name!r}: preset {spec.model.preset}, init {spec.model.init}",
+            f"training clips with pseudo-labels: {self.train_clips}; held-out clips: {self.val_clips}",
+            f"steps: {self.steps} x {spec.scaling.num_workers} worker(s) x {spec.optim.batch_size} sample(s) "
+            f"= {self.samples} samples ({self.epochs:.2f} epochs)",
+            f"checkpoints: every {spec.checkpoints.every_steps} steps to {spec.checkpoints.storage}/{spec.name} "
+            f"(keep last {spec.checkpoints.keep_last})",
+        ]
+        out += [f"skipped clip {k}: {r}" for k, r in self.skipped[:20]]
+        out += [f"problem: {p}" for p in self.problems]
+        return out
+
+
+def dry_run(spec: TrainJob) -> DryRunReport:
+    """Validate the inputs (shards listed, pseudo-labels found), count samples and steps; start nothing."""
+    from egomono4d.io.shard_codec import list_shard
+    from egomono4d.pseudolabel import LabelStore
+    from egomono4d.pseudolabel.sidecar import LabelFormatError
+    from service.shards import list_shards
+
+    report = DryRunReport(0, 0)
+
+    def count(shards, labels_url) -> int:
+        try:
+            store = LabelStore(labels_url)
+        except LabelFormatError as exc:
+            report.problems.append(str(exc))
+            return 0
+        n = 0
+        for url in list_shards(list(shards)):
+            for ref in list_shard(url):
+                if ref.key in store:
+                    n += 1
+                else:
+                    report.skipped.append((ref.key, store.failed.get(ref.key, "no pseudo-labels")))
+        return n
+
+    report.train_clips = count(spec.data.shards, spec.data.labels)
+    if spec.data.val_shards:
+        report.val_clips = count(spec.data.val_shards, spec.data.val_labels)
+    if report.train_clips == 0 and not report.problems:
+        report.problems.append("no training clip has pseudo-labels")
+    report.steps = spec.optim.steps
+    report.samples = spec.optim.steps * spec.scaling.num_workers * spec.optim.batch_size
+    report.epochs = report.samples / report.train_clips if report.train_clips else math.inf
+    return report
+
+
+def make_trainer(spec: TrainJob):
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchConfig, TorchTrainer
+
+    from service.train.loop import train_loop_per_worker
+
+    storage_path, storage_fs = _storage(spec)
+    s = spec.scaling
+    return TorchTrainer(
+        train_loop_per_worker,
+        train_loop_config={"spec": spec.model_dump(mode="json")},
+        torch_config=TorchConfig(backend="nccl" if s.use_gpu else "gloo"),
+        scaling_config=ScalingConfig(num_workers=s.num_workers, use_gpu=s.use_gpu,
+                                     resources_per_worker={"CPU": s.cpus_per_worker}),
+        run_config=RunConfig(
+            name=spec.name,
+            storage_path=storage_path,
+            storage_filesystem=storage_fs,
+            failure_config=FailureConfig(max_failures=spec.faults.max_failures),
+            checkpoint_config=CheckpointConfig(num_to_keep=spec.checkpoints.keep_last),
+        ),
+    )
+
+
+def run_training(spec: TrainJob) -> dict:
+    """Fit (or resume) on the connected Ray cluster; returns {"metrics", "checkpoint", "final"} of the run."""
+    from service.train.loop import run_url
+
+    _check_run_spec(spec)
+    result = make_trainer(spec).fit()
+    if result.error is not None:
+        raise result.error
+    return {
+        "metrics": dict(result.metrics or {}),
+        "checkpoint": result.checkpoint.path if result.checkpoint is not None else None,
+        "final": run_url(spec) + "/final/model.safetensors",
+    }

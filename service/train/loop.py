@@ -1,0 +1,223 @@
+"""The Ray Train worker loop of a `kind: train` job (`train_loop_per_worker`), run on every rank.
+
+Per rank: build the network where the spec starts it (`egomono4d.training.optim.init_model`), freeze the
+encoder, restore the newest checkpoint if there is one (`ray.train.get_checkpoint()`: a restarted worker
+group or a rerun of the same command), wrap in DDP (gloo on CPU, NCCL on GPU; the process group is Ray
+Train's), then for each remaining step: the batch for (seed, epoch, rank, step) → `train_step` (the
+non-finite guard decides on all ranks together) → metrics → validation every N steps (rank 0) →
+checkpoint every N steps through `ray.train.report` (every rank reports; rank 0 attaches the folder).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from torch import nn
+
+
+class _DDPForward:
+    """What `losses_on_batch` calls: `forward_window` goes through the DDP wrapper (so its gradient hooks
+    and buffer broadcast run); everything else (parameters(), cfg) is the bare network's."""
+
+    def __init__(self, wrapped: nn.Module, bare: nn.Module):
+        self._wrapped, self._bare = wrapped, bare
+        self.last_focal = float("nan")
+
+    def forward_window(self, videos, flows_forward, flows_backward):
+        out = self._wrapped(videos, flows_forward, flows_backward)
+        self.last_focal = float(out.intrinsics[..., 0, 0].detach().float().mean())
+        return out
+
+    def __getattr__(self, name):
+        return getattr(self._bare, name)
+
+
+def _data_class():
+    try:
+        from egomono4d.training.data import TrainingData  # helper C's (issue 10 §3)
+    except ImportError:
+        from service.train._data_stub import TrainingData
+    return TrainingData
+
+
+def run_fs(url: str):
+    """(fsspec filesystem, path) of a storage URL or local path."""
+    import fsspec
+
+    return fsspec.core.url_to_fs(url)
+
+
+def run_url(spec) -> str:
+    return spec.checkpoints.storage.rstrip("/") + "/" + spec.name
+
+
+def _put_dir(local: Path, url: str) -> None:
+    fs, path = run_fs(url)
+    fs.makedirs(path, exist_ok=True)
+    for p in sorted(local.iterdir()):
+        if p.is_file():
+            fs.put_file(str(p), f"{path}/{p.name}")
+
+
+def read_history(url: str) -> list[dict]:
+    """Every step's record of a run (`<run>/history/*.json`; a step redone after a restart: the later record)."""
+    fs, path = run_fs(url)
+    by_step: dict[int, dict] = {}
+    if fs.isdir(f"{path}/history"):
+        for p in sorted(fs.ls(f"{path}/history", detail=False)):
+            with fs.open(p, "rb") as f:
+                for rec in json.loads(f.read()):
+                    by_step[int(rec["step"])] = rec
+    return [by_step[k] for k in sorted(by_step)]
+
+
+def _validation(bare, data, spec, losses_fn, device) -> dict[str, float]:
+    """Mean self-supervised losses over the held-out clips (eval mode, no gradients)."""
+    totals: dict[str, float] = {}
+    count = 0
+    bare.eval()
+    try:
+        with torch.no_grad():
+            for i in range(min(spec.validation.max_clips, data.num_clips)):
+                batch, _ = data.batch(spec.seed + 7919, 0, 0, 1, i, 1)
+                out = losses_fn(bare, {k: v.to(device) for k, v in batch.items()})
+                for k, v in out.items():
+                    totals[k] = totals.get(k, 0.0) + float(v)
+                count += 1
+    finally:
+        bare.train()
+    return {k: v / max(1, count) for k, v in totals.items()}
+
+
+def train_loop_per_worker(config: dict) -> None:
+    import ray.train
+    from torch.nn.parallel import DistributedDataParallel
+
+    from egomono4d.losses import losses_on_batch
+    from egomono4d.training.checkpoint import load_train_checkpoint, save_train_checkpoint
+    from egomono4d.training.metrics import TrainMetricsSink
+    from egomono4d.training.optim import freeze_for_training, init_model, make_optimizer, trainable_parameters
+    from egomono4d.training.step import NonFiniteGuard, train_step
+    from jobs.train import TrainJob
+
+    spec = TrainJob.model_validate(config["spec"])
+    ctx = ray.train.get_context()
+    rank, world = ctx.get_world_rank(), ctx.get_world_size()
+    torch.set_num_threads(max(1, int(spec.scaling.cpus_per_worker)))
+    torch.manual_seed(spec.seed)
+    device = ray.train.torch.get_device() if spec.scaling.use_gpu else torch.device("cpu")
+    m = spec.model
+    bare = init_model(m.preset, m.init, m.weights, m.unidepth_config)
+    freeze_for_training(bare)
+    bare.to(device)
+    optimizer = make_optimizer(bare, spec.optim.lr)
+    state = {"step": 0, "nonfinite_steps": 0, "best_val_loss": None, "skipped_clips": 0, "restarts": 0}
+    checkpoint = ray.train.get_checkpoint()
+    if checkpoint is not None:
+        with checkpoint.as_directory() as directory:
+            state = load_train_checkpoint(directory, bare, optimizer)
+        state["restarts"] = state.get("restarts", 0) + 1
+    wrapped = (
+        DistributedDataParallel(bare, device_ids=[device.index] if device.type == "cuda" else None)
+        if world > 1 else bare
+    )  # fmt: skip
+    model_for_loss = _DDPForward(wrapped, bare)
+    params = trainable_parameters(bare)
+    TrainingData = _data_class()
+    data = TrainingData(spec.data, spec.data.shards, spec.data.labels)
+    val_data = TrainingData(spec.data.model_copy(update={"augment": False}), spec.data.val_shards,
+                            spec.data.val_labels) if spec.data.val_shards else None  # fmt: skip
+    root = run_url(spec)
+    tb_dir = None
+    if rank == 0:
+        fs, path = run_fs(root)
+        local = type(fs).__name__ == "LocalFileSystem"
+        tb_dir = Path(path) / "tensorboard" if local else Path(tempfile.mkdtemp(prefix="egomono4d-tb-"))
+    sink = TrainMetricsSink(spec.name, rank, tb_dir)
+    autocast = torch.bfloat16 if (m.autocast == "bf16" and device.type == "cuda") else None
+    skipped_log: list[dict] = [{"key": k, "reason": r, "step": state["step"]} for k, r in data.skipped_at_start] \
+        if hasattr(data, "skipped_at_start") else []  # fmt: skip
+    guard = NonFiniteGuard(spec.optim.max_nonfinite_in_row, state.get("nonfinite_steps", 0))
+    history: list[dict] = []  # rank 0: every step's losses of this attempt (`<run>/history/<first step>.json`)
+    first_step = state["step"]
+    samples_per_step = spec.optim.batch_size * world
+    bare.train()
+    t_window, data_window, steps_window = time.perf_counter(), 0.0, 0
+    for step in range(state["step"], spec.optim.steps):
+        f = spec.faults
+        if f.inject_kill_rank == rank and f.inject_kill_at_step == step:
+            fs, path = run_fs(root)
+            marker = f"{path}/faults/killed-rank{rank}-step{step}"
+            if not fs.exists(marker):
+                fs.makedirs(f"{path}/faults", exist_ok=True)
+                fs.pipe_file(marker, b"killed\n")
+                os._exit(1)  # a worker dies mid-run (test hook)
+        t0 = time.perf_counter()
+        epoch = (step * samples_per_step) // max(1, data.num_clips)
+        batch, skipped = data.batch(spec.seed, epoch, rank, world, step, spec.optim.batch_size)
+        skipped_log += [{"key": k, "reason": r, "step": step} for k, r in skipped]
+        batch = {k: v.to(device) for k, v in batch.items()}
+        t1 = time.perf_counter()
+        outcome = train_step(lambda b=batch: losses_on_batch(model_for_loss, b), optimizer, params,
+                             spec.optim.grad_clip, autocast, device.type)  # fmt: skip
+        state["step"] = step + 1
+        if not outcome.applied:
+            sink.ray.inc("egomono4d_train_nonfinite_steps")
+        guard.update(outcome, step)  # raises NonFiniteLossError after max_nonfinite_in_row in a row
+        state["nonfinite_steps"] = guard.total
+        t2 = time.perf_counter()
+        data_window += t1 - t0
+        steps_window += 1
+        elapsed = t2 - t_window
+        scalars = {
+            "grad_norm": outcome.grad_norm,
+            "samples_per_s": samples_per_step * steps_window / max(elapsed, 1e-9),
+            "data_wait_fraction": data_window / max(elapsed, 1e-9),
+            "s_per_step": elapsed / steps_window,
+            "focal": model_for_loss.last_focal,
+        }
+        sink.log_step(step + 1, outcome.losses, scalars)
+        report = {"step": step + 1, **outcome.losses, **scalars, "applied": outcome.applied}
+        if rank == 0:
+            history.append(dict(report))
+        if skipped:
+            sink.ray.inc("egomono4d_train_skipped_clips", len(skipped))
+        state["skipped_clips"] = len(skipped_log)
+        if val_data is not None and (step + 1) % spec.validation.every_steps == 0:
+            if rank == 0:
+                val = _validation(bare, val_data, spec, losses_on_batch, device)
+                sink.log_validation(step + 1, val)
+                report.update({f"val_{k}": v for k, v in val.items()})
+                history[-1].update({f"val_{k}": v for k, v in val.items()})
+                state["val_loss"] = val["loss_total"]
+                if state["best_val_loss"] is None or val["loss_total"] < state["best_val_loss"]:
+                    state["best_val_loss"] = val["loss_total"]
+                    with tempfile.TemporaryDirectory() as tmp:
+                        save_train_checkpoint(tmp, bare, optimizer, dict(state))
+                        _put_dir(Path(tmp), root + "/best")
+        last = step + 1 == spec.optim.steps
+        if (step + 1) % spec.checkpoints.every_steps == 0 or last:
+            sink.flush()
+            fs, path = run_fs(root)
+            fs.makedirs(f"{path}/skipped", exist_ok=True)
+            fs.pipe_file(f"{path}/skipped/rank{rank}.json", json.dumps(skipped_log, indent=1).encode())
+            if rank == 0:
+                fs.makedirs(f"{path}/history", exist_ok=True)
+                fs.pipe_file(f"{path}/history/{first_step:09d}.json", json.dumps(history).encode())
+            if rank == 0:
+                with tempfile.TemporaryDirectory() as tmp:
+                    save_train_checkpoint(tmp, bare, optimizer, dict(state))
+                    if last:
+                        _put_dir(Path(tmp), root + "/final")
+                    if tb_dir is not None and not str(tb_dir).startswith(str(path)):
+                        _put_dir(tb_dir, root + "/tensorboard")
+                    ray.train.report(report, checkpoint=ray.train.Checkpoint.from_directory(tmp))
+            else:
+                ray.train.report(report)
+            t_window, data_window, steps_window = time.perf_counter(), 0.0, 0
+    sink.close()
