@@ -90,9 +90,19 @@ def render() -> str:
         "(`demo.yaml`, `demo-real.yaml`, `eval-demo.yaml`, …). Run with `egomono4d run SPEC` (reconstruct) or",
         "`egomono4d eval SPEC` (evaluate).",
     ]
-    for title, root in (("Reconstruct job (`kind: reconstruct`)", ReconstructJob), ("Evaluate job (`kind: evaluate`)", EvaluateJob)):
+    from jobs.pseudolabel import PseudoLabelJob
+    from jobs.train import TrainJob
+
+    documented: set = set()  # a section shared by several kinds (inputs, flow, ...) is documented once
+    kinds = (("Reconstruct job (`kind: reconstruct`)", ReconstructJob), ("Evaluate job (`kind: evaluate`)", EvaluateJob),
+             ("Pseudo-label job (`kind: pseudolabel`, `egomono4d pseudolabel SPEC`)", PseudoLabelJob),
+             ("Train job (`kind: train`, `egomono4d train SPEC`; see docs/training.md)", TrainJob))  # fmt: skip
+    for title, root in kinds:
         out += ["", f"## {title}", ""]
         for model in _models(root):
+            if model in documented:
+                continue
+            documented.add(model)
             out += [f"### {model.__name__}", "", _doc(model), "", "| field | type | default | constraints |",
                     "|---|---|---|---|"]  # fmt: skip
             for name, info in model.model_fields.items():
