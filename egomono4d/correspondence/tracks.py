@@ -1,7 +1,10 @@
 """Long-term 2D point tracks for a query grid (or any queries), chosen by a typed `TrackConfig`.
 
 Positions are continuous pixel coordinates, xy, pixel centres at +0.5 (docs/conventions.md).
-Tracks run forward and backward in time from each query's frame. A track that fails a check
+Tracks run forward and backward in time from each query's frame. With `seed_every = K` (and the
+default grid queries) the tracks cover the whole clip: every K frames after the query frame, each
+cell of the grid_size × grid_size partition of the image that holds no visible track gets a new
+query at its centre, tracked forward from there (its query frame is its start frame). A track that fails a check
 (forward-backward inconsistency, leaving the image, a failed KLT status) is **lost**: it is
 invisible from then on (lost tracks are never re-found) and its position stays frozen at its
 last estimate, so positions where `visible` is False carry no information.
@@ -108,6 +111,8 @@ class TrackConfig:
     flow:          flow provider settings for "flow_chain" when flows are not passed in
     klt_window, klt_levels: cv2.calcOpticalFlowPyrLK window size (pixels) and pyramid levels
     weights:       CoTracker checkpoint
+    seed_every:    K: seed new queries every K frames in grid cells no visible track covers (None: only
+                   the query-frame grid, the reference's behaviour)
     """
 
     name: Literal["flow_chain", "klt", "cotracker"] = "flow_chain"
@@ -120,8 +125,11 @@ class TrackConfig:
     klt_window: int = 21
     klt_levels: int = 3
     weights: str | None = None
+    seed_every: int | None = None
 
     def __post_init__(self) -> None:
+        if self.seed_every is not None and not (isinstance(self.seed_every, int) and self.seed_every >= 1):
+            raise ValueError(f"TrackConfig.seed_every must be an int >= 1 or None, got {self.seed_every!r}")
         if self.name not in TRACK_PROVIDERS:
             raise ValueError(f"TrackConfig.name: unknown tracker {self.name!r}; choose from {sorted(TRACK_PROVIDERS)}")
         if self.grid_size < 1 or self.fb_threshold <= 0:
@@ -197,13 +205,14 @@ class AppearanceCheck:
 
 
 def _propagate(
-    t: int, queries: np.ndarray, query_frames: np.ndarray, step: _Stepper, appearance: AppearanceCheck | None = None
+    t: int, queries: np.ndarray, query_frames: np.ndarray, step: _Stepper, appearance: AppearanceCheck | None = None,
+    directions: tuple[int, ...] = (1, -1),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Run `step(source, target, points) -> (new_points, ok)` forward and backward from each query frame."""
     positions, visible = _init_tracks(t, queries, query_frames)
     for q in np.unique(query_frames):
         idx = np.flatnonzero(query_frames == q)
-        for direction in (1, -1):
+        for direction in directions:
             reference = appearance.colours(int(q), queries[idx]) if appearance is not None else None
             pos = queries[idx].astype(np.float64)
             alive = np.ones(idx.size, bool)
@@ -227,6 +236,40 @@ def _propagate(
                 frame += direction
                 positions[frame, idx] = pos
     return positions, visible
+
+
+def _uncovered_cells(points: np.ndarray, h: int, w: int, grid_size: int) -> np.ndarray:
+    """(G²,) bool: cells of the grid_size × grid_size partition of the image holding none of `points` (N, 2)."""
+    covered = np.zeros(grid_size * grid_size, bool)
+    if points.size:
+        col = np.clip((points[:, 0] * grid_size / w).astype(np.int64), 0, grid_size - 1)
+        row = np.clip((points[:, 1] * grid_size / h).astype(np.int64), 0, grid_size - 1)
+        covered[row * grid_size + col] = True
+    return ~covered
+
+
+def _track_clip(
+    cfg: TrackConfig, shape: tuple[int, ...], queries, query_frames, step: _Stepper, appearance: AppearanceCheck | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(positions, visible, queries, query_frames): the given/grid queries, plus covering seeds (seed_every)."""
+    t, h, w = shape[:3]
+    covering = cfg.seed_every is not None and queries is None
+    queries, query_frames = _prepare_queries(cfg, shape, queries, query_frames)
+    positions, visible = _propagate(t, queries, query_frames, step, appearance)
+    if not covering:
+        return positions, visible, queries, query_frames
+    grid = query_grid(h, w, cfg.grid_size)
+    parts = [(positions, visible, queries, query_frames)]
+    for seed_frame in range(int(query_frames.min()) + cfg.seed_every, t, cfg.seed_every):
+        live = np.concatenate([p[seed_frame][v[seed_frame]] for p, v, _, _ in parts])
+        empty = _uncovered_cells(live, h, w, cfg.grid_size)
+        if not empty.any():
+            continue
+        seeds = grid[empty]
+        frames = np.full(seeds.shape[0], seed_frame, np.int64)
+        p, v = _propagate(t, seeds, frames, step, appearance, directions=(1,))
+        parts.append((p, v, seeds, frames))
+    return tuple(np.concatenate([part[i] for part in parts], axis=i_axis) for i, i_axis in ((0, 1), (1, 1), (2, 0), (3, 0)))
 
 
 def _appearance(cfg: TrackConfig, frames: np.ndarray) -> AppearanceCheck | None:
@@ -262,7 +305,6 @@ class FlowChainTracker:
     def track(self, frames, queries=None, query_frames=None, flows: FlowResult | None = None) -> Tracks2D:
         frames = as_frames(frames, name="frames")
         t, h, w = frames.shape[:3]
-        queries, query_frames = _prepare_queries(self.cfg, frames.shape, queries, query_frames)
         flow = self._flows(frames, flows) if t > 1 else None
         alpha, beta = self.cfg.flow.fb_alpha, self.cfg.fb_threshold**2
 
@@ -278,7 +320,9 @@ class FlowChainTracker:
             bound = alpha * (np.square(f).sum(axis=1) + np.square(b).sum(axis=1)) + beta
             return moved, _inside(moved, h, w) & (error < bound)
 
-        positions, visible = _propagate(t, queries, query_frames, step, _appearance(self.cfg, frames) if t > 1 else None)
+        positions, visible, queries, query_frames = _track_clip(
+            self.cfg, frames.shape, queries, query_frames, step, _appearance(self.cfg, frames) if t > 1 else None
+        )
         notes = uniform_frame_notes(frames) + (flow.notes if flow is not None and flows is not None else ())
         return Tracks2D(positions, visible, queries, query_frames, tuple(dict.fromkeys(notes)))
 
@@ -305,7 +349,6 @@ class KLTTracker:
     def track(self, frames, queries=None, query_frames=None, flows: FlowResult | None = None) -> Tracks2D:
         frames = as_frames(frames, name="frames")
         t, h, w = frames.shape[:3]
-        queries, query_frames = _prepare_queries(self.cfg, frames.shape, queries, query_frames)
         gray = [cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) for frame in frames]
 
         def step(source: int, target: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -316,7 +359,9 @@ class KLTTracker:
             consistent = np.linalg.norm(back - points, axis=1) < self.cfg.fb_threshold
             return moved, ok & ok_back & consistent & _inside(moved, h, w)
 
-        positions, visible = _propagate(t, queries, query_frames, step, _appearance(self.cfg, frames) if t > 1 else None)
+        positions, visible, queries, query_frames = _track_clip(
+            self.cfg, frames.shape, queries, query_frames, step, _appearance(self.cfg, frames) if t > 1 else None
+        )
         return Tracks2D(positions, visible, queries, query_frames, uniform_frame_notes(frames))
 
     def track_batch(self, clips, queries=None, query_frames=None) -> list[Tracks2D]:

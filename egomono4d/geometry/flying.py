@@ -1,4 +1,4 @@
-"""Flying pixels: depth discontinuities, where the absolute depth gradient is large.
+"""Flying pixels: depth discontinuities, where the depth gradient is large (relative or absolute).
 
 Matches the reference (`egomono4d/misc/fly.py`, `detect_flying_pixels`): the gradient is
 `numpy.gradient` of the depth map along rows and columns with unit (pixel) spacing — central
@@ -6,6 +6,11 @@ differences (d[i+1] − d[i−1]) / 2 inside, one-sided differences at the borde
 flying where sqrt(∂y² + ∂x²) > threshold. The threshold is absolute, in depth units per pixel
 (reference: 0.03 in the demo, 0.05 in training), applied to the depth as given (the reference
 applies it to each window's raw prediction, before any stitching scale).
+
+Deliberate deviation (the default of the pipeline, `relative=True`): the gradient is divided by the
+pixel's own depth, |∇d| / d > threshold, so the mask does not change when a window's depth is
+multiplied by any factor (an up-to-scale network window and the same window in metres give the same
+mask); at depth 1 both rules agree. Pixels with depth ≤ 0 are flying in the relative rule.
 
 Deliberate addition: pixels with a non-finite depth, or whose gradient is not finite (a
 non-finite neighbour used by the difference), are flying too. An axis of length 1 has zero gradient.
@@ -43,8 +48,14 @@ def depth_gradient_magnitude(depth: Tensor) -> Tensor:
     return torch.where(positive | torch.isnan(squared), root, torch.zeros_like(squared))
 
 
-def flying_pixel_mask(depth: Tensor, threshold: float) -> Tensor:
-    """Bool (..., H, W): True where |∇depth| > threshold (absolute) or depth/gradient is not finite."""
+def flying_pixel_mask(depth: Tensor, threshold: float, *, relative: bool = False) -> Tensor:
+    """Bool (..., H, W): True where |∇depth| > threshold (absolute, depth units per pixel; the
+    reference) or, with `relative`, |∇depth| / depth > threshold (scale-free; per pixel), or where
+    the depth or its gradient is not finite (or, relative, depth ≤ 0)."""
     if not threshold >= 0:
         raise ValueError(f"threshold must be a non-negative number, got {threshold}")
-    return ~(depth_gradient_magnitude(depth) <= threshold) | ~torch.isfinite(depth)
+    gradient = depth_gradient_magnitude(depth)
+    if relative:
+        positive = depth > 0
+        gradient = torch.where(positive, gradient / torch.where(positive, depth, torch.ones_like(depth)), torch.inf)
+    return ~(gradient <= threshold) | ~torch.isfinite(depth)

@@ -35,8 +35,16 @@ r_k > `drift_min_relative` and r_k > median(r) + `drift_mad_k` · 1.4826 · MAD(
 the clip's windows; used only with ≥ 3 aligned windows), or when its Umeyama fit was not valid.
 scene_extent is the diagonal of the 1%–99% per-axis quantile box of the non-flying world points.
 
-Flying pixels are detected on each window's raw depths (before the scale), like the reference, with
-`flying_pixel_mask(depth, fly_threshold)` (absolute |∇depth| threshold; 0.03 in the demo).
+Flying pixels are detected on each window's raw depths (before the scale) with
+`flying_pixel_mask(depth, fly_threshold, relative=fly_relative)`: by default the scale-free rule
+|∇d| / d > fly_threshold (a window and the same window scaled by 10 get the same mask); with
+`fly_relative=False` the reference's absolute |∇depth| threshold (0.03 in the demo).
+
+Metric windows (`fixed_scale=True`, provided depth): every window is placed by a weighted rigid fit
+(Procrustes, scale 1 by construction) instead of Umeyama, so the depths are never rescaled.
+Given `sims` (world-from-window Sim(3)s, e.g. from the global pose graph of
+`egomono4d.reconstruction.refine`), no per-window fit is made: each window is placed by its Sim(3)
+and the overlap residual is measured for that placement.
 Per-pixel work runs in the window outputs' dtype (float32 or float64); the Sim(3)s and poses are
 composed in float64; outputs have the dtype of the window outputs.
 """
@@ -74,7 +82,10 @@ _RESOLVE_CHUNK_POINTS = 1 << 18  # points per batch of the final per-frame pose 
 class StitchConfig:
     """Controls of `stitch_windows` (thresholds documented in the module docstring).
 
-    fly_threshold:       absolute |∇depth| per pixel above which a pixel is flying (window depth units)
+    fly_threshold:       |∇depth| / depth (relative, default) or |∇depth| per pixel (absolute) above
+                         which a pixel is flying
+    fly_relative:        scale-free relative rule (default) or the reference's absolute rule
+    fixed_scale:         the windows are metric: place them by rigid fits (scale 1), never rescale depth
     drift_mad_k:         k of the median + k·MAD outlier rule on relative residuals
     drift_min_relative:  relative residuals below this are never outliers (noise floor)
     drift_max_relative:  relative residuals above this are always flagged
@@ -82,6 +93,8 @@ class StitchConfig:
     """
 
     fly_threshold: float = 0.03
+    fly_relative: bool = True
+    fixed_scale: bool = False
     drift_mad_k: float = 5.0
     drift_min_relative: float = 2e-3
     drift_max_relative: float = 2e-2
@@ -214,11 +227,14 @@ def stitch_windows(
     *,
     config: StitchConfig | None = None,
     num_frames: int | None = None,
+    sims: Tensor | Sequence[Tensor] | None = None,
 ) -> ClipReconstruction:
     """Stitch per-window outputs (in `windows` order) into one `ClipReconstruction` (see module docstring).
 
     window_outputs: a WindowOutput batched over the windows (B = len(windows)) or a sequence of
     WindowOutputs whose batches, concatenated, are the windows. windows: (start, stop) per window.
+    sims: optional (N, 4, 4) world-from-window Sim(3)s [[s R, t], [0, 1]] (window 0 = identity) that
+    place the windows instead of the greedy overlap fits.
     """
     config = config or StitchConfig()
     windows = [(int(s), int(e)) for s, e in windows]
@@ -226,6 +242,10 @@ def stitch_windows(
     outputs = _split(window_outputs)
     if len(outputs) != len(windows):
         raise ValueError(f"got {len(outputs)} window outputs for {len(windows)} windows")
+    if sims is not None:
+        sims = torch.stack([torch.as_tensor(m, dtype=torch.float64) for m in sims])
+        if tuple(sims.shape) != (len(windows), 4, 4) or not all_finite(sims):
+            raise ValueError(f"sims must be {len(windows)} finite 4x4 Sim(3) matrices, got shape {tuple(sims.shape)}")
     out_dtype = outputs[0].depths.dtype
     # per-pixel work in the outputs' precision (float64 stays float64), small matrices in float64
     dtype = out_dtype if out_dtype in (torch.float32, torch.float64) else torch.float32
@@ -248,7 +268,7 @@ def stitch_windows(
         o = out.to(device=device, dtype=dtype)
         depth = o.depths[0]
         local_points = transform_points(o.extrinsics[0], o.surfaces[0])  # (F, H, W, 3) window frame-0 coords
-        fly = flying_pixel_mask(depth, config.fly_threshold)
+        fly = flying_pixel_mask(depth, config.fly_threshold, relative=config.fly_relative)
         local_conf = torch.cat([torch.ones_like(depth[:1]), o.weights[0]], dim=0)  # local frame 0: no pair
 
         if k == 0:
@@ -267,13 +287,17 @@ def stitch_windows(
             if finite is not None or not all_finite(weight):
                 usable = torch.isfinite(weight) if finite is None else finite & torch.isfinite(weight)
                 weight = torch.where(usable, weight, torch.zeros_like(weight))
-            fit = weighted_umeyama(src, dst, weight)
-            fit_valid = bool(fit.valid)  # False also when the uniform retry below succeeds: flagged
-            if not fit_valid:
-                weight = torch.ones_like(weight) if finite is None else finite.to(dtype)
-                fit = weighted_umeyama(src, dst, weight)
-            sim = fit.matrix.to(f64)
-            err = ((transform_points(fit.matrix, src) - dst) ** 2).sum(-1)
+            if sims is not None:
+                sim, fit_valid = sims[k].to(device), True
+            else:
+                fitter = weighted_procrustes if config.fixed_scale else weighted_umeyama
+                fit = fitter(src, dst, weight)
+                fit_valid = bool(fit.valid)  # False also when the uniform retry below succeeds: flagged
+                if not fit_valid:
+                    weight = torch.ones_like(weight) if finite is None else finite.to(dtype)
+                    fit = fitter(src, dst, weight)
+                sim = fit.matrix.to(f64)
+            err = ((transform_points(sim.to(dtype), src) - dst) ** 2).sum(-1)
             err = torch.where(weight > 0, err, torch.zeros_like(err))
             residual = float(torch.sqrt((weight * err).sum().double() / weight.sum().double().clamp_min(1e-300)))
             fly_t[shared] |= fly[:overlap]

@@ -52,6 +52,47 @@ class WindowAlignment:
 
 
 @dataclass
+class RefineReport:
+    """What the clip refinement (egomono4d.reconstruction.refine) did; recorded per clip in `clips`.
+
+    solver:               "gtsam" | "scipy" (pose graph), "none" when refinement was off
+    num_edges, num_overlap_edges, num_track_edges: pose-graph edges used
+    num_tracks:           2D tracks offered to the refinement (0: overlap edges only)
+    residual_before/after: median over the edges of the RMS world distance between an edge's
+                          corresponding points, for the greedy chain (before) and the solved graph
+                          (after), divided by the clip's scene extent
+    cost_before/after:    the solver's robust whitened cost
+    intrinsics_spread:    max over windows of |window focal / clip focal − 1| (0: one camera anyway)
+    one_camera:           the windows were re-expressed with one clip camera
+    fixed_scale:          metric windows, scale 1 by construction (SE(3) graph)
+    bundle_adjustment:    bundle adjustment ran; ba_* its figures (see bundle_adjustment.py)
+    seconds:              wall time of the refinement
+    """
+
+    solver: str = "none"
+    num_edges: int = 0
+    num_overlap_edges: int = 0
+    num_track_edges: int = 0
+    num_tracks: int = 0
+    residual_before: float = 0.0
+    residual_after: float = 0.0
+    cost_before: float = 0.0
+    cost_after: float = 0.0
+    intrinsics_spread: float = 0.0
+    one_camera: bool = False
+    fixed_scale: bool = False
+    bundle_adjustment: bool = False
+    ba_tracks: int = 0
+    ba_observations: int = 0
+    ba_reprojection_before: float = 0.0
+    ba_reprojection_after: float = 0.0
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
 class ClipReconstruction:
     """A stitched clip of T frames at H×W in one world frame (frame 0's camera = identity).
 
@@ -65,6 +106,7 @@ class ClipReconstruction:
     world_points:          (T, H, W, 3) world-frame points of every pixel
     windows:               one WindowAlignment per window, in clip order
     scene_extent:          robust diagonal of the non-flying world points' bounding box (world units)
+    refinement:            what `refine_clip` did (None: plain `stitch_windows`)
     """
 
     depths: Tensor
@@ -76,6 +118,7 @@ class ClipReconstruction:
     world_points: Tensor
     windows: list[WindowAlignment] = field(default_factory=list)
     scene_extent: float = 0.0
+    refinement: RefineReport | None = None
 
     @property
     def num_frames(self) -> int:
@@ -103,4 +146,5 @@ class ClipReconstruction:
             "world_points": arr(self.world_points, np.float32),
             "windows": [w.to_dict() for w in self.windows],
             "scene_extent": float(self.scene_extent),
+            "refinement": None if self.refinement is None else self.refinement.to_dict(),
         }

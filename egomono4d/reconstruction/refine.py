@@ -1,0 +1,152 @@
+"""Clip refinement after the windows are predicted: one camera, a global pose graph, optional bundle adjustment.
+
+`refine_clip(window_outputs, windows, tracks=..., config=RefineConfig(), stitch=StitchConfig())`:
+  1. one camera per clip (`clip_camera`): with predicted intrinsics the windows' K are replaced by
+     their robust median and the surfaces re-unprojected (supplied K: nothing changes); the per-window
+     spread is recorded;
+  2. the pose graph over windows (`pose_graph`): overlap edges from all shared frames of neighbouring
+     windows, track edges from static tracks between windows up to `max_edge_gap` apart, Huber
+     losses, solved by GTSAM (or scipy); SE(3) with scale 1 when the windows are metric
+     (`stitch.fixed_scale`, provided depth);
+  3. the windows are placed by the solved transforms (`stitch_windows(..., sims=...)`), then every
+     frame's pose is re-solved as in plain stitching;
+  4. bundle adjustment over long static tracks (`bundle_adjustment`), when `bundle_adjustment` is
+     "on", or "auto" and the clip has at least `ba_min_frames` frames.
+The `RefineReport` (solver, edges, residuals before/after, ...) is attached to the result.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from egomono4d.geometry import flying_pixel_mask
+from egomono4d.model.output import WindowOutput
+
+from .clip_camera import clip_intrinsics, with_intrinsics
+from .pose_graph import edge_residuals, overlap_edges, resolve_solver, solve_pose_graph, track_edges
+from .stitching import StitchConfig, _split, stitch_windows, validate_windows
+from .types import ClipReconstruction, RefineReport
+
+__all__ = ["RefineConfig", "refine_clip"]
+
+
+class RefineConfig(BaseModel):
+    """Clip refinement (the spec's `refine:` section).
+
+    enabled:            run the refinement (False: greedy stitching only, as before)
+    solver:             pose-graph solver: "auto" (GTSAM when installed, else scipy), "gtsam", "scipy"
+    one_camera:         one camera per clip from the windows' predicted intrinsics (median)
+    track_edges:        add pose-graph edges from static 2D tracks (needs tracks)
+    max_edge_gap:       track edges join windows at most this many windows apart
+    min_track_points:   tracks needed for a track edge
+    huber:              Huber threshold on each edge's whitened error (sigmas)
+    max_iterations:     solver iterations
+    bundle_adjustment:  "auto" (on for clips of ≥ ba_min_frames frames), "on", "off"
+    ba_min_frames:      clip length from which "auto" runs bundle adjustment
+    ba_max_tracks:      tracks used by bundle adjustment (the longest-lived static ones)
+    ba_min_track_frames: a track must be visible in at least this many frames to enter bundle adjustment
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: Literal["pose_graph"] = "pose_graph"
+    enabled: bool = True
+    solver: Literal["auto", "gtsam", "scipy"] = "auto"
+    one_camera: bool = True
+    track_edges: bool = True
+    max_edge_gap: int = Field(default=8, ge=1, le=1024)
+    min_track_points: int = Field(default=16, ge=3)
+    huber: float = Field(default=3.0, gt=0.0)
+    max_iterations: int = Field(default=50, ge=1, le=10_000)
+    bundle_adjustment: Literal["auto", "on", "off"] = "auto"
+    ba_min_frames: int = Field(default=100, ge=2)
+    ba_max_tracks: int = Field(default=300, ge=1)
+    ba_min_track_frames: int = Field(default=8, ge=2)
+
+
+def _flying(outputs: Sequence[WindowOutput], stitch: StitchConfig) -> list[torch.Tensor]:
+    return [flying_pixel_mask(o.depths[0], stitch.fly_threshold, relative=stitch.fly_relative) for o in outputs]
+
+
+def refine_clip(
+    window_outputs: WindowOutput | Sequence[WindowOutput],
+    windows: Sequence[tuple[int, int]],
+    *,
+    tracks: Any = None,
+    config: RefineConfig | None = None,
+    stitch: StitchConfig | None = None,
+    num_frames: int | None = None,
+) -> ClipReconstruction:
+    """Stitch and refine one clip's windows (module docstring); the result carries a `RefineReport`.
+
+    window_outputs / windows: as `stitch_windows`; tracks: a `Tracks2D` (positions (T, N, 2) pixels at the
+    windows' resolution, visible (T, N)) or None; stitch: the stitching settings (flying rule, fixed_scale).
+    """
+    config = config or RefineConfig()
+    stitch = stitch or StitchConfig()
+    t0 = time.perf_counter()
+    windows = [(int(s), int(e)) for s, e in windows]
+    total = validate_windows(windows, num_frames)
+    outputs = _split(window_outputs)
+    if len(outputs) != len(windows):
+        raise ValueError(f"got {len(outputs)} window outputs for {len(windows)} windows")
+    report = RefineReport(fixed_scale=stitch.fixed_scale)
+    if tracks is not None:
+        positions, visible = np.asarray(tracks.positions), np.asarray(tracks.visible, bool)
+        if visible.ndim != 2 or visible.shape[0] != total or positions.shape != (*visible.shape, 2):
+            raise ValueError(
+                f"tracks: positions {positions.shape} / visible {visible.shape} do not match a clip of {total} frames"
+            )
+        report.num_tracks = int(visible.shape[1])
+    if not config.enabled:
+        return stitch_windows(outputs, windows, config=stitch, num_frames=total)
+    solver = resolve_solver(config.solver)
+
+    _, report.intrinsics_spread = clip_intrinsics(outputs)
+    if config.one_camera and outputs[0].intrinsics_source == "predicted" and len(outputs) > 1:
+        k_clip, _ = clip_intrinsics(outputs)
+        outputs = with_intrinsics(outputs, k_clip)
+        report.one_camera = True
+
+    work = [o.to(dtype=torch.float64) for o in outputs]
+    flying = _flying(work, stitch)
+    edges = [e for e in overlap_edges(work, windows, flying, fixed_scale=stitch.fixed_scale) if e is not None]
+    report.num_overlap_edges = len(edges)
+    if tracks is not None and config.track_edges and len(windows) > 1:
+        more = track_edges(
+            work, windows, flying, positions, visible, max_gap=config.max_edge_gap,
+            min_points=config.min_track_points, fixed_scale=stitch.fixed_scale,
+        )
+        report.num_track_edges = len(more)
+        edges += more
+    report.num_edges = len(edges)
+    result = solve_pose_graph(
+        len(windows), edges, fixed_scale=stitch.fixed_scale, solver=solver, huber=config.huber,
+        max_iterations=config.max_iterations,
+    )
+    from .pose_graph import chain_initial
+
+    initial = chain_initial(len(windows), [e for e in edges if e.kind == "overlap"])
+    before = edge_residuals(initial, edges)
+    after = edge_residuals(result.sims, edges)
+    report.solver = result.solver
+    report.cost_before, report.cost_after = result.cost_before, result.cost_after
+
+    recon = stitch_windows(outputs, windows, config=stitch, num_frames=total, sims=torch.from_numpy(result.sims))
+    ba_on = config.bundle_adjustment == "on" or (config.bundle_adjustment == "auto" and total >= config.ba_min_frames)
+    if ba_on and tracks is not None:
+        from .bundle_adjustment import bundle_adjust
+
+        recon = bundle_adjust(recon, tracks, config=config, report=report, estimate_focal=report.one_camera)
+    extent = recon.scene_extent if recon.scene_extent > 0 else 1.0
+    report.residual_before = float(np.median(before)) / extent if len(before) else 0.0
+    report.residual_after = float(np.median(after)) / extent if len(after) else 0.0
+    report.seconds = time.perf_counter() - t0
+    recon.refinement = report
+    return recon
