@@ -15,10 +15,13 @@ COPY service ./service
 COPY jobs ./jobs
 
 RUN pip install --no-cache-dir --index-url ${TORCH_INDEX} "${TORCH_SPEC}" \
- && pip install --no-cache-dir ".[metrics]" \
+ && pip install --no-cache-dir ".[metrics,s3,gcs,train]" \
  && egomono4d --help >/dev/null
 
 # Model weights are mounted (or fetched by an init container) at /models; never baked in.
+# Token auth is on; the token itself comes from a Kubernetes Secret at run time (RAY_AUTH_TOKEN,
+# deploy/kuberay/*.yaml), never from the image. Object-store credentials: the environment /
+# fsspec config of the pod (IRSA, workload identity, a Secret as env), never a job spec.
 ENV EGOMONO4D_MODELS=/models \
     RAY_AUTH_MODE=token
 # The image's entrypoint is the CLI; KubeRay overrides the command for head/worker pods
