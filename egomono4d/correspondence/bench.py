@@ -231,7 +231,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
 
     lifted = lift_tracks_to_3d(tracks, scene.world_points, scene.extrinsics, scene.depth)
     both = lifted.visible & scene.tracks_visible
-    error_3d = np.linalg.norm(lifted.points_world - scene.tracks_3d, axis=-1)[both]
+    error_3d = np.linalg.norm(lifted.xyz_world - scene.tracks_3d, axis=-1)[both]
     figures["flow3d_ade_m"], figures["flow3d_median_m"] = float(error_3d.mean()), float(np.median(error_3d))
     figures["scene_extent_m"] = scene.scene_extent
     figures["flow3d_ade_fraction_of_extent"] = float(error_3d.mean() / scene.scene_extent)
@@ -239,7 +239,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
     exact_lift = lift_tracks_to_3d(exact, scene.world_points, scene.extrinsics, scene.depth)
     exact_both = exact_lift.visible & scene.tracks_visible
     figures["flow3d_ade_m_exact_2d_tracks"] = float(
-        np.linalg.norm(exact_lift.points_world - scene.tracks_3d, axis=-1)[exact_both].mean()
+        np.linalg.norm(exact_lift.xyz_world - scene.tracks_3d, axis=-1)[exact_both].mean()
     )
     figures["total_s"] = round(time.perf_counter() - t0, 2)
     return figures

@@ -33,41 +33,52 @@ def _numpy(array, name: str) -> np.ndarray:
 
 @dataclass
 class Tracks3D:
-    """3D trajectories of N tracks over T frames (the product robot-learning users consume).
+    """3D trajectories of N tracks over T frames — the one 3D-track type (library, service, `tracks3d` table).
 
-    points_world:  (T, N, 3) float32 world frame (metres if the point clouds are metric); NaN where not visible
+    query_points:  (N, 2) float32 pixels where each track was queried (seeded)
+    query_frame:   (N,) int64 frame of each query
+    xyz_world:     (T, N, 3) float32 world frame (metres if the point clouds are metric); NaN where not visible
+    xyz_camera0:   (T, N, 3) float32 the same in the first camera's frame (OpenCV axes); NaN where not visible
     visible:       (T, N) bool, 2D-visible and lifted from valid depth
-    quality:       (T, N) float32, 1 bilinear sample, 0.5 nearest neighbour at a depth edge, 0 invalid
     confidence:    (N,) float32 in [0, 1], the mean of `quality` over the T frames
-    query_points:  (N, 2) float32 pixels; query_frames: (N,) int64
-    world_to_first_camera: (4, 4) inverse of frame 0's camera-to-world pose
+    start_frame:   (N,) int64 first frame where the track is visible (its query frame when never visible);
+                   derived from `visible` when not given
+    quality:       (T, N) float32 or None: 1 bilinear sample, 0.5 nearest neighbour at a depth edge, 0 invalid
+    notes:         reasons to distrust the result
     """
 
-    points_world: np.ndarray
-    visible: np.ndarray
-    quality: np.ndarray
-    confidence: np.ndarray
     query_points: np.ndarray
-    query_frames: np.ndarray
-    world_to_first_camera: np.ndarray
+    query_frame: np.ndarray
+    xyz_world: np.ndarray
+    xyz_camera0: np.ndarray
+    visible: np.ndarray
+    confidence: np.ndarray
+    start_frame: np.ndarray | None = None
+    quality: np.ndarray | None = None
     notes: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        t, n = np.shape(self.visible)
+        for name, shape in (("xyz_world", (t, n, 3)), ("xyz_camera0", (t, n, 3)), ("query_points", (n, 2))):
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(f"Tracks3D.{name}: shape {np.shape(getattr(self, name))}, expected {shape}")
+        self.query_frame = np.broadcast_to(np.asarray(self.query_frame, np.int64), (n,)).copy()
+        if self.start_frame is None:
+            seen = np.asarray(self.visible, bool)
+            self.start_frame = np.where(seen.any(0), seen.argmax(0), self.query_frame).astype(np.int64)
+        self.start_frame = np.asarray(self.start_frame, np.int64).reshape(n)
 
     @property
     def num_frames(self) -> int:
-        return int(self.visible.shape[0])
+        return int(np.shape(self.visible)[0])
 
     @property
     def num_tracks(self) -> int:
-        return int(self.visible.shape[1])
-
-    def in_first_camera(self) -> np.ndarray:
-        """(T, N, 3) trajectories in the first camera's frame (OpenCV axes); NaN where not visible."""
-        r, t = self.world_to_first_camera[:3, :3], self.world_to_first_camera[:3, 3]
-        return (self.points_world @ r.T.astype(np.float32) + t.astype(np.float32)).astype(np.float32)
+        return int(np.shape(self.visible)[1])
 
     def general_flow_layout(self) -> np.ndarray:
         """(N, T, 3) per-track trajectories in the first camera's frame (General Flow's layout)."""
-        return np.ascontiguousarray(self.in_first_camera().transpose(1, 0, 2))
+        return np.ascontiguousarray(np.asarray(self.xyz_camera0).transpose(1, 0, 2))
 
 
 def lift_tracks_to_3d(
@@ -133,7 +144,10 @@ def lift_tracks_to_3d(
                 quality[frame, nearest_ok] = 0.5
     visible = quality > 0
     confidence = quality.mean(axis=0) if t else np.zeros(n, np.float32)
+    world_to_first = np.linalg.inv(poses[0]) if t else np.eye(4)
+    first = (out.astype(np.float64) @ world_to_first[:3, :3].T + world_to_first[:3, 3]).astype(np.float32)
     return Tracks3D(
-        out, visible, quality, confidence.astype(np.float32), tracks.query_points, tracks.query_frames,
-        np.linalg.inv(poses[0]) if t else np.eye(4), tracks.notes,
+        query_points=np.asarray(tracks.query_points, np.float32), query_frame=tracks.query_frames, xyz_world=out,
+        xyz_camera0=first, visible=visible, confidence=confidence.astype(np.float32), quality=quality,
+        notes=tracks.notes,
     )

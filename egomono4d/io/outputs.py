@@ -23,7 +23,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyarrow as pa
 
-SCHEMA_VERSION = "1.2"  # 1.1: clips.dynamic_source; 1.2: clips.fit_json, clips.refine_json
+from egomono4d.correspondence.lift import Tracks3D  # the one 3D-track type (re-exported here)
+
+SCHEMA_VERSION = "1.3"  # 1.1: clips.dynamic_source; 1.2: clips.fit_json, clips.refine_json; 1.3: tracks3d.start_frame
 TABLES = ("frames", "tracks3d", "clips")
 MANIFEST_DIR = "manifests"
 QUARANTINE_DIR = "quarantine"
@@ -63,6 +65,7 @@ TRACKS_SCHEMA = pa.schema(
         ("query_x", pa.float32()),
         ("query_y", pa.float32()),
         ("query_frame", pa.int32()),
+        ("start_frame", pa.int32()),  # first frame where the track is visible (tracks seeded later start later)
         ("num_frames", pa.int32()),
         ("xyz_world", pa.list_(pa.float32())),
         ("xyz_camera0", pa.list_(pa.float32())),
@@ -118,23 +121,6 @@ def file_metadata(table: str, *, spec_hash: str, depth_units: str, extra: dict |
     }
     meta.update(extra or {})
     return {k.encode(): str(v).encode() for k, v in meta.items()}
-
-
-@dataclass
-class Tracks3D:
-    """3D tracks of one clip.
-
-    query_points: (N, 2) pixels (xy) at output resolution; query_frame: (N,) int.
-    xyz_world: (T, N, 3) world frame; xyz_camera0: (T, N, 3) in the first camera's frame.
-    visible: (T, N) bool; confidence: (N,) in [0, 1].
-    """
-
-    query_points: np.ndarray
-    query_frame: np.ndarray
-    xyz_world: np.ndarray
-    xyz_camera0: np.ndarray
-    visible: np.ndarray
-    confidence: np.ndarray
 
 
 @dataclass
@@ -213,6 +199,7 @@ def tracks_batch(result: ClipResult) -> pa.RecordBatch:
         "query_x": np.asarray(tr.query_points[:, 0], np.float32),
         "query_y": np.asarray(tr.query_points[:, 1], np.float32),
         "query_frame": np.broadcast_to(np.asarray(tr.query_frame, np.int32), (N,)),
+        "start_frame": np.asarray(tr.start_frame, np.int32).reshape(N),
         "num_frames": [T] * N,
         "xyz_world": list(world),
         "xyz_camera0": list(cam0),
@@ -274,6 +261,7 @@ def decode_tracks(table: pa.Table) -> Tracks3D | None:
     return Tracks3D(
         query_points=np.stack([np.asarray(d["query_x"], np.float32), np.asarray(d["query_y"], np.float32)], -1),
         query_frame=np.asarray(d["query_frame"], np.int64),
+        start_frame=None if d.get("start_frame") is None or None in d["start_frame"] else np.asarray(d["start_frame"], np.int64),
         xyz_world=world,
         xyz_camera0=cam0,
         visible=np.asarray(d["visible"], bool).reshape(N, T).T,

@@ -64,7 +64,7 @@ class RefineConfig(BaseModel):
     min_track_points: int = Field(default=16, ge=3)
     huber: float = Field(default=3.0, gt=0.0)
     max_iterations: int = Field(default=50, ge=1, le=10_000)
-    bundle_adjustment: Literal["auto", "on", "off"] = "auto"
+    bundle_adjustment: Literal["auto", "on", "off"] = "off"
     ba_min_frames: int = Field(default=100, ge=2)
     ba_max_tracks: int = Field(default=300, ge=1)
     ba_min_track_frames: int = Field(default=8, ge=2)

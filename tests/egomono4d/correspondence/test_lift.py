@@ -19,11 +19,11 @@ def test_exact_tracks_lift_exactly(planar_scene):
     positions, visible, points = planar_scene.tracks(np.array([[30.5, 20.5], [64.0, 48.0], [100.2, 70.7]]), 0)
     tracks = Tracks2D(positions, visible, positions[0], np.zeros(3, np.int64))
     lifted = lift_tracks_to_3d(tracks, planar_scene.world_points, planar_scene.extrinsics)
-    assert lifted.points_world.shape == (12, 3, 3)
+    assert lifted.xyz_world.shape == (12, 3, 3)
     assert np.array_equal(lifted.visible, visible & (lifted.quality > 0))
-    error = np.linalg.norm(lifted.points_world - points, axis=-1)[lifted.visible]
+    error = np.linalg.norm(lifted.xyz_world - points, axis=-1)[lifted.visible]
     assert error.max() < 5e-3 and lifted.visible.mean() > 0.9  # bilinear on a projective map; a half-pixel slip is ~2 cm
-    assert np.isnan(lifted.points_world[~lifted.visible]).all()
+    assert np.isnan(lifted.xyz_world[~lifted.visible]).all()
 
 
 def test_estimated_tracks_3d_ade_is_within_one_percent_of_the_scene(moving_scene):
@@ -32,7 +32,7 @@ def test_estimated_tracks_3d_ade_is_within_one_percent_of_the_scene(moving_scene
     lifted = lift_tracks_to_3d(tracks, scene.world_points, scene.extrinsics, scene.depth)
     _, gt_visible, gt_points = scene.tracks(tracks.query_points, 0)
     both = lifted.visible & gt_visible
-    ade = np.linalg.norm(lifted.points_world - gt_points, axis=-1)[both].mean()
+    ade = np.linalg.norm(lifted.xyz_world - gt_points, axis=-1)[both].mean()
     assert ade <= 0.01 * _scene_extent(scene)  # goal 1 %; measured ≈ 0.5 % here
     assert 0 < lifted.confidence.mean() <= 1
 
@@ -50,7 +50,7 @@ def test_no_sampling_across_depth_edges():
     )
     near = lift_tracks_to_3d(tracks, points, extrinsics)
     assert near.quality[0].tolist() == [0.5, 0.5, 1.0]
-    assert near.points_world[0, 0, 2] == 1.0 and near.points_world[0, 1, 2] == 3.0  # no blend (would be ~2)
+    assert near.xyz_world[0, 0, 2] == 1.0 and near.xyz_world[0, 1, 2] == 3.0  # no blend (would be ~2)
     invalid = lift_tracks_to_3d(tracks, points, extrinsics, edge_policy="invalid")
     assert invalid.visible[0].tolist() == [False, False, True]
     flying = flying_pixel_masks(depth, 0.5)
@@ -67,9 +67,9 @@ def test_first_camera_layouts(planar_scene):
     poses[:, 0, 3] += 5.0  # move the whole world: first-camera coordinates must not change
     shifted = points + np.array([5.0, 0, 0], np.float32)
     lifted = lift_tracks_to_3d(tracks, planar_scene.world_points + np.float32([5, 0, 0]), poses)
-    first = lifted.in_first_camera()
+    first = lifted.xyz_camera0
     assert np.allclose(first[lifted.visible], points[lifted.visible], atol=1e-3)
-    assert np.allclose(lifted.points_world[lifted.visible], shifted[lifted.visible], atol=1e-3)
+    assert np.allclose(lifted.xyz_world[lifted.visible], shifted[lifted.visible], atol=1e-3)
     layout = lifted.general_flow_layout()
     assert layout.shape == (2, 12, 3) and np.allclose(layout[1, 4], first[4, 1], equal_nan=True)
     # in frame 0 the first-camera z of a point is its depth
