@@ -1,15 +1,8 @@
 """Write one input shard's outputs (three Parquet files) and commit them exactly once.
 
-Commit protocol (docs/formats.md, "Commit"); the manifest `<root>/manifests/<shard>.json` is the
-single commit point, written LAST; a shard is committed iff it holds a valid manifest:
-
-- local disk: the attempt writes `<root>/_staging/<shard>.<attempt>/<table>.parquet`; `commit()`
-  fsyncs each file, renames it to `<root>/<table>/<shard>.parquet` (atomic), fsyncs the table
-  folders, then writes the manifest (temporary file, fsync, rename, fsync `manifests/`).
-- object stores (s3, gs, abfs, ...): the attempt streams straight to `<root>/<table>/<shard>.parquet`
-  with fsspec's `autocommit=False` (a multipart upload that is invisible until completed); `commit()`
-  completes the three uploads (no copy) and then PUTs the manifest. `abort()` discards them.
-- other filesystems (e.g. `memory://`): staging objects moved into place at commit.
+The files are those of one `egomono4d.io.attempt.ShardAttempt` (its module doc gives the commit
+protocol per filesystem: local stage + fsync + rename, object stores' invisible uploads completed at
+commit, manifest `<root>/manifests/<shard>.json` LAST; docs/formats.md, "Commit protocol").
 
 Rows are buffered per table and flushed as row groups by bytes: at most `max_buffer_bytes` in all
 (default `row_group_bytes`) are held at once (`buffered_bytes`; `memory_bytes()` for a committer's
@@ -18,20 +11,15 @@ declared memory).
 
 from __future__ import annotations
 
-import os
-import shutil
-import time
-import uuid
 from typing import TYPE_CHECKING
 
-import fsspec
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from egomono4d.io.attempt import STAGING_DIR, ShardAttempt, commit_mode
 from egomono4d.io.failures import ClipFailure, ClipValidationError
 from egomono4d.io.outputs import (
     MANIFEST_DIR,
-    SCHEMA_VERSION,
     SCHEMAS,
     TABLES,
     ClipResult,
@@ -40,15 +28,13 @@ from egomono4d.io.outputs import (
     frames_batch,
     tracks_batch,
 )
-from egomono4d.io.storage import fsync_dir, is_local, read_json, write_json_atomic
+from egomono4d.io.storage import read_json, write_json_atomic
 
 if TYPE_CHECKING:
     from egomono4d.io.sink import OutputSink
 
-__all__ = ["ShardOutputWriter", "join_url", "manifest_url", "read_manifest", "write_json_atomic"]
-
-DEFERRED_PROTOCOLS = ("s3", "s3a", "gs", "gcs", "abfs", "az", "adl", "oci", "r2")
-STAGING_DIR = "_staging"
+__all__ = ["STAGING_DIR", "ShardOutputWriter", "commit_mode", "join_url", "manifest_url", "read_manifest",
+           "write_json_atomic"]
 
 
 def join_url(root: str, *parts: str) -> str:
@@ -64,17 +50,6 @@ def read_manifest(root: str, shard_id: str) -> dict | None:
     an unreadable manifest means "not committed" (`OutputSink.manifest_state` gives the reason)."""
     obj, _err = read_json(manifest_url(root, shard_id))
     return obj if isinstance(obj, dict) and "shard_id" in obj else None
-
-
-def _protocol(fs) -> str:
-    return fs.protocol if isinstance(fs.protocol, str) else fs.protocol[0]
-
-
-def commit_mode(fs) -> str:
-    """`local` (stage + fsync + rename) | `deferred` (invisible upload completed at commit) | `staged`."""
-    if is_local(fs):
-        return "local"
-    return "deferred" if _protocol(fs) in DEFERRED_PROTOCOLS else "staged"
 
 
 class ShardOutputWriter:
@@ -111,30 +86,15 @@ class ShardOutputWriter:
         self.sink = sink
         self.input_url = input_url
         self.fingerprint = fingerprint
-        self.attempt = uuid.uuid4().hex[:12]
-        self.fs, root_path = fsspec.core.url_to_fs(self.root)
-        self._root_path = root_path.rstrip("/")
-        self.mode = commit_mode(self.fs)
-        self._staging = f"{self._root_path}/{STAGING_DIR}/{shard_id}.{self.attempt}"
-        self._final = {t: f"{self._root_path}/{t}/{shard_id}.parquet" for t in TABLES}
+        self._attempt = ShardAttempt(self.root, shard_id, sink=sink)
+        self.attempt = self._attempt.attempt
+        self.mode = self._attempt.mode
         self._writers: dict[str, pq.ParquetWriter] = {}
-        self._files: dict[str, object] = {}
-        if self.mode == "local":
-            os.makedirs(self._staging, exist_ok=True)
-        elif self.mode == "staged":
-            self.fs.makedirs(self._staging, exist_ok=True)
         for table in TABLES:
             schema = SCHEMAS[table].with_metadata(
                 file_metadata(table, spec_hash=spec_hash, depth_units=depth_units, extra=extra_metadata)
             )
-            if self.mode == "local":
-                f = open(f"{self._staging}/{table}.parquet", "wb")
-            elif self.mode == "deferred":
-                self.fs.makedirs(f"{self._root_path}/{table}", exist_ok=True)
-                f = self.fs.open(self._final[table], "wb", autocommit=False)
-            else:
-                f = self.fs.open(f"{self._staging}/{table}.parquet", "wb")
-            self._files[table] = f
+            f = self._attempt.open(f"{table}/{shard_id}.parquet", name=table)
             self._writers[table] = pq.ParquetWriter(f, schema, compression=compression)
         self._buffers: dict[str, list[pa.RecordBatch]] = {t: [] for t in TABLES}
         self._buffered: dict[str, int] = dict.fromkeys(TABLES, 0)
@@ -210,93 +170,29 @@ class ShardOutputWriter:
         for table in TABLES:
             self._flush(table)
             self._writers[table].close()
-            f = self._files[table]
-            if self.mode == "local":
-                f.flush()
-                os.fsync(f.fileno())  # data durable before it is renamed into place
-            f.close()  # deferred mode: uploads the last part, the object stays invisible
+        self._attempt.close_files()
+        self.closed = True
 
     def commit(self, manifest_extra: dict | None = None) -> dict:
         """Publish the three files, then write the manifest (last). Returns the manifest.
 
         Raises `DuplicateClipError` (a clip key already committed by another shard; nothing is
         committed) or `LeaseLostError` (another driver took the output over)."""
-        if self.closed:
+        if self._attempt.state in ("committed", "aborted"):
             raise RuntimeError(f"shard {self.shard_id}: writer already committed or aborted")
-        self._close_files()
-        self.closed = True
-        try:
-            if self.sink is not None:
-                self.sink.check_unique(self.shard_id, self.keys_ok + self.keys_failed)
-                self.sink.verify_lease()
-        except BaseException:
-            self._discard()
-            raise
-        sizes = {}
-        if self.mode == "local":
-            for table in TABLES:
-                src = f"{self._staging}/{table}.parquet"
-                sizes[table] = os.path.getsize(src)
-                os.makedirs(os.path.dirname(self._final[table]), exist_ok=True)
-                os.replace(src, self._final[table])
-            for table in TABLES:
-                fsync_dir(os.path.dirname(self._final[table]))
-            shutil.rmtree(self._staging, ignore_errors=True)
-        elif self.mode == "deferred":
-            for table in TABLES:
-                self._files[table].commit()  # completes the upload: the object appears whole
-            for table in TABLES:
-                sizes[table] = int(self.fs.size(self._final[table]))
-        else:
-            for table in TABLES:
-                src = f"{self._staging}/{table}.parquet"
-                sizes[table] = int(self.fs.size(src))
-                self.fs.makedirs(os.path.dirname(self._final[table]), exist_ok=True)
-                self.fs.mv(src, self._final[table])
-            try:
-                self.fs.rm(self._staging, recursive=True)
-            except FileNotFoundError:
-                pass
-        from egomono4d import __version__
-
+        if not self.closed:
+            self._close_files()
         manifest = {
-            "schema_version": SCHEMA_VERSION,
-            "shard_id": self.shard_id,
             "spec_hash": self.spec_hash,
-            "attempt": self.attempt,
-            "committed_at": time.time(),
-            "files": {t: f"{t}/{self.shard_id}.parquet" for t in TABLES},
-            "bytes": sizes,
             "rows": dict(self.rows),
             "num_frames": self.num_frames,
             "clips_ok": list(self.keys_ok),
             "clips_failed": list(self.keys_failed),
             "input_url": self.input_url,
             "fingerprint": self.fingerprint,
-            "writer": self.sink.owner if self.sink is not None else "",
-            "commit_mode": self.mode,
-            "egomono4d_version": __version__,
         }
         manifest.update(manifest_extra or {})
-        write_json_atomic(manifest_url(self.root, self.shard_id), manifest)
-        if self.sink is not None:
-            self.sink.committed(self.shard_id, manifest)
-        return manifest
-
-    def _discard(self) -> None:
-        if self.mode == "deferred":
-            for f in self._files.values():
-                try:
-                    f.discard()
-                except Exception:
-                    pass
-        elif self.mode == "local":
-            shutil.rmtree(self._staging, ignore_errors=True)
-        else:
-            try:
-                self.fs.rm(self._staging, recursive=True)
-            except FileNotFoundError:
-                pass
+        return self._attempt.commit(manifest, keys=self.keys_ok + self.keys_failed)
 
     def abort(self) -> None:
         """Drop this attempt: nothing of it becomes visible."""
@@ -307,9 +203,4 @@ class ShardOutputWriter:
                     self._writers[table].close()
                 except Exception:
                     pass
-                if self.mode != "deferred":
-                    try:
-                        self._files[table].close()
-                    except Exception:
-                        pass
-        self._discard()
+        self._attempt.abort()

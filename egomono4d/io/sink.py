@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import fsspec
 
+from egomono4d.io.attempt import ShardAttempt
 from egomono4d.io.lease import Lease, LeaseHeldError, LeaseLostError
 from egomono4d.io.output_writer import STAGING_DIR, ShardOutputWriter, join_url, manifest_url
 from egomono4d.io.outputs import JOB_FILE, MANIFEST_DIR, QUARANTINE_DIR, SUMMARY_FILE, TABLES
@@ -259,6 +260,11 @@ class OutputSink:
         return ShardOutputWriter(self.root, shard_id, spec_hash=self.spec_hash, depth_units=depth_units,
                                  include_points=include_points, extra_metadata=extra_metadata, sink=self,
                                  input_url=input_url, fingerprint=fingerprint, **kwargs)
+
+    def attempt(self, shard_id: str) -> ShardAttempt:
+        """A generic attempt (any files: `att.open(relpath)`, then `att.commit(manifest)`) fenced on the
+        lease and checked for unique clip keys, for job kinds that write other formats."""
+        return ShardAttempt(self.root, shard_id, sink=self)
 
     def quarantine(self, shard_id: str, record: dict) -> None:
         write_json_atomic(self.url(QUARANTINE_DIR, f"{shard_id}.json"), dict(record, shard_id=shard_id))

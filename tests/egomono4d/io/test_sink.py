@@ -133,7 +133,8 @@ def test_local_commit_fsyncs_data_and_dirs_before_the_manifest(tmp_path, monkeyp
     assert manifest_at == len(names) - 2 and names[-1] == ("fsync", "manifests")  # manifest last, its dir synced
     before = names[:manifest_at]
     for table in ("frames", "tracks3d", "clips"):
-        synced = [i for i, (k, p) in enumerate(before) if k == "fsync" and p.endswith(f"{table}.parquet")]
+        staged = f"_staging/s1.{w.attempt}/{table}/s1.parquet"
+        synced = [i for i, (k, p) in enumerate(before) if k == "fsync" and p == staged]
         moved = before.index(("replace", f"{table}/s1.parquet"))
         assert synced and synced[0] < moved  # data durable before it is renamed into place
         assert ("fsync", table) in before[moved:]  # the rename itself made durable before the manifest
@@ -265,3 +266,21 @@ def test_spec_change_policy_and_job_json(root):
     v2 = open_sink(root, spec_hash="h2", spec={}, on_spec_change="new_version", heartbeat=False)
     assert v2.root == f"{root}/v-h2"
     v2.close()
+
+
+def test_generic_attempt_for_other_file_formats(root):
+    """Side-car files of other job kinds (e.g. pseudo-label tars) commit with the same protocol."""
+    sink = open_sink(root, spec_hash="h", spec={}, heartbeat=False)
+    att = sink.attempt("s1")
+    with_data = att.open("labels/s1.tar")
+    with_data.write(b"tar bytes")
+    assert glob(root, "labels/*") == []
+    m = att.commit({"clips_ok": ["a"], "clips_failed": ["b"], "failures": {"b": "no prior"}})
+    assert glob(root, "labels/*") == ["s1.tar"] and m["files"] == {"labels/s1.tar": "labels/s1.tar"}
+    assert m["bytes"] == {"labels/s1.tar": 9} and sink.manifest_state("s1").committed
+    dup = sink.attempt("s2")
+    dup.open("labels/s2.tar").write(b"x")
+    with pytest.raises(DuplicateClipError, match=r"'b' .already in shard s1"):
+        dup.commit({"clips_ok": ["b"]})
+    assert glob(root, "labels/*") == ["s1.tar"] and glob(root, "_staging/*") == []
+    sink.close()
