@@ -109,5 +109,5 @@ def refuse_embedded_secrets(data: Any, what: str = "job spec") -> None:
             f"{what} embeds credentials (refused; the value is not shown):\n  " + "\n  ".join(problems)
             + "\n  Credentials come only from the environment (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, "
             "GOOGLE_APPLICATION_CREDENTIALS, ...) or the fsspec config (~/.config/fsspec/*.json, FSSPEC_* "
-            "variables); see docs/operations.md, 'Object storage credentials'."
+            "variables); see docs/operations.md, 'Object storage'."
         )
