@@ -131,6 +131,9 @@ class OutputSink:
         self._claims: dict[str, str] = {}
         self._index: dict[str, str] | None = None
         self._is_driver = False
+        # commit-time key check against every committed manifest (read once per sink copy, in parallel);
+        # a driver that claims all keys at listing (`claim_keys`) may turn it off for very large outputs
+        self.check_keys_at_commit = True
 
     def __getstate__(self):
         d = dict(self.__dict__)
@@ -242,6 +245,8 @@ class OutputSink:
 
     def check_unique(self, shard_id: str, keys: list[str]) -> None:
         """At commit: raise `DuplicateClipError` if a key is committed by another shard."""
+        if not self.check_keys_at_commit:
+            return
         committed = self.committed_keys()
         clashes = [(k, committed[k]) for k in keys if committed.get(k, shard_id) != shard_id]
         if clashes:
