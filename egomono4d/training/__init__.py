@@ -6,4 +6,6 @@
 - `checkpoint`: the training checkpoint folder (safetensors weights + JSON config + optimizer/step/RNG).
 - `metrics`: the declared metric names and the Ray / TensorBoard sink.
 The data side (sub-clip sampling, augmentation, online flow, tracks) lives beside these modules.
+- `data` (C): `TrainDataConfig`, `TrainingData(cfg, shards, labels_url).batch(seed, epoch, rank, world_size, step,
+  batch_size)`, `Prefetcher` (read-ahead + data-wait times); `sampling`, `augment`: see their docstrings.
 """

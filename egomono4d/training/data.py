@@ -1,0 +1,463 @@
+"""Training data: clips + their pseudo-labels → the `batch` dict `egomono4d.losses.losses_on_batch` takes.
+
+Pipeline per sample (`TrainingData.sample`), all randomness from `sampling.plan_sample` (a pure function
+of seed, epoch and the sample's epoch-global index):
+1. load the clip's frames (uint8, at the labels' resolution) and labels (`ClipSource`);
+2. cut two sub-clips (`SamplePlan.frame_indices`), colour-jitter each, time-reverse / flip both
+   (`augment.augment_pair`);
+3. on the augmented frames: bidirectional flow (`egomono4d.correspondence`: DIS on CPU, or GMFlow on the
+   configured device), the reference's photometric masks (1 − max_c |I_src − I_tgt(p + flow)|)^8 — the
+   definition of `loss_parity.npz`'s `flows_*_mask` — and 35×35 tracks queried at frame 0 (the project's
+   flow-chain tracker on those flows; grid at pixel positions linspace(0, W−1, 35) × linspace(0, H−1, 35),
+   as the reference's CoTracker grid and the fixture);
+4. rows 2k, 2k+1 of the batch = the two sub-clips of sample k; prior points = unproject(prior depth,
+   prior K normalized) at the pixel centres.
+
+Sources: `InMemorySource` (clips and labels as arrays: tests, notebooks) and `ShardSource` (webdataset clip
+shards at any fsspec URL + the side-car labels of a `kind: pseudolabel` job, `egomono4d.pseudolabel.LabelStore`).
+A clip that cannot be loaded, whose labels are missing or do not fit, or whose flow fails is *skipped*:
+its (key, reason) is returned with the batch and the slot is refilled by the next clip of the epoch's
+order (deterministically, so a rerun skips and refills identically).
+
+`Prefetcher` runs `batch()` for the next steps in background threads (OpenCV and NumPy release the GIL)
+and records how long the consumer waited for each batch (`wait_s`), so the trainer can report the data
+loader's share of step time.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from typing import Literal, Protocol
+
+import numpy as np
+import torch
+
+from ..correspondence import FlowConfig, FlowResult, TrackConfig, get_flow_provider, get_track_provider
+from ..geometry import unproject
+from .augment import SubClip, augment_pair
+from .sampling import (
+    SamplePlan,
+    SamplingConfig,
+    epoch_permutation,
+    global_indices,
+    plan_sample,
+    steps_per_epoch,
+)
+
+TRACK_GRID = 35
+
+
+@dataclass
+class TrainDataConfig:
+    """The training data section: sampling, flow, tracks, prefetching.
+
+    sampling:      sub-clips, intervals and augmentation (`SamplingConfig`)
+    flow:          online flow (`FlowConfig`: "dis" on CPU, or "gmflow" with weights and a device)
+    track_grid:    tracks on a track_grid × track_grid grid queried at frame 0 (35, the reference)
+    tracker:       the 2D tracker (`TrackConfig`; "flow_chain" chains the flows computed above)
+    prefetch:      batches prepared ahead of the consumer (0 = none, `batch()` runs in the caller)
+    workers:       threads preparing batches
+    max_attempts:  clips tried for one sample slot before the batch fails (a failed clip is skipped and
+                   the slot refilled by the next clip in the epoch's order)
+    clip_cache:    decoded clips kept in memory (a clip is decoded once for its nearby samples)
+    """
+
+    name: Literal["clips"] = "clips"
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    track_grid: int = TRACK_GRID
+    tracker: TrackConfig = field(default_factory=lambda: TrackConfig(name="flow_chain", grid_size=TRACK_GRID))
+    prefetch: int = 2
+    workers: int = 1
+    max_attempts: int = 8
+    clip_cache: int = 4
+
+    def __post_init__(self) -> None:
+        if self.track_grid < 1:
+            raise ValueError(f"data.track_grid must be >= 1, got {self.track_grid}")
+        if self.prefetch < 0 or self.workers < 1 or self.max_attempts < 1 or self.clip_cache < 0:
+            raise ValueError(
+                "data: prefetch >= 0, workers >= 1, max_attempts >= 1 and clip_cache >= 0 required, got "
+                f"{self.prefetch}, {self.workers}, {self.max_attempts}, {self.clip_cache}"
+            )
+
+
+# ------------------------------------------------------------------------------------------------ sources
+
+
+@dataclass
+class ClipLabels:
+    """One clip's frames and pseudo-labels at the labels' resolution (T frames, H×W).
+
+    frames: (T, H, W, 3) uint8 RGB; prior_depth (T, H, W) z-depth (float16/32); prior_intrinsics (T, 3, 3)
+    **normalized**; non_flying, static (T, H, W) bool or {0, 1} (static: 1 = not moving by itself).
+    """
+
+    key: str
+    frames: np.ndarray
+    prior_depth: np.ndarray
+    prior_intrinsics: np.ndarray
+    non_flying: np.ndarray
+    static: np.ndarray
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.frames.shape[0])
+
+    def validate(self) -> ClipLabels:
+        """Raise ValueError naming the array when shapes disagree or values are unusable."""
+        if self.frames.ndim != 4 or self.frames.shape[-1] != 3 or self.frames.dtype != np.uint8:
+            raise ValueError(f"{self.key}: frames must be (T, H, W, 3) uint8, got {self.frames.shape} {self.frames.dtype}")
+        t, h, w = self.frames.shape[:3]
+        for name, shape in (
+            ("prior_depth", (t, h, w)),
+            ("prior_intrinsics", (t, 3, 3)),
+            ("non_flying", (t, h, w)),
+            ("static", (t, h, w)),
+        ):
+            got = tuple(np.shape(getattr(self, name)))
+            if got != shape:
+                raise ValueError(f"{self.key}: pseudo-label {name} has shape {got}, the frames need {shape}")
+        if not np.isfinite(self.prior_intrinsics).all() or (self.prior_intrinsics[:, 0, 0] <= 0).any():
+            raise ValueError(f"{self.key}: prior_intrinsics must be finite with positive focal lengths")
+        if not np.isfinite(np.asarray(self.prior_depth, dtype=np.float32)).all():
+            raise ValueError(f"{self.key}: prior_depth contains NaN or infinite values")
+        return self
+
+
+class ClipSource(Protocol):
+    """Clips by index: `keys` (fixed order) and `load(key) -> ClipLabels` (raises with a reason on failure)."""
+
+    keys: list[str]
+
+    def load(self, key: str) -> ClipLabels: ...
+
+
+class InMemorySource:
+    """Clips and labels held as arrays (tests, notebooks): `InMemorySource([ClipLabels, ...])`."""
+
+    def __init__(self, clips: list[ClipLabels]) -> None:
+        self._clips = {c.key: c for c in clips}
+        if len(self._clips) != len(clips):
+            raise ValueError("InMemorySource: clip keys must be unique")
+        self.keys = [c.key for c in clips]
+
+    def load(self, key: str) -> ClipLabels:
+        return self._clips[key].validate()
+
+
+class ShardSource:
+    """Clip shards (webdataset tars, any fsspec URL) + the side-car labels of a pseudo-label job.
+
+    Only clips with committed labels are listed (`keys`); the others are in `excluded` with the reason
+    (labelling failed, or no labels). Frames are decoded to the labels' resolution with the labels'
+    resize mode (`Preprocessing.to_resolution`).
+    """
+
+    def __init__(self, shards: list[str], labels_url: str, limits=None) -> None:
+        from ..io import ClipLimits, list_shard
+        from ..pseudolabel import LabelStore
+
+        self.limits = limits or ClipLimits()
+        self.store = LabelStore(labels_url)
+        self._refs: dict[str, tuple[str, object]] = {}
+        self.excluded: dict[str, str] = {}
+        self.keys = []
+        for url in shards:
+            for ref in list_shard(url, self.limits):
+                if ref.key in self._refs:
+                    raise ValueError(f"clip key {ref.key!r} appears in two shards ({self._refs[ref.key][0]}, {url})")
+                self._refs[ref.key] = (url, ref)
+                if ref.key in self.store:
+                    self.keys.append(ref.key)
+                else:
+                    reason = self.store.failed.get(ref.key, "no pseudo-labels for this clip")
+                    self.excluded[ref.key] = f"labels: {reason}"
+
+    def load(self, key: str) -> ClipLabels:
+        from ..io import load_sample
+        from ..io.preprocess import Preprocessing
+
+        labels = self.store.get(key)
+        info = labels.info
+        out_hw = (int(info["height"]), int(info["width"]))
+        mode = info.get("resize", "crop")
+        url, ref = self._refs[key]
+        clip = load_sample(url, ref, self.limits, resize=lambda hw: Preprocessing.to_resolution(hw, out_hw, mode))
+        if clip.num_frames != labels.num_frames:
+            raise ValueError(f"{key}: the clip has {clip.num_frames} frames, its pseudo-labels {labels.num_frames}")
+        return ClipLabels(
+            key, clip.frames, labels.prior_depth, labels.prior_intrinsics, labels.non_flying, labels.static
+        ).validate()
+
+
+# ------------------------------------------------------------------------------------------------ samples
+
+
+def cut_subclip(clip: ClipLabels, indices: tuple[int, ...]) -> SubClip:
+    """The frames `indices` of a clip as a `SubClip` (float32 labels)."""
+    idx = np.asarray(indices, dtype=np.int64)
+    return SubClip(
+        frames=np.ascontiguousarray(clip.frames[idx]),
+        prior_depth=np.asarray(clip.prior_depth[idx], dtype=np.float32),
+        prior_intrinsics=np.asarray(clip.prior_intrinsics[idx], dtype=np.float32),
+        non_flying=np.asarray(clip.non_flying[idx], dtype=np.float32),
+        static=np.asarray(clip.static[idx], dtype=np.float32),
+        indices=idx,
+    )
+
+
+def track_queries(height: int, width: int, grid: int = TRACK_GRID) -> np.ndarray:
+    """(grid², 2) continuous pixel positions: linspace(0, W−1, grid) × linspace(0, H−1, grid) pixel centres."""
+    xs = np.linspace(0, width - 1, grid, dtype=np.float64) + 0.5
+    ys = np.linspace(0, height - 1, grid, dtype=np.float64) + 0.5
+    gx, gy = np.meshgrid(xs, ys, indexing="xy")
+    return np.stack([gx.ravel(), gy.ravel()], -1).astype(np.float32)
+
+
+class Correspondences:
+    """Flows (+ photometric masks) and frame-0 tracks of augmented sub-clips (built once per worker)."""
+
+    def __init__(self, cfg: TrainDataConfig) -> None:
+        self.cfg = cfg
+        self._flow = get_flow_provider(cfg.flow)
+        self._tracker = get_track_provider(replace(cfg.tracker, grid_size=cfg.track_grid, flow=cfg.flow))
+        self._lock = threading.Lock()  # DIS objects and GMFlow are not shared across threads safely
+
+    def __call__(self, clip: SubClip) -> SubClip:
+        _, h, w = clip.shape
+        with self._lock:
+            flows: FlowResult = self._flow.compute(clip.frames)
+        tracks = self._tracker.track(
+            clip.frames, queries=track_queries(h, w, self.cfg.track_grid), query_frames=0, flows=flows
+        )
+        return replace(
+            clip,
+            flows={
+                "forward": flows.forward,
+                "backward": flows.backward,
+                "forward_mask": flows.forward_photometric,
+                "backward_mask": flows.backward_photometric,
+            },
+            tracks=(tracks.positions, tracks.visible),
+        )
+
+
+def subclip_rows(clip: SubClip) -> dict[str, np.ndarray]:
+    """One batch row (no batch axis) in the `losses_on_batch` contract from a sub-clip with flows and tracks."""
+    if clip.flows is None or clip.tracks is None:
+        raise ValueError("subclip_rows: the sub-clip has no flows/tracks (run Correspondences first)")
+    _, h, w = clip.shape
+    size = np.array([w, h], dtype=np.float32)
+    depth = torch.from_numpy(np.ascontiguousarray(clip.prior_depth, dtype=np.float32))
+    K = torch.from_numpy(np.ascontiguousarray(clip.prior_intrinsics, dtype=np.float32))
+    points = unproject(depth, K, normalized=True).numpy()
+    positions, visible = clip.tracks
+    return {
+        "videos": np.ascontiguousarray(clip.frames.transpose(0, 3, 1, 2), dtype=np.float32) / np.float32(255.0),
+        "flows_forward": (clip.flows["forward"] / size).astype(np.float32),
+        "flows_backward": (clip.flows["backward"] / size).astype(np.float32),
+        "flows_forward_mask": clip.flows["forward_mask"].astype(np.float32),
+        "flows_backward_mask": clip.flows["backward_mask"].astype(np.float32),
+        "prior_points": points.astype(np.float32),
+        "non_flying": clip.non_flying.astype(np.float32),
+        "static_masks": clip.static.astype(np.float32),
+        "track_xy": (positions / size).astype(np.float32),
+        "track_visibility": visible.astype(bool),
+    }
+
+
+def collate(samples: list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]) -> dict[str, torch.Tensor]:
+    """Samples (pairs of rows) → the batch dict; sample k fills rows 2k and 2k+1 (camera-consistency pairs)."""
+    if not samples:
+        raise ValueError("collate: no samples")
+    rows = [row for pair in samples for row in pair]
+    shapes = {tuple(r["videos"].shape) for r in rows}
+    if len(shapes) != 1:
+        raise ValueError(f"collate: sub-clips differ in shape {sorted(shapes)}; batch clips of one resolution")
+    n_tracks = {r["track_xy"].shape[1] for r in rows}
+    if len(n_tracks) != 1:
+        raise ValueError(f"collate: sub-clips have different track counts {sorted(n_tracks)}")
+    return {key: torch.from_numpy(np.stack([r[key] for r in rows])) for key in rows[0]}
+
+
+# ------------------------------------------------------------------------------------------------ dataset
+
+
+class TrainingData:
+    """The training set: `batch(seed, epoch, rank, world_size, step, batch_size) -> (batch, skipped)`.
+
+    `TrainingData(cfg, shards=[...], labels_url=...)` over shards, or `TrainingData(cfg, source=...)`.
+    `batch` is the `losses_on_batch` dict with 2·batch_size rows (float32 CPU tensors, `track_visibility`
+    bool); `skipped` lists the (key, reason) of clips that failed while filling it. Deterministic: the same
+    arguments give the same batch (and the same skips) in any process.
+    """
+
+    def __init__(
+        self,
+        cfg: TrainDataConfig | None = None,
+        shards: list[str] | None = None,
+        labels_url: str | None = None,
+        *,
+        source: ClipSource | None = None,
+    ) -> None:
+        self.cfg = cfg or TrainDataConfig()
+        if source is None:
+            if not shards or labels_url is None:
+                raise ValueError("TrainingData needs shards and labels_url, or a source")
+            source = ShardSource(list(shards), labels_url)
+        self.source = source
+        self.excluded: dict[str, str] = dict(getattr(source, "excluded", {}))
+        self._correspondences = Correspondences(self.cfg)
+        self._cache: OrderedDict[str, ClipLabels] = OrderedDict()
+        self._failed: dict[str, str] = {}
+        self._lock = threading.Lock()
+
+    @property
+    def num_clips(self) -> int:
+        return len(self.source.keys)
+
+    def steps_per_epoch(self, world_size: int, batch_size: int) -> int:
+        return steps_per_epoch(self.num_clips, world_size, batch_size)
+
+    def _load(self, key: str) -> ClipLabels:
+        with self._lock:
+            if key in self._failed:
+                raise ValueError(self._failed[key])
+            if key in self._cache:
+                self._cache.move_to_end(key)
+                return self._cache[key]
+        try:
+            clip = self.source.load(key)
+        except Exception as exc:
+            reason = f"{type(exc).__name__}: {exc}"
+            with self._lock:
+                self._failed[key] = reason
+            raise
+        with self._lock:
+            if self.cfg.clip_cache > 0:
+                self._cache[key] = clip
+                while len(self._cache) > self.cfg.clip_cache:
+                    self._cache.popitem(last=False)
+        return clip
+
+    def build(self, clip: ClipLabels, plan: SamplePlan) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """The two rows of one planned sample (augmentation, flows, tracks)."""
+        subs = tuple(cut_subclip(clip, idx) for idx in plan.frame_indices)
+        subs = augment_pair(subs, plan.jitter, plan.reverse, plan.flip)
+        return subclip_rows(self._correspondences(subs[0])), subclip_rows(self._correspondences(subs[1]))
+
+    def sample(
+        self, seed: int, epoch: int, global_index: int
+    ) -> tuple[tuple[dict[str, np.ndarray], dict[str, np.ndarray]], SamplePlan, list[tuple[str, str]]]:
+        """Rows of the epoch-global sample `global_index`, its plan, and the clips skipped on the way."""
+        n = self.num_clips
+        if n == 0:
+            raise ValueError("training data: no clips with pseudo-labels")
+        order = epoch_permutation(seed, epoch, n)
+        skipped: list[tuple[str, str]] = []
+        for attempt in range(min(self.cfg.max_attempts, n)):
+            clip_index = int(order[(global_index + attempt) % n])
+            key = self.source.keys[clip_index]
+            try:
+                clip = self._load(key)
+                plan = plan_sample(self.cfg.sampling, seed, epoch, global_index, clip_index, clip.num_frames, attempt)
+                return self.build(clip, plan), plan, skipped
+            except Exception as exc:  # one bad clip never fails the run: skip it with its reason
+                reason = self._failed.get(key) or f"{type(exc).__name__}: {exc}"
+                with self._lock:
+                    self._failed.setdefault(key, reason)
+                skipped.append((key, reason))
+        raise RuntimeError(
+            f"training data: {len(skipped)} clips in a row failed for sample {global_index} of epoch {epoch}: "
+            + "; ".join(f"{k}: {r}" for k, r in skipped)
+        )
+
+    def batch(
+        self, seed: int, epoch: int, rank: int, world_size: int, step: int, batch_size: int
+    ) -> tuple[dict[str, torch.Tensor], list[tuple[str, str]]]:
+        """The batch of (rank, step): batch_size samples → 2·batch_size rows; and the skipped clips."""
+        samples, skipped = [], []
+        for g in global_indices(rank, world_size, step, batch_size):
+            rows, _, skips = self.sample(seed, epoch, g)
+            samples.append(rows)
+            skipped.extend(skips)
+        return collate(samples), skipped
+
+
+class Prefetcher:
+    """Iterate `(step, batch, skipped)` for steps [start_step, stop_step) of one epoch, prepared ahead.
+
+    `cfg.prefetch` batches are in flight on `cfg.workers` threads; `wait_s` holds, per yielded batch, the
+    seconds the consumer waited for it (0 when it was ready), `total_wait_s` their sum. Call `close()`
+    (or use it as a context manager) to stop early.
+    """
+
+    def __init__(
+        self,
+        data: TrainingData,
+        *,
+        seed: int,
+        epoch: int,
+        rank: int,
+        world_size: int,
+        batch_size: int,
+        start_step: int = 0,
+        stop_step: int | None = None,
+    ) -> None:
+        self.data = data
+        self.args = (seed, epoch, rank, world_size)
+        self.batch_size = batch_size
+        self.start = start_step
+        self.stop = data.steps_per_epoch(world_size, batch_size) if stop_step is None else stop_step
+        self.wait_s: list[float] = []
+        self._pool = ThreadPoolExecutor(max_workers=data.cfg.workers, thread_name_prefix="egomono4d-data")
+        self._futures: OrderedDict[int, Future] = OrderedDict()
+        self._next = start_step
+
+    @property
+    def total_wait_s(self) -> float:
+        return float(sum(self.wait_s))
+
+    def _submit(self) -> None:
+        while self._next < self.stop and len(self._futures) < max(1, self.data.cfg.prefetch):
+            step = self._next
+            self._futures[step] = self._pool.submit(self.data.batch, *self.args, step, self.batch_size)
+            self._next += 1
+
+    def __iter__(self) -> Iterator[tuple[int, dict[str, torch.Tensor], list[tuple[str, str]]]]:
+        if self.data.cfg.prefetch == 0:  # no read-ahead: the consumer waits for every batch in full
+            for step in range(self.start, self.stop):
+                began = time.perf_counter()
+                batch, skipped = self.data.batch(*self.args, step, self.batch_size)
+                self.wait_s.append(time.perf_counter() - began)
+                yield step, batch, skipped
+            return
+        try:
+            self._submit()
+            while self._futures:
+                step, future = self._futures.popitem(last=False)
+                began = time.perf_counter()
+                batch, skipped = future.result()
+                self.wait_s.append(time.perf_counter() - began)
+                self._submit()
+                yield step, batch, skipped
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        for future in self._futures.values():
+            future.cancel()
+        self._futures.clear()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> Prefetcher:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
