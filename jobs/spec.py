@@ -14,8 +14,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from egomono4d.fitting.config import FitConfig
+from egomono4d.reconstruction.refine import RefineConfig
 from jobs.secrets import refuse_embedded_secrets
 
 
@@ -48,7 +50,9 @@ class ModelSpec(_Section):
     name: "egomono4d" (the network, `egomono4d.model.build_model(preset)`) or "stand_in"
           (a fixed-latency predictor that uses no CPU: planes at 1 m, identity poses; for
           pipeline tests and benchmarks only).
-    preset: network size; checkpoint: path/URL of weights (None: random init, says so in outputs).
+    preset: network size; checkpoint: path/URL of weights. Without a checkpoint the network would run
+          with random weights: that is a spec error unless `allow_random_weights: true` (tests and
+          benchmarks), and such outputs record `checkpoint_hash="random-init"`.
     device: "auto" picks cuda when the replica has a GPU; dtype: inference dtype.
     stand_in_latency_s: the stand-in's latency per window (seconds).
     batch_windows: windows per forward pass, gathered from several clips.
@@ -57,6 +61,7 @@ class ModelSpec(_Section):
     name: Literal["egomono4d", "stand_in"] = "egomono4d"
     preset: Literal["tiny", "vits14", "vitl14"] = "vitl14"
     checkpoint: str | None = None
+    allow_random_weights: bool = False
     device: Literal["auto", "cpu", "cuda"] = "auto"
     dtype: Literal["float32", "float16", "bfloat16"] = "float32"
     stand_in_latency_s: float = Field(default=0.1, ge=0.0, le=60.0)
@@ -65,9 +70,13 @@ class ModelSpec(_Section):
 
 class DepthSpec(_Section):
     """`model`: depth and poses from the network (up to scale). `provided`: RGB-D clips; poses and
-    3D flow from each clip's own `{key}.depth.npy` (metric) — clips without depth fail."""
+    3D flow from each clip's own `{key}.depth.npy` (metric) — clips without depth fail.
+    `fit` (EXPERIMENTAL): no weights needed — each clip is fitted to its own optical flow and tracks
+    (FlowMap-style gradient descent, `egomono4d.fitting`, up to scale), settings in `fit`
+    (`egomono4d.fitting.FitConfig`: steps, init random|checkpoint, ...); see docs/fitting.md."""
 
-    source: Literal["model", "provided"] = "model"
+    source: Literal["model", "provided", "fit"] = "model"
+    fit: FitConfig = Field(default_factory=FitConfig)
 
 
 class IntrinsicsSpec(_Section):
@@ -86,11 +95,18 @@ class FlowSpec(_Section):
 
 
 class TracksSpec(_Section):
-    """3D flow labels: 2D tracks on a `grid × grid` lattice queried at `query_frame`, lifted to 3D."""
+    """3D flow labels: 2D tracks on a `grid × grid` lattice queried at `query_frame`, lifted to 3D.
+
+    method: `flow_chain` (chained dense flow) or `klt` (pyramidal Lucas–Kanade), the
+    `egomono4d.correspondence.TrackConfig` trackers. seed_every: every K frames, new queries in the
+    grid cells no visible track covers (tracks that cover the whole clip); null: one query frame only.
+    """
 
     enabled: bool = True
+    method: Literal["flow_chain", "klt"] = "flow_chain"
     grid: int = Field(default=35, ge=1, le=256)
     query_frame: int = Field(default=0, ge=0)
+    seed_every: int | None = Field(default=8, ge=1)
 
 
 class WindowSpec(_Section):
@@ -127,15 +143,25 @@ class ProductsSpec(_Section):
 class ResourcesSpec(_Section):
     """Ray resources per stage.
 
-    model_replicas: long-lived inference actors; gpus_per_replica / cpus_per_replica their resources.
+    model_replicas: long-lived inference actors: a number, or `auto` = as many as the cluster's nodes
+          can hold (replicas follow the cluster: more start when nodes with their resources join).
+          gpus_per_replica / cpus_per_replica / replica_resources (custom Ray resources, e.g. a node
+          label resource of the GPU group) are each replica's resources.
     cpus_per_decode / cpus_per_correspond / cpus_per_finish: CPU per task of each CPU stage.
+    gpus_per_correspond: with `flow.device: cuda`, correspondence runs on the model replica (which
+          holds the GPU) unless this declares a GPU fraction for separate correspondence tasks
+          (then `--dry-run` checks that fraction still fits beside the replicas).
+    max_replicas_auto: the cap of `model_replicas: auto`.
     max_shards_in_flight / max_clips_in_flight: bounded queues (backpressure; memory flat).
     recycle_replica_after_clips: replace a replica after this many clips (GPU memory leaks).
     """
 
-    model_replicas: int = Field(default=1, ge=1, le=1024)
+    model_replicas: int | Literal["auto"] = Field(default=1, union_mode="left_to_right")
+    max_replicas_auto: int = Field(default=1024, ge=1, le=4096)
     gpus_per_replica: float = Field(default=0.0, ge=0.0)
     cpus_per_replica: float = Field(default=1.0, ge=0.0)
+    replica_resources: dict[str, float] = Field(default_factory=dict)
+    gpus_per_correspond: float | None = Field(default=None, gt=0.0, le=1.0)
     cpus_per_decode: float = Field(default=1.0, gt=0.0)
     cpus_per_correspond: float = Field(default=1.0, gt=0.0)
     cpus_per_finish: float = Field(default=1.0, gt=0.0)
@@ -143,11 +169,32 @@ class ResourcesSpec(_Section):
     max_clips_in_flight: int = Field(default=8, ge=1)
     recycle_replica_after_clips: int = Field(default=1000, ge=1)
 
+    @field_validator("model_replicas", mode="before")
+    @classmethod
+    def _replicas(cls, v):
+        if v == "auto":
+            return v
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 4096:
+            raise ValueError("must be an integer in [1, 4096] or 'auto'")
+        return v
+
 
 class RetriesSpec(_Section):
-    """A shard is retried up to `max_attempts` times (any stage or replica failure), then quarantined."""
+    """Retries with exponential backoff and jitter (delay of retry n: min(backoff_max_s, backoff_s * 2^(n-1)),
+    the last `jitter` share of it random).
+
+    max_attempts: attempts of a shard whose own machinery fails (listing, committer, commit) before it
+    is quarantined; clips finished in an earlier attempt are not recomputed.
+    clip_attempts: attempts of one clip after transient errors (a lost replica or worker) before that
+    clip alone fails with the reason. Bad input is never retried: the clip fails at once.
+    stall_s: seconds without any progress before the job stops and names what cannot be scheduled."""
 
     max_attempts: int = Field(default=3, ge=1, le=100)
+    clip_attempts: int = Field(default=3, ge=1, le=100)
+    backoff_s: float = Field(default=1.0, ge=0.0, le=3600.0)
+    backoff_max_s: float = Field(default=60.0, ge=0.0, le=3600.0)
+    jitter: float = Field(default=0.5, ge=0.0, le=1.0)
+    stall_s: float = Field(default=300.0, gt=0.0)
 
 
 class LimitsSpec(_Section):
@@ -173,6 +220,7 @@ class ReconstructJob(_Section):
     intrinsics: IntrinsicsSpec = IntrinsicsSpec()
     flow: FlowSpec = FlowSpec()
     tracks: TracksSpec = TracksSpec()
+    refine: RefineConfig = RefineConfig()
     windows: WindowSpec = WindowSpec()
     resolution: ResolutionSpec = ResolutionSpec()
     products: ProductsSpec = ProductsSpec()
@@ -187,8 +235,21 @@ class ReconstructJob(_Section):
                 raise ValueError("flow.name='none' is only allowed with model.name='stand_in' and depth.source='model'")
             if self.tracks.enabled:
                 raise ValueError("tracks.enabled=True needs a flow provider (flow.name='none' given)")
-        if self.flow.name == "gmflow" and not self.flow.weights:
-            raise ValueError("flow.weights: GMFlow needs a weights file (flow.name='gmflow', weights=None)")
+        if (self.model.name == "egomono4d" and self.depth.source == "model" and not self.model.checkpoint
+                and not self.model.allow_random_weights):
+            raise ValueError(
+                "model.checkpoint: the network would run with random weights (model.name='egomono4d', "
+                "checkpoint=None); set model.checkpoint, or model.allow_random_weights: true for tests/benchmarks"
+            )
+        if self.flow.name == "gmflow" and not self.flow.weights and not self.model.checkpoint:
+            raise ValueError(
+                "flow.weights: GMFlow needs a weights file, or model.checkpoint set to a released checkpoint "
+                "that holds GMFlow (flow_predictor.model.*) (flow.name='gmflow', weights=None)"
+            )
+        if self.depth.source == "fit" and self.depth.fit.init == "checkpoint" and not self.model.checkpoint:
+            raise ValueError(
+                "depth.fit.init='checkpoint' (test-time refinement) needs model.checkpoint (the network to refine)"
+            )
         if self.depth.source == "provided" and self.intrinsics.source != "supplied":
             raise ValueError(
                 "intrinsics.source must be 'supplied' with depth.source='provided' (metric depth needs the real camera)"
@@ -200,9 +261,11 @@ class ReconstructJob(_Section):
         return "metric" if self.depth.source == "provided" else "up_to_scale"
 
 
-HASHED_SECTIONS = ("kind", "version", "model", "depth", "intrinsics", "flow", "tracks", "windows", "resolution",
+HASHED_SECTIONS = ("kind", "version", "model", "depth", "intrinsics", "flow", "tracks", "refine", "windows", "resolution",
                    "products", "limits")
-EXECUTION_ONLY_MODEL_FIELDS = ("device", "batch_windows")
+EXECUTION_ONLY_MODEL_FIELDS = ("device", "batch_windows", "allow_random_weights")
+# spec fields that name weight files: the hash covers the files' contents (SHA-256), not their paths
+WEIGHT_FIELDS = (("model", "checkpoint"), ("flow", "weights"))
 
 
 def hashed_content(spec: ReconstructJob) -> dict:
@@ -210,12 +273,62 @@ def hashed_content(spec: ReconstructJob) -> dict:
     data = spec.model_dump(mode="json")
     content = {k: data[k] for k in HASHED_SECTIONS}
     content["model"] = {k: v for k, v in content["model"].items() if k not in EXECUTION_ONLY_MODEL_FIELDS}
+    for section, name in WEIGHT_FIELDS:  # a weight file counts by its contents (`provenance`), not its path
+        if isinstance(content.get(section), dict) and content[section].get(name):
+            content[section] = dict(content[section], **{name: "<sha256>"})
     return content
 
 
+def weight_digests(spec: BaseModel) -> dict[str, str]:
+    """{"model.checkpoint": sha256 hex, ...} of the weight files the spec names (`WEIGHT_FIELDS`);
+    each file is hashed once per (path, size, mtime) (`weights_sha256`)."""
+    out = {}
+    for section, name in WEIGHT_FIELDS:
+        url = getattr(getattr(spec, section, None), name, None)
+        if url:
+            try:
+                out[f"{section}.{name}"] = weights_sha256(url)
+            except FileNotFoundError as exc:
+                raise SpecError(f"{section}.{name}: value {url!r}: file not found") from exc
+    return out
+
+
+_DIGESTS: dict[tuple, str] = {}
+
+
+def weights_sha256(url: str) -> str:
+    """SHA-256 (hex) of a weight file's contents, cached by (url, size, mtime/ETag)."""
+    import fsspec
+
+    fs, path = fsspec.core.url_to_fs(url)
+    info = fs.info(path)
+    key = (url, info.get("size"), info.get("mtime") or info.get("LastModified") or info.get("ETag"))
+    if key not in _DIGESTS:
+        h = hashlib.sha256()
+        with fs.open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 22), b""):
+                h.update(chunk)
+        _DIGESTS[key] = h.hexdigest()
+    return _DIGESTS[key]
+
+
+def package_version() -> str:
+    import egomono4d
+
+    return str(getattr(egomono4d, "__version__", "unknown"))
+
+
+def provenance(spec: ReconstructJob) -> dict:
+    """What produced an output beyond the spec text: weight-file digests and the package version
+    (recorded in job.json and every manifest, and covered by `spec_hash`)."""
+    return {"weights_sha256": weight_digests(spec), "package_version": package_version()}
+
+
 def spec_hash(spec: ReconstructJob) -> str:
-    """SHA-256 (hex, 16 chars) of the output-determining part of the spec."""
-    blob = json.dumps(hashed_content(spec), sort_keys=True, separators=(",", ":")).encode()
+    """SHA-256 (hex, 16 chars) of the output-determining part of the spec, the weight files'
+    contents and the package version (`provenance`)."""
+    content = dict(hashed_content(spec), provenance=provenance(spec))
+    blob = json.dumps(content, sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 
 

@@ -30,6 +30,14 @@ class StandInPredictor:
     def __init__(self, latency_s: float):
         self.latency_s = float(latency_s)
 
+    @staticmethod
+    def window_extras(prepared) -> dict | None:
+        """The clip's pixel K (T, 3, 3) as `intrinsics_pixels` when it has one."""
+        if prepared.K_pixels is None:
+            return None
+        T = prepared.num_frames
+        return {"intrinsics_pixels": np.broadcast_to(prepared.K_pixels, (T, 3, 3)).astype(np.float32)}
+
     def forward_window(self, videos: torch.Tensor, flows_forward, flows_backward, **extras) -> WindowOutput:
         start = time.perf_counter()
         B, F, _, H, W = videos.shape
@@ -68,6 +76,10 @@ class SerializedPredictor:
         self.name = inner.name
         self.checkpoint_hash = inner.checkpoint_hash
         self.device = getattr(inner, "device", None)
+        self.window_extras = getattr(inner, "window_extras", lambda prepared: None)
+        self.per_clip = getattr(inner, "per_clip", False)
+        if self.per_clip:
+            self.predict_clip = inner.predict_clip
         self._lock = threading.Lock()
         self.busy_s = 0.0  # seconds spent inside forward_window
 
@@ -110,10 +122,27 @@ class NetworkPredictor:
         if spec.model.checkpoint:
             model_lib.load_official_state_dict(net, spec.model.checkpoint)
             self.checkpoint_hash = _file_hash(spec.model.checkpoint)
-        else:
+        elif spec.model.allow_random_weights:
             self.checkpoint_hash = "random-init"
+        else:  # the spec refuses this too; a replica never serves a network with random weights by accident
+            raise ValueError("model.checkpoint is not set and model.allow_random_weights is false")
         self.net = net.to(self.device).eval()
         self.name = f"egomono4d-{spec.model.preset}"
+
+    @staticmethod
+    def window_extras(prepared) -> dict | None:
+        """`intrinsics` = the clip's normalized K (T, 3, 3) when `prepared.intrinsics_source == "supplied"`
+        (used for unprojection and poses); else none."""
+        from egomono4d.geometry import normalize_intrinsics
+        from service.stages import ClipStageError
+
+        if prepared.intrinsics_source != "supplied":
+            return None
+        if prepared.K_pixels is None:
+            raise ClipStageError(f"{prepared.key}: intrinsics.source='supplied' but the clip has no intrinsics")
+        T, H, W = prepared.frames.shape[:3]
+        K = normalize_intrinsics(torch.as_tensor(np.asarray(prepared.K_pixels, np.float64)), H, W)
+        return {"intrinsics": K.to(torch.float32).expand(T, 3, 3).contiguous()}
 
     @torch.inference_mode()
     def forward_window(self, videos, flows_forward, flows_backward, intrinsics=None, **_extras) -> WindowOutput:
@@ -141,14 +170,36 @@ class ProvidedDepthWindowPredictor:
 
         self.impl = ProvidedDepthPredictor()
 
+    @staticmethod
+    def window_extras(prepared) -> dict:
+        """The clip's metric depths, pixel K and flow weights (`ProvidedDepthPredictor.clip_extras`)."""
+        from egomono4d.reconstruction import ProvidedDepthPredictor
+
+        f = prepared.flows
+        weights = None if f is None else f.backward_valid.astype(np.float32)
+        return ProvidedDepthPredictor.clip_extras(prepared.depth, prepared.K_pixels, weights)
+
     def forward_window(self, videos, flows_forward, flows_backward, **extras) -> WindowOutput:
         return self.impl.forward_window(videos, flows_forward, flows_backward, **extras)
 
 
-def get_predictor(spec: ReconstructJob):
-    """The predictor a replica hosts for this spec (has `forward_window`, `name`, `checkpoint_hash`)."""
+def predictor_type(spec: ReconstructJob) -> type:
+    """The predictor class for this spec (one place that maps spec -> predictor)."""
+    if spec.depth.source == "fit":
+        from service.fit_predictor import FitClipPredictor
+
+        return FitClipPredictor
     if spec.depth.source == "provided":
-        return ProvidedDepthWindowPredictor(spec)
+        return ProvidedDepthWindowPredictor
     if spec.model.name == "stand_in":
+        return StandInPredictor
+    return NetworkPredictor
+
+
+def get_predictor(spec: ReconstructJob):
+    """The predictor a replica hosts for this spec: `forward_window` (or `per_clip = True` and
+    `predict_clip(prepared) -> CompactWindows`), `window_extras(prepared)`, `name`, `checkpoint_hash`."""
+    cls = predictor_type(spec)
+    if cls is StandInPredictor:
         return StandInPredictor(spec.model.stand_in_latency_s)
-    return NetworkPredictor(spec)
+    return cls(spec)

@@ -10,6 +10,7 @@ Stages are thin adapters: no geometry or model code lives here.
 from __future__ import annotations
 
 import json
+import re
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -17,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from egomono4d.io import ClipLimits, ClipResult, ClipValidationError, Tracks3D, clip_row
+from egomono4d.io import ClipFailure, ClipLimits, ClipResult, ClipValidationError, Tracks3D, clip_row
 from egomono4d.io.clip import ClipMetadata
 from egomono4d.io.shard_codec import SampleRef, load_sample
 from jobs.spec import ReconstructJob
@@ -56,14 +57,17 @@ class PreparedClip:
         return int(self.frames.shape[0])
 
 
-@dataclass
-class ClipFailed:
-    """A clip that failed in some stage, with the reason (goes into the `clips` table)."""
+def clip_failure(shard_id: str, key: str, reason: str, metadata: ClipMetadata | None = None) -> ClipFailure:
+    """The one clip-failure type (`egomono4d.io.ClipFailure`) with the shard and metadata a failure row needs."""
+    try:
+        return ClipFailure(key, reason, shard_id=shard_id, metadata=metadata)
+    except TypeError:  # an io.ClipFailure without those fields yet
+        failure = ClipFailure(key, reason)
+        failure.shard_id, failure.metadata = shard_id, metadata
+        return failure
 
-    shard_id: str
-    key: str
-    reason: str
-    metadata: ClipMetadata | None = None
+
+ClipFailed = ClipFailure  # the old name (one type now)
 
 
 @dataclass
@@ -82,6 +86,8 @@ class CompactWindows:
     checkpoint_hash: str
     infer_s: float = 0.0
     intrinsics_source: str = "predicted"
+    flows: object | None = None  # set when correspondence ran on the replica (flow.device: cuda)
+    tracks2d: object | None = None
 
 
 def limits_of(spec: ReconstructJob) -> ClipLimits:
@@ -103,15 +109,15 @@ def _preprocessing(spec: ReconstructJob, native_hw: tuple[int, int]):
         raise ClipStageError(f"resolution: {exc}") from exc
 
 
-def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) -> PreparedClip | ClipFailed:
-    """Read + validate + resize one sample. Bad input -> `ClipFailed` with the reason."""
+def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) -> PreparedClip | ClipFailure:
+    """Read + validate + resize one sample. Bad input -> `ClipFailure` with the reason."""
     from egomono4d.geometry import plan_windows
 
     t0 = time.perf_counter()
     try:
         clip = load_sample(url, ref, limits_of(spec))
     except ClipValidationError as exc:
-        return ClipFailed(shard_id, ref.key, str(exc))
+        return clip_failure(shard_id, ref.key, str(exc))
     try:
         native_hw = (clip.height, clip.width)
         pre = _preprocessing(spec, native_hw)
@@ -131,7 +137,7 @@ def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) 
             dynamic = np.stack([pre.mask(m) for m in clip.dynamic])
         windows = plan_windows(clip.num_frames, spec.windows.size, spec.windows.overlap)
     except ClipStageError as exc:
-        return ClipFailed(shard_id, ref.key, str(exc), clip.metadata)
+        return clip_failure(shard_id, ref.key, str(exc), clip.metadata)
     return PreparedClip(
         shard_id=shard_id,
         key=clip.key,
@@ -155,13 +161,19 @@ _PROVIDERS: dict = {}
 def _flow_provider(spec: ReconstructJob):
     from egomono4d.correspondence.flow import FlowConfig, get_flow_provider
 
-    key = ("flow", spec.flow.model_dump_json())
+    key = ("flow", spec.flow.model_dump_json(), spec.model.checkpoint)
     if key not in _PROVIDERS:
         cfg = FlowConfig(
             name=spec.flow.name, dis_preset=spec.flow.dis_preset, weights=spec.flow.weights, device=spec.flow.device,
             num_threads=1,
         )
-        _PROVIDERS[key] = get_flow_provider(cfg)
+        if cfg.name == "gmflow":  # flow.weights, else the released checkpoint's GMFlow (logged: which one)
+            from egomono4d.correspondence.flow import GMFlowProvider
+            from egomono4d.model.loading import load_gmflow
+
+            _PROVIDERS[key] = GMFlowProvider(cfg, model=load_gmflow(spec.flow.weights, spec.model.checkpoint)[0])
+        else:
+            _PROVIDERS[key] = get_flow_provider(cfg)
     return _PROVIDERS[key]
 
 
@@ -171,14 +183,15 @@ def _track_provider(spec: ReconstructJob):
     key = ("tracks", spec.tracks.model_dump_json())
     if key not in _PROVIDERS:
         _PROVIDERS[key] = get_track_provider(
-            TrackConfig(name="flow_chain", grid_size=spec.tracks.grid, query_frame=spec.tracks.query_frame)
+            TrackConfig(name=spec.tracks.method, grid_size=spec.tracks.grid, query_frame=spec.tracks.query_frame,
+                        seed_every=spec.tracks.seed_every)
         )
     return _PROVIDERS[key]
 
 
-def correspond_stage(spec: ReconstructJob, prepared: PreparedClip | ClipFailed) -> PreparedClip | ClipFailed:
+def correspond_stage(spec: ReconstructJob, prepared: PreparedClip | ClipFailure) -> PreparedClip | ClipFailure:
     """Flow (and 2D tracks) of one clip at model resolution."""
-    if isinstance(prepared, ClipFailed) or spec.flow.name == "none":
+    if isinstance(prepared, ClipFailure) or spec.flow.name == "none":
         return prepared
     t0 = time.perf_counter()
     try:
@@ -190,7 +203,7 @@ def correspond_stage(spec: ReconstructJob, prepared: PreparedClip | ClipFailed) 
                 )
             prepared.tracks2d = _track_provider(spec).track(prepared.frames, flows=prepared.flows)
     except (ClipStageError, ValueError) as exc:
-        return ClipFailed(prepared.shard_id, prepared.key, f"correspondence: {exc}", prepared.metadata)
+        return clip_failure(prepared.shard_id, prepared.key, f"correspondence: {exc}", prepared.metadata)
     prepared.timings["correspond_s"] = time.perf_counter() - t0
     return prepared
 
@@ -198,14 +211,10 @@ def correspond_stage(spec: ReconstructJob, prepared: PreparedClip | ClipFailed) 
 # ----------------------------------------------------------------------------- infer (inside a replica)
 
 
-def window_batch(prepared: PreparedClip, predictor_name: str):
-    """The clip's `WindowBatch` (egomono4d.reconstruction.make_windows) with the predictor's extras.
-
-    provided_depth: depths + pixel K + flow weights; stand_in: pixel K when the clip has one;
-    the network (`egomono4d-*`): `intrinsics` = the clip's normalized K (T, 3, 3) when
-    `prepared.intrinsics_source == "supplied"` (used for unprojection and poses)."""
-    from egomono4d.geometry import normalize_intrinsics
-    from egomono4d.reconstruction import ProvidedDepthPredictor, make_windows
+def window_batch(prepared: PreparedClip, predictor):
+    """The clip's `WindowBatch` (egomono4d.reconstruction.make_windows) with the extras the predictor
+    asks for (`predictor.window_extras(prepared)`: each predictor builds its own)."""
+    from egomono4d.reconstruction import make_windows
 
     T, H, W = prepared.frames.shape[:3]
     f = prepared.flows
@@ -214,34 +223,31 @@ def window_batch(prepared: PreparedClip, predictor_name: str):
         fwd, bwd = zeros, zeros
     else:
         fwd, bwd = f.forward, f.backward
-    extras = None
-    if predictor_name == "provided_depth":
-        weights = None if f is None else f.backward_valid.astype(np.float32)
-        extras = ProvidedDepthPredictor.clip_extras(prepared.depth, prepared.K_pixels, weights)
-    elif predictor_name == "stand_in" and prepared.K_pixels is not None:
-        extras = {"intrinsics_pixels": np.broadcast_to(prepared.K_pixels, (T, 3, 3)).astype(np.float32)}
-    elif predictor_name.startswith("egomono4d") and prepared.intrinsics_source == "supplied":
-        if prepared.K_pixels is None:
-            raise ClipStageError(f"{prepared.key}: intrinsics.source='supplied' but the clip has no intrinsics")
-        K = normalize_intrinsics(torch.as_tensor(np.asarray(prepared.K_pixels, np.float64)), H, W)
-        extras = {"intrinsics": K.to(torch.float32).expand(T, 3, 3).contiguous()}
+    extras = predictor.window_extras(prepared)
     return make_windows(prepared.frames, fwd, bwd, windows=prepared.windows, extras=extras)
+
+
+def _group_key(clip: PreparedClip, predictor) -> tuple:
+    """Clips whose windows can share a forward: same window length and the same extras."""
+    extras = predictor.window_extras(clip)
+    return (clip.windows[0][1] - clip.windows[0][0], tuple(sorted(extras)) if extras else ())
 
 
 def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> list[CompactWindows]:
     """Run all windows of `clips` through `predictor`, `batch_windows` windows per forward, mixing
     clips (`egomono4d.reconstruction.predict_windows`). Clips with different window lengths
-    (clips shorter than a window) go in separate forwards."""
+    (clips shorter than a window) or different extras go in separate forwards. Raises on any
+    failure (see `infer_isolated` for the per-clip version)."""
     from egomono4d.reconstruction import WindowBatch, predict_windows
 
     t0 = time.perf_counter()
     device = getattr(predictor, "device", None)
-    groups: dict[int, list[int]] = {}
+    groups: dict[tuple, list[int]] = {}
     for i, c in enumerate(clips):
-        groups.setdefault(c.windows[0][1] - c.windows[0][0], []).append(i)
+        groups.setdefault(_group_key(c, predictor), []).append(i)
     per_clip: dict[int, object] = {}
     for members in groups.values():
-        batches = [window_batch(clips[i], predictor.name) for i in members]
+        batches = [window_batch(clips[i], predictor) for i in members]
         out = predict_windows(predictor, WindowBatch.concatenate(batches), windows_per_batch=batch_windows, device=device)
         first = 0
         for i, b in zip(members, batches):
@@ -265,6 +271,27 @@ def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> lis
             )
         )
     return compact
+
+
+def infer_isolated(predictor, clips: list[PreparedClip], batch_windows: int) -> list[CompactWindows | ClipFailure]:
+    """`infer_clips` with clip-level isolation: when the batched call fails, each clip is run alone,
+    so a bad clip fails alone (a `ClipFailure` with its reason) and the rest of the batch succeeds.
+    A predictor with `per_clip = True` (`predict_clip(prepared) -> CompactWindows`) is called clip by clip."""
+    if getattr(predictor, "per_clip", False):
+        return [_one(lambda c=c: predictor.predict_clip(c), c) for c in clips]
+    try:
+        return list(infer_clips(predictor, clips, batch_windows))
+    except Exception:
+        if len(clips) == 1:
+            return [_one(lambda: infer_clips(predictor, clips, batch_windows)[0], clips[0])]
+    return [_one(lambda c=c: infer_clips(predictor, [c], batch_windows)[0], c) for c in clips]
+
+
+def _one(fn, clip: PreparedClip):
+    try:
+        return fn()
+    except Exception as exc:
+        return clip_failure(clip.shard_id, clip.key, f"inference: {describe_exception(exc)['error']}", clip.metadata)
 
 
 # ----------------------------------------------------------------------------- finish
@@ -299,13 +326,17 @@ def finish_stage(
     spec: ReconstructJob, spec_hash: str, prepared: PreparedClip, windows: CompactWindows
 ) -> tuple[ClipResult, dict]:
     """Stitch the windows of one clip, lift its tracks to 3D; returns (`ClipResult`, `clips` row)."""
-    from egomono4d.reconstruction import StitchConfig, stitch_windows
+    from egomono4d.reconstruction import StitchConfig, refine_clip
 
     t0 = time.perf_counter()
-    recon = stitch_windows(
+    if windows.flows is not None and prepared.flows is None:  # correspondence ran on the replica
+        prepared.flows, prepared.tracks2d = windows.flows, windows.tracks2d
+    recon = refine_clip(  # one camera, global pose graph (+ bundle adjustment); spec.refine.enabled=False: stitching
         _window_outputs(windows),
         prepared.windows,
-        config=StitchConfig(fly_threshold=spec.products.flying_threshold),
+        tracks=prepared.tracks2d,
+        config=spec.refine,
+        stitch=StitchConfig(fly_threshold=spec.products.flying_threshold, fixed_scale=spec.depth.source == "provided"),
         num_frames=prepared.num_frames,
     )
     H, W = prepared.frames.shape[1:3]
@@ -354,6 +385,7 @@ def finish_stage(
         checkpoint_hash=windows.checkpoint_hash,
         spec_hash=spec_hash,
         timings_json=json.dumps({k: round(v, 4) for k, v in timings.items()}),
+        refine_json=None if recon.refinement is None else json.dumps(recon.refinement.to_dict()),
     )
     return result, row
 
@@ -388,22 +420,15 @@ def lift_tracks(prepared: PreparedClip, world: np.ndarray, c2w: np.ndarray, dept
     (`egomono4d.correspondence.lift_tracks_to_3d`, visibility-aware, never across depth edges)."""
     from egomono4d.correspondence import lift_tracks_to_3d
 
-    lifted = lift_tracks_to_3d(prepared.tracks2d, world, c2w, depth=depths, flying=flying)
-    return Tracks3D(
-        query_points=np.asarray(lifted.query_points, np.float32),
-        query_frame=np.asarray(lifted.query_frames, np.int64),
-        xyz_world=np.asarray(lifted.points_world, np.float32),
-        xyz_camera0=lifted.in_first_camera(),
-        visible=np.asarray(lifted.visible, bool),
-        confidence=np.asarray(lifted.confidence, np.float32),
-    )
+    return lift_tracks_to_3d(prepared.tracks2d, world, c2w, depth=depths, flying=flying)
 
 
-def failure_row(spec_hash: str, failed: ClipFailed, spec: ReconstructJob) -> dict:
-    m = failed.metadata
+def failure_row(spec_hash: str, failed: ClipFailure, spec: ReconstructJob, shard_id: str | None = None) -> dict:
+    """The `clips` row of a failed clip (status "failed", the reason in `error`)."""
+    m = getattr(failed, "metadata", None)
     return clip_row(
         failed.key,
-        failed.shard_id,
+        shard_id if shard_id is not None else getattr(failed, "shard_id", ""),
         "failed",
         error=failed.reason,
         fps=None if m is None else m.fps,
@@ -414,5 +439,29 @@ def failure_row(spec_hash: str, failed: ClipFailed, spec: ReconstructJob) -> dic
     )
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def root_cause(exc: BaseException) -> BaseException:
+    """The exception a Ray error wraps (`RayTaskError.cause`), else `exc`."""
+    seen = 0
+    while seen < 8:
+        cause = getattr(exc, "cause", None)
+        if not isinstance(cause, BaseException) or cause is exc:
+            return exc
+        exc, seen = cause, seen + 1
+    return exc
+
+
 def describe_exception(exc: BaseException) -> dict:
-    return {"error": f"{type(exc).__name__}: {exc}", "traceback": "".join(traceback.format_exception(exc))}
+    """{"error": "Type: message" (one line, no ANSI codes, no doubled "Type: Type:" prefix), "traceback"}."""
+    cause = root_cause(exc)
+    name = type(cause).__name__
+    if name.startswith("RayTaskError(") and name.endswith(")"):
+        name = name[len("RayTaskError("):-1]
+    lines = [ln.strip() for ln in _ANSI.sub("", str(cause)).splitlines() if ln.strip()]
+    message = "; ".join(lines)
+    while message.startswith(f"{name}: "):
+        message = message[len(name) + 2:]
+    tb = _ANSI.sub("", "".join(traceback.format_exception(exc)))
+    return {"error": f"{name}: {message}" if message else name, "traceback": tb}

@@ -1,6 +1,8 @@
 """`egomono4d run SPEC`: run a reconstruct job on a local Ray cluster (or `--address` an existing one).
 
-Exit codes: 0 all shards committed; 1 some shard was quarantined; 2 bad spec or inputs.
+Exit codes: 0 all shards committed; 1 some shard was quarantined; 2 the job cannot run (bad spec or
+inputs, an unwritable output, a plan the cluster cannot schedule, an output of another spec): one
+line on stderr.
 """
 
 from __future__ import annotations
@@ -49,23 +51,59 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.dry_run:
-        from service.plan import dry_run
-
-        try:
-            report = dry_run(spec)
-        except FileNotFoundError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        print("\n".join(report.lines()))
-        return 0 if not report.unreadable and not report.failed_clips else 1
+        return dry_run_command(spec, address=args.address, num_cpus=args.num_cpus, num_gpus=args.num_gpus)
     return run_spec(spec, address=args.address, num_cpus=args.num_cpus, num_gpus=args.num_gpus,
                     progress=not args.no_progress, dashboard=args.dashboard)
+
+
+def dry_run_command(spec, *, address=None, num_cpus=None, num_gpus=None) -> int:
+    """Inputs, the plan's resource demands against the cluster (`--address`, else this machine) and
+    the output's writability; an impossible plan or an unwritable output exits 2 with the numbers."""
+    from jobs.spec import SpecError
+    from service.plan import check_feasibility, check_output_writable, cluster_of_ray, dry_run, local_cluster
+
+    try:
+        report = dry_run(spec)
+    except (FileNotFoundError, SpecError, ValueError) as exc:
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    print("\n".join(report.lines()))
+    if address:
+        import ray
+
+        ray.init(address=address, log_to_driver=False)
+        try:
+            cluster = cluster_of_ray()
+        finally:
+            ray.shutdown()
+    else:
+        cluster = local_cluster(num_cpus, num_gpus)
+    problems = check_feasibility(spec, cluster)
+    unwritable = check_output_writable(spec.output.url)
+    if unwritable:
+        problems.append(unwritable)
+    for p in problems:
+        print(f"error: {p}", file=sys.stderr)
+    if problems:
+        return 2
+    totals: dict[str, float] = {}
+    for res in cluster.values():
+        for k, v in res.items():
+            totals[k] = totals.get(k, 0.0) + v
+    shown = ", ".join(f"{k}: {totals[k]:g}" for k in ("CPU", "GPU") if k in totals)
+    print(f"plan             feasible on {len(cluster)} node(s) ({shown})")
+    return 0 if not report.unreadable and not report.failed_clips else 1
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(ln.strip() for ln in str(exc).splitlines() if ln.strip())
 
 
 def run_spec(spec, *, address=None, num_cpus=None, num_gpus=None, progress=True, dashboard=False) -> int:
     import ray
 
-    from service.runtime import SpecChangedError, run_job
+    from jobs.spec import SpecError
+    from service.runtime import JobError, run_job
 
     started_here = False
     if not ray.is_initialized():
@@ -78,8 +116,8 @@ def run_spec(spec, *, address=None, num_cpus=None, num_gpus=None, progress=True,
         started_here = True
     try:
         summary = run_job(spec, progress=progress)
-    except (SpecChangedError, FileNotFoundError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (JobError, SpecError, FileNotFoundError) as exc:
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
         return 2
     finally:
         if started_here:

@@ -17,6 +17,7 @@ BASE = {"inputs": {"shards": ["/data/a.tar"]}, "output": {"url": "/tmp/out"}}
 def with_(**sections) -> dict:
     d = json.loads(json.dumps(BASE))
     d.update(sections)
+    d["model"] = {"allow_random_weights": True, **d.get("model", {})}
     return d
 
 
@@ -59,8 +60,9 @@ def test_missing_sections_and_files(tmp_path):
 
 
 def test_yaml_json_and_relative_paths(tmp_path):
-    (tmp_path / "job.yaml").write_text(yaml.safe_dump({"inputs": {"shards": ["shards/*.tar"]}, "output": {"url": "out"}}))
-    (tmp_path / "job.json").write_text(json.dumps({"inputs": {"shards": ["shards/*.tar"]}, "output": {"url": "out"}}))
+    data = {"inputs": {"shards": ["shards/*.tar"]}, "output": {"url": "out"}, "model": {"allow_random_weights": True}}
+    (tmp_path / "job.yaml").write_text(yaml.safe_dump(data))
+    (tmp_path / "job.json").write_text(json.dumps(data))
     a, b = load_spec(tmp_path / "job.yaml"), load_spec(tmp_path / "job.json")
     assert a == b and a.inputs.shards == [str(tmp_path / "shards/*.tar")] and a.output.url == str(tmp_path / "out")
     over = load_spec(tmp_path / "job.yaml", {"output.url": "s3://b/o", "resources.model_replicas": 3})
@@ -68,11 +70,54 @@ def test_yaml_json_and_relative_paths(tmp_path):
 
 
 def test_hash_covers_outputs_not_execution():
-    base = spec_hash(load_spec(BASE))
-    assert base == spec_hash(load_spec(BASE))
+    base = spec_hash(load_spec(with_()))
+    assert base == spec_hash(load_spec(with_()))
     assert spec_hash(load_spec(with_(resources={"model_replicas": 8}, retries={"max_attempts": 9}))) == base
     assert spec_hash(load_spec(with_(inputs={"shards": ["/other/*.tar"]}, output={"url": "/elsewhere"}))) == base
     assert spec_hash(load_spec(with_(model={"device": "cpu", "batch_windows": 32}))) == base
     assert spec_hash(load_spec(with_(model={"preset": "tiny"}))) != base
     assert spec_hash(load_spec(with_(windows={"size": 5, "overlap": 1}))) != base
     assert spec_hash(load_spec(with_(products={"points": True}))) != base
+
+
+def test_random_weights_are_a_spec_error_unless_allowed():
+    """Old behaviour: the network silently ran with random weights (checkpoint_hash="random-init")."""
+    with pytest.raises(SpecError, match=r"model\.checkpoint: the network would run with random weights"):
+        load_spec(BASE)
+    assert load_spec(with_()).model.allow_random_weights
+    assert load_spec(dict(BASE, model={"checkpoint": "/w.ckpt"})).model.checkpoint == "/w.ckpt"
+    # the model is not used with provided depth or the stand-in: no checkpoint needed
+    load_spec(dict(BASE, depth={"source": "provided"}, intrinsics={"source": "supplied"}))
+    load_spec(dict(BASE, model={"name": "stand_in"}))
+
+
+def test_hash_covers_weight_contents_and_package_version(tmp_path, monkeypatch):
+    """Old behaviour: weights were hashed by path (same path, new contents: same hash)."""
+    import egomono4d
+    from jobs.spec import provenance
+
+    weights = tmp_path / "w.ckpt"
+    weights.write_bytes(b"A" * 1000)
+    spec = load_spec(dict(BASE, model={"checkpoint": str(weights)}))
+    first = spec_hash(spec)
+    assert provenance(spec)["weights_sha256"]["model.checkpoint"] == __import__("hashlib").sha256(b"A" * 1000).hexdigest()
+    weights.write_bytes(b"B" * 1001)  # same path, new contents (size differs: the cache sees it)
+    assert spec_hash(spec) != first
+    moved = tmp_path / "moved.ckpt"
+    moved.write_bytes(b"B" * 1001)
+    assert spec_hash(load_spec(dict(BASE, model={"checkpoint": str(moved)}))) == spec_hash(spec)  # contents, not path
+    before = spec_hash(spec)
+    monkeypatch.setattr(egomono4d, "__version__", "99.0")
+    assert spec_hash(spec) != before
+    assert provenance(spec)["package_version"] == "99.0"
+    with pytest.raises(SpecError, match=r"model\.checkpoint: value .*: file not found"):
+        spec_hash(load_spec(dict(BASE, model={"checkpoint": str(tmp_path / "missing.ckpt")})))
+
+
+def test_model_replicas_auto_and_retry_backoff_fields():
+    spec = load_spec(with_(resources={"model_replicas": "auto", "replica_resources": {"gpu_node": 1}},
+                           retries={"backoff_s": 0.5, "clip_attempts": 4}))
+    assert spec.resources.model_replicas == "auto" and spec.resources.replica_resources == {"gpu_node": 1}
+    assert spec.retries.backoff_s == 0.5 and spec.retries.clip_attempts == 4
+    with pytest.raises(SpecError, match=r"resources\.model_replicas"):
+        load_spec(with_(resources={"model_replicas": "many"}))

@@ -35,7 +35,7 @@ def stand_in_spec(inputs: str, output: str, latency: float = 0.01, **over) -> di
         "tracks": {"enabled": False},
         "resolution": {"height": 96, "width": 128, "resize": "none"},
         "resources": {"cpus_per_replica": 0, "max_clips_in_flight": 2},
-        "retries": {"max_attempts": 2},
+        "retries": {"max_attempts": 2, "backoff_s": 0.05},
     }
     spec.update(over)
     return spec
@@ -152,9 +152,9 @@ def test_dead_committer_retries_shard_and_recycled_replicas(ray_cluster, synthet
 
     def kill_committer(kind, info):
         if kind == "clip" and not killed:
-            run = next(r for r in info["driver"].active_runs if r.committer is not None)
-            ray_cluster.kill(run.committer, no_restart=True)
-            killed.append(run.shard)
+            run = next(r for r in info["driver"].active_runs if r.data.get("committer") is not None)
+            ray_cluster.kill(run.data["committer"], no_restart=True)
+            killed.append(run.id)
 
     spec = load_spec(stand_in_spec(f"{folder}/*.tar", str(tmp_path / "out"),
                                    resources={"cpus_per_replica": 0, "recycle_replica_after_clips": 1,
@@ -173,8 +173,8 @@ def test_repeated_failures_quarantine_with_traceback(ray_cluster, synthetic_shar
     def kill_always(kind, info):
         if kind == "listed":
             for r in info["driver"].active_runs:
-                if r.shard == info["shard"] and r.committer is not None:
-                    ray_cluster.kill(r.committer, no_restart=True)
+                if r.id == info["shard"] and r.data.get("committer") is not None:
+                    ray_cluster.kill(r.data["committer"], no_restart=True)
 
     spec = load_spec(stand_in_spec(f"{folder}/shard-000000.tar", str(tmp_path / "out")))
     summary = run_job(spec, on_event=kill_always)

@@ -41,7 +41,8 @@ def model_spec(url: str, out: str, source: str):
         {
             "inputs": {"shards": [url]},
             "output": {"url": out},
-            "model": {"name": "egomono4d", "preset": "tiny", "device": "cpu", "batch_windows": 4},
+            "model": {"name": "egomono4d", "preset": "tiny", "device": "cpu", "batch_windows": 4,
+                      "allow_random_weights": True},
             "intrinsics": {"source": source},
             "resolution": {"height": 48, "width": 64, "resize": "crop"},
             "tracks": {"enabled": False},
@@ -106,7 +107,7 @@ def test_window_batch_refuses_supplied_source_without_a_camera():
     frames = np.zeros((4, 16, 24, 3), np.uint8)
     prepared = stages.PreparedClip("s", "k", frames, ClipMetadata(), [(0, 4)], intrinsics_source="supplied")
     with pytest.raises(stages.ClipStageError, match=r"k: intrinsics\.source='supplied' but the clip has no intrinsics"):
-        stages.window_batch(prepared, "egomono4d-tiny")
+        stages.window_batch(prepared, NetworkPredictor)
 
 
 def test_window_batch_gives_the_network_normalized_intrinsics():
@@ -114,8 +115,8 @@ def test_window_batch_gives_the_network_normalized_intrinsics():
     K = np.array([[20.0, 0, 12], [0, 10.0, 8], [0, 0, 1]])
     prepared = stages.PreparedClip("s", "k", frames, ClipMetadata(), [(0, 4), (3, 7)], K_pixels=K,
                                    intrinsics_source="supplied")  # fmt: skip
-    batch = stages.window_batch(prepared, "egomono4d-tiny")
+    batch = stages.window_batch(prepared, NetworkPredictor)
     assert tuple(batch.extras["intrinsics"].shape) == (2, 4, 3, 3)
     np.testing.assert_allclose(batch.extras["intrinsics"][1, 2].numpy(), [[20 / 24, 0, 0.5], [0, 10 / 16, 0.5], [0, 0, 1]])
     predicted = stages.PreparedClip("s", "k", frames, ClipMetadata(), [(0, 4), (3, 7)], K_pixels=K)
-    assert stages.window_batch(predicted, "egomono4d-tiny").extras == {}
+    assert stages.window_batch(predicted, NetworkPredictor).extras == {}

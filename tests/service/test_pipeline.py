@@ -89,7 +89,8 @@ def test_model_mode_end_to_end(ray_cluster, synthetic_shards, tmp_path):
     try:
         from egomono4d.model import build_model  # noqa: F401
 
-        model = {"name": "egomono4d", "preset": "tiny", "device": "cpu", "batch_windows": 4}
+        model = {"name": "egomono4d", "preset": "tiny", "device": "cpu", "batch_windows": 4,
+                 "allow_random_weights": True}
     except ImportError:
         model = {"name": "stand_in", "stand_in_latency_s": 0.01}
     folder, clips = synthetic_shards(2, 2)

@@ -10,6 +10,7 @@ from service.cli.main import main
 
 def write_spec(tmp_path, shards: str, **extra) -> str:
     spec = {"inputs": {"shards": [shards]}, "output": {"url": str(tmp_path / "out")},
+            "model": {"allow_random_weights": True},
             "resolution": {"height": 96, "width": 128, "resize": "none"}}
     spec.update(extra)
     path = tmp_path / "job.yaml"

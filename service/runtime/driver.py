@@ -1,0 +1,633 @@
+"""The thin Ray driver: executes the scheduler's actions as Ray calls and feeds back what Ray reports.
+
+    list (task) -> prepare = decode [+ correspond] (task, CPU) -> infer [+ correspond on GPU] (replica actor)
+                -> finish (task, CPU) -> commit (a committer actor per open shard, reused across shards)
+
+Every decision (what to open, feed, batch, retry, quarantine) is `service.runtime.scheduler`'s;
+this module only submits, waits (one `ray.wait` per loop over everything in flight), and turns
+results and errors into scheduler events. Replicas follow the cluster: `resources.model_replicas`
+(a number or `auto`) is re-evaluated against the live nodes every few seconds, more replicas start
+when nodes with their resources join, and the wish is sent to the autoscaler
+(`ray.autoscaler.sdk.request_resources`) so e.g. KubeRay can grow the GPU group.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import json
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import fsspec
+import ray
+
+from egomono4d.io.output_writer import join_url, read_manifest, write_json_atomic
+from egomono4d.io.outputs import JOB_FILE, QUARANTINE_DIR, SUMMARY_FILE
+from egomono4d.io.shard_codec import ShardFormatError
+from jobs.spec import ReconstructJob, SpecError, provenance, spec_hash
+from service import stages
+from service.runtime import scheduler as sch
+from service.runtime.errors import JobError, SpecChangedError, UnschedulableError
+from service.runtime.metrics import DriverMetrics
+from service.runtime.pool import WarmPool, new_committer, new_replica, replica_options
+from service.runtime.replica import correspond_on_replica
+from service.runtime.tasks import finish_task, list_task, prepare_task
+from service.shards import list_shards, shard_id
+
+CLUSTER_CHECK_S = 2.0
+
+
+@dataclass
+class JobSummary:
+    output: str
+    spec_hash: str
+    shards_total: int = 0
+    shards_skipped: int = 0
+    shards_committed: int = 0
+    shards_quarantined: int = 0
+    shard_retries: int = 0
+    clip_retries: int = 0
+    clips_readded: int = 0
+    clips_ok: int = 0
+    clips_failed: int = 0
+    frames: int = 0
+    wall_s: float = 0.0
+    replica_busy_fraction: float = 0.0
+    replicas_started: int = 0
+    quarantined: list[str] = field(default_factory=list)
+    duplicate_clips: list[dict] = field(default_factory=list)
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / self.wall_s if self.wall_s > 0 else 0.0
+
+    def to_dict(self) -> dict:
+        d = dict(vars(self))
+        d["frames_per_s"] = round(self.frames_per_s, 3)
+        d["status"] = "quarantined" if self.shards_quarantined else "ok"
+        return d
+
+
+def resolve_output_root(spec: ReconstructJob, hash_: str) -> str:
+    """The output root for this spec; writes `job.json` on first use. A different spec's output
+    refuses (`SpecChangedError`) or, with `on_spec_change: new_version`, goes to `<url>/v-<hash>`.
+    An output that cannot be written (under a regular file, no permission) is a `JobError`."""
+    root = spec.output.url.rstrip("/")
+    try:
+        fs, path = fsspec.core.url_to_fs(join_url(root, JOB_FILE))
+        existing = None
+        if fs.exists(path):
+            with fs.open(path, "rb") as f:
+                try:
+                    existing = json.loads(f.read())
+                except ValueError as exc:
+                    raise JobError(f"output.url {root!r}: {JOB_FILE} is not valid JSON ({exc})") from exc
+        if existing is not None:
+            if existing.get("spec_hash") != hash_:
+                if spec.output.on_spec_change == "new_version":
+                    new_out = spec.output.model_copy(update={"url": f"{root}/v-{hash_}", "on_spec_change": "refuse"})
+                    return resolve_output_root(spec.model_copy(update={"output": new_out}), hash_)
+                raise SpecChangedError(
+                    f"output.url {root!r} holds outputs of spec hash {existing.get('spec_hash')} but this spec hashes "
+                    f"to {hash_}: refusing to mix (use a new output.url, or output.on_spec_change: new_version)"
+                )
+            return root
+        write_json_atomic(join_url(root, JOB_FILE), {"spec_hash": hash_, "spec": spec.model_dump(mode="json"),
+                                                      "provenance": provenance(spec)})
+    except (JobError, SpecError):
+        raise
+    except OSError as exc:
+        raise JobError(f"output.url {root!r} is not writable: {type(exc).__name__}: {exc}") from exc
+    return root
+
+
+def run_job(
+    spec: ReconstructJob,
+    *,
+    progress: bool = False,
+    on_event: Callable[[str, dict], None] | None = None,
+    poll_s: float = 0.05,
+    warm_pool: WarmPool | None = None,
+) -> JobSummary:
+    """Run a reconstruct job on the connected Ray cluster; returns the summary (also `summary.json`).
+
+    warm_pool: reuse (and hand back) warm model replicas and committers across jobs (`WarmPool`).
+    Raises `JobError` (one line) when the job cannot run at all."""
+    if not ray.is_initialized():
+        raise RuntimeError("run_job needs a connected Ray cluster (ray.init(...) first)")
+    return Driver(spec, progress=progress, on_event=on_event, poll_s=poll_s, warm_pool=warm_pool).run()
+
+
+def _as_ray_error(exc: BaseException) -> str:
+    return stages.describe_exception(exc)["error"]
+
+
+class Driver:
+    def __init__(self, spec: ReconstructJob, *, progress: bool, on_event, poll_s: float,
+                 warm_pool: WarmPool | None = None):
+        self.spec = spec
+        self.pool = warm_pool
+        self.hash = spec_hash(spec)
+        self.root = resolve_output_root(spec, self.hash)
+        self.provenance = provenance(spec)
+        self.summary = JobSummary(output=self.root, spec_hash=self.hash)
+        self.on_event = on_event or (lambda kind, info: None)
+        self.poll_s = poll_s
+        self.progress = progress
+        self.metrics = DriverMetrics()
+        self.spec_ref = ray.put(spec)
+        r, rt = spec.resources, spec.retries
+        self.cfg = sch.SchedulerConfig(
+            max_shards_in_flight=r.max_shards_in_flight, max_clips_in_flight=r.max_clips_in_flight,
+            batch_windows=spec.model.batch_windows, max_attempts=rt.max_attempts, clip_attempts=rt.clip_attempts,
+            backoff_s=rt.backoff_s, backoff_max_s=rt.backoff_max_s, jitter=rt.jitter, stall_s=rt.stall_s,
+        )
+        self.correspond_in_task = not correspond_on_replica(spec)
+        prepare_cpus = r.cpus_per_decode if not self.correspond_in_task else max(r.cpus_per_decode,
+                                                                                   r.cpus_per_correspond)
+        self.prepare_opts = {"num_cpus": prepare_cpus}
+        if self.correspond_in_task and spec.flow.device == "cuda":
+            self.prepare_opts["num_gpus"] = r.gpus_per_correspond or 0.0
+        self.finish_opts = {"num_cpus": r.cpus_per_finish}
+        self.replicas: list[dict] = []  # {"actor", "index", "clips", "draining", "base", "probe", "node"}
+        self.replica_seq = 0
+        self.busy_total = 0.0
+        self.alive_total = 0.0
+        self.idle_committers: list = list(warm_pool.committers) if warm_pool is not None else []
+        if warm_pool is not None:
+            warm_pool.committers = []  # this job's now; the healthy ones go back at the end
+        self.summary_live = {"clips": 0, "frames": 0}
+        self.active_runs: list[sch.Shard] = []  # open shards (visible to on_event hooks: tests, progress UIs)
+        self.ray_calls = collections.Counter()
+
+    # -- events
+    def _emit(self, kind: str, **info) -> None:
+        try:
+            self.on_event(kind, dict(info, summary=self.summary, driver=self))
+        except Exception:
+            traceback.print_exc()
+
+    # -- replicas
+    def _target_replicas(self) -> int:
+        from service.plan import cluster_of_ray, place_replicas
+
+        n = self.spec.resources.model_replicas
+        try:
+            cluster = cluster_of_ray()
+            fit, _ = place_replicas(self.spec, cluster)
+        except Exception:
+            return 1 if n == "auto" else n
+        if n == "auto":
+            return max(1, fit)
+        return n
+
+    def _add_replica(self, *, from_pool: bool = True) -> dict:
+        self.replica_seq += 1
+        actor = self.pool.take(self.spec) if from_pool and self.pool is not None else None
+        base = {"busy_s": 0.0, "alive_s": 0.0}
+        if actor is not None:
+            try:  # a parked replica: count only this job's share of its busy/alive time
+                base = ray.get(actor.stats.remote(), timeout=30)
+            except Exception:
+                actor = None
+        if actor is None:
+            actor = new_replica(self.spec, self.replica_seq)
+            self.summary.replicas_started += 1
+        rep = {"actor": actor, "index": self.replica_seq, "clips": 0, "draining": False, "base": base,
+               "probe": actor.where.remote(), "node": None}
+        self.replicas.append(rep)
+        self.sched.add_replica(rep["index"])
+        self.by_index[rep["index"]] = rep
+        return rep
+
+    def _retire(self, rep: dict, *, park: bool = False) -> None:
+        try:
+            st = ray.get(rep["actor"].stats.remote(), timeout=10)
+            self.busy_total += st["busy_s"] - rep["base"]["busy_s"]
+            self.alive_total += st["alive_s"] - rep["base"]["alive_s"]
+        except Exception:
+            park = False  # an unresponsive replica is not handed back
+        if park and self.pool is not None and not rep["draining"]:
+            self.pool.give(self.spec, rep["actor"])
+            return
+        try:
+            ray.kill(rep["actor"], no_restart=True)
+        except Exception:
+            pass
+
+    def _follow_cluster(self, now: float) -> None:
+        """Start replicas up to the target (nodes joined), ask the autoscaler for the rest."""
+        if now < self._next_cluster_check:
+            return
+        self._next_cluster_check = now + CLUSTER_CHECK_S
+        live = [r for r in self.replicas if not r["draining"]]
+        target = self._target_replicas() if self.spec.resources.model_replicas == "auto" else \
+            self.spec.resources.model_replicas
+        for _ in range(max(0, target - len(live))):
+            self._add_replica()
+        if not self._requested:
+            self._requested = True
+            want = self.spec.resources.model_replicas
+            bundle = {k: v for k, v in {"CPU": self.spec.resources.cpus_per_replica,
+                                        "GPU": self.spec.resources.gpus_per_replica,
+                                        **self.spec.resources.replica_resources}.items() if v}
+            if want != "auto" and bundle:
+                try:
+                    from ray.autoscaler.sdk import request_resources
+
+                    request_resources(bundles=[bundle] * want)
+                except Exception:
+                    pass
+
+    # -- the loop
+    def run(self) -> JobSummary:
+        t0 = time.perf_counter()
+        try:
+            urls = list_shards(list(self.spec.inputs.shards))
+        except (FileNotFoundError, ValueError) as exc:
+            raise JobError(str(exc)) from exc
+        ids = [shard_id(u) for u in urls]
+        self.summary.shards_total = len(urls)
+        manifests = self._read_manifests(ids)
+        known_keys: dict[str, str] = {}
+        for sid, m in manifests.items():
+            if m is not None:
+                for key in list(m.get("clips_ok", [])) + list(m.get("clips_failed", [])):
+                    known_keys.setdefault(key, sid)
+        self.sched = sch.Scheduler(self.cfg, known_keys=known_keys)
+        self.by_index: dict[int, dict] = {}
+        for url, sid in zip(urls, ids):
+            if manifests.get(sid) is not None:
+                self.summary.shards_skipped += 1
+                continue
+            self.sched.add_shard(sid, url)
+        self._next_cluster_check = 0.0
+        self._requested = False
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(urls), initial=self.summary.shards_skipped, unit="shard", desc="egomono4d run")
+        # in flight: ObjectRef -> (kind, payload)
+        self.watch: dict = {}
+        try:
+            if not self.sched.done:
+                self._follow_cluster(time.monotonic())
+            while not self.sched.done:
+                now = time.monotonic()
+                self._follow_cluster(now)
+                for action in self.sched.step(now):
+                    self._execute(action)
+                self._recycle()
+                finished = self._poll()
+                if bar is not None and finished:
+                    bar.update(finished)
+                    fps = self.summary_live["frames"] / max(1e-9, time.perf_counter() - t0)
+                    bar.set_postfix(clips=self.summary_live["clips"], quarantined=self.summary.shards_quarantined,
+                                    fps=f"{fps:.1f}")
+                self._check_stall()
+                self.summary.wall_s = time.perf_counter() - t0
+                self.metrics.set("fps", self.summary.frames_per_s)
+                self.metrics.set("queue", len(self.sched.queued), stage="infer")
+        finally:
+            for rep in self.replicas:
+                self._retire(rep, park=True)
+            for s in self.sched.open:
+                c = s.data.get("committer")
+                if c is not None:
+                    ray.kill(c, no_restart=True)  # mid-attempt: its writer state belongs to this job
+            if self.pool is not None:
+                self.pool.committers.extend(self.idle_committers)
+            else:
+                for committer in self.idle_committers:
+                    ray.kill(committer, no_restart=True)
+            if bar is not None:
+                bar.close()
+        c = self.sched.counters
+        self.summary.shard_retries = c["shard_retries"]
+        self.summary.clip_retries = c["clip_retries"]
+        self.summary.clips_readded = c["clips_readded"]
+        self.summary.duplicate_clips = list(self.sched.duplicates)
+        self.summary.wall_s = time.perf_counter() - t0
+        self.summary.replica_busy_fraction = self.busy_total / self.alive_total if self.alive_total else 0.0
+        write_json_atomic(join_url(self.root, SUMMARY_FILE), self.summary.to_dict())
+        self._emit("done")
+        return self.summary
+
+    def _read_manifests(self, ids: list[str]) -> dict[str, dict | None]:
+        """Committed shards' manifests, read in parallel (startup on an object store is I/O-bound).
+        A manifest that cannot be read is reported and its shard redone."""
+        def read(sid):
+            try:
+                return sid, read_manifest(self.root, sid)
+            except Exception as exc:
+                self._emit("bad_manifest", shard=sid, error=_as_ray_error(exc))
+                return sid, None
+
+        if len(ids) <= 4:
+            return dict(read(s) for s in ids)
+        with concurrent.futures.ThreadPoolExecutor(max_workers=32) as ex:
+            return dict(ex.map(read, ids))
+
+    # -- actions -> Ray calls
+    def _execute(self, a) -> None:
+        if isinstance(a, sch.Prepare):
+            self._prepare(a.clip)
+        elif isinstance(a, sch.Infer):
+            self._infer(a.replica, a.clips)
+        elif isinstance(a, sch.ListShard):
+            self._open(a.shard)
+        elif isinstance(a, sch.AddFailure):
+            s = a.clip.shard
+            failed = stages.clip_failure(s.id, a.clip.key, a.reason)
+            ref = s.data["committer"].add.remote(stages.failure_row(self.hash, failed, self.spec))
+            self.ray_calls["add"] += 1
+            a.clip.data.pop("prepared", None)
+            self.watch[ref] = ("ack", a.clip)
+        elif isinstance(a, sch.Readd):
+            s = a.clip.shard
+            ref = s.data["committer"].add.remote([a.clip.data["finished"]])
+            self.ray_calls["add"] += 1
+            self.watch[ref] = ("ack", a.clip)
+        elif isinstance(a, sch.Commit):
+            s = a.shard
+            extra = {"attempt_number": s.attempt, "wall_s": time.perf_counter() - s.data["started"],
+                     "provenance": self.provenance}
+            ref = s.data["committer"].commit.remote(extra)
+            self.ray_calls["commit"] += 1
+            self.watch[ref] = ("commit", s)
+        elif isinstance(a, sch.DropAttempt):
+            self._drop_attempt(a.shard)
+        elif isinstance(a, sch.Quarantine):
+            self._quarantine(a.shard, a.error)
+
+    def _open(self, s: sch.Shard) -> None:
+        self._clean_staging(s.id)
+        s.data["started"] = time.perf_counter()
+        ref = list_task.remote(s.url)
+        self.ray_calls["list"] += 1
+        self.watch[ref] = ("list", s)
+        committer = self.idle_committers.pop() if self.idle_committers else new_committer()
+        s.data["committer"] = committer
+        s.data["begin"] = committer.begin.remote(self.root, s.id, s.url, self.hash, self.spec.depth_units,
+                                                 self.spec.products.points)
+        self.active_runs[:] = self.sched.open
+
+    def _prepare(self, clip: sch.Clip) -> None:
+        ref = clip.shard.data["refs"][clip.key]
+        status, prepared = prepare_task.options(**self.prepare_opts).remote(
+            self.spec_ref, clip.shard.id, clip.shard.url, ref, self.correspond_in_task)
+        self.ray_calls["prepare"] += 1
+        clip.data["prepared"] = prepared
+        self.watch[status] = ("prepared", clip)
+
+    def _infer(self, index: int, clips: tuple[sch.Clip, ...]) -> None:
+        rep = self.by_index[index]
+        refs = [c.data["prepared"] for c in clips]
+        outs = rep["actor"].infer.options(num_returns=len(refs)).remote(*refs)
+        self.ray_calls["infer"] += 1
+        if len(refs) == 1:
+            outs = [outs]
+        rep["clips"] += len(clips)
+        if rep["clips"] >= self.spec.resources.recycle_replica_after_clips:
+            rep["draining"] = True
+            self.sched.drain_replica(index)
+        self.watch[outs[-1]] = ("call", rep)
+        for c, out in zip(clips, outs):
+            finished = finish_task.options(**self.finish_opts).remote(self.spec_ref, self.hash, c.data["prepared"], out)
+            c.data["finished"] = finished
+            ack = c.shard.data["committer"].add.remote([finished])
+            self.ray_calls["finish"] += 1
+            self.ray_calls["add"] += 1
+            self.watch[ack] = ("ack", c)
+
+    def _recycle(self) -> None:
+        for index in self.sched.drained_replicas():
+            rep = self.by_index.pop(index)
+            self.sched.remove_replica(index)
+            self.replicas.remove(rep)
+            self._retire(rep)
+            self._add_replica(from_pool=False)
+
+    def _drop_attempt(self, s: sch.Shard) -> None:
+        """Forget a failed attempt's machinery: its in-flight refs and its committer (staging is
+        removed when the shard reopens). Clips finished in it keep their results (`Clip.kept`)."""
+        for ref, (_kind, obj) in list(self.watch.items()):
+            owner = obj.shard if isinstance(obj, sch.Clip) else obj
+            if owner is s:
+                del self.watch[ref]
+        c = s.data.pop("committer", None)
+        if c is not None:
+            try:
+                ray.kill(c, no_restart=True)
+            except Exception:
+                pass
+        self.active_runs[:] = self.sched.open
+
+    def _quarantine(self, s: sch.Shard, error: str) -> None:
+        record = {
+            "shard_id": s.id,
+            "input_url": s.url,
+            "attempts": s.attempt,
+            "error": error,
+            "traceback": s.data.get("traceback", ""),
+            "spec_hash": self.hash,
+            "time": time.time(),
+        }
+        write_json_atomic(join_url(self.root, QUARANTINE_DIR, f"{s.id}.json"), record)
+        self.summary.shards_quarantined += 1
+        self.summary.quarantined.append(s.url)
+        self.metrics.inc("shards", status="quarantined")
+        self._emit("quarantined", shard=s.id, error=error)
+        self.active_runs[:] = self.sched.open
+
+    def _clean_staging(self, shard: str) -> None:
+        fs, path = fsspec.core.url_to_fs(join_url(self.root, "_staging"))
+        if fs.isdir(path):
+            for p in fs.ls(path, detail=False):
+                if p.rstrip("/").rsplit("/", 1)[-1].startswith(shard + "."):
+                    fs.rm(p, recursive=True)
+
+    # -- results -> scheduler events
+    def _poll(self) -> int:
+        for rep in self.replicas:
+            if rep["probe"] is not None and rep["probe"] not in self.watch:
+                self.watch[rep["probe"]] = ("probe", rep)
+        if not self.watch:
+            time.sleep(self.poll_s)
+            return 0
+        refs = list(self.watch)
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=self.poll_s, fetch_local=False)
+        self.ray_calls["wait"] += 1
+        finished_shards = 0
+        for ref in ready:
+            entry = self.watch.pop(ref, None)
+            if entry is None:
+                continue
+            kind, obj = entry
+            try:
+                value = ray.get(ref)
+                self.ray_calls["get"] += 1
+                error = None
+            except Exception as exc:
+                value, error = None, exc
+            finished_shards += self._on_result(kind, obj, value, error)
+        return finished_shards
+
+    def _on_result(self, kind: str, obj, value, error: BaseException | None) -> int:
+        if kind == "probe":
+            rep = obj
+            rep["probe"] = None
+            if error is None:
+                rep["node"] = value.get("node_id")
+                rep["started"] = True
+                self.sched.replica_ready(rep["index"])
+                self.metrics.set("replicas", sum(1 for r in self.replicas if r["probe"] is None), state="ready")
+            elif not rep.get("started"):  # it failed to start (e.g. bad weights): a job error for every clip
+                self._replica_failed(rep, error)
+            else:  # restarting after a lost node: ask again (answers once it runs again)
+                time.sleep(min(0.2, self.poll_s))
+                rep["probe"] = rep["actor"].where.remote()
+            return 0
+        if kind == "call":
+            rep = obj
+            self.sched.call_done(rep["index"])
+            if error is not None:  # the replica died mid-call: its clips are retried (their acks say so)
+                self.sched.replica_lost(rep["index"])
+                rep["probe"] = rep["actor"].where.remote()  # ready again once restarted
+            return 0
+        if kind == "list":
+            s = obj
+            if error is not None:
+                cause = stages.root_cause(error)
+                info = stages.describe_exception(error)
+                s.data["traceback"] = info["traceback"]
+                self.sched.shard_failed(s, f"{s.url}: {info['error']}", permanent=isinstance(cause, ShardFormatError))
+                if isinstance(cause, ShardFormatError) or s.attempt > self.cfg.max_attempts:
+                    return 1
+                self._emit("attempt_failed", shard=s.id, attempt=s.attempt - 1, error=info["error"])
+                return 0
+            s.data["refs"] = {r.key: r for r in value}
+            keys = [r.key for r in value]
+            if len(set(keys)) != len(keys):
+                dup = sorted({k for k in keys if keys.count(k) > 1})
+                self.sched.shard_failed(s, f"{s.url}: clip keys listed twice in the shard: {dup[:5]}", permanent=True)
+                return 1
+            self.sched.listed(s, keys)
+            self._emit("listed", shard=s.id, clips=len(keys))
+            return 0
+        if kind == "prepared":
+            clip = obj
+            if error is not None:
+                self.sched.clip_error(clip, f"prepare: {_as_ray_error(error)}")
+            elif value["ok"]:
+                self.sched.prepared(clip, value["windows"])
+            else:
+                clip.data.pop("prepared", None)
+                self.sched.clip_invalid(clip, value["reason"])
+            return 0
+        if kind == "ack":
+            clip = obj
+            if error is not None:  # the committer itself failed: the shard attempt fails
+                return self._attempt_failed(clip.shard, error)
+            if "retry" in value:
+                clip.data.pop("finished", None)
+                self.sched.clip_error(clip, value["retry"])
+                self._emit("clip_retry", shard=clip.shard.id, key=clip.key, error=value["retry"])
+                return 0
+            self.sched.acked(clip, value["ok"], keep="finished" in clip.data)
+            clip.data.pop("prepared", None)
+            self.summary_live["clips"] += 1
+            self.summary_live["frames"] += value["frames"]
+            self._emit("clip", shard=clip.shard.id, key=clip.key, ok=value["ok"])
+            return 0
+        if kind == "commit":
+            s = obj
+            if error is not None:
+                return self._attempt_failed(s, error)
+            manifest = value
+            self.idle_committers.append(s.data.pop("committer"))  # healthy: reuse it for the next shard
+            self.sched.committed(s)
+            self.summary.shards_committed += 1
+            self.summary.clips_ok += len(manifest["clips_ok"])
+            self.summary.clips_failed += len(manifest["clips_failed"])
+            self.summary.frames += manifest["num_frames"]
+            self.metrics.inc("shards", status="committed")
+            self.metrics.inc("clips", len(manifest["clips_ok"]), status="ok")
+            self.metrics.inc("clips", len(manifest["clips_failed"]), status="failed")
+            self.metrics.inc("frames", manifest["num_frames"])
+            self._remove_quarantine(s.id)
+            self._emit("committed", shard=s.id, manifest=manifest)
+            self.active_runs[:] = self.sched.open
+            return 1
+        return 0
+
+    def _attempt_failed(self, s: sch.Shard, error: BaseException) -> int:
+        if s.state not in sch.OPEN_SHARD:
+            return 0
+        info = stages.describe_exception(error)
+        s.data["traceback"] = info["traceback"]
+        attempt = s.attempt
+        self.sched.shard_failed(s, info["error"])
+        self.metrics.inc("retries", unit="shard")
+        self._emit("attempt_failed", shard=s.id, attempt=attempt, error=info["error"])
+        for action in self.sched.step():  # DropAttempt (and Quarantine) now: the committer is gone
+            self._execute(action)
+        return 1 if s.state == sch.ShardState.QUARANTINED else 0
+
+    def _replica_failed(self, rep: dict, error: BaseException) -> None:
+        msg = _as_ray_error(error)
+        raise JobError(f"model replica {rep['index']} failed to start: {msg}")
+
+    def _remove_quarantine(self, shard: str) -> None:
+        fs, path = fsspec.core.url_to_fs(join_url(self.root, QUARANTINE_DIR, f"{shard}.json"))
+        if fs.exists(path):
+            fs.rm(path)
+
+    # -- stalls
+    def _check_stall(self) -> None:
+        now = time.monotonic()
+        if now < getattr(self, "_next_stall_check", 0.0):
+            return
+        self._next_stall_check = now + 1.0
+        quiet = now - self.sched.last_progress
+        if quiet < min(self.cfg.stall_s, 10.0):
+            return
+        blocked = self.unschedulable()
+        if blocked and quiet >= min(self.cfg.stall_s, 10.0):
+            raise UnschedulableError("work no node can run: " + "; ".join(blocked))
+        if self.sched.stalled(now):
+            raise JobError(f"pipeline stalled: no progress for {quiet:.0f} s; waiting: "
+                           + "; ".join(self.sched.describe()))
+
+    def unschedulable(self) -> list[str]:
+        """Pending work whose resource demand no alive node can offer, beside the running replicas."""
+        from service.plan import _fits, _fmt, cluster_of_ray, stage_demands
+
+        try:
+            cluster = cluster_of_ray()
+        except Exception:
+            return []
+        d = stage_demands(self.spec)
+        free = {n.split("/")[-1]: dict(res) for n, res in cluster.items()}
+        for rep in self.replicas:
+            node = (rep.get("node") or "")[:8]
+            if rep["probe"] is None and node in free:
+                for k, v in d["replica"].items():
+                    free[node][k] = free[node].get(k, 0.0) - v
+        out = []
+        states = collections.Counter(c.state for s in self.sched.open for c in (s.clips or []))
+        pending_replicas = [r for r in self.replicas if r["probe"] is not None]
+        if pending_replicas and not any(_fits(f, d["replica"]) for f in free.values()):
+            out.append(f"{len(pending_replicas)} model replica(s) need {_fmt(d['replica'])} "
+                       f"({replica_options(self.spec)}); alive nodes offer {', '.join(_fmt(v) for v in free.values())}")
+        if states[sch.ClipState.PREPARING] and not any(_fits(f, d["prepare"]) for f in free.values()):
+            out.append(f"{states[sch.ClipState.PREPARING]} prepare task(s) need {_fmt(d['prepare'])}; beside the "
+                       f"replicas the nodes have {', '.join(_fmt(v) for v in free.values())}")
+        if states[sch.ClipState.INFERRING] and not any(_fits(f, d["finish"]) for f in free.values()):
+            out.append(f"{states[sch.ClipState.INFERRING]} finish task(s) need {_fmt(d['finish'])}; beside the "
+                       f"replicas the nodes have {', '.join(_fmt(v) for v in free.values())}")
+        return out

@@ -1,0 +1,55 @@
+"""Metrics a dashboard can show (ray.util.metrics -> Ray dashboard / Prometheus); never break the job."""
+
+from __future__ import annotations
+
+_METRICS: dict = {}
+
+
+def metric(kind: str, name: str, description: str, tag_keys=()):
+    if name not in _METRICS:
+        from ray.util import metrics
+
+        cls = {"counter": metrics.Counter, "gauge": metrics.Gauge, "histogram": metrics.Histogram}[kind]
+        kwargs = {"boundaries": [0.01, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60]} if kind == "histogram" else {}
+        _METRICS[name] = cls(name, description=description, tag_keys=tuple(tag_keys), **kwargs)
+    return _METRICS[name]
+
+
+def record_latency(stage: str, seconds: float) -> None:
+    try:
+        metric("histogram", "egomono4d_stage_latency_s", "per-clip latency of a pipeline stage", ("stage",)).observe(
+            seconds, tags={"stage": stage}
+        )
+    except Exception:  # metrics must never break the pipeline
+        pass
+
+
+class DriverMetrics:
+    """Driver-side metrics: clips/shards by status, frames, fps, queue depth per stage, retries, replicas."""
+
+    def __init__(self):
+        self.ok = True
+        try:
+            self.clips = metric("counter", "egomono4d_clips_total", "clips finished", ("status",))
+            self.shards = metric("counter", "egomono4d_shards_total", "shards finished", ("status",))
+            self.frames = metric("counter", "egomono4d_frames_total", "frames committed")
+            self.retries = metric("counter", "egomono4d_retries_total", "retries", ("unit",))
+            self.fps = metric("gauge", "egomono4d_frames_per_second", "committed frames per second")
+            self.queue = metric("gauge", "egomono4d_queue_depth", "items waiting per stage", ("stage",))
+            self.replicas = metric("gauge", "egomono4d_replicas", "model replicas", ("state",))
+        except Exception:
+            self.ok = False
+
+    def inc(self, name: str, value: float = 1.0, **tags) -> None:
+        if self.ok and value > 0:
+            try:
+                getattr(self, name).inc(value, tags=tags or None)
+            except Exception:
+                pass
+
+    def set(self, name: str, value: float, **tags) -> None:
+        if self.ok:
+            try:
+                getattr(self, name).set(value, tags=tags or None)
+            except Exception:
+                pass
