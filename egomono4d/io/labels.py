@@ -92,6 +92,12 @@ class LabelDataset(IterableDataset):
         self._reader = None
         self._refs: dict[str, dict] = {}
 
+    def __getstate__(self) -> dict:
+        """Sent to DataLoader workers without the open reader and shard listings (each worker opens its own)."""
+        state = dict(self.__dict__)
+        state["_reader"], state["_refs"] = None, {}
+        return state
+
     # -- placement
     def windows(self, num_frames: int) -> list[int]:
         """Start frames of the samples of a clip of `num_frames` frames."""

@@ -10,6 +10,10 @@ from egomono4d.model import GMFlow, build_model
 from jobs.spec import SpecError, load_spec
 
 
+def _same(state, expected) -> bool:
+    return all(torch.equal(state[k], v) for k, v in expected.items())
+
+
 def _spec(tmp_path, **flow):
     return {
         "inputs": {"shards": [str(tmp_path / "x.tar")]},
@@ -28,13 +32,13 @@ def test_stage_uses_the_checkpoints_gmflow_unless_weights_are_given(tmp_path):
                            **{f"flow_predictor.model.{k}": v for k, v in inside.items()}}}  # fmt: skip
     torch.save(ckpt, tmp_path / "ptr_all_350k.ckpt")
     provider = stages._flow_provider(load_spec(_spec(tmp_path)))
-    assert all(torch.equal(provider.model.state_dict()[k], v) for k, v in inside.items())
+    assert _same(provider.model.state_dict(), inside)
 
     torch.manual_seed(8)
     explicit = GMFlow().state_dict()
     torch.save({"model": explicit}, tmp_path / "gmflow.pth")
     provider = stages._flow_provider(load_spec(_spec(tmp_path, weights=str(tmp_path / "gmflow.pth"))))
-    assert all(torch.equal(provider.model.state_dict()[k], v) for k, v in explicit.items())
+    assert _same(provider.model.state_dict(), explicit)
 
 
 def test_gmflow_without_weights_or_checkpoint_is_a_spec_error(tmp_path):

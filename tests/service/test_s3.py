@@ -110,7 +110,7 @@ def test_job_on_s3_killed_driver_then_rerun_commits_every_clip_once(s3_bucket, s
 
     proc = _run_cli(spec_path, env)
     try:
-        deadline = time.time() + 180
+        deadline = time.time() + 420  # a loaded machine can take minutes to start Ray
         while time.time() < deadline and proc.poll() is None:
             if fs.glob(f"{root}/manifests/*.json"):
                 break
@@ -143,7 +143,7 @@ def test_job_on_s3_killed_driver_then_rerun_commits_every_clip_once(s3_bucket, s
     assert open_output(f"s3://{root}").keys() == committed_keys
 
     rerun = _run_cli(spec_path, env)
-    out, _ = rerun.communicate(timeout=300)
+    out, _ = rerun.communicate(timeout=420)
     assert rerun.returncode == 0, out.decode()[-3000:]
     fs.invalidate_cache()
     assert len(fs.glob(f"{root}/manifests/*.json")) == 4

@@ -25,6 +25,10 @@ def tiny_state():
     return {k: v.clone() for k, v in build_model("tiny").state_dict().items()}
 
 
+def _same(state, expected) -> bool:
+    return all(torch.equal(state[k], v) for k, v in expected.items())
+
+
 def _upload(local, url: str) -> str:
     fsspec.filesystem("s3").put(str(local), url.removeprefix("s3://"))
     return url
@@ -36,9 +40,9 @@ def test_own_checkpoint_and_released_checkpoint_from_s3(s3_bucket, tmp_path, tin
     weights, config = save_checkpoint(model, tmp_path / "run" / "step-10")
     _upload(weights, f"s3://{s3_bucket}/ckpt/step-10.safetensors")
     _upload(config, f"s3://{s3_bucket}/ckpt/step-10.json")
-    back = load_checkpoint(f"s3://{s3_bucket}/ckpt/step-10")
+    back = load_checkpoint(f"s3://{s3_bucket}/ckpt/step-10").state_dict()
     for name, value in tiny_state.items():
-        assert torch.equal(back.state_dict()[name], value), name
+        assert torch.equal(back[name], value), name
 
     flow_state = {k: v + 0.5 for k, v in GMFlow().state_dict().items()}
     ckpt = {"state_dict": {**{f"model.{k}": v for k, v in tiny_state.items()},
@@ -49,7 +53,7 @@ def test_own_checkpoint_and_released_checkpoint_from_s3(s3_bucket, tmp_path, tin
     assert report.source == url and report.loaded == len(tiny_state)
     name = "backbone.dino_projector.0.weight"
     assert torch.equal(net.state_dict()[name], tiny_state[name])
-    assert all(torch.equal(flow.state_dict()[k], v) for k, v in flow_state.items())
+    assert _same(flow.state_dict(), flow_state)
 
 
 def test_flow_weights_from_s3_reach_the_flow_provider(s3_bucket, tmp_path):
@@ -60,7 +64,7 @@ def test_flow_weights_from_s3_reach_the_flow_provider(s3_bucket, tmp_path):
     torch.save({"model": state}, tmp_path / "gmflow.pth")
     url = _upload(tmp_path / "gmflow.pth", f"s3://{s3_bucket}/weights/gmflow.pth")
     provider = get_flow_provider(FlowConfig(name="gmflow", weights=url))
-    assert all(torch.equal(provider.model.state_dict()[k], v) for k, v in state.items())
+    assert _same(provider.model.state_dict(), state)
 
 
 def test_missing_and_malformed_urls_name_the_url(s3_bucket):
@@ -101,7 +105,7 @@ def test_released_checkpoint_gmflow_is_used_and_named(parity_dir, deterministic_
     torch.save({"model": other}, tmp_path / "gmflow.pth")
     model, choice = load_gmflow(tmp_path / "gmflow.pth", tmp_path / "ptr_all_350k.ckpt")
     assert choice.origin == "weights" and "is not consulted" in choice.describe()
-    assert all(torch.equal(model.state_dict()[k], v) for k, v in other.items())
+    assert _same(model.state_dict(), other)
 
 
 def test_checkpoint_without_gmflow_or_no_source_says_what_to_set(tmp_path, tiny_state):
