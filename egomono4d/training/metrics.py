@@ -1,5 +1,6 @@
 """Training metrics: the declared names (importable without Ray) and the sink that writes them to the
-Ray dashboard (`ray.util.metrics`, Prometheus sees them as `ray_<name>`) and to TensorBoard event files
+Ray dashboard (`ray.util.metrics`; Prometheus names: a gauge `g` is `ray_g_1`, a counter `c` is `ray_c_1_total`,
+see docs/operations.md "Metrics") and to TensorBoard event files
 (rank 0 only; needs the `train` extra: `pip install egomono4d[train]`).
 """
 

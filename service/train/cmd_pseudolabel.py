@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 
 
@@ -37,16 +36,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     import ray
 
+    from service.train.cluster import init_ray
     from service.train.pseudolabel import PseudoLabelSpecChanged, run_pseudolabel_job
 
-    started = False
-    if not ray.is_initialized():
-        address = args.address or os.environ.get("RAY_ADDRESS") or "local"
-        kwargs = {"address": address, "log_to_driver": False}
-        if address == "local":
-            kwargs.update(num_cpus=args.num_cpus, num_gpus=args.num_gpus, include_dashboard=False)
-        ray.init(**kwargs)
-        started = True
+    started = init_ray(args.address, args.num_cpus, args.num_gpus)
     try:
         summary = run_pseudolabel_job(spec, progress=not args.no_progress)
     except (PseudoLabelSpecChanged, FileNotFoundError) as exc:

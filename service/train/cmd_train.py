@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 
 
@@ -45,15 +44,9 @@ def run(args: argparse.Namespace) -> int:
         return 0 if not report.problems else 2
     import ray
 
-    started = False
-    if not ray.is_initialized():
-        address = args.address or os.environ.get("RAY_ADDRESS") or "local"
-        kwargs = {"address": address, "log_to_driver": True}
-        if address == "local":
-            kwargs.update(num_cpus=args.num_cpus, num_gpus=args.num_gpus, include_dashboard=args.dashboard,
-                          dashboard_host="127.0.0.1")  # fmt: skip
-        ray.init(**kwargs)
-        started = True
+    from service.train.cluster import init_ray
+
+    started = init_ray(args.address, args.num_cpus, args.num_gpus, dashboard=args.dashboard, log_to_driver=True)
     try:
         result = run_training(spec)
     except (TrainSpecChanged, FileNotFoundError) as exc:

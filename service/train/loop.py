@@ -37,12 +37,57 @@ class _DDPForward:
         return getattr(self._bare, name)
 
 
-def _data_class():
+def make_training_data(d, shards: list[str], labels_url: str, augment: bool | None = None):
+    """The training data (egomono4d.training.data) of the spec's `data` section over `shards` + labels."""
+    from service.shards import list_shards
+
+    urls = list_shards(list(shards))
+    augment = d.augment if augment is None else augment
     try:
-        from egomono4d.training.data import TrainingData  # helper C's (issue 10 §3)
-    except ImportError:
+        from egomono4d.correspondence import FlowConfig, TrackConfig
+        from egomono4d.training.data import TrainDataConfig, TrainingData
+        from egomono4d.training.sampling import SamplingConfig
+    except ImportError:  # TEMPORARY until egomono4d.training.data is importable
         from service.train._data_stub import TrainingData
-    return TrainingData
+
+        return TrainingData(d.model_copy(update={"augment": augment}), urls, labels_url)
+    off = {} if augment else {"p_reverse": 0.0, "p_flip": 0.0, "jitter": 0.0}
+    cfg = TrainDataConfig(
+        sampling=SamplingConfig(frames=d.frames, max_interval=d.max_interval, **off),
+        flow=FlowConfig(name=d.flow.name, dis_preset=d.flow.dis_preset, weights=d.flow.weights,
+                        device=d.flow.device, num_threads=1),
+        track_grid=d.track_grid,
+        tracker=TrackConfig(name="flow_chain", grid_size=d.track_grid, query_frame=0),
+    )  # fmt: skip
+    try:
+        return TrainingData(cfg, urls, labels_url)
+    except ImportError:  # TEMPORARY: egomono4d.training.data imports names egomono4d.io does not export yet
+        from service.train._data_stub import TrainingData as StubData
+
+        return StubData(d.model_copy(update={"augment": augment}), urls, labels_url)
+
+
+def iterate_batches(data, seed: int, rank: int, world: int, batch_size: int, start: int, stop: int):
+    """(step, batch, skipped, wait_s) for global steps [start, stop): step s is epoch s // steps_per_epoch,
+    position s % steps_per_epoch of it; prepared ahead (`egomono4d.training.data.Prefetcher`) when available."""
+    per_epoch = data.steps_per_epoch(world, batch_size) if hasattr(data, "steps_per_epoch") else None
+    if per_epoch is None:  # the temporary stub: no epochs, no prefetch
+        for step in range(start, stop):
+            t0 = time.perf_counter()
+            batch, skipped = data.batch(seed, 0, rank, world, step, batch_size)
+            yield step, batch, skipped, time.perf_counter() - t0
+        return
+    from egomono4d.training.data import Prefetcher
+
+    step = start
+    while step < stop:
+        epoch, local = divmod(step, per_epoch)
+        local_stop = min(per_epoch, local + (stop - step))
+        with Prefetcher(data, seed=seed, epoch=epoch, rank=rank, world_size=world, batch_size=batch_size,
+                        start_step=local, stop_step=local_stop) as pre:  # fmt: skip
+            for i, (local_step, batch, skipped) in enumerate(pre):
+                yield epoch * per_epoch + local_step, batch, skipped, pre.wait_s[i]
+        step = epoch * per_epoch + local_stop
 
 
 def run_fs(url: str):
@@ -128,10 +173,9 @@ def train_loop_per_worker(config: dict) -> None:
     )  # fmt: skip
     model_for_loss = _DDPForward(wrapped, bare)
     params = trainable_parameters(bare)
-    TrainingData = _data_class()
-    data = TrainingData(spec.data, spec.data.shards, spec.data.labels)
-    val_data = TrainingData(spec.data.model_copy(update={"augment": False}), spec.data.val_shards,
-                            spec.data.val_labels) if spec.data.val_shards else None  # fmt: skip
+    data = make_training_data(spec.data, spec.data.shards, spec.data.labels)
+    val_data = (make_training_data(spec.data, spec.data.val_shards, spec.data.val_labels, augment=False)
+                if spec.data.val_shards else None)  # fmt: skip
     root = run_url(spec)
     tb_dir = None
     if rank == 0:
@@ -140,15 +184,16 @@ def train_loop_per_worker(config: dict) -> None:
         tb_dir = Path(path) / "tensorboard" if local else Path(tempfile.mkdtemp(prefix="egomono4d-tb-"))
     sink = TrainMetricsSink(spec.name, rank, tb_dir)
     autocast = torch.bfloat16 if (m.autocast == "bf16" and device.type == "cuda") else None
-    skipped_log: list[dict] = [{"key": k, "reason": r, "step": state["step"]} for k, r in data.skipped_at_start] \
-        if hasattr(data, "skipped_at_start") else []  # fmt: skip
+    excluded = getattr(data, "excluded", None) or dict(getattr(data, "skipped_at_start", []))
+    skipped_log: list[dict] = [{"key": k, "reason": r, "step": state["step"]} for k, r in excluded.items()]
     guard = NonFiniteGuard(spec.optim.max_nonfinite_in_row, state.get("nonfinite_steps", 0))
     history: list[dict] = []  # rank 0: every step's losses of this attempt (`<run>/history/<first step>.json`)
     first_step = state["step"]
     samples_per_step = spec.optim.batch_size * world
     bare.train()
     t_window, data_window, steps_window = time.perf_counter(), 0.0, 0
-    for step in range(state["step"], spec.optim.steps):
+    batches = iterate_batches(data, spec.seed, rank, world, spec.optim.batch_size, state["step"], spec.optim.steps)
+    for step, batch, skipped, wait_s in batches:
         f = spec.faults
         if f.inject_kill_rank == rank and f.inject_kill_at_step == step:
             fs, path = run_fs(root)
@@ -157,12 +202,8 @@ def train_loop_per_worker(config: dict) -> None:
                 fs.makedirs(f"{path}/faults", exist_ok=True)
                 fs.pipe_file(marker, b"killed\n")
                 os._exit(1)  # a worker dies mid-run (test hook)
-        t0 = time.perf_counter()
-        epoch = (step * samples_per_step) // max(1, data.num_clips)
-        batch, skipped = data.batch(spec.seed, epoch, rank, world, step, spec.optim.batch_size)
         skipped_log += [{"key": k, "reason": r, "step": step} for k, r in skipped]
         batch = {k: v.to(device) for k, v in batch.items()}
-        t1 = time.perf_counter()
         outcome = train_step(lambda b=batch: losses_on_batch(model_for_loss, b), optimizer, params,
                              spec.optim.grad_clip, autocast, device.type)  # fmt: skip
         state["step"] = step + 1
@@ -171,7 +212,7 @@ def train_loop_per_worker(config: dict) -> None:
         guard.update(outcome, step)  # raises NonFiniteLossError after max_nonfinite_in_row in a row
         state["nonfinite_steps"] = guard.total
         t2 = time.perf_counter()
-        data_window += t1 - t0
+        data_window += wait_s
         steps_window += 1
         elapsed = t2 - t_window
         scalars = {

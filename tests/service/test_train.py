@@ -1,0 +1,194 @@
+"""The training job end to end on a 2-CPU local Ray cluster (tiny preset, 48x64 synthetic clips):
+pseudo-labels (resumable, a clip that cannot be labelled fails alone), a 2-worker Ray Train run that
+writes checkpoints, a worker killed mid-run and a driver killed mid-run both resuming to exactly the
+weights of the uninterrupted run, and the trained checkpoint reconstructing a clip in a reconstruct job."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+REPO = Path(__file__).resolve().parents[2]
+STEPS, EVERY = 6, 2
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory, ray_cluster):
+    from egomono4d.io import Clip, ClipMetadata, ClipShardWriter
+    from jobs.pseudolabel import load_pseudolabel_spec
+    from service.train.pseudolabel import run_pseudolabel_job
+    from service.train.synthetic import write_synthetic_shard
+
+    root = tmp_path_factory.mktemp("train")
+    write_synthetic_shard(root / "train-000000.tar", [0, 1, 2], num_frames=8, height=48, width=64, prefix="tr")
+    frames = np.zeros((3, 48, 64, 3), np.uint8)
+    with ClipShardWriter(str(root / "train-000001.tar"), frame_format="png") as w:  # no depth: cannot be labelled
+        w.write(Clip(key="nodepth", frames=frames, metadata=ClipMetadata(fps=30.0)))
+    write_synthetic_shard(root / "val-000000.tar", [50], num_frames=8, height=48, width=64, prefix="va")
+    for part, shards in (("train", ["train-000000.tar", "train-000001.tar"]), ("val", ["val-000000.tar"])):
+        spec = load_pseudolabel_spec({
+            "inputs": {"shards": [str(root / s) for s in shards]}, "output": {"url": str(root / f"labels-{part}")},
+            "prior": {"source": "provided"}, "resolution": {"height": 48, "width": 64, "resize": "none"},
+        })  # fmt: skip
+        summary = run_pseudolabel_job(spec, progress=False)
+        assert summary.shards_committed == len(shards)
+    return root
+
+
+def _spec(root: Path, name: str, **faults) -> dict:
+    return {
+        "kind": "train", "name": name, "seed": 3,
+        "data": {"shards": [str(root / "train-00000{0..1}.tar")], "labels": str(root / "labels-train"),
+                 "val_shards": [str(root / "val-000000.tar")], "val_labels": str(root / "labels-val"),
+                 "track_grid": 6, "max_interval": 2},
+        "model": {"preset": "tiny", "init": "random"},
+        "optim": {"steps": STEPS, "batch_size": 1, "lr": 1e-3},
+        "scaling": {"num_workers": 2, "cpus_per_worker": 1},
+        "checkpoints": {"storage": str(root / "runs"), "every_steps": EVERY, "keep_last": 2},
+        "validation": {"every_steps": 3, "max_clips": 1},
+        "faults": {"max_failures": 2, **faults},
+    }  # fmt: skip
+
+
+def _weights(run: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    return load_file(str(run / "final/model.safetensors"))
+
+
+def _same(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_pseudolabel_job_resumes_and_records_the_failed_clip(data, ray_cluster):
+    from jobs.pseudolabel import load_pseudolabel_spec
+    from service.train.pseudolabel import PseudoLabelSpecChanged, run_pseudolabel_job
+
+    manifests = sorted((data / "labels-train/manifests").glob("*.json"))
+    failed = {k: v for m in manifests for k, v in json.loads(m.read_text())["clips_failed"].items()}
+    assert list(failed) == ["nodepth"] and "depth.npy" in failed["nodepth"]
+    spec = {"inputs": {"shards": [str(data / "train-000000.tar"), str(data / "train-000001.tar")]},
+            "output": {"url": str(data / "labels-train")}, "prior": {"source": "provided"},
+            "resolution": {"height": 48, "width": 64, "resize": "none"}}  # fmt: skip
+    again = run_pseudolabel_job(load_pseudolabel_spec(spec), progress=False)
+    assert (again.shards_skipped, again.shards_committed) == (2, 0)  # committed shards are not redone
+    with pytest.raises(PseudoLabelSpecChanged, match="another spec"):
+        run_pseudolabel_job(load_pseudolabel_spec({**spec, "static": {"quantile": 0.7}}), progress=False)
+
+
+def test_dry_run_counts_and_starts_nothing(data, tmp_path):
+    path = tmp_path / "t.yaml"
+    path.write_text(yaml.safe_dump(_spec(data, "dry")))
+    proc = subprocess.run([sys.executable, "-m", "service.cli.main", "train", str(path), "--dry-run"],
+                          capture_output=True, text=True, cwd=REPO, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "training clips with pseudo-labels: 3; held-out clips: 1" in proc.stdout
+    assert f"steps: {STEPS} x 2 worker(s) x 1 sample(s) = {2 * STEPS} samples" in proc.stdout
+    assert "skipped clip nodepth:" in proc.stdout
+    assert not (data / "runs/dry").exists()
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(data, ray_cluster):
+    from jobs.train import load_train_spec
+    from service.train.driver import run_training
+
+    result = run_training(load_train_spec(_spec(data, "plain")))
+    return data / "runs/plain", result
+
+
+def test_two_worker_run_writes_checkpoints_metrics_and_the_skip_log(uninterrupted):
+    from egomono4d.model.loading import load_checkpoint
+    from service.train.loop import read_history
+
+    run, result = uninterrupted
+    checkpoints = sorted(p for p in run.iterdir() if p.name.startswith("checkpoint"))
+    assert len(checkpoints) == 2  # keep_last
+    steps = sorted(json.loads((c / "state.json").read_text())["step"] for c in checkpoints)
+    assert steps == [STEPS - EVERY, STEPS]
+    assert result["metrics"]["step"] == STEPS
+    history = read_history(str(run))
+    assert [r["step"] for r in history] == list(range(1, STEPS + 1))
+    for r in history:
+        assert all(np.isfinite(r[k]) for k in ("loss_total", "loss_shape", "loss_flow_3d", "grad_norm"))
+    assert any("val_loss_total" in r for r in history)
+    assert (run / "best/model.safetensors").is_file()
+    skipped = json.loads((run / "skipped/rank0.json").read_text())
+    assert [s["key"] for s in skipped] == ["nodepth"] and "depth.npy" in skipped[0]["reason"]
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    model = load_checkpoint(run / "final/model")  # strict; the weights moved away from the random init
+    torch.manual_seed(3)
+    from egomono4d.model.network import build_model
+
+    init = build_model("tiny")
+    moved = [k for k, v in init.state_dict().items()
+             if v.is_floating_point() and not torch.equal(v, model.state_dict()[k])]  # fmt: skip
+    assert any(k.startswith("backbone.unidepth.pixel_decoder.") for k in moved)
+    assert not any(k.startswith("backbone.unidepth.pixel_encoder.") for k in moved)  # frozen
+
+
+def test_killed_worker_restarts_from_the_last_checkpoint_with_identical_weights(data, uninterrupted, ray_cluster):
+    from jobs.train import load_train_spec
+    from service.train.driver import run_training
+
+    run_training(load_train_spec(_spec(data, "killed-worker", inject_kill_rank=1, inject_kill_at_step=3)))
+    run = data / "runs/killed-worker"
+    assert (run / "faults/killed-rank1-step3").is_file()  # the worker did die at step 3
+    state = json.loads((run / "final/state.json").read_text())
+    assert state["step"] == STEPS and state["restarts"] == 1
+    assert _same(_weights(run), _weights(uninterrupted[0]))
+
+
+def test_killed_driver_resumes_with_the_same_command(data, uninterrupted, tmp_path):
+    path = tmp_path / "driver.yaml"
+    path.write_text(yaml.safe_dump(_spec(data, "killed-driver")))
+    cmd = [sys.executable, "-m", "service.cli.main", "train", str(path), "--num-cpus", "2"]
+    run = data / "runs/killed-driver"
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)  # fmt: skip
+    try:
+        deadline = time.time() + 400
+        while time.time() < deadline and not any(run.glob("checkpoint*/state.json")):
+            if proc.poll() is not None:
+                pytest.fail(f"the training driver exited early ({proc.returncode})")
+            time.sleep(0.5)
+        assert any(run.glob("checkpoint*/state.json")), "no checkpoint within 400 s"
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver and the local cluster it started
+        proc.wait()
+    assert not (run / "final").exists()
+    again = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    state = json.loads((run / "final/state.json").read_text())
+    assert state["step"] == STEPS and state["restarts"] >= 1
+    assert _same(_weights(run), _weights(uninterrupted[0]))
+
+
+def test_trained_checkpoint_reconstructs_a_clip(data, uninterrupted, ray_cluster):
+    from egomono4d.io import open_output
+    from jobs.spec import load_spec
+    from service.runtime import run_job
+
+    final = uninterrupted[0] / "final/model.safetensors"
+    spec = load_spec({
+        "inputs": {"shards": [str(data / "val-000000.tar")]}, "output": {"url": str(data / "recon")},
+        "model": {"name": "egomono4d", "preset": "tiny", "checkpoint": str(final), "device": "cpu"},
+        "flow": {"name": "dis"}, "tracks": {"enabled": False},
+        "resolution": {"height": 48, "width": 64, "resize": "none"},
+        "resources": {"model_replicas": 1, "cpus_per_replica": 1, "max_shards_in_flight": 1},
+    })  # fmt: skip
+    summary = run_job(spec, progress=False)
+    assert (summary.shards_committed, summary.clips_ok, summary.clips_failed) == (1, 1, 0)
+    reader = open_output(str(data / "recon"))
+    clip = reader.clip("va-0050")
+    assert clip.depths.shape == (8, 48, 64) and np.isfinite(clip.depths).all()
