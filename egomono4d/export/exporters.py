@@ -79,7 +79,8 @@ Exporter = Callable[[ReconstructedClip, Path], list[Path]]
 
 
 def export_tum(cfg: TumExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
-    return [write_tum(Path(directory) / f"{_safe(clip.key, Path(directory))}.tum.txt", clip.times(), clip.extrinsics)]
+    name = _safe(clip.key, Path(directory))
+    return [write_tum(Path(directory) / f"{name}.tum.txt", clip.times(), clip.extrinsics)]
 
 
 def export_depth_png(cfg: DepthPngExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
@@ -231,7 +232,7 @@ def folder_name(key: str) -> str:
     spaces, `~` ...) becomes `%XX` (URL percent-encoding), so `a/b` → `a%2Fb` and `a_b` → `a_b`;
     a leading `.` becomes `%2E`, so `.` / `..` never name this folder or its parent. Percent-escaping is injective; a name longer than 200 bytes is
     cut and suffixed with `~` + 16 hex digits of the key's SHA-256 (`~` never appears in an
-    escaped name; the empty key is `~empty`). The key of every folder is recorded in `export_index.json`.
+    escaped name; the empty key is `~empty`). Each folder's key is recorded in `export_index.json`.
     """
     import hashlib
     from urllib.parse import quote

@@ -65,16 +65,22 @@ def export_general_flow(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, d
     from egomono4d.export.exporters import _colors
 
     if cfg.steps < 2 or cfg.stride < 1:
-        raise ValueError(f"general-flow export: steps must be ≥ 2 and stride ≥ 1, got {cfg.steps}, {cfg.stride}")
+        raise ValueError(
+            f"general-flow export: steps must be ≥ 2 and stride ≥ 1, got {cfg.steps}, {cfg.stride}"
+        )
     q = cfg.query_frame
     if not 0 <= q < clip.num_frames - 1:
-        raise ValueError(f"clip {clip.key!r}: query_frame {q} must leave frames after it (clip has {clip.num_frames})")
+        raise ValueError(
+            f"clip {clip.key!r}: query_frame {q} must leave frames after it (clip has {clip.num_frames})"
+        )
     if clip.tracks_3d is None:
         raise ValueError(f"clip {clip.key!r}: general-flow export needs 3D tracks, which the output lacks")
     root = Path(directory)
     root.mkdir(parents=True, exist_ok=True)
     meta_path = root / METADATA_FILE
-    metadata = json.loads(meta_path.read_text()) if meta_path.is_file() else {"train": [], "val": [], "test": []}
+    metadata = (
+        json.loads(meta_path.read_text()) if meta_path.is_file() else {"train": [], "val": [], "test": []}
+    )
     ids = [entry["id"] for split in metadata.values() for entry in split]
     if any(entry["index"] == clip.key for entry in metadata[cfg.split]):
         raise ValueError(f"general-flow export: clip {clip.key!r} is already in {meta_path} ({cfg.split})")
@@ -93,7 +99,9 @@ def export_general_flow(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, d
     keep[:: cfg.stride, :: cfg.stride] = clip.valid_mask()[q][:: cfg.stride, :: cfg.stride]
     dynamic = clip.dynamic[q] if clip.dynamic is not None else np.zeros(keep.shape, bool)
     rgb = _colors(clip)[q].astype(np.float32) / 255.0
-    pcd = np.concatenate([cam[keep], rgb[keep], dynamic[keep, None].astype(np.float32)], axis=1).astype(np.float32)
+    pcd = np.concatenate([cam[keep], rgb[keep], dynamic[keep, None].astype(np.float32)], axis=1).astype(
+        np.float32
+    )
 
     # the labels: tracks visible at the query frame, at `steps` frames from it to the end
     frames = np.unique(np.round(np.linspace(q, clip.num_frames - 1, cfg.steps)).astype(int))

@@ -157,6 +157,7 @@ class LabelDataset(IterableDataset):
                 self._refs[url] = {ref.key: ref for ref in list_shard(url)}
             ref = self._refs[url].get(key)
             if ref is not None:
+
                 def resize(native_hw):
                     return Preprocessing.to_resolution(native_hw, out_hw, self.resize)
 
@@ -170,7 +171,9 @@ class LabelDataset(IterableDataset):
 def _num_frames(reader, keys: list[str]) -> dict[str, int]:
     """Frames per committed clip, from the `clips` table (one small read per shard)."""
     table = reader.table("clips").select(["clip_key", "status", "num_frames"]).to_pydict()
-    frames = {k: int(t) for k, s, t in zip(table["clip_key"], table["status"], table["num_frames"]) if s == "ok"}
+    frames = {
+        k: int(t) for k, s, t in zip(table["clip_key"], table["status"], table["num_frames"]) if s == "ok"
+    }
     missing = [k for k in keys if k not in frames]
     if missing:
         raise ValueError(f"{reader.url}: clips table has no ok row for {', '.join(missing[:5])}")
@@ -191,7 +194,9 @@ def _window(result, shard: str, start: int, length: int, frames: np.ndarray | No
         query_points = np.asarray(tracks.query_points, np.float32)
         query_frame = np.asarray(tracks.query_frame, np.int64)
     world_to_first = np.linalg.inv(result.extrinsics[start])
-    first = (np.einsum("ij,tnj->tni", world_to_first[:3, :3], world) + world_to_first[:3, 3]).astype(np.float32)
+    first = (np.einsum("ij,tnj->tni", world_to_first[:3, :3], world) + world_to_first[:3, 3]).astype(
+        np.float32
+    )
     if start == 0 and tracks is not None:
         first = np.asarray(tracks.xyz_camera0[sl], np.float32)  # the stored values, bit for bit
     sample = {
@@ -203,7 +208,9 @@ def _window(result, shard: str, start: int, length: int, frames: np.ndarray | No
         "intrinsics": np.asarray(result.intrinsics[sl], np.float64),
         "extrinsics": np.asarray(result.extrinsics[sl], np.float64),
         "flying": np.asarray(result.flying[sl], bool),
-        "dynamic": np.zeros((t, h, w), bool) if result.dynamic is None else np.asarray(result.dynamic[sl], bool),
+        "dynamic": np.zeros((t, h, w), bool)
+        if result.dynamic is None
+        else np.asarray(result.dynamic[sl], bool),
         "has_dynamic": result.dynamic is not None,
         "tracks_world": world,
         "tracks_first_camera": first,
@@ -217,4 +224,7 @@ def _window(result, shard: str, start: int, length: int, frames: np.ndarray | No
 
 
 def _to_tensors(sample: dict[str, Any]) -> dict[str, Any]:
-    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v for k, v in sample.items()}
+    return {
+        k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
+        for k, v in sample.items()
+    }

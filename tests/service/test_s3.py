@@ -116,7 +116,9 @@ def test_job_on_s3_killed_driver_then_rerun_commits_every_clip_once(s3_bucket, s
                 break
             time.sleep(0.2)
             fs.invalidate_cache()
-        assert proc.poll() is None, f"the job ended before it could be killed:\n{proc.stdout.read().decode()[-3000:]}"
+        assert proc.poll() is None, (
+            f"the job ended before it could be killed:\n{proc.stdout.read().decode()[-3000:]}"
+        )
         os.killpg(proc.pid, signal.SIGKILL)  # the driver (and the local cluster it started) die mid-job
         proc.wait(30)
     finally:

@@ -60,7 +60,9 @@ def test_pycolmap_image_centre_is_the_principal_point(tmp_path):
     np.testing.assert_allclose(camera.img_from_cam(image.cam_from_world() * on_axis),
                                [clip.width / 2, clip.height / 2], atol=1e-9)  # fmt: skip
     # and COLMAP's ray through the image centre is the optical axis
-    np.testing.assert_allclose(camera.cam_from_img(np.array([clip.width / 2, clip.height / 2])), [0, 0], atol=1e-12)
+    np.testing.assert_allclose(
+        camera.cam_from_img(np.array([clip.width / 2, clip.height / 2])), [0, 0], atol=1e-12
+    )
 
 
 def _ba(rec, constant_poses: bool = False):
@@ -129,7 +131,9 @@ def test_ply_read_by_plyfile(tmp_path):
         assert vertex["x"].dtype == np.float32 and vertex["red"].dtype == np.uint8
     merged = plyfile.PlyData.read(str(written[-1]))
     assert merged["vertex"].count == int(keep.sum())
-    np.testing.assert_array_equal(np.bincount(np.asarray(merged["vertex"]["frame"]).astype(int)), keep.sum((1, 2)))
+    np.testing.assert_array_equal(
+        np.bincount(np.asarray(merged["vertex"]["frame"]).astype(int)), keep.sum((1, 2))
+    )
 
 
 @pytest.mark.parametrize(

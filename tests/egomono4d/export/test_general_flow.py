@@ -31,7 +31,9 @@ def _read_general_flow(root, split="train"):
 def test_general_flow_layout_read_back(tmp_path):
     first, second = make_clip(num_frames=7, seed=0), make_clip(num_frames=7, seed=1)
     second.key = "kitchen/P02"
-    exporter = get_exporter(make_export_config("general-flow", steps=4, stride=1, action="open", object="Drawer"))
+    exporter = get_exporter(
+        make_export_config("general-flow", steps=4, stride=1, action="open", object="Drawer")
+    )
     exporter(first, tmp_path)
     exporter(second, tmp_path)
     samples = _read_general_flow(tmp_path)

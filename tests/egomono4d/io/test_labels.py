@@ -28,7 +28,9 @@ T = 5
 
 
 def _commit(root, shard_id, clips, input_url="", commit=True):
-    writer = ShardOutputWriter(str(root), shard_id, spec_hash="test", depth_units="metric", input_url=input_url)
+    writer = ShardOutputWriter(
+        str(root), shard_id, spec_hash="test", depth_units="metric", input_url=input_url
+    )
     for clip in clips:
         n = clip.tracks_3d.shape[1]
         cam0 = np.einsum("ij,tnj->tni", np.linalg.inv(clip.extrinsics[0])[:3, :3], clip.tracks_3d) + np.linalg.inv(
@@ -37,7 +39,9 @@ def _commit(root, shard_id, clips, input_url="", commit=True):
                           np.ones(n))  # fmt: skip
         result = ClipResult(key=clip.key, depths=clip.depths, confidence=clip.confidence, intrinsics=clip.intrinsics,
                             extrinsics=clip.extrinsics, flying=clip.flying, dynamic=clip.dynamic, tracks=tracks)  # fmt: skip
-        writer.add_clip(result, clip_row(clip.key, shard_id, "ok", num_frames=clip.num_frames, depth_units="metric"))
+        writer.add_clip(
+            result, clip_row(clip.key, shard_id, "ok", num_frames=clip.num_frames, depth_units="metric")
+        )
     if commit:
         writer.commit()
     return writer
@@ -158,7 +162,9 @@ def test_ray_data_recipe_reads_the_committed_tracks(output, ray_cluster):
 
     root, clips, _ = output
     out = open_output(root)
-    ds = ray.data.read_parquet(out.files("tracks3d"), columns=["clip_key", "xyz_world", "visible", "num_frames"])
+    ds = ray.data.read_parquet(
+        out.files("tracks3d"), columns=["clip_key", "xyz_world", "visible", "num_frames"]
+    )
     rows = ds.take_all()
     assert sorted({r["clip_key"] for r in rows}) == sorted(clips)
     assert len(rows) == 13 * len(clips)

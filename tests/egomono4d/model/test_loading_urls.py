@@ -85,7 +85,9 @@ def test_released_checkpoint_gmflow_is_used_and_named(parity_dir, deterministic_
                                                       caplog):  # fmt: skip
     """A synthetic released checkpoint whose `flow_predictor.model.*` follow the parity weight rule:
     the GMFlow `load_gmflow` takes from it reproduces the reference's flow on the parity frames."""
-    gmflow = deterministic_weights.state_dict_from_manifest(str(parity_dir / "gmflow_state_dict_manifest.json"))
+    gmflow = deterministic_weights.state_dict_from_manifest(
+        str(parity_dir / "gmflow_state_dict_manifest.json")
+    )
     ckpt = {"state_dict": {**{f"model.{k}": v for k, v in tiny_state.items()},
                            **{f"flow_predictor.model.{k}": v for k, v in gmflow.items()}}}  # fmt: skip
     torch.save(ckpt, tmp_path / "ptr_all_350k.ckpt")
