@@ -198,13 +198,22 @@ class RetriesSpec(_Section):
 
 
 class LimitsSpec(_Section):
-    """Per-clip sanity limits (`egomono4d.io.ClipLimits`)."""
+    """Per-clip sanity limits (`egomono4d.io.ClipLimits`, same names and defaults): frames, sides, bytes
+    per member, decoded bytes of a clip (checked from headers before decoding), decompressed `.npz`
+    bytes, members per shard, fps range, focal length / max(H, W) range."""
 
     min_frames: int = Field(default=2, ge=1)
     max_frames: int = Field(default=4096, ge=2)
     min_side: int = Field(default=16, ge=1)
     max_side: int = Field(default=4096, ge=16)
     max_member_bytes: int = Field(default=512 * 1024 * 1024, ge=1024)
+    max_decoded_bytes: int = Field(default=2 * 1024**3, ge=1024)
+    max_npz_bytes: int = Field(default=1024**3, ge=1024)
+    max_members_per_shard: int = Field(default=1_000_000, ge=1)
+    min_fps: float = Field(default=0.01, gt=0.0)
+    max_fps: float = Field(default=10000.0, gt=0.0)
+    min_focal_ratio: float = Field(default=0.05, gt=0.0)
+    max_focal_ratio: float = Field(default=100.0, gt=0.0)
 
 
 class ReconstructJob(_Section):

@@ -196,6 +196,17 @@ def predictor_type(spec: ReconstructJob) -> type:
     return NetworkPredictor
 
 
+def plan_windows_for(spec: ReconstructJob, num_frames: int) -> list[tuple[int, int]]:
+    """The clip's windows: the predictor's own plan (`plan_windows(spec, T)`, e.g. the whole clip for a
+    per-clip fit) or the spec's sliding windows."""
+    cls = predictor_type(spec)
+    if hasattr(cls, "plan_windows"):
+        return cls.plan_windows(spec, num_frames)
+    from egomono4d.geometry import plan_windows
+
+    return plan_windows(num_frames, spec.windows.size, spec.windows.overlap)
+
+
 def get_predictor(spec: ReconstructJob):
     """The predictor a replica hosts for this spec: `forward_window` (or `per_clip = True` and
     `predict_clip(prepared) -> CompactWindows`), `window_extras(prepared)`, `name`, `checkpoint_hash`."""

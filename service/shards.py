@@ -1,9 +1,8 @@
-"""Listing input shards: brace ranges, globs and plain fsspec URLs -> a sorted, de-duplicated list."""
+"""Listing input shards: brace ranges, globs and plain fsspec URLs -> a sorted list, de-duplicated by
+canonical URL (`egomono4d.io.canonical_url`: `file://x`, `x` and a symlink to it are one shard)."""
 
 from __future__ import annotations
 
-import hashlib
-import os
 import re
 
 import fsspec
@@ -53,18 +52,14 @@ def list_shards(patterns: list[str], *, check_exists: bool = True) -> list[str]:
         if not matched:
             raise FileNotFoundError(f"inputs.shards: pattern {pattern!r} matches no file")
         urls.extend(matched)
-    seen: set[str] = set()
-    unique = []
-    for u in urls:
-        if u not in seen:
-            seen.add(u)
-            unique.append(u)
-    return unique
+    from egomono4d.io import dedupe_shard_urls
+
+    return dedupe_shard_urls(urls)
 
 
 def shard_id(url: str) -> str:
-    """Output name of an input shard: its file stem + 8 hex of SHA-1(url) (unique across folders)."""
-    base = os.path.basename(url.rstrip("/"))
-    stem = base[: -len(".tar")] if base.endswith(".tar") else base
-    stem = re.sub(r"[^A-Za-z0-9._-]", "_", stem)[:80] or "shard"
-    return f"{stem}-{hashlib.sha1(url.encode()).hexdigest()[:8]}"
+    """Output name of an input shard: its file stem + 8 hex of SHA-1 of its canonical URL
+    (`egomono4d.io.shard_id`: the same shard under another spelling has the same id)."""
+    from egomono4d.io import shard_id as io_shard_id
+
+    return io_shard_id(url)

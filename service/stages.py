@@ -88,6 +88,7 @@ class CompactWindows:
     intrinsics_source: str = "predicted"
     flows: object | None = None  # set when correspondence ran on the replica (flow.device: cuda)
     tracks2d: object | None = None
+    row_extra: dict = field(default_factory=dict)  # extra `clips` columns from the predictor (e.g. fit_json)
 
 
 def limits_of(spec: ReconstructJob) -> ClipLimits:
@@ -110,44 +111,34 @@ def _preprocessing(spec: ReconstructJob, native_hw: tuple[int, int]):
 
 
 def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) -> PreparedClip | ClipFailure:
-    """Read + validate + resize one sample. Bad input -> `ClipFailure` with the reason."""
-    from egomono4d.geometry import plan_windows
+    """Read + validate one sample, decoded straight to model resolution (`egomono4d.io.load_sample`
+    with `resize=`: sizes are checked from headers before anything is allocated). Bad input ->
+    `ClipFailure` with the reason (every decoder error is the clip's own failure)."""
+    from service.predictors import plan_windows_for
 
     t0 = time.perf_counter()
     try:
-        clip = load_sample(url, ref, limits_of(spec))
-    except ClipValidationError as exc:
-        return clip_failure(shard_id, ref.key, str(exc))
+        clip = load_sample(url, ref, limits_of(spec), resize=lambda hw: _preprocessing(spec, hw),
+                           depth_required=spec.depth.source == "provided")
+    except (ClipValidationError, ClipStageError) as exc:
+        return ClipFailure.from_exception(ref.key, exc, stage="decode", shard_id=shard_id)
     try:
-        native_hw = (clip.height, clip.width)
-        pre = _preprocessing(spec, native_hw)
-        frames = np.stack([pre.image(f) for f in clip.frames])
-        depth = None
-        if spec.depth.source == "provided":
-            if clip.depth is None:
-                raise ClipStageError(f"depth.source='provided' but {clip.key}.depth.npy is missing")
-            depth = np.stack([pre.depth(d) for d in clip.depth])
-        K = None
-        if clip.metadata.intrinsics is not None:
-            K = pre.intrinsics(clip.metadata.intrinsics, native_hw)
-        elif spec.intrinsics.source == "supplied":
+        K = clip.intrinsics  # pixel K at model resolution (None: the clip's JSON has none)
+        if K is None and spec.intrinsics.source == "supplied":
             raise ClipStageError(f"intrinsics.source='supplied' but {clip.key}.json has no intrinsics")
-        dynamic = None
-        if clip.dynamic is not None:
-            dynamic = np.stack([pre.mask(m) for m in clip.dynamic])
-        windows = plan_windows(clip.num_frames, spec.windows.size, spec.windows.overlap)
-    except ClipStageError as exc:
+        windows = plan_windows_for(spec, clip.num_frames)
+    except (ClipStageError, ValueError) as exc:
         return clip_failure(shard_id, ref.key, str(exc), clip.metadata)
     return PreparedClip(
         shard_id=shard_id,
         key=clip.key,
-        frames=frames,
+        frames=clip.frames,
         metadata=clip.metadata,
         windows=windows,
-        depth=depth,
+        depth=clip.depth if spec.depth.source == "provided" else None,
         K_pixels=K,
         intrinsics_source=spec.intrinsics.source,
-        dynamic_supplied=dynamic,
+        dynamic_supplied=clip.dynamic,
         timings={"decode_s": time.perf_counter() - t0},
     )
 
@@ -386,6 +377,7 @@ def finish_stage(
         spec_hash=spec_hash,
         timings_json=json.dumps({k: round(v, 4) for k, v in timings.items()}),
         refine_json=None if recon.refinement is None else json.dumps(recon.refinement.to_dict()),
+        **(getattr(windows, "row_extra", None) or {}),
     )
     return result, row
 

@@ -28,21 +28,19 @@ class ShardCommitter:
     def pid(self) -> int:
         return os.getpid()
 
-    def begin(self, root: str, shard: str, url: str, hash_: str, depth_units: str, include_points: bool,
-              extra_metadata: dict | None = None) -> None:
-        from egomono4d.io.output_writer import ShardOutputWriter
-
+    def begin(self, sink, shard: str, url: str, fingerprint: str, depth_units: str, include_points: bool) -> None:
+        """Start an attempt of `shard` through the job's sink (`egomono4d.io.OutputSink`: staging, commit
+        protocol, lease fence, duplicate-key check at commit)."""
         if self.writer is not None:
             self.writer.abort()
         self.url = url
         self.writer = None
         try:
-            kwargs = {"extra_metadata": extra_metadata} if extra_metadata else {}
-            self.writer = ShardOutputWriter(root, shard, spec_hash=hash_, depth_units=depth_units,
-                                            include_points=include_points, **kwargs)
+            self.writer = sink.shard_writer(shard, depth_units=depth_units, include_points=include_points,
+                                            input_url=url, fingerprint=fingerprint)
             self.begin_error = None
         except Exception as exc:  # e.g. an unwritable output: reported by the next add/commit
-            self.begin_error = f"cannot open the output files of {shard} under {root}: {type(exc).__name__}: {exc}"
+            self.begin_error = f"cannot open the output files of {shard} under {sink.root}: {type(exc).__name__}: {exc}"
             raise
 
     def _writer(self):
@@ -60,11 +58,13 @@ class ShardCommitter:
             self._writer().add_failure(finished)
             return {"ok": False, "frames": 0}
         result, row = finished
-        self._writer().add_clip(result, row)
+        refused = self._writer().add_clip(result, row)
+        if refused is not None:  # values the table cannot store (e.g. beyond float16): stored as failed
+            return {"ok": False, "frames": 0, "reason": refused.reason}
         return {"ok": True, "frames": int(result.depths.shape[0])}
 
     def commit(self, extra: dict) -> dict:
-        manifest = self._writer().commit(dict(extra, input_url=self.url))
+        manifest = self._writer().commit(dict(extra))
         self.writer = None
         return manifest
 

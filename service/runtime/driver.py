@@ -15,19 +15,16 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
-import json
 import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import fsspec
 import ray
 
-from egomono4d.io.output_writer import join_url, read_manifest, write_json_atomic
-from egomono4d.io.outputs import JOB_FILE, QUARANTINE_DIR, SUMMARY_FILE
+from egomono4d import io as eio
 from egomono4d.io.shard_codec import ShardFormatError
-from jobs.spec import ReconstructJob, SpecError, provenance, spec_hash
+from jobs.spec import ReconstructJob, provenance, spec_hash
 from service import stages
 from service.runtime import scheduler as sch
 from service.runtime.errors import JobError, SpecChangedError, UnschedulableError
@@ -59,6 +56,7 @@ class JobSummary:
     replicas_started: int = 0
     quarantined: list[str] = field(default_factory=list)
     duplicate_clips: list[dict] = field(default_factory=list)
+    shards_redone: list[dict] = field(default_factory=list)
 
     @property
     def frames_per_s(self) -> float:
@@ -71,37 +69,25 @@ class JobSummary:
         return d
 
 
-def resolve_output_root(spec: ReconstructJob, hash_: str) -> str:
-    """The output root for this spec; writes `job.json` on first use. A different spec's output
-    refuses (`SpecChangedError`) or, with `on_spec_change: new_version`, goes to `<url>/v-<hash>`.
-    An output that cannot be written (under a regular file, no permission) is a `JobError`."""
-    root = spec.output.url.rstrip("/")
+def open_job_sink(spec: ReconstructJob, hash_: str, prov: dict):
+    """The job's `egomono4d.io.OutputSink` (spec-change policy, single-writer lease, job.json, sweep of
+    leftovers). Every reason the output cannot be used is a one-line `JobError`."""
     try:
-        fs, path = fsspec.core.url_to_fs(join_url(root, JOB_FILE))
-        existing = None
-        if fs.exists(path):
-            with fs.open(path, "rb") as f:
-                try:
-                    existing = json.loads(f.read())
-                except ValueError as exc:
-                    raise JobError(f"output.url {root!r}: {JOB_FILE} is not valid JSON ({exc})") from exc
-        if existing is not None:
-            if existing.get("spec_hash") != hash_:
-                if spec.output.on_spec_change == "new_version":
-                    new_out = spec.output.model_copy(update={"url": f"{root}/v-{hash_}", "on_spec_change": "refuse"})
-                    return resolve_output_root(spec.model_copy(update={"output": new_out}), hash_)
-                raise SpecChangedError(
-                    f"output.url {root!r} holds outputs of spec hash {existing.get('spec_hash')} but this spec hashes "
-                    f"to {hash_}: refusing to mix (use a new output.url, or output.on_spec_change: new_version)"
-                )
-            return root
-        write_json_atomic(join_url(root, JOB_FILE), {"spec_hash": hash_, "spec": spec.model_dump(mode="json"),
-                                                      "provenance": provenance(spec)})
-    except (JobError, SpecError):
-        raise
+        return eio.open_sink(spec.output.url, spec_hash=hash_, spec=spec.model_dump(mode="json"),
+                             on_spec_change=spec.output.on_spec_change, job=spec.name, provenance=prov)
+    except eio.SpecChangedError as exc:
+        raise SpecChangedError(str(exc)) from exc
+    except (eio.LeaseHeldError, eio.OutputNotWritableError) as exc:
+        raise JobError(str(exc)) from exc
     except OSError as exc:
-        raise JobError(f"output.url {root!r} is not writable: {type(exc).__name__}: {exc}") from exc
-    return root
+        raise JobError(f"output.url {spec.output.url!r} is not writable: {type(exc).__name__}: {exc}") from exc
+
+
+def resolve_output_root(spec: ReconstructJob, hash_: str) -> str:
+    """The resolved output root of `spec` (opens and closes the sink: lease taken and released)."""
+    sink = open_job_sink(spec, hash_, provenance(spec))
+    sink.close()
+    return sink.root
 
 
 def run_job(
@@ -131,8 +117,10 @@ class Driver:
         self.spec = spec
         self.pool = warm_pool
         self.hash = spec_hash(spec)
-        self.root = resolve_output_root(spec, self.hash)
         self.provenance = provenance(spec)
+        self.sink = open_job_sink(spec, self.hash, self.provenance)
+        self.root = self.sink.root
+        self.sink_ref = ray.put(self.sink)  # a copy for the committers: fences each commit on the lease
         self.summary = JobSummary(output=self.root, spec_hash=self.hash)
         self.on_event = on_event or (lambda kind, info: None)
         self.poll_s = poll_s
@@ -244,6 +232,12 @@ class Driver:
 
     # -- the loop
     def run(self) -> JobSummary:
+        try:
+            return self._run()
+        finally:
+            self.sink.close()  # releases the lease (idempotent)
+
+    def _run(self) -> JobSummary:
         t0 = time.perf_counter()
         try:
             urls = list_shards(list(self.spec.inputs.shards))
@@ -251,16 +245,21 @@ class Driver:
             raise JobError(str(exc)) from exc
         ids = [shard_id(u) for u in urls]
         self.summary.shards_total = len(urls)
-        manifests = self._read_manifests(ids)
-        known_keys: dict[str, str] = {}
-        for sid, m in manifests.items():
-            if m is not None:
-                for key in list(m.get("clips_ok", [])) + list(m.get("clips_failed", [])):
-                    known_keys.setdefault(key, sid)
+        fingerprints = self._fingerprints(urls)
+        self.fingerprint = dict(zip(ids, fingerprints))
+        self.canonical = {sid: eio.canonical_url(u) for sid, u in zip(ids, urls)}
+        states = self.sink.manifest_states(dict(self.fingerprint))
+        known_keys = {k: sid for k, sid in self.sink.committed_keys().items()}
+        for sid, st in states.items():
+            if st.status in (eio.ShardStatus.CORRUPT, eio.ShardStatus.CHANGED):
+                self._emit("manifest_" + st.status.name.lower(), shard=sid, reason=st.reason)
+                self.summary.shards_redone.append({"shard_id": sid, "reason": st.reason})
+                for key in [k for k, owner in known_keys.items() if owner == sid]:
+                    del known_keys[key]  # the shard is redone: its keys are its own again
         self.sched = sch.Scheduler(self.cfg, known_keys=known_keys)
         self.by_index: dict[int, dict] = {}
         for url, sid in zip(urls, ids):
-            if manifests.get(sid) is not None:
+            if states[sid].committed:
                 self.summary.shards_skipped += 1
                 continue
             self.sched.add_shard(sid, url)
@@ -313,24 +312,24 @@ class Driver:
         self.summary.duplicate_clips = list(self.sched.duplicates)
         self.summary.wall_s = time.perf_counter() - t0
         self.summary.replica_busy_fraction = self.busy_total / self.alive_total if self.alive_total else 0.0
-        write_json_atomic(join_url(self.root, SUMMARY_FILE), self.summary.to_dict())
+        self.sink.write_summary(self.summary.to_dict())
         self._emit("done")
         return self.summary
 
-    def _read_manifests(self, ids: list[str]) -> dict[str, dict | None]:
-        """Committed shards' manifests, read in parallel (startup on an object store is I/O-bound).
-        A manifest that cannot be read is reported and its shard redone."""
-        def read(sid):
+    @staticmethod
+    def _fingerprints(urls: list[str]) -> list[str]:
+        """Each input's size + mtime/ETag, stat'ed in parallel (a 100k-shard job on an object store
+        starts in seconds, not hours). An input that cannot be stat'ed gets "" (its listing reports it)."""
+        def fp(url):
             try:
-                return sid, read_manifest(self.root, sid)
-            except Exception as exc:
-                self._emit("bad_manifest", shard=sid, error=_as_ray_error(exc))
-                return sid, None
+                return eio.shard_fingerprint(url)
+            except Exception:
+                return ""
 
-        if len(ids) <= 4:
-            return dict(read(s) for s in ids)
-        with concurrent.futures.ThreadPoolExecutor(max_workers=32) as ex:
-            return dict(ex.map(read, ids))
+        if len(urls) <= 4:
+            return [fp(u) for u in urls]
+        with concurrent.futures.ThreadPoolExecutor(max_workers=64) as ex:
+            return list(ex.map(fp, urls))
 
     # -- actions -> Ray calls
     def _execute(self, a) -> None:
@@ -365,14 +364,14 @@ class Driver:
             self._quarantine(a.shard, a.error)
 
     def _open(self, s: sch.Shard) -> None:
-        self._clean_staging(s.id)
         s.data["started"] = time.perf_counter()
         ref = list_task.remote(s.url)
         self.ray_calls["list"] += 1
         self.watch[ref] = ("list", s)
         committer = self.idle_committers.pop() if self.idle_committers else new_committer()
         s.data["committer"] = committer
-        s.data["begin"] = committer.begin.remote(self.root, s.id, s.url, self.hash, self.spec.depth_units,
+        s.data["begin"] = committer.begin.remote(self.sink_ref, s.id, self.canonical.get(s.id, s.url),
+                                                 self.fingerprint.get(s.id, ""), self.spec.depth_units,
                                                  self.spec.products.points)
         self.active_runs[:] = self.sched.open
 
@@ -437,19 +436,12 @@ class Driver:
             "spec_hash": self.hash,
             "time": time.time(),
         }
-        write_json_atomic(join_url(self.root, QUARANTINE_DIR, f"{s.id}.json"), record)
+        self.sink.quarantine(s.id, record)
         self.summary.shards_quarantined += 1
         self.summary.quarantined.append(s.url)
         self.metrics.inc("shards", status="quarantined")
         self._emit("quarantined", shard=s.id, error=error)
         self.active_runs[:] = self.sched.open
-
-    def _clean_staging(self, shard: str) -> None:
-        fs, path = fsspec.core.url_to_fs(join_url(self.root, "_staging"))
-        if fs.isdir(path):
-            for p in fs.ls(path, detail=False):
-                if p.rstrip("/").rsplit("/", 1)[-1].startswith(shard + "."):
-                    fs.rm(p, recursive=True)
 
     # -- results -> scheduler events
     def _poll(self) -> int:
@@ -539,6 +531,8 @@ class Driver:
                 self._emit("clip_retry", shard=clip.shard.id, key=clip.key, error=value["retry"])
                 return 0
             self.sched.acked(clip, value["ok"], keep="finished" in clip.data)
+            if value.get("reason"):
+                self._emit("clip_refused", shard=clip.shard.id, key=clip.key, reason=value["reason"])
             clip.data.pop("prepared", None)
             self.summary_live["clips"] += 1
             self.summary_live["frames"] += value["frames"]
@@ -547,10 +541,16 @@ class Driver:
         if kind == "commit":
             s = obj
             if error is not None:
+                cause = stages.root_cause(error)
+                if isinstance(cause, eio.LeaseLostError):
+                    raise JobError(f"lost the output lease of {self.root}: {_as_ray_error(error)}")
+                if isinstance(cause, eio.DuplicateClipError):  # never retried: the same keys clash again
+                    return self._attempt_failed(s, error, permanent=True)
                 return self._attempt_failed(s, error)
             manifest = value
             self.idle_committers.append(s.data.pop("committer"))  # healthy: reuse it for the next shard
             self.sched.committed(s)
+            self.sink.committed(s.id, manifest)
             self.summary.shards_committed += 1
             self.summary.clips_ok += len(manifest["clips_ok"])
             self.summary.clips_failed += len(manifest["clips_failed"])
@@ -565,13 +565,13 @@ class Driver:
             return 1
         return 0
 
-    def _attempt_failed(self, s: sch.Shard, error: BaseException) -> int:
+    def _attempt_failed(self, s: sch.Shard, error: BaseException, *, permanent: bool = False) -> int:
         if s.state not in sch.OPEN_SHARD:
             return 0
         info = stages.describe_exception(error)
         s.data["traceback"] = info["traceback"]
         attempt = s.attempt
-        self.sched.shard_failed(s, info["error"])
+        self.sched.shard_failed(s, info["error"], permanent=permanent)
         self.metrics.inc("retries", unit="shard")
         self._emit("attempt_failed", shard=s.id, attempt=attempt, error=info["error"])
         for action in self.sched.step():  # DropAttempt (and Quarantine) now: the committer is gone
@@ -583,9 +583,7 @@ class Driver:
         raise JobError(f"model replica {rep['index']} failed to start: {msg}")
 
     def _remove_quarantine(self, shard: str) -> None:
-        fs, path = fsspec.core.url_to_fs(join_url(self.root, QUARANTINE_DIR, f"{shard}.json"))
-        if fs.exists(path):
-            fs.rm(path)
+        self.sink.clear_quarantine(shard)
 
     # -- stalls
     def _check_stall(self) -> None:

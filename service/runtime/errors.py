@@ -7,7 +7,13 @@ class JobError(RuntimeError):
     """The job cannot run: unwritable output, a spec the output refuses, work no node can schedule."""
 
 
-class SpecChangedError(JobError):
+try:  # one type for both layers: `except egomono4d.io.SpecChangedError` catches the runtime's too
+    from egomono4d.io import SpecChangedError as _IoSpecChanged
+except ImportError:  # pragma: no cover
+    _IoSpecChanged = RuntimeError
+
+
+class SpecChangedError(JobError, _IoSpecChanged):
     """The output root holds results of a different spec (hash); refusing to mix."""
 
 

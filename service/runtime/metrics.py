@@ -2,6 +2,33 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+
+class MetricSpec(NamedTuple):
+    """One declared metric: name in code (`egomono4d_*`), kind, description, tag keys. Prometheus sees
+    `ray_<name>_1` (counters `ray_<name without _total>_1_total`, histograms `_1_bucket/_sum/_count`):
+    docs/operations.md "Metrics"; tests/service/cli/test_metrics_export.py checks it on a live head."""
+
+    name: str
+    kind: str  # "counter" | "gauge" | "histogram"
+    description: str
+    tag_keys: tuple[str, ...] = ()
+
+
+# Every metric the runtime emits (the Grafana dashboard deploy/grafana/egomono4d.json and the docs use these).
+DECLARED_METRICS: tuple[MetricSpec, ...] = (
+    MetricSpec("egomono4d_clips_total", "counter", "clips finished", ("status",)),
+    MetricSpec("egomono4d_shards_total", "counter", "shards finished", ("status",)),
+    MetricSpec("egomono4d_frames_total", "counter", "frames committed"),
+    MetricSpec("egomono4d_retries_total", "counter", "retries", ("unit",)),
+    MetricSpec("egomono4d_frames_per_second", "gauge", "committed frames per second"),
+    MetricSpec("egomono4d_queue_depth", "gauge", "items waiting per stage", ("stage",)),
+    MetricSpec("egomono4d_replicas", "gauge", "model replicas", ("state",)),
+    MetricSpec("egomono4d_replica_busy_fraction", "gauge", "fraction of time a replica spends in forward", ("replica",)),
+    MetricSpec("egomono4d_stage_latency_s", "histogram", "per-clip latency of a pipeline stage", ("stage",)),
+)
+
 _METRICS: dict = {}
 
 
