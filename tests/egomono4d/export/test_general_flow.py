@@ -81,3 +81,21 @@ def test_general_flow_refuses_what_it_cannot_write(tmp_path):
         exporter(clip, tmp_path)
     with pytest.raises(ValueError, match="query_frame 4 must leave frames"):
         get_exporter(make_export_config("general-flow", query_frame=4))(make_clip(), tmp_path / "x")
+
+
+def test_export_command_writes_general_flow_from_an_output_root(tmp_path):
+    from service.cli.main import main
+    from tests.egomono4d.export.sample_clip import write_output_root
+
+    clips = [make_clip(seed=0), make_clip(seed=1)]
+    clips[1].key = "kitchen/P01_02-000"
+    root = write_output_root(tmp_path / "out", clips)
+    assert main(["export", root, "--format", "general-flow", "--out", str(tmp_path / "gf")]) == 0
+    samples = _read_general_flow(tmp_path / "gf")
+    assert sorted(s["meta"]["index"] for s in samples) == sorted(c.key for c in clips)
+    for sample in samples:
+        clip = next(c for c in clips if c.key == sample["meta"]["index"])
+        R, c = clip.extrinsics[0, :3, :3], clip.extrinsics[0, :3, 3]
+        frames = sample["meta"]["frames"]
+        expected = np.stack([(clip.tracks_3d[f, 1:] - c) @ R for f in frames], axis=1)
+        np.testing.assert_allclose(sample["traj"], expected, atol=1e-5)  # float32 Parquet round trip
