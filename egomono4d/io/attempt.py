@@ -168,6 +168,10 @@ class ShardAttempt:
                     handle.discard()  # aborts the multipart upload
                 except Exception:
                     pass
+                try:
+                    handle.closed = True  # discarded: closing it (e.g. at garbage collection) must not upload
+                except Exception:
+                    pass
             else:
                 try:
                     handle.close()

@@ -22,7 +22,7 @@ import uuid
 
 import fsspec
 
-from egomono4d.io.storage import write_bytes_atomic
+from egomono4d.io.storage import is_local, write_bytes_atomic
 
 LEASE_FILE = "_lease.json"
 log = logging.getLogger(__name__)
@@ -63,7 +63,12 @@ class Lease:
         return f"{self.root}/{LEASE_FILE}"
 
     def _fs(self):
-        return fsspec.core.url_to_fs(self.url)
+        fs, path = fsspec.core.url_to_fs(self.url)
+        try:
+            fs.invalidate_cache(path)  # object stores cache listings: always ask the store
+        except Exception:
+            pass
+        return fs, path
 
     def read(self) -> dict | None:
         """The lease record now, None when absent; a corrupt record reads as {"corrupt": reason}."""
@@ -98,6 +103,8 @@ class Lease:
         fs, path = self._fs()
         fs.makedirs(path.rsplit("/", 1)[0], exist_ok=True)
         data = json.dumps(self._record(), sort_keys=True).encode()
+        if not is_local(fs) and fs.exists(path):  # stores that ignore If-None-Match still see it here
+            return False
         try:
             with fs.open(path, "xb") as f:
                 f.write(data)

@@ -1,6 +1,7 @@
 """The sink that owns the output root (issue 9, items 7 and 8): single-writer lease, corrupt
 manifests reported and redone, fsync before the manifest, uncommitted attempts invisible to
-table globs (local disk and an fsspec memory:// store), job-wide unique clip keys, writability."""
+table globs (local disk, an fsspec memory:// store, and S3 served by moto — where attempts stream to
+their final keys as uncompleted multipart uploads), job-wide unique clip keys, writability."""
 
 from __future__ import annotations
 
@@ -30,10 +31,12 @@ from egomono4d.io import (
 from tests.egomono4d.io.test_outputs import make_result
 
 
-@pytest.fixture(params=["local", "memory"])
+@pytest.fixture(params=["local", "memory", "s3"])
 def root(request, tmp_path):
     if request.param == "local":
         yield str(tmp_path / "out")
+    elif request.param == "s3":
+        yield f"s3://{request.getfixturevalue('s3_bucket')}/out"
     else:
         url = f"memory://sink-{uuid.uuid4().hex[:8]}/out"
         yield url
@@ -43,6 +46,7 @@ def root(request, tmp_path):
 
 def glob(root: str, pattern: str) -> list[str]:
     fs, path = fsspec.core.url_to_fs(root)
+    fs.invalidate_cache()  # s3fs caches listings: ask the store
     return sorted(os.path.basename(p) for p in fs.glob(f"{path}/{pattern}"))
 
 
@@ -54,13 +58,15 @@ def write(sink, shard, keys, fingerprint="size=1;mtime_ns=1"):
 
 
 def test_two_drivers_second_refused_naming_owner_and_stale_lease_taken_over(root):
-    first = open_sink(root, spec_hash="h", spec={}, owner="driver-A", lease_timeout_s=0.3, heartbeat=False, job="j1")
+    first = open_sink(root, spec_hash="h", spec={}, owner="driver-A", lease_timeout_s=2.0, heartbeat=False, job="j1")
+    first.heartbeat()
     with pytest.raises(LeaseHeldError) as info:
         open_sink(root, spec_hash="h", spec={}, owner="driver-B")
     msg = str(info.value)
     assert "driver-A" in msg and "job 'j1'" in msg and f"pid {os.getpid()}" in msg
     w = write(first, "s1", ["a"])  # the first driver is mid-attempt ...
-    time.sleep(0.45)  # ... and misses its heartbeats: the lease goes stale
+    stale_at = first.lease.read()["heartbeat_at"] + 2.0
+    time.sleep(max(0.0, stale_at - time.time()) + 0.1)  # ... and misses its heartbeats: the lease goes stale
     second = open_sink(root, spec_hash="h", spec={}, owner="driver-B", heartbeat=False)
     with pytest.raises(LeaseLostError, match="driver-A"):  # fenced: no manifest from the old owner
         w.commit()
@@ -144,6 +150,8 @@ def test_local_commit_fsyncs_data_and_dirs_before_the_manifest(tmp_path, monkeyp
 
 @pytest.mark.parametrize("content", [b"", b"{not json", b'{"shard_id": "other", "clips_ok": []}'])
 def test_corrupt_manifest_reported_and_redone(root, content):
+    if root.startswith("s3://") and content:
+        pytest.skip("one corrupt form is enough on the (slow) S3 server; the logic is filesystem-independent")
     sink = open_sink(root, spec_hash="h", spec={}, heartbeat=False)
     write(sink, "good", ["g"]).commit()
     write(sink, "s1", ["a"]).commit()
@@ -163,6 +171,8 @@ def test_corrupt_manifest_reported_and_redone(root, content):
 
 
 def test_changed_input_is_reported_and_redone(root):
+    if root.startswith("s3://"):
+        pytest.skip("filesystem-independent logic: local and memory:// cover it")
     sink = open_sink(root, spec_hash="h", spec={}, heartbeat=False)
     write(sink, "s1", ["a"], fingerprint="size=10;mtime_ns=5").commit()
     assert sink.is_committed("s1", "size=10;mtime_ns=5")
@@ -208,6 +218,8 @@ def test_open_output_sees_a_clip_once_even_in_old_outputs(tmp_path):
 
 
 def test_float16_overflow_fails_the_clip_not_the_shard(root):
+    if root.startswith("s3://"):
+        pytest.skip("filesystem-independent logic: local and memory:// cover it")
     sink = open_sink(root, spec_hash="h", spec={}, heartbeat=False)
     w = sink.shard_writer("s1", depth_units="up_to_scale")
     big = make_result("big")
@@ -256,6 +268,8 @@ def test_check_writable(tmp_path):
 
 
 def test_spec_change_policy_and_job_json(root):
+    if root.startswith("s3://"):
+        pytest.skip("filesystem-independent logic: local and memory:// cover it")
     sink = open_sink(root, spec_hash="h1", spec={"k": 1}, heartbeat=False, provenance={"weights": "ab" * 32})
     sink.close()
     job = open_output(root).job
