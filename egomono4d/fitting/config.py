@@ -1,0 +1,108 @@
+"""`FitConfig`: every control of a per-clip fit (`egomono4d.fitting.fit_clip`); also the spec's `depth` fit fields."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+__all__ = ["FitConfig", "FitError"]
+
+
+class FitError(ValueError):
+    """A clip cannot be fitted (no texture, no usable flow, a non-finite objective); the message says why."""
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Controls of a FlowMap-style per-clip fit (experimental).
+
+    steps:               maximum Adam steps per problem (a clip, or a chunk of it)
+    init:                "random": the depth parametrization starts from scratch (constant depth for
+                         `explicit`, random weights for `network`); "checkpoint": the given network's
+                         weights (test-time refinement; needs `parametrization="network"` and a checkpoint)
+    parametrization:     "explicit": per-frame log-depth as a sum of bilinearly upsampled grids at
+                         `depth_strides` (FlowMap's explicit-depth backbone, coarse-to-fine) plus per-pair
+                         correspondence-weight logits; "network": the EgoMono4D network (`network_preset`)
+                         whose depth and confidence heads are optimised
+    network_preset:      preset of the network parametrization (`tiny` from random weights)
+    depth_strides:       strides (pixels) of the explicit log-depth grids, coarse to fine
+    learning_rate:       Adam learning rate (explicit: per log-depth unit; network: of the weights)
+    focal_candidates:    number of focal-length candidates of the softmin search (FlowMap: 60)
+    focal_range:         candidate focal lengths as multiples of sqrt(H·W) (FlowMap: 0.5–2.0)
+    focal_pairs:         first frame pairs the candidates are scored on
+    focal_search_steps:  steps with the softmin focal; afterwards one regressed focal (initialised with
+                         the mean softmin focal of the last `focal_search_steps // 4` steps)
+    points_per_pair:     random pixels per pair and step for the pose fits and the flow loss (None = all);
+                         the final poses and residuals use every pixel
+    huber_delta_px:      Huber threshold of the induced-flow loss, pixels
+    flow_weight, flow3d_weight, track_weight, shape_weight: loss weights; the 3D flow and track terms use
+                         `egomono4d.losses` when installed and need tracks; shape only with a prior
+    patience, min_improvement: early stopping when the flow residual has not improved by
+                         `min_improvement` (relative) for `patience` steps
+    target_residual_px:  stop as soon as the mean induced-flow residual falls below this (pixels)
+    max_frames:          frames fitted as one problem; longer clips are fitted in chunks of `max_frames`
+                         overlapping by `chunk_overlap`, stitched by `egomono4d.reconstruction.stitch_windows`
+    min_texture_fraction: fraction of pixels that must have an intensity gradient ≥ `texture_gradient`
+                         (0–255 units per pixel) for a clip to count as textured
+    min_valid_flow_fraction: fraction of forward-backward-consistent flow pixels required
+    seed:                seed of the random initialisation
+    """
+
+    name: Literal["fit"] = "fit"
+    steps: int = 400
+    init: Literal["random", "checkpoint"] = "random"
+    parametrization: Literal["explicit", "network"] = "explicit"
+    network_preset: Literal["tiny", "vits14", "vitl14"] = "tiny"
+    depth_strides: tuple[int, ...] = (32, 16, 8, 4)
+    learning_rate: float = 0.05
+    focal_candidates: int = 60
+    focal_range: tuple[float, float] = (0.5, 2.0)
+    focal_pairs: int = 2
+    focal_search_steps: int = 60
+    points_per_pair: int | None = 4096
+    huber_delta_px: float = 1.0
+    flow_weight: float = 1.0
+    flow3d_weight: float = 0.0
+    track_weight: float = 0.0
+    shape_weight: float = 0.0
+    patience: int = 40
+    min_improvement: float = 1e-3
+    target_residual_px: float = 0.0
+    max_frames: int = 48
+    chunk_overlap: int = 4
+    min_texture_fraction: float = 0.02
+    texture_gradient: float = 2.0
+    min_valid_flow_fraction: float = 0.05
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, field: str, problem: str) -> None:
+            if not ok:
+                raise ValueError(f"FitConfig.{field}={getattr(self, field)!r}: {problem}")
+
+        need(isinstance(self.steps, int) and self.steps >= 1, "steps", "must be an int >= 1")
+        need(self.init in ("random", "checkpoint"), "init", "must be 'random' or 'checkpoint'")
+        need(self.parametrization in ("explicit", "network"), "parametrization", "must be 'explicit' or 'network'")
+        need(
+            not (self.init == "checkpoint" and self.parametrization != "network"),
+            "init",
+            "'checkpoint' (test-time refinement) needs parametrization='network'",
+        )
+        need(len(self.depth_strides) >= 1 and all(s >= 1 for s in self.depth_strides), "depth_strides",
+             "must be a non-empty tuple of strides >= 1")  # fmt: skip
+        need(self.learning_rate > 0, "learning_rate", "must be > 0")
+        need(self.focal_candidates >= 2, "focal_candidates", "must be >= 2")
+        need(0 < self.focal_range[0] < self.focal_range[1], "focal_range", "must be (low, high) with 0 < low < high")
+        need(self.focal_pairs >= 1, "focal_pairs", "must be >= 1")
+        need(self.focal_search_steps >= 0, "focal_search_steps", "must be >= 0")
+        need(self.points_per_pair is None or self.points_per_pair >= 3, "points_per_pair", "must be >= 3 or None")
+        need(self.huber_delta_px > 0, "huber_delta_px", "must be > 0")
+        for f in ("flow_weight", "flow3d_weight", "track_weight", "shape_weight"):
+            need(getattr(self, f) >= 0, f, "must be >= 0")
+        need(self.patience >= 1, "patience", "must be >= 1")
+        need(self.min_improvement >= 0, "min_improvement", "must be >= 0")
+        need(self.target_residual_px >= 0, "target_residual_px", "must be >= 0")
+        need(self.max_frames >= 2, "max_frames", "must be >= 2")
+        need(1 <= self.chunk_overlap < self.max_frames, "chunk_overlap", "must be in [1, max_frames)")
+        need(0 <= self.min_texture_fraction <= 1, "min_texture_fraction", "must be in [0, 1]")
+        need(0 <= self.min_valid_flow_fraction <= 1, "min_valid_flow_fraction", "must be in [0, 1]")

@@ -1,0 +1,442 @@
+"""`fit_clip`: reconstruct one clip by gradient descent on its own optical flow (FlowMap-style, experimental).
+
+One *problem* is a run of F frames (the whole clip when T ≤ `FitConfig.max_frames`): a depth
+parametrization (`egomono4d.fitting.depth`) and a focal model (`egomono4d.fitting.focal`) are optimised
+with Adam; at every step the poses are solved in closed form (`egomono4d.fitting.poses`) and the loss is
+FlowMap's Huber loss on the induced vs observed flow, both directions, on the forward-backward
+consistent pixels (plus `egomono4d.losses` 3D flow / track terms when configured and installed).
+Early stopping on the mean flow residual. Longer clips are cut into overlapping chunks, each fitted
+as a problem by `FitPredictor` and stitched by `egomono4d.reconstruction.reconstruct_clip` (Sim(3)).
+
+Every result carries its residuals in pixels (`FitResult.residual_px`: mean end-point error of the
+induced flow over the valid pixels of all pairs, forward and backward) so a good fit can be told from
+a bad one. A clip that cannot be fitted raises `FitError` with the reason (no texture, no usable flow,
+a non-finite objective) — never NaN outputs.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from egomono4d.geometry import chain_relative_poses, make_transform, normalize_intrinsics, unproject
+from egomono4d.model.output import WindowOutput
+
+from .config import FitConfig, FitError
+from .depth import ExplicitDepth, NetworkDepth
+from .focal import FocalModel
+from .poses import lift, move_project, pair_poses, sample_pixels
+
+__all__ = ["FitResult", "FittedWindow", "check_fittable", "fit_clip", "fit_window"]
+
+Progress = Callable[[int, float], None]
+_LOSS_MAP_STRIDE = 4  # resolution divisor of the point maps the egomono4d.losses terms see
+
+
+@dataclass
+class FittedWindow:
+    """One fitted problem of F frames: its `WindowOutput` (B = 1) and how the fit went.
+
+    residual_px: final mean induced-flow end-point error (pixels) over valid pixels, both directions;
+    residual_per_pair: (F-1) the same per pair; initial_residual_px: at step 0; steps: steps run;
+    stopped_early: the residual stopped improving (or reached the target) before `steps`;
+    focal_px: final fx (= fy) in pixels; focal_source: "supplied" | "softmin" | "regressed"; seconds: wall time.
+    """
+
+    output: WindowOutput
+    residual_px: float
+    residual_per_pair: list[float]
+    initial_residual_px: float
+    steps: int
+    stopped_early: bool
+    focal_px: float
+    focal_source: str
+    seconds: float
+    history: list[tuple[int, float]] = field(default_factory=list)
+
+
+@dataclass
+class FitResult:
+    """A fitted clip: `reconstruction` (egomono4d.reconstruction.ClipReconstruction, up to scale) and the
+    fit's figures. residual_px: frame-weighted mean over the problems (chunks); problems: one
+    `FittedWindow` summary per chunk (without its output); windows: the chunks' (start, stop)."""
+
+    reconstruction: Any
+    residual_px: float
+    residual_per_pair: list[float]
+    steps: int
+    focal_px: float
+    focal_source: str
+    seconds: float
+    windows: list[tuple[int, int]]
+    problems: list[dict] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        """JSON-ready figures (for logs and the `clips` table)."""
+        return {
+            "residual_px": round(self.residual_px, 4),
+            "steps": self.steps,
+            "focal_px": round(self.focal_px, 3),
+            "focal_source": self.focal_source,
+            "seconds": round(self.seconds, 3),
+            "chunks": len(self.windows),
+        }
+
+
+def check_fittable(frames: Tensor, valid: Tensor | None, config: FitConfig, what: str = "clip") -> None:
+    """Raise `FitError` when `frames` (T, H, W, 3) float in [0, 1] have no texture or `valid`
+    (T-1, H, W) flow validity leaves too few correspondences."""
+    gray = frames.to(torch.float32).mean(-1) * 255.0
+    gx = (gray[:, :, 1:] - gray[:, :, :-1]).abs()[:, :-1]
+    gy = (gray[:, 1:, :] - gray[:, :-1, :]).abs()[:, :, :-1]
+    textured = float(((gx.square() + gy.square()).sqrt() >= config.texture_gradient).float().mean())
+    if textured < config.min_texture_fraction:
+        raise FitError(
+            f"{what} has no texture to fit: only {100 * textured:.2f} % of pixels have an intensity gradient >= "
+            f"{config.texture_gradient:g}/255 per pixel (need {100 * config.min_texture_fraction:.2f} %); optical "
+            "flow, and so depth and poses, are undetermined"
+        )
+    if valid is not None and valid.numel():
+        fraction = float(valid.float().mean())
+        if fraction < config.min_valid_flow_fraction:
+            raise FitError(
+                f"{what}: only {100 * fraction:.2f} % of flow pixels are forward-backward consistent (need "
+                f"{100 * config.min_valid_flow_fraction:.2f} %): too few correspondences to fit"
+            )
+
+
+def _huber(error: Tensor, delta: float) -> Tensor:
+    """Huber of an end-point error (pixels), divided by delta (L1-like slope 1 beyond delta; FlowMap's mapping)."""
+    quadratic = 0.5 * error.square() / delta
+    return torch.where(error <= delta, quadratic, error - 0.5 * delta)
+
+
+def _pair_index(flow: Tensor, ix: Tensor, iy: Tensor) -> Tensor:
+    """Values of per-pair maps (P, H, W, ...) at integer pixels (iy, ix) (N,) → (P, N, ...)."""
+    return flow[:, iy, ix]
+
+
+def fit_window(
+    videos: Tensor,
+    forward: Tensor,
+    backward: Tensor,
+    *,
+    config: FitConfig,
+    forward_valid: Tensor | None = None,
+    backward_valid: Tensor | None = None,
+    intrinsics_pixels: Tensor | None = None,
+    network: torch.nn.Module | None = None,
+    track_xy: Tensor | None = None,
+    track_visible: Tensor | None = None,
+    progress: Progress | None = None,
+    what: str = "clip",
+) -> FittedWindow:
+    """Fit one problem of F ≥ 2 frames.
+
+    videos (F, H, W, 3) float RGB in [0, 1]; forward / backward (F-1, H, W, 2) **pixel** flows;
+    forward_valid / backward_valid (F-1, H, W) weights in [0, 1] (default: all 1); intrinsics_pixels
+    (3, 3) pixels held fixed (None: focal search); network: an `EgoMono4D` to optimise when
+    `config.parametrization == "network"` (built from `config.network_preset` at random when None).
+    track_xy (F, N, 2) pixels / track_visible (F, N): 2D tracks for `egomono4d.losses.tracking_3d_loss`
+    (used when `config.track_weight > 0`). progress(step, residual_px) is called every 10 steps.
+    Each step samples `config.points_per_pair` random pixels (the same for all pairs).
+    """
+    started = time.perf_counter()
+    if videos.ndim != 4 or videos.shape[-1] != 3:
+        raise ValueError(f"videos must have shape (F, H, W, 3), got {tuple(videos.shape)}")
+    num_frames, height, width = videos.shape[:3]
+    if num_frames < 2:
+        raise FitError(f"{what}: a fit needs at least 2 frames, got {num_frames}")
+    pairs_shape = (num_frames - 1, height, width)
+    forward, backward = forward.to(torch.float32), backward.to(torch.float32)
+    for name, flow in (("forward", forward), ("backward", backward)):
+        if tuple(flow.shape) != (*pairs_shape, 2):
+            raise ValueError(f"{name} flow must have shape {(*pairs_shape, 2)}, got {tuple(flow.shape)}")
+        if not torch.isfinite(flow).all():
+            raise FitError(f"{what}: {name} flow has non-finite values")
+    fvalid = torch.ones(pairs_shape) if forward_valid is None else forward_valid.to(torch.float32).clamp(0, 1)
+    bvalid = torch.ones(pairs_shape) if backward_valid is None else backward_valid.to(torch.float32).clamp(0, 1)
+    check_fittable(videos, torch.cat([fvalid, bvalid]) > 0.5, config, what)
+
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    if config.parametrization == "explicit":
+        param: torch.nn.Module = ExplicitDepth(num_frames, height, width, config.depth_strides)
+    else:
+        if network is None:
+            from egomono4d.model import build_model
+
+            network = build_model(config.network_preset)
+        network.train()
+        scale = torch.tensor([float(width), float(height)])
+        param = NetworkDepth(
+            network, videos.permute(0, 3, 1, 2)[None].contiguous(), (forward / scale)[None], (backward / scale)[None]
+        )
+    K_fixed = None
+    if intrinsics_pixels is not None:
+        K_fixed = torch.as_tensor(intrinsics_pixels, dtype=torch.float32)
+        if K_fixed.ndim == 3:
+            K_fixed = K_fixed[0]
+        if tuple(K_fixed.shape) != (3, 3) or not torch.isfinite(K_fixed).all() or K_fixed[0, 0] <= 0 or K_fixed[1, 1] <= 0:
+            raise ValueError(f"intrinsics_pixels must be a finite (3, 3) K with positive focals, got {K_fixed}")
+    focal = FocalModel(height, width, config, K_fixed)
+    parameters = list(param.parameters()) + ([] if K_fixed is not None else [focal.log_focal])
+    lr = config.learning_rate if config.parametrization == "explicit" else min(config.learning_rate, 1e-4)
+    optimizer = torch.optim.Adam(parameters, lr=lr)
+    extra_terms = _extra_terms(config, forward, backward, fvalid, bvalid, track_xy, track_visible, height, width)
+    num_pairs = num_frames - 1
+    pair_ids = torch.arange(num_pairs)
+    search_pairs = min(config.focal_pairs, num_pairs)
+    bounds = torch.tensor([float(width), float(height)])
+
+    def evaluate(step: int, xy: Tensor) -> dict[str, Tensor]:
+        ix, iy = xy[:, 0].long(), xy[:, 1].long()
+        xy_p = xy.expand(num_pairs, -1, -1)
+        fwd_s, bwd_s = _pair_index(forward, ix, iy), _pair_index(backward, ix, iy)
+        fv_s, bv_s = _pair_index(fvalid, ix, iy), _pair_index(bvalid, ix, iy)
+        param.refresh()
+        z_later = param.depth_at(pair_ids + 1, xy_p)
+        xy_partner = xy_p + bwd_s
+        inside = ((xy_partner >= 0) & (xy_partner <= bounds)).all(-1).to(torch.float32)
+        z_partner = param.depth_at(pair_ids, xy_partner)
+        weights = param.weight_at(pair_ids, xy_p) * bv_s * inside
+        scores = None
+        if focal.searching:
+            k = search_pairs
+            scores = (xy_p[:k], z_later[:k], xy_partner[:k], z_partner[:k], weights[:k], bwd_s[:k])
+        K = focal(step, scores)
+        later, earlier = lift(xy_p, z_later, K), lift(xy_partner, z_partner, K)
+        rotation, translation, _ = pair_poses(later, earlier, weights)
+        err_b = (move_project(later, rotation, translation, K) - xy_p - bwd_s).norm(dim=-1)
+        own = lift(xy_p, param.depth_at(pair_ids, xy_p), K)
+        inverse_rotation = rotation.transpose(-1, -2)
+        inverse_translation = -(inverse_rotation @ translation[..., None])[..., 0]
+        err_f = (move_project(own, inverse_rotation, inverse_translation, K) - xy_p - fwd_s).norm(dim=-1)
+        mass = (fv_s.sum() + bv_s.sum()).clamp_min(1.0)
+        delta = config.huber_delta_px
+        loss = ((_huber(err_f, delta) * fv_s).sum() + (_huber(err_b, delta) * bv_s).sum()) / mass
+        residual = ((err_f * fv_s).sum() + (err_b * bv_s).sum()) / mass
+        relative = make_transform(rotation, translation)
+        loss = loss * config.flow_weight
+        if extra_terms is not None:
+            loss = loss + extra_terms(param, K, chain_relative_poses(relative))
+        per_pair = ((err_f * fv_s).sum(-1) + (err_b * bv_s).sum(-1)) / (fv_s.sum(-1) + bv_s.sum(-1)).clamp_min(1.0)
+        return {"loss": loss, "residual": residual, "K": K, "relative": relative, "per_pair": per_pair}
+
+    history: list[tuple[int, float]] = []
+    best, since_best, stopped_early, step = math.inf, 0, False, 0
+    initial = math.nan
+    for step in range(config.steps):
+        optimizer.zero_grad(set_to_none=True)
+        terms = evaluate(step, sample_pixels(height, width, config.points_per_pair, generator))
+        loss, value = terms["loss"], float(terms["residual"].detach())
+        if not (math.isfinite(float(loss.detach())) and math.isfinite(value)):
+            raise FitError(f"{what}: the fit's objective became non-finite at step {step} (degenerate geometry)")
+        if step == 0:
+            initial = value
+        if step % 10 == 0:
+            history.append((step, value))
+            if progress is not None:
+                progress(step, value)
+        if value < config.target_residual_px:
+            stopped_early = True
+            break
+        if value < best * (1 - config.min_improvement):
+            best, since_best = value, 0
+        else:
+            since_best += 1
+            if since_best >= config.patience and not focal.searching:
+                stopped_early = True
+                break
+        loss.backward()
+        for p in parameters:
+            if p.grad is not None:
+                torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
+        optimizer.step()
+
+    with torch.no_grad():
+        everything = sample_pixels(height, width, None)
+        final = evaluate(config.steps, everything)  # poses and residuals from every pixel
+        frame_ids = torch.arange(num_frames)
+        depths = param.depth_at(frame_ids, everything.expand(num_frames, -1, -1)).reshape(num_frames, height, width)
+        weights = param.weight_at(pair_ids, everything.expand(num_pairs, -1, -1)).reshape(pairs_shape)
+        value = float(final["residual"])
+        if not math.isfinite(value) or not torch.isfinite(depths).all():
+            raise FitError(f"{what}: the fitted depth or residual is non-finite (degenerate geometry)")
+        K = final["K"].to(torch.float32)
+        extrinsics = chain_relative_poses(final["relative"].to(torch.float64)).to(torch.float32)
+        K_norm = normalize_intrinsics(K, height, width).expand(num_frames, 3, 3)
+        output = WindowOutput(
+            depths=depths[None],
+            surfaces=unproject(depths, K, normalized=False)[None],
+            intrinsics=K_norm[None].contiguous(),
+            extrinsics=extrinsics[None],
+            weights=(weights * bvalid).clamp(0, 1)[None],
+            intrinsics_source="supplied" if K_fixed is not None else "predicted",
+        )
+    history.append((step + 1, value))
+    if progress is not None:
+        progress(step + 1, value)
+    return FittedWindow(
+        output=output,
+        residual_px=value,
+        residual_per_pair=[float(r) for r in final["per_pair"]],
+        initial_residual_px=initial,
+        steps=step + 1 if not stopped_early else step,
+        stopped_early=stopped_early,
+        focal_px=float(K[0, 0]),
+        focal_source=focal.source,
+        seconds=time.perf_counter() - started,
+        history=history,
+    )
+
+
+def _extra_terms(
+    config: FitConfig,
+    forward: Tensor,
+    backward: Tensor,
+    fvalid: Tensor,
+    bvalid: Tensor,
+    track_xy: Tensor | None,
+    track_visible: Tensor | None,
+    height: int,
+    width: int,
+) -> Callable[[Any, Tensor, Tensor], Tensor] | None:
+    """The `egomono4d.losses` terms (3D flow, 3D tracks) as f(param, K, extrinsics), or None.
+
+    They take camera-space point maps; these are built at 1/`_LOSS_MAP_STRIDE` resolution (pixel
+    centres of the coarse map in full-resolution pixels), the flows subsampled at those centres
+    (normalized flow is resolution-free) — the losses sample the maps in normalized coordinates."""
+    use_flow = config.flow3d_weight > 0
+    use_tracks = config.track_weight > 0 and track_xy is not None and track_visible is not None
+    if not (use_flow or use_tracks):
+        return None
+    from egomono4d.losses import flow_3d_loss, tracking_3d_loss
+
+    stride = _LOSS_MAP_STRIDE
+    h, w = max(2, height // stride), max(2, width // stride)
+    sx, sy = width / w, height / h
+    cols, rows = (torch.arange(w) + 0.5) * sx, (torch.arange(h) + 0.5) * sy
+    grid_y, grid_x = torch.meshgrid(rows, cols, indexing="ij")
+    xy_map = torch.stack([grid_x, grid_y], -1).reshape(-1, 2)
+    frames = forward.shape[0] + 1
+    scale = torch.tensor([float(width), float(height)])
+    iy, ix = grid_y.long().reshape(-1), grid_x.long().reshape(-1)
+    fwd_n = (forward[:, iy, ix] / scale).reshape(1, frames - 1, h, w, 2)
+    bwd_n = (backward[:, iy, ix] / scale).reshape(1, frames - 1, h, w, 2)
+    fv = fvalid[:, iy, ix].reshape(1, frames - 1, h, w)
+    bv = bvalid[:, iy, ix].reshape(1, frames - 1, h, w)
+    masks = torch.ones(1, frames, h, w)
+    if use_tracks:
+        xy_n = (track_xy.to(torch.float32) / scale)[None]
+        vis = (track_visible > 0.5)[None]
+
+    def terms(param: Any, K: Tensor, extrinsics: Tensor) -> Tensor:
+        ids = torch.arange(frames)
+        z = param.depth_at(ids, xy_map.expand(frames, -1, -1))
+        surfaces = lift(xy_map.expand(frames, -1, -1), z, K).reshape(1, frames, h, w, 3)
+        total = surfaces.new_zeros(())
+        if use_flow:
+            total = total + config.flow3d_weight * flow_3d_loss(surfaces, extrinsics[None], masks, fwd_n, bwd_n, fv, bv)
+        if use_tracks:
+            total = total + config.track_weight * tracking_3d_loss(surfaces, extrinsics[None], masks, xy_n, vis)
+        return total
+
+    return terms
+
+
+def _flows(flows: Any) -> tuple[Any, Any, Any, Any]:
+    """(forward, backward, forward_valid | None, backward_valid | None) of a FlowResult or a pair/quad."""
+    if hasattr(flows, "forward") and hasattr(flows, "backward") and not isinstance(flows, (tuple, list)):
+        return flows.forward, flows.backward, getattr(flows, "forward_valid", None), getattr(flows, "backward_valid", None)
+    if isinstance(flows, (tuple, list)) and len(flows) in (2, 4):
+        return (*flows, None, None) if len(flows) == 2 else tuple(flows)
+    raise TypeError(f"flows must be a FlowResult or (forward, backward[, forward_valid, backward_valid]), got {type(flows).__name__}")
+
+
+def fit_clip(
+    frames: Any,
+    flows: Any,
+    *,
+    config: FitConfig | None = None,
+    intrinsics_pixels: Any = None,
+    network: torch.nn.Module | None = None,
+    tracks: Any = None,
+    progress: Progress | None = None,
+    stitch: Any = None,
+    key: str = "clip",
+) -> FitResult:
+    """Fit a clip of T ≥ 2 frames and return its `FitResult` (reconstruction = `ClipReconstruction`).
+
+    frames (T, H, W, 3) uint8 or float in [0, 1]; flows: a `FlowResult` (pixels, with validity) or
+    (forward, backward[, forward_valid, backward_valid]); intrinsics_pixels: (3, 3) pixel K held
+    fixed (None: FlowMap's focal search); network: the EgoMono4D network of a network fit; tracks: a
+    `Tracks2D` (positions (T, N, 2) pixels, visible (T, N)) for the track loss;
+    stitch: `StitchConfig` of the chunked path and the single-window assembly.
+    """
+    from egomono4d.reconstruction import make_windows, stitch_windows
+    from egomono4d.reconstruction.windows import as_tensor
+
+    from .predictor import FitPredictor
+
+    config = config or FitConfig()
+    started = time.perf_counter()
+    frames_t = as_tensor("frames", frames)
+    if frames_t.ndim != 4 or frames_t.shape[-1] != 3:
+        raise ValueError(f"frames must have shape (T, H, W, 3), got {tuple(frames_t.shape)}")
+    num_frames, _height, _width = frames_t.shape[:3]
+    if num_frames < 2:
+        raise FitError(f"{key}: a fit needs at least 2 frames, got {num_frames}")
+    forward, backward, fvalid, bvalid = _flows(flows)
+    extras: dict[str, Any] = {}
+    if fvalid is not None:
+        extras["forward_valid"] = as_tensor("forward_valid", fvalid).to(torch.float32)
+    if bvalid is not None:
+        extras["backward_valid"] = as_tensor("backward_valid", bvalid).to(torch.float32)
+    if intrinsics_pixels is not None:
+        K = as_tensor("intrinsics_pixels", intrinsics_pixels).to(torch.float32)
+        extras["intrinsics_pixels"] = K.expand(num_frames, 3, 3) if K.ndim == 2 else K
+    if tracks is not None:
+        extras["track_xy"] = as_tensor("tracks.positions", tracks.positions).to(torch.float32)
+        extras["track_visible"] = as_tensor("tracks.visible", tracks.visible).to(torch.float32)
+    predictor = FitPredictor(config, network=network, progress=progress, key=key)
+    if num_frames <= config.max_frames:
+        plan = [(0, num_frames)]
+    else:
+        from egomono4d.geometry import plan_windows
+
+        plan = plan_windows(num_frames, config.max_frames, config.chunk_overlap)
+    batch = make_windows(frames_t, forward, backward, windows=plan, extras=extras)
+    from egomono4d.reconstruction import predict_windows
+
+    outputs = predict_windows(predictor, batch, windows_per_batch=1)
+    kwargs = {} if stitch is None else {"config": stitch}
+    reconstruction = stitch_windows(outputs, batch.windows, **kwargs)
+    fits = predictor.fits
+    frames_per = [stop - start for start, stop in batch.windows]
+    residual = sum(f.residual_px * n for f, n in zip(fits, frames_per)) / max(1, sum(frames_per))
+    per_pair: list[float] = [math.nan] * (num_frames - 1)
+    for f, (start, _stop) in zip(fits, batch.windows):
+        for i, r in enumerate(f.residual_per_pair):
+            per_pair[start + i] = r if math.isnan(per_pair[start + i]) else per_pair[start + i]
+    return FitResult(
+        reconstruction=reconstruction,
+        residual_px=float(residual),
+        residual_per_pair=per_pair,
+        steps=sum(f.steps for f in fits),
+        focal_px=float(reconstruction.intrinsics_pixels[0, 0, 0]),
+        focal_source=fits[0].focal_source,
+        seconds=time.perf_counter() - started,
+        windows=list(batch.windows),
+        problems=[
+            {"start": s, "stop": e, "residual_px": f.residual_px, "initial_residual_px": f.initial_residual_px,
+             "steps": f.steps, "stopped_early": f.stopped_early, "focal_px": f.focal_px, "seconds": f.seconds}
+            for f, (s, e) in zip(fits, batch.windows)
+        ],
+    )

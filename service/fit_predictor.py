@@ -1,0 +1,143 @@
+"""`FitClipPredictor`: the replica's predictor for `depth.source: fit` (egomono4d.fitting, experimental).
+
+Clip by clip (`per_clip = True`): each of the clip's windows (the spec's `windows`: with `fit`, a
+window is one fit problem, e.g. 24 frames overlapping by 4) is fitted to the clip's own flow and 2D
+tracks by `egomono4d.fitting.FitPredictor`; the finish stage stitches the windows as for the network.
+The fit's figures (residual in pixels, steps, focal) go into the `clips` row (`row_extra["fit_json"]`)
+and to the dashboard (`egomono4d_fit_*` metrics). A clip that cannot be fitted raises `FitError`
+(the replica turns it into that clip's failure with the reason).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import torch
+
+from jobs.spec import ReconstructJob
+
+__all__ = ["FitClipPredictor"]
+
+
+def _record(kind: str, name: str, description: str, value: float, tags: dict) -> None:
+    try:
+        from service.runtime.metrics import metric
+
+        m = metric(kind, name, description, tuple(tags))
+        (m.inc if kind == "counter" else m.set)(value, tags=tags)
+    except Exception:  # metrics never break a fit (no Ray in library use, old metrics module, ...)
+        pass
+
+
+class FitClipPredictor:
+    """Hosts per-clip fits in a replica (see the module docstring); `setup` = `__init__(spec)`."""
+
+    per_clip = True
+    name = "fit"
+
+    def __init__(self, spec: ReconstructJob):
+        self.spec = spec
+        self.config = spec.depth.fit
+        self.device = "cpu"
+        self.network = None
+        self.checkpoint_hash = "none"
+        if self.config.parametrization == "network":
+            from egomono4d import model as model_lib
+
+            self.network = model_lib.build_model(self.config.network_preset)
+            if self.config.init == "checkpoint":
+                from service.predictors import _file_hash
+
+                model_lib.load_official_state_dict(self.network, spec.model.checkpoint)
+                self.checkpoint_hash = _file_hash(spec.model.checkpoint)
+            else:
+                self.checkpoint_hash = "random-init"
+        self.replica = f"fit-{id(self):x}"
+
+    @classmethod
+    def plan_windows(cls, spec: ReconstructJob, num_frames: int) -> list[tuple[int, int]]:
+        """The fit problems of a clip: the spec's sliding windows (`windows.size`, `windows.overlap`)."""
+        from egomono4d.geometry import plan_windows
+
+        return plan_windows(num_frames, spec.windows.size, spec.windows.overlap)
+
+    @staticmethod
+    def window_extras(prepared) -> dict:
+        """Flow validity (both directions), the clip's 2D tracks, and its pixel K when supplied."""
+        extras: dict = {}
+        f = prepared.flows
+        if f is not None:
+            extras["forward_valid"] = np.asarray(f.forward_valid, np.float32)
+            extras["backward_valid"] = np.asarray(f.backward_valid, np.float32)
+        tracks = prepared.tracks2d
+        if tracks is not None:
+            extras["track_xy"] = np.asarray(tracks.positions, np.float32)
+            extras["track_visible"] = np.asarray(tracks.visible, np.float32)
+        if prepared.intrinsics_source == "supplied":
+            if prepared.K_pixels is None:
+                from service.stages import ClipStageError
+
+                raise ClipStageError(f"{prepared.key}: intrinsics.source='supplied' but the clip has no intrinsics")
+            T = prepared.frames.shape[0]
+            extras["intrinsics_pixels"] = np.broadcast_to(np.asarray(prepared.K_pixels, np.float32), (T, 3, 3)).copy()
+        return extras
+
+    def predict_clip(self, prepared):
+        """Fit every window of `prepared` → `CompactWindows` (one entry per window) with `row_extra`."""
+        from egomono4d.fitting import FitError, FitPredictor
+        from egomono4d.reconstruction import make_windows, predict_windows
+        from service.stages import CompactWindows
+
+        started = time.perf_counter()
+        if prepared.flows is None:
+            raise FitError(f"{prepared.key}: depth.source='fit' needs optical flow (flow.name must not be 'none')")
+        tags = {"replica": self.replica}
+
+        def progress(step: int, residual: float) -> None:
+            _record("gauge", "egomono4d_fit_step", "step of the clip being fitted", float(step), tags)
+            _record("gauge", "egomono4d_fit_residual_px", "induced-flow residual of the fit (px)", residual, tags)
+
+        fitter = FitPredictor(self.config, network=self.network, progress=progress, key=prepared.key)
+        batch = make_windows(
+            prepared.frames, prepared.flows.forward, prepared.flows.backward,
+            windows=prepared.windows, extras=self.window_extras(prepared),
+        )  # fmt: skip
+        try:
+            out = predict_windows(fitter, batch, windows_per_batch=1)
+        except FitError:
+            _record("counter", "egomono4d_fit_clips", "clips fitted, by status", 1.0, {"status": "failed"})
+            raise
+        _record("counter", "egomono4d_fit_clips", "clips fitted, by status", 1.0, {"status": "ok"})
+        fits = fitter.fits
+        sizes = [stop - start for start, stop in prepared.windows]
+        summary = {
+            "residual_px": round(float(sum(f.residual_px * n for f, n in zip(fits, sizes)) / sum(sizes)), 4),
+            "initial_residual_px": round(float(sum(f.initial_residual_px * n for f, n in zip(fits, sizes)) / sum(sizes)), 4),
+            "window_residual_px": [round(f.residual_px, 4) for f in fits],
+            "steps": int(sum(f.steps for f in fits)),
+            "stopped_early": all(f.stopped_early for f in fits),
+            "focal_px": [round(f.focal_px, 3) for f in fits],
+            "focal_source": fits[0].focal_source,
+            "seconds": round(time.perf_counter() - started, 3),
+            "chunks": len(fits),
+        }
+        compact = CompactWindows(
+            depths=out.depths.float().numpy(),
+            intrinsics=out.intrinsics.float().numpy(),
+            extrinsics=out.extrinsics.float().numpy(),
+            weights=out.weights.numpy().astype(np.float16),
+            model=self.name,
+            checkpoint_hash=self.checkpoint_hash,
+            infer_s=time.perf_counter() - started,
+            intrinsics_source=out.intrinsics_source,
+        )
+        compact.row_extra = {"fit_json": json.dumps(summary)}
+        return compact
+
+    def forward_window(self, videos: torch.Tensor, flows_forward, flows_backward, **extras):
+        """Window signature too (library callers): fits each window (`egomono4d.fitting.FitPredictor`)."""
+        from egomono4d.fitting import FitPredictor
+
+        return FitPredictor(self.config, network=self.network).forward_window(videos, flows_forward, flows_backward, **extras)

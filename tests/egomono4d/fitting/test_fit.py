@@ -1,0 +1,118 @@
+"""Per-clip fitting (egomono4d.fitting): recovery of a synthetic clip, supplied intrinsics, failure paths.
+
+Ground truth is the renderer's exact depth, poses and K (egomono4d.synthetic), independent of the fit;
+ATE is measured by `egomono4d.metrics.camera_metrics` (Sim(3) on positions), AbsRel after one median scale.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from egomono4d.correspondence import FlowConfig, TrackConfig, get_flow_provider, get_track_provider
+from egomono4d.fitting import FitConfig, FitError, FitPredictor, fit_clip
+from egomono4d.metrics import camera_metrics
+from egomono4d.reconstruction import ClipReconstruction
+
+T, H, W = 16, 96, 128
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from egomono4d.synthetic import SceneConfig, render_clip
+
+    clip = render_clip(SceneConfig(num_frames=T, height=H, width=W, fps=10.0, track_grid=6), seed=1)
+    flows = get_flow_provider(FlowConfig()).compute(clip.frames)
+    tracks = get_track_provider(TrackConfig(grid_size=20)).track(clip.frames, flows=flows)
+    return clip, flows, tracks
+
+
+def _absrel(pred: np.ndarray, gt: np.ndarray) -> float:
+    scale = np.median(gt / pred)
+    return float(np.mean(np.abs(scale * pred - gt) / gt))
+
+
+@pytest.fixture(scope="module")
+def fitted(scene):
+    clip, flows, tracks = scene
+    torch.set_num_threads(2)
+    return fit_clip(clip.frames, flows, config=FitConfig(steps=150), tracks=tracks, intrinsics_pixels=clip.intrinsics)
+
+
+def test_fit_recovers_poses_and_depth_of_a_synthetic_clip(scene, fitted):
+    clip, _, _ = scene
+    rec = fitted.reconstruction
+    assert isinstance(rec, ClipReconstruction) and rec.num_frames == T
+    cam = camera_metrics(rec.extrinsics.double(), clip.extrinsics.astype(np.float64))
+    ate_fraction = cam.ate_rmse_mm / 1000 / clip.scene_extent
+    absrel = _absrel(rec.depths.numpy().astype(np.float64), clip.depth.astype(np.float64))
+    constant = _absrel(np.ones_like(clip.depth, dtype=np.float64), clip.depth.astype(np.float64))
+    assert ate_fraction <= 0.05, ate_fraction
+    assert absrel <= 0.2, (absrel, constant)
+    # residuals are reported in pixels, finite, and the fit improved on its constant-depth start
+    assert np.isfinite(fitted.residual_px) and fitted.residual_px < fitted.problems[0]["initial_residual_px"]
+    assert len(fitted.residual_per_pair) == T - 1
+
+
+def test_supplied_intrinsics_are_held_fixed(scene, fitted):
+    clip, _, _ = scene
+    K = fitted.reconstruction.intrinsics_pixels.numpy()
+    np.testing.assert_allclose(K, np.broadcast_to(clip.intrinsics, K.shape), rtol=1e-6)
+    assert fitted.focal_source == "supplied"
+
+
+def test_focal_search_runs_softmin_then_regresses(scene):
+    clip, flows, _ = scene
+    cfg = FitConfig(steps=12, focal_search_steps=8, patience=100)
+    result = fit_clip(clip.frames[:6], (flows.forward[:5], flows.backward[:5]), config=cfg)
+    assert result.focal_source == "regressed"
+    low, high = cfg.focal_range
+    assert low * np.sqrt(H * W) <= result.focal_px <= high * np.sqrt(H * W)
+
+
+def test_textureless_clip_fails_with_a_reason_not_nan():
+    frames = np.full((6, 48, 64, 3), 128, np.uint8)
+    zeros = np.zeros((5, 48, 64, 2), np.float32)
+    with pytest.raises(FitError, match="no texture"):
+        fit_clip(frames, (zeros, zeros), config=FitConfig(steps=5), key="grey")
+
+
+def test_too_few_consistent_flow_pixels_fails():
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
+    zeros = np.zeros((3, 32, 32, 2), np.float32)
+    invalid = np.zeros((3, 32, 32), bool)
+    with pytest.raises(FitError, match="forward-backward consistent"):
+        fit_clip(frames, (zeros, zeros, invalid, invalid), config=FitConfig(steps=5))
+
+
+def test_chunked_clip_is_stitched_from_overlapping_fits(scene):
+    clip, flows, _ = scene
+    cfg = FitConfig(steps=3, max_frames=6, chunk_overlap=2, focal_search_steps=0)
+    result = fit_clip(clip.frames[:10], (flows.forward[:9], flows.backward[:9]), config=cfg)
+    assert result.windows == [(0, 6), (4, 10)]
+    assert result.reconstruction.num_frames == 10 and len(result.reconstruction.windows) == 2
+    assert torch.isfinite(result.reconstruction.world_points).all()
+    assert np.isfinite(result.residual_per_pair).all()
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="FitConfig.steps"):
+        FitConfig(steps=0)
+    with pytest.raises(ValueError, match="parametrization='network'"):
+        FitConfig(init="checkpoint")
+
+
+def test_predictor_has_the_window_signature(scene):
+    clip, flows, _ = scene
+    scale = torch.tensor([float(W), float(H)])
+    videos = torch.as_tensor(clip.frames[:4]).permute(0, 3, 1, 2)[None].float() / 255
+    fwd = torch.as_tensor(flows.forward[:3])[None] / scale
+    bwd = torch.as_tensor(flows.backward[:3])[None] / scale
+    predictor = FitPredictor(FitConfig(steps=3, focal_search_steps=0))
+    with torch.no_grad():  # as predict_windows calls it
+        out = predictor.forward_window(videos, fwd, bwd)
+    assert out.depths.shape == (1, 4, H, W) and torch.isfinite(out.extrinsics).all()
+    torch.testing.assert_close(out.extrinsics[0, 0], torch.eye(4))
+    assert len(predictor.fits) == 1 and predictor.fits[0].steps == 3
