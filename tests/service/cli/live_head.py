@@ -41,6 +41,7 @@ class LiveHead:
 
     address: str
     metrics_url: str
+    gcs_address: str
     temp_dir: Path
     token: str
     env: dict = field(default_factory=dict)
@@ -62,15 +63,29 @@ def _http_up(url: str) -> bool:
         return False
 
 
-def start_head(num_cpus: int = 1, timeout_s: float = 240.0) -> LiveHead:
+def start_head(num_cpus: int = 1, timeout_s: float = 240.0, tries: int = 2) -> LiveHead:
+    """Start a head; a `ray start` that dies while starting (its raylet must register within 30 s,
+    which an overloaded machine can miss) is retried once with fresh ports."""
+    for attempt in range(tries):
+        try:
+            return _start_head(num_cpus, timeout_s)
+        except RuntimeError:
+            if attempt == tries - 1:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _start_head(num_cpus: int, timeout_s: float) -> LiveHead:
     temp_dir = Path(tempfile.mkdtemp(prefix="egm4d-head-", dir="/tmp"))  # short: Ray's socket paths
     token = secrets.token_hex(32)
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
     env.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=token, PATH=f"{VENV_BIN}{os.pathsep}{env.get('PATH', '')}",
-               RAY_USAGE_STATS_ENABLED="0", PYTHONPATH=str(REPO))  # fmt: skip
-    dashboard, metrics = free_port(), free_port()
+               RAY_USAGE_STATS_ENABLED="0", PYTHONPATH=str(REPO),
+               RAY_metrics_report_interval_ms="500")  # processes push their metrics to the agent every 0.5 s
+    dashboard, metrics, gcs = free_port(), free_port(), free_port()
     argv = [
-        str(VENV_BIN / "ray"), "start", "--head", "--block", f"--temp-dir={temp_dir}", f"--port={free_port()}",
+        str(VENV_BIN / "ray"), "start", "--head", "--block", f"--temp-dir={temp_dir}", f"--port={gcs}",
+        "--node-ip-address=127.0.0.1",
         "--dashboard-host=127.0.0.1", f"--dashboard-port={dashboard}", f"--num-cpus={num_cpus}", "--num-gpus=0",
         f"--metrics-export-port={metrics}", f"--dashboard-agent-listen-port={free_port()}",
         f"--dashboard-agent-grpc-port={free_port()}", f"--runtime-env-agent-port={free_port()}",
@@ -79,13 +94,14 @@ def start_head(num_cpus: int = 1, timeout_s: float = 240.0) -> LiveHead:
     ]  # fmt: skip
     log = open(temp_dir / "ray-start.log", "w")
     process = subprocess.Popen(argv, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    head = LiveHead(f"http://127.0.0.1:{dashboard}", f"http://127.0.0.1:{metrics}/metrics", temp_dir, token, env,
-                    process)  # fmt: skip
+    head = LiveHead(f"http://127.0.0.1:{dashboard}", f"http://127.0.0.1:{metrics}/metrics", f"127.0.0.1:{gcs}",
+                    temp_dir, token, env, process)  # fmt: skip
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if process.poll() is not None:
             break
-        if _http_up(head.address + "/api/version") and _http_up(head.metrics_url):
+        started = "Ray runtime started" in (temp_dir / "ray-start.log").read_text()
+        if started and _http_up(head.address + "/api/version") and _http_up(head.metrics_url):
             return head
         time.sleep(1.0)
     output = (temp_dir / "ray-start.log").read_text()[-3000:]

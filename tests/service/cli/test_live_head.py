@@ -1,23 +1,11 @@
 """`submit` / `status` / `logs` / `stop` against a LIVE local head (token auth, dashboard on 127.0.0.1):
-a job that succeeds, one that fails, one that is stopped, and a client with a wrong token refused."""
+a job that succeeds, one that fails, one that is stopped, and a client with a wrong token refused. The head: `live_head` (conftest.py)."""
 
 from __future__ import annotations
 
 import time
 
-import pytest
 import yaml
-
-from tests.service.cli.live_head import start_head, stop_head
-
-
-@pytest.fixture(scope="module")
-def live_head():
-    head = start_head(num_cpus=1)
-    try:
-        yield head
-    finally:
-        stop_head(head)
 
 
 def _spec(tmp_path, shards: list[str], **extra) -> str:
