@@ -41,6 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=5e-4, help="Adam lr (the reference's 5e-5 is for 350k steps)")
     parser.add_argument("--window", type=int, default=20, help="steps averaged for the start/end losses")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--address", default=None, help="Ray cluster for every job (default: each starts a local one)")
 
 
 def _run(cmd: list[str], log) -> None:
@@ -88,6 +89,7 @@ def run_bench(args: argparse.Namespace, log=print) -> dict:
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     exe = [sys.executable, "-m", "service.cli.main"]
+    where = ["--address", args.address] if args.address else ["--num-cpus", "2"]
     h, w, T = args.height, args.width, args.frames
     figures: dict = {"config": vars(args).copy()}
     # 1. shards
@@ -111,7 +113,7 @@ def run_bench(args: argparse.Namespace, log=print) -> dict:
             "resolution": {"height": h, "width": w, "resize": "none"},
             "resources": {"cpus_per_decode": 1, "max_shards_in_flight": 2},
         })  # fmt: skip
-        _run([*exe, "pseudolabel", str(spec), "--num-cpus", "2", "--no-progress"], log)
+        _run([*exe, "pseudolabel", str(spec), *where, "--no-progress"], log)
     # 3. training
     initial = work / "initial/model"
     if not initial.with_suffix(".safetensors").exists():
@@ -137,12 +139,12 @@ def run_bench(args: argparse.Namespace, log=print) -> dict:
     speed = {}
     if args.scaling_steps > 0:
         name = f"scaling-1w-{args.scaling_steps}"
-        _run([*exe, "train", str(train_spec(name, 1, args.scaling_steps)), "--num-cpus", "2"], log)
+        _run([*exe, "train", str(train_spec(name, 1, args.scaling_steps)), *where], log)
         hist = read_history(str(work / "runs" / name))
         speed[1] = hist[-1]
     name = f"train-{args.workers}w-{args.steps}"
     t0 = time.perf_counter()
-    _run([*exe, "train", str(train_spec(name, args.workers, args.steps)), "--num-cpus", "2"], log)
+    _run([*exe, "train", str(train_spec(name, args.workers, args.steps)), *where], log)
     figures["train_wall_s"] = time.perf_counter() - t0
     hist = read_history(str(work / "runs" / name))
     speed[args.workers] = hist[-1]
@@ -171,7 +173,7 @@ def run_bench(args: argparse.Namespace, log=print) -> dict:
                 "output": {"url": str(out), "on_spec_change": "new_version"}, "flow": {"name": "dis"},
                 "tracks": {"enabled": False}, "resolution": {"height": h, "width": w, "resize": "none"},
                 "resources": {"model_replicas": 1, "cpus_per_replica": 1, "max_shards_in_flight": 1}, **overrides}  # fmt: skip
-        _run([*exe, "run", str(_write_yaml(work / f"recon-{label.replace(' ', '-')}.yaml", spec)), "--num-cpus", "2",
+        _run([*exe, "run", str(_write_yaml(work / f"recon-{label.replace(' ', '-')}.yaml", spec)), *where,
               "--no-progress"], log)  # fmt: skip
         results[label] = _evaluate(out, [str(val_shard)])
     figures["reconstruction"] = {k: {m: v for m, v in r.items() if not m.startswith("_")} for k, r in results.items()}

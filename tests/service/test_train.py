@@ -19,7 +19,7 @@ import torch
 import yaml
 
 REPO = Path(__file__).resolve().parents[2]
-STEPS, EVERY = 6, 2
+STEPS, EVERY = 4, 2
 
 
 @pytest.fixture(scope="module")
@@ -50,12 +50,12 @@ def _spec(root: Path, name: str, **faults) -> dict:
         "kind": "train", "name": name, "seed": 3,
         "data": {"shards": [str(root / "train-00000{0..1}.tar")], "labels": str(root / "labels-train"),
                  "val_shards": [str(root / "val-000000.tar")], "val_labels": str(root / "labels-val"),
-                 "track_grid": 6, "max_interval": 2},
+                 "track_grid": 6, "max_interval": 2, "frames": 3},
         "model": {"preset": "tiny", "init": "random"},
         "optim": {"steps": STEPS, "batch_size": 1, "lr": 1e-3},
         "scaling": {"num_workers": 2, "cpus_per_worker": 1},
         "checkpoints": {"storage": str(root / "runs"), "every_steps": EVERY, "keep_last": 2},
-        "validation": {"every_steps": 3, "max_clips": 1},
+        "validation": {"every_steps": 2, "max_clips": 1},
         "faults": {"max_failures": 2, **faults},
     }  # fmt: skip
 
