@@ -17,6 +17,7 @@ Layout and guarantees per filesystem: docs/formats.md ("Output layout", "Commit 
 from __future__ import annotations
 
 import enum
+import json
 import logging
 import os
 import time
@@ -177,29 +178,24 @@ class OutputSink:
         """Is `shard_id` committed for the input with this fingerprint? (see `ShardStatus`)."""
         url = manifest_url(self.root, shard_id)
         obj, err = read_json(url)
-        if err is not None:
-            return ManifestState(shard_id, ShardStatus.CORRUPT, None, f"corrupt manifest {err}; the shard is redone")
-        if obj is None:
-            return ManifestState(shard_id, ShardStatus.MISSING)
-        if not isinstance(obj, dict) or obj.get("shard_id") != shard_id or not isinstance(obj.get("clips_ok"), list):
-            return ManifestState(shard_id, ShardStatus.CORRUPT, None,
-                                 f"corrupt manifest {url}: not a manifest of {shard_id}; the shard is redone")
-        recorded = obj.get("fingerprint") or ""
-        if fingerprint and recorded and recorded != fingerprint:
-            return ManifestState(shard_id, ShardStatus.CHANGED, obj,
-                                 f"input of {shard_id} changed since its commit ({recorded} -> {fingerprint}); "
-                                 "the shard is redone")
-        return ManifestState(shard_id, ShardStatus.COMMITTED, obj)
+        return _state(shard_id, fingerprint, url, obj, err)
 
     def is_committed(self, shard_id: str, fingerprint: str | None = None) -> bool:
         return self.manifest_state(shard_id, fingerprint).committed
 
     def manifest_states(self, fingerprints: dict[str, str | None]) -> dict[str, ManifestState]:
-        """`manifest_state` of many shards, read in parallel ({shard_id: fingerprint})."""
+        """`manifest_state` of many shards, read concurrently ({shard_id: fingerprint})."""
         items = list(fingerprints.items())
-        with ThreadPoolExecutor(max_workers=max(1, min(self.max_workers, len(items) or 1))) as pool:
-            states = list(pool.map(lambda kv: self.manifest_state(*kv), items))
-        return {s.shard_id: s for s in states}
+        fs, _ = self._fs()
+        if getattr(fs, "async_impl", False) and items:  # s3fs/gcsfs: one batched, concurrent request set
+            urls = {sid: manifest_url(self.root, sid) for sid, _ in items}
+            paths = {sid: fsspec.core.url_to_fs(u)[1] for sid, u in urls.items()}
+            raw = fs.cat(list(paths.values()), on_error="return")
+            states = [_state(sid, fp, urls[sid], *_parse_json(urls[sid], raw.get(paths[sid]))) for sid, fp in items]
+        else:
+            with ThreadPoolExecutor(max_workers=max(1, min(self.max_workers, len(items) or 1))) as pool:
+                states = list(pool.map(lambda kv: self.manifest_state(*kv), items))
+        return {st.shard_id: st for st in states}
 
     def committed_manifests(self) -> dict[str, dict]:
         """Every valid manifest of the root ({shard_id: manifest}), read in parallel; corrupt ones skipped
@@ -326,6 +322,22 @@ class OutputSink:
         return removed
 
 
+def _state(shard_id: str, fingerprint: str | None, url: str, obj, err: str | None) -> ManifestState:
+    if err is not None:
+        return ManifestState(shard_id, ShardStatus.CORRUPT, None, f"corrupt manifest {err}; the shard is redone")
+    if obj is None:
+        return ManifestState(shard_id, ShardStatus.MISSING)
+    if not isinstance(obj, dict) or obj.get("shard_id") != shard_id or not isinstance(obj.get("clips_ok"), list):
+        return ManifestState(shard_id, ShardStatus.CORRUPT, None,
+                             f"corrupt manifest {url}: not a manifest of {shard_id}; the shard is redone")
+    recorded = obj.get("fingerprint") or ""
+    if fingerprint and recorded and recorded != fingerprint:
+        return ManifestState(shard_id, ShardStatus.CHANGED, obj,
+                             f"input of {shard_id} changed since its commit ({recorded} -> {fingerprint}); "
+                             "the shard is redone")
+    return ManifestState(shard_id, ShardStatus.COMMITTED, obj)
+
+
 def _with_proto(root: str, path: str) -> str:
     return f"{root.split('://')[0]}://{path}" if "://" in root else path
 
@@ -334,6 +346,20 @@ def _dup_message(shard_id: str, clashes: list[tuple[str, str]]) -> str:
     shown = ", ".join(f"{k!r} (already in shard {o})" for k, o in clashes[:5])
     more = f" and {len(clashes) - 5} more" if len(clashes) > 5 else ""
     return f"shard {shard_id}: duplicate clip keys {shown}{more}; clip keys must be unique across the job"
+
+
+def _parse_json(url: str, raw) -> tuple[object | None, str | None]:
+    """`storage.read_json`'s answer for bytes already fetched (or the exception fetching them raised)."""
+    if isinstance(raw, FileNotFoundError) or raw is None:
+        return None, None
+    if isinstance(raw, BaseException):
+        return None, f"{url}: unreadable ({type(raw).__name__}: {raw})"
+    if not raw.strip():
+        return None, f"{url}: empty file ({len(raw)} bytes)"
+    try:
+        return json.loads(raw), None
+    except (ValueError, UnicodeDecodeError) as exc:
+        return None, f"{url}: not valid JSON ({exc})"
 
 
 def read_manifests(root: str, *, max_workers: int = 32) -> tuple[dict[str, dict], list[str]]:
@@ -349,8 +375,12 @@ def read_manifests(root: str, *, max_workers: int = 32) -> tuple[dict[str, dict]
     def load(name: str):
         return name, read_json(_with_proto(root, name))
 
-    with ThreadPoolExecutor(max_workers=max(1, min(max_workers, len(names) or 1))) as pool:
-        loaded = list(pool.map(load, names))
+    if getattr(fs, "async_impl", False) and names:  # s3fs/gcsfs: one batched, concurrent request set
+        raw = fs.cat(names, on_error="return")
+        loaded = [(name, _parse_json(_with_proto(root, name), raw.get(name))) for name in names]
+    else:
+        with ThreadPoolExecutor(max_workers=max(1, min(max_workers, len(names) or 1))) as pool:
+            loaded = list(pool.map(load, names))
     manifests, problems = {}, []
     for name, (obj, err) in loaded:
         sid = os.path.basename(name)[: -len(".json")]

@@ -171,15 +171,16 @@ def test_corrupt_manifest_reported_and_redone(root, content):
 
 
 def test_changed_input_is_reported_and_redone(root):
-    if root.startswith("s3://"):
-        pytest.skip("filesystem-independent logic: local and memory:// cover it")
     sink = open_sink(root, spec_hash="h", spec={}, heartbeat=False)
     write(sink, "s1", ["a"], fingerprint="size=10;mtime_ns=5").commit()
     assert sink.is_committed("s1", "size=10;mtime_ns=5")
     state = sink.manifest_state("s1", "size=12;mtime_ns=9")
     assert state.status is ShardStatus.CHANGED and "size=10;mtime_ns=5 -> size=12;mtime_ns=9" in state.reason
-    states = sink.manifest_states({"s1": "size=10;mtime_ns=5", "s2": None})
+    fs, path = fsspec.core.url_to_fs(root)
+    fs.pipe_file(f"{path}/manifests/s3.json", b"")
+    states = sink.manifest_states({"s1": "size=10;mtime_ns=5", "s2": None, "s3": None})  # concurrent reads
     assert states["s1"].committed and states["s2"].status is ShardStatus.MISSING
+    assert states["s3"].status is ShardStatus.CORRUPT and "s3.json: empty file" in states["s3"].reason
     sink.close()
 
 
