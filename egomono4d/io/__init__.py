@@ -18,9 +18,12 @@ from egomono4d.io.output_writer import ShardOutputWriter, read_manifest, write_j
 from egomono4d.io.outputs import SCHEMA_VERSION, ClipResult, Tracks3D, clip_row
 from egomono4d.io.shard_codec import (
     ClipShardWriter,
+    SampleRef,
     ShardFormatError,
     decode_clip,
     iter_shard,
+    list_shard,
+    load_sample,
     read_shard,
     write_clip_sample,
 )
@@ -52,6 +55,7 @@ __all__ = [
     "OutputNotWritableError",
     "OutputReader",
     "OutputSink",
+    "SampleRef",
     "ShardFormatError",
     "ShardOutputWriter",
     "ShardStatus",
@@ -66,6 +70,8 @@ __all__ = [
     "describe_error",
     "file_sha256",
     "iter_shard",
+    "list_shard",
+    "load_sample",
     "open_output",
     "open_sink",
     "read_manifest",

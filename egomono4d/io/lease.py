@@ -5,7 +5,8 @@ The file holds the owner id (`host:pid:random`), host, pid, job name, `acquired_
 O_EXCL; object stores: a conditional create where the filesystem supports mode "xb", e.g. S3's
 If-None-Match) and reads it back; a live lease of another owner raises `LeaseHeldError` naming that
 owner; a lease whose heartbeat is older than its `timeout_s` is taken over (the previous owner is
-logged). The holder calls `heartbeat()` (or runs `start_heartbeat()`), and every commit calls
+logged); so is, at once, a lease whose owner ran on this host under a pid that no longer exists
+(a killed driver). The holder calls `heartbeat()` (or runs `start_heartbeat()`), and every commit calls
 `verify()` first, which raises `LeaseLostError` once another driver holds the lease (a fence: a
 driver that lost its lease never writes another manifest).
 """
@@ -34,6 +35,26 @@ class LeaseHeldError(RuntimeError):
 
 class LeaseLostError(RuntimeError):
     """This driver's lease was taken over (it missed heartbeats): it must stop committing."""
+
+
+def _owner_process_dead(rec: dict) -> bool:
+    """True when the owner ran on THIS host and its pid no longer exists (a killed driver's lease is
+    taken over at once instead of after its timeout). Other hosts: unknown -> False (the timeout decides)."""
+    if rec.get("host") != socket.gethostname():
+        return False
+    try:
+        pid = int(rec.get("pid"))
+    except (TypeError, ValueError):
+        return False
+    if pid <= 0 or pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, OSError):
+        return False
+    return False
 
 
 def new_owner_id() -> str:
@@ -145,13 +166,14 @@ class Lease:
                 self.acquired_at = float(rec.get("acquired_at", time.time()))
                 break
             age = time.time() - float(rec.get("heartbeat_at", 0.0))
-            if "corrupt" not in rec and age <= float(rec.get("timeout_s", self.timeout_s)):
+            dead = _owner_process_dead(rec)
+            if "corrupt" not in rec and not dead and age <= float(rec.get("timeout_s", self.timeout_s)):
                 raise LeaseHeldError(
                     f"output {self.root} is being written by another driver: {self.describe(rec)}. Wait for it "
                     f"to finish, or (if that driver is dead) remove {self.url} or wait until the lease times out"
                 )
-            log.warning("taking over the stale lease of %s: %s", self.root,
-                        (rec.get("corrupt") and f"corrupt lease file ({rec['corrupt']})") or self.describe(rec))
+            why = (rec.get("corrupt") and f"corrupt lease file ({rec['corrupt']})") or self.describe(rec)
+            log.warning("taking over the %s lease of %s: %s", "dead owner's" if dead else "stale", self.root, why)
             fs, path = self._fs()
             try:
                 fs.rm(path)

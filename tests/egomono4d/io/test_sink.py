@@ -299,3 +299,23 @@ def test_generic_attempt_for_other_file_formats(root):
         dup.commit({"clips_ok": ["b"]})
     assert glob(root, "labels/*") == ["s1.tar"] and glob(root, "_staging/*") == []
     sink.close()
+
+
+def test_lease_of_a_killed_local_driver_is_taken_over_at_once(tmp_path):
+    import json
+    import socket
+    import subprocess
+
+    root = tmp_path / "out"
+    root.mkdir()
+    gone = subprocess.Popen(["true"])
+    gone.wait()  # its pid no longer exists: a driver killed with SIGKILL leaves such a lease
+    for pid, taken in ((gone.pid, True), (os.getppid(), False)):
+        record = {"owner": f"old-{pid}", "host": socket.gethostname(), "pid": pid, "job": "", "timeout_s": 120.0,
+                  "acquired_at": time.time(), "heartbeat_at": time.time()}
+        (root / "_lease.json").write_text(json.dumps(record))
+        if taken:
+            open_sink(str(root), spec_hash="h", spec={}, owner="new", heartbeat=False).close()
+        else:  # a live process on this host keeps its lease
+            with pytest.raises(LeaseHeldError, match=f"old-{pid}"):
+                open_sink(str(root), spec_hash="h", spec={}, owner="new", heartbeat=False)
