@@ -47,9 +47,9 @@ def _spec(inputs: str, output: str, latency: float) -> dict:
     }
 
 
-def _run_cli(spec_path: Path, env: dict) -> subprocess.Popen:
+def _run_cli(spec_path: Path, env: dict, address: str) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "service.cli.main", "run", str(spec_path), "--num-cpus", "1", "--no-progress"],
+        [sys.executable, "-m", "service.cli.main", "run", str(spec_path), "--address", address, "--no-progress"],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
     )  # fmt: skip
 
@@ -94,10 +94,14 @@ def test_shards_are_listed_and_read_from_s3(s3_bucket, synthetic_shards):
 
 @pytest.mark.slow
 def test_job_on_s3_killed_driver_then_rerun_commits_every_clip_once(s3_bucket, synthetic_shards, tmp_path):
-    """`egomono4d run` reads s3:// shards and commits to s3://; the driver is SIGKILLed after the first
-    manifest lands; `open_output` sees exactly the committed shards; the rerun skips them and finishes
-    the rest, and then a plain glob reader sees every clip exactly once and nothing superseded."""
+    """`egomono4d run` reads s3:// shards and commits to s3:// on a running Ray head (started with
+    the fixture's environment, so its workers have the credentials); the driver is SIGKILLed after
+    the first manifest lands; `open_output` sees exactly the committed shards; a rerun skips them and
+    finishes the rest, and then a plain glob reader sees every clip exactly once, nothing superseded."""
     import fsspec
+    import pyarrow.parquet as pq
+
+    from tests.service.cli.live_head import start_head, stop_head
 
     fs = fsspec.filesystem("s3")
     folder, clips = synthetic_shards(4, 1)
@@ -106,47 +110,52 @@ def test_job_on_s3_killed_driver_then_rerun_commits_every_clip_once(s3_bucket, s
     spec_path = tmp_path / "job.yaml"
     spec_path.write_text(yaml.safe_dump(_spec(f"{prefix}/*.tar", f"s3://{root}", latency=0.5)))
     assert "AWS_SECRET_ACCESS_KEY" not in spec_path.read_text() and "127.0.0.1" not in spec_path.read_text()
-    env = dict(os.environ)  # the fixture's AWS_* variables: the only place the credentials live
 
-    proc = _run_cli(spec_path, env)
+    head = start_head(num_cpus=2)  # copies this process's environment: the AWS_* variables of the fixture
     try:
-        deadline = time.time() + 420  # a loaded machine can take minutes to start Ray
-        while time.time() < deadline and proc.poll() is None:
-            if fs.glob(f"{root}/manifests/*.json"):
-                break
-            time.sleep(0.2)
-            fs.invalidate_cache()
-        assert proc.poll() is None, (
-            f"the job ended before it could be killed:\n{proc.stdout.read().decode()[-3000:]}"
-        )
-        os.killpg(proc.pid, signal.SIGKILL)  # the driver (and the local cluster it started) die mid-job
-        proc.wait(30)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+        proc = _run_cli(spec_path, head.env, head.gcs_address)
+        try:
+            deadline = time.time() + 420  # a loaded machine can take minutes
+            while time.time() < deadline and proc.poll() is None:
+                if fs.glob(f"{root}/manifests/*.json"):
+                    break
+                time.sleep(0.2)
+                fs.invalidate_cache()
+            assert proc.poll() is None, (
+                f"the job ended before it could be killed:\n{proc.stdout.read().decode()[-3000:]}"
+            )
+            os.killpg(proc.pid, signal.SIGKILL)  # the driver dies mid-job; the cluster stays
             proc.wait(30)
-    fs.invalidate_cache()
-    committed = len(fs.glob(f"{root}/manifests/*.json"))
-    assert 1 <= committed < 4
-    # the manifest is the commit point: open_output shows exactly the committed shards' clips; a table
-    # file without a manifest can only be the killed attempt's (documented, docs/formats.md "Reading"),
-    # and no partial object is ever visible: every visible file is a whole Parquet file
-    import pyarrow.parquet as pq
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(30)
+        fs.invalidate_cache()
+        committed = len(fs.glob(f"{root}/manifests/*.json"))
+        assert 1 <= committed < 4
+        # the manifest is the commit point: open_output shows exactly the committed shards' clips; a table
+        # file without a manifest can only be the killed attempt's (docs/formats.md, "Commit protocol"),
+        # and no partial object is ever visible: every visible file is a whole Parquet file
+        committed_files = _committed_files(fs, root)
+        for table in ("frames", "tracks3d", "clips"):
+            for path in fs.glob(f"{root}/{table}/*.parquet"):
+                with fs.open(path, "rb") as handle:
+                    pq.read_metadata(handle)  # a truncated upload would fail here
+            orphans = set(fs.glob(f"{root}/{table}/*.parquet")) - committed_files
+            assert len(orphans) <= 1, (
+                f"{table}: more than the killed attempt's files are uncommitted: {orphans}"
+            )
+        manifests = [json.loads(fs.cat_file(p)) for p in fs.glob(f"{root}/manifests/*.json")]
+        assert open_output(f"s3://{root}").keys() == sorted(k for m in manifests for k in m["clips_ok"])
 
-    committed_files = _committed_files(fs, root)
-    for table in ("frames", "tracks3d", "clips"):
-        for path in fs.glob(f"{root}/{table}/*.parquet"):
-            with fs.open(path, "rb") as handle:
-                pq.read_metadata(handle)  # a truncated upload would fail here
-        orphans = set(fs.glob(f"{root}/{table}/*.parquet")) - committed_files
-        assert len(orphans) <= 1, f"{table}: more than the killed attempt's files are uncommitted: {orphans}"
-    manifests = [json.loads(fs.cat_file(p)) for p in fs.glob(f"{root}/manifests/*.json")]
-    committed_keys = sorted(k for m in manifests for k in m["clips_ok"])
-    assert open_output(f"s3://{root}").keys() == committed_keys
-
-    rerun = _run_cli(spec_path, env)
-    out, _ = rerun.communicate(timeout=420)
-    assert rerun.returncode == 0, out.decode()[-3000:]
+        # the killed driver's single-writer lease stays until it times out (120 s); the documented way on
+        # once the driver is known dead is to remove it (docs/formats.md, "Lease")
+        fs.rm(f"{root}/_lease.json")
+        rerun = _run_cli(spec_path, head.env, head.gcs_address)
+        out, _ = rerun.communicate(timeout=420)
+        assert rerun.returncode == 0, out.decode()[-3000:]
+    finally:
+        stop_head(head)
     fs.invalidate_cache()
     assert len(fs.glob(f"{root}/manifests/*.json")) == 4
     frames = _glob_reader_rows(fs, root, "frames")
