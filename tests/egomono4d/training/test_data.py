@@ -163,3 +163,31 @@ def test_online_flows_and_masks_reproduce_the_parity_fixture(parity_dir):
     np.testing.assert_allclose(row["track_xy"][0], fixture["track_xy"][0, 0], atol=1e-6)
     np.testing.assert_allclose(track_queries(h, w)[:, 0] / w, fixture["track_xy"][0, 0, :, 0], atol=1e-6)
     assert row["track_visibility"][0].all()
+
+
+def test_shard_source_reads_clip_shards_and_side_car_labels(tmp_path):
+    from egomono4d.io import Clip, ClipMetadata, ClipShardWriter
+    from egomono4d.pseudolabel import LabelShardWriter, PseudoLabels
+
+    clips = [_synthetic_clip(f"clip{i}", i, frames=8) for i in range(3)]
+    shard = str(tmp_path / "shards" / "train-000000.tar")
+    with ClipShardWriter(shard, frame_format="png") as writer:  # lossless: frames compare exactly
+        for c in clips:
+            writer.write(Clip(c.key, c.frames, ClipMetadata(fps=10.0)))
+        writer.write(Clip("unlabelled", clips[0].frames, ClipMetadata(fps=10.0)))
+    labels_root = (tmp_path / "labels").as_uri()  # any fsspec URL
+    labels = LabelShardWriter(labels_root, "train-000000", spec_hash="test", input_url=shard)
+    info = {"height": H, "width": W, "resize": "crop", "native_height": H, "native_width": W}
+    for c in clips[:2]:
+        labels.add(c.key, PseudoLabels(c.prior_depth.astype(np.float16), c.prior_intrinsics, c.non_flying,
+                                       c.static, dict(info, num_frames=8)))  # fmt: skip
+    labels.add_failure("clip2", "prior: no depth")
+    labels.commit()
+
+    data = TrainingData(TrainDataConfig(sampling=SamplingConfig(p_flip=0, p_reverse=0, jitter=0)), [shard], labels_root)
+    assert data.source.keys == ["clip0", "clip1"] and data.num_clips == 2
+    assert "no depth" in data.excluded["clip2"] and "no pseudo-labels" in data.excluded["unlabelled"]
+    loaded = data.source.load("clip1")
+    np.testing.assert_array_equal(loaded.frames, clips[1].frames)
+    batch, skipped = data.batch(seed=0, epoch=0, rank=0, world_size=1, step=0, batch_size=2)
+    assert skipped == [] and check_batch(batch)[0] == 4
