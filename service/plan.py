@@ -51,8 +51,11 @@ def dry_run(spec: ReconstructJob, *, sample_shards: int = 3, sample_clips: int =
     report = DryRunReport(spec_hash=spec_hash(spec), shards=urls)
     root = spec.output.url
     for url in urls:
-        if read_manifest(root, shard_id(url)) is not None:
-            report.committed.append(url)
+        try:
+            if read_manifest(root, shard_id(url)) is not None:
+                report.committed.append(url)
+        except OSError:  # an unreadable output: reported by check_output_writable
+            break
     counts = []
     limits = limits_of(spec)
     for url in [u for u in urls if u not in report.committed][:sample_shards]:

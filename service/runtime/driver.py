@@ -497,7 +497,8 @@ class Driver:
                 cause = stages.root_cause(error)
                 info = stages.describe_exception(error)
                 s.data["traceback"] = info["traceback"]
-                self.sched.shard_failed(s, f"{s.url}: {info['error']}", permanent=isinstance(cause, ShardFormatError))
+                reason = info["error"] if s.url in info["error"] else f"{s.url}: {info['error']}"
+                self.sched.shard_failed(s, reason, permanent=isinstance(cause, ShardFormatError))
                 if isinstance(cause, ShardFormatError) or s.attempt > self.cfg.max_attempts:
                     return 1
                 self._emit("attempt_failed", shard=s.id, attempt=s.attempt - 1, error=info["error"])
