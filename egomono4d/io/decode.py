@@ -200,6 +200,7 @@ def _decode_images(key, members, frame_members, limits, resize, metadata, where)
         if (w, h) != (W, H):
             raise _fail(key, f"mismatched frame sizes: frame 0 is {W}x{H}, frame {t} is {w}x{h} (WxH)")
     _check_size(key, f"{key}.{frame_members[0]}", count, H, W, limits)
+    where.member = key  # a refusal of the resize plan is the clip's, not one frame's
     pre, out = _plan((H, W), count, resize, metadata, key, limits)
     for t in range(count):
         where.member = f"{key}.{frame_members[t]}"
