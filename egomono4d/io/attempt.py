@@ -34,6 +34,7 @@ if TYPE_CHECKING:
 
 DEFERRED_PROTOCOLS = ("s3", "s3a", "gs", "gcs", "abfs", "az", "adl", "oci", "r2")
 STAGING_DIR = "_staging"
+UPLOAD_BLOCK_BYTES = 16 * 1024 * 1024
 
 
 def commit_mode(fs) -> str:
@@ -73,7 +74,8 @@ class ShardAttempt:
             handle = open(staged, "wb")
         elif self.mode == "deferred":
             self.fs.makedirs(final.rsplit("/", 1)[0], exist_ok=True)
-            handle = self.fs.open(final, "wb", autocommit=False)
+            # 16 MB parts: bounded upload buffers (3 files = 48 MB), up to 160 GB per file (10,000 parts)
+            handle = self.fs.open(final, "wb", autocommit=False, block_size=UPLOAD_BLOCK_BYTES)
         else:
             self.fs.makedirs(staged.rsplit("/", 1)[0], exist_ok=True)
             handle = self.fs.open(staged, "wb")

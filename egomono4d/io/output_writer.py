@@ -113,7 +113,8 @@ class ShardOutputWriter:
 
     @staticmethod
     def memory_bytes(row_group_bytes: int = 64 * 1024 * 1024, max_buffer_bytes: int | None = None) -> int:
-        """Peak memory of one writer: its buffers, one encoded row group and an upload block."""
+        """Peak memory of one writer: its buffers, one encoded row group, and the upload buffers of its
+        three files on object stores (16 MB parts each) — what a committer declares to Ray."""
         return int((max_buffer_bytes or row_group_bytes) * 2 + 64 * 1024 * 1024)
 
     def _append(self, table: str, batch: pa.RecordBatch) -> None:
