@@ -1,8 +1,9 @@
 """`egomono4d bench pipeline`: pipeline efficiency, replica scaling, memory vs shard count, bytes/frame.
 
 Uses a stand-in model of fixed latency per window that uses no CPU (an accelerator's stand-in)
-on JPEG-frame shards at 288×384 (procedural frames; flow off, so the CPU stages are decode,
-stitch and encode). Prints figures; asserts nothing.
+on JPEG-frame shards at 288×384 (procedural frames) with flow (DIS) and 2D/3D tracks ON, so the CPU
+stages are decode, correspond (the heaviest), finish (stitch + 3D tracks + dynamic masks) and
+encode+commit (`--no-flow` for the old flow-off figures). Prints figures; asserts nothing.
 
 Each measured job runs on warm actors: its model replicas and shard committers are started before
 the job (`service.runtime.WarmPool`, as a long-running service keeps them between jobs); task workers
@@ -10,8 +11,10 @@ are warmed by one small job first. The job's own wall clock (listing, decode, in
 encoding, commits) is the measured window. `--cold` starts the actors inside each measured job.
 
 (a) efficiency = end-to-end frames/s ÷ the stand-in's own frames/s (frames / (windows × latency)),
-    at 100 ms per window; and at 20 ms per window against the slowest stage's own throughput
-    (min of the stand-in and the CPU stages: n_cpus × frames / Σ per-clip CPU-stage seconds).
+    at 100 ms per window; and at 20 ms per window against the slowest stage's own throughput,
+    each stage measured ALONE (in this process, one clip after another, nothing else running:
+    decode, correspond, finish, encode+commit; frames/s per CPU × n_cpus), not from the same
+    contended run. "steady state" = clips after the first, over the time since the first finished.
 (b) 2 replicas vs 1 at 100 ms per window.
 (c) peak RSS of the driver and all Ray worker processes for 10 vs 100 (small) shards.
 (d) output bytes per frame (frames + tracks3d + clips files) at 288×384 without points, on rendered
@@ -44,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d"], help="figures to skip")
     parser.add_argument("--workdir", default=None, help="where shards/outputs go (default: a temp dir)")
     parser.add_argument("--json", default=None, help="also write the figures as JSON here")
+    parser.add_argument("--no-flow", action="store_true", help="flow and tracks off (CPU stages: decode, finish)")
     parser.add_argument("--cold", action="store_true",
                         help="start the model replicas inside each measured job (default: warm replicas from a "
                              "WarmPool, started before the measured window, as a long-running service keeps them)")
@@ -77,7 +81,8 @@ def make_shards(folder: Path, num_shards: int, clips_per_shard: int, T: int, H: 
     return str(folder / "bench-*.tar")
 
 
-def _spec(inputs: str, output: str, latency: float, replicas: int, H: int, W: int, clips_in_flight: int = 6):
+def _spec(inputs: str, output: str, latency: float, replicas: int, H: int, W: int, clips_in_flight: int = 6,
+          flow: bool = True):
     from jobs.spec import load_spec
 
     return load_spec(
@@ -85,8 +90,8 @@ def _spec(inputs: str, output: str, latency: float, replicas: int, H: int, W: in
             "inputs": {"shards": [inputs]},
             "output": {"url": output},
             "model": {"name": "stand_in", "stand_in_latency_s": latency, "batch_windows": 4},
-            "flow": {"name": "none"},
-            "tracks": {"enabled": False},
+            "flow": {"name": "dis", "dis_preset": "ultrafast"} if flow else {"name": "none"},
+            "tracks": {"enabled": flow, "grid": 20},
             "resolution": {"height": H, "width": W, "resize": "none"},
             "resources": {"model_replicas": replicas, "cpus_per_replica": 0, "max_clips_in_flight": clips_in_flight,
                           "max_shards_in_flight": 2},
@@ -125,14 +130,44 @@ def _rgbd_spec(inputs: str, output: str, H: int, W: int):
     )
 
 
-def _cpu_stage_seconds(output: str) -> tuple[float, int]:
-    from egomono4d.io import open_output
+def stage_throughput(spec, inputs: str, clips: int = 3) -> dict[str, float]:
+    """Frames/s of ONE CPU for each CPU stage measured alone, in this process, one clip after another:
+    decode, correspond, finish (stand-in windows), encode+commit (a local writer)."""
+    import glob
 
-    out = open_output(output)
-    rows = out.table("clips").to_pylist()
-    cpu = sum(json.loads(r["timings_json"]).get("decode_s", 0) + json.loads(r["timings_json"]).get("finish_s", 0)
-              for r in rows if r["timings_json"])
-    return cpu, sum(r["num_frames"] or 0 for r in rows)
+    from egomono4d.io import ShardOutputWriter
+    from egomono4d.io.shard_codec import list_shard
+    from service import stages
+    from service.predictors import SerializedPredictor, get_predictor
+
+    url = sorted(glob.glob(inputs))[0]
+    refs = list_shard(url)[:clips]
+    pred = SerializedPredictor(get_predictor(spec))
+    t = {"decode": 0.0, "correspond": 0.0, "finish": 0.0, "encode_commit": 0.0}
+    frames = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        writer = ShardOutputWriter(tmp, "bench", spec_hash="bench", depth_units=spec.depth_units)
+        for ref in refs:
+            t0 = time.perf_counter()
+            p = stages.decode_stage(spec, "bench", url, ref)
+            t1 = time.perf_counter()
+            p = stages.correspond_stage(spec, p)
+            t2 = time.perf_counter()
+            (w,) = stages.infer_clips(pred, [p], spec.model.batch_windows)
+            t3 = time.perf_counter()
+            result, row = stages.finish_stage(spec, "bench", p, w)
+            t4 = time.perf_counter()
+            writer.add_clip(result, row)
+            t5 = time.perf_counter()
+            t["decode"] += t1 - t0
+            t["correspond"] += t2 - t1
+            t["finish"] += t4 - t3
+            t["encode_commit"] += t5 - t4
+            frames += p.num_frames
+        t0 = time.perf_counter()
+        writer.commit({})
+        t["encode_commit"] += time.perf_counter() - t0
+    return {k: frames / v if v > 0 else float("inf") for k, v in t.items()}
 
 
 def _rss_tree(root_pid: int) -> tuple[int, int]:
@@ -198,10 +233,15 @@ def run(args: argparse.Namespace) -> int:
     ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
     pool = WarmPool()  # replicas outlive a job (a long-running service): start-up is paid before the window
     try:
+        flow = not args.no_flow
+        alone = stage_throughput(_spec(shards, str(work / "alone"), 0.0, 1, H, W, flow=flow), shards)
+        figures["stage_fps_alone_per_cpu"] = {k: round(v, 2) for k, v in alone.items()}
+        print("stages alone (frames/s on one CPU): " + ", ".join(f"{k} {v:.1f}" for k, v in alone.items()))
+
         def e2e(latency: float, replicas: int, tag: str, inputs: str = shards, hw: tuple[int, int] = (H, W)):
             out = str(work / f"out-{tag}")
             times: list[float] = []
-            spec = _spec(inputs, out, latency, replicas, *hw)
+            spec = _spec(inputs, out, latency, replicas, *hw, flow=flow)
             if not args.cold:
                 pool.warm(spec)
             s = run_job(spec, warm_pool=None if args.cold else pool,
@@ -209,8 +249,8 @@ def run(args: argparse.Namespace) -> int:
             # steady state: clips after the first one, over the time since the first clip finished
             s.steady_fps = (len(times) - 1) * T / (times[-1] - times[0]) if len(times) > 1 else float("nan")
             stand_in_fps = T / (windows_per_clip * latency) * replicas
-            cpu_s, frames = _cpu_stage_seconds(out)
-            cpu_fps = args.num_cpus * frames / cpu_s if cpu_s else float("inf")
+            # CPU stages share the CPUs: their combined throughput is n_cpus / sum of per-frame seconds
+            cpu_fps = args.num_cpus / sum(1.0 / v for v in alone.values())
             return s, stand_in_fps, cpu_fps, out
 
         # warm-up (worker start-up, imports) so timings measure the steady pipeline

@@ -81,7 +81,7 @@ def test_warm_pool_reuses_replicas_and_committers_across_jobs(ray_cluster, tmp_p
     shards = make_shards(tmp_path / "shards", 2, 2, 8, 32, 48)
     pool = WarmPool()
     try:
-        spec_a = _spec(shards, str(tmp_path / "out-a"), 0.001, 1, 32, 48)
+        spec_a = _spec(shards, str(tmp_path / "out-a"), 0.001, 1, 32, 48, flow=False)
         pool.warm(spec_a)
         assert len(pool) == 1 + spec_a.resources.max_shards_in_flight + 1
         pids = {ray.get(a.pid.remote()) for a in pool._idle[replica_key(spec_a)]}
@@ -90,12 +90,12 @@ def test_warm_pool_reuses_replicas_and_committers_across_jobs(ray_cluster, tmp_p
         assert {ray.get(a.pid.remote()) for a in pool._idle[replica_key(spec_a)]} == pids  # handed back
         committers = len(pool.committers)
         assert committers >= 1
-        spec_b = _spec(shards, str(tmp_path / "out-b"), 0.001, 1, 32, 48)
+        spec_b = _spec(shards, str(tmp_path / "out-b"), 0.001, 1, 32, 48, flow=False)
         assert replica_key(spec_b) == replica_key(spec_a)  # only inputs/output differ
         second = run_job(spec_b, warm_pool=pool)
         assert second.frames == first.frames and second.shards_committed == 2
         assert {ray.get(a.pid.remote()) for a in pool._idle[replica_key(spec_b)]} == pids
-        other = _spec(shards, str(tmp_path / "out-c"), 0.002, 1, 32, 48)
+        other = _spec(shards, str(tmp_path / "out-c"), 0.002, 1, 32, 48, flow=False)
         assert replica_key(other) != replica_key(spec_a) and pool.take(other) is None  # another model: not shared
     finally:
         pool.shutdown()
