@@ -68,7 +68,8 @@ def _convert(node):
 @cache
 def crd_json_schema(kind: str) -> dict:
     """The JSON Schema of KubeRay v1.7.0's `kind` (`RayCluster` | `RayJob`), `ray.io/v1`."""
-    crd = yaml.safe_load(gzip.open(crd_path(kind)).read())
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml: the CRDs are large
+    crd = yaml.load(gzip.open(crd_path(kind)).read(), Loader=loader)
     assert crd["spec"]["names"]["kind"] == kind
     (version,) = [v for v in crd["spec"]["versions"] if v["name"] == "v1"]
     schema = _convert(version["schema"]["openAPIV3Schema"])
@@ -79,13 +80,18 @@ def crd_json_schema(kind: str) -> dict:
     return schema
 
 
-def schema_errors(manifest: dict) -> list[str]:
-    """`"<path>: <message>"` for every place `manifest` breaks its kind's CRD schema (empty: valid)."""
+@cache
+def _validator(kind: str):
     import jsonschema
 
+    return jsonschema.Draft202012Validator(crd_json_schema(kind))
+
+
+def schema_errors(manifest: dict) -> list[str]:
+    """`"<path>: <message>"` for every place `manifest` breaks its kind's CRD schema (empty: valid)."""
     kind = manifest.get("kind")
     if kind not in CRD_FILES:
         return [f"kind: {kind!r} is not one of {sorted(CRD_FILES)}"]
-    validator = jsonschema.Draft202012Validator(crd_json_schema(kind))
+    validator = _validator(kind)
     errors = sorted(validator.iter_errors(manifest), key=lambda e: list(map(str, e.absolute_path)))
     return [f"{'.'.join(map(str, e.absolute_path)) or '<root>'}: {e.message}" for e in errors]
