@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import struct
 import tarfile
+import tracemalloc
 import zlib
 
 import cv2
@@ -67,8 +68,12 @@ def test_png_declaring_100k_square_is_refused_without_decoding(tmp_path, imdecod
     write_members(tmp_path / "t.tar", [(n, bomb if n.endswith(".png") else d)
                                        for n, d in clip_members(make_clip("b2"), "png")])
     imdecode_calls.clear()
+    tracemalloc.start()
     (fail,) = read_shard(str(tmp_path / "t.tar"))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
     assert "max_side" in fail.reason and fail.reason.startswith("b2.0000.png:") and imdecode_calls == []
+    assert peak < 2 * 1024 * 1024  # the 3 x 30 GB the headers declare were never allocated
 
 
 def test_many_black_pngs_refused_by_declared_decoded_bytes(tmp_path, imdecode_calls):
