@@ -21,6 +21,7 @@ def init_ray(address: str | None, num_cpus: int | None = None, num_gpus: int | N
     kwargs = {"address": address, "log_to_driver": log_to_driver}
     if address == "local":
         kwargs.update(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=dashboard, dashboard_host="127.0.0.1")
+    attempts = int(os.environ.get("EGOMONO4D_RAY_INIT_ATTEMPTS", attempts))
     tries = attempts if address == "local" else 1
     for attempt in range(1, tries + 1):
         try:

@@ -38,19 +38,14 @@ class _DDPForward:
 
 
 def make_training_data(d, shards: list[str], labels_url: str, augment: bool | None = None):
-    """The training data (egomono4d.training.data) of the spec's `data` section over `shards` + labels."""
+    """The training data (`egomono4d.training.data.TrainingData`) of the spec's `data` section over `shards`
+    (patterns expanded) and the pseudo-labels at `labels_url`; `augment=False` for held-out clips."""
+    from egomono4d.correspondence import FlowConfig, TrackConfig
+    from egomono4d.training.data import TrainDataConfig, TrainingData
+    from egomono4d.training.sampling import SamplingConfig
     from service.shards import list_shards
 
-    urls = list_shards(list(shards))
     augment = d.augment if augment is None else augment
-    try:
-        from egomono4d.correspondence import FlowConfig, TrackConfig
-        from egomono4d.training.data import TrainDataConfig, TrainingData
-        from egomono4d.training.sampling import SamplingConfig
-    except ImportError:  # TEMPORARY until egomono4d.training.data is importable
-        from service.train._data_stub import TrainingData
-
-        return TrainingData(d.model_copy(update={"augment": augment}), urls, labels_url)
     off = {} if augment else {"p_reverse": 0.0, "p_flip": 0.0, "jitter": 0.0}
     cfg = TrainDataConfig(
         sampling=SamplingConfig(frames=d.frames, max_interval=d.max_interval, **off),
@@ -59,25 +54,15 @@ def make_training_data(d, shards: list[str], labels_url: str, augment: bool | No
         track_grid=d.track_grid,
         tracker=TrackConfig(name="flow_chain", grid_size=d.track_grid, query_frame=0),
     )  # fmt: skip
-    try:
-        return TrainingData(cfg, urls, labels_url)
-    except ImportError:  # TEMPORARY: egomono4d.training.data imports names egomono4d.io does not export yet
-        from service.train._data_stub import TrainingData as StubData
-
-        return StubData(d.model_copy(update={"augment": augment}), urls, labels_url)
+    return TrainingData(cfg, list_shards(list(shards)), labels_url)
 
 
 def iterate_batches(data, seed: int, rank: int, world: int, batch_size: int, start: int, stop: int):
     """(step, batch, skipped, wait_s) for global steps [start, stop): step s is epoch s // steps_per_epoch,
-    position s % steps_per_epoch of it; prepared ahead (`egomono4d.training.data.Prefetcher`) when available."""
-    per_epoch = data.steps_per_epoch(world, batch_size) if hasattr(data, "steps_per_epoch") else None
-    if per_epoch is None:  # the temporary stub: no epochs, no prefetch
-        for step in range(start, stop):
-            t0 = time.perf_counter()
-            batch, skipped = data.batch(seed, 0, rank, world, step, batch_size)
-            yield step, batch, skipped, time.perf_counter() - t0
-        return
+    position s % steps_per_epoch of it; prepared ahead (`egomono4d.training.data.Prefetcher`)."""
     from egomono4d.training.data import Prefetcher
+
+    per_epoch = data.steps_per_epoch(world, batch_size)
 
     step = start
     while step < stop:
@@ -155,7 +140,11 @@ def train_loop_per_worker(config: dict) -> None:
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     torch.set_num_threads(max(1, int(spec.scaling.cpus_per_worker)))
     torch.manual_seed(spec.seed)
-    device = ray.train.torch.get_device() if spec.scaling.use_gpu else torch.device("cpu")
+    device = torch.device("cpu")
+    if spec.scaling.use_gpu:
+        import ray.train.torch as ray_torch
+
+        device = ray_torch.get_device()
     m = spec.model
     bare = init_model(m.preset, m.init, m.weights, m.unidepth_config)
     freeze_for_training(bare)
@@ -184,8 +173,7 @@ def train_loop_per_worker(config: dict) -> None:
         tb_dir = Path(path) / "tensorboard" if local else Path(tempfile.mkdtemp(prefix="egomono4d-tb-"))
     sink = TrainMetricsSink(spec.name, rank, tb_dir)
     autocast = torch.bfloat16 if (m.autocast == "bf16" and device.type == "cuda") else None
-    excluded = getattr(data, "excluded", None) or dict(getattr(data, "skipped_at_start", []))
-    skipped_log: list[dict] = [{"key": k, "reason": r, "step": state["step"]} for k, r in excluded.items()]
+    skipped_log: list[dict] = [{"key": k, "reason": r, "step": state["step"]} for k, r in data.excluded.items()]
     guard = NonFiniteGuard(spec.optim.max_nonfinite_in_row, state.get("nonfinite_steps", 0))
     history: list[dict] = []  # rank 0: every step's losses of this attempt (`<run>/history/<first step>.json`)
     first_step = state["step"]
