@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Ray cluster address (default: start a local cluster; 'auto' inside a Ray job)")
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local cluster (default: all)")
     parser.add_argument("--num-gpus", type=int, default=None, help="GPUs of the local cluster")
+    parser.add_argument("--cluster-manifest", default=None, metavar="YAML",
+                        help="--dry-run: check the plan against a KubeRay RayCluster/RayJob manifest's cluster "
+                             "(head + worker groups at maxReplicas) instead of this machine")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--dashboard", action="store_true", help="start the Ray dashboard (127.0.0.1) locally")
 
@@ -51,12 +54,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.dry_run:
-        return dry_run_command(spec, address=args.address, num_cpus=args.num_cpus, num_gpus=args.num_gpus)
+        return dry_run_command(spec, address=args.address, num_cpus=args.num_cpus, num_gpus=args.num_gpus,
+                               manifest=args.cluster_manifest)
     return run_spec(spec, address=args.address, num_cpus=args.num_cpus, num_gpus=args.num_gpus,
                     progress=not args.no_progress, dashboard=args.dashboard)
 
 
-def dry_run_command(spec, *, address=None, num_cpus=None, num_gpus=None) -> int:
+def dry_run_command(spec, *, address=None, num_cpus=None, num_gpus=None, manifest=None) -> int:
     """Inputs, the plan's resource demands against the cluster (`--address`, else this machine) and
     the output's writability; an impossible plan or an unwritable output exits 2 with the numbers."""
     from jobs.spec import SpecError
@@ -68,7 +72,11 @@ def dry_run_command(spec, *, address=None, num_cpus=None, num_gpus=None) -> int:
         print(f"error: {_one_line(exc)}", file=sys.stderr)
         return 2
     print("\n".join(report.lines()))
-    if address:
+    if manifest:
+        from service.kuberay import cluster_of_manifest
+
+        cluster = cluster_of_manifest(manifest)
+    elif address:
         import ray
 
         ray.init(address=address, log_to_driver=False)

@@ -101,6 +101,9 @@ def test_killed_replica_gives_identical_outputs(ray_cluster, synthetic_shards, t
                                                                                    "max_clips_in_flight": 1}))
     summary = run_job(spec, on_event=kill_replica)
     assert killed and summary.shards_committed == 2 and summary.shards_quarantined == 0
+    # the clip is the unit of retry (old behaviour: the killed call failed its clips' shard attempt and the
+    # whole shard was recomputed at once)
+    assert summary.shard_retries == 0 and summary.clip_retries >= 1
     assert_exactly_once(tmp_path / "faulty", clips)
     a, b = open_output(str(tmp_path / "clean")), open_output(str(tmp_path / "faulty"))
     assert a.keys() == b.keys()
