@@ -620,7 +620,8 @@ class Driver:
         out = []
         states = collections.Counter(c.state for s in self.sched.open for c in (s.clips or []))
         pending_replicas = [r for r in self.replicas if r["probe"] is not None]
-        if pending_replicas and not any(_fits(f, d["replica"]) for f in free.values()):
+        running = len(self.replicas) - len(pending_replicas)
+        if pending_replicas and not running and not any(_fits(f, d["replica"]) for f in free.values()):
             out.append(f"{len(pending_replicas)} model replica(s) need {_fmt(d['replica'])} "
                        f"({replica_options(self.spec)}); alive nodes offer {', '.join(_fmt(v) for v in free.values())}")
         if states[sch.ClipState.PREPARING] and not any(_fits(f, d["prepare"]) for f in free.values()):
