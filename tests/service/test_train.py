@@ -112,7 +112,7 @@ def test_two_worker_run_writes_checkpoints_metrics_and_the_skip_log(uninterrupte
     from service.train.loop import read_history
 
     run, result = uninterrupted
-    checkpoints = sorted(p for p in run.iterdir() if p.name.startswith("checkpoint"))
+    checkpoints = sorted(p for p in run.iterdir() if p.name.startswith("checkpoint_") and p.is_dir())
     assert len(checkpoints) == 2  # keep_last
     steps = sorted(json.loads((c / "state.json").read_text())["step"] for c in checkpoints)
     assert steps == [STEPS - EVERY, STEPS]
