@@ -36,19 +36,28 @@ def _has_glob(url: str) -> bool:
     return any(c in url for c in "*?[")
 
 
-def list_shards(patterns: list[str], *, check_exists: bool = True) -> list[str]:
-    """Expand every pattern; globs are listed through fsspec. Raises `FileNotFoundError` naming a
-    pattern that matches nothing (a typo must not silently run an empty job)."""
+def list_shards(patterns: list[str], *, check_exists: bool = True, max_workers: int = 64) -> list[str]:
+    """Expand every pattern; globs are listed through fsspec; the existence of plain URLs (e.g. a
+    100k-shard brace range on an object store) is checked in parallel. Raises `FileNotFoundError`
+    naming a pattern that matches nothing (a typo must not silently run an empty job)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def expand(url: str) -> list[str]:
+        fs, path = fsspec.core.url_to_fs(url)
+        protocol = url.split("://")[0] + "://" if "://" in url else ""
+        if _has_glob(path):
+            return [protocol + p if protocol else p for p in sorted(fs.glob(path))]
+        return [url] if not check_exists or fs.exists(path) else []
+
     urls: list[str] = []
     for pattern in patterns:
-        matched: list[str] = []
-        for url in expand_braces(pattern):
-            fs, path = fsspec.core.url_to_fs(url)
-            protocol = url.split("://")[0] + "://" if "://" in url else ""
-            if _has_glob(path):
-                matched.extend(protocol + p if protocol else p for p in sorted(fs.glob(path)))
-            elif not check_exists or fs.exists(path):
-                matched.append(url)
+        candidates = expand_braces(pattern)
+        if len(candidates) > 8:
+            with ThreadPoolExecutor(max_workers=min(max_workers, len(candidates))) as pool:
+                found = list(pool.map(expand, candidates))
+        else:
+            found = [expand(u) for u in candidates]
+        matched = [u for group in found for u in group]
         if not matched:
             raise FileNotFoundError(f"inputs.shards: pattern {pattern!r} matches no file")
         urls.extend(matched)
