@@ -30,6 +30,7 @@ def provided(pattern: str, out: str, **resources) -> dict:
         "flow": {"dis_preset": "ultrafast"},
         "resolution": {"height": 96, "width": 128, "resize": "none"},
         "tracks": {"grid": 6},
+        "refine": {"enabled": False},  # runtime behaviour under test, not the refinement (cheaper finish)
         "resources": {"cpus_per_replica": 0, "max_clips_in_flight": 3, **resources},
         "retries": {"backoff_s": 0.1, "clip_attempts": 4, "max_attempts": 4},
     }

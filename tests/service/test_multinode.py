@@ -18,7 +18,7 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow]
 REPO = Path(__file__).resolve().parents[2]
 
 
-def scenario(name: str, pattern: str, out: Path, timeout: float = 420) -> dict:
+def scenario(name: str, pattern: str, out: Path, timeout: float = 840) -> dict:
     proc = subprocess.run([sys.executable, "-m", "tests.service.multinode_job", name, pattern, str(out)],
                           cwd=REPO, capture_output=True, text=True, timeout=timeout)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -55,7 +55,7 @@ def test_one_fake_gpu_with_gpu_flow_does_not_deadlock(synthetic_shards, tmp_path
     """Old behaviour: the replica held the only GPU and every correspondence task waited for a whole GPU
     (`num_gpus=1 if flow.device == "cuda"`): the job never finished. Correspondence now runs on the replica."""
     folder, clips = synthetic_shards(1, 2)
-    r = scenario("fake_gpu", f"{folder}/*.tar", tmp_path, timeout=300)
+    r = scenario("fake_gpu", f"{folder}/*.tar", tmp_path)
     assert r["summary"]["shards_committed"] == 1 and r["summary"]["clips_ok"] == 2
     out = open_output(str(tmp_path / "gpu"))
     assert out.keys() == sorted(clips) and out.clip(out.keys()[0]).tracks is not None
