@@ -49,12 +49,12 @@ class FitConfig:
     """
 
     name: Literal["fit"] = "fit"
-    steps: int = 400
+    steps: int = 300
     init: Literal["random", "checkpoint"] = "random"
     parametrization: Literal["explicit", "network"] = "explicit"
     network_preset: Literal["tiny", "vits14", "vitl14"] = "tiny"
     depth_strides: tuple[int, ...] = (32, 16, 8, 4)
-    learning_rate: float = 0.05
+    learning_rate: float = 0.01
     focal_candidates: int = 60
     focal_range: tuple[float, float] = (0.5, 2.0)
     focal_pairs: int = 2
@@ -63,9 +63,9 @@ class FitConfig:
     huber_delta_px: float = 1.0
     flow_weight: float = 1.0
     flow3d_weight: float = 0.0
-    track_weight: float = 0.0
+    track_weight: float = 100.0
     shape_weight: float = 0.0
-    patience: int = 40
+    patience: int = 60
     min_improvement: float = 1e-3
     target_residual_px: float = 0.0
     max_frames: int = 48

@@ -98,7 +98,7 @@ def test_chunked_clip_is_stitched_from_overlapping_fits(scene):
 
 
 def test_config_errors_name_the_field():
-    with pytest.raises(ValueError, match="FitConfig.steps"):
+    with pytest.raises(ValueError, match=r"FitConfig\.steps"):
         FitConfig(steps=0)
     with pytest.raises(ValueError, match="parametrization='network'"):
         FitConfig(init="checkpoint")
