@@ -15,6 +15,7 @@ from egomono4d.training.step import NonFiniteGuard, NonFiniteLossError, StepOutc
 from jobs.spec import SpecError
 from jobs.train import load_train_spec
 
+REPO_JOBS = __import__("pathlib").Path(__file__).resolve().parents[2] / "jobs"
 BASE = {"data": {"shards": ["/x/train-{000..001}.tar"], "labels": "/x/labels"}, "checkpoints": {"storage": "/x/runs"},
         "model": {"preset": "tiny", "init": "random"}}  # fmt: skip
 
@@ -172,3 +173,26 @@ def test_checkpoint_folder_round_trip_and_reconstruct_loading(tmp_path, tiny_bat
     assert report.loaded == len(net.state_dict())
     assert torch.equal(load_checkpoint(tmp_path / "ck/model").state_dict()["backbone.dino_projector.0.weight"],
                        model.state_dict()["backbone.dino_projector.0.weight"])  # fmt: skip
+
+
+@pytest.mark.parametrize("name", ["train-finetune.yaml", "train-tiny-synthetic.yaml"])
+def test_ready_train_job_files_validate(name):
+    spec = load_train_spec(REPO_JOBS / name)
+    assert spec.kind == "train" and spec.checkpoints.storage
+
+
+@pytest.mark.parametrize("name", ["pseudolabel-synthetic.yaml", "pseudolabel-unidepth.yaml"])
+def test_ready_pseudolabel_job_files_validate(name):
+    from jobs.pseudolabel import load_pseudolabel_spec
+
+    spec = load_pseudolabel_spec(REPO_JOBS / name)
+    assert spec.kind == "pseudolabel" and spec.output.url.startswith("/")
+
+
+def test_pseudolabel_spec_errors_name_the_field():
+    from jobs.pseudolabel import load_pseudolabel_spec
+
+    with pytest.raises(SpecError, match=r"prior\.weights"):
+        load_pseudolabel_spec({"inputs": {"shards": ["/a.tar"]}, "output": {"url": "/o"}, "prior": {"source": "unidepth"}})
+    with pytest.raises(SpecError, match=r"static\.quantile"):
+        load_pseudolabel_spec({"inputs": {"shards": ["/a.tar"]}, "output": {"url": "/o"}, "static": {"quantile": 1.5}})
