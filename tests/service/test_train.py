@@ -23,6 +23,29 @@ STEPS, EVERY = 4, 2
 
 
 @pytest.fixture(scope="module")
+def ray_cluster():
+    """The session's local cluster when one is up; else a local 2-CPU one for this module, whose start is
+    retried (on an overloaded machine the raylet can time out waiting for its agents)."""
+    import ray
+
+    if ray.is_initialized():
+        yield ray
+        return
+    for attempt in range(5):
+        try:
+            ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
+                     configure_logging=False, object_store_memory=1_500_000_000)  # fmt: skip
+            break
+        except Exception:
+            ray.shutdown()
+            if attempt == 4:
+                raise
+            time.sleep(5)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
 def data(tmp_path_factory, ray_cluster):
     from egomono4d.io import Clip, ClipMetadata, ClipShardWriter
     from jobs.pseudolabel import load_pseudolabel_spec
@@ -154,8 +177,9 @@ def test_killed_driver_resumes_with_the_same_command(data, uninterrupted, tmp_pa
     path.write_text(yaml.safe_dump(_spec(data, "killed-driver")))
     cmd = [sys.executable, "-m", "service.cli.main", "train", str(path), "--num-cpus", "2"]
     run = data / "runs/killed-driver"
+    env = {**os.environ, "EGOMONO4D_RAY_INIT_ATTEMPTS": "10"}
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)  # fmt: skip
+                            start_new_session=True, env=env)  # fmt: skip
     try:
         deadline = time.time() + 400
         while time.time() < deadline and not any(run.glob("checkpoint*/state.json")):
@@ -167,7 +191,7 @@ def test_killed_driver_resumes_with_the_same_command(data, uninterrupted, tmp_pa
         os.killpg(proc.pid, signal.SIGKILL)  # the driver and the local cluster it started
         proc.wait()
     assert not (run / "final").exists()
-    again = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    again = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=1200, env=env)
     assert again.returncode == 0, again.stderr[-3000:]
     state = json.loads((run / "final/state.json").read_text())
     assert state["step"] == STEPS and state["restarts"] >= 1
