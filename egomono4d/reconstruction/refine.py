@@ -37,20 +37,17 @@ __all__ = ["RefineConfig", "refine_clip"]
 
 
 class RefineConfig(BaseModel):
-    """Clip refinement (the spec's `refine:` section).
-
-    enabled:            run the refinement (False: greedy stitching only, as before)
-    solver:             pose-graph solver: "auto" (GTSAM when installed, else scipy), "gtsam", "scipy"
-    one_camera:         one camera per clip from the windows' predicted intrinsics (median)
-    track_edges:        add pose-graph edges from static 2D tracks (needs tracks)
-    max_edge_gap:       track edges join windows at most this many windows apart
-    min_track_points:   tracks needed for a track edge
-    huber:              Huber threshold on each edge's whitened error (sigmas)
-    max_iterations:     solver iterations
-    bundle_adjustment:  "auto" (on for clips of ≥ ba_min_frames frames), "on", "off"
-    ba_min_frames:      clip length from which "auto" runs bundle adjustment
-    ba_max_tracks:      tracks used by bundle adjustment (the longest-lived static ones)
-    ba_min_track_frames: a track must be visible in at least this many frames to enter bundle adjustment
+    """Clip refinement after stitching (`egomono4d.reconstruction.refine_clip`). `enabled: false` keeps the
+    greedy stitching. `solver`: pose-graph solver, `auto` = GTSAM when installed, else scipy (the one that ran is
+    recorded in `clips.refine_json`). `one_camera`: one camera per clip (median of the windows' predicted
+    intrinsics). `track_edges`: pose-graph edges from static 2D tracks between windows up to `max_edge_gap`
+    windows apart that share at least `min_track_points` tracks; where they tie two neighbours, that pair's
+    overlap edge (which carries the earlier window's predicted poses) gets its sigmas times
+    `overlap_sigma_factor`. `track_poses`: after the graph, re-solve each frame's pose from the static
+    tracks anchored at the windows' first frames (`track_poses.py`). `huber`: Huber threshold on each edge's
+    whitened error (sigmas); `max_iterations`: solver iterations. `bundle_adjustment`: `on`, `off`, or `auto`
+    (clips of at least `ba_min_frames` frames) over at most `ba_max_tracks` static tracks seen in at least
+    `ba_min_track_frames` frames (off by default: it did not improve the synthetic benchmark).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -63,6 +60,8 @@ class RefineConfig(BaseModel):
     max_edge_gap: int = Field(default=8, ge=1, le=1024)
     min_track_points: int = Field(default=16, ge=3)
     huber: float = Field(default=3.0, gt=0.0)
+    overlap_sigma_factor: float = Field(default=10.0, ge=1.0)
+    track_poses: bool = True
     max_iterations: int = Field(default=50, ge=1, le=10_000)
     bundle_adjustment: Literal["auto", "on", "off"] = "off"
     ba_min_frames: int = Field(default=100, ge=2)
@@ -124,6 +123,12 @@ def refine_clip(
             min_points=config.min_track_points, fixed_scale=stitch.fixed_scale,
         )
         report.num_track_edges = len(more)
+        # an overlap edge carries the earlier window's predicted pose of its last frames; where static
+        # tracks tie the two windows' first frames directly, the overlap edge becomes the weaker one
+        tied = {(e.i, e.j) for e in more}
+        for e in edges:
+            if (e.i, e.j) in tied:
+                e.sigma = e.sigma * config.overlap_sigma_factor
         edges += more
     report.num_edges = len(edges)
     result = solve_pose_graph(
@@ -139,6 +144,12 @@ def refine_clip(
     report.cost_before, report.cost_after = result.cost_before, result.cost_after
 
     recon = stitch_windows(outputs, windows, config=stitch, num_frames=total, sims=torch.from_numpy(result.sims))
+    if tracks is not None and config.track_poses and len(windows) > 1:
+        from .track_poses import track_anchored_poses
+
+        recon, report.track_posed_frames = track_anchored_poses(
+            recon, windows, positions, visible, min_points=config.min_track_points
+        )
     ba_on = config.bundle_adjustment == "on" or (config.bundle_adjustment == "auto" and total >= config.ba_min_frames)
     if ba_on and tracks is not None:
         from .bundle_adjustment import bundle_adjust

@@ -65,6 +65,7 @@ class RefineReport:
     intrinsics_spread:    max over windows of |window focal / clip focal − 1| (0: one camera anyway)
     one_camera:           the windows were re-expressed with one clip camera
     fixed_scale:          metric windows, scale 1 by construction (SE(3) graph)
+    track_posed_frames:   frames whose pose was re-solved from track anchors (track_poses.py)
     bundle_adjustment:    bundle adjustment ran; ba_* its figures (see bundle_adjustment.py)
     seconds:              wall time of the refinement
     """
@@ -81,6 +82,7 @@ class RefineReport:
     intrinsics_spread: float = 0.0
     one_camera: bool = False
     fixed_scale: bool = False
+    track_posed_frames: int = 0
     bundle_adjustment: bool = False
     ba_tracks: int = 0
     ba_observations: int = 0
