@@ -1,0 +1,147 @@
+"""Metrics export: a small job on a live head with metrics export on; the node's Prometheus endpoint,
+scraped over HTTP, carries every metric the runtime declares under the name docs/operations.md gives,
+and every panel of deploy/grafana/egomono4d.json queries an exported (or declared training) metric."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[3]
+_NAME = re.compile(r"\bray_egomono4d_[a-z0-9_]+")
+
+
+def prometheus_names(name: str, kind: str) -> set[str]:
+    """What Prometheus sees for a `ray.util.metrics` metric (Ray 2.60: OpenTelemetry, unit "1"):
+    `ray_` + name + `_1`; counters end in `_total` (a trailing `_total` of the name moves after the
+    `_1`); histograms are `_1_bucket`, `_1_sum`, `_1_count`."""
+    if kind == "counter":
+        base = name[: -len("_total")] if name.endswith("_total") else name
+        return {f"ray_{base}_1_total"}
+    if kind == "histogram":
+        return {f"ray_{name}_1_{part}" for part in ("bucket", "sum", "count")}
+    return {f"ray_{name}_1"}
+
+
+def _declared(module) -> list[tuple[str, str]]:
+    out = []
+    for m in module.DECLARED_METRICS:
+        name, kind = (m.name, m.kind) if hasattr(m, "name") else (m[0], m[1])
+        out.append((name, kind))
+    return out
+
+
+def _scrape(url: str) -> tuple[set[str], str]:
+    body = urllib.request.urlopen(url, timeout=10).read().decode()
+    names = {re.split(r"[{ ]", line, maxsplit=1)[0] for line in body.splitlines() if line and not line.startswith("#")}
+    return names, body
+
+
+def test_prometheus_names_rule():
+    assert prometheus_names("egomono4d_clips_total", "counter") == {"ray_egomono4d_clips_1_total"}
+    assert prometheus_names("egomono4d_pseudolabel_clips", "counter") == {"ray_egomono4d_pseudolabel_clips_1_total"}
+    assert prometheus_names("egomono4d_queue_depth", "gauge") == {"ray_egomono4d_queue_depth_1"}
+    assert "ray_egomono4d_stage_latency_s_1_bucket" in prometheus_names("egomono4d_stage_latency_s", "histogram")
+
+
+def test_declared_metrics_exported_and_dashboard_panels_name_them(live_head, synthetic_shards, tmp_path):
+    import egomono4d.training.metrics as training_metrics
+    import service.runtime.metrics as runtime_metrics
+
+    runtime = _declared(runtime_metrics)
+    assert {n for n, _ in runtime} >= {"egomono4d_frames_total", "egomono4d_clips_total", "egomono4d_shards_total",
+                                        "egomono4d_frames_per_second", "egomono4d_queue_depth",
+                                        "egomono4d_stage_latency_s", "egomono4d_replica_busy_fraction"}  # fmt: skip
+    expected = set().union(*(prometheus_names(n, k) for n, k in runtime))
+
+    folder, _ = synthetic_shards(2, 2)
+    shards = tmp_path / "shards"
+    shards.mkdir()
+    for tar in sorted(folder.glob("*.tar")):
+        shutil.copy(tar, shards / tar.name)
+    (shards / "zz-not-a-tar.tar").write_bytes(b"not a tar" * 64)  # quarantined: the shards{quarantined} series
+    spec = {
+        "inputs": {"shards": [f"{shards}/*.tar"]}, "output": {"url": str(tmp_path / "out")},
+        "model": {"name": "stand_in", "stand_in_latency_s": 0.5, "batch_windows": 2},
+        "resolution": {"height": 96, "width": 128, "resize": "none"},
+        "flow": {"dis_preset": "ultrafast"}, "tracks": {"grid": 4},
+        "resources": {"cpus_per_replica": 0, "max_clips_in_flight": 2},
+        "retries": {"max_attempts": 3},
+    }  # fmt: skip
+    (tmp_path / "job.yaml").write_text(yaml.safe_dump(spec))
+    driver = subprocess.Popen(
+        [sys.executable, "-m", "tests.service.cli.metrics_driver", str(tmp_path / "job.yaml"), live_head.gcs_address],
+        cwd=REPO, env=live_head.env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    # Scrape all along: a gauge is exported while its process keeps reporting it (Ray drops a gauge
+    # ~2 report intervals after its last report, e.g. a replica's once the job has ended).
+    names: set[str] = set()
+    stop = threading.Event()
+
+    def scrape_all_along():
+        while not stop.is_set():
+            try:
+                names.update(_scrape(live_head.metrics_url)[0])
+            except OSError:
+                pass
+            stop.wait(0.5)
+
+    scraper = threading.Thread(target=scrape_all_along, daemon=True)
+    scraper.start()
+    try:
+        line = driver.stdout.readline()
+        assert line, f"driver ended without a summary: {driver.stderr.read()[-3000:]}"
+        summary = json.loads(line)
+        assert summary["committed"] == 2 and summary["quarantined"] == 1 and summary["retries"] >= 1, summary
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not expected <= names:
+            time.sleep(1)
+        stop.set()
+        scraper.join(timeout=15)
+        body = _scrape(live_head.metrics_url)[1]
+        assert expected <= names, f"not exported: {sorted(expected - names)}; egomono4d ones seen: " + str(
+            sorted(n for n in names if "egomono4d" in n))
+        training = set().union(*(prometheus_names(n, k) for n, k in _declared(training_metrics)))
+        undeclared = {n for n in names if n.startswith("ray_egomono4d_")} - expected - training
+        assert not undeclared, f"exported but declared nowhere: {sorted(undeclared)}"
+        # values, read from the scrape (independent of the job's own summary): 4 clips ok, 2 + 1 shards
+        clips_ok = sum(float(v) for v in re.findall(r'^ray_egomono4d_clips_1_total\{[^}]*status="ok"[^}]*\} (\S+)$',
+                                                     body, re.M))  # fmt: skip
+        assert clips_ok == 4
+        assert re.search(r'^ray_egomono4d_shards_1_total\{[^}]*status="quarantined"[^}]*\} 1(\.0)?$', body, re.M)
+    finally:
+        stop.set()
+        driver.stdin.close()
+        try:
+            driver.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            driver.kill()
+            driver.wait(timeout=10)
+
+    # docs give every exported runtime name exactly
+    docs = (REPO / "docs" / "operations.md").read_text()
+    for name in sorted(expected):
+        shown = name if not name.endswith(("_sum", "_count")) else name.rsplit("_", 1)[0] + "_bucket"
+        assert f"`{shown}`" in docs, f"docs/operations.md does not name {shown}"
+    # every dashboard panel queries something exported here or a declared training metric
+    dashboard = json.loads((REPO / "deploy" / "grafana" / "egomono4d.json").read_text())
+    panels = [p for p in dashboard["panels"] if p["type"] != "row"]
+    assert len(panels) >= 10
+    for panel in panels:
+        queried = {n for t in panel["targets"] for n in _NAME.findall(t["expr"])}
+        assert queried, panel["title"]
+        unknown = queried - names - training
+        assert not unknown, f"panel {panel['title']!r} queries {sorted(unknown)}: neither exported nor declared"
+    panel_names = {n for p in panels for t in p["targets"] for n in _NAME.findall(t["expr"])}
+    assert {f"ray_{n}_1" for n in ("egomono4d_frames_per_second", "egomono4d_queue_depth",
+                                   "egomono4d_replica_busy_fraction")} <= panel_names  # fmt: skip
+    assert {"ray_egomono4d_train_loss_1", "ray_egomono4d_train_samples_per_s_1"} <= panel_names
