@@ -1,5 +1,7 @@
 """`egomono4d bench train`: proof that training trains, on synthetic shards (prints figures, asserts nothing).
 
+Every job runs in this process on one Ray cluster (`--address`, or a local 2-CPU one).
+
 1. Synthetic shards (egomono4d.synthetic): `--train-clips` training clips, `--val-clips` held-out clips (other
    seeds, never trained on). Each clip's `{key}.depth.npy` is the renderer's exact depth degraded like a
    monocular prior (`egomono4d.pseudolabel.degrade_depth`: per-frame scale exp(N(0, 0.15²)) and a smooth
@@ -18,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -45,11 +45,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run(cmd: list[str], log) -> None:
-    log("  $ " + " ".join(cmd))
+    """One `egomono4d ...` command, in this process (they share the bench's Ray cluster)."""
+    from service.cli.main import main
+
+    log("  $ egomono4d " + " ".join(cmd))
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}")
+    rc = main(list(cmd))
+    if rc != 0:
+        raise RuntimeError(f"egomono4d {' '.join(cmd)} failed (exit code {rc})")
     log(f"    done in {time.perf_counter() - t0:.0f} s")
 
 
@@ -88,8 +91,8 @@ def run_bench(args: argparse.Namespace, log=print) -> dict:
 
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
-    exe = [sys.executable, "-m", "service.cli.main"]
-    where = ["--address", args.address] if args.address else ["--num-cpus", "2"]
+    exe: list[str] = []
+    where: list[str] = []
     h, w, T = args.height, args.width, args.frames
     figures: dict = {"config": vars(args).copy()}
     # 1. shards
@@ -210,7 +213,16 @@ def print_figures(fig: dict, log=print) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    fig = run_bench(args)
+    from service.train.cluster import init_ray
+
+    started = init_ray(args.address, 2, attempts=10)  # one cluster for every job of the bench
+    try:
+        fig = run_bench(args)
+    finally:
+        if started:
+            import ray
+
+            ray.shutdown()
     print_figures(fig)
     out = Path(args.workdir) / "figures.json"
     out.write_text(json.dumps(fig, indent=1, default=str))
