@@ -28,6 +28,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("view",): ("service.cli.cmd_view", "4D view of one clip of an output"),
     ("export",): ("service.cli.cmd_export", "export outputs as COLMAP, PLY, TUM or depth PNGs"),
     ("bench", "correspondence"): ("egomono4d.correspondence.bench", "flow/track/mask accuracy and speed"),
+    ("bench", "consistency"): ("egomono4d.reconstruction.bench", "long clips: drift before/after refinement, track coverage"),
     ("bench", "fit"): ("egomono4d.fitting.bench", "per-clip fitting vs ground truth: ATE, AbsRel, focal, ADE, time"),
     ("bench", "metrics"): ("egomono4d.metrics.bench", "time the paper's metrics on a synthetic sequence"),
     ("bench", "model"): ("egomono4d.model.bench", "forward_window speed and memory"),

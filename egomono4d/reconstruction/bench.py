@@ -1,0 +1,176 @@
+"""`egomono4d bench consistency`: long synthetic clips, greedy stitching vs `refine_clip` (prints, asserts nothing).
+
+For each clip length T (default 24 and 400 frames, the project's renderer at 144×192: the head moves back
+and forth, so views are revisited) two modes are reconstructed with windows of 4 frames overlapping by 1:
+  * provided: `ProvidedDepthPredictor` on the clip's own metric depth + K + DIS flow (RGB-D mode);
+    "before" = the old stitching (Umeyama per window: a scale per window), "after" = refine_clip with
+    fixed_scale (SE(3) graph, scale 1);
+  * simulated model: ground-truth windows with a random scale per window (±20 %) and pose noise that
+    accumulates inside each window (0.5° and 4 mm per frame; `egomono4d.reconstruction.simulate`);
+    "before" = greedy stitching, "after" = refine_clip.
+Tracks: flow-chain tracks on the DIS flow, grid 35, seeded every 8 frames. Figures: ATE / extent (RMSE of
+camera positions after a Sim(3) fit, `egomono4d.metrics.camera_metrics`), RPE (translation, mm, and
+rotation, degrees, per frame), scale drift end-to-start |log(scale of the last window / true)|, the
+trajectory's scale error |log s| of the Sim(3) fit (the issue's "6.6 % too large") and the
+share of the injected drift removed (1 − ATE_after / ATE_before); seconds of refinement per 100 frames.
+Track coverage at the last frame: the share of its textured static pixels (|∇I| > 8 grey levels, not
+moving) within 8 px of a visible track, with one query frame and with seeding.
+The cost ratio: refinement seconds per window vs one network forward of a window (vitl14 at 288×384 on
+this CPU, random weights), with `--model-preset`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+__all__ = ["add_arguments", "run", "run_bench"]
+
+
+def _coverage(tracks, clip, radius: float = 8.0) -> float:
+    import cv2
+
+    last = clip.frames[-1]
+    gray = cv2.cvtColor(last, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    grad = np.hypot(cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3) / 8)
+    target = (grad > 8.0) & ~clip.dynamic_mask[-1]
+    live = tracks.positions[-1][tracks.visible[-1]]
+    if not target.any():
+        return float("nan")
+    if live.size == 0:
+        return 0.0
+    hit = np.zeros(target.shape, np.uint8)
+    for x, y in live:
+        cv2.circle(hit, (int(x), int(y)), int(radius), 1, -1)
+    return float((hit.astype(bool) & target).sum() / target.sum())
+
+
+def _metrics(clip, extrinsics, true_last_scale: float | None, recon) -> dict[str, float]:
+    from egomono4d.metrics import camera_metrics
+
+    gt = torch.from_numpy(clip.extrinsics).double()
+    m = camera_metrics(gt[:1] @ torch.as_tensor(extrinsics).double(), gt)
+    align_scale = float(np.cbrt(np.linalg.det(np.asarray(m.alignment, np.float64)[:3, :3])))
+    out = {"ate_over_extent": m.ate_rmse_mm / 1000.0 / clip.scene_extent, "rpe_mm": float(m.rpe_trans_rmse_mm),
+           "rpe_deg": float(m.rpe_rot_rmse_deg), "trajectory_scale_error": abs(float(np.log(align_scale)))}
+    if true_last_scale is not None:
+        out["scale_drift"] = abs(float(np.log(recon.windows[-1].scale * true_last_scale)))
+    return out
+
+
+def _model_forward_seconds(preset: str, height: int, width: int) -> float:
+    from egomono4d.model import build_model
+
+    model = build_model(preset)
+    videos = torch.rand(1, 4, 3, height, width)
+    flows = torch.zeros(1, 3, height, width, 2)
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        model.forward_window(videos, flows, flows)
+        return time.perf_counter() - t0
+
+
+def run_bench(args: argparse.Namespace) -> dict[str, object]:
+    from egomono4d.correspondence import DISFlowProvider, FlowConfig, TrackConfig, get_track_provider
+    from egomono4d.geometry import plan_windows
+    from egomono4d.reconstruction import (
+        ProvidedDepthPredictor,
+        RefineConfig,
+        StitchConfig,
+        make_windows,
+        predict_windows,
+        refine_clip,
+        stitch_windows,
+    )
+    from egomono4d.reconstruction.simulate import simulated_windows
+    from egomono4d.synthetic import SceneConfig, render_clip
+
+    torch.set_num_threads(args.threads)
+    rows = []
+    for num_frames in args.frames:
+        t0 = time.perf_counter()
+        clip = render_clip(SceneConfig(num_frames=num_frames, height=args.height, width=args.width), seed=args.seed)
+        flows = DISFlowProvider(FlowConfig(name="dis")).compute(clip.frames)
+        single = get_track_provider(TrackConfig(grid_size=35)).track(clip.frames, flows=flows)
+        tracks = get_track_provider(TrackConfig(grid_size=35, seed_every=8)).track(clip.frames, flows=flows)
+        print(f"T={num_frames}: rendered + flow + tracks in {time.perf_counter() - t0:.1f}s "
+              f"({tracks.num_tracks} tracks, {single.num_tracks} without seeding)", flush=True)
+        plan = plan_windows(num_frames, 4, 1)
+        row: dict[str, object] = {"frames": num_frames, "windows": len(plan),
+                                  "coverage_single": _coverage(single, clip), "coverage_seeded": _coverage(tracks, clip)}
+        # provided depth (RGB-D)
+        extras = ProvidedDepthPredictor.clip_extras(clip.depth, clip.intrinsics, flows.backward_valid.astype(np.float32))
+        batch = make_windows(clip.frames, flows.forward, flows.backward, window=4, overlap=1, extras=extras)
+        outs = predict_windows(ProvidedDepthPredictor(), batch)
+        before = stitch_windows(outs, plan, config=StitchConfig(fixed_scale=False))
+        t1 = time.perf_counter()
+        after = refine_clip(outs, plan, tracks=tracks, config=RefineConfig(), stitch=StitchConfig(fixed_scale=True))
+        seconds = time.perf_counter() - t1
+        row["provided_before"] = _metrics(clip, before.extrinsics, None, before)
+        row["provided_before"]["scale_drift"] = abs(float(np.log(before.windows[-1].scale)))
+        row["provided_after"] = _metrics(clip, after.extrinsics, None, after)
+        row["provided_after"]["scale_drift"] = abs(float(np.log(after.windows[-1].scale)))
+        row["provided_refine_s_per_100"] = seconds / num_frames * 100
+        row["provided_report"] = after.refinement.to_dict()
+        # simulated model mode
+        sim, scales = simulated_windows(clip.depth, clip.intrinsics, clip.extrinsics, plan, scale_jitter=0.2,
+                                        rotation_noise_deg=0.5, translation_noise=0.004, dynamic=clip.dynamic_mask,
+                                        seed=args.seed)
+        greedy = stitch_windows(sim, plan)
+        t1 = time.perf_counter()
+        refined = refine_clip(sim, plan, tracks=tracks)
+        seconds = time.perf_counter() - t1
+        ratio = scales[-1] / scales[0]
+        row["simulated_before"] = _metrics(clip, greedy.extrinsics, ratio, greedy)
+        row["simulated_after"] = _metrics(clip, refined.extrinsics, ratio, refined)
+        row["simulated_removed"] = 1 - row["simulated_after"]["ate_over_extent"] / row["simulated_before"]["ate_over_extent"]
+        row["simulated_refine_s_per_100"] = seconds / num_frames * 100
+        row["simulated_refine_s_per_window"] = seconds / len(plan)
+        row["simulated_report"] = refined.refinement.to_dict()
+        rows.append(row)
+        _print_row(row)
+    result: dict[str, object] = {"rows": rows}
+    if args.model_preset != "none":
+        forward = _model_forward_seconds(args.model_preset, 288, 384)
+        result["model_forward_s_per_window"] = forward
+        print(f"network forward ({args.model_preset}, 288x384, 4 frames, {args.threads} threads): {forward:.2f} s/window")
+        for row in rows:
+            # refinement cost per window at 288x384 ≈ measured per window (its cost is per window and per track,
+            # not per pixel, except the stitching passes) — stated, not extrapolated further
+            print(f"  T={row['frames']}: refinement / inference = {row['simulated_refine_s_per_window'] / forward:.3f} "
+                  f"(refinement at {args.height}x{args.width})")
+    return result
+
+
+def _print_row(row: dict) -> None:
+    print(f"\n== T = {row['frames']} frames ({row['windows']} windows) ==")
+    print(f"{'mode':<22}{'ATE/extent':>12}{'RPE mm':>9}{'RPE deg':>9}{'scale drift':>13}{'traj. scale err':>17}")
+    for name in ("provided_before", "provided_after", "simulated_before", "simulated_after"):
+        m = row[name]
+        print(f"{name:<22}{m['ate_over_extent']:>12.2e}{m['rpe_mm']:>9.2f}{m['rpe_deg']:>9.3f}{m.get('scale_drift', float('nan')):>13.2e}"
+              f"{m['trajectory_scale_error']:>17.2e}")
+    print(f"simulated drift removed: {100 * row['simulated_removed']:.1f} %")
+    print(f"refine s / 100 frames: provided {row['provided_refine_s_per_100']:.1f}, simulated "
+          f"{row['simulated_refine_s_per_100']:.1f}")
+    rp = row["simulated_report"]
+    print(f"edges {rp['num_edges']} (overlap {rp['num_overlap_edges']}, track {rp['num_track_edges']}), tracks "
+          f"{rp['num_tracks']}, solver {rp['solver']}, residual {rp['residual_before']:.2e} -> {rp['residual_after']:.2e}")
+    print(f"track coverage at the last frame: single query {row['coverage_single']:.3f}, seeded {row['coverage_seeded']:.3f}",
+          flush=True)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--frames", type=int, nargs="+", default=[24, 400], help="clip lengths")
+    parser.add_argument("--height", type=int, default=144)
+    parser.add_argument("--width", type=int, default=192)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--model-preset", default="vitl14", help="network for the cost ratio (none: skip)")
+
+
+def run(args: argparse.Namespace) -> int:
+    run_bench(args)
+    return 0
