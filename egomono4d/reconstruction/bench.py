@@ -62,6 +62,7 @@ def _metrics(clip, extrinsics, true_last_scale: float | None, recon) -> dict[str
 
 
 def _model_forward_seconds(preset: str, height: int, width: int) -> float:
+    """Wall seconds of one forward_window of a 4-frame window (random weights)."""
     from egomono4d.model import build_model
 
     model = build_model(preset)
@@ -106,9 +107,10 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
         batch = make_windows(clip.frames, flows.forward, flows.backward, window=4, overlap=1, extras=extras)
         outs = predict_windows(ProvidedDepthPredictor(), batch)
         before = stitch_windows(outs, plan, config=StitchConfig(fixed_scale=False))
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         after = refine_clip(outs, plan, tracks=tracks, config=RefineConfig(), stitch=StitchConfig(fixed_scale=True))
-        seconds = time.perf_counter() - t1
+        seconds, cpu = time.perf_counter() - t1, time.process_time() - c1
+        row["provided_refine_cpu_s_per_100"] = cpu / num_frames * 100
         row["provided_before"] = _metrics(clip, before.extrinsics, None, before)
         row["provided_before"]["scale_drift"] = abs(float(np.log(before.windows[-1].scale)))
         row["provided_after"] = _metrics(clip, after.extrinsics, None, after)
@@ -120,9 +122,11 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
                                         rotation_noise_deg=0.5, translation_noise=0.004, dynamic=clip.dynamic_mask,
                                         seed=args.seed)
         greedy = stitch_windows(sim, plan)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         refined = refine_clip(sim, plan, tracks=tracks)
-        seconds = time.perf_counter() - t1
+        seconds, cpu = time.perf_counter() - t1, time.process_time() - c1
+        row["simulated_refine_cpu_s_per_100"] = cpu / num_frames * 100
+        row["simulated_refine_cpu_s_per_window"] = cpu / len(plan)
         ratio = scales[-1] / scales[0]
         row["simulated_before"] = _metrics(clip, greedy.extrinsics, ratio, greedy)
         row["simulated_after"] = _metrics(clip, refined.extrinsics, ratio, refined)
@@ -140,7 +144,8 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
         for row in rows:
             # refinement cost per window at 288x384 ≈ measured per window (its cost is per window and per track,
             # not per pixel, except the stitching passes) — stated, not extrapolated further
-            print(f"  T={row['frames']}: refinement / inference = {row['simulated_refine_s_per_window'] / forward:.3f} "
+            print(f"  T={row['frames']}: refinement / inference = {row['simulated_refine_s_per_window'] / forward:.3f} (wall), "
+                  f"{row['simulated_refine_cpu_s_per_window'] / forward:.3f} (refinement CPU / forward wall) "
                   f"(refinement at {args.height}x{args.width})")
     return result
 
@@ -153,8 +158,9 @@ def _print_row(row: dict) -> None:
         print(f"{name:<22}{m['ate_over_extent']:>12.2e}{m['rpe_mm']:>9.2f}{m['rpe_deg']:>9.3f}{m.get('scale_drift', float('nan')):>13.2e}"
               f"{m['trajectory_scale_error']:>17.2e}")
     print(f"simulated drift removed: {100 * row['simulated_removed']:.1f} %")
-    print(f"refine s / 100 frames: provided {row['provided_refine_s_per_100']:.1f}, simulated "
-          f"{row['simulated_refine_s_per_100']:.1f}")
+    print(f"refine s / 100 frames (wall | process CPU): provided {row['provided_refine_s_per_100']:.1f} | "
+          f"{row['provided_refine_cpu_s_per_100']:.1f}, simulated {row['simulated_refine_s_per_100']:.1f} | "
+          f"{row['simulated_refine_cpu_s_per_100']:.1f}")
     rp = row["simulated_report"]
     print(f"edges {rp['num_edges']} (overlap {rp['num_overlap_edges']}, track {rp['num_track_edges']}), tracks "
           f"{rp['num_tracks']}, solver {rp['solver']}, residual {rp['residual_before']:.2e} -> {rp['residual_after']:.2e}")

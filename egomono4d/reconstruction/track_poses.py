@@ -13,6 +13,7 @@ points of re-posed frames are recomputed from their depth.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -47,7 +48,6 @@ def track_anchored_poses(
     k = recon.intrinsics_normalized.to(torch.float64)
     cam = unproject(depth, k, normalized=True)  # (T, H, W, 3) camera space, stitched (scaled) depth
     poses = recon.extrinsics.to(torch.float64).clone()
-    n = visible.shape[1]
     anchors = []
     for (start, _), placed in zip(windows, recon.windows):
         # window k's first camera in the world is the rigid part of its Sim(3) (the stitched pose of an
@@ -58,8 +58,10 @@ def track_anchored_poses(
         points, ok = _sample(cam[start], recon.flying[start], positions[start], visible[start])
         world = transform_points(first, points)
         anchors.append(torch.where(ok[:, None], world, torch.full_like(world, float("nan"))))
-    anchor = torch.from_numpy(np.nanmedian(torch.stack(anchors).numpy(), axis=0)) if anchors else None
-    has_anchor = torch.isfinite(anchor).all(-1) if anchor is not None else torch.zeros(n, dtype=torch.bool)
+    with warnings.catch_warnings():  # tracks no window start sees: all-NaN columns, NaN anchors (unused)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        anchor = torch.from_numpy(np.nanmedian(torch.stack(anchors).numpy(), axis=0))
+    has_anchor = torch.isfinite(anchor).all(-1)
     moved = 0
     for f in range(1, t):
         points, ok = _sample(cam[f], recon.flying[f], positions[f], visible[f])

@@ -1,0 +1,81 @@
+"""The service's finish stage runs the refinement (spec `refine:`), records it in `clips.refine_json`, and
+keeps metric scale 1 with provided depth; `tracks.method: klt` and later-seeded tracks reach `tracks3d`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from egomono4d.io import ClipShardWriter
+from egomono4d.io.outputs import clips_batch, tracks_batch
+from egomono4d.io.shard_codec import list_shard
+from jobs.spec import load_spec
+from service import stages
+from service.predictors import get_predictor
+from tests.service.conftest import as_clip, render
+
+pytest.importorskip("gtsam")
+T_CLIP = 13
+
+
+def _spec(url: str, out: str, **over) -> object:
+    spec = {
+        "inputs": {"shards": [url]},
+        "output": {"url": out},
+        "depth": {"source": "provided"},
+        "intrinsics": {"source": "supplied"},
+        "resolution": {"height": 96, "width": 128, "resize": "none"},
+        "tracks": {"grid": 10, "seed_every": 4},
+    }
+    spec.update(over)
+    return load_spec(spec)
+
+
+def _run(spec, url):
+    prepared = [stages.correspond_stage(spec, stages.decode_stage(spec, "s0", url, ref)) for ref in list_shard(url)]
+    predictor = get_predictor(spec)
+    windows = stages.infer_clips(predictor, prepared, spec.model.batch_windows)
+    return [stages.finish_stage(spec, "hash", p, w) for p, w in zip(prepared, windows)]
+
+
+@pytest.fixture(scope="module")
+def shard(tmp_path_factory):
+    syn = render(seed=5, T=T_CLIP)
+    url = str(tmp_path_factory.mktemp("refine") / "shard-000000.tar")
+    with ClipShardWriter(url, frame_format="png") as w:
+        w.write(as_clip("c", syn))
+    return url, syn
+
+
+@pytest.mark.parametrize("method", ["flow_chain", "klt"])
+def test_finish_stage_refines_and_records(shard, tmp_path, method):
+    from egomono4d.metrics.camera import camera_metrics
+
+    url, syn = shard
+    spec = _spec(url, str(tmp_path), tracks={"grid": 10, "seed_every": 4, "method": method})
+    (result, row), = _run(spec, url)
+    report = json.loads(row["refine_json"])
+    assert report["solver"] == "gtsam" and report["fixed_scale"] and report["num_edges"] >= 4
+    # metric depth: no per-window scale, depth exactly the clip's (float32 of it)
+    scales = [np.cbrt(np.linalg.det(np.asarray(m).reshape(4, 4)[:3, :3])) for m in row["window_sim3"]]
+    np.testing.assert_allclose(scales, 1.0, atol=1e-9)
+    np.testing.assert_allclose(result.depths, syn.depth, rtol=1e-6)
+    cm = camera_metrics(result.extrinsics, syn.extrinsics.astype(np.float64))
+    assert cm.ate_rmse_mm / 1000.0 < 1e-3 * syn.scene_extent
+    # later-seeded tracks reach the tracks3d table with their start frame
+    batch = tracks_batch(result)
+    starts = np.asarray(batch.column("start_frame").to_pylist())
+    assert (starts > 0).any() and (starts == np.asarray(batch.column("query_frame").to_pylist())).mean() > 0.9
+    assert clips_batch([row]).column("refine_json").to_pylist()[0] == row["refine_json"]
+
+
+def test_refine_disabled_keeps_stitching(shard, tmp_path):
+    url, _ = shard
+    (_, row), = _run(_spec(url, str(tmp_path), refine={"enabled": False}), url)
+    assert row["refine_json"] is None
+    scales = [np.cbrt(np.linalg.det(np.asarray(m).reshape(4, 4)[:3, :3])) for m in row["window_sim3"]]
+    np.testing.assert_allclose(scales, 1.0, atol=1e-9)  # provided depth: rigid stitching even without refinement
+    with pytest.raises(Exception, match=r"refine\.solver"):
+        _spec(url, str(tmp_path), refine={"solver": "ceres"})
