@@ -132,8 +132,8 @@ class FitClipPredictor:
             checkpoint_hash=self.checkpoint_hash,
             infer_s=time.perf_counter() - started,
             intrinsics_source=out.intrinsics_source,
+            row_extra={"fit_json": json.dumps(summary)},
         )
-        compact.row_extra = {"fit_json": json.dumps(summary)}
         return compact
 
     def forward_window(self, videos: torch.Tensor, flows_forward, flows_backward, **extras):

@@ -225,7 +225,9 @@ def fit_window(
         relative = make_transform(rotation, translation)
         loss = loss * config.flow_weight
         if extra_terms is not None:
-            loss = loss + extra_terms(param, K, chain_relative_poses(relative))
+            # the 3D terms shape depth and poses; they would also pull the focal towards a degenerate
+            # (very wide) camera, so the focal is learnt from the 2D flow loss only
+            loss = loss + extra_terms(param, K.detach(), chain_relative_poses(relative))
         per_pair = ((err_f * fv_s).sum(-1) + (err_b * bv_s).sum(-1)) / (fv_s.sum(-1) + bv_s.sum(-1)).clamp_min(1.0)
         return {"loss": loss, "residual": residual, "K": K, "relative": relative, "per_pair": per_pair}
 

@@ -49,6 +49,8 @@ def test_fit_job_end_to_end(ray_cluster, tmp_path):
     rows = {r["clip_key"]: r for r in out.table("clips").to_pylist()}
     assert rows["textured"]["status"] == "ok" and rows["textured"]["depth_source"] == "fit"
     assert rows["grey"]["status"] != "ok" and "no texture" in rows["grey"]["error"]
+    fit = json.loads(rows["textured"]["fit_json"])  # residuals in the clips table
+    assert np.isfinite(fit["residual_px"]) and fit["steps"] >= 1 and rows["grey"]["fit_json"] is None
     result = out.clip("textured")
     assert result.depths.shape == (T, H, W) and np.isfinite(result.depths).all() and (result.depths > 0).all()
     assert np.isfinite(result.extrinsics).all()
@@ -88,4 +90,5 @@ def test_fit_stages_without_ray(tmp_path):
     textured = next(p for p in prepared if p.key == "textured")
     result, row = stages.finish_stage(spec, "hash", textured, outputs["textured"])
     assert row["status"] == "ok" and row["depth_source"] == "fit" and row["model"] == "fit"
+    assert json.loads(row["fit_json"]) == fit  # the fit's figures reach the clips row
     assert np.isfinite(result.depths).all() and (result.depths > 0).all()
