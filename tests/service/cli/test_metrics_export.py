@@ -107,17 +107,24 @@ def test_declared_metrics_exported_and_dashboard_panels_name_them(live_head, syn
             time.sleep(1)
         stop.set()
         scraper.join(timeout=15)
-        body = _scrape(live_head.metrics_url)[1]
         assert expected <= names, f"not exported: {sorted(expected - names)}; egomono4d ones seen: " + str(
             sorted(n for n in names if "egomono4d" in n))
         training = set().union(*(prometheus_names(n, k) for n, k in _declared(training_metrics)))
         undeclared = {n for n in names if n.startswith("ray_egomono4d_")} - expected - training
         assert not undeclared, f"exported but declared nowhere: {sorted(undeclared)}"
-        # values, read from the scrape (independent of the job's own summary): 4 clips ok, 2 + 1 shards
-        clips_ok = sum(float(v) for v in re.findall(r'^ray_egomono4d_clips_1_total\{[^}]*status="ok"[^}]*\} (\S+)$',
-                                                     body, re.M))  # fmt: skip
-        assert clips_ok == 4
-        assert re.search(r'^ray_egomono4d_shards_1_total\{[^}]*status="quarantined"[^}]*\} 1(\.0)?$', body, re.M)
+        # values, read from the scrape (independent of the job's own summary): 4 clips ok, 2 + 1 shards;
+        # the driver's last increments reach the agent within a report interval or two
+        deadline, counts = time.monotonic() + 30, {}
+        while time.monotonic() < deadline:
+            body = _scrape(live_head.metrics_url)[1]
+            counts = {key: sum(float(v) for v in re.findall(
+                      rf'^ray_egomono4d_{metric}_1_total\{{[^}}]*status="{status}"[^}}]*\}} (\S+)$', body, re.M))
+                      for key, (metric, status) in {"clips_ok": ("clips", "ok"), "committed": ("shards", "committed"),
+                                                    "quarantined": ("shards", "quarantined")}.items()}  # fmt: skip
+            if counts == {"clips_ok": 4, "committed": 2, "quarantined": 1}:
+                break
+            time.sleep(1)
+        assert counts == {"clips_ok": 4, "committed": 2, "quarantined": 1}
     finally:
         stop.set()
         driver.stdin.close()
