@@ -42,8 +42,8 @@ class RefineConfig(BaseModel):
     recorded in `clips.refine_json`). `one_camera`: one camera per clip (median of the windows' predicted
     intrinsics). `track_edges`: pose-graph edges from static 2D tracks between windows up to `max_edge_gap`
     windows apart that share at least `min_track_points` tracks; where they tie two neighbours, that pair's
-    overlap edge (which carries the earlier window's predicted poses) gets its sigmas times
-    `overlap_sigma_factor`. `track_poses`: after the graph, re-solve each frame's pose from the static
+    overlap edge (which carries the earlier window's predicted poses) gets its rotation and translation
+    sigmas times `overlap_sigma_factor`. `track_poses`: after the graph, re-solve each frame's pose from the static
     tracks anchored at the windows' first frames (`track_poses.py`). `huber`: Huber threshold on each edge's
     whitened error (sigmas); `max_iterations`: solver iterations. `bundle_adjustment`: `on`, `off`, or `auto`
     (clips of at least `ba_min_frames` frames) over at most `ba_max_tracks` static tracks seen in at least
@@ -124,11 +124,12 @@ def refine_clip(
         )
         report.num_track_edges = len(more)
         # an overlap edge carries the earlier window's predicted pose of its last frames; where static
-        # tracks tie the two windows' first frames directly, the overlap edge becomes the weaker one
+        # tracks tie the two windows' first frames directly, its rotation and translation become the weaker
+        # measurement (its scale, fitted on all shared pixels, is unaffected by a rigid pose error: kept)
         tied = {(e.i, e.j) for e in more}
         for e in edges:
             if (e.i, e.j) in tied:
-                e.sigma = e.sigma * config.overlap_sigma_factor
+                e.sigma = np.concatenate([e.sigma[:6] * config.overlap_sigma_factor, e.sigma[6:]])
         edges += more
     report.num_edges = len(edges)
     result = solve_pose_graph(
