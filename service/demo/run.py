@@ -13,6 +13,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from service.demo.report import clip_pictures, write_markdown
 from service.demo.samples import (
     REPO_ROOT,
@@ -35,6 +37,7 @@ class DemoOptions:
     synthetic: SyntheticSamples = field(default_factory=SyntheticSamples)
     real_frames: bool = True
     real_clip_length: int = 16
+    fit_real: bool = True  # without a checkpoint: fit the real frames per clip (depth.source fit, experimental)
 
 
 @dataclass
@@ -45,6 +48,7 @@ class DemoResult:
     tables: dict
     problems: list[str]
     seconds: float
+    real_fit_summary: dict | None = None
 
 
 def run_demo(options: DemoOptions, log=print) -> DemoResult:
@@ -74,6 +78,7 @@ def run_demo(options: DemoOptions, log=print) -> DemoResult:
         synthetic = _run(JOBS / "demo.yaml", [str(shard)], work / "outputs" / "synthetic", size, log)
         checkpoint = options.checkpoint or os.environ.get("EGOMONO4D_CHECKPOINT") or None
         real = None
+        real_fit = None
         if real_ingest is not None and real_ingest.num_clips:
             real_shards = [str(work / "shards" / "real" / s["name"]) for s in real_ingest.shards]
             if checkpoint:
@@ -81,7 +86,10 @@ def run_demo(options: DemoOptions, log=print) -> DemoResult:
                 real = _run(JOBS / "demo-real.yaml", real_shards, work / "outputs" / "real",
                             {"model.checkpoint": checkpoint}, log)  # fmt: skip
             else:
-                log("  real frames NOT reconstructed: no EgoMono4D checkpoint (set EGOMONO4D_CHECKPOINT or --checkpoint)")
+                log("  real frames not run through the network: no EgoMono4D checkpoint (set EGOMONO4D_CHECKPOINT or --checkpoint)")
+                if options.fit_real:
+                    log("  fit the real frames clip by clip instead (depth.source fit, experimental, RGB only)")
+                    real_fit = _run(JOBS / "demo-fit.yaml", real_shards, work / "outputs" / "real-fit", {}, log)
     finally:
         if own_ray:
             ray.shutdown()
@@ -95,11 +103,11 @@ def run_demo(options: DemoOptions, log=print) -> DemoResult:
 
     log("[4/4] report")
     report = _write_report(report_dir, options, shard, synthetic_info, synthetic, real, real_ingest, checkpoint,
-                           result, started)  # fmt: skip
+                           result, started, real_fit)  # fmt: skip
     seconds = time.perf_counter() - started
     log(f"done in {seconds:.0f} s: report {report}")
     return DemoResult(report, synthetic.to_dict(), None if real is None else real.to_dict(), result.tables,
-                      problems, seconds)  # fmt: skip
+                      problems, seconds, None if real_fit is None else real_fit.to_dict())  # fmt: skip
 
 
 def _run(spec_path: Path, shards: list[str], output: Path, overrides: dict, log):
@@ -117,7 +125,7 @@ def _run(spec_path: Path, shards: list[str], output: Path, overrides: dict, log)
 
 
 def _write_report(report_dir, options, shard, synthetic_info, synthetic, real, real_ingest, checkpoint, result,
-                  started) -> Path:  # fmt: skip
+                  started, real_fit=None) -> Path:  # fmt: skip
     from egomono4d.evaluation import TITLES, table_markdown
     from egomono4d.export.loading import find_input_frames, from_result
     from egomono4d.io import open_output
@@ -140,9 +148,18 @@ def _write_report(report_dir, options, shard, synthetic_info, synthetic, real, r
             "was not run and no network predictions are shown. Released weights are not bundled; with randomly "
             "initialised weights the model's output would be meaningless, so the demo does not pretend."
         )
+        if real_fit is not None:
+            honesty.append(
+                "Instead, the real frames were reconstructed by an **experimental per-clip fit** (`depth.source: fit`, "
+                "`egomono4d.fitting`): for each clip, depth, one focal length and the camera poses are found by gradient "
+                "descent on the clip's own optical flow and point tracks (FlowMap-style; no learned weights, RGB only, "
+                "up to scale). Each fitted clip is shown with its flow residual in pixels — how well its geometry "
+                "explains the observed flow. There is no ground truth for these frames."
+            )
     sections.append("\n\n".join(honesty))
 
     rows = [("synthetic RGB-D (provided depth)", synthetic)] + ([("real frames (network)", real)] if real else [])
+    rows += [("real frames (per-clip fit, experimental)", real_fit)] if real_fit else []
     lines = ["## Jobs (this run)", "",
              "| job | clips ok | clips failed | frames | wall s | frames/s | shards skipped (done before) | quarantined | outputs |",
              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
@@ -150,6 +167,7 @@ def _write_report(report_dir, options, shard, synthetic_info, synthetic, real, r
         lines.append(f"| {name} | {s.clips_ok} | {s.clips_failed} | {s.frames} | {s.wall_s:.1f} | {s.frames_per_s:.2f} | "
                      f"{s.shards_skipped} | {s.shards_quarantined} | `{s.output}` |")  # fmt: skip
     failed = _failed_clips(synthetic.output) + ([] if real is None else _failed_clips(real.output))
+    failed += [] if real_fit is None else _failed_clips(real_fit.output)
     if failed:
         lines += ["", "Failed clips:", *[f"- `{key}`: {error}" for key, error in failed]]
     sections.append("\n".join(lines))
@@ -190,13 +208,15 @@ def _write_report(report_dir, options, shard, synthetic_info, synthetic, real, r
                           f"({real_ingest.num_frames} frames, reference 300×400 resize + 288×384 crop) in "
                           f"{len(real_ingest.shards)} shard(s) under `{real_ingest.output}`.")  # fmt: skip
         if real is None:
-            real_lines.append("They were **not reconstructed**: no checkpoint. Run `EGOMONO4D_CHECKPOINT=/path/to/"
-                              "egomono4d.ckpt egomono4d demo` to reconstruct them with the network.")  # fmt: skip
+            real_lines.append("They were **not reconstructed by the network**: no checkpoint. Run `EGOMONO4D_CHECKPOINT="
+                              "/path/to/egomono4d.ckpt egomono4d demo` to reconstruct them with the network.")  # fmt: skip
         else:
             real_lines.append(f"Reconstructed by the network: outputs in `{real.output}`.")
         if real_ingest.problems:
             real_lines += ["Problems:", *[f"- {p}" for p in real_ingest.problems]]
     sections.append("\n\n".join(real_lines))
+    if real_fit is not None:
+        sections.append(_fit_section(real_fit, real_ingest, pictures_dir))
 
     files = "\n".join(f"- `{f}`" for f in reader.files("frames") + reader.files("tracks3d") + reader.files("clips"))
     sections.append(
@@ -211,6 +231,48 @@ def _write_report(report_dir, options, shard, synthetic_info, synthetic, real, r
     )
     sections.append(f"*Demo ran in {time.perf_counter() - started:.0f} s on {options.num_cpus} CPUs.*")
     return write_markdown(report_dir / "README.md", sections)
+
+
+def _fit_section(real_fit, real_ingest, pictures_dir: Path) -> str:
+    """The report's section on the per-clip fits of the real frames: residuals, focal, pictures."""
+    from egomono4d.correspondence import FlowConfig, get_flow_provider
+    from egomono4d.export.loading import find_input_frames, from_result
+    from egomono4d.fitting.residuals import flow_residual_px
+    from egomono4d.io import open_output
+
+    reader = open_output(real_fit.output)
+    shards = [str(Path(real_ingest.output) / s["name"]) for s in real_ingest.shards]
+    lines = ["## Real frames — per-clip fit (experimental)", "",
+             "Depth, focal length and poses of each clip fitted to its own DIS flow and flow-chain tracks "
+             "(`jobs/demo-fit.yaml`: 72×96, 120 steps per window of 16 frames; `egomono4d.fitting`, docs/fitting.md). "
+             "Up to scale; no ground truth exists for these frames. *Residual*: mean end-point error (px at 72×96) of "
+             "the flow the fitted depth and camera motion induce against the observed DIS flow (forward-backward "
+             "consistent pixels; hands and moving objects raise it) — *constant depth* is the same figure for a flat "
+             "scene at the fitted cameras' median depth, the floor a fit must beat.", "",
+             "| clip | frames | residual px | constant depth px | focal px (fitted) |", "|---|---|---|---|---|"]  # fmt: skip
+    pictures = []
+    flow = get_flow_provider(FlowConfig())
+    for key in reader.keys():
+        result = reader.clip(key)
+        clip = from_result(result, find_input_frames(shards, key))
+        frames = clip.frames
+        residual = flat = float("nan")
+        if frames is not None:
+            flows = flow.compute(frames)
+            residual, _ = flow_residual_px(result.depths, result.intrinsics, result.extrinsics, flows)
+            flat_depth = np.full_like(result.depths, float(np.median(result.depths)))
+            flat, _ = flow_residual_px(flat_depth, result.intrinsics, result.extrinsics, flows)
+        lines.append(f"| `{key}` | {clip.num_frames} | {residual:.3f} | {flat:.3f} | {float(result.intrinsics[0, 0, 0]):.1f} |")
+        pics = clip_pictures(clip, None, pictures_dir)
+        pictures += ["", f"### {key} (per-clip fit, residual {residual:.3f} px)", ""]
+        for kind, caption in (("previews", "RGB, fitted depth (turbo: near blue, far red) and confidence of frames 0, T/2, T−1"),
+                              ("trajectory", "fitted camera path, top view (up to scale)"),
+                              ("snapshot", "4D snapshot of the fit: all frames' points, camera path, frustums")):  # fmt: skip
+            if kind in pics.files:
+                pictures += [f"![{caption}](images/{pics.files[kind]})", f"*{caption}*", ""]
+    if not reader.keys():
+        lines.append("| (no clip was fitted) | | | | |")
+    return "\n".join(lines + pictures)
 
 
 def _failed_clips(output: str) -> list[tuple[str, str]]:

@@ -29,7 +29,10 @@ def test_demo_end_to_end(tmp_path, ray_cluster, monkeypatch):
     assert tables["depth"][0]["AbsRel_pct"] < 1.0
     assert result.synthetic_summary["clips_ok"] >= 1 and result.real_summary is None
     if (tmp_path / "demo" / "shards" / "real").exists():  # ../shared/data present
-        assert "were **not reconstructed**: no checkpoint" in text
+        assert "were **not reconstructed by the network**: no checkpoint" in text
+        # ... but fitted clip by clip (depth.source fit), labelled as such, with residuals in pixels
+        assert "## Real frames — per-clip fit (experimental)" in text and "residual px" in text
+        assert result.real_fit_summary is not None and result.real_fit_summary["clips_ok"] >= 1
         assert json.loads((tmp_path / "demo" / "shards" / "real" / "index.json").read_text())["num_clips"] > 0
 
 
