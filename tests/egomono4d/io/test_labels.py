@@ -162,8 +162,8 @@ def test_ray_data_recipe_reads_the_committed_tracks(output, ray_cluster):
 
     root, clips, _ = output
     out = open_output(root)
-    ds = ray.data.read_parquet(
-        out.files("tracks3d"), columns=["clip_key", "xyz_world", "visible", "num_frames"]
+    ds = ray.data.read_parquet(out.files("tracks3d")).select_columns(
+        ["clip_key", "xyz_world", "visible", "num_frames"]
     )
     rows = ds.take_all()
     assert sorted({r["clip_key"] for r in rows}) == sorted(clips)
