@@ -21,6 +21,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from ..geometry import unproject
 from .confidence import correspondence_weights, make_correspondence_weighter, make_dino_projector
@@ -51,6 +52,8 @@ class EgoMono4D(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.backbone = NvdsUniDepthBackbone(cfg)
+        #: frames per checkpointed decoder chunk when training (memory; see `_decode`); None = off
+        self.decoder_checkpoint_frames: int | None = 2
 
     @staticmethod
     def _check_inputs(
@@ -119,12 +122,36 @@ class EgoMono4D(nn.Module):
         adapted = VideoAdapters.forward(
             backbone, encoded.features, encoded.tokens, encoded.global_tokens, encoded.camera_tokens, batch=b
         )
-        outs = unidepth.pixel_decoder(
-            adapted.features, adapted.camera_tokens, adapted.global_tokens, tuple(x.shape[-2:])
-        )
+        outs = self._decode(adapted.features, adapted.camera_tokens, adapted.global_tokens, tuple(x.shape[-2:]))
         # Per-pixel heads in float32 even under autocast (grid sampling, antialiased resizes, SVD).
         with torch.autocast(videos.device.type, enabled=False):
             return self._heads(videos, flows_backward, intrinsics, ratio, adapted.features, outs)
+
+    def _decode(
+        self, features: list[Tensor], camera_tokens: list[Tensor], global_tokens: list[Tensor], shape: tuple
+    ) -> dict[str, Tensor]:
+        """The UniDepth decoder on all B·F frames; when training, checkpointed in chunks of frames.
+
+        The decoder is per image (no batch statistics), so running it chunk by chunk under
+        `torch.utils.checkpoint` gives the same values and gradients while only one chunk's activations
+        (~1.6 GB per frame at the 420×560 token budget) are alive during backward. Set
+        `decoder_checkpoint_frames = None` to keep every activation (faster when memory allows).
+        """
+        decoder = self.backbone.unidepth.pixel_decoder
+        chunk = self.decoder_checkpoint_frames
+        n = features[0].shape[0]
+        if not chunk or not torch.is_grad_enabled() or not any(p.requires_grad for p in decoder.parameters()):
+            return decoder(features, camera_tokens, global_tokens, shape)
+        parts = []
+        for start in range(0, n, chunk):
+            part = slice(start, start + chunk)
+            parts.append(
+                checkpoint(
+                    decoder, [f[part] for f in features], [t[part] for t in camera_tokens],
+                    [t[part] for t in global_tokens], shape, use_reentrant=False,
+                )
+            )  # fmt: skip
+        return {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
 
     def _heads(
         self,
