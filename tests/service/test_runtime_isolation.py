@@ -167,7 +167,7 @@ def test_job_level_errors_exit_2_with_one_line(ray_cluster, synthetic_shards, tm
     spec = load_spec(stand_in([f"{folder}/*.tar"], str(tmp_path / "file" / "out")))
     assert run_spec(spec, progress=False) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: ") and "not writable" in err[0]
+    assert len(err) == 1 and err[0].startswith("error: ") and "regular file" in err[0] and "Traceback" not in err[0]
     # a second driver on one output refuses, naming the lease owner (B's lease), and changes nothing
     out = tmp_path / "out"
     spec = load_spec(stand_in([f"{folder}/*.tar"], str(out)))
