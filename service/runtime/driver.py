@@ -57,6 +57,7 @@ class JobSummary:
     quarantined: list[str] = field(default_factory=list)
     duplicate_clips: list[dict] = field(default_factory=list)
     shards_redone: list[dict] = field(default_factory=list)
+    ray_calls: dict = field(default_factory=dict)  # the driver's Ray calls by kind (control-plane cost)
 
     @property
     def frames_per_s(self) -> float:
@@ -310,6 +311,7 @@ class Driver:
         self.summary.clip_retries = c["clip_retries"]
         self.summary.clips_readded = c["clips_readded"]
         self.summary.duplicate_clips = list(self.sched.duplicates)
+        self.summary.ray_calls = dict(self.ray_calls)
         self.summary.wall_s = time.perf_counter() - t0
         self.summary.replica_busy_fraction = self.busy_total / self.alive_total if self.alive_total else 0.0
         self.sink.write_summary(self.summary.to_dict())
