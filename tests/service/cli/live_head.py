@@ -81,7 +81,8 @@ def _start_head(num_cpus: int, timeout_s: float) -> LiveHead:
     env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
     env.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=token, PATH=f"{VENV_BIN}{os.pathsep}{env.get('PATH', '')}",
                RAY_USAGE_STATS_ENABLED="0", PYTHONPATH=str(REPO),
-               RAY_metrics_report_interval_ms="1000")  # processes push their metrics every 1 s (Ray's floor)
+               RAY_metrics_report_interval_ms="1000",  # processes push their metrics every 1 s (Ray's floor)
+               RAY_raylet_start_wait_time_s="120")  # a loaded machine: the GCS-side wait for the raylet
     dashboard, metrics, gcs = free_port(), free_port(), free_port()
     argv = [
         str(VENV_BIN / "ray"), "start", "--head", "--block", f"--temp-dir={temp_dir}", f"--port={gcs}",
