@@ -1,7 +1,9 @@
-# Prometheus scrape config for Ray's metrics (ray.util.metrics of egomono4d included:
-# egomono4d_frames_total, egomono4d_clips_total{status}, egomono4d_shards_total{status},
-# egomono4d_frames_per_second, egomono4d_queue_depth{stage}, egomono4d_stage_latency_s{stage},
-# egomono4d_replica_busy_fraction{replica}).
+# Prometheus scrape config for Ray's metrics, egomono4d's included. Prometheus sees them as
+# ray_egomono4d_frames_1_total, ray_egomono4d_clips_1_total{status}, ray_egomono4d_shards_1_total{status},
+# ray_egomono4d_retries_1_total{unit}, ray_egomono4d_frames_per_second_1, ray_egomono4d_queue_depth_1{stage},
+# ray_egomono4d_replicas_1{state}, ray_egomono4d_replica_busy_fraction_1{replica},
+# ray_egomono4d_stage_latency_s_1_bucket{stage,le} (+ the training ones): docs/operations.md "Metrics";
+# dashboard: deploy/grafana/egomono4d.json.
 global:
   scrape_interval: 15s
   evaluation_interval: 15s
