@@ -94,6 +94,28 @@ def _put_dir(local: Path, url: str) -> None:
             fs.put_file(str(p), f"{path}/{p.name}")
 
 
+def newest_complete_checkpoint(url: str) -> str | None:
+    """The run folder's checkpoint with the most steps among those holding every file (path), or None."""
+    from egomono4d.training.checkpoint import FILES
+
+    fs, path = run_fs(url)
+    if not fs.isdir(path):
+        return None
+    best, best_step = None, -1
+    for p in fs.ls(path, detail=False):
+        name = p.rstrip("/").rsplit("/", 1)[-1]
+        if not name.startswith("checkpoint_") or not all(fs.exists(f"{p}/{f}") for f in FILES):
+            continue
+        try:
+            with fs.open(f"{p}/state.json", "rb") as f:
+                step = int(json.loads(f.read())["step"])
+        except (ValueError, KeyError, OSError):
+            continue
+        if step > best_step:
+            best, best_step = p, step
+    return best
+
+
 def read_history(url: str) -> list[dict]:
     """Every step's record of a run (`<run>/history/*.json`; a step redone after a restart: the later record)."""
     fs, path = run_fs(url)
@@ -156,6 +178,14 @@ def train_loop_per_worker(config: dict) -> None:
         with checkpoint.as_directory() as directory:
             state = load_train_checkpoint(directory, bare, optimizer)
         state["restarts"] = state.get("restarts", 0) + 1
+    else:
+        newest = newest_complete_checkpoint(run_url(spec))
+        if newest is not None:  # uploaded, but the driver died before Ray recorded it in its run snapshot
+            with tempfile.TemporaryDirectory() as tmp:
+                fs, _ = run_fs(run_url(spec))
+                fs.get(newest + "/", tmp + "/", recursive=True)
+                state = load_train_checkpoint(tmp, bare, optimizer)
+            state["restarts"] = state.get("restarts", 0) + 1
     wrapped = (
         DistributedDataParallel(bare, device_ids=[device.index] if device.type == "cuda" else None)
         if world > 1 else bare
