@@ -24,6 +24,7 @@ import argparse
 import json
 import os
 import time
+from pathlib import Path
 
 # Ray calls the driver makes per scheduler action (service/runtime/driver.py `_execute`/`_poll`)
 RAY_CALLS = {
@@ -125,7 +126,7 @@ def real_job(replicas: int, clips: int, workdir: str) -> dict:
     from service.runtime import WarmPool, run_job
 
     per_shard = 8
-    shards = make_shards(os.path.join(workdir, f"cp-shards-{clips}"), max(1, clips // per_shard), per_shard, 4, 16, 24)
+    shards = make_shards(Path(workdir) / f"cp-shards-{clips}", max(1, clips // per_shard), per_shard, 4, 16, 24)
     spec = load_spec({
         "inputs": {"shards": [shards]},
         "output": {"url": os.path.join(workdir, f"cp-out-{replicas}-{time.time_ns()}")},
