@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from egomono4d.io.output_writer import join_url, read_manifest
+from egomono4d.io.output_writer import read_manifest
 from egomono4d.io.shard_codec import ShardFormatError, list_shard, load_sample
 from jobs.spec import ReconstructJob, spec_hash
 from service.shards import list_shards, shard_id
@@ -195,18 +195,12 @@ def local_cluster(num_cpus: int | None = None, num_gpus: int | None = None) -> C
 
 
 def check_output_writable(url: str) -> str | None:
-    """None if a file can be created under `url` (created and removed again), else the reason."""
-    import uuid
+    """None if `url` can be an output root, else the one-line reason (the sink's own check:
+    `egomono4d.io.check_writable`; a dry run creates nothing locally)."""
+    from egomono4d.io import OutputNotWritableError, check_writable
 
-    import fsspec
-
-    probe = join_url(url.rstrip("/"), f".egomono4d-write-probe-{uuid.uuid4().hex[:8]}")
     try:
-        fs, path = fsspec.core.url_to_fs(probe)
-        fs.makedirs(path.rsplit("/", 1)[0], exist_ok=True)
-        with fs.open(path, "wb") as f:
-            f.write(b"ok")
-        fs.rm(path)
-    except Exception as exc:
-        return f"output.url {url!r} is not writable: {type(exc).__name__}: {exc}"
+        check_writable(url)
+    except OutputNotWritableError as exc:
+        return str(exc)
     return None
