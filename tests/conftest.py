@@ -40,13 +40,22 @@ def ray_cluster():
     ray = pytest.importorskip("ray")
     if ray.is_initialized():
         ray.shutdown()
-    ray.init(
-        address="local",
-        num_cpus=2,
-        include_dashboard=False,
-        log_to_driver=False,
-        configure_logging=False,
-        object_store_memory=1_500_000_000,
-    )
+    # A loaded machine can miss Ray's default raylet start window: wait longer, and try once more.
+    os.environ.setdefault("RAY_raylet_start_wait_time_s", "120")
+    for attempt in range(2):
+        try:
+            ray.init(
+                address="local",
+                num_cpus=2,
+                include_dashboard=False,
+                log_to_driver=False,
+                configure_logging=False,
+                object_store_memory=1_500_000_000,
+            )
+            break
+        except Exception:
+            ray.shutdown()
+            if attempt == 1:
+                raise
     yield ray
     ray.shutdown()
