@@ -21,7 +21,6 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.utils.checkpoint import checkpoint
 
 from ..geometry import unproject
 from .confidence import correspondence_weights, make_correspondence_weighter, make_dino_projector
@@ -130,28 +129,16 @@ class EgoMono4D(nn.Module):
     def _decode(
         self, features: list[Tensor], camera_tokens: list[Tensor], global_tokens: list[Tensor], shape: tuple
     ) -> dict[str, Tensor]:
-        """The UniDepth decoder on all B·F frames; when training, checkpointed in chunks of frames.
+        """The UniDepth decoder on all B·F frames; when training, its depth head in checkpointed chunks.
 
-        The decoder is per image (no batch statistics), so running it chunk by chunk under
-        `torch.utils.checkpoint` gives the same values and gradients while only one chunk's activations
-        (~1.6 GB per frame at the 420×560 token budget) are alive during backward. Set
-        `decoder_checkpoint_frames = None` to keep every activation (faster when memory allows).
+        `decoder_checkpoint_frames` frames per chunk (see `UniDepthDecoder._depth`): the depth head is per
+        image, so the values and gradients are those of the unchunked head up to float rounding, while only
+        one chunk's activations (~1.6 GB per frame at the 420×560 token budget) are alive during backward.
+        None keeps every activation (faster when memory allows).
         """
         decoder = self.backbone.unidepth.pixel_decoder
-        chunk = self.decoder_checkpoint_frames
-        n = features[0].shape[0]
-        if not chunk or not torch.is_grad_enabled() or not any(p.requires_grad for p in decoder.parameters()):
-            return decoder(features, camera_tokens, global_tokens, shape)
-        parts = []
-        for start in range(0, n, chunk):
-            part = slice(start, start + chunk)
-            parts.append(
-                checkpoint(
-                    decoder, [f[part] for f in features], [t[part] for t in camera_tokens],
-                    [t[part] for t in global_tokens], shape, use_reentrant=False,
-                )
-            )  # fmt: skip
-        return {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
+        decoder.depth_checkpoint_images = self.decoder_checkpoint_frames
+        return decoder(features, camera_tokens, global_tokens, shape)
 
     def _heads(
         self,

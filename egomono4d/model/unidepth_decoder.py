@@ -19,6 +19,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from .unidepth_layers import (
     MLP,
@@ -209,6 +210,8 @@ class UniDepthDecoder(nn.Module):
         self.level_embed_layer = nn.Sequential(
             nn.Linear(hidden, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.LayerNorm(hidden)
         )
+        #: when training, run the depth head in checkpointed chunks of this many images (memory; None = off)
+        self.depth_checkpoint_images: int | None = None
 
     def forward(
         self,
@@ -243,10 +246,31 @@ class UniDepthDecoder(nn.Module):
         glob_tokens = torch.cat(self.global_token_adapter(global_tokens), dim=1)
         scale, shift = self.global_layer(feats_cat, num_levels, glob_tokens, rays, (height, width), shape)
 
-        logdepth, confidence, depth_features = self.depth_layer(
-            feats, rays, pos_embed, level_embed, (height, width), shape
-        )
+        logdepth, confidence, depth_features = self._depth(feats, rays, pos_embed, level_embed, (height, width), shape)
         logdepth = logdepth.float()
         depth = F.layer_norm(logdepth, logdepth.shape[-2:]).exp()
         depth = F.softplus((depth + shift) * scale, beta=10.0)
         return {"depth": depth, "confidence": confidence, "depth_features": depth_features, "K": K}
+
+    def _depth(self, feats, rays, pos_embed, level_embed, original, shape):
+        """`depth_layer` on the batch; when training with `depth_checkpoint_images` set, in checkpointed chunks.
+
+        The depth head is per image and holds most of the decoder's activations (~1.6 GB per image at
+        420×560); chunking it under `torch.utils.checkpoint` keeps one chunk's alive during backward. The
+        camera and global heads stay on the whole batch (the intrinsics are computed exactly as without).
+        """
+        chunk = self.depth_checkpoint_images
+        b = rays.shape[0]
+        trainable = any(p.requires_grad for p in self.depth_layer.parameters())
+        if not chunk or b <= chunk or not torch.is_grad_enabled() or not trainable:
+            return self.depth_layer(feats, rays, pos_embed, level_embed, original, shape)
+        parts = []
+        for start in range(0, b, chunk):
+            part = slice(start, start + chunk)
+            parts.append(
+                checkpoint(
+                    self.depth_layer, [f[part] for f in feats], rays[part], pos_embed[part], level_embed[part],
+                    original, shape, use_reentrant=False,
+                )
+            )  # fmt: skip
+        return tuple(torch.cat(values) for values in zip(*parts, strict=True))

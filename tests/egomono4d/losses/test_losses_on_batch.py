@@ -41,21 +41,40 @@ def _batch(b=2, f=3, h=32, w=48, n=25, seed=0):
     }
 
 
-def test_contract_gradients_and_frozen_encoder(tiny):
-    tiny.zero_grad(set_to_none=True)
-    losses = losses_on_batch(tiny, _batch(f=2))
+def _step(model, batch, chunk):
+    model.decoder_checkpoint_frames = chunk
+    model.zero_grad(set_to_none=True)
+    losses = losses_on_batch(model, batch)
+    losses["loss_total"].backward()
+    return losses, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+
+def test_contract_gradients_frozen_encoder_and_decoder_checkpointing(tiny):
+    batch = _batch(f=2)
+    losses, grads = _step(tiny, batch, 2)  # training default: the decoder in checkpointed chunks of 2 frames
     assert set(losses) == {*LOSS_NAMES, "loss_total"}
     for name, value in losses.items():
         assert value.shape == () and value.dtype == torch.float32 and torch.isfinite(value), name
     weights = LossConfig()
     total = sum(weights.weight(n) * losses[n].detach() for n in LOSS_NAMES)
     assert float(losses["loss_total"].detach()) == pytest.approx(float(total), rel=1e-6)
-    losses["loss_total"].backward()
-    encoder = [p.grad for p in tiny.backbone.unidepth.pixel_encoder.parameters()]
-    assert all(g is None for g in encoder)
-    decoder = [p.grad for p in tiny.backbone.unidepth.pixel_decoder.parameters() if p.grad is not None]
+    assert not [n for n in grads if n.startswith("backbone.unidepth.pixel_encoder.")]  # frozen: no gradient
+    decoder = [g for n, g in grads.items() if n.startswith("backbone.unidepth.pixel_decoder.")]
     assert decoder and all(torch.isfinite(g).all() for g in decoder)
     assert any(float(g.abs().max()) > 0 for g in decoder)
+
+    # the memory saver changes no number: the same step with every activation kept
+    plain, plain_grads = _step(tiny, batch, None)
+    tiny.decoder_checkpoint_frames = 2
+    for name in plain:  # batch-size-dependent GEMM rounding (~1e-7 of K) shows in loss_cc, a difference of Ks
+        assert float(losses[name].detach()) == pytest.approx(float(plain[name].detach()), rel=1e-5, abs=2e-6), name
+    assert grads.keys() == plain_grads.keys()
+    overall = max(float(g.abs().max()) for g in plain_grads.values())
+    for name, g in plain_grads.items():
+        if name.endswith("double_conv.0.bias"):
+            continue  # a bias feeding train-mode BatchNorm: its gradient is 0 up to rounding noise
+        err = float((grads[name] - g).abs().max())
+        assert err <= 1e-3 * float(g.abs().max()) + 1e-6 * overall, (name, err)
 
 
 class _Stub(torch.nn.Module):
@@ -109,3 +128,4 @@ def test_bad_batches_name_the_field(tiny):
     with pytest.raises(ValueError, match="prior_points"):
         losses_on_batch(tiny, nan)
     assert set(BATCH_FIELDS) == set(batch)
+
