@@ -236,7 +236,7 @@ def _write_report(report_dir, options, shard, synthetic_info, synthetic, real, r
 def _fit_section(real_fit, real_ingest, pictures_dir: Path) -> str:
     """The report's section on the per-clip fits of the real frames: residuals, focal, pictures."""
     from egomono4d.correspondence import FlowConfig, get_flow_provider
-    from egomono4d.export.loading import find_input_frames, from_result
+    from egomono4d.export.loading import find_input_frames, fit_frames, from_result
     from egomono4d.fitting.residuals import flow_residual_px
     from egomono4d.io import open_output
 
@@ -254,8 +254,10 @@ def _fit_section(real_fit, real_ingest, pictures_dir: Path) -> str:
     flow = get_flow_provider(FlowConfig())
     for key in reader.keys():
         result = reader.clip(key)
-        clip = from_result(result, find_input_frames(shards, key))
-        frames = clip.frames
+        frames = find_input_frames(shards, key)
+        if frames is not None:  # the shards hold native frames; the fit ran at the spec's resolution
+            frames = fit_frames(frames, result.depths.shape[1], result.depths.shape[2])
+        clip = from_result(result, frames)
         residual = flat = float("nan")
         if frames is not None:
             flows = flow.compute(frames)

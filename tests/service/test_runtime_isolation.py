@@ -97,7 +97,7 @@ def test_dry_run_refuses_an_impossible_plan_and_an_unwritable_output(synthetic_s
     (tmp_path / "file").write_text("x")
     spec.write_text(yaml.safe_dump(stand_in([f"{folder}/*.tar"], str(tmp_path / "file" / "out"))))
     assert main(["run", str(spec), "--dry-run", "--num-cpus", "2"]) == 2
-    assert "not writable" in capsys.readouterr().err
+    assert "regular file" in capsys.readouterr().err  # the sink's check_writable names the problem
     spec.write_text(yaml.safe_dump(stand_in([f"{folder}/*.tar"], str(tmp_path / "out"))))
     assert main(["run", str(spec), "--dry-run", "--num-cpus", "2"]) == 0
     assert "plan             feasible on 1 node(s) (CPU: 2)" in capsys.readouterr().out

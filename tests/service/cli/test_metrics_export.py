@@ -46,6 +46,14 @@ def _scrape(url: str) -> tuple[set[str], str]:
     return names, body
 
 
+def _status_counts(body: str) -> dict[str, float]:
+    """clips{ok} and shards{committed|quarantined} counter totals in a scrape body."""
+    return {key: sum(float(v) for v in re.findall(
+            rf'^ray_egomono4d_{metric}_1_total\{{[^}}]*status="{status}"[^}}]*\}} (\S+)$', body, re.M))
+            for key, (metric, status) in {"clips_ok": ("clips", "ok"), "committed": ("shards", "committed"),
+                                          "quarantined": ("shards", "quarantined")}.items()}  # fmt: skip
+
+
 def test_prometheus_names_rule():
     assert prometheus_names("egomono4d_clips_total", "counter") == {"ray_egomono4d_clips_1_total"}
     assert prometheus_names("egomono4d_pseudolabel_clips", "counter") == {"ray_egomono4d_pseudolabel_clips_1_total"}
@@ -78,6 +86,8 @@ def test_declared_metrics_exported_and_dashboard_panels_name_them(live_head, syn
         "retries": {"max_attempts": 3},
     }  # fmt: skip
     (tmp_path / "job.yaml").write_text(yaml.safe_dump(spec))
+    # the head is shared with other CLI tests: their jobs' counters may still be in the scrape
+    before = _status_counts(_scrape(live_head.metrics_url)[1])
     driver = subprocess.Popen(
         [sys.executable, "-m", "tests.service.cli.metrics_driver", str(tmp_path / "job.yaml"), live_head.gcs_address],
         cwd=REPO, env=live_head.env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -114,17 +124,16 @@ def test_declared_metrics_exported_and_dashboard_panels_name_them(live_head, syn
         assert not undeclared, f"exported but declared nowhere: {sorted(undeclared)}"
         # values, read from the scrape (independent of the job's own summary): 4 clips ok, 2 + 1 shards;
         # the driver's last increments reach the agent within a report interval or two
+        want = {"clips_ok": 4, "committed": 2, "quarantined": 1}
         deadline, counts = time.monotonic() + 30, {}
         while time.monotonic() < deadline:
-            body = _scrape(live_head.metrics_url)[1]
-            counts = {key: sum(float(v) for v in re.findall(
-                      rf'^ray_egomono4d_{metric}_1_total\{{[^}}]*status="{status}"[^}}]*\}} (\S+)$', body, re.M))
-                      for key, (metric, status) in {"clips_ok": ("clips", "ok"), "committed": ("shards", "committed"),
-                                                    "quarantined": ("shards", "quarantined")}.items()}  # fmt: skip
-            if counts == {"clips_ok": 4, "committed": 2, "quarantined": 1}:
+            now = _status_counts(_scrape(live_head.metrics_url)[1])
+            counts = {k: now[k] - before[k] for k in now}
+            if counts == want or now == want:  # earlier jobs' series kept, or already dropped by Ray
+                counts = want
                 break
             time.sleep(1)
-        assert counts == {"clips_ok": 4, "committed": 2, "quarantined": 1}
+        assert counts == want, f"scraped {now}, before the job {before}"
     finally:
         stop.set()
         driver.stdin.close()
