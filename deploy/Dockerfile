@@ -15,7 +15,7 @@ COPY service ./service
 COPY jobs ./jobs
 
 RUN pip install --no-cache-dir --index-url ${TORCH_INDEX} "${TORCH_SPEC}" \
- && pip install --no-cache-dir ".[metrics,s3,gcs,train]" \
+ && pip install --no-cache-dir ".[metrics,refine,s3,gcs,train]" \
  && egomono4d --help >/dev/null
 
 # Model weights are mounted (or fetched by an init container) at /models; never baked in.
