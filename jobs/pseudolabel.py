@@ -26,6 +26,7 @@ from jobs.spec import (
     SpecError,
     _resolve_relative,
     _Section,
+    apply_overrides,
     format_validation_error,
     read_spec_source,
 )
@@ -126,12 +127,7 @@ def load_pseudolabel_spec(
 ) -> PseudoLabelJob:
     """Load and validate a pseudo-label spec (YAML/JSON file or dict); `SpecError` names field and value."""
     data, base = read_spec_source(source, "pseudolabel spec")
-    for dotted, value in (overrides or {}).items():
-        node = data
-        *parents, leaf = dotted.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
+    apply_overrides(data, overrides, "pseudolabel spec")
     data = _resolve_prior_paths(_resolve_relative(data, base), base)
     try:
         return PseudoLabelJob.model_validate(data)

@@ -394,12 +394,9 @@ def read_spec_source(source: str | Path | dict[str, Any], what: str) -> tuple[di
     return data, path.resolve().parent
 
 
-def load_spec(source: str | Path | dict[str, Any], overrides: dict[str, Any] | None = None) -> ReconstructJob:
-    """Load and validate a spec from a YAML/JSON file or a dict; raise `SpecError` naming field and value.
-
-    overrides: dotted keys to set before validation, e.g. {"output.url": "/tmp/out"}.
-    """
-    data, base = read_spec_source(source, "job spec")
+def apply_overrides(data: dict[str, Any], overrides: dict[str, Any] | None, what: str) -> None:
+    """Set dotted keys (`{"output.url": "/tmp/out"}`) in a raw spec mapping, in place, then refuse the
+    result if the overrides embedded a credential (`jobs/secrets.py`). `what` names the spec kind in errors."""
     for dotted, value in (overrides or {}).items():
         node = data
         *parents, leaf = dotted.split(".")
@@ -409,7 +406,16 @@ def load_spec(source: str | Path | dict[str, Any], overrides: dict[str, Any] | N
                 raise SpecError(f"override {dotted!r}: {p} is not a section")
         node[leaf] = value
     if overrides:
-        refuse_embedded_secrets(data, "job spec (with --set overrides)")
+        refuse_embedded_secrets(data, f"{what} (with --set overrides)")
+
+
+def load_spec(source: str | Path | dict[str, Any], overrides: dict[str, Any] | None = None) -> ReconstructJob:
+    """Load and validate a spec from a YAML/JSON file or a dict; raise `SpecError` naming field and value.
+
+    overrides: dotted keys to set before validation, e.g. {"output.url": "/tmp/out"}.
+    """
+    data, base = read_spec_source(source, "job spec")
+    apply_overrides(data, overrides, "job spec")
     data = _resolve_relative(data, base)
     try:
         return ReconstructJob.model_validate(data)

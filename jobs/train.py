@@ -13,7 +13,15 @@ from typing import Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
-from jobs.spec import FlowSpec, LimitsSpec, SpecError, _Section, format_validation_error, read_spec_source
+from jobs.spec import (
+    FlowSpec,
+    LimitsSpec,
+    SpecError,
+    _Section,
+    apply_overrides,
+    format_validation_error,
+    read_spec_source,
+)
 
 
 class TrainDataSpec(_Section):
@@ -180,14 +188,7 @@ def load_train_spec(source: str | Path | dict[str, Any], overrides: dict[str, An
 
     overrides: dotted keys set before validation, e.g. {"optim.steps": 10}."""
     data, base = read_spec_source(source, "train spec")
-    for dotted, value in (overrides or {}).items():
-        node = data
-        *parents, leaf = dotted.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise SpecError(f"override {dotted!r}: {p} is not a section")
-        node[leaf] = value
+    apply_overrides(data, overrides, "train spec")
     data = _resolve_train_paths(data, base)
     try:
         return TrainJob.model_validate(data)

@@ -55,6 +55,20 @@ def test_override_cannot_smuggle_a_credential():
         load_spec(_spec(), {"output.url": f"s3://a:{FAKE_SECRET}@bucket/out"})
 
 
+@pytest.mark.parametrize(("ready", "section"), [("train-tiny-synthetic.yaml", "data"),
+                                                 ("pseudolabel-synthetic.yaml", "inputs")])
+def test_train_and_pseudolabel_overrides_refused_and_checked_too(ready, section):
+    from jobs.pseudolabel import load_pseudolabel_spec
+    from jobs.train import load_train_spec
+
+    load = load_train_spec if ready.startswith("train") else load_pseudolabel_spec
+    with pytest.raises(SpecError, match=rf"{section}\.labels: is a URL with a password") as info:
+        load(REPO / "jobs" / ready, {f"{section}.labels": f"s3://a:{FAKE_SECRET}@bucket/labels"})
+    assert FAKE_SECRET not in str(info.value)
+    with pytest.raises(SpecError, match=rf"override '{section}\.shards\.deeper': shards is not a section"):
+        load(REPO / "jobs" / ready, {f"{section}.shards.deeper": 1})
+
+
 def test_evaluate_spec_refuses_too():
     data = {"datasets": [{"name": "d", "outputs": f"gs://u:{FAKE_SECRET}@b/out", "ground_truth": ["gs://b/gt/*.tar"]}],
             "report": {"url": "/tmp/r"}}
