@@ -59,7 +59,10 @@ class TrainModelSpec(_Section):
     `checkpoint` (our own `.safetensors` + `.json`, e.g. a previous run's `final/model.safetensors`).
     weights: the file for `released` / `unidepth` / `checkpoint`; unidepth_config: the UniDepth `.json`
     (default: beside the `.bin`). autocast: `bf16` runs the network under bfloat16 autocast on GPUs
-    (losses stay float32); ignored on CPU.
+    (losses stay float32); ignored on CPU. decoder_checkpoint_frames: while training, the decoder's depth
+    head runs in gradient-checkpointed chunks of this many frames (saves its activations, ~1.6 GB per
+    frame for vits14/vitl14, at the cost of recomputing it in the backward pass: about 40 % of a `tiny`
+    step on CPU); `null` keeps every activation (fastest; for small networks or big accelerators).
     """
 
     preset: Literal["tiny", "vits14", "vitl14"] = "vitl14"
@@ -67,6 +70,7 @@ class TrainModelSpec(_Section):
     weights: str | None = None
     unidepth_config: str | None = None
     autocast: Literal["none", "bf16"] = "none"
+    decoder_checkpoint_frames: int | None = Field(default=2, ge=1)
 
     @model_validator(mode="after")
     def _check(self) -> TrainModelSpec:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -132,7 +133,8 @@ def run_bench(args: argparse.Namespace, log=print) -> dict:
             "data": {"shards": [str(s) for s in train_shards], "labels": str(work / "labels-train"),
                      "val_shards": [str(val_shard)], "val_labels": str(work / "labels-val"), "track_grid": 12,
                      "max_interval": 2},
-            "model": {"preset": "tiny", "init": "checkpoint", "weights": str(initial.with_suffix(".safetensors"))},
+            "model": {"preset": "tiny", "init": "checkpoint", "weights": str(initial.with_suffix(".safetensors")),
+                      "decoder_checkpoint_frames": None},
             "optim": {"steps": steps, "batch_size": 1, "lr": args.lr},
             "scaling": {"num_workers": workers, "cpus_per_worker": 1},
             "checkpoints": {"storage": str(work / "runs"), "every_steps": max(1, steps // 2), "keep_last": 2},
@@ -145,10 +147,13 @@ def run_bench(args: argparse.Namespace, log=print) -> dict:
         _run([*exe, "train", str(train_spec(name, 1, args.scaling_steps)), *where], log)
         hist = read_history(str(work / "runs" / name))
         speed[1] = hist[-1]
+        figures["loadavg_scaling_end"] = list(os.getloadavg())
     name = f"train-{args.workers}w-{args.steps}"
     t0 = time.perf_counter()
+    load0 = os.getloadavg()
     _run([*exe, "train", str(train_spec(name, args.workers, args.steps)), *where], log)
     figures["train_wall_s"] = time.perf_counter() - t0
+    figures["loadavg"] = {"train_start": list(load0), "train_end": list(os.getloadavg())}
     hist = read_history(str(work / "runs" / name))
     speed[args.workers] = hist[-1]
     k = min(args.window, max(1, len(hist) // 4))
@@ -202,7 +207,8 @@ def print_figures(fig: dict, log=print) -> None:
     log(f"  trained vs initial: F {'better' if t['F@2.5cm'] > i['F@2.5cm'] else 'NOT better'}, "
         f"ATE {'better' if t['ATE'] < i['ATE'] else 'NOT better'}, "
         f"AbsRel {'better' if t['AbsRel'] < i['AbsRel'] else 'NOT better'}")
-    log("== speed (tiny preset, CPU) ==")
+    log(f"== speed (tiny preset, CPU; load average 1/5/15 min at the {fig['config']['workers']}-worker run's start "
+        f"{fig['loadavg']['train_start']}, end {fig['loadavg']['train_end']}) ==")
     for n, s in fig["speed"].items():
         log(f"  {n} worker(s): {s['samples_per_s']:.3f} samples/s, {s['s_per_step_per_worker']:.2f} s/step/worker, "
             f"data wait {100 * s['data_wait_fraction']:.0f} %")

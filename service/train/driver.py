@@ -17,7 +17,8 @@ from jobs.train import TrainJob
 
 
 class TrainSpecChanged(RuntimeError):
-    """The run folder holds a run of a different spec (other than `optim.steps` / scaling / faults)."""
+    """The run folder holds a run of a different spec (other than `optim.steps`, scaling, validation, faults,
+    `model.decoder_checkpoint_frames`)."""
 
 
 RESUMABLE_CHANGES = ("scaling", "faults", "validation")
@@ -26,6 +27,7 @@ RESUMABLE_CHANGES = ("scaling", "faults", "validation")
 def _identity(spec: TrainJob) -> dict:
     data = spec.model_dump(mode="json")
     data["optim"].pop("steps", None)
+    data["model"].pop("decoder_checkpoint_frames", None)  # exact either way (memory vs recompute)
     for key in RESUMABLE_CHANGES:
         data.pop(key, None)
     return data

@@ -170,6 +170,7 @@ def train_loop_per_worker(config: dict) -> None:
     m = spec.model
     bare = init_model(m.preset, m.init, m.weights, m.unidepth_config)
     freeze_for_training(bare)
+    bare.decoder_checkpoint_frames = m.decoder_checkpoint_frames
     bare.to(device)
     optimizer = make_optimizer(bare, spec.optim.lr)
     state = {"step": 0, "nonfinite_steps": 0, "best_val_loss": None, "skipped_clips": 0, "restarts": 0}
