@@ -3,7 +3,8 @@
 Per input clip (side-car outputs keyed like the inputs, `egomono4d.pseudolabel`): the prior's
 depth (float16) and normalized intrinsics per frame, non-flying masks, static masks. Reuses the
 reconstruct spec's sections where they are the same concept (inputs, output, flow, resolution,
-retries, limits); `prior` and `static` are the library's own configs' fields.
+resources, retries, limits) and its flow checks (`jobs.spec.check_flow`); `prior` and `static` are the
+library's own configs' fields. The job runs on the service runtime (`service.runtime.kinds`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any, Literal
 from pydantic import Field, ValidationError, model_validator
 
 from jobs.spec import (
+    WEIGHT_FIELDS,
     FlowSpec,
     InputsSpec,
     LimitsSpec,
@@ -27,7 +29,9 @@ from jobs.spec import (
     _resolve_relative,
     _Section,
     apply_overrides,
+    check_flow,
     format_validation_error,
+    provenance,
     read_spec_source,
 )
 
@@ -69,11 +73,21 @@ class StaticMaskSpec(_Section):
     flying_threshold: float = Field(default=0.05, gt=0.0)
 
 
-class PseudoLabelJob(_Section):
-    """A pseudo-label job: clip shards → side-car label shards (`<output>/labels/<shard>.tar`).
+class FlowCheckpointSpec(_Section):
+    """checkpoint: a released EgoMono4D checkpoint; with `flow.name: gmflow` and no `flow.weights`, its GMFlow
+    (`flow_predictor.model.*`) computes the static masks' flow, as in a reconstruct job."""
 
-    `resources`: the reconstruct job's section; `cpus_per_decode` CPUs (and `gpus_per_replica` GPUs for a
-    `unidepth` prior on `cuda`) per shard task, `max_shards_in_flight` shards at once."""
+    checkpoint: str | None = None
+
+
+class PseudoLabelJob(_Section):
+    """A pseudo-label job: clip shards → side-car label shards (`<output>/labels/<shard>.tar`), on the service
+    runtime like a reconstruction (lease, manifests, resume, clip-level failures, dashboard metrics).
+
+    `resources`: the reconstruct job's section. The prior runs on `model_replicas` long-lived replicas
+    (`cpus_per_replica`, `gpus_per_replica` GPUs for a `unidepth` prior on `cuda`; frames of several clips per
+    forward, `prior.batch_frames`); decode (+ flow on CPU) in `cpus_per_decode` tasks, masks in
+    `cpus_per_finish` tasks; `max_shards_in_flight` / `max_clips_in_flight` bound the queues."""
 
     kind: Literal["pseudolabel"] = "pseudolabel"
     version: Literal[1] = 1
@@ -83,6 +97,7 @@ class PseudoLabelJob(_Section):
     prior: PriorSpec = PriorSpec(source="provided")
     static: StaticMaskSpec = StaticMaskSpec()
     flow: FlowSpec = FlowSpec()
+    model: FlowCheckpointSpec = FlowCheckpointSpec()
     resolution: ResolutionSpec = ResolutionSpec()
     resources: ResourcesSpec = ResourcesSpec()
     retries: RetriesSpec = RetriesSpec()
@@ -92,33 +107,45 @@ class PseudoLabelJob(_Section):
     def _check(self) -> PseudoLabelJob:
         if self.flow.name == "none" and self.static.method == "epipolar":
             raise ValueError("flow.name='none': the epipolar static masks need a flow provider")
-        if self.flow.name == "gmflow" and not self.flow.weights:
-            raise ValueError("flow.weights: GMFlow needs a weights file (flow.name='gmflow', weights=None)")
+        check_flow(self.flow, self.model.checkpoint)
         return self
 
 
-PSEUDOLABEL_HASHED = ("kind", "version", "prior", "static", "flow", "resolution", "limits")
+PSEUDOLABEL_HASHED = ("kind", "version", "prior", "static", "flow", "model", "resolution", "limits")
+# weight files whose CONTENTS the hash covers (paths excluded): the reconstruct ones + the prior's
+PSEUDOLABEL_WEIGHT_FIELDS = (*WEIGHT_FIELDS, ("prior", "weights"), ("prior", "config"))
+
+
+def pseudolabel_provenance(spec: PseudoLabelJob) -> dict:
+    """Weight-file digests (GMFlow / checkpoint / UniDepth) and the package version (job.json, manifests)."""
+    return provenance(spec, PSEUDOLABEL_WEIGHT_FIELDS)
 
 
 def pseudolabel_hash(spec: PseudoLabelJob) -> str:
-    """SHA-256 (16 hex) of what determines the labels (not inputs/output/resources/retries/devices)."""
+    """SHA-256 (16 hex) of what determines the labels (not inputs/output/resources/retries/devices): the
+    sections, the weight files' contents and the package version (`pseudolabel_provenance`)."""
     data = spec.model_dump(mode="json")
     content = {k: data[k] for k in PSEUDOLABEL_HASHED}
     content["prior"] = {k: v for k, v in content["prior"].items() if k not in ("device", "batch_frames")}
     content["flow"] = {k: v for k, v in content["flow"].items() if k != "device"}
+    for section, name in PSEUDOLABEL_WEIGHT_FIELDS:  # by contents (provenance), not by path
+        if content[section].get(name):
+            content[section] = dict(content[section], **{name: "<sha256>"})
+    content["provenance"] = pseudolabel_provenance(spec)
     blob = json.dumps(content, sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
 def _resolve_prior_paths(data: dict, base: Path) -> dict:
-    prior = data.get("prior")
-    if isinstance(prior, dict):
-        prior = dict(prior)
-        for key in ("weights", "config"):
-            value = prior.get(key)
-            if isinstance(value, str) and "://" not in value and not value.startswith("/"):
-                prior[key] = str((base / value).resolve())
-        data = dict(data, prior=prior)
+    for section, keys in (("prior", ("weights", "config")), ("model", ("checkpoint",)), ("flow", ("weights",))):
+        sec = data.get(section)
+        if isinstance(sec, dict):
+            sec = dict(sec)
+            for key in keys:
+                value = sec.get(key)
+                if isinstance(value, str) and "://" not in value and not value.startswith("/"):
+                    sec[key] = str((base / value).resolve())
+            data = dict(data, **{section: sec})
     return data
 
 

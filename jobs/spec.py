@@ -86,12 +86,33 @@ class IntrinsicsSpec(_Section):
 
 
 class FlowSpec(_Section):
-    """Optical flow provider (`egomono4d.correspondence.FlowConfig`); `none` only with the stand-in model."""
+    """Optical flow provider (`egomono4d.correspondence.FlowConfig`); `none` only with the stand-in model.
+    gmflow: `weights` (a GMFlow file), else the GMFlow inside the job's `model.checkpoint` (a released
+    EgoMono4D checkpoint); one of the two is required (`check_flow`)."""
 
     name: Literal["dis", "gmflow", "none"] = "dis"
     dis_preset: Literal["ultrafast", "fast", "medium"] = "medium"
     weights: str | None = None
     device: Literal["cpu", "cuda"] = "cpu"
+
+    def config(self, num_threads: int | None = 1):
+        """The library's `FlowConfig` of this section (the one conversion; `none` has none)."""
+        from egomono4d.correspondence.flow import FlowConfig
+
+        if self.name == "none":
+            raise ValueError("flow.name='none': no flow provider")
+        return FlowConfig(name=self.name, dis_preset=self.dis_preset, weights=self.weights, device=self.device,
+                          num_threads=num_threads)
+
+
+def check_flow(flow: FlowSpec, checkpoint: str | None) -> None:
+    """The flow checks every job kind shares (raises ValueError naming the field): GMFlow needs
+    `flow.weights` or a `model.checkpoint` that holds GMFlow."""
+    if flow.name == "gmflow" and not flow.weights and not checkpoint:
+        raise ValueError(
+            "flow.weights: GMFlow needs a weights file, or model.checkpoint set to a released checkpoint "
+            "that holds GMFlow (flow_predictor.model.*) (flow.name='gmflow', weights=None)"
+        )
 
 
 class TracksSpec(_Section):
@@ -154,6 +175,9 @@ class ResourcesSpec(_Section):
     max_replicas_auto: the cap of `model_replicas: auto`.
     max_shards_in_flight / max_clips_in_flight: bounded queues (backpressure; memory flat).
     recycle_replica_after_clips: replace a replica after this many clips (GPU memory leaks).
+    replicas_per_feeder: hierarchical dispatch: a job with more replicas than this runs one feeder (a
+          scheduler loop with its own replicas and committers, `service.runtime.feeder`) per this many
+          replicas, and the driver only lists and hands out shards; up to it, one driver loop feeds all.
     """
 
     model_replicas: int | Literal["auto"] = Field(default=1, union_mode="left_to_right")
@@ -168,6 +192,7 @@ class ResourcesSpec(_Section):
     max_shards_in_flight: int = Field(default=2, ge=1)
     max_clips_in_flight: int = Field(default=8, ge=1)
     recycle_replica_after_clips: int = Field(default=1000, ge=1)
+    replicas_per_feeder: int = Field(default=64, ge=1, le=4096)
 
     @field_validator("model_replicas", mode="before")
     @classmethod
@@ -250,11 +275,7 @@ class ReconstructJob(_Section):
                 "model.checkpoint: the network would run with random weights (model.name='egomono4d', "
                 "checkpoint=None); set model.checkpoint, or model.allow_random_weights: true for tests/benchmarks"
             )
-        if self.flow.name == "gmflow" and not self.flow.weights and not self.model.checkpoint:
-            raise ValueError(
-                "flow.weights: GMFlow needs a weights file, or model.checkpoint set to a released checkpoint "
-                "that holds GMFlow (flow_predictor.model.*) (flow.name='gmflow', weights=None)"
-            )
+        check_flow(self.flow, self.model.checkpoint)
         if self.depth.source == "fit" and self.depth.fit.init == "checkpoint" and not self.model.checkpoint:
             raise ValueError(
                 "depth.fit.init='checkpoint' (test-time refinement) needs model.checkpoint (the network to refine)"
@@ -288,11 +309,11 @@ def hashed_content(spec: ReconstructJob) -> dict:
     return content
 
 
-def weight_digests(spec: BaseModel) -> dict[str, str]:
-    """{"model.checkpoint": sha256 hex, ...} of the weight files the spec names (`WEIGHT_FIELDS`);
-    each file is hashed once per (path, size, mtime) (`weights_sha256`)."""
+def weight_digests(spec: BaseModel, fields: tuple[tuple[str, str], ...] = WEIGHT_FIELDS) -> dict[str, str]:
+    """{"model.checkpoint": sha256 hex, ...} of the weight files the spec names (`fields`, default
+    `WEIGHT_FIELDS`); each file is hashed once per (path, size, mtime) (`weights_sha256`)."""
     out = {}
-    for section, name in WEIGHT_FIELDS:
+    for section, name in fields:
         url = getattr(getattr(spec, section, None), name, None)
         if url:
             try:
@@ -327,10 +348,10 @@ def package_version() -> str:
     return str(getattr(egomono4d, "__version__", "unknown"))
 
 
-def provenance(spec: ReconstructJob) -> dict:
-    """What produced an output beyond the spec text: weight-file digests and the package version
-    (recorded in job.json and every manifest, and covered by `spec_hash`)."""
-    return {"weights_sha256": weight_digests(spec), "package_version": package_version()}
+def provenance(spec: BaseModel, fields: tuple[tuple[str, str], ...] = WEIGHT_FIELDS) -> dict:
+    """What produced an output beyond the spec text: weight-file digests (of `fields`) and the package
+    version (recorded in job.json and every manifest, and covered by the spec hash)."""
+    return {"weights_sha256": weight_digests(spec, fields), "package_version": package_version()}
 
 
 def spec_hash(spec: ReconstructJob) -> str:

@@ -149,23 +149,26 @@ def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) 
 _PROVIDERS: dict = {}
 
 
-def _flow_provider(spec: ReconstructJob):
-    from egomono4d.correspondence.flow import FlowConfig, get_flow_provider
+def flow_provider(flow, checkpoint: str | None):
+    """The one flow builder of every job kind (cached per process): `flow` is a `jobs.spec.FlowSpec`;
+    GMFlow from `flow.weights`, else the GMFlow inside `checkpoint` (a released EgoMono4D checkpoint)."""
+    from egomono4d.correspondence.flow import get_flow_provider
 
-    key = ("flow", spec.flow.model_dump_json(), spec.model.checkpoint)
+    key = ("flow", flow.model_dump_json(), checkpoint)
     if key not in _PROVIDERS:
-        cfg = FlowConfig(
-            name=spec.flow.name, dis_preset=spec.flow.dis_preset, weights=spec.flow.weights, device=spec.flow.device,
-            num_threads=1,
-        )
+        cfg = flow.config(num_threads=1)
         if cfg.name == "gmflow":  # flow.weights, else the released checkpoint's GMFlow (logged: which one)
             from egomono4d.correspondence.flow import GMFlowProvider
             from egomono4d.model.loading import load_gmflow
 
-            _PROVIDERS[key] = GMFlowProvider(cfg, model=load_gmflow(spec.flow.weights, spec.model.checkpoint)[0])
+            _PROVIDERS[key] = GMFlowProvider(cfg, model=load_gmflow(flow.weights, checkpoint)[0])
         else:
             _PROVIDERS[key] = get_flow_provider(cfg)
     return _PROVIDERS[key]
+
+
+def _flow_provider(spec: ReconstructJob):
+    return flow_provider(spec.flow, spec.model.checkpoint)
 
 
 def _track_provider(spec: ReconstructJob):

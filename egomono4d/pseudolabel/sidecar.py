@@ -1,16 +1,18 @@
 """Side-car label shards: `<root>/labels/<shard_id>.tar`, committed exactly once (manifest last).
 
-Layout of a pseudo-label output root (the same commit protocol as reconstructions, docs/formats.md):
-    <root>/job.json                   the spec and its hash (a changed spec refuses to mix in)
-    <root>/_staging/<shard>.<attempt>.tar   an attempt's tar while it is written
+Layout of a pseudo-label output root (the same sink and commit protocol as reconstructions,
+`egomono4d.io.OutputSink` / `ShardAttempt`, docs/formats.md):
+    <root>/job.json, _lease.json, summary.json, quarantine/   as for reconstructions
+    <root>/_staging/<shard>.<attempt>/labels/<shard>.tar      an attempt's tar while it is written (local disk)
     <root>/labels/<shard>.tar         webdataset tar, one sample per input clip, SAME `__key__`:
         {key}.prior_depth.npy         float16 (T, H, W) z-depth of the prior
         {key}.prior_intrinsics.npy    float32 (T, 3, 3) normalized K per frame
         {key}.non_flying.npy          bool (T, H, W) True = not flying
         {key}.static.npy              bool (T, H, W) True = static
         {key}.labels.json             `PseudoLabels.info` (height, width, resize, native size, prior, notes, ...)
-    <root>/manifests/<shard>.json     written LAST: {"clips_ok": [...], "clips_failed": {key: reason}, "input_url",
-                                      "spec_hash", ...}; the shard is committed iff it exists
+    <root>/manifests/<shard>.json     written LAST: {"kind": "pseudolabel", "clips_ok": [...], "clips_failed":
+                                      {key: reason}, "input_url", "fingerprint", "spec_hash", "files", "bytes",
+                                      "provenance", ...}; the shard is committed iff it exists and is valid
 `shard_id` is `service.shards.shard_id(input_url)`. Readers only read committed shards.
 """
 
@@ -19,13 +21,11 @@ from __future__ import annotations
 import io
 import json
 import tarfile
-import time
-import uuid
 
 import fsspec
 import numpy as np
 
-from egomono4d.io.output_writer import join_url, manifest_url, read_manifest, write_json_atomic
+from egomono4d.io.output_writer import join_url, manifest_url, read_manifest
 
 from .labels import PseudoLabels
 
@@ -54,27 +54,37 @@ def label_members(key: str, labels: PseudoLabels) -> list[tuple[str, bytes]]:
 
 
 class LabelShardWriter:
-    """Write one shard attempt's label tar under `_staging`, then `commit()` (rename, manifest last)."""
+    """One shard attempt's label tar, committed exactly once through `egomono4d.io.ShardAttempt` (the
+    reconstructions' protocol: staged + fsynced + renamed on local disk, an invisible upload completed at
+    commit on object stores, manifest LAST; with a `sink`, commit fences on its lease and checks that clip
+    keys are unique across the job). `add`/`add_failure` per clip, then `commit()` or `abort()`.
 
-    def __init__(self, root: str, shard_id: str, *, spec_hash: str, input_url: str = ""):
+    The runtime's committer uses `add_clip(labels, row)` / `add_failure(row)` (rows of
+    `service.runtime.kinds`), the same calls as the Parquet writer's."""
+
+    def __init__(self, root: str, shard_id: str, *, spec_hash: str, input_url: str = "", fingerprint: str = "",
+                 sink=None):
+        from egomono4d.io.attempt import ShardAttempt
+
         self.root = root.rstrip("/")
         self.shard_id = shard_id
         self.spec_hash = spec_hash
         self.input_url = input_url
-        self.attempt = uuid.uuid4().hex[:12]
-        self.fs, path = fsspec.core.url_to_fs(self.root)
-        self._root_path = path.rstrip("/")
-        self.fs.makedirs(f"{self._root_path}/_staging", exist_ok=True)
-        self._staging = f"{self._root_path}/_staging/{shard_id}.{self.attempt}.tar"
-        self._file = self.fs.open(self._staging, "wb")
+        self.fingerprint = fingerprint
+        self._attempt = ShardAttempt(self.root, shard_id, sink=sink)
+        self.attempt = self._attempt.attempt
+        self._file = self._attempt.open(f"{LABELS_DIR}/{shard_id}.tar", name="labels")
         self._tar = tarfile.open(fileobj=self._file, mode="w")
         self.ok: list[str] = []
         self.failed: dict[str, str] = {}
         self.num_frames = 0
 
-    def add(self, key: str, labels: PseudoLabels) -> None:
+    def _check_new(self, key: str) -> None:
         if key in self.ok or key in self.failed:
             raise ValueError(f"clip {key!r} added twice to label shard {self.shard_id}")
+
+    def add(self, key: str, labels: PseudoLabels) -> None:
+        self._check_new(key)
         for name, data in label_members(key, labels):
             info = tarfile.TarInfo(name)
             info.size = len(data)
@@ -83,45 +93,42 @@ class LabelShardWriter:
         self.ok.append(key)
         self.num_frames += labels.num_frames
 
-    def add_failure(self, key: str, reason: str) -> None:
-        if key in self.ok or key in self.failed:
-            raise ValueError(f"clip {key!r} added twice to label shard {self.shard_id}")
-        self.failed[key] = reason
+    def add_clip(self, labels: PseudoLabels, row: dict) -> None:
+        """The committer's call: `row` = {"key", "status": "ok", ...}; never refuses (returns None)."""
+        self.add(row["key"], labels)
+        return None
+
+    def add_failure(self, key: str | dict, reason: str | None = None) -> None:
+        """`add_failure(key, reason)`, or a failure row {"key", "error"} (the committer's call)."""
+        if isinstance(key, dict):
+            key, reason = key["key"], key.get("error") or "failed"
+        self._check_new(key)
+        self.failed[key] = str(reason)
+
+    @property
+    def buffered_bytes(self) -> int:
+        return 0  # members stream into the tar as they come
 
     def commit(self, extra: dict | None = None) -> dict:
         self._tar.close()
-        self._file.close()
-        final_dir = f"{self._root_path}/{LABELS_DIR}"
-        self.fs.makedirs(final_dir, exist_ok=True)
-        size = int(self.fs.size(self._staging))
-        self.fs.mv(self._staging, f"{final_dir}/{self.shard_id}.tar")
         manifest = {
             "kind": "pseudolabel",
-            "shard_id": self.shard_id,
             "input_url": self.input_url,
+            "fingerprint": self.fingerprint,
             "spec_hash": self.spec_hash,
-            "attempt": self.attempt,
-            "committed_at": time.time(),
-            "files": {"labels": f"{LABELS_DIR}/{self.shard_id}.tar"},
-            "bytes": {"labels": size},
             "num_frames": self.num_frames,
             "clips_ok": list(self.ok),
             "clips_failed": dict(self.failed),
+            **(extra or {}),
         }
-        manifest.update(extra or {})
-        write_json_atomic(manifest_url(self.root, self.shard_id), manifest)
-        return manifest
+        return self._attempt.commit(manifest, keys=[*self.ok, *self.failed])
 
     def abort(self) -> None:
         try:
             self._tar.close()
-            self._file.close()
         except Exception:
             pass
-        try:
-            self.fs.rm(self._staging)
-        except FileNotFoundError:
-            pass
+        self._attempt.abort()
 
 
 def _load_npy(data: bytes, member: str) -> np.ndarray:
@@ -183,6 +190,8 @@ class LabelStore:
     and the last `cache_shards` kept in memory."""
 
     def __init__(self, root: str, cache_shards: int = 2):
+        from egomono4d.io.sink import read_manifests
+
         self.root = root.rstrip("/")
         fs, path = fsspec.core.url_to_fs(join_url(self.root, "manifests"))
         self.shard_of: dict[str, str] = {}
@@ -190,16 +199,13 @@ class LabelStore:
         self.input_urls: dict[str, str] = {}
         if not fs.isdir(path):
             raise LabelFormatError(f"{root}: no pseudo-label manifests (run a `kind: pseudolabel` job first)")
-        for p in sorted(fs.ls(path, detail=False)):
-            if not p.endswith(".json"):
-                continue
-            with fs.open(p, "rb") as f:
-                manifest = json.loads(f.read())
-            sid = manifest["shard_id"]
+        manifests, self.problems = read_manifests(self.root)  # corrupt manifests: named, their shards unseen
+        for sid, manifest in sorted(manifests.items()):
             self.input_urls[sid] = manifest.get("input_url", "")
             for key in manifest["clips_ok"]:
                 self.shard_of[key] = sid
-            self.failed.update(manifest.get("clips_failed", {}))
+            failed = manifest.get("clips_failed") or {}
+            self.failed.update(failed if isinstance(failed, dict) else dict.fromkeys(failed, "failed"))
         self._cache: dict[str, dict[str, PseudoLabels]] = {}
         self._cache_shards = cache_shards
 

@@ -54,11 +54,18 @@ def record_latency(stage: str, seconds: float) -> None:
 class DriverMetrics:
     """Driver-side metrics: clips/shards by status, frames, fps, queue depth per stage, retries, replicas."""
 
-    def __init__(self):
+    def __init__(self, names: dict | None = None, tags: dict[str, str] | None = None):
+        """names: {"clips" | "shards": (metric name, description, tag keys)} of a job kind that counts its
+        clips/shards under its own names (`service.runtime.kinds.JobKind.metric_names`); tags: values of
+        those extra tag keys (e.g. {"job": spec.name})."""
         self.ok = True
+        self.extra_tags: dict[str, dict[str, str]] = {}
         try:
             self.clips = metric("counter", "egomono4d_clips_total", "clips finished", ("status",))
             self.shards = metric("counter", "egomono4d_shards_total", "shards finished", ("status",))
+            for attr, (name, description, keys) in (names or {}).items():
+                setattr(self, attr, metric("counter", name, description, keys))
+                self.extra_tags[attr] = {k: v for k, v in (tags or {}).items() if k in keys}
             self.frames = metric("counter", "egomono4d_frames_total", "frames committed")
             self.retries = metric("counter", "egomono4d_retries_total", "retries", ("unit",))
             self.fps = metric("gauge", "egomono4d_frames_per_second", "committed frames per second")
@@ -69,6 +76,7 @@ class DriverMetrics:
 
     def inc(self, name: str, value: float = 1.0, **tags) -> None:
         if self.ok and value > 0:
+            tags = {**self.extra_tags.get(name, {}), **tags}
             try:
                 getattr(self, name).inc(value, tags=tags or None)
             except Exception:

@@ -1,12 +1,16 @@
-"""Model replicas: long-lived actors that hold the model (and, with `flow.device: cuda`, run the
-clip's correspondence next to it, on the same GPU) and serve batched calls with clip-level isolation."""
+"""Model replicas: long-lived actors that hold a job kind's model — the network (reconstruct) or the depth
+prior (pseudolabel) — (and, with `flow.device: cuda`, run the clip's correspondence next to it, on the same
+GPU) and serve batched calls with clip-level isolation. The kind's worker (`ReconstructWorker`,
+`PriorWorker`) does the work; `ModelReplica` is the same actor for every kind."""
 
 from __future__ import annotations
 
 import collections
+import itertools
 import os
 import time
 
+import numpy as np
 import ray
 
 from service import stages
@@ -86,41 +90,26 @@ def correspond_on_replica(spec) -> bool:
     return spec.flow.device == "cuda" and spec.resources.gpus_per_correspond is None
 
 
-@ray.remote(max_restarts=-1, max_task_retries=0, max_concurrency=2)
-class ModelReplica:
-    """A long-lived inference actor: builds its predictor (loads weights) once, then serves
-    `infer(*prepared_clips)` calls, batching windows of all given clips per forward.
+class ReconstructWorker:
+    """The reconstruct kind's replica work: the predictor (weights loaded once) and, with correspondence on the
+    replica (`correspond_on_replica`), flows and tracks computed here and shipped with the windows. Two calls
+    run at once (threads) so one call's host-side work overlaps the other's forwards; forwards are serialized
+    (one accelerator) in call order (`_ForwardOrder`)."""
 
-    Returns one output per clip: `CompactWindows`, or a `ClipFailure` for a clip that failed alone
-    (a failed batched call is retried clip by clip: `stages.infer_isolated`). With correspondence
-    on the replica (`correspond_on_replica`), flows and tracks are computed here and shipped with
-    the windows. Two calls run at once (threads) so one call's host-side work overlaps the other's
-    forwards; forwards are serialized (one accelerator) in call order (`_ForwardOrder`).
-    `max_task_retries=0`: a call to a replica that died fails at once (its clips are retried
-    elsewhere by the scheduler) instead of waiting for a restart that may never come."""
-
-    def __init__(self, spec, index: int):
+    def __init__(self, spec):
         from egomono4d.reconstruction import predict_windows  # noqa: F401  (imports paid at start-up, not in a job)
         from service.predictors import SerializedPredictor, get_predictor
 
         self.spec = spec
-        self.index = index
         self.predictor = SerializedPredictor(get_predictor(spec))
         self.correspond = correspond_on_replica(spec)
         self.order = _ForwardOrder()
-        self.started = time.perf_counter()
-        self.busy_s = 0.0
-        self.clips = 0
 
-    def pid(self) -> int:
-        return os.getpid()
+    @property
+    def busy_s(self) -> float:
+        return self.predictor.busy_s
 
-    def where(self) -> dict:
-        return {"pid": os.getpid(), "node_id": ray.get_runtime_context().get_node_id()}
-
-    def infer(self, *clips):
-        t0 = time.perf_counter()
-        clips = list(clips)
+    def process(self, clips: list) -> list:
         failed: dict[int, object] = {}
         if self.correspond:
             for i, c in enumerate(clips):
@@ -141,8 +130,107 @@ class ModelReplica:
             if self.correspond and isinstance(r, stages.CompactWindows):
                 r.flows, r.tracks2d = c.flows, c.tracks2d
             out.append(r)
+        return out
+
+
+class PriorWorker:
+    """The pseudolabel kind's replica work: the depth + intrinsics prior (`egomono4d.pseudolabel.get_prior`:
+    UniDepth V2 loaded once, on the replica's GPU or CPU, or `provided`), and the flow when it runs on the
+    replica's GPU (`flow.device: cuda`). Frames of all clips of a call go through the prior together,
+    `prior.batch_frames` per forward; when that batched call fails, each clip is run alone, so a bad clip
+    fails alone (`ClipFailure` with its reason) and the others of the call succeed."""
+
+    def __init__(self, spec, kind):
+        import threading
+
+        from egomono4d.pseudolabel import get_prior
+
+        p = spec.prior
+        self.spec, self.kind = spec, kind
+        self.prior = get_prior(p.source, p.weights, p.config, p.device, p.batch_frames)
+        self.correspond = correspond_on_replica(spec)
+        self.lock = threading.Lock()  # one accelerator: forwards of concurrent calls never interleave
+        self.busy_s = 0.0
+
+    def _predict(self, clips: list) -> list:
+        """One prior pass over the frames of `clips` (same resolution) -> one PriorOutput per clip."""
+        from service.runtime.kinds import PriorOutput
+
+        t0 = time.perf_counter()
+        if self.prior.name == "provided" or len(clips) == 1:
+            outs = [self.prior.predict(c.frames, c.depth, c.K_pixels, key=c.key) for c in clips]
+        else:
+            depth, K = self.prior.predict(np.concatenate([c.frames for c in clips]), key="+".join(c.key for c in clips))
+            bounds = np.cumsum([0] + [c.num_frames for c in clips])
+            outs = [(depth[a:b], K[a:b]) for a, b in itertools.pairwise(bounds)]
+        dt = (time.perf_counter() - t0) / max(1, len(clips))
+        return [PriorOutput(d, k, self.prior.name, prior_s=dt) for d, k in outs]
+
+    def process(self, clips: list) -> list:
+        failed: dict[int, object] = {}
+        if self.correspond:
+            for i, c in enumerate(clips):
+                out = self.kind.correspond(self.spec, c)
+                if isinstance(out, stages.ClipFailure):
+                    failed[i] = out
+        ok = [c for i, c in enumerate(clips) if i not in failed]
+        t0 = time.perf_counter()
+        with self.lock:
+            try:
+                results = self._predict(ok) if ok else []
+            except Exception:
+                results = []
+                for c in ok:
+                    try:
+                        results.extend(self._predict([c]))
+                    except Exception as exc:
+                        results.append(stages.clip_failure(c.shard_id, c.key,
+                                                           f"prior: {stages.describe_exception(exc)['error']}",
+                                                           c.metadata))
+            self.busy_s += time.perf_counter() - t0
+        it = iter(results)
+        out = []
+        for i, c in enumerate(clips):
+            r = failed[i] if i in failed else next(it)
+            if self.correspond and not isinstance(r, stages.ClipFailure):
+                r.flows, c.flows = c.flows, None  # shipped with the prior's answer, not back in the clip
+            out.append(r)
+        return out
+
+
+@ray.remote(max_restarts=-1, max_task_retries=0, max_concurrency=2)
+class ModelReplica:
+    """A long-lived inference actor of any job kind: builds its kind's worker once
+    (`service.runtime.kinds.get_kind(spec).build_worker(spec)`: the network's predictor, or the
+    pseudo-label prior), then serves `infer(*prepared_clips)` calls.
+
+    Returns one output per clip: the kind's output (`CompactWindows`, `PriorOutput`), or a `ClipFailure`
+    for a clip that failed alone (a failed batched call is retried clip by clip). Two calls run at once
+    (threads). `max_task_retries=0`: a call to a replica that died fails at once (its clips are retried
+    elsewhere by the scheduler) instead of waiting for a restart that may never come."""
+
+    def __init__(self, spec, index: int):
+        from service.runtime.kinds import get_kind
+
+        self.spec = spec
+        self.index = index
+        self.kind = get_kind(spec)
+        self.worker = self.kind.build_worker(spec)
+        self.started = time.perf_counter()
+        self.busy_s = 0.0
+        self.clips = 0
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def where(self) -> dict:
+        return {"pid": os.getpid(), "node_id": ray.get_runtime_context().get_node_id()}
+
+    def infer(self, *clips):
+        t0 = time.perf_counter()
+        out = self.worker.process(list(clips))
         dt = time.perf_counter() - t0
-        self.busy_s = self.predictor.busy_s
+        self.busy_s = self.worker.busy_s
         self.clips += len(clips)
         try:
             record_latency("infer", dt)

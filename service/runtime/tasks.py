@@ -1,6 +1,7 @@
 """The job's Ray tasks: list a shard, prepare a clip (decode [+ correspond]), finish a clip.
 
-Thin wrappers: the work is the stage functions of `service.stages`; these only time them."""
+Thin wrappers: the work is the job kind's (`service.runtime.kinds`: reconstruct = the stage functions of
+`service.stages`, pseudolabel = decode/flow and masks); these only time them."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import ray
 
 from egomono4d.io.shard_codec import SampleRef, list_shard
 from service import stages
+from service.runtime.kinds import get_kind
 from service.runtime.metrics import record_latency
 
 
@@ -20,29 +22,22 @@ def list_task(url: str) -> list[SampleRef]:
 
 @ray.remote(num_returns=2, max_retries=3)
 def prepare_task(spec, shard: str, url: str, ref: SampleRef, correspond: bool):
-    """decode (+ correspond on CPU, or with a declared GPU fraction) -> (status, prepared)."""
+    """The kind's prepare (reconstruct: decode + correspond on CPU, or with a declared GPU fraction;
+    pseudolabel: decode + flow) -> (status, prepared); status["windows"] = the units the scheduler batches."""
     t0 = time.perf_counter()
-    out = stages.decode_stage(spec, shard, url, ref)
-    if correspond:
-        out = stages.correspond_stage(spec, out)
+    kind = get_kind(spec)
+    out = kind.prepare(spec, shard, url, ref, correspond)
     record_latency("prepare", time.perf_counter() - t0)
     if isinstance(out, stages.ClipFailure):
         return {"ok": False, "key": out.key, "reason": out.reason}, None
-    return {"ok": True, "key": out.key, "windows": len(out.windows), "frames": out.num_frames}, out
+    return {"ok": True, "key": out.key, "windows": kind.units(out), "frames": out.num_frames}, out
 
 
 @ray.remote(max_retries=3)
-def finish_task(spec, hash_: str, prepared, windows):
-    """Stitch one clip -> (ClipResult, row), or its failure row (the replica's ClipFailure, or a clip
-    the library cannot reconstruct: it fails alone, with the reason)."""
+def finish_task(spec, hash_: str, prepared, out):
+    """The kind's finish: one clip -> (result, row), or its failure row (the replica's ClipFailure, or a clip
+    the library cannot finish: it fails alone, with the reason)."""
     t0 = time.perf_counter()
-    if isinstance(windows, stages.ClipFailure):
-        return stages.failure_row(hash_, windows, spec, shard_id=prepared.shard_id)
-    try:
-        out = stages.finish_stage(spec, hash_, prepared, windows)
-    except Exception as exc:
-        failed = stages.clip_failure(prepared.shard_id, prepared.key,
-                                     f"reconstruction: {stages.describe_exception(exc)['error']}", prepared.metadata)
-        return stages.failure_row(hash_, failed, spec)
+    result = get_kind(spec).finish(spec, hash_, prepared, out)
     record_latency("finish", time.perf_counter() - t0)
-    return out
+    return result
