@@ -6,9 +6,15 @@ import os
 
 import ray
 
+from egomono4d.io import ShardOutputWriter
 from service.stages import describe_exception
 
-COMMITTER_MEMORY = 256 * 1024 * 1024  # declared to Ray: the writer's buffered row groups (flushed by bytes)
+# Declared to Ray per committer: the writer's own bound (`ShardOutputWriter.memory_bytes()`: its buffers,
+# one encoded row group, object-store upload buffers; 192 MB at the default 64 MB row groups) plus a margin
+# for the actor's own objects (the finish results it resolves before the writer buffers them: one clip's
+# arrays at a time per `add`, a few MB at model resolution) and pyarrow's transient copies.
+COMMITTER_MARGIN_BYTES = 64 * 1024 * 1024
+COMMITTER_MEMORY = ShardOutputWriter.memory_bytes() + COMMITTER_MARGIN_BYTES
 
 
 @ray.remote(max_restarts=0)
@@ -28,16 +34,19 @@ class ShardCommitter:
     def pid(self) -> int:
         return os.getpid()
 
-    def begin(self, sink, shard: str, url: str, fingerprint: str, depth_units: str, include_points: bool) -> None:
+    def begin(self, sink, shard: str, url: str, fingerprint: str, kind: str, options: dict) -> None:
         """Start an attempt of `shard` through the job's sink (`egomono4d.io.OutputSink`: staging, commit
-        protocol, lease fence, duplicate-key check at commit)."""
+        protocol, lease fence, duplicate-key check at commit) with the writer of job kind `kind`
+        (`service.runtime.kinds`: Parquet tables, side-car label tars, ...; `options` = its `writer_options`)."""
+        from service.runtime.kinds import kind_named
+
         if self.writer is not None:
             self.writer.abort()
         self.url = url
         self.writer = None
+        self.kind = kind_named(kind)
         try:
-            self.writer = sink.shard_writer(shard, depth_units=depth_units, include_points=include_points,
-                                            input_url=url, fingerprint=fingerprint)
+            self.writer = self.kind.open_writer(sink, shard, input_url=url, fingerprint=fingerprint, **options)
             self.begin_error = None
         except Exception as exc:  # e.g. an unwritable output: reported by the next add/commit
             self.begin_error = f"cannot open the output files of {shard} under {sink.root}: {type(exc).__name__}: {exc}"
@@ -61,7 +70,12 @@ class ShardCommitter:
         refused = self._writer().add_clip(result, row)
         if refused is not None:  # values the table cannot store (e.g. beyond float16): stored as failed
             return {"ok": False, "frames": 0, "reason": refused.reason}
-        return {"ok": True, "frames": int(result.depths.shape[0])}
+        return {"ok": True, "frames": self.kind.num_frames(result)}
+
+    def add_many(self, finished: list) -> list[dict]:
+        """`add([ref])` for each finish-task ref of one replica call's clips of this shard, in order:
+        one Ray call and one ack list instead of one per clip; each clip's failure stays its own."""
+        return [self.add([ref]) for ref in finished]
 
     def commit(self, extra: dict) -> dict:
         manifest = self._writer().commit(dict(extra))

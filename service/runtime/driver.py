@@ -24,10 +24,12 @@ import ray
 
 from egomono4d import io as eio
 from egomono4d.io.shard_codec import ShardFormatError
-from jobs.spec import ReconstructJob, provenance, spec_hash
+from jobs.spec import ReconstructJob
 from service import stages
+from service.runtime import feeder_dispatch as fd
 from service.runtime import scheduler as sch
 from service.runtime.errors import JobError, SpecChangedError, UnschedulableError
+from service.runtime.kinds import get_kind
 from service.runtime.metrics import DriverMetrics
 from service.runtime.pool import WarmPool, new_committer, new_replica, replica_options
 from service.runtime.replica import correspond_on_replica
@@ -58,6 +60,9 @@ class JobSummary:
     duplicate_clips: list[dict] = field(default_factory=list)
     shards_redone: list[dict] = field(default_factory=list)
     ray_calls: dict = field(default_factory=dict)  # the driver's Ray calls by kind (control-plane cost)
+    dispatch: str = "single"  # "single": one driver loop; "hierarchical": feeders (service.runtime.feeder)
+    feeders: list[dict] = field(default_factory=list)  # hierarchical: per feeder {index, shards, clips, cpu_s, ...}
+    driver_cpu_s: float = 0.0  # CPU seconds of the driver process inside its loop (control-plane cost)
 
     @property
     def frames_per_s(self) -> float:
@@ -86,7 +91,7 @@ def open_job_sink(spec: ReconstructJob, hash_: str, prov: dict):
 
 def resolve_output_root(spec: ReconstructJob, hash_: str) -> str:
     """The resolved output root of `spec` (opens and closes the sink: lease taken and released)."""
-    sink = open_job_sink(spec, hash_, provenance(spec))
+    sink = open_job_sink(spec, hash_, get_kind(spec).provenance(spec))
     sink.close()
     return sink.root
 
@@ -108,30 +113,42 @@ def run_job(
     return Driver(spec, progress=progress, on_event=on_event, poll_s=poll_s, warm_pool=warm_pool).run()
 
 
+def feeder_count(spec, replicas: int) -> int:
+    """Feeders a job runs with `replicas` model replicas: 1 (the single driver loop) up to
+    `resources.replicas_per_feeder` replicas, else one feeder per that many (`feeder_dispatch`)."""
+    return fd.feeder_count(replicas, spec.resources.replicas_per_feeder)
+
+
 def _as_ray_error(exc: BaseException) -> str:
     return stages.describe_exception(exc)["error"]
 
 
 class Driver:
+    role = "driver"
+
     def __init__(self, spec: ReconstructJob, *, progress: bool, on_event, poll_s: float,
-                 warm_pool: WarmPool | None = None):
+                 warm_pool: WarmPool | None = None, sink=None, hash_: str | None = None, prov: dict | None = None):
+        """sink / hash_ / prov: given by a feeder (`service.runtime.feeder`): the top driver's sink copy
+        (it commits as the lease owner's delegate), spec hash and provenance; otherwise the sink is opened
+        here (lease taken)."""
         self.spec = spec
+        self.kind = get_kind(spec)  # what differs between job kinds (service.runtime.kinds)
         self.pool = warm_pool
-        self.hash = spec_hash(spec)
-        self.provenance = provenance(spec)
-        self.sink = open_job_sink(spec, self.hash, self.provenance)
+        self.hash = hash_ or self.kind.spec_hash(spec)
+        self.provenance = prov if prov is not None else self.kind.provenance(spec)
+        self.sink = sink if sink is not None else open_job_sink(spec, self.hash, self.provenance)
         self.root = self.sink.root
         self.sink_ref = ray.put(self.sink)  # a copy for the committers: fences each commit on the lease
         self.summary = JobSummary(output=self.root, spec_hash=self.hash)
         self.on_event = on_event or (lambda kind, info: None)
         self.poll_s = poll_s
         self.progress = progress
-        self.metrics = DriverMetrics()
+        self.metrics = DriverMetrics(self.kind.metric_names, self.kind.metric_tags(spec))
         self.spec_ref = ray.put(spec)
         r, rt = spec.resources, spec.retries
         self.cfg = sch.SchedulerConfig(
             max_shards_in_flight=r.max_shards_in_flight, max_clips_in_flight=r.max_clips_in_flight,
-            batch_windows=spec.model.batch_windows, max_attempts=rt.max_attempts, clip_attempts=rt.clip_attempts,
+            batch_windows=self.kind.scheduler_batch(spec), max_attempts=rt.max_attempts, clip_attempts=rt.clip_attempts,
             backoff_s=rt.backoff_s, backoff_max_s=rt.backoff_max_s, jitter=rt.jitter, stall_s=rt.stall_s,
         )
         self.correspond_in_task = not correspond_on_replica(spec)
@@ -151,6 +168,10 @@ class Driver:
         self.summary_live = {"clips": 0, "frames": 0}
         self.active_runs: list[sch.Shard] = []  # open shards (visible to on_event hooks: tests, progress UIs)
         self.ray_calls = collections.Counter()
+        self.listings: dict[str, list] = {}  # feeder: listings handed in by the top driver (no list task)
+        self.canonical: dict[str, str] = {}
+        self.fingerprint: dict[str, str] = {}
+        self.loop_cpu_s = 0.0
 
     # -- events
     def _emit(self, kind: str, **info) -> None:
@@ -257,66 +278,132 @@ class Driver:
                 self.summary.shards_redone.append({"shard_id": sid, "reason": st.reason})
                 for key in [k for k, owner in known_keys.items() if owner == sid]:
                     del known_keys[key]  # the shard is redone: its keys are its own again
-        self.sched = sch.Scheduler(self.cfg, known_keys=known_keys)
-        self.by_index: dict[int, dict] = {}
+        todo = []
         for url, sid in zip(urls, ids):
             if states[sid].committed:
                 self.summary.shards_skipped += 1
                 continue
-            self.sched.add_shard(sid, url)
+            todo.append((sid, url))
         self._next_cluster_check = 0.0
         self._requested = False
-        bar = None
+        self.bar = None
         if self.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(urls), initial=self.summary.shards_skipped, unit="shard", desc="egomono4d run")
-        # in flight: ObjectRef -> (kind, payload)
-        self.watch: dict = {}
+            self.bar = tqdm(total=len(urls), initial=self.summary.shards_skipped, unit="shard", desc=f"egomono4d {self.kind.name}")
+        self.t0 = t0
+        feeders = feeder_count(self.spec, self._replica_wish() if todo else 1)
+        try:
+            if feeders > 1:
+                self._run_hierarchical(todo, known_keys, feeders)
+            else:
+                self._run_single(todo, known_keys)
+        finally:
+            if self.bar is not None:
+                self.bar.close()
+        self.summary.ray_calls = dict(self.ray_calls)
+        self.summary.driver_cpu_s = self.loop_cpu_s
+        self.summary.wall_s = time.perf_counter() - t0
+        self.sink.write_summary(self.summary.to_dict())
+        self._emit("done")
+        return self.summary
+
+    def _replica_wish(self) -> int:
+        n = self.spec.resources.model_replicas
+        return self._target_replicas() if n == "auto" else n
+
+    def _run_single(self, todo: list[tuple[str, str]], known_keys: dict[str, str]) -> None:
+        """One driver loop (the scheduler) over every shard, with the job's replicas and committers."""
+        self.sched = sch.Scheduler(self.cfg, known_keys=known_keys)
+        self.by_index: dict[int, dict] = {}
+        for sid, url in todo:
+            self.sched.add_shard(sid, url)
+        self.watch: dict = {}  # in flight: ObjectRef -> (kind, payload)
         try:
             if not self.sched.done:
                 self._follow_cluster(time.monotonic())
-            while not self.sched.done:
+            self._loop()
+        finally:
+            self._teardown()
+        c = self.sched.counters
+        self.summary.shard_retries = c["shard_retries"]
+        self.summary.clip_retries = c["clip_retries"]
+        self.summary.clips_readded = c["clips_readded"]
+        self.summary.duplicate_clips = list(self.sched.duplicates)
+        self.summary.replica_busy_fraction = self.busy_total / self.alive_total if self.alive_total else 0.0
+
+    def _loop(self) -> None:
+        """The scheduler loop: follow the cluster, execute decisions, collect results, check stalls."""
+        c0 = time.process_time()
+        try:
+            while True:
+                self._intake()
+                if self.sched.done and not self._wait_for_work():
+                    break
                 now = time.monotonic()
                 self._follow_cluster(now)
                 for action in self.sched.step(now):
                     self._execute(action)
                 self._recycle()
                 finished = self._poll()
-                if bar is not None and finished:
-                    bar.update(finished)
-                    fps = self.summary_live["frames"] / max(1e-9, time.perf_counter() - t0)
-                    bar.set_postfix(clips=self.summary_live["clips"], quarantined=self.summary.shards_quarantined,
-                                    fps=f"{fps:.1f}")
-                self._check_stall()
-                self.summary.wall_s = time.perf_counter() - t0
-                self.metrics.set("fps", self.summary.frames_per_s)
-                self.metrics.set("queue", len(self.sched.queued), stage="infer")
+                if self.bar is not None and finished:
+                    self.bar.update(finished)
+                    fps = self.summary_live["frames"] / max(1e-9, time.perf_counter() - self.t0)
+                    self.bar.set_postfix(clips=self.summary_live["clips"],
+                                         quarantined=self.summary.shards_quarantined, fps=f"{fps:.1f}")
+                if not self.sched.done:
+                    self._check_stall()
+                if self.role == "driver":
+                    self.summary.wall_s = time.perf_counter() - self.t0
+                    self.metrics.set("fps", self.summary.frames_per_s)
+                    self.metrics.set("queue", len(self.sched.queued), stage="infer")
         finally:
-            for rep in self.replicas:
-                self._retire(rep, park=True)
-            for s in self.sched.open:
-                c = s.data.get("committer")
-                if c is not None:
-                    ray.kill(c, no_restart=True)  # mid-attempt: its writer state belongs to this job
-            if self.pool is not None:
-                self.pool.committers.extend(self.idle_committers)
-            else:
-                for committer in self.idle_committers:
-                    ray.kill(committer, no_restart=True)
-            if bar is not None:
-                bar.close()
-        c = self.sched.counters
-        self.summary.shard_retries = c["shard_retries"]
-        self.summary.clip_retries = c["clip_retries"]
-        self.summary.clips_readded = c["clips_readded"]
-        self.summary.duplicate_clips = list(self.sched.duplicates)
-        self.summary.ray_calls = dict(self.ray_calls)
-        self.summary.wall_s = time.perf_counter() - t0
-        self.summary.replica_busy_fraction = self.busy_total / self.alive_total if self.alive_total else 0.0
-        self.sink.write_summary(self.summary.to_dict())
-        self._emit("done")
-        return self.summary
+            self.loop_cpu_s += time.process_time() - c0
+
+    # feeder hooks (service.runtime.feeder): new shards from the top driver; wait while there are none
+    def _intake(self) -> None:
+        return None
+
+    def _wait_for_work(self) -> bool:
+        return False
+
+    def _shard_finished(self, record: dict) -> None:
+        return None
+
+    def _teardown(self) -> None:
+        for rep in self.replicas:
+            self._retire(rep, park=True)
+        for s in self.sched.open:
+            c = s.data.get("committer")
+            if c is not None:
+                ray.kill(c, no_restart=True)  # mid-attempt: its writer state belongs to this job
+        if self.pool is not None:
+            self.pool.committers.extend(self.idle_committers)
+        else:
+            for committer in self.idle_committers:
+                ray.kill(committer, no_restart=True)
+        self.idle_committers = []
+
+    # -- hierarchical dispatch: the top driver lists shards and hands them to feeders
+    def _run_hierarchical(self, todo: list[tuple[str, str]], known_keys: dict[str, str], feeders: int) -> None:
+        from service.runtime.feeder import FeederSet
+
+        r, rt = self.spec.resources, self.spec.retries
+        self.dispatch = fd.Dispatcher(fd.DispatchConfig(
+            backlog=2 * r.max_shards_in_flight + 1, listing=max(4, feeders), max_attempts=rt.max_attempts,
+            backoff_s=rt.backoff_s, backoff_max_s=rt.backoff_max_s, jitter=rt.jitter), known_keys=known_keys)
+        for sid, url in todo:
+            self.dispatch.add_shard(sid, url)
+        self.summary.dispatch = "hierarchical"
+        fs = self.feeder_set = FeederSet(self, feeders)  # visible to on_event hooks (tests)
+        try:
+            fs.run()
+        finally:
+            fs.teardown()
+        c = self.dispatch.counters
+        self.summary.shard_retries += c["shard_retries"] + c["shards_reassigned"]
+        self.summary.duplicate_clips = list(self.dispatch.duplicates)
+        self.loop_cpu_s = fs.loop_cpu_s
 
     @staticmethod
     def _fingerprints(urls: list[str]) -> list[str]:
@@ -344,7 +431,7 @@ class Driver:
         elif isinstance(a, sch.AddFailure):
             s = a.clip.shard
             failed = stages.clip_failure(s.id, a.clip.key, a.reason)
-            ref = s.data["committer"].add.remote(stages.failure_row(self.hash, failed, self.spec))
+            ref = s.data["committer"].add.remote(self.kind.failure_row(self.hash, failed, self.spec))
             self.ray_calls["add"] += 1
             a.clip.data.pop("prepared", None)
             self.watch[ref] = ("ack", a.clip)
@@ -367,15 +454,20 @@ class Driver:
 
     def _open(self, s: sch.Shard) -> None:
         s.data["started"] = time.perf_counter()
-        ref = list_task.remote(s.url)
-        self.ray_calls["list"] += 1
-        self.watch[ref] = ("list", s)
+        listing = self.listings.get(s.id)
+        if listing is None:
+            ref = list_task.remote(s.url)
+            self.ray_calls["list"] += 1
+            self.watch[ref] = ("list", s)
         committer = self.idle_committers.pop() if self.idle_committers else new_committer()
         s.data["committer"] = committer
         s.data["begin"] = committer.begin.remote(self.sink_ref, s.id, self.canonical.get(s.id, s.url),
-                                                 self.fingerprint.get(s.id, ""), self.spec.depth_units,
-                                                 self.spec.products.points)
+                                                 self.fingerprint.get(s.id, ""), self.kind.name,
+                                                 self.kind.writer_options(self.spec))
+        self.ray_calls["begin"] += 1
         self.active_runs[:] = self.sched.open
+        if listing is not None:  # listed (and its keys checked job-wide) by the top driver
+            self._on_result("list", s, listing, None)
 
     def _prepare(self, clip: sch.Clip) -> None:
         ref = clip.shard.data["refs"][clip.key]
@@ -397,13 +489,16 @@ class Driver:
             rep["draining"] = True
             self.sched.drain_replica(index)
         self.watch[outs[-1]] = ("call", rep)
+        by_shard: dict[int, list[sch.Clip]] = {}
         for c, out in zip(clips, outs):
             finished = finish_task.options(**self.finish_opts).remote(self.spec_ref, self.hash, c.data["prepared"], out)
             c.data["finished"] = finished
-            ack = c.shard.data["committer"].add.remote([finished])
             self.ray_calls["finish"] += 1
+            by_shard.setdefault(id(c.shard), []).append(c)
+        for group in by_shard.values():  # one committer call (and one ack list) per shard of the call
+            acks = group[0].shard.data["committer"].add_many.remote([c.data["finished"] for c in group])
             self.ray_calls["add"] += 1
-            self.watch[ack] = ("ack", c)
+            self.watch[acks] = ("acks", tuple(group))
 
     def _recycle(self) -> None:
         for index in self.sched.drained_replicas():
@@ -444,6 +539,8 @@ class Driver:
         self.metrics.inc("shards", status="quarantined")
         self._emit("quarantined", shard=s.id, error=error)
         self.active_runs[:] = self.sched.open
+        self._shard_finished({"shard_id": s.id, "status": "quarantined", "url": s.url, "error": error,
+                              "attempt": s.attempt})
 
     # -- results -> scheduler events
     def _poll(self) -> int:
@@ -456,18 +553,25 @@ class Driver:
         refs = list(self.watch)
         ready, _ = ray.wait(refs, num_returns=len(refs), timeout=self.poll_s, fetch_local=False)
         self.ray_calls["wait"] += 1
+        if not ready:
+            return 0
+        try:  # one get for every ready result; only when one of them failed, get them one by one
+            results = list(zip(ready, ray.get(ready), [None] * len(ready)))
+            self.ray_calls["get"] += 1
+        except Exception:
+            results = []
+            for ref in ready:
+                try:
+                    results.append((ref, ray.get(ref), None))
+                except Exception as exc:
+                    results.append((ref, None, exc))
+                self.ray_calls["get"] += 1
         finished_shards = 0
-        for ref in ready:
+        for ref, value, error in results:
             entry = self.watch.pop(ref, None)
-            if entry is None:
+            if entry is None:  # dropped meanwhile (its shard attempt failed earlier in this batch)
                 continue
             kind, obj = entry
-            try:
-                value = ray.get(ref)
-                self.ray_calls["get"] += 1
-                error = None
-            except Exception as exc:
-                value, error = None, exc
             finished_shards += self._on_result(kind, obj, value, error)
         return finished_shards
 
@@ -524,6 +628,10 @@ class Driver:
                 clip.data.pop("prepared", None)
                 self.sched.clip_invalid(clip, value["reason"])
             return 0
+        if kind == "acks":
+            if error is not None:
+                return self._attempt_failed(obj[0].shard, error)
+            return sum(self._on_result("ack", clip, v, None) for clip, v in zip(obj, value))
         if kind == "ack":
             clip = obj
             if error is not None:  # the committer itself failed: the shard attempt fails
@@ -565,6 +673,9 @@ class Driver:
             self._remove_quarantine(s.id)
             self._emit("committed", shard=s.id, manifest=manifest)
             self.active_runs[:] = self.sched.open
+            self._shard_finished({"shard_id": s.id, "status": "committed", "clips_ok": len(manifest["clips_ok"]),
+                                  "clips_failed": len(manifest["clips_failed"]), "frames": manifest["num_frames"],
+                                  "attempt": s.attempt})
             return 1
         return 0
 

@@ -1,0 +1,466 @@
+"""Hierarchical dispatch: feeder actors, each running the ordinary driver loop over handed-out shards.
+
+    top driver (Driver._run_hierarchical -> FeederSet)            feeders (actors, SPREAD over nodes)
+      list shards (list tasks), job-wide duplicate-key check  ->  Feeder: a `FeederLoop` (the Driver's loop:
+      `feeder_dispatch.Dispatcher` decides what to hand out        scheduler, prepare/finish tasks, its own
+      one `exchange(new shards)` call per feeder at a time    <-    replicas and committers) + per-shard records
+      follows the cluster (feeders up to the replica wish)
+
+Per clip the top driver makes no Ray call; per shard it makes about two (a list task, its share of one
+batched get) plus its share of the feeders' `exchange` long-polls. Each feeder pays the single loop's
+per-clip calls for its own replicas only (`egomono4d bench control-plane` measures both levels).
+
+The lease: only the top driver holds (and heartbeats) the output's single-writer lease. Feeders get
+a pickled copy of its `OutputSink`, which carries the lease owner's id but neither heartbeats nor
+releases; every commit (`ShardAttempt.commit`) re-reads the lease file and refuses unless its owner
+is still the top driver (`LeaseLostError` -> the job stops with a `JobError`). Feeders thus commit as
+delegates of the driver's lease, and a second job on the output still refuses (or, after taking an
+expired lease over, makes every commit of the first job's feeders fail).
+
+A feeder that dies (node lost, OOM, killed) takes its replicas and committers with it (they are its
+actors); the top driver reads the manifests of the shards it had handed it — committed ones count
+once and are never redone — and hands the rest to a live or a fresh feeder.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import ray
+
+from service.runtime import feeder_dispatch as fd
+from service.runtime.driver import Driver, _as_ray_error
+from service.runtime.errors import JobError
+from service.runtime.pool import WarmPool
+from service.runtime.tasks import list_task
+
+EXCHANGE_WAIT_S = 0.5  # a feeder's `exchange` answers at once when a shard finished, else after this
+
+
+class FeederLoop(Driver):
+    """The Driver's scheduler loop inside a feeder: shards arrive from the top driver (listed, keys
+    checked job-wide), results leave as one record per finished shard."""
+
+    role = "feeder"
+
+    def __init__(self, spec, sink, hash_: str, prov: dict, index: int, replicas: list, poll_s: float):
+        pool = WarmPool()
+        for handle in replicas:  # warm replicas handed down by the top driver's WarmPool
+            pool.give(spec, handle)
+        super().__init__(spec, progress=False, on_event=None, poll_s=poll_s, warm_pool=pool, sink=sink,
+                         hash_=hash_, prov=prov)
+        self.index = index
+        self.cond = threading.Condition()
+        self.inbox: list[dict] = []
+        self.outbox: list[dict] = []
+        self.stopping = False
+        self.finished_loop = False
+        self.error: str | None = None
+        self.bar = None
+        self.t0 = time.perf_counter()
+        self._requested = True  # the top driver talks to the autoscaler
+        self._next_cluster_check = 0.0
+        self.shards_done = 0
+        self.clips_done = 0
+
+    def _intake(self) -> None:
+        with self.cond:
+            items, self.inbox = self.inbox, []
+        for item in items:
+            sid = item["id"]
+            self.listings[sid] = item["refs"]
+            self.canonical[sid] = item["canonical"]
+            self.fingerprint[sid] = item["fingerprint"]
+            self.sched.add_shard(sid, item["url"])
+        if items:
+            self.sched.last_progress = self.sched.clock()  # waiting for work is not a stall
+
+    def _wait_for_work(self) -> bool:
+        with self.cond:
+            if self.stopping and not self.inbox:
+                return False
+            self.cond.wait_for(lambda: self.inbox or self.stopping, timeout=self.poll_s * 4)
+            return True
+
+    def _shard_finished(self, record: dict) -> None:
+        self.listings.pop(record["shard_id"], None)
+        self.shards_done += 1
+        self.clips_done += record.get("clips_ok", 0) + record.get("clips_failed", 0)
+        with self.cond:
+            self.outbox.append(dict(record, feeder=self.index))
+            self.cond.notify_all()
+
+    def stats(self) -> dict:
+        c = self.sched.counters if hasattr(self, "sched") else {}
+        return {"index": self.index, "shards": self.shards_done, "clips": self.clips_done,
+                "loop_cpu_s": self.loop_cpu_s, "process_cpu_s": time.process_time(),
+                "ray_calls": dict(self.ray_calls), "shard_retries": c.get("shard_retries", 0),
+                "clip_retries": c.get("clip_retries", 0), "clips_readded": c.get("clips_readded", 0),
+                "replicas_started": self.summary.replicas_started, "busy_s": self.busy_total,
+                "alive_s": self.alive_total, "replicas": len(self.replicas)}
+
+    def run_feeder(self) -> dict:
+        from service.runtime import scheduler as sch
+
+        self.sched = sch.Scheduler(self.cfg)
+        self.by_index = {}
+        self.watch = {}
+        try:
+            self._follow_cluster(time.monotonic())  # replicas start before the first shard arrives
+            self._loop()
+        except BaseException as exc:
+            with self.cond:
+                self.error = f"feeder {self.index}: {_as_ray_error(exc) if not isinstance(exc, JobError) else exc}"
+                self.cond.notify_all()
+            raise
+        finally:
+            self._teardown()
+            with self.cond:
+                self.finished_loop = True
+                self.cond.notify_all()
+        out = self.stats()
+        out["parked"] = [h for handles in self.pool._idle.values() for h in handles]  # back to the top's pool
+        return out
+
+
+@ray.remote(max_restarts=0, max_task_retries=0, max_concurrency=4)
+class Feeder:
+    """A feeder actor (module doc): `run()` is the long call that runs the loop until `exchange(stop=True)`
+    and the last shard finished (returns its stats); `exchange(shards)` hands in shards and returns the
+    records of shards finished since the last exchange (long-polls up to `wait_s`)."""
+
+    def __init__(self, spec, sink, hash_: str, prov: dict, index: int, replicas: list, poll_s: float):
+        self.loop = FeederLoop(spec, sink, hash_, prov, index, replicas, poll_s)
+
+    def pid(self) -> int:
+        import os
+
+        return os.getpid()
+
+    def run(self) -> dict:
+        return self.loop.run_feeder()
+
+    def exchange(self, shards: list[dict], stop: bool = False, wait_s: float = EXCHANGE_WAIT_S) -> dict:
+        loop = self.loop
+        with loop.cond:
+            loop.inbox.extend(shards)
+            loop.stopping = loop.stopping or stop
+            loop.cond.notify_all()
+            loop.cond.wait_for(lambda: loop.outbox or loop.error or loop.finished_loop, timeout=wait_s)
+            out, loop.outbox = loop.outbox, []
+            error = loop.error
+        return {"finished": out, "error": error, "stats": loop.stats()}
+
+
+class FeederSet:
+    """The top driver's side of hierarchical dispatch: executes `feeder_dispatch.Dispatcher`'s decisions
+    (list tasks, hand-outs through `exchange`), starts feeders (one per `replicas_per_feeder` replicas,
+    more when `model_replicas: auto` grows, a fresh one for each lost one), and accounts the records."""
+
+    def __init__(self, driver: Driver, feeders: int):
+        self.d = driver
+        self.disp: fd.Dispatcher = driver.dispatch
+        self.wanted = feeders
+        self.feeders: dict[int, dict] = {}  # index -> {"actor", "run", "exchange", "out": [...], "stats"}
+        self.seq = 0
+        self.lost = 0
+        self.watch: dict = {}
+        self.loop_cpu_s = 0.0
+        self.replica_wish = driver._replica_wish()
+
+    # -- feeders
+    def _start_feeder(self, replicas: int) -> None:
+        d = self.d
+        self.seq += 1
+        handles = []
+        if d.pool is not None:
+            for _ in range(replicas):
+                h = d.pool.take(d.spec)
+                if h is None:
+                    break
+                handles.append(h)
+        r = d.spec.resources
+        spec = d.spec.model_copy(update={"resources": r.model_copy(update={"model_replicas": replicas})})
+        actor = Feeder.options(num_cpus=0, scheduling_strategy="SPREAD").remote(
+            spec, d.sink, d.hash, d.provenance, self.seq, handles, d.poll_s)
+        f = {"actor": actor, "index": self.seq, "exchange": None, "stats": {}, "replicas": replicas,
+             "handles": handles}
+        f["run"] = actor.run.remote()
+        d.ray_calls["feeder"] += 2
+        self.watch[f["run"]] = ("run", f)
+        self.feeders[self.seq] = f
+        self.disp.add_feeder(self.seq)
+        d._emit("feeder_started", feeder=self.seq, replicas=replicas)
+
+    def _follow_cluster(self, now: float) -> None:
+        d = self.d
+        if now < d._next_cluster_check:
+            return
+        d._next_cluster_check = now + 2.0
+        if d.spec.resources.model_replicas == "auto":
+            self.replica_wish = max(self.replica_wish, d._target_replicas())
+            self.wanted = max(self.wanted, fd.feeder_count(self.replica_wish, d.spec.resources.replicas_per_feeder))
+        live = len(self.disp.live_feeders)
+        if live < self.wanted:
+            if self.seq >= self.wanted * (1 + d.cfg.max_attempts):
+                if live == 0:
+                    raise JobError(f"lost {self.lost} feeder(s); no feeder left to run the remaining "
+                                   f"{self.disp.unfinished()} shard(s)")
+                return
+            split = fd.split_replicas(self.replica_wish, self.wanted)
+            for i in range(live, self.wanted):
+                self._start_feeder(split[i])
+        if not d._requested:  # the whole job's replicas, asked once (as the single loop does)
+            d._requested = True
+            self._request_resources()
+
+    def _request_resources(self) -> None:
+        d = self.d
+        want = d.spec.resources.model_replicas
+        bundle = {k: v for k, v in {"CPU": d.spec.resources.cpus_per_replica,
+                                    "GPU": d.spec.resources.gpus_per_replica,
+                                    **d.spec.resources.replica_resources}.items() if v}
+        if want != "auto" and bundle:
+            try:
+                from ray.autoscaler.sdk import request_resources
+
+                request_resources(bundles=[bundle] * want)
+            except Exception:
+                pass
+
+    def _lost(self, f: dict, error: BaseException | str) -> None:
+        """The feeder died: count what it committed (manifests), hand the rest back."""
+        d = self.d
+        if f["index"] not in self.disp.live_feeders:
+            return
+        self.lost += 1
+        reason = error if isinstance(error, str) else _as_ray_error(error)
+        shards = self.disp.assigned_to(f["index"])
+        states = d.sink.manifest_states({s.id: d.fingerprint.get(s.id, "") for s in shards}) if shards else {}
+        committed = {}
+        for s in shards:
+            st = states.get(s.id)
+            if st is not None and st.committed:
+                m = st.manifest
+                committed[s.id] = {"shard_id": s.id, "status": "committed", "clips_ok": len(m["clips_ok"]),
+                                   "clips_failed": len(m["clips_failed"]), "frames": m.get("num_frames", 0),
+                                   "feeder": f["index"], "recovered": True}
+        for sid, rec in committed.items():
+            if self.disp.finished(sid, rec) is not None:
+                self._account_counts(rec)
+        back = self.disp.feeder_lost(f["index"], {}, reason)
+        for ref in [r for r, (_k, o) in self.watch.items() if o is f]:
+            del self.watch[ref]
+        f["stats"]["lost"] = reason
+        d._emit("feeder_lost", feeder=f["index"], error=reason, recovered=sorted(committed),
+                reassigned=[s.id for s in back])
+        try:
+            ray.kill(f["actor"], no_restart=True)
+        except Exception:
+            pass
+
+    # -- accounting
+    def _account_counts(self, rec: dict) -> None:
+        sm = self.d.summary
+        sm.shards_committed += 1
+        sm.clips_ok += rec.get("clips_ok", 0)
+        sm.clips_failed += rec.get("clips_failed", 0)
+        sm.frames += rec.get("frames", 0)
+        self.d._emit("committed", shard=rec["shard_id"], record=rec)
+        if self.d.bar is not None:
+            self.d.bar.update(1)
+
+    def _account(self, rec: dict) -> None:
+        s = self.disp.finished(rec["shard_id"], rec)
+        if s is None:
+            return
+        if rec["status"] == "quarantined":  # the feeder wrote the quarantine record
+            self.d.summary.shards_quarantined += 1
+            self.d.summary.quarantined.append(rec.get("url", s.url))
+            self.d._emit("quarantined", shard=s.id, error=rec.get("error", ""))
+            if self.d.bar is not None:
+                self.d.bar.update(1)
+            return
+        self._account_counts(rec)
+
+    def _quarantine(self, s: fd.TopShard, error: str) -> None:
+        d = self.d
+        d.sink.quarantine(s.id, {"shard_id": s.id, "input_url": s.url, "attempts": s.attempt, "error": error,
+                                 "traceback": s.data.get("traceback", ""), "spec_hash": d.hash,
+                                 "time": time.time()})
+        d.summary.shards_quarantined += 1
+        d.summary.quarantined.append(s.url)
+        d.metrics.inc("shards", status="quarantined")
+        d._emit("quarantined", shard=s.id, error=error)
+        if d.bar is not None:
+            d.bar.update(1)
+
+    # -- the loop
+    def run(self) -> None:
+        d = self.d
+        c0 = time.process_time()
+        try:
+            self._follow_cluster(time.monotonic())
+            while not self.disp.done:
+                now = time.monotonic()
+                self._follow_cluster(now)
+                for a in self.disp.step(now):
+                    self._execute(a)
+                for f in self.feeders.values():
+                    if f["exchange"] is None and f["index"] in self.disp.live_feeders:
+                        self._exchange(f, f.pop("send", []))
+                self._poll()  # stalls: each feeder's own scheduler reports them (a JobError through exchange)
+                d.summary.wall_s = time.perf_counter() - d.t0
+                d.metrics.set("fps", d.summary.frames_per_s)
+            self._stop()
+        finally:
+            self.loop_cpu_s = time.process_time() - c0
+
+    def _execute(self, a) -> None:
+        d = self.d
+        if isinstance(a, fd.ListTop):
+            ref = list_task.remote(a.shard.url)
+            d.ray_calls["list"] += 1
+            self.watch[ref] = ("list", a.shard)
+        elif isinstance(a, fd.Assign):
+            f = self.feeders[a.feeder]
+            send = f.setdefault("send", [])
+            for s in a.shards:
+                listing = s.data["listing"]
+                own = set(s.keys or [])
+                send.append({"id": s.id, "url": s.url, "canonical": d.canonical.get(s.id, s.url),
+                             "fingerprint": d.fingerprint.get(s.id, ""),
+                             "refs": [r for r in listing if r.key in own]})
+        elif isinstance(a, fd.QuarantineTop):
+            self._quarantine(a.shard, a.error)
+
+    def _exchange(self, f: dict, shards: list[dict], stop: bool = False) -> None:
+        f["exchange"] = f["actor"].exchange.remote(shards, stop)
+        self.d.ray_calls["exchange"] += 1
+        self.watch[f["exchange"]] = ("exchange", f)
+
+    def _poll(self) -> None:
+        d = self.d
+        if not self.watch:
+            time.sleep(d.poll_s)
+            return
+        refs = list(self.watch)
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=d.poll_s, fetch_local=False)
+        d.ray_calls["wait"] += 1
+        if not ready:
+            return
+        try:
+            results = list(zip(ready, ray.get(ready), [None] * len(ready)))
+            d.ray_calls["get"] += 1
+        except Exception:
+            results = []
+            for ref in ready:
+                try:
+                    results.append((ref, ray.get(ref), None))
+                except Exception as exc:
+                    results.append((ref, None, exc))
+                d.ray_calls["get"] += 1
+        for ref, value, error in results:
+            entry = self.watch.pop(ref, None)
+            if entry is None:
+                continue
+            self._on_result(*entry, value, error)
+
+    def _on_result(self, kind: str, obj, value, error) -> None:
+        from egomono4d.io.shard_codec import ShardFormatError
+        from service import stages
+
+        d = self.d
+        if kind == "list":
+            s = obj
+            if error is not None:
+                cause = stages.root_cause(error)
+                info = stages.describe_exception(error)
+                s.data["traceback"] = info["traceback"]
+                reason = info["error"] if s.url in info["error"] else f"{s.url}: {info['error']}"
+                self.disp.list_failed(s, reason, permanent=isinstance(cause, ShardFormatError))
+                return
+            keys = [r.key for r in value]
+            if len(set(keys)) != len(keys):
+                dup = sorted({k for k in keys if keys.count(k) > 1})
+                self.disp.list_failed(s, f"{s.url}: clip keys listed twice in the shard: {dup[:5]}", permanent=True)
+                return
+            s.data["listing"] = value
+            self.disp.listed(s, keys)
+            d._emit("listed", shard=s.id, clips=len(keys))
+            return
+        f = obj
+        if kind == "exchange":
+            f["exchange"] = None
+            if error is not None:
+                self._lost(f, error)
+                return
+            f["stats"] = value["stats"]
+            for rec in value["finished"]:
+                self._account(rec)
+            if value.get("error"):
+                raise JobError(value["error"])
+            return
+        if kind == "run":
+            if error is None:  # it ran out (stopped): final stats
+                f["stats"] = value
+                f["done"] = True
+                return
+            from service.stages import root_cause
+
+            cause = root_cause(error)
+            if isinstance(cause, JobError):
+                raise JobError(str(cause)) from error
+            if isinstance(error, ray.exceptions.RayActorError):
+                self._lost(f, error)
+                return
+            raise JobError(f"feeder {f['index']} failed: {_as_ray_error(error)}") from error
+
+    def _stop(self) -> None:
+        """Every shard finished: stop the live feeders and collect their final stats (and parked replicas)."""
+        live = [f for f in self.feeders.values() if f["index"] in self.disp.live_feeders]
+        for f in live:
+            if f["exchange"] is not None:
+                try:
+                    ray.get(f["exchange"], timeout=60)
+                except Exception:
+                    pass
+            self._exchange(f, [], stop=True)
+        for f in live:
+            try:
+                f["stats"] = ray.get(f["run"], timeout=120)
+                f["done"] = True
+            except Exception as exc:
+                f["stats"]["lost"] = _as_ray_error(exc)
+
+    def teardown(self) -> None:
+        d = self.d
+        sm = d.summary
+        busy = alive = 0.0
+        for f in self.feeders.values():
+            st = f["stats"] or {}
+            parked = st.pop("parked", [])
+            if d.pool is not None:
+                for h in parked:
+                    d.pool.give(d.spec, h)
+            sm.clip_retries += st.get("clip_retries", 0)
+            sm.clips_readded += st.get("clips_readded", 0)
+            sm.shard_retries += st.get("shard_retries", 0)
+            sm.replicas_started += st.get("replicas_started", 0)
+            busy += st.get("busy_s", 0.0)
+            alive += st.get("alive_s", 0.0)
+            sm.feeders.append({k: v for k, v in dict(st, index=f["index"], replicas=f["replicas"]).items()})
+            if not f.get("done"):
+                try:
+                    ray.kill(f["actor"], no_restart=True)
+                except Exception:
+                    pass
+        sm.replica_busy_fraction = busy / alive if alive else 0.0
+        # the feeders' actors exit with their loops; their replicas and committers go with them
+        for f in self.feeders.values():
+            if f.get("done"):
+                try:
+                    ray.kill(f["actor"], no_restart=True)
+                except Exception:
+                    pass

@@ -1,0 +1,284 @@
+"""The top driver's decisions under hierarchical dispatch, with no Ray in it.
+
+With more replicas than `resources.replicas_per_feeder`, one driver loop cannot feed them all (each
+clip costs the loop a few Ray calls; `egomono4d bench control-plane`). The job then runs F feeders
+(`service.runtime.feeder.Feeder`, actors), each running the ordinary scheduler loop
+(`service.runtime.scheduler`) with its own replicas and committers over the shards it is handed.
+The top driver only lists shards, hands them out and collects one record per finished shard. This
+module decides what the top driver does next; `service.runtime.driver` executes it:
+
+shard:  PENDING -> LISTING -> READY -> ASSIGNED -> DONE (committed or quarantined by its feeder)
+                      \\-> BACKOFF -> PENDING       \\-> READY (its feeder was lost; attempt + 1)
+                      \\-> QUARANTINED (unreadable shard / attempts exhausted)
+
+* Clip keys are unique across the whole job: shards are listed HERE (not in the feeders), every key
+  is checked against the keys of every shard listed before (any feeder) and of earlier commits; a
+  duplicate is reported with both shards (`duplicates`) and handed to no feeder.
+* Bounded work: at most `listing` list calls at once; shards are listed only as far ahead as the
+  feeders' backlogs need (a 100k-shard job never holds 100k listings); each feeder holds at most
+  `backlog` assigned, unfinished shards (enough to keep its own `max_shards_in_flight` busy).
+* A lost feeder (its actor died: node loss, OOM, kill): the driver checks which of its assigned
+  shards did commit before it died (manifests; those are DONE, never redone) and reports the rest
+  here; they go back to READY with attempt + 1 (listing kept) and are handed to a live feeder.
+  A shard that has lost `max_attempts` feeders is quarantined (a shard that kills its feeder is
+  not retried forever).
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import random
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+from service.runtime.scheduler import backoff_delay
+
+
+class TopState(enum.Enum):
+    PENDING = "pending"
+    LISTING = "listing"
+    BACKOFF = "backoff"
+    READY = "ready"
+    ASSIGNED = "assigned"
+    DONE = "done"
+    QUARANTINED = "quarantined"
+
+
+@dataclass(frozen=True)
+class DispatchConfig:
+    """backlog: assigned, unfinished shards per feeder; listing: list calls in flight; max_attempts:
+    listing attempts, and feeders a shard may lose, before it is quarantined; backoff as in
+    `SchedulerConfig`."""
+
+    backlog: int = 4
+    listing: int = 4
+    max_attempts: int = 3
+    backoff_s: float = 1.0
+    backoff_max_s: float = 60.0
+    jitter: float = 0.5
+
+
+@dataclass(eq=False)
+class TopShard:
+    id: str
+    url: str
+    state: TopState = TopState.PENDING
+    attempt: int = 1
+    not_before: float = 0.0
+    keys: list[str] | None = None  # this shard's own keys (duplicates removed)
+    feeder: object = None
+    error: str | None = None
+    record: dict | None = None  # the feeder's per-shard record once DONE
+    data: dict = field(default_factory=dict)  # driver's (listing refs); opaque here
+
+
+@dataclass(frozen=True, slots=True)
+class ListTop:
+    shard: TopShard
+
+
+@dataclass(frozen=True, slots=True)
+class Assign:
+    feeder: object
+    shards: tuple[TopShard, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class QuarantineTop:
+    shard: TopShard
+    error: str
+
+
+TopAction = ListTop | Assign | QuarantineTop
+
+
+@dataclass
+class _Feeder:
+    handle: object
+    assigned: list[TopShard] = field(default_factory=list)
+    alive: bool = True
+    given: int = 0  # shards ever handed to it (ties go to the feeder that got fewer: round robin)
+
+
+class Dispatcher:
+    """Decides the top driver's next actions. Feed events, call `step(now)`, execute its actions."""
+
+    def __init__(self, config: DispatchConfig, *, clock: Callable[[], float] | None = None, seed: int = 0,
+                 known_keys: dict[str, str] | None = None):
+        import time
+
+        self.cfg = config
+        self.clock = clock or time.monotonic
+        self.rng = random.Random(seed)
+        self.shards: dict[str, TopShard] = {}
+        self.pending: collections.deque[TopShard] = collections.deque()
+        self.ready: collections.deque[TopShard] = collections.deque()
+        self.backoff: list[TopShard] = []
+        self.listing = 0
+        self.feeders: dict[object, _Feeder] = {}
+        self.keys: dict[str, str] = dict(known_keys or {})  # clip key -> owning shard (job-wide)
+        self.duplicates: list[dict] = []
+        self.counters = collections.Counter()
+        self._outbox: list = []
+        self.last_progress = self.clock()
+
+    # -- inputs
+    def add_shard(self, shard_id: str, url: str) -> TopShard:
+        s = TopShard(shard_id, url)
+        self.shards[shard_id] = s
+        self.pending.append(s)
+        return s
+
+    def add_feeder(self, handle: object) -> None:
+        self.feeders[handle] = _Feeder(handle)
+
+    @property
+    def live_feeders(self) -> list[object]:
+        return [f.handle for f in self.feeders.values() if f.alive]
+
+    def assigned_to(self, handle: object) -> list[TopShard]:
+        f = self.feeders.get(handle)
+        return list(f.assigned) if f is not None else []
+
+    @property
+    def done(self) -> bool:
+        return not self._outbox and all(s.state in (TopState.DONE, TopState.QUARANTINED) for s in self.shards.values())
+
+    def unfinished(self) -> int:
+        return sum(1 for s in self.shards.values() if s.state not in (TopState.DONE, TopState.QUARANTINED))
+
+    # -- events
+    def listed(self, shard: TopShard, keys: Iterable[str]) -> list[str]:
+        """The shard's clip keys in listing order; returns the shard's own keys (duplicates of a key
+        another shard listed or committed first are reported in `duplicates`, not handed out)."""
+        if shard.state != TopState.LISTING:
+            return shard.keys or []
+        self.listing -= 1
+        self.last_progress = self.clock()
+        own = []
+        for key in keys:
+            owner = self.keys.get(key)
+            if owner is not None and owner != shard.id:
+                self.duplicates.append({"clip_key": key, "shards": [owner, shard.id], "skipped_in": shard.id})
+                continue
+            self.keys[key] = shard.id
+            own.append(key)
+        shard.keys = own
+        shard.state = TopState.READY
+        self.ready.append(shard)
+        return own
+
+    def list_failed(self, shard: TopShard, error: str, *, permanent: bool = False) -> None:
+        if shard.state != TopState.LISTING:
+            return
+        self.listing -= 1
+        self.last_progress = self.clock()
+        shard.error = error
+        if permanent or shard.attempt >= self.cfg.max_attempts:
+            self._quarantine(shard, error)
+            return
+        shard.state = TopState.BACKOFF
+        shard.not_before = self.clock() + backoff_delay(shard.attempt, self.cfg.backoff_s, self.cfg.backoff_max_s,
+                                                         self.cfg.jitter, self.rng)
+        shard.attempt += 1
+        self.counters["shard_retries"] += 1
+        self.backoff.append(shard)
+
+    def finished(self, shard_id: str, record: dict) -> TopShard | None:
+        """A feeder reports a shard committed or quarantined (its record). Unknown / repeated reports
+        (a record of a shard already reassigned and finished elsewhere) are ignored: returns None."""
+        s = self.shards.get(shard_id)
+        if s is None or s.state != TopState.ASSIGNED:
+            return None
+        self.last_progress = self.clock()
+        f = self.feeders.get(s.feeder)
+        if f is not None and s in f.assigned:
+            f.assigned.remove(s)
+        s.record = record
+        s.state = TopState.QUARANTINED if record.get("status") == "quarantined" else TopState.DONE
+        self.counters["shards_" + ("quarantined" if s.state == TopState.QUARANTINED else "committed")] += 1
+        return s
+
+    def feeder_lost(self, handle: object, committed: dict[str, dict] | None = None, reason: str = "") -> list[TopShard]:
+        """The feeder died. `committed`: {shard_id: record} of its shards whose manifests show they
+        committed before it died (DONE now). The rest go back to READY (attempt + 1), or are
+        quarantined after `max_attempts` lost feeders. Returns the shards handed back."""
+        f = self.feeders.get(handle)
+        if f is None or not f.alive:
+            return []
+        f.alive = False
+        self.last_progress = self.clock()
+        self.counters["feeders_lost"] += 1
+        back = []
+        for s in list(f.assigned):
+            if committed and s.id in committed:
+                self.finished(s.id, committed[s.id])
+                continue
+            f.assigned.remove(s)
+            s.feeder = None
+            if s.attempt >= self.cfg.max_attempts:
+                self._quarantine(s, f"lost {s.attempt} feeder(s) while processing it"
+                                    + (f" (last: {reason})" if reason else ""))
+                continue
+            s.attempt += 1
+            s.state = TopState.READY
+            self.counters["shards_reassigned"] += 1
+            back.append(s)
+        self.ready.extendleft(reversed(back))
+        return back
+
+    def _quarantine(self, shard: TopShard, error: str) -> None:
+        shard.state = TopState.QUARANTINED
+        shard.error = error
+        self.counters["shards_quarantined"] += 1
+        self._outbox.append(QuarantineTop(shard, error))
+
+    # -- decisions
+    def step(self, now: float | None = None) -> list[TopAction]:
+        now = self.clock() if now is None else now
+        out = self._outbox
+        self._outbox = []
+        if self.backoff:
+            still = []
+            for s in self.backoff:
+                if s.not_before <= now:
+                    s.state = TopState.PENDING
+                    self.pending.appendleft(s)
+                else:
+                    still.append(s)
+            self.backoff = still
+        live = [f for f in self.feeders.values() if f.alive]
+        # list ahead: enough READY shards to fill every live feeder's backlog once more
+        want = sum(max(0, self.cfg.backlog - len(f.assigned)) for f in live) + self.cfg.backlog
+        while self.pending and self.listing < self.cfg.listing and len(self.ready) + self.listing < want:
+            s = self.pending.popleft()
+            s.state = TopState.LISTING
+            self.listing += 1
+            out.append(ListTop(s))
+        # hand out one shard at a time to the feeder with the fewest assigned (then fewest ever given)
+        batches: dict[object, list[TopShard]] = {}
+        while self.ready and live:
+            f = min(live, key=lambda f: (len(f.assigned), f.given))
+            if len(f.assigned) >= self.cfg.backlog:
+                break
+            s = self.ready.popleft()
+            s.state = TopState.ASSIGNED
+            s.feeder = f.handle
+            f.assigned.append(s)
+            f.given += 1
+            batches.setdefault(f.handle, []).append(s)
+        out.extend(Assign(h, tuple(b)) for h, b in batches.items())
+        return out
+
+
+def feeder_count(replicas: int, replicas_per_feeder: int) -> int:
+    """1 (one driver loop) up to `replicas_per_feeder` replicas, else ceil(replicas / replicas_per_feeder)."""
+    replicas = max(1, int(replicas))
+    return 1 if replicas <= replicas_per_feeder else -(-replicas // replicas_per_feeder)
+
+
+def split_replicas(replicas: int, feeders: int) -> list[int]:
+    """Replicas per feeder, as even as possible (the first ones get the remainder)."""
+    base, extra = divmod(max(1, int(replicas)), max(1, feeders))
+    return [base + (1 if i < extra else 0) for i in range(feeders)]
