@@ -246,3 +246,111 @@ def test_many_replicas_share_the_work(n):
     log = run(s, clock, listing)
     used = {a.replica for a in log if isinstance(a, sch.Infer)}
     assert len(used) == min(n, 64)
+
+
+# ----------------------------------------------------------------------------- the top driver (feeders)
+
+from service.runtime import feeder_dispatch as fd  # noqa: E402
+
+
+def top(shards: int, feeders: int, **cfg):
+    clock = Clock()
+    cfg = {"backoff_s": 1.0, "backoff_max_s": 8.0, "jitter": 0.0, **cfg}
+    d = fd.Dispatcher(fd.DispatchConfig(**cfg), clock=clock)
+    for i in range(shards):
+        d.add_shard(f"s{i}", f"/in/s{i}.tar")
+    for f in range(feeders):
+        d.add_feeder(f"f{f}")
+    return d, clock
+
+
+def hand_out(d: fd.Dispatcher, listing: dict[str, list[str]], lists: list | None = None) -> list[fd.Assign]:
+    """One step with every listing answered at once; returns the Assign actions (of this and the next step)."""
+    assigns = []
+    for a in d.step():
+        if isinstance(a, fd.ListTop):
+            if lists is not None:
+                lists.append(a.shard.id)
+            d.listed(a.shard, listing[a.shard.id])
+        elif isinstance(a, fd.Assign):
+            assigns.append(a)
+    assigns += [a for a in d.step() if isinstance(a, fd.Assign)]
+    return assigns
+
+
+def test_top_lists_ahead_only_as_far_as_the_backlogs_need_and_hands_out_round_robin():
+    d, _ = top(100, 2, backlog=3, listing=4)
+    listing = {f"s{i}": [f"s{i}-c{j}" for j in range(2)] for i in range(100)}
+    first = d.step()
+    assert [type(a) for a in first] == [fd.ListTop] * 4  # at most `listing` list calls at once
+    for a in first:
+        d.listed(a.shard, listing[a.shard.id])
+    lists: list[str] = []
+    for _ in range(5):
+        hand_out(d, listing, lists)
+    # each feeder holds `backlog` shards; READY + LISTING ahead never exceeds what the backlogs need
+    assert [len(d.assigned_to(f)) for f in ("f0", "f1")] == [3, 3]
+    assert len(d.ready) + d.listing <= 3 and 4 + len(lists) <= 6 + 3
+    assert [s.id for s in d.assigned_to("f0")] == ["s0", "s2", "s4"]  # one at a time, alternating
+    assert [s.id for s in d.assigned_to("f1")] == ["s1", "s3", "s5"]
+    d.finished("s0", {"status": "committed", "clips_ok": 2})
+    (assign,) = hand_out(d, listing)
+    assert assign.feeder == "f0" and [s.id for s in assign.shards] == ["s6"]
+
+
+def test_top_checks_clip_keys_job_wide_across_feeders():
+    d, _ = top(3, 2, backlog=1)
+    d.keys["old"] = "committed-earlier"
+    listing = {"s0": ["a", "b"], "s1": ["b", "c", "old"], "s2": ["d"]}
+    assigns = hand_out(d, listing)
+    owners = {s.id: a.feeder for a in assigns for s in a.shards}
+    assert owners["s0"] != owners["s1"]  # handled by different feeders ...
+    assert d.shards["s1"].keys == ["c"]  # ... and the shared key is still not handed out twice
+    assert d.duplicates == [{"clip_key": "b", "shards": ["s0", "s1"], "skipped_in": "s1"},
+                            {"clip_key": "old", "shards": ["committed-earlier", "s1"], "skipped_in": "s1"}]
+
+
+def test_a_lost_feeder_hands_back_only_its_uncommitted_shards():
+    d, _ = top(4, 2, backlog=2, max_attempts=2)
+    listing = {f"s{i}": [f"k{i}"] for i in range(4)}
+    hand_out(d, listing)
+    mine = [s.id for s in d.assigned_to("f0")]
+    assert mine == ["s0", "s2"]
+    back = d.feeder_lost("f0", committed={"s0": {"status": "committed", "clips_ok": 1}}, reason="node died")
+    assert [s.id for s in back] == ["s2"] and d.shards["s0"].state == fd.TopState.DONE
+    assert d.shards["s2"].attempt == 2 and d.shards["s2"].state == fd.TopState.READY
+    assert d.live_feeders == ["f1"]
+    assert d.finished("s2", {"status": "committed"}) is None  # a stale report of the dead feeder: ignored
+    d.add_feeder("f2")  # its replacement
+    (assign,) = hand_out(d, listing)
+    assert assign.feeder == "f2" and [s.id for s in assign.shards] == ["s2"]
+    # losing a second feeder with it exhausts its attempts: quarantined (a shard that kills feeders)
+    assert d.feeder_lost("f2") == []
+    (q,) = [a for a in d.step() if isinstance(a, fd.QuarantineTop)]
+    assert q.shard.id == "s2" and "lost 2 feeder(s)" in q.error
+    for sid in ("s1", "s3"):
+        d.finished(sid, {"status": "committed"})
+    assert d.done and d.counters["feeders_lost"] == 2 and d.counters["shards_reassigned"] == 1
+
+
+def test_top_listing_failures_back_off_then_quarantine():
+    d, clock = top(2, 1, max_attempts=2, listing=2)
+    s0, s1 = (a.shard for a in d.step())
+    d.list_failed(s0, "throttled")
+    d.list_failed(s1, "not a tar", permanent=True)
+    (q,) = d.step()
+    assert isinstance(q, fd.QuarantineTop) and q.shard is s1 and q.error == "not a tar"
+    assert s0.state == fd.TopState.BACKOFF and d.step() == []  # 1 s backoff
+    clock.t = 1.0
+    (again,) = d.step()
+    assert isinstance(again, fd.ListTop) and again.shard is s0 and s0.attempt == 2
+    d.list_failed(s0, "throttled")
+    assert s0.state == fd.TopState.QUARANTINED and d.done is False
+    d.step()
+    assert d.done
+
+
+def test_feeder_count_and_split():
+    assert fd.feeder_count(1, 64) == fd.feeder_count(64, 64) == 1  # single loop up to replicas_per_feeder
+    assert fd.feeder_count(65, 64) == 2 and fd.feeder_count(1000, 64) == 16
+    assert fd.split_replicas(1000, 16) == [63] * 8 + [62] * 8 and sum(fd.split_replicas(7, 3)) == 7
