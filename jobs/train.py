@@ -115,11 +115,19 @@ class CheckpointSpec(_Section):
 
 
 class ValidationSpec(_Section):
-    """Validation on the held-out clips every `every_steps` steps (self-supervised losses; depth AbsRel
-    where a clip has ground-truth depth), on at most `max_clips` clips."""
+    """Validation on the held-out clips every `every_steps` steps, on at most `max_clips` clips: the
+    self-supervised losses and, where a clip's shard carries ground truth (`{key}.gt.npz`), the paper's
+    metrics of the network's window predictions (`egomono4d.training.validation`: AbsRel, δ<1.25, RMSE
+    after a scale-and-shift fit; ATE / RPE after a Sim(3) fit; point-cloud F-score @ 2.5 cm and Chamfer).
+    best_by: the validation value that picks `<run>/best/` (`loss_total`, or a metric: `abs_rel_pct`,
+    `delta_1.25_pct`, `rmse_mm`, `ate_mm`, `rpe_trans_mm`, `rpe_rot_deg`, `fscore_2.5cm_pct`, `chamfer_mm`;
+    lower is better except δ and F-score); a metric needs ground truth in the held-out clips (else the run
+    stops at its first validation with an error naming it)."""
 
     every_steps: int = Field(default=500, ge=1)
     max_clips: int = Field(default=16, ge=1)
+    best_by: Literal["loss_total", "abs_rel_pct", "delta_1.25_pct", "rmse_mm", "ate_mm", "rpe_trans_mm",
+                     "rpe_rot_deg", "fscore_2.5cm_pct", "chamfer_mm"] = "loss_total"  # fmt: skip
 
 
 class FaultSpec(_Section):

@@ -91,11 +91,39 @@ class TrainDataConfig:
 
 
 @dataclass
+class ClipGroundTruth:
+    """A clip's ground truth at the labels' resolution (any subset; used by validation's paper metrics).
+
+    depth: (T, H, W) float32 z-depth in metres (0 / NaN = none); extrinsics: (T, 4, 4) camera-to-world,
+    metres; intrinsics: (T, 3, 3) **normalized**.
+    """
+
+    depth: np.ndarray | None = None
+    extrinsics: np.ndarray | None = None
+    intrinsics: np.ndarray | None = None
+
+    def validate(self, key: str, t: int, h: int, w: int) -> ClipGroundTruth:
+        for name, shape in (("depth", (t, h, w)), ("extrinsics", (t, 4, 4)), ("intrinsics", (t, 3, 3))):
+            value = getattr(self, name)
+            if value is not None and tuple(np.shape(value)) != shape:
+                raise ValueError(f"{key}: ground-truth {name} has shape {tuple(np.shape(value))}, the frames need {shape}")
+        return self
+
+    def frames(self, indices) -> ClipGroundTruth:
+        """The ground truth of the frames `indices` (a sub-clip)."""
+        idx = np.asarray(indices, dtype=np.int64)
+        pick = lambda a: None if a is None else np.asarray(a)[idx]
+        return ClipGroundTruth(pick(self.depth), pick(self.extrinsics), pick(self.intrinsics))
+
+
+@dataclass
 class ClipLabels:
     """One clip's frames and pseudo-labels at the labels' resolution (T frames, H×W).
 
     frames: (T, H, W, 3) uint8 RGB; prior_depth (T, H, W) z-depth (float16/32); prior_intrinsics (T, 3, 3)
-    **normalized**; non_flying, static (T, H, W) bool or {0, 1} (static: 1 = not moving by itself).
+    **normalized**; non_flying, static (T, H, W) bool or {0, 1} (static: 1 = not moving by itself);
+    ground_truth: optional `ClipGroundTruth` (synthetic clips, RGB-D rigs with poses) — never used by the
+    losses, only by validation's metrics.
     """
 
     key: str
@@ -104,6 +132,7 @@ class ClipLabels:
     prior_intrinsics: np.ndarray
     non_flying: np.ndarray
     static: np.ndarray
+    ground_truth: ClipGroundTruth | None = None
 
     @property
     def num_frames(self) -> int:
@@ -127,6 +156,8 @@ class ClipLabels:
             raise ValueError(f"{self.key}: prior_intrinsics must be finite with positive focal lengths")
         if not np.isfinite(np.asarray(self.prior_depth, dtype=np.float32)).all():
             raise ValueError(f"{self.key}: prior_depth contains NaN or infinite values")
+        if self.ground_truth is not None:
+            self.ground_truth.validate(self.key, t, h, w)
         return self
 
 
@@ -192,8 +223,32 @@ class ShardSource:
         if clip.num_frames != labels.num_frames:
             raise ValueError(f"{key}: the clip has {clip.num_frames} frames, its pseudo-labels {labels.num_frames}")
         return ClipLabels(
-            key, clip.frames, labels.prior_depth, labels.prior_intrinsics, labels.non_flying, labels.static
+            key, clip.frames, labels.prior_depth, labels.prior_intrinsics, labels.non_flying, labels.static,
+            ground_truth=_ground_truth(clip, out_hw, mode),
         ).validate()
+
+
+def _ground_truth(clip, out_hw: tuple[int, int], mode: str) -> ClipGroundTruth | None:
+    """The clip's `{key}.gt.npz` (native resolution) brought to the labels' resolution like its frames:
+    depth nearest-neighbour resized + cropped, intrinsics resized/cropped then normalized."""
+    from ..geometry import normalize_intrinsics
+    from ..io.preprocess import Preprocessing
+
+    gt = clip.ground_truth
+    if gt is None or (gt.depth is None and gt.extrinsics is None):
+        return None
+    native = tuple(clip.native_hw or clip.frames.shape[1:3])
+    pre = Preprocessing.to_resolution(native, out_hw, mode)
+    t = clip.num_frames
+    depth = None if gt.depth is None else np.stack([pre.depth(np.asarray(d, np.float32)) for d in gt.depth])
+    K = None
+    if gt.intrinsics is not None:
+        k = np.asarray(gt.intrinsics, np.float64)
+        k = np.broadcast_to(k, (t, 3, 3)) if k.ndim == 2 else k
+        k = pre.intrinsics(np.ascontiguousarray(k), native)
+        K = normalize_intrinsics(torch.as_tensor(k), *out_hw).numpy().astype(np.float32)
+    E = None if gt.extrinsics is None else np.asarray(gt.extrinsics, np.float64)
+    return ClipGroundTruth(depth, E, K)
 
 
 # ------------------------------------------------------------------------------------------------ samples
@@ -345,6 +400,13 @@ class TrainingData:
                 while len(self._cache) > self.cfg.clip_cache:
                     self._cache.popitem(last=False)
         return clip
+
+    def ground_truth(self, clip_index: int) -> ClipGroundTruth | None:
+        """The ground truth of clip `clip_index` (None when it has none or cannot be loaded)."""
+        try:
+            return self._load(self.source.keys[clip_index]).ground_truth
+        except Exception:  # a clip that fails to load is skipped by `sample` with its reason
+            return None
 
     def build(self, clip: ClipLabels, plan: SamplePlan) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """The two rows of one planned sample (augmentation, flows, tracks)."""

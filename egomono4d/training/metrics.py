@@ -30,6 +30,9 @@ DECLARED_METRICS: tuple[MetricSpec, ...] = (
                ("run",)),
     MetricSpec("egomono4d_train_skipped_clips", "counter", "clips skipped (undecodable / unlabelled)", ("run",)),
     MetricSpec("egomono4d_val_loss", "gauge", "validation loss on the held-out clips, per loss", ("loss", "run")),
+    MetricSpec("egomono4d_val_metric", "gauge", "paper metric of the held-out clips' window predictions (where "
+               "they have ground truth), per metric: abs_rel_pct, delta_1.25_pct, ate_mm, fscore_2.5cm_pct, ...",
+               ("metric", "run")),
     MetricSpec("egomono4d_pseudolabel_clips", "counter", "pseudo-labelled clips", ("status", "job")),
     MetricSpec("egomono4d_pseudolabel_shards", "counter", "pseudo-label shards", ("status", "job")),
 )
@@ -103,12 +106,17 @@ class TrainMetricsSink:
             for k, v in scalars.items():
                 self.writer.add_scalar(f"train/{k}", v, step)
 
-    def log_validation(self, step: int, losses: dict[str, float]) -> None:
+    def log_validation(self, step: int, values: dict[str, float]) -> None:
+        """Validation losses (`loss_*` → `egomono4d_val_loss{loss}`) and metrics (→ `egomono4d_val_metric{metric}`);
+        TensorBoard `val/<name>` for both."""
         if self.rank == 0:
-            for k, v in losses.items():
-                self.ray.set("egomono4d_val_loss", v, loss=k)
+            for k, v in values.items():
+                if k.startswith("loss_"):
+                    self.ray.set("egomono4d_val_loss", v, loss=k)
+                else:
+                    self.ray.set("egomono4d_val_metric", v, metric=k)
         if self.writer is not None:
-            for k, v in losses.items():
+            for k, v in values.items():
                 self.writer.add_scalar(f"val/{k}", v, step)
 
     def flush(self) -> None:

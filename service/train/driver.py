@@ -56,8 +56,8 @@ def _check_run_spec(spec: TrainJob) -> None:
             old = json.loads(f.read())
         if old.get("identity") != _identity(spec):
             raise TrainSpecChanged(
-                f"{run_url(spec)} holds a run of a different train spec; only optim.steps, scaling, validation and "
-                "faults may change on a rerun (use a new `name` to start another run)"
+                f"{run_url(spec)} holds a run of a different train spec; only optim.steps, scaling, validation, "
+                "faults and model.decoder_checkpoint_frames may change on a rerun (use a new `name` to start another run)"
             )
         return
     fs.makedirs(path, exist_ok=True)
@@ -118,10 +118,45 @@ def dry_run(spec: TrainJob) -> DryRunReport:
         report.val_clips = count(spec.data.val_shards, spec.data.val_labels)
     if report.train_clips == 0 and not report.problems:
         report.problems.append("no training clip has pseudo-labels")
+    if not report.problems:
+        try:
+            check_best_by(spec)
+        except MissingGroundTruth as exc:
+            report.problems.append(str(exc))
     report.steps = spec.optim.steps
     report.samples = spec.optim.steps * spec.scaling.num_workers * spec.optim.batch_size
     report.epochs = report.samples / report.train_clips if report.train_clips else math.inf
     return report
+
+
+class MissingGroundTruth(ValueError):
+    """`validation.best_by` names a metric the held-out clips have no ground truth for."""
+
+
+NEEDS = {"abs_rel_pct": ("depth",), "delta_1.25_pct": ("depth",), "rmse_mm": ("depth",), "ate_mm": ("extrinsics",),
+         "rpe_trans_mm": ("extrinsics",), "rpe_rot_deg": ("extrinsics",),
+         "fscore_2.5cm_pct": ("depth", "extrinsics", "intrinsics"), "chamfer_mm": ("depth", "extrinsics", "intrinsics")}  # fmt: skip
+
+
+def check_best_by(spec: TrainJob) -> None:
+    """Before starting: a `validation.best_by` metric needs held-out clips and, in at least one of the first
+    `validation.max_clips`, the ground truth it is computed from (`MissingGroundTruth` otherwise)."""
+    by = spec.validation.best_by
+    if by == "loss_total":
+        return
+    if not spec.data.val_shards:
+        raise MissingGroundTruth(f"validation.best_by={by!r} needs held-out clips (data.val_shards)")
+    from service.train.loop import make_training_data
+
+    data = make_training_data(spec.data, spec.data.val_shards, spec.data.val_labels, augment=False)
+    for i in range(min(spec.validation.max_clips, data.num_clips)):
+        gt = data.ground_truth(i)
+        if gt is not None and all(getattr(gt, f) is not None for f in NEEDS[by]):
+            return
+    raise MissingGroundTruth(
+        f"validation.best_by={by!r} needs ground-truth {' + '.join(NEEDS[by])} ({{key}}.gt.npz) in the held-out "
+        f"clips, and none of the first {spec.validation.max_clips} of data.val_shards has it"
+    )
 
 
 def make_trainer(spec: TrainJob):
@@ -152,6 +187,7 @@ def run_training(spec: TrainJob) -> dict:
     """Fit (or resume) on the connected Ray cluster; returns {"metrics", "checkpoint", "final"} of the run."""
     from service.train.loop import run_url
 
+    check_best_by(spec)
     _check_run_spec(spec)
     result = make_trainer(spec).fit()
     if result.error is not None:

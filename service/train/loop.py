@@ -128,24 +128,6 @@ def read_history(url: str) -> list[dict]:
     return [by_step[k] for k in sorted(by_step)]
 
 
-def _validation(bare, data, spec, losses_fn, device) -> dict[str, float]:
-    """Mean self-supervised losses over the held-out clips (eval mode, no gradients)."""
-    totals: dict[str, float] = {}
-    count = 0
-    bare.eval()
-    try:
-        with torch.no_grad():
-            for i in range(min(spec.validation.max_clips, data.num_clips)):
-                batch, _ = data.batch(spec.seed + 7919, 0, 0, 1, i, 1)
-                out = losses_fn(bare, {k: v.to(device) for k, v in batch.items()})
-                for k, v in out.items():
-                    totals[k] = totals.get(k, 0.0) + float(v)
-                count += 1
-    finally:
-        bare.train()
-    return {k: v / max(1, count) for k, v in totals.items()}
-
-
 def train_loop_per_worker(config: dict) -> None:
     import ray.train
     from torch.nn.parallel import DistributedDataParallel
@@ -155,6 +137,7 @@ def train_loop_per_worker(config: dict) -> None:
     from egomono4d.training.metrics import TrainMetricsSink
     from egomono4d.training.optim import freeze_for_training, init_model, make_optimizer, trainable_parameters
     from egomono4d.training.step import NonFiniteGuard, train_step
+    from egomono4d.training.validation import is_better, validate
     from jobs.train import TrainJob
 
     spec = TrainJob.model_validate(config["spec"])
@@ -250,13 +233,23 @@ def train_loop_per_worker(config: dict) -> None:
         state["skipped_clips"] = len(skipped_log)
         if val_data is not None and (step + 1) % spec.validation.every_steps == 0:
             if rank == 0:
-                val = _validation(bare, val_data, spec, losses_on_batch, device)
+                val = validate(bare, val_data, losses_on_batch, seed=spec.seed + 7919,
+                               max_clips=spec.validation.max_clips, device=device)  # fmt: skip
                 sink.log_validation(step + 1, val)
                 report.update({f"val_{k}": v for k, v in val.items()})
                 history[-1].update({f"val_{k}": v for k, v in val.items()})
                 state["val_loss"] = val["loss_total"]
-                if state["best_val_loss"] is None or val["loss_total"] < state["best_val_loss"]:
-                    state["best_val_loss"] = val["loss_total"]
+                by = spec.validation.best_by
+                if by not in val:
+                    raise ValueError(f"validation.best_by={by!r}, but the held-out clips gave no {by} (it needs "
+                                     "ground truth in their shards: {key}.gt.npz depth / poses / intrinsics)")
+                best = state.get("best_val") if state.get("best_by", "loss_total") == by else None
+                if by == "loss_total" and "best_val" not in state:  # a checkpoint of an older version
+                    best = state.get("best_val_loss")
+                if is_better(by, val[by], best):
+                    state["best_val"], state["best_by"] = val[by], by
+                    if by == "loss_total":
+                        state["best_val_loss"] = val[by]
                     with tempfile.TemporaryDirectory() as tmp:
                         save_train_checkpoint(tmp, bare, optimizer, dict(state))
                         _put_dir(Path(tmp), root + "/best")

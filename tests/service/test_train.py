@@ -78,7 +78,7 @@ def _spec(root: Path, name: str, **faults) -> dict:
         "optim": {"steps": STEPS, "batch_size": 1, "lr": 1e-3},
         "scaling": {"num_workers": 2, "cpus_per_worker": 1},
         "checkpoints": {"storage": str(root / "runs"), "every_steps": EVERY, "keep_last": 2},
-        "validation": {"every_steps": 2, "max_clips": 1},
+        "validation": {"every_steps": 2, "max_clips": 1, "best_by": "abs_rel_pct"},
         "faults": {"max_failures": 2, **faults},
     }  # fmt: skip
 
@@ -105,7 +105,7 @@ def test_pseudolabel_job_resumes_and_records_the_failed_clip(data, ray_cluster):
             "resolution": {"height": 48, "width": 64, "resize": "none"}}  # fmt: skip
     again = run_pseudolabel_job(load_pseudolabel_spec(spec), progress=False)
     assert (again.shards_skipped, again.shards_committed) == (2, 0)  # committed shards are not redone
-    with pytest.raises(PseudoLabelSpecChanged, match="another spec"):
+    with pytest.raises(PseudoLabelSpecChanged, match="refusing to mix"):  # the sink's spec-change policy
         run_pseudolabel_job(load_pseudolabel_spec({**spec, "static": {"quantile": 0.7}}), progress=False)
 
 
@@ -145,7 +145,21 @@ def test_two_worker_run_writes_checkpoints_metrics_and_the_skip_log(uninterrupte
     for r in history:
         assert all(np.isfinite(r[k]) for k in ("loss_total", "loss_shape", "loss_flow_3d", "grad_norm"))
     assert any("val_loss_total" in r for r in history)
+    # the held-out clip has ground truth ({key}.gt.npz): the paper's metrics, best/ chosen by AbsRel
+    vals = [r for r in history if "val_loss_total" in r]
+    for r in vals:
+        assert all(np.isfinite(r[f"val_{k}"]) for k in ("abs_rel_pct", "delta_1.25_pct", "ate_mm", "fscore_2.5cm_pct"))
+        assert 0 <= r["val_fscore_2.5cm_pct"] <= 100 and r["val_metric_windows"] == 2
+    best = json.loads((run / "best/state.json").read_text())
+    assert best["best_by"] == "abs_rel_pct" and best["best_val"] == min(r["val_abs_rel_pct"] for r in vals)
     assert (run / "best/model.safetensors").is_file()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run / "tensorboard"))
+    events.Reload()
+    tb = events.Scalars("val/abs_rel_pct")
+    assert [e.step for e in tb] == [r["step"] for r in vals]
+    assert [e.value for e in tb] == pytest.approx([r["val_abs_rel_pct"] for r in vals], rel=1e-6)
     skipped = json.loads((run / "skipped/rank0.json").read_text())
     assert [s["key"] for s in skipped] == ["nodepth"] and "depth.npy" in skipped[0]["reason"]
     assert list((run / "tensorboard").glob("events.out.tfevents.*"))

@@ -35,6 +35,9 @@ def test_train_spec_defaults_are_the_reference_optimisation():
         ({"optim": {"stepz": 3}}, "optim.stepz: .*unknown field"),
         ({"data": {"shards": ["/a.tar"], "labels": "/l", "val_shards": ["/b.tar"]}}, "val_labels"),
         ({"name": "bad name!"}, "name"),
+        ({"validation": {"best_by": "loss"}}, "validation.best_by"),
+        ({"model": {"preset": "tiny", "init": "random", "decoder_checkpoint_frames": 0}},
+         "model.decoder_checkpoint_frames"),
     ],
 )
 def test_train_spec_errors_name_the_field(patch, message):
@@ -50,6 +53,29 @@ def test_relative_paths_resolve_against_the_spec_file(tmp_path):
                                     "model": {"preset": "tiny", "init": "random"}}))  # fmt: skip
     spec = load_train_spec(path)
     assert spec.data.shards == [str(tmp_path / "s/a.tar")] and spec.checkpoints.storage == str(tmp_path / "runs")
+
+
+def test_best_by_a_metric_needs_held_out_clips_with_that_ground_truth(monkeypatch):
+    import service.train.loop as loop
+    from egomono4d.training.data import ClipGroundTruth
+    from service.train.driver import MissingGroundTruth, check_best_by
+
+    check_best_by(load_train_spec(BASE))  # loss_total: nothing to check
+    with pytest.raises(MissingGroundTruth, match="best_by='ate_mm' needs held-out clips"):
+        check_best_by(load_train_spec({**BASE, "validation": {"best_by": "ate_mm"}}))
+
+    class Held:  # held-out clips: depth ground truth only
+        num_clips = 2
+
+        def ground_truth(self, i):
+            return ClipGroundTruth(depth=torch.ones(2, 4, 4).numpy())
+
+    monkeypatch.setattr(loop, "make_training_data", lambda *a, **k: Held())
+    data = {**BASE["data"], "val_shards": ["/x/val.tar"], "val_labels": "/x/lv"}
+    check_best_by(load_train_spec({**BASE, "data": data, "validation": {"best_by": "abs_rel_pct"}}))
+    for by, need in (("ate_mm", "extrinsics"), ("fscore_2.5cm_pct", "depth \\+ extrinsics \\+ intrinsics")):
+        with pytest.raises(MissingGroundTruth, match=f"best_by='{by}' needs ground-truth {need}"):
+            check_best_by(load_train_spec({**BASE, "data": data, "validation": {"best_by": by}}))
 
 
 @pytest.fixture(scope="module")
