@@ -24,7 +24,8 @@ resolution:
   resize: crop
 resources:
   cpus_per_decode: 2
-  gpus_per_replica: 1        # one GPU per shard task when the prior runs on CUDA
+  model_replicas: 1          # UniDepth replicas (prior.batch_frames frames of several clips per forward)
+  gpus_per_replica: 1        # each replica holds one GPU (the prior on CUDA)
   max_shards_in_flight: 4
 retries:
   max_attempts: 3

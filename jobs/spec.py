@@ -129,6 +129,13 @@ class TracksSpec(_Section):
     query_frame: int = Field(default=0, ge=0)
     seed_every: int | None = Field(default=8, ge=1)
 
+    def config(self):
+        """The library's `TrackConfig` of this section (the one conversion)."""
+        from egomono4d.correspondence.tracks import TrackConfig
+
+        return TrackConfig(name=self.method, grid_size=self.grid, query_frame=self.query_frame,
+                           seed_every=self.seed_every)
+
 
 class WindowSpec(_Section):
     """Sliding windows: `size` frames (N_w) overlapping by `overlap` (N_o)."""

@@ -172,14 +172,11 @@ def _flow_provider(spec: ReconstructJob):
 
 
 def _track_provider(spec: ReconstructJob):
-    from egomono4d.correspondence.tracks import TrackConfig, get_track_provider
+    from egomono4d.correspondence.tracks import get_track_provider
 
     key = ("tracks", spec.tracks.model_dump_json())
     if key not in _PROVIDERS:
-        _PROVIDERS[key] = get_track_provider(
-            TrackConfig(name=spec.tracks.method, grid_size=spec.tracks.grid, query_frame=spec.tracks.query_frame,
-                        seed_every=spec.tracks.seed_every)
-        )
+        _PROVIDERS[key] = get_track_provider(spec.tracks.config())
     return _PROVIDERS[key]
 
 

@@ -1,6 +1,8 @@
-"""`egomono4d pseudolabel SPEC`: pseudo-label clip shards (a `kind: pseudolabel` spec) on a local Ray cluster.
+"""`egomono4d pseudolabel SPEC`: pseudo-label clip shards (a `kind: pseudolabel` spec) on the service runtime
+(a local Ray cluster, or `--address`), exactly like `egomono4d run` runs a reconstruction.
 
-Exit codes: 0 every shard committed; 1 some shard quarantined; 2 bad spec or inputs. Rerunning resumes.
+Exit codes: 0 every shard committed; 1 some shard quarantined; 2 bad spec or inputs, another driver holds the
+output's lease, or the output holds another spec. Rerunning resumes.
 """
 
 from __future__ import annotations
@@ -36,13 +38,14 @@ def run(args: argparse.Namespace) -> int:
         return 2
     import ray
 
+    from service.runtime import JobError
     from service.train.cluster import init_ray
-    from service.train.pseudolabel import PseudoLabelSpecChanged, run_pseudolabel_job
+    from service.train.pseudolabel import run_pseudolabel_job
 
     started = init_ray(args.address, args.num_cpus, args.num_gpus)
     try:
         summary = run_pseudolabel_job(spec, progress=not args.no_progress)
-    except (PseudoLabelSpecChanged, FileNotFoundError) as exc:
+    except (JobError, SpecError, FileNotFoundError) as exc:  # SpecChangedError is a JobError
         print(f"error: {exc}", file=sys.stderr)
         return 2
     finally:
