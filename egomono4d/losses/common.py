@@ -143,3 +143,31 @@ def touched_by_mask(
 def safe_ratio(numerator: Tensor, denominator: Tensor) -> Tensor:
     """numerator / denominator, or numerator / 1 when the denominator is 0 (reference `x / (d or 1)`)."""
     return numerator / torch.where(denominator > 0, denominator, torch.ones_like(denominator))
+
+
+def check_frames(loss: str, surfaces: Tensor, extrinsics: Tensor, masks: Tensor, min_frames: int = 1) -> None:
+    """ValueError naming `loss` unless surfaces (B, F, H, W, 3) with F >= min_frames, extrinsics (B, F, 4, 4)
+    and masks (B, F, H, W) agree."""
+    if surfaces.ndim != 5 or surfaces.shape[-1] != 3 or surfaces.shape[1] < min_frames:
+        at_least = f" with F >= {min_frames}" if min_frames > 1 else ""
+        raise ValueError(f"{loss}: surfaces must be (B, F, H, W, 3){at_least}, got {tuple(surfaces.shape)}")
+    b, f, h, w, _ = surfaces.shape
+    if extrinsics.shape != (b, f, 4, 4):
+        raise ValueError(f"{loss}: extrinsics must be {(b, f, 4, 4)}, got {tuple(extrinsics.shape)}")
+    if masks.shape != (b, f, h, w):
+        raise ValueError(f"{loss}: masks must be {(b, f, h, w)}, got {tuple(masks.shape)}")
+
+
+def guarded_frames(
+    surfaces: Float[Tensor, "batch frame height width 3"], extrinsics: Float[Tensor, "batch frame 4 4"]
+) -> tuple[Tensor, Tensor, Float[Tensor, "batch frame"], Bool[Tensor, "batch frame"]]:
+    """The prologue of the flow and tracking losses: (points, poses, scale, ok).
+
+    points / poses: the inputs with degenerate frames replaced by finite stand-ins (`safe_surfaces`,
+    `safe_extrinsics`); scale: each frame's √λmax (`frame_scale`); ok: the frame is finite and its scale
+    usable (pairs with a frame that is not ok get zero weight)."""
+    valid = frame_validity(surfaces, extrinsics)
+    points = safe_surfaces(surfaces, valid)
+    poses = safe_extrinsics(extrinsics, valid)
+    scale, usable = frame_scale(points)
+    return points, poses, scale, valid & usable

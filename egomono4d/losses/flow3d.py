@@ -27,26 +27,19 @@ from torch import Tensor
 
 from ..geometry import pixel_grid
 from .common import (
-    frame_scale,
-    frame_validity,
+    check_frames,
+    guarded_frames,
     loss_dtype,
     masked_copy,
-    safe_extrinsics,
     safe_ratio,
-    safe_surfaces,
     sample_points,
     touched_by_mask,
 )
 
 
 def _check(surfaces: Tensor, extrinsics: Tensor, masks: Tensor, flows: dict[str, Tensor]) -> None:
-    if surfaces.ndim != 5 or surfaces.shape[-1] != 3 or surfaces.shape[1] < 2:
-        raise ValueError(f"flow_3d_loss: surfaces must be (B, F, H, W, 3) with F >= 2, got {tuple(surfaces.shape)}")
+    check_frames("flow_3d_loss", surfaces, extrinsics, masks, min_frames=2)
     b, f, h, w, _ = surfaces.shape
-    if extrinsics.shape != (b, f, 4, 4):
-        raise ValueError(f"flow_3d_loss: extrinsics must be {(b, f, 4, 4)}, got {tuple(extrinsics.shape)}")
-    if masks.shape != (b, f, h, w):
-        raise ValueError(f"flow_3d_loss: masks must be {(b, f, h, w)}, got {tuple(masks.shape)}")
     for name, value in flows.items():
         want = (b, f - 1, h, w, 2) if not name.endswith("mask") else (b, f - 1, h, w)
         if tuple(value.shape) != want:
@@ -111,11 +104,7 @@ def flow_3d_loss(
     dtype = loss_dtype(surfaces, extrinsics)
     with torch.autocast(surfaces.device.type, enabled=False):
         surfaces, extrinsics = surfaces.to(dtype), extrinsics.to(dtype)
-        valid = frame_validity(surfaces, extrinsics)
-        points = safe_surfaces(surfaces, valid)
-        poses = safe_extrinsics(extrinsics, valid)
-        scale, usable = frame_scale(points)
-        ok = valid & usable
+        points, poses, scale, ok = guarded_frames(surfaces, extrinsics)
         pair_ok = ok[:, :-1] & ok[:, 1:]
         masked = masked_copy(points, masks.to(dtype))
         fwd_sum, fwd_weight = _direction(

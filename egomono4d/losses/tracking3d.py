@@ -21,13 +21,11 @@ from jaxtyping import Bool, Float
 from torch import Tensor
 
 from .common import (
-    frame_scale,
-    frame_validity,
+    check_frames,
+    guarded_frames,
     loss_dtype,
     masked_copy,
-    safe_extrinsics,
     safe_ratio,
-    safe_surfaces,
     sample_points,
     touched_by_mask,
 )
@@ -60,13 +58,8 @@ def tracking_3d_loss(
     track_xy:   normalized positions ((u + 0.5) / W, (v + 0.5) / H) of N tracks in every frame
     track_visibility: whether each track is visible in each frame
     """
-    if surfaces.ndim != 5 or surfaces.shape[-1] != 3:
-        raise ValueError(f"tracking_3d_loss: surfaces must be (B, F, H, W, 3), got {tuple(surfaces.shape)}")
-    b, f, h, w, _ = surfaces.shape
-    if extrinsics.shape != (b, f, 4, 4):
-        raise ValueError(f"tracking_3d_loss: extrinsics must be {(b, f, 4, 4)}, got {tuple(extrinsics.shape)}")
-    if masks.shape != (b, f, h, w):
-        raise ValueError(f"tracking_3d_loss: masks must be {(b, f, h, w)}, got {tuple(masks.shape)}")
+    check_frames("tracking_3d_loss", surfaces, extrinsics, masks)
+    b, f = surfaces.shape[:2]
     if track_xy.ndim != 4 or track_xy.shape[:2] != (b, f) or track_xy.shape[-1] != 2:
         raise ValueError(f"tracking_3d_loss: track_xy must be (B, F, N, 2) with (B, F) = {(b, f)}, "
                          f"got {tuple(track_xy.shape)}")  # fmt: skip
@@ -80,11 +73,7 @@ def tracking_3d_loss(
         xy = track_xy.to(dtype)
         finite_xy = torch.isfinite(xy).all(-1)
         xy = torch.where(finite_xy[..., None], xy, torch.full((), -1.0, dtype=dtype, device=xy.device))
-        valid = frame_validity(surfaces, extrinsics)
-        points = safe_surfaces(surfaces, valid)
-        poses = safe_extrinsics(extrinsics, valid)
-        scale, usable = frame_scale(points)
-        ok = valid & usable
+        points, poses, scale, ok = guarded_frames(surfaces, extrinsics)
 
         dropped = touched_by_mask(points, masked_copy(points, masks), xy)  # (B, N)
         sampled = sample_points(points, xy)  # (B, F, N, 3)

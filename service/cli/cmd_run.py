@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 
 
@@ -112,16 +111,9 @@ def run_spec(spec, *, address=None, num_cpus=None, num_gpus=None, progress=True,
 
     from jobs.spec import SpecError
     from service.runtime import JobError, run_job
+    from service.train.cluster import init_ray
 
-    started_here = False
-    if not ray.is_initialized():
-        address = address or os.environ.get("RAY_ADDRESS") or "local"
-        kwargs = {"address": address, "log_to_driver": False}
-        if address == "local":
-            kwargs.update(num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=dashboard,
-                          dashboard_host="127.0.0.1")
-        ray.init(**kwargs)
-        started_here = True
+    started_here = init_ray(address, num_cpus, num_gpus, dashboard=dashboard)  # one cluster start for every command
     try:
         summary = run_job(spec, progress=progress)
     except (JobError, SpecError, FileNotFoundError) as exc:

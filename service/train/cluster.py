@@ -1,4 +1,4 @@
-"""Starting (or joining) the Ray cluster for the `train` / `pseudolabel` commands."""
+"""Starting (or joining) the Ray cluster of a CLI command (`run`, `train`, `pseudolabel`, `bench train`): one helper."""
 
 from __future__ import annotations
 
