@@ -24,6 +24,7 @@ resolution:
   resize: none
 resources:
   cpus_per_decode: 1
+  cpus_per_replica: 0       # the provided prior needs no CPU of its own on the replica
   max_shards_in_flight: 2
 retries:
   max_attempts: 2

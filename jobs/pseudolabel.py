@@ -108,6 +108,9 @@ class PseudoLabelJob(_Section):
         if self.flow.name == "none" and self.static.method == "epipolar":
             raise ValueError("flow.name='none': the epipolar static masks need a flow provider")
         check_flow(self.flow, self.model.checkpoint)
+        if self.prior.source == "unidepth" and self.prior.device == "cuda" and not self.resources.gpus_per_replica:
+            raise ValueError("prior.device='cuda' but resources.gpus_per_replica=0: the prior runs on the model "
+                             "replicas, which would have no GPU (set resources.gpus_per_replica, or prior.device: auto)")
         return self
 
 

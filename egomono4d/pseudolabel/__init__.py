@@ -7,7 +7,7 @@
   masks by the reference's `np.gradient` rule, static masks by its epipolar rule, merged with supplied
   `{key}.dynamic.npy` masks).
 - `sidecar`: the side-car label shards (`<root>/labels/<shard>.tar`, manifest last) and their readers.
-No Ray here; the `kind: pseudolabel` job (service/train/pseudolabel.py) runs this per shard.
+No Ray here; the `kind: pseudolabel` job runs this on the service runtime (`service.runtime.kinds`).
 """
 
 from .labels import PseudoLabels, make_labels

@@ -1,1 +1,2 @@
-"""Training on Ray: the `kind: pseudolabel` job (per-shard label tasks) and the `kind: train` job (Ray Train)."""
+"""Training on Ray: the `kind: pseudolabel` job (on the service runtime, `service.runtime.kinds`) and the
+`kind: train` job (Ray Train)."""

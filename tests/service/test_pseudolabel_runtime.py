@@ -191,3 +191,22 @@ def test_pseudolabel_job_on_the_runtime(shards, ray_cluster, monkeypatch):
     loaded = data.source.load("b-0002")
     np.testing.assert_array_equal(loaded.prior_depth, store.get("b-0002").prior_depth)
     assert loaded.frames.shape == (T, H, W, 3)
+
+
+def test_spec_errors_name_the_field(tmp_path, ray_cluster):
+    from jobs.pseudolabel import load_pseudolabel_spec
+    from jobs.spec import SpecError
+    from service.train.pseudolabel import run_pseudolabel_job
+
+    base = {"inputs": {"shards": [str(tmp_path / "a.tar")]}, "output": {"url": str(tmp_path / "out")}}
+    with pytest.raises(SpecError, match=r"GMFlow needs a weights file, or model\.checkpoint"):  # the shared check
+        load_pseudolabel_spec({**base, "flow": {"name": "gmflow"}})
+    with pytest.raises(SpecError, match="gpus_per_replica=0"):
+        load_pseudolabel_spec({**base, "prior": {"source": "unidepth", "weights": "/w.bin", "device": "cuda"}})
+    ok = load_pseudolabel_spec({**base, "flow": {"name": "gmflow"}, "model": {"checkpoint": "rel/ptr.ckpt"}})
+    assert ok.model.checkpoint == str(Path.cwd() / "rel/ptr.ckpt")
+    # a missing weight file is a spec error naming the field when the job starts (its contents are hashed)
+    spec = load_pseudolabel_spec({**base, "prior": {"source": "unidepth", "weights": str(tmp_path / "no.bin")}})
+    with pytest.raises(SpecError, match=r"prior\.weights: .*no\.bin.*file not found"):
+        run_pseudolabel_job(spec, progress=False)
+    assert not (tmp_path / "out").exists()
