@@ -3,8 +3,8 @@
 Per input clip (side-car outputs keyed like the inputs, `egomono4d.pseudolabel`): the prior's
 depth (float16) and normalized intrinsics per frame, non-flying masks, static masks. Reuses the
 reconstruct spec's sections where they are the same concept (inputs, output, flow, resolution,
-resources, retries, limits) and its flow checks (`jobs.spec.check_flow`); `prior` and `static` are the
-library's own configs' fields. The job runs on the service runtime (`service.runtime.kinds`).
+resources, retries, limits) and its flow checks (`jobs.spec.check_flow`); `prior` and `static` ARE the
+library's configs (`egomono4d.pseudolabel.PriorConfig`, `StaticMaskConfig`). The job runs on the service runtime (`service.runtime.kinds`).
 """
 
 from __future__ import annotations
@@ -14,8 +14,10 @@ import json
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import ValidationError, model_validator
 
+from egomono4d.pseudolabel.labels import StaticMaskConfig
+from egomono4d.pseudolabel.priors import PriorConfig
 from jobs.spec import (
     WEIGHT_FIELDS,
     FlowSpec,
@@ -35,42 +37,9 @@ from jobs.spec import (
     read_spec_source,
 )
 
-
-class PriorSpec(_Section):
-    """Where the per-frame depth/intrinsics prior comes from (`egomono4d.pseudolabel.PriorConfig`).
-
-    source: `unidepth` (a UniDepth V2 `weights` `.bin`/`.safetensors` + its `config` `.json`, default: beside
-    the weights) or `provided` (each clip's own `{key}.depth.npy` and JSON intrinsics — RGB-D rigs,
-    synthetic clips; a clip without them fails alone). device: where UniDepth runs (`auto`: cuda if the
-    task has a GPU); batch_frames: frames per UniDepth forward.
-    """
-
-    source: Literal["unidepth", "provided"] = "unidepth"
-    weights: str | None = None
-    config: str | None = None
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    batch_frames: int = Field(default=8, ge=1, le=1024)
-
-    @model_validator(mode="after")
-    def _check(self) -> PriorSpec:
-        if self.source == "unidepth" and not self.weights:
-            raise ValueError("prior.weights: the unidepth prior needs a UniDepth V2 .bin (prior.source='unidepth')")
-        return self
-
-
-class StaticMaskSpec(_Section):
-    """Static masks (`egomono4d.pseudolabel.StaticMaskConfig`): the reference's epipolar rule on the `flow`
-    provider's flow (LMedS fundamental matrix per neighbour, squared Sampson error zeroed below its
-    `quantile`, dynamic above H·W / `binary_open_value`, binary opening). supplied: how a clip's
-    `{key}.dynamic.npy` masks combine with it — `prefer` (the reference on Epic-Kitchens: a frame's supplied
-    mask where it marks any pixel, the epipolar mask otherwise), `union`, or `ignore`.
-    flying_threshold: |∇ prior depth| above which a pixel is flying (reference: 0.05)."""
-
-    method: Literal["epipolar", "none"] = "epipolar"
-    quantile: float = Field(default=0.8, gt=0.0, lt=1.0)
-    binary_open_value: float = Field(default=5000.0, gt=0.0)
-    supplied: Literal["prefer", "union", "ignore"] = "prefer"
-    flying_threshold: float = Field(default=0.05, gt=0.0)
+# The library's configs are the spec's sections (one type each; the old names stay as aliases).
+PriorSpec = PriorConfig
+StaticMaskSpec = StaticMaskConfig
 
 
 class FlowCheckpointSpec(_Section):
@@ -94,8 +63,8 @@ class PseudoLabelJob(_Section):
     name: str = "pseudolabel"
     inputs: InputsSpec
     output: OutputSpec
-    prior: PriorSpec = PriorSpec(source="provided")
-    static: StaticMaskSpec = StaticMaskSpec()
+    prior: PriorConfig = PriorConfig(source="provided")
+    static: StaticMaskConfig = StaticMaskConfig()
     flow: FlowSpec = FlowSpec()
     model: FlowCheckpointSpec = FlowCheckpointSpec()
     resolution: ResolutionSpec = ResolutionSpec()

@@ -10,15 +10,17 @@
 No Ray here; the `kind: pseudolabel` job runs this on the service runtime (`service.runtime.kinds`).
 """
 
-from .labels import PseudoLabels, make_labels
-from .priors import ProvidedPrior, UniDepthPrior, degrade_depth, get_prior
+from .labels import PseudoLabels, StaticMaskConfig, make_labels
+from .priors import PriorConfig, ProvidedPrior, UniDepthPrior, degrade_depth, get_prior
 from .sidecar import LabelShardWriter, LabelStore, read_label_shard, read_labels
 
 __all__ = [
     "LabelShardWriter",
     "LabelStore",
+    "PriorConfig",
     "ProvidedPrior",
     "PseudoLabels",
+    "StaticMaskConfig",
     "UniDepthPrior",
     "degrade_depth",
     "get_prior",

@@ -12,8 +12,27 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class StaticMaskConfig(BaseModel):
+    """Static masks (`make_labels(..., config=)`; the pseudo-label spec's `static`): the reference's epipolar
+    rule on the `flow` provider's flow (LMedS fundamental matrix per neighbour, squared Sampson error zeroed
+    below its `quantile`, dynamic above H·W / `binary_open_value`, binary opening). supplied: how a clip's
+    `{key}.dynamic.npy` masks combine with it — `prefer` (the reference on Epic-Kitchens: a frame's supplied
+    mask where it marks any pixel, the epipolar mask otherwise), `union`, or `ignore`.
+    flying_threshold: |∇ prior depth| above which a pixel is flying (reference: 0.05)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    method: Literal["epipolar", "none"] = "epipolar"
+    quantile: float = Field(default=0.8, gt=0.0, lt=1.0)
+    binary_open_value: float = Field(default=5000.0, gt=0.0)
+    supplied: Literal["prefer", "union", "ignore"] = "prefer"
+    flying_threshold: float = Field(default=0.05, gt=0.0)
 
 
 @dataclass
@@ -64,10 +83,14 @@ def make_labels(
     supplied: str = "prefer",
     flying_threshold: float = 0.05,
     key: str = "clip",
+    config: StaticMaskConfig | None = None,
 ) -> PseudoLabels:
     """frames (T, H, W, 3) uint8; depth (T, H, W) prior z-depth; intrinsics (T, 3, 3) normalized;
     flows: `egomono4d.correspondence.FlowResult` (pixels) for the epipolar rule; supplied_dynamic (T, H, W)
-    bool or None (True = dynamic)."""
+    bool or None (True = dynamic). `config` (a `StaticMaskConfig`) replaces the five mask keywords."""
+    if config is not None:
+        static_method, quantile, binary_open_value = config.method, config.quantile, config.binary_open_value
+        supplied, flying_threshold = config.supplied, config.flying_threshold
     from egomono4d.correspondence.masks import (
         DynamicMasks,
         epipolar_dynamic_masks,

@@ -7,8 +7,35 @@ Every prior maps a clip at the label resolution to (depth (T, H, W) float32 z-de
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class PriorConfig(BaseModel):
+    """Where the per-frame depth/intrinsics prior comes from (`get_prior(cfg)`; the pseudo-label spec's `prior`).
+
+    source: `unidepth` (a UniDepth V2 `weights` `.bin`/`.safetensors` + its `config` `.json`, default: beside
+    the weights) or `provided` (each clip's own `{key}.depth.npy` and JSON intrinsics — RGB-D rigs,
+    synthetic clips; a clip without them fails alone). device: where UniDepth runs (`auto`: cuda if the
+    replica has a GPU); batch_frames: frames per UniDepth forward (frames of several clips together).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    source: Literal["unidepth", "provided"] = "unidepth"
+    weights: str | None = None
+    config: str | None = None
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    batch_frames: int = Field(default=8, ge=1, le=1024)
+
+    @model_validator(mode="after")
+    def _check(self) -> PriorConfig:
+        if self.source == "unidepth" and not self.weights:
+            raise ValueError("prior.weights: the unidepth prior needs a UniDepth V2 .bin (prior.source='unidepth')")
+        return self
 
 
 class PriorError(ValueError):
@@ -69,9 +96,12 @@ class UniDepthPrior:
         return depth_all, _normalize(np.concatenate(Ks), h, w)
 
 
-def get_prior(source: str, weights: str | None = None, config: str | None = None, device: str = "auto",
+def get_prior(source: str | PriorConfig, weights: str | None = None, config: str | None = None, device: str = "auto",
               batch_frames: int = 8):
-    """The prior named `source` (`provided` | `unidepth`)."""
+    """The prior of a `PriorConfig` (or named `source`: `provided` | `unidepth`, with its fields)."""
+    if isinstance(source, PriorConfig):
+        source, weights, config, device, batch_frames = (source.source, source.weights, source.config, source.device,
+                                                          source.batch_frames)
     if source == "provided":
         return ProvidedPrior()
     if source == "unidepth":

@@ -289,13 +289,9 @@ class PseudoLabelKind(JobKind):
             return self.failure_row(hash_, out, spec, shard_id=prepared.shard_id)
         t0 = time.perf_counter()
         flows = prepared.flows if prepared.flows is not None else out.flows
-        s = spec.static
         try:
-            labels = make_labels(
-                prepared.frames, out.depth, out.intrinsics, flows, prepared.dynamic, static_method=s.method,
-                quantile=s.quantile, binary_open_value=s.binary_open_value, supplied=s.supplied,
-                flying_threshold=s.flying_threshold, key=prepared.key,
-            )  # fmt: skip
+            labels = make_labels(prepared.frames, out.depth, out.intrinsics, flows, prepared.dynamic,
+                                 key=prepared.key, config=spec.static)
         except Exception as exc:
             reason = f"labels: {stages.describe_exception(exc)['error']}"
             return _pseudolabel_row(prepared.key, "failed", ClipFailure(prepared.key, reason).reason)

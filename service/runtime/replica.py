@@ -145,9 +145,8 @@ class PriorWorker:
 
         from egomono4d.pseudolabel import get_prior
 
-        p = spec.prior
         self.spec, self.kind = spec, kind
-        self.prior = get_prior(p.source, p.weights, p.config, p.device, p.batch_frames)
+        self.prior = get_prior(spec.prior)
         self.correspond = correspond_on_replica(spec)
         self.lock = threading.Lock()  # one accelerator: forwards of concurrent calls never interleave
         self.busy_s = 0.0
