@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 from egomono4d.io.output_writer import read_manifest
 from egomono4d.io.shard_codec import ShardFormatError, list_shard, load_sample
-from jobs.spec import ReconstructJob, spec_hash
+from jobs.spec import ReconstructJob
 from service.shards import list_shards, shard_id
 from service.stages import limits_of
 
@@ -48,7 +48,9 @@ class DryRunReport:
 def dry_run(spec: ReconstructJob, *, sample_shards: int = 3, sample_clips: int = 2) -> DryRunReport:
     """Check inputs without starting Ray: shard listing, a few clips decoded and validated."""
     urls = list_shards(list(spec.inputs.shards))
-    report = DryRunReport(spec_hash=spec_hash(spec), shards=urls)
+    from service.runtime.kinds import get_kind
+
+    report = DryRunReport(spec_hash=get_kind(spec).spec_hash(spec), shards=urls)  # any job kind
     root = spec.output.url
     for url in urls:
         try:

@@ -210,3 +210,27 @@ def test_spec_errors_name_the_field(tmp_path, ray_cluster):
     with pytest.raises(SpecError, match=r"prior\.weights: .*no\.bin.*file not found"):
         run_pseudolabel_job(spec, progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_cli_dry_run_checks_the_plan_and_starts_nothing(shards, tmp_path, capsys):
+    """`egomono4d pseudolabel --dry-run` is `egomono4d run --dry-run` for this kind: inputs, the plan against the
+    cluster (a replica that needs a GPU the machine lacks is refused with the numbers), nothing written."""
+    import argparse
+
+    import yaml
+
+    from service.train import cmd_pseudolabel
+
+    def main(*argv) -> int:
+        parser = argparse.ArgumentParser()
+        cmd_pseudolabel.add_arguments(parser)
+        return cmd_pseudolabel.run(parser.parse_args(list(argv)))
+
+    path = tmp_path / "pl.yaml"
+    path.write_text(yaml.safe_dump(_spec(shards, "dry-labels")))
+    assert main(str(path), "--dry-run", "--num-cpus", "2") == 0
+    out = capsys.readouterr().out
+    assert "feasible on 1 node(s)" in out and not (shards / "dry-labels").exists()
+    assert main(str(path), "--dry-run", "--num-cpus", "2", "--num-gpus", "0", "--set",
+                "resources.gpus_per_replica=1") == 2
+    assert "model replica needs {GPU: 1}, but no node offers it" in capsys.readouterr().err and not (shards / "dry-labels").exists()
