@@ -5,6 +5,7 @@
     tasks      list / prepare / finish tasks          replica    model replicas (batched, clip-isolated)
     committer  per-shard committers                   pool       `WarmPool`, actor constructors
     metrics    dashboard metrics                      errors     `JobError` and friends (exit code 2)
+    kinds      what differs between job kinds (reconstruct, pseudolabel): `get_kind(spec)`
 """
 
 from service.runtime.committer import ShardCommitter

@@ -234,3 +234,23 @@ def test_cli_dry_run_checks_the_plan_and_starts_nothing(shards, tmp_path, capsys
     assert main(str(path), "--dry-run", "--num-cpus", "2", "--num-gpus", "0", "--set",
                 "resources.gpus_per_replica=1") == 2
     assert "model replica needs {GPU: 1}, but no node offers it" in capsys.readouterr().err and not (shards / "dry-labels").exists()
+
+
+def test_pseudolabel_flow_is_the_checkpoints_gmflow(tmp_path):
+    """The pseudolabel kind builds its flow with the reconstruct job's builder: `flow.weights`, else the released
+    checkpoint's own GMFlow (`flow_predictor.model.*`) — the old job built its provider directly and ignored it."""
+    import torch
+
+    from egomono4d.model import GMFlow, build_model
+    from jobs.pseudolabel import load_pseudolabel_spec
+    from service.runtime.kinds import KINDS
+
+    torch.manual_seed(11)
+    inside = GMFlow().state_dict()
+    ckpt = {"state_dict": {**{f"model.{k}": v for k, v in build_model("tiny").state_dict().items()},
+                           **{f"flow_predictor.model.{k}": v for k, v in inside.items()}}}  # fmt: skip
+    torch.save(ckpt, tmp_path / "ptr_all_350k.ckpt")
+    spec = load_pseudolabel_spec({"inputs": {"shards": ["/a.tar"]}, "output": {"url": str(tmp_path / "o")},
+                                  "flow": {"name": "gmflow"}, "model": {"checkpoint": str(tmp_path / "ptr_all_350k.ckpt")}})
+    state = KINDS["pseudolabel"].flow(spec).model.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in inside.items())
