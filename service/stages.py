@@ -326,6 +326,7 @@ def finish_stage(
         _window_outputs(windows),
         prepared.windows,
         tracks=prepared.tracks2d,
+        frames=prepared.frames,  # keyframe / loop / frame-pose edges (direct DIS flow between frames)
         config=spec.refine,
         stitch=StitchConfig(fly_threshold=spec.products.flying_threshold, fixed_scale=spec.depth.source == "provided"),
         num_frames=prepared.num_frames,

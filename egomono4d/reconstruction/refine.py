@@ -1,17 +1,27 @@
-"""Clip refinement after the windows are predicted: one camera, a global pose graph, optional bundle adjustment.
+"""Clip refinement after the windows are predicted: one camera, a global pose graph, per-frame poses.
 
-`refine_clip(window_outputs, windows, tracks=..., config=RefineConfig(), stitch=StitchConfig())`:
+`refine_clip(window_outputs, windows, tracks=..., frames=..., config=RefineConfig(), stitch=StitchConfig())`:
   1. one camera per clip (`clip_camera`): with predicted intrinsics the windows' K are replaced by
      their robust median and the surfaces re-unprojected (supplied K: nothing changes); the per-window
      spread is recorded;
   2. the pose graph over windows (`pose_graph`): overlap edges from all shared frames of neighbouring
-     windows, track edges from static tracks between windows up to `max_edge_gap` apart, Huber
-     losses, solved by GTSAM (or scipy); SE(3) with scale 1 when the windows are metric
-     (`stitch.fixed_scale`, provided depth);
-  3. the windows are placed by the solved transforms (`stitch_windows(..., sims=...)`), then every
-     frame's pose is re-solved as in plain stitching;
+     windows; keyframe edges (`keyframes`): direct DIS flow, guided by the greedy chain, between the
+     windows' first frames `keyframe_gaps` windows apart, verified with the windows' depth; optionally
+     track edges from static 2D tracks (off by default: flow-chained tracks drift with their age and bias
+     these edges, measured in docs/conventions.md (clip refinement)); Huber losses, solved by GTSAM (or scipy); SE(3) with
+     scale 1 when the windows are metric (`stitch.fixed_scale`, provided depth). Then loop closure: the
+     keyframes most similar by appearance to earlier, non-neighbouring ones are matched (flow guided by
+     the solved graph), verified the same way, added as "loop" edges, and the graph is solved again;
+  3. the windows are placed by the solved transforms (`stitch_windows(..., sims=...)`); each later
+     window's first frame takes the graph's pose and the chained poses in between are corrected smoothly
+     towards it; then each frame between keyframes is measured against the keyframes around it
+     (`keyframes.frame_poses`, `frame_poses`);
   4. bundle adjustment over long static tracks (`bundle_adjustment`), when `bundle_adjustment` is
-     "on", or "auto" and the clip has at least `ba_min_frames` frames.
+     "on", or "auto" and the clip has at least `ba_min_frames` frames (off by default);
+  5. checks: the refinement is rejected, and the clip keeps the unrefined stitching, when its poses are
+     not finite, when the solved graph fits its own edges worse than the greedy chain (median edge
+     residual), or when its cameras move more than `max_deviation` × the scene extent (RMS) from the
+     unrefined ones; `RefineReport.rejected` / `reject_reason` say so.
 The `RefineReport` (solver, edges, residuals before/after, ...) is attached to the result.
 """
 
@@ -19,17 +29,27 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from egomono4d.geometry import flying_pixel_mask
+from egomono4d.geometry import flying_pixel_mask, transform_points, unproject
 from egomono4d.model.output import WindowOutput
 
 from .clip_camera import clip_intrinsics, with_intrinsics
-from .pose_graph import edge_residuals, overlap_edges, resolve_solver, solve_pose_graph, track_edges
+from .keyframes import frame_poses, keyframe_edges, keyframe_images, loop_candidates
+from .pose_graph import (
+    chain_initial,
+    edge_residuals,
+    overlap_edges,
+    resolve_solver,
+    robust_cost,
+    solve_pose_graph,
+    track_edges,
+)
 from .stitching import StitchConfig, _split, stitch_windows, validate_windows
 from .types import ClipReconstruction, RefineReport
 
@@ -40,14 +60,23 @@ class RefineConfig(BaseModel):
     """Clip refinement after stitching (`egomono4d.reconstruction.refine_clip`). `enabled: false` keeps the
     greedy stitching. `solver`: pose-graph solver, `auto` = GTSAM when installed, else scipy (the one that ran is
     recorded in `clips.refine_json`). `one_camera`: one camera per clip (median of the windows' predicted
-    intrinsics). `track_edges`: pose-graph edges from static 2D tracks between windows up to `max_edge_gap`
-    windows apart that share at least `min_track_points` tracks; where they tie two neighbours, that pair's
-    overlap edge (which carries the earlier window's predicted poses) gets its rotation and translation
-    sigmas times `overlap_sigma_factor`. `track_poses`: after the graph, re-solve each frame's pose from the static
-    tracks anchored at the windows' first frames (`track_poses.py`). `huber`: Huber threshold on each edge's
-    whitened error (sigmas); `max_iterations`: solver iterations. `bundle_adjustment`: `on`, `off`, or `auto`
-    (clips of at least `ba_min_frames` frames) over at most `ba_max_tracks` static tracks seen in at least
-    `ba_min_track_frames` frames (off by default: it did not improve the synthetic benchmark).
+    intrinsics). `keyframe_edges`: pose-graph edges from direct, estimate-guided DIS flow between the first
+    frames of windows `keyframe_gaps` apart, kept when at least `keyframe_min_inliers` of the pixels match
+    within `keyframe_inlier_tolerance` × depth. `loop_closure`: per window, up to `loop_candidates` earlier
+    non-neighbouring keyframes whose thumbnails correlate by at least `loop_min_similarity` are matched the
+    same way (revisits). `frame_poses`: each frame between keyframes is measured against the keyframes
+    around it. `track_edges`: edges from static 2D tracks between windows up to `max_edge_gap` apart sharing
+    at least `min_track_points` tracks (off: flow-chained tracks drift with their age and bias them).
+    Where keyframe or track edges tie two neighbours, that pair's overlap edge (which carries the earlier
+    window's chained poses) gets its rotation and translation sigmas times `overlap_sigma_factor`.
+    `track_poses`: re-solve each frame's pose from tracks anchored at the windows' first frames (off: same
+    drift). `huber`: Huber threshold on each edge's whitened error (sigmas); `max_iterations`: solver
+    iterations. `max_deviation`: a refinement whose cameras move more than this × the scene extent (RMS) from
+    the unrefined ones is rejected (as is one that fits its own edges worse than the greedy chain); the clip
+    keeps the unrefined stitching and `clips.refine_json` records why. `bundle_adjustment`: `on`, `off`, or
+    `auto` (clips of at least `ba_min_frames` frames) over at most `ba_max_tracks` static tracks seen in at
+    least `ba_min_track_frames` frames (off by default: measured not to help, docs/conventions.md (clip refinement)).
+    The frames are needed for the keyframe, loop and frame steps (the service passes them).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -56,12 +85,28 @@ class RefineConfig(BaseModel):
     enabled: bool = True
     solver: Literal["auto", "gtsam", "scipy"] = "auto"
     one_camera: bool = True
-    track_edges: bool = True
+    track_edges: bool = False
     max_edge_gap: int = Field(default=8, ge=1, le=1024)
     min_track_points: int = Field(default=16, ge=3)
     huber: float = Field(default=3.0, gt=0.0)
     overlap_sigma_factor: float = Field(default=10.0, ge=1.0)
-    track_poses: bool = True
+    track_poses: bool = False
+    keyframe_edges: bool = True
+    frame_poses: bool = True
+    keyframe_gaps: tuple[int, ...] = (1, 2, 4, 8)
+    keyframe_min_inliers: float = Field(default=0.3, gt=0.0, le=1.0)
+    keyframe_inlier_tolerance: float = Field(default=0.02, gt=0.0)
+    loop_closure: bool = True
+    loop_candidates: int = Field(default=2, ge=0, le=64)
+    loop_min_similarity: float = Field(default=0.8, ge=-1.0, le=1.0)
+    max_deviation: float = Field(default=0.05, gt=0.0)
+
+    @field_validator("keyframe_gaps")
+    @classmethod
+    def _gaps(cls, value: tuple[int, ...]) -> tuple[int, ...]:
+        if not value or min(value) < 1:
+            raise ValueError(f"keyframe_gaps={list(value)}: give one or more window gaps >= 1")
+        return tuple(sorted(set(value)))
     max_iterations: int = Field(default=50, ge=1, le=10_000)
     bundle_adjustment: Literal["auto", "on", "off"] = "off"
     ba_min_frames: int = Field(default=100, ge=2)
@@ -73,11 +118,65 @@ def _flying(outputs: Sequence[WindowOutput], stitch: StitchConfig) -> list[torch
     return [flying_pixel_mask(o.depths[0], stitch.fly_threshold, relative=stitch.fly_relative) for o in outputs]
 
 
+def _frame_positions(outputs: Sequence[WindowOutput], windows: Sequence[tuple[int, int]], sims: np.ndarray,
+                     total: int) -> np.ndarray:
+    """(T, 3) camera centres placed by world-from-window Sim(3)s (each frame by the first window that has it)."""
+    centres = np.full((total, 3), np.nan)
+    for (start, stop), out, sim in zip(windows, outputs, sims):
+        view = centres[start:stop]
+        todo = np.isnan(view[:, 0])
+        local = out.extrinsics[0, :, :3, 3].to(torch.float64).numpy()
+        view[todo] = (local @ sim[:3, :3].T + sim[:3, 3])[todo]
+    return centres
+
+
+def _rigid(sim: np.ndarray) -> np.ndarray:
+    scale = float(np.cbrt(np.linalg.det(sim[:3, :3])))
+    u, _, vt = np.linalg.svd(sim[:3, :3] / scale)
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = u @ vt, sim[:3, 3]
+    return out
+
+
+def _keyframe_poses(recon: ClipReconstruction, windows: Sequence[tuple[int, int]], sims: np.ndarray
+                    ) -> ClipReconstruction:
+    """Frame poses that meet the graph at every keyframe.
+
+    Window k's frames carry its chained poses S_k · T_k(f); at the next window's first frame s' that chain
+    ends at P = S_k · T_k(s'), where the graph puts the pose G = rigid(S_{k+1}). The correction
+    Δ = G · P⁻¹ is spread over window k's frames s ≤ f ≤ s' as a fraction α = (f − s) / (s' − s) of its
+    rotation (rotation vector times α, about the camera centre) and of its centre offset, so frame s'
+    gets G exactly and no frame jumps. World points follow each frame's depth."""
+    from scipy.spatial.transform import Rotation
+
+    poses = recon.extrinsics.to(torch.float64).clone().numpy()
+    for k in range(len(windows) - 1):
+        start, nxt = windows[k][0], windows[k + 1][0]
+        target = _rigid(sims[k + 1])
+        chained = poses[nxt].copy()
+        rotvec = Rotation.from_matrix(target[:3, :3] @ chained[:3, :3].T).as_rotvec()
+        offset = target[:3, 3] - chained[:3, 3]
+        for f in range(start + 1, nxt + 1):
+            alpha = (f - start) / (nxt - start)
+            poses[f, :3, :3] = Rotation.from_rotvec(alpha * rotvec).as_matrix() @ poses[f, :3, :3]
+            poses[f, :3, 3] = poses[f, :3, 3] + alpha * offset
+        poses[nxt] = target
+    return _with_poses(recon, torch.from_numpy(poses))
+
+
+def _with_poses(recon: ClipReconstruction, poses: torch.Tensor) -> ClipReconstruction:
+    """recon with camera-to-world poses (T, 4, 4) float64; world points recomputed from the depths."""
+    cam = unproject(recon.depths.to(torch.float64), recon.intrinsics_normalized.to(torch.float64), normalized=True)
+    world = transform_points(poses, cam).to(recon.world_points.dtype)
+    return replace(recon, extrinsics=poses.to(recon.extrinsics.dtype), world_points=world)
+
+
 def refine_clip(
     window_outputs: WindowOutput | Sequence[WindowOutput],
     windows: Sequence[tuple[int, int]],
     *,
     tracks: Any = None,
+    frames: Any = None,
     config: RefineConfig | None = None,
     stitch: StitchConfig | None = None,
     num_frames: int | None = None,
@@ -85,7 +184,9 @@ def refine_clip(
     """Stitch and refine one clip's windows (module docstring); the result carries a `RefineReport`.
 
     window_outputs / windows: as `stitch_windows`; tracks: a `Tracks2D` (positions (T, N, 2) pixels at the
-    windows' resolution, visible (T, N)) or None; stitch: the stitching settings (flying rule, fixed_scale).
+    windows' resolution, visible (T, N)) or None; frames: the clip's (T, H, W, 3) uint8 RGB frames (any
+    size; resized to the windows' resolution) for the keyframe and loop edges, or None (no such edges);
+    stitch: the stitching settings (flying rule, fixed_scale).
     """
     config = config or RefineConfig()
     stitch = stitch or StitchConfig()
@@ -103,6 +204,8 @@ def refine_clip(
                 f"tracks: positions {positions.shape} / visible {visible.shape} do not match a clip of {total} frames"
             )
         report.num_tracks = int(visible.shape[1])
+    if frames is not None and (np.ndim(frames) != 4 or np.shape(frames)[0] != total):
+        raise ValueError(f"refine: frames must have shape (T={total}, H, W, 3), got {np.shape(frames)}")
     if not config.enabled:
         return stitch_windows(outputs, windows, config=stitch, num_frames=total)
     solver = resolve_solver(config.solver)
@@ -117,34 +220,70 @@ def refine_clip(
     flying = _flying(work, stitch)
     edges = [e for e in overlap_edges(work, windows, flying, fixed_scale=stitch.fixed_scale) if e is not None]
     report.num_overlap_edges = len(edges)
+    chain = chain_initial(len(windows), edges)
+    more: list = []
+    images = None
+    if frames is not None and config.keyframe_edges and len(windows) > 1:
+        height, width = work[0].depths.shape[-2:]
+        images = keyframe_images(np.asarray(frames), [s for s, _ in windows], height, width)
+        found, stats = keyframe_edges(work, windows, flying, images, chain, gaps=config.keyframe_gaps,
+                                      loop_closure=False, min_inliers=config.keyframe_min_inliers,
+                                      inlier_tolerance=config.keyframe_inlier_tolerance,
+                                      fixed_scale=stitch.fixed_scale)
+        report.num_keyframe_edges, report.keyframe_pairs_tried = len(found), stats.keyframe_tried
+        more += found
     if tracks is not None and config.track_edges and len(windows) > 1:
-        more = track_edges(
+        found = track_edges(
             work, windows, flying, positions, visible, max_gap=config.max_edge_gap,
             min_points=config.min_track_points, fixed_scale=stitch.fixed_scale,
         )
-        report.num_track_edges = len(more)
-        # an overlap edge carries the earlier window's predicted pose of its last frames; where static
-        # tracks tie the two windows' first frames directly, its rotation and translation become the weaker
-        # measurement (its scale, fitted on all shared pixels, is unaffected by a rigid pose error: kept)
-        tied = {(e.i, e.j) for e in more}
-        for e in edges:
-            if (e.i, e.j) in tied:
-                e.sigma = np.concatenate([e.sigma[:6] * config.overlap_sigma_factor, e.sigma[6:]])
-        edges += more
-    report.num_edges = len(edges)
-    result = solve_pose_graph(
-        len(windows), edges, fixed_scale=stitch.fixed_scale, solver=solver, huber=config.huber,
-        max_iterations=config.max_iterations,
-    )
-    from .pose_graph import chain_initial
+        report.num_track_edges = len(found)
+        more += found
+    # an overlap edge carries the earlier window's chained pose of its last frames; where keyframe flow or
+    # static tracks tie the two windows' first frames directly, its rotation and translation become the
+    # weaker measurement (its scale, fitted on all shared pixels, is unaffected by a rigid pose error: kept)
+    tied = {(e.i, e.j) for e in more}
+    for e in edges:
+        if (e.i, e.j) in tied:
+            e.sigma = np.concatenate([e.sigma[:6] * config.overlap_sigma_factor, e.sigma[6:]])
+    edges += more
 
-    initial = chain_initial(len(windows), [e for e in edges if e.kind == "overlap"])
-    before = edge_residuals(initial, edges)
-    after = edge_residuals(result.sims, edges)
+    def solve(initial: np.ndarray):
+        return solve_pose_graph(
+            len(windows), edges, initial=initial, fixed_scale=stitch.fixed_scale, solver=solver,
+            huber=config.huber, max_iterations=config.max_iterations,
+        )
+
+    result = solve(chain)
+    if images is not None and config.loop_closure and config.loop_candidates > 0:
+        # revisits: candidates by appearance, flow guided by the solved graph (closer to the truth than the chain)
+        gap = max(config.keyframe_gaps)
+        pairs = [(i, j) for i, j, _ in loop_candidates(images, gap, config.loop_candidates, config.loop_min_similarity)]
+        loops, stats = keyframe_edges(work, windows, flying, images, result.sims, gaps=config.keyframe_gaps,
+                                      min_inliers=config.keyframe_min_inliers,
+                                      inlier_tolerance=config.keyframe_inlier_tolerance,
+                                      fixed_scale=stitch.fixed_scale, pairs=pairs)
+        report.num_loop_edges, report.loop_pairs_tried = len(loops), stats.loop_tried
+        if loops:
+            edges += loops
+            result = solve(result.sims)
+    report.num_edges = len(edges)
     report.solver = result.solver
-    report.cost_before, report.cost_after = result.cost_before, result.cost_after
+    report.cost_before = robust_cost(chain, edges, stitch.fixed_scale, config.huber)
+    report.cost_after = robust_cost(result.sims, edges, stitch.fixed_scale, config.huber)
+    before, after = edge_residuals(chain, edges), edge_residuals(result.sims, edges)
 
     recon = stitch_windows(outputs, windows, config=stitch, num_frames=total, sims=torch.from_numpy(result.sims))
+    if len(windows) > 1:
+        recon = _keyframe_poses(recon, windows, result.sims)
+        if frames is not None and config.frame_poses:
+            height, width = work[0].depths.shape[-2:]
+            poses, report.frame_posed_frames = frame_poses(
+                work, windows, flying, keyframe_images(np.asarray(frames), range(total), height, width),
+                result.sims, recon.extrinsics.to(torch.float64).numpy(), min_inliers=config.keyframe_min_inliers,
+                inlier_tolerance=config.keyframe_inlier_tolerance, fixed_scale=stitch.fixed_scale,
+            )
+            recon = _with_poses(recon, torch.from_numpy(poses))
     if tracks is not None and config.track_poses and len(windows) > 1:
         from .track_poses import track_anchored_poses
 
@@ -159,6 +298,21 @@ def refine_clip(
     extent = recon.scene_extent if recon.scene_extent > 0 else 1.0
     report.residual_before = float(np.median(before)) / extent if len(before) else 0.0
     report.residual_after = float(np.median(after)) / extent if len(after) else 0.0
+    unrefined = _frame_positions(work, windows, chain, total)
+    refined = recon.extrinsics[:, :3, 3].to(torch.float64).numpy()
+    report.deviation = float(np.sqrt(np.nanmean(((refined - unrefined) ** 2).sum(-1)))) / extent
+    if not (np.isfinite(refined).all() and np.isfinite(report.deviation)):
+        report.rejected, report.reject_reason = True, "non-finite refined poses"
+    elif report.residual_after > report.residual_before * (1 + 1e-6) + 1e-12:
+        report.rejected, report.reject_reason = True, (
+            f"the refined graph fits its edges worse than the chain (median residual {report.residual_after:.3g} > "
+            f"{report.residual_before:.3g} of the extent)")
+    elif report.deviation > config.max_deviation:
+        report.rejected, report.reject_reason = True, (
+            f"the refined cameras move {report.deviation:.3g} of the extent from the unrefined ones "
+            f"(bound refine.max_deviation = {config.max_deviation})")
+    if report.rejected:
+        recon = stitch_windows(outputs, windows, config=stitch, num_frames=total)
     report.seconds = time.perf_counter() - t0
     recon.refinement = report
     return recon

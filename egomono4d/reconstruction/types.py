@@ -56,7 +56,9 @@ class RefineReport:
     """What the clip refinement (egomono4d.reconstruction.refine) did; recorded per clip in `clips`.
 
     solver:               "gtsam" | "scipy" (pose graph), "none" when refinement was off
-    num_edges, num_overlap_edges, num_track_edges: pose-graph edges used
+    num_edges, num_overlap_edges, num_track_edges, num_keyframe_edges, num_loop_edges: pose-graph edges
+                          used (keyframe: direct flow between windows' first frames; loop: revisits)
+    keyframe_pairs_tried, loop_pairs_tried: pairs measured (kept ones are the edges above)
     num_tracks:           2D tracks offered to the refinement (0: overlap edges only)
     residual_before/after: median over the edges of the RMS world distance between an edge's
                           corresponding points, for the greedy chain (before) and the solved graph
@@ -66,7 +68,13 @@ class RefineReport:
     one_camera:           the windows were re-expressed with one clip camera
     fixed_scale:          metric windows, scale 1 by construction (SE(3) graph)
     track_posed_frames:   frames whose pose was re-solved from track anchors (track_poses.py)
+    frame_posed_frames:   frames between keyframes whose pose was measured against the keyframes
+                          around them (keyframes.frame_poses)
     bundle_adjustment:    bundle adjustment ran; ba_* its figures (see bundle_adjustment.py)
+    deviation:            RMS distance between the refined and the unrefined (greedy chain) camera
+                          positions over the scene extent
+    rejected:             the refinement was rejected (reject_reason says why) and the clip keeps the
+                          unrefined stitching; the figures above are those of the rejected solution
     seconds:              wall time of the refinement
     """
 
@@ -74,6 +82,10 @@ class RefineReport:
     num_edges: int = 0
     num_overlap_edges: int = 0
     num_track_edges: int = 0
+    num_keyframe_edges: int = 0
+    num_loop_edges: int = 0
+    keyframe_pairs_tried: int = 0
+    loop_pairs_tried: int = 0
     num_tracks: int = 0
     residual_before: float = 0.0
     residual_after: float = 0.0
@@ -83,11 +95,15 @@ class RefineReport:
     one_camera: bool = False
     fixed_scale: bool = False
     track_posed_frames: int = 0
+    frame_posed_frames: int = 0
     bundle_adjustment: bool = False
     ba_tracks: int = 0
     ba_observations: int = 0
     ba_reprojection_before: float = 0.0
     ba_reprojection_after: float = 0.0
+    deviation: float = 0.0
+    rejected: bool = False
+    reject_reason: str = ""
     seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:

@@ -62,10 +62,13 @@ def test_metric_windows_keep_scale_one_and_the_graph_matches_the_truth(clip, tra
     outs, _ = simulated_windows(clip.depth, clip.intrinsics, clip.extrinsics, plan, scale_jitter=0.0,
                                 rotation_noise_deg=0.2, translation_noise=0.002, seed=1)
     stitch = StitchConfig(fixed_scale=True)
-    recon = refine_clip(outs, plan, tracks=tracks, config=RefineConfig(solver="gtsam"), stitch=stitch)
+    recon = refine_clip(outs, plan, tracks=tracks, frames=clip.frames, config=RefineConfig(solver="gtsam", track_edges=True),
+                        stitch=stitch)
     report = recon.refinement
     assert report.solver == "gtsam" and report.fixed_scale and report.num_track_edges > 0
-    assert report.num_edges == report.num_overlap_edges + report.num_track_edges
+    assert report.num_keyframe_edges == report.keyframe_pairs_tried > 0 and not report.rejected
+    assert report.num_edges == (report.num_overlap_edges + report.num_track_edges + report.num_keyframe_edges
+                                + report.num_loop_edges)
     assert all(abs(w.scale - 1.0) < 1e-9 for w in recon.windows)  # SE(3) graph: scale 1 by construction
     np.testing.assert_allclose(recon.depths.numpy(), clip.depth, rtol=1e-6)  # metric depth never rescaled
     greedy = stitch_windows(outs, plan, config=stitch)
@@ -74,14 +77,18 @@ def test_metric_windows_keep_scale_one_and_the_graph_matches_the_truth(clip, tra
 
 
 def test_simulated_model_windows_drift_is_removed(clip, tracks):
-    """Per-window scales ±20 % and pose noise: the greedy chain drifts; the pose graph with track edges
-    (tied at the windows' noise-free first frames) removes most of it."""
+    """Per-window scales ±20 % and pose noise: the greedy chain drifts. With exact tracks (the renderer's flow)
+    the track path (track edges tied at the windows' noise-free first frames + track-anchored frame poses)
+    removes nearly all of it; the default path (keyframe edges and frame poses from DIS flow on the images,
+    no tracks) removes most of it: 84 % measured at this 96×128 size (the 90 % goal of the issue is met at
+    144×192 in `egomono4d bench consistency`: 93.5 %)."""
     plan = plan_windows(clip.num_frames, 4, 1)
     outs, scales = simulated_windows(clip.depth, clip.intrinsics, clip.extrinsics, plan, scale_jitter=0.2,
                                      rotation_noise_deg=0.5, translation_noise=0.004, seed=3)
     assert np.ptp(scales) > 0.1
     greedy = stitch_windows(outs, plan)
-    refined = refine_clip(outs, plan, tracks=tracks)
+    track_path = RefineConfig(track_edges=True, track_poses=True, keyframe_edges=False, frame_poses=False)
+    refined = refine_clip(outs, plan, tracks=tracks, config=track_path)
     before, after = _ate(clip, greedy.extrinsics), _ate(clip, refined.extrinsics)
     assert after < 0.1 * before, (before, after)  # the issue's goal: >= 90 % of the injected drift removed
     # scale drift end-to-start: the last window's scale relative to the first one's, against the truth
@@ -89,6 +96,11 @@ def test_simulated_model_windows_drift_is_removed(clip, tracks):
     # scale-free flying masks: the refined clip's mask is the one of the unscaled truth
     assert torch.equal(refined.flying, stitch_windows(simulated_windows(
         clip.depth, clip.intrinsics, clip.extrinsics, plan, scale_jitter=0.0)[0], plan).flying)
+    default = refine_clip(outs, plan, frames=clip.frames)
+    report = default.refinement
+    assert report.num_keyframe_edges > 0 and report.frame_posed_frames > 0 and not report.rejected
+    assert _ate(clip, default.extrinsics) < 0.2 * before
+    assert abs(np.log(default.windows[-1].scale * scales[-1] / scales[0])) < 1e-2
 
 
 def test_one_camera_per_clip_replaces_disagreeing_focal_lengths(clip):

@@ -1,0 +1,297 @@
+"""Keyframe edges of the pose graph: direct, geometry-guided DIS flow between windows' first frames.
+
+Each window's first frame is its keyframe: its pose inside the window is the identity, so a relative
+transform measured between two keyframes carries no within-window chaining error. Unlike chained flow
+(overlap edges chain three predicted relative poses) or long 2D tracks (flow-chained tracks drift: on
+the 400-frame synthetic clip at 96×128 their median error against the true projection grows from
+0.11 px after 1–3 frames to 0.95 px after 16–31 and 4.3 px after 128+ frames, so track edges between
+distant windows are biased in proportion to their gap), a direct flow between two keyframes has the
+error of one flow field, whatever the time between them.
+
+For a pair of windows (i, j), x_i ≈ M_ij x_j in window-local coordinates:
+  1. predicted flow j → i from the current estimate S (world-from-window): keyframe j's surface mapped
+     by S_i⁻¹ S_j and projected with keyframe i's K (and i → j likewise); the flows start DIS
+     (`cv2.DISOpticalFlow`, preset medium, which refines a given initial flow), so keyframes far apart
+     in time or viewpoint are matched where the estimate is roughly right. Where the estimate puts less
+     than `_GUIDE_MIN_OVERLAP` of j's pixels inside i's image, DIS starts from zero;
+  2. a forward-backward check (|f + b|² < 0.01 (|f|² + |b|²) + 0.5 px²) keeps consistent matches;
+  3. keyframe j's surface points vs keyframe i's surface sampled at xy + flow (bilinear, never at a
+     flying pixel of either), fitted rigidly (metric windows) or by Umeyama (a relative scale), with
+     two trimmed refits (error > 3 × median dropped: moving points, occlusions);
+  4. geometric verification: a match is an inlier when its error is below `inlier_tolerance` × its
+     depth; the edge is kept when the inliers are at least `min_inliers` of keyframe j's pixels, and it
+     is refitted on them (its sigmas are the pose graph's rule, `pose_graph._edge`).
+Pairs: "keyframe" edges for window gaps in `gaps` (e.g. 1, 2, 4, 8); "loop" edges (revisits) for
+windows further apart whose keyframe thumbnails (32×24 grey, blurred, zero-mean, unit norm) correlate
+by at least `loop_min_similarity`: per window the `loop_candidates` most similar earlier keyframes.
+Appearance picks the candidates, so a loop is found even where the estimate has drifted away from it;
+the geometry (3, 4) decides.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from egomono4d.correspondence.consistency import forward_backward_valid
+from egomono4d.geometry import (
+    denormalize_intrinsics,
+    pixel_grid,
+    project,
+    sample_bilinear,
+    transform_points,
+    weighted_procrustes,
+    weighted_umeyama,
+)
+from egomono4d.model.output import WindowOutput
+
+from .pose_graph import PoseGraphEdge, _edge
+
+__all__ = ["KeyframeStats", "keyframe_edges", "keyframe_images", "loop_candidates"]
+
+_GUIDE_MIN_OVERLAP = 0.2  # below this predicted in-image share the flow starts from zero
+_THUMB = (32, 24)  # thumbnail width, height for the appearance candidates
+_MAX_POINTS = 4096  # matches fitted per pair: keyframe j's pixels on a regular stride grid
+
+
+@dataclass
+class KeyframeStats:
+    """Pairs tried and edges kept, by kind ("keyframe" = window gaps, "loop" = revisits by appearance)."""
+
+    keyframe_tried: int = 0
+    keyframe_kept: int = 0
+    loop_tried: int = 0
+    loop_kept: int = 0
+
+
+def keyframe_images(frames: np.ndarray, starts: Sequence[int], height: int, width: int) -> list[np.ndarray]:
+    """Grey uint8 (height, width) images of the keyframes; frames (T, H', W', 3) uint8 RGB (resized with
+    area interpolation when H'×W' is not the windows' resolution)."""
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"refine: frames must have shape (T, H, W, 3), got {frames.shape}")
+    out = []
+    for s in starts:
+        image = np.ascontiguousarray(frames[s])
+        if image.dtype != np.uint8:
+            image = np.clip(image, 0, 255).astype(np.uint8)
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        if gray.shape != (height, width):
+            gray = cv2.resize(gray, (width, height), interpolation=cv2.INTER_AREA)
+        out.append(gray)
+    return out
+
+
+def _thumbnails(images: Sequence[np.ndarray]) -> np.ndarray:
+    thumbs = []
+    for gray in images:
+        small = cv2.resize(cv2.GaussianBlur(gray, (0, 0), 2.0), _THUMB, interpolation=cv2.INTER_AREA)
+        v = small.astype(np.float64).ravel()
+        v -= v.mean()
+        thumbs.append(v / max(np.linalg.norm(v), 1e-9))
+    return np.stack(thumbs)
+
+
+def loop_candidates(images: Sequence[np.ndarray], min_gap: int, per_window: int, min_similarity: float
+                    ) -> list[tuple[int, int, float]]:
+    """(i, j, similarity) pairs with j − i > min_gap: for each keyframe j the `per_window` earlier keyframes
+    of highest thumbnail correlation, where that correlation is at least min_similarity."""
+    if per_window <= 0 or len(images) <= min_gap + 1:
+        return []
+    thumbs = _thumbnails(images)
+    similarity = thumbs @ thumbs.T
+    pairs = []
+    for j in range(len(images)):
+        earlier = np.arange(0, j - min_gap)
+        if earlier.size == 0:
+            continue
+        scores = similarity[j, earlier]
+        for idx in np.argsort(-scores)[:per_window]:
+            if scores[idx] >= min_similarity:
+                pairs.append((int(earlier[idx]), j, float(scores[idx])))
+    return pairs
+
+
+def _predicted_flow(m_ij: Tensor, surface_j: Tensor, k_i: Tensor, grid: Tensor) -> tuple[np.ndarray, float]:
+    """Flow (H, W, 2) float32 from keyframe j's pixels to where the estimate puts them in keyframe i,
+    and the share of j's pixels that land inside i's image in front of it."""
+    xy, z = project(transform_points(m_ij, surface_j), k_i, normalized=False)
+    h, w = grid.shape[:2]
+    ok = (z > 0) & (xy[..., 0] >= 0) & (xy[..., 0] <= w) & (xy[..., 1] >= 0) & (xy[..., 1] <= h)
+    ok &= torch.isfinite(xy).all(-1)
+    flow = torch.where(ok[..., None], xy - grid, torch.zeros_like(grid))
+    return np.ascontiguousarray(flow.numpy().astype(np.float32)), float(ok.to(torch.float64).mean())
+
+
+def _measure(i: int, j: int, kind: str, flow_ji: np.ndarray, flow_ij: np.ndarray, surface_i: Tensor,
+             surface_j: Tensor, fly_i: Tensor, fly_j: Tensor, grid: Tensor, fixed_scale: bool,
+             min_inliers: float, inlier_tolerance: float) -> PoseGraphEdge | None:
+    h, w = grid.shape[:2]
+    stride = max(1, int(np.ceil(np.sqrt(h * w / _MAX_POINTS))))
+    consistent = torch.from_numpy(forward_backward_valid(flow_ji, flow_ij, alpha=0.01, beta=0.5)[::stride, ::stride])
+    xy = (grid[::stride, ::stride] + torch.from_numpy(flow_ji[::stride, ::stride]).to(grid.dtype)).reshape(-1, 2)
+    maps = torch.cat([surface_i, fly_i.to(surface_i.dtype)[..., None]], dim=-1)
+    sampled, inside = sample_bilinear(maps, xy)
+    dst, src = sampled[:, :3], surface_j[::stride, ::stride].reshape(-1, 3)
+    usable = inside & consistent.reshape(-1) & (sampled[:, 3] == 0) & ~fly_j[::stride, ::stride].reshape(-1)
+    usable &= torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1) & (src[:, 2] > 0) & (dst[:, 2] > 0)
+    if int(usable.sum()) < 16:
+        return None
+    src = torch.where(usable[:, None], src, torch.zeros_like(src))
+    dst = torch.where(usable[:, None], dst, torch.ones_like(dst))
+    weight = usable.to(src.dtype)
+    fitter = weighted_procrustes if fixed_scale else weighted_umeyama
+    fit = fitter(src, dst, weight)
+    for _ in range(2):
+        if not bool(fit.valid):
+            return None
+        err = torch.linalg.norm(transform_points(fit.matrix, src) - dst, dim=-1)
+        bound = 3.0 * err[weight > 0].median().clamp_min(1e-12)
+        weight = torch.where(err <= bound, weight, torch.zeros_like(weight))
+        fit = fitter(src, dst, weight)
+    if not bool(fit.valid):
+        return None
+    err = torch.linalg.norm(transform_points(fit.matrix, src) - dst, dim=-1)
+    inlier = (weight > 0) & (err < inlier_tolerance * dst[:, 2])
+    if float(inlier.sum()) < min_inliers * src.shape[0]:
+        return None
+    return _edge(i, j, kind, src, dst, inlier.to(src.dtype), fixed_scale)
+
+
+def keyframe_edges(
+    outputs: Sequence[WindowOutput],
+    windows: Sequence[tuple[int, int]],
+    flying: Sequence[Tensor],
+    images: Sequence[np.ndarray],
+    estimate: np.ndarray,
+    *,
+    gaps: Sequence[int] = (1, 2, 4, 8),
+    loop_closure: bool = True,
+    loop_candidates_per_window: int = 2,
+    loop_min_similarity: float = 0.8,
+    min_inliers: float = 0.3,
+    inlier_tolerance: float = 0.02,
+    fixed_scale: bool = False,
+    pairs: Sequence[tuple[int, int]] | None = None,
+) -> tuple[list[PoseGraphEdge], KeyframeStats]:
+    """Keyframe and loop edges (module docstring) and what was tried.
+
+    outputs: one float64 WindowOutput (batch 1) per window; flying: (F, H, W) bool per window; images:
+    grey keyframe images (`keyframe_images`); estimate (K, 4, 4) world-from-window Sim(3)s (the greedy
+    chain or a solved graph) that guides the flow. pairs: only these (i, j) pairs, all "loop" beyond
+    max(gaps) (default: the gaps and the appearance candidates).
+    """
+    num = len(windows)
+    height, width = outputs[0].depths.shape[-2:]
+    grid = pixel_grid(height, width, normalized=False, dtype=torch.float64)
+    stats = KeyframeStats()
+    max_gap = max(gaps) if gaps else 0
+    if pairs is None:
+        todo = [(i, i + g) for g in sorted(set(gaps)) for i in range(num - g)]
+        if loop_closure:
+            todo += [(i, j) for i, j, _ in loop_candidates(images, max_gap, loop_candidates_per_window,
+                                                             loop_min_similarity)]
+    else:
+        todo = list(pairs)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    surfaces = [o.surfaces[0, 0].to(torch.float64) for o in outputs]
+    intrinsics = [denormalize_intrinsics(o.intrinsics[0, 0].to(torch.float64), height, width) for o in outputs]
+    edges = []
+    for i, j in todo:
+        kind = "keyframe" if j - i <= max_gap else "loop"
+        m_ij = torch.from_numpy(np.linalg.solve(estimate[i], estimate[j]))
+        guide_ji, share_ji = _predicted_flow(m_ij, surfaces[j], intrinsics[i], grid)
+        guide_ij, share_ij = _predicted_flow(torch.linalg.inv(m_ij), surfaces[i], intrinsics[j], grid)
+        if min(share_ji, share_ij) < _GUIDE_MIN_OVERLAP:
+            guide_ji = guide_ij = None  # the estimate does not see one keyframe from the other: DIS from scratch
+        flow_ji = dis.calc(images[j], images[i], guide_ji)
+        flow_ij = dis.calc(images[i], images[j], guide_ij)
+        edge = _measure(i, j, kind, flow_ji, flow_ij, surfaces[i], surfaces[j], flying[i][0], flying[j][0], grid,
+                        fixed_scale, min_inliers, inlier_tolerance)
+        if kind == "keyframe":
+            stats.keyframe_tried += 1
+            stats.keyframe_kept += edge is not None
+        else:
+            stats.loop_tried += 1
+            stats.loop_kept += edge is not None
+        if edge is not None:
+            edges.append(edge)
+    return edges, stats
+
+
+def frame_poses(
+    outputs: Sequence[WindowOutput],
+    windows: Sequence[tuple[int, int]],
+    flying: Sequence[Tensor],
+    images: Sequence[np.ndarray],
+    sims: np.ndarray,
+    prior: np.ndarray,
+    *,
+    min_inliers: float = 0.3,
+    inlier_tolerance: float = 0.02,
+    fixed_scale: bool = False,
+) -> tuple[np.ndarray, int]:
+    """(T, 4, 4) camera-to-world poses of the frames between keyframes, measured against the keyframes
+    around them; the number of frames re-posed.
+
+    Frame f of window k (start s_k < f, and f before the next window's start) is matched, like a keyframe
+    edge (guided DIS both ways, forward-backward check, trimmed fit, inlier test), to keyframe k and, when
+    f < stop_k and a next window exists, to keyframe k+1: its surface (window k's, in window k's units)
+    against the keyframe's. Each kept match m gives a world pose S_m · M · diag(1/s_k) (the clip depth of
+    f is window k's depth times s_k, the scale of S_k) whose rigid part is an estimate; the estimates are
+    averaged with weights 1 / σ_t² (rotations by the weighted quaternion mean). Frames without a kept
+    match, and the keyframes, keep `prior` (the poses interpolated between keyframes). images: grey (H, W)
+    images of all T frames; sims (K, 4, 4) world-from-window; prior (T, 4, 4).
+    """
+    from scipy.spatial.transform import Rotation
+
+    height, width = outputs[0].depths.shape[-2:]
+    grid = pixel_grid(height, width, normalized=False, dtype=torch.float64)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    keys = [o.surfaces[0, 0].to(torch.float64) for o in outputs]
+    key_k = [denormalize_intrinsics(o.intrinsics[0, 0].to(torch.float64), height, width) for o in outputs]
+    scales = np.cbrt(np.linalg.det(sims[:, :3, :3]))
+    poses = np.asarray(prior, np.float64).copy()
+    starts = [s for s, _ in windows]
+    moved = 0
+    for k, (start, stop) in enumerate(windows):
+        last = starts[k + 1] if k + 1 < len(windows) else stop
+        for f in range(start + 1, last):
+            local = f - start
+            surface = outputs[k].surfaces[0, local].to(torch.float64)
+            k_f = denormalize_intrinsics(outputs[k].intrinsics[0, local].to(torch.float64), height, width)
+            to_clip = np.diag([scales[k]] * 3 + [1.0])
+            rotations, centres, weights = [], [], []
+            for m in (k, k + 1):
+                if m >= len(windows):
+                    continue
+                guide = np.linalg.solve(sims[m], prior[f] @ to_clip)  # x_m ≈ guide · x_f (window units)
+                guide_t = torch.from_numpy(guide)
+                guide_f2m, share_f2m = _predicted_flow(guide_t, surface, key_k[m], grid)
+                guide_m2f, share_m2f = _predicted_flow(torch.linalg.inv(guide_t), keys[m], k_f, grid)
+                if min(share_f2m, share_m2f) < _GUIDE_MIN_OVERLAP:
+                    guide_f2m = guide_m2f = None
+                flow_fm = dis.calc(images[f], images[starts[m]], guide_f2m)
+                flow_mf = dis.calc(images[starts[m]], images[f], guide_m2f)
+                edge = _measure(m, k, "frame", flow_fm, flow_mf, keys[m], surface, flying[m][0], flying[k][local],
+                                grid, fixed_scale or m == k, min_inliers, inlier_tolerance)
+                if edge is None:
+                    continue
+                world = sims[m] @ edge.measurement @ np.diag([1 / scales[k]] * 3 + [1.0])
+                s = float(np.cbrt(np.linalg.det(world[:3, :3])))
+                u, _, vt = np.linalg.svd(world[:3, :3] / s)
+                rotations.append(u @ vt)
+                centres.append(world[:3, 3])
+                weights.append(1.0 / max(float(edge.sigma[3]) * scales[m], 1e-12) ** 2)
+            if not rotations:
+                continue
+            w = np.asarray(weights) / np.sum(weights)
+            poses[f, :3, :3] = Rotation.from_matrix(np.stack(rotations)).mean(weights=w).as_matrix()
+            poses[f, :3, 3] = (w[:, None] * np.stack(centres)).sum(0)
+            moved += 1
+    return poses, moved
