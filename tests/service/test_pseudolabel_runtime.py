@@ -1,6 +1,6 @@
 """The pseudo-label job on the service runtime (`service.runtime.kinds.PseudoLabelKind`): over synthetic
 shards with the `provided` prior each shard is committed exactly once (through the sink: lease, manifest
-last), a clip without depth fails alone with its reason, a second driver on the same output is refused by
+last), a clip without depth fails alone with its reason, an unreadable shard is quarantined with its reason, a second driver on the same output is refused by
 the lease, a rerun resumes without recomputing anything, the training dataset reads the labels, and the
 dashboard counters move by what was committed. Checked against the input shards read back with
 tarfile + np.load (an independent reader) and against the manifests on disk."""
@@ -48,6 +48,7 @@ def shards(tmp_path_factory) -> Path:
             info = tarfile.TarInfo(name)
             info.size = len(data)
             tar.addfile(info, io.BytesIO(data))
+    (root / "d-000000.tar").write_bytes(b"not a tar file" * 100)  # an unreadable shard: quarantined, never retried
     return root
 
 
@@ -143,7 +144,9 @@ def test_pseudolabel_job_on_the_runtime(shards, ray_cluster, monkeypatch):
                                   on_event=lambda kind, info: events.append((kind, info.get("shard"))))
     root = shards / "labels"
     manifests = {p.stem: json.loads(p.read_text()) for p in (root / "manifests").glob("*.json")}
-    assert summary.shards_total == 3 and summary.shards_committed == 3 and summary.shards_quarantined == 0
+    assert summary.shards_total == 4 and summary.shards_committed == 3 and summary.shards_quarantined == 1
+    (record,) = [json.loads(p.read_text()) for p in (root / "quarantine").glob("*.json")]
+    assert record["input_url"].endswith("d-000000.tar") and record["attempts"] == 1 and "d-000000.tar" in record["error"]
     committed = [sid for kind, sid in events if kind == "committed"]
     assert sorted(committed) == sorted(manifests) and len(set(committed)) == 3  # each shard exactly once
     c = next(m for m in manifests.values() if "c-nodepth" in m["clips_failed"])
@@ -164,6 +167,7 @@ def test_pseudolabel_job_on_the_runtime(shards, ray_cluster, monkeypatch):
     assert counts[("egomono4d_pseudolabel_clips", (("job", "pl-test"), ("status", "ok")))] == ok == 4
     assert counts[("egomono4d_pseudolabel_clips", (("job", "pl-test"), ("status", "failed")))] == 1
     assert counts[("egomono4d_pseudolabel_shards", (("job", "pl-test"), ("status", "committed")))] == 3
+    assert counts[("egomono4d_pseudolabel_shards", (("job", "pl-test"), ("status", "quarantined")))] == 1
     assert counts[("egomono4d_frames_total", ())] == ok * T
 
     # a second driver on the same output is refused by the lease (its owner named)
@@ -175,17 +179,17 @@ def test_pseudolabel_job_on_the_runtime(shards, ray_cluster, monkeypatch):
     finally:
         other.close()
 
-    # the rerun resumes: every shard skipped, no manifest rewritten
+    # the rerun resumes: every committed shard skipped, no manifest rewritten (the unreadable one is tried again)
     before = {p.name: p.stat().st_mtime_ns for p in (root / "manifests").glob("*.json")}
     again = run_pseudolabel_job(spec, progress=False)
-    assert (again.shards_skipped, again.shards_committed, again.clips_ok) == (3, 0, 0)
+    assert (again.shards_skipped, again.shards_committed, again.shards_quarantined, again.clips_ok) == (3, 0, 1, 0)
     assert {p.name: p.stat().st_mtime_ns for p in (root / "manifests").glob("*.json")} == before
 
     # the training data reader reads what the job wrote
     store = LabelStore(str(root))
     assert sorted(store.shard_of) == ["a-0000", "a-0001", "b-0002", "c-0003"] and "c-nodepth" in store.failed
     data = TrainingData(TrainDataConfig(sampling=SamplingConfig(p_flip=0, p_reverse=0, jitter=0)),
-                        sorted(str(p) for p in shards.glob("*-000000.tar")), str(root))
+                        sorted(str(p) for p in shards.glob("[abc]-000000.tar")), str(root))
     assert sorted(data.source.keys) == ["a-0000", "a-0001", "b-0002", "c-0003"]
     assert "c-nodepth.depth.npy" in data.excluded["c-nodepth"]
     loaded = data.source.load("b-0002")
