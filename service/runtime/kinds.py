@@ -231,14 +231,15 @@ class PseudoLabelKind(JobKind):
     def prepare(self, spec, shard_id, url, ref, correspond):
         """Decode straight to the label resolution (sizes checked from headers first); `provided` needs the
         clip's depth and intrinsics (a clip without them fails here, before any replica work)."""
-        from egomono4d.io import ClipLimits, ClipValidationError
+        from egomono4d.io import ClipValidationError
         from egomono4d.io.preprocess import Preprocessing
         from egomono4d.io.shard_codec import load_sample
+        from service.stages import limits_of
 
         t0 = time.perf_counter()
         r = spec.resolution
         try:
-            clip = load_sample(url, ref, ClipLimits(**spec.limits.model_dump()),
+            clip = load_sample(url, ref, limits_of(spec),
                                resize=lambda hw: Preprocessing.to_resolution(hw, (r.height, r.width), r.resize))
         except (ClipValidationError, ValueError) as exc:
             return ClipFailure.from_exception(ref.key, exc, stage="decode", shard_id=shard_id)
