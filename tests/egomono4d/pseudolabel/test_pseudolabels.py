@@ -158,3 +158,16 @@ def test_malformed_label_sample_is_named(tmp_path):
     tar_path.write_bytes(data[: len(data) // 3])  # truncated
     with pytest.raises(LabelFormatError, match=r"s2\.tar"):
         read_labels(str(root), "s2")
+
+
+def test_store_skips_a_corrupt_manifest_and_names_it(tmp_path):
+    """A corrupt manifest (empty, e.g. a crash mid-write on a filesystem without atomic rename) hides only its
+    own shard; the store reads the others and names the bad file (old behaviour: json.loads crashed the reader)."""
+    root = tmp_path / "labels"
+    writer = LabelShardWriter(str(root), "s3", spec_hash="h")
+    writer.add("k", _labels())
+    writer.commit()
+    (root / "manifests/s4.json").write_text("")
+    store = LabelStore(str(root))
+    assert "k" in store and list(store.shard_of) == ["k"]
+    assert len(store.problems) == 1 and "s4.json" in store.problems[0] and "empty" in store.problems[0]
