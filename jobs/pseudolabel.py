@@ -80,6 +80,10 @@ class PseudoLabelJob(_Section):
         if self.prior.source == "unidepth" and self.prior.device == "cuda" and not self.resources.gpus_per_replica:
             raise ValueError("prior.device='cuda' but resources.gpus_per_replica=0: the prior runs on the model "
                              "replicas, which would have no GPU (set resources.gpus_per_replica, or prior.device: auto)")
+        r = self.resources
+        if self.flow.device == "cuda" and not r.gpus_per_replica and r.gpus_per_correspond is None:
+            raise ValueError("flow.device='cuda' but neither resources.gpus_per_replica nor gpus_per_correspond gives "
+                             "the flow a GPU (it runs on the replicas unless gpus_per_correspond is set)")
         return self
 
 

@@ -207,6 +207,10 @@ def test_spec_errors_name_the_field(tmp_path, ray_cluster):
         load_pseudolabel_spec({**base, "flow": {"name": "gmflow"}})
     with pytest.raises(SpecError, match="gpus_per_replica=0"):
         load_pseudolabel_spec({**base, "prior": {"source": "unidepth", "weights": "/w.bin", "device": "cuda"}})
+    with pytest.raises(SpecError, match=r"flow\.device='cuda' but neither"):
+        load_pseudolabel_spec({**base, "flow": {"name": "gmflow", "weights": "/g.pth", "device": "cuda"}})
+    assert load_pseudolabel_spec({**base, "flow": {"name": "gmflow", "weights": "/g.pth", "device": "cuda"},
+                                  "resources": {"gpus_per_replica": 1}}).flow.device == "cuda"
     ok = load_pseudolabel_spec({**base, "flow": {"name": "gmflow"}, "model": {"checkpoint": "rel/ptr.ckpt"}})
     assert ok.model.checkpoint == str(Path.cwd() / "rel/ptr.ckpt")
     # a missing weight file is a spec error naming the field when the job starts (its contents are hashed)
