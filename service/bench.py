@@ -227,7 +227,9 @@ def run(args: argparse.Namespace) -> int:
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="egomono4d-bench-"))
     H, W, T = args.height, args.width, args.frames
-    figures: dict = {}
+    figures: dict = {"load_average_start": round(os.getloadavg()[0], 2), "cpus": os.cpu_count()}
+    print(f"load average at start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (figures are only as clean "
+          "as the machine is idle)")
     shards = make_shards(work / "shards", args.shards, args.clips_per_shard, T, H, W)
     windows_per_clip = len(plan_windows(T, 4, 1))
     ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
@@ -331,6 +333,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         pool.shutdown()
         ray.shutdown()
+    figures["load_average_end"] = round(os.getloadavg()[0], 2)
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2))
     print(json.dumps(figures, indent=2))

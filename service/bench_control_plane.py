@@ -1,21 +1,28 @@
-"""`egomono4d bench control-plane`: what one driver costs per clip, and how many clips/s it can feed.
+"""`egomono4d bench control-plane`: what dispatch costs per clip, single driver loop vs hierarchical.
 
-Prints figures; asserts nothing. Three measurements, each stated for what it is:
+Prints figures; asserts nothing. Every figure says whether it is MEASURED on this machine or COMPOSED
+from measured per-level costs (2 cores cannot host 64 real feeders, nor 1,000 replicas):
 
-(1) decisions: the scheduler (`service.runtime.scheduler`) drives a zero-latency simulated
-    cluster — R stand-in replicas spread over simulated nodes, every action completing at once —
-    over S shards × C clips. Reported: scheduler CPU-ms per clip and the Ray calls per clip the
-    driver makes for those actions (`RAY_CALLS`, the driver's own submit/get pattern).
-(2) Ray's price per call on this machine: driver CPU-µs of an actor-method submit, and of the
-    `ray.wait` + `ray.get` that collect it, on no-op actors (a local cluster).
-(3) a real job on the local cluster through the real driver: zero-latency stand-in replicas, tiny
-    clips; driver CPU-ms per clip (process time) and Ray calls per clip counted by the driver.
-
-clips/s one driver loop sustains = 1000 / (decisions + calls × price) per clip. If that is below the
-goal (1,000 replicas × 100 frames/s ÷ 40 frames = 2,500 clips/s), the table also shows hierarchical
-dispatch: per-node feeders (one per `--replicas-per-feeder` replicas) each run this loop for their
-shards; the top driver only hands out shards (`SHARD_CALLS` calls per shard), so the total is
-min(feeders × one loop, top driver's shards/s × clips per shard).
+(1) decisions (measured): the Ray-free scheduler (`service.runtime.scheduler`) alone over a
+    zero-latency simulated cluster of R replicas: CPU-ms per clip of its decisions (no Ray at all).
+(2) Ray's price per call (measured): driver CPU-µs of a no-op actor submit and of collecting it.
+(3) single loop, real code (measured): the real driver on the local cluster, zero-latency stand-in
+    replicas, tiny clips; for R replicas: the driver loop's CPU-ms per clip — "busy" = process CPU of
+    the loop turns that decided, submitted or collected something (`JobSummary.driver_busy_cpu_s`: what
+    a saturated loop pays per clip; on this loaded 2-core machine the loop mostly waits for workers, and
+    its idle turns are reported apart as "all") —, Ray calls per clip (counted by the driver), clips/s
+    wall on this machine, and the clips/s that loop sustains = 1000 / busy CPU-ms per clip.
+    R replicas are R replica entries of the scheduler (R calls x `calls_per_replica` in flight); above 8
+    they are served by 8 replica processes (several handles per process: the driver's cost is per call,
+    not per process; 64 processes do not fit in this machine's memory).
+(4) hierarchical, real code (measured): the same job with `replicas_per_feeder` set so it runs F
+    feeders (actors): each feeder's loop CPU-ms (busy / all, as in (3)) and Ray calls per clip, and the
+    TOP driver's loop CPU-ms and Ray calls per shard (it lists, hands out, collects records; no per-clip
+    call; its busy turns include every feeder's `exchange` answer, idle ones too).
+(5) the curve (composed): total clips/s = min(F x 1000 / feeder CPU-ms per clip,
+    1000 / top CPU-ms per shard x clips per shard), for F feeders at the measured per-level costs,
+    with the top's extra exchange long-polls of F feeders (2/s each at most) priced at (2).
+Goal: 1,000 replicas x 100 frames/s / 40 frames = 2,500 clips/s.
 """
 
 from __future__ import annotations
@@ -26,36 +33,33 @@ import os
 import time
 from pathlib import Path
 
-# Ray calls the driver makes per scheduler action (service/runtime/driver.py `_execute`/`_poll`)
-RAY_CALLS = {
-    "ListShard": 4,  # list_task + committer.begin + new/idle committer + get(listing)
-    "Prepare": 2,  # prepare_task + get(status)
-    "InferCall": 1,  # replica.infer (num_returns = clips)
-    "InferClip": 3,  # finish_task + committer.add + get(ack)
-    "Commit": 2,  # committer.commit + get(manifest)
-    "Loop": 1,  # one ray.wait per driver loop
-}
-SHARD_CALLS = 4  # hierarchical: the top driver's calls per shard (hand out, get summary, begin/commit bookkeeping)
+GOAL = 1000 * 100 / 40
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--replicas", type=int, nargs="*", default=[1, 8, 64])
-    parser.add_argument("--shards", type=int, default=64)
-    parser.add_argument("--clips-per-shard", type=int, default=64)
+    parser.add_argument("--sim-replicas", type=int, nargs="*", default=[1, 8, 64, 1000])
+    parser.add_argument("--shards", type=int, default=64, help="(1): simulated shards")
+    parser.add_argument("--clips-per-shard", type=int, default=64, help="(1) and (5): clips per shard")
     parser.add_argument("--windows-per-clip", type=int, default=13, help="40 frames, windows of 4 overlapping 1")
     parser.add_argument("--batch-windows", type=int, default=16)
-    parser.add_argument("--nodes", type=int, default=8, help="simulated nodes the replicas are spread over")
-    parser.add_argument("--replicas-per-feeder", type=int, default=8)
     parser.add_argument("--calls", type=int, default=2000, help="no-op actor calls timed in (2)")
-    parser.add_argument("--real-clips", type=int, default=48, help="clips of the real job in (3); 0 skips it")
-    parser.add_argument("--real-replicas", type=int, nargs="*", default=[1, 2])
+    parser.add_argument("--real-shards", type=int, default=8, help="(3)/(4): shards of the real job")
+    parser.add_argument("--real-clips-per-shard", type=int, default=16)
+    parser.add_argument("--feeders", type=int, default=2, help="(4): feeders of the hierarchical run")
+    parser.add_argument("--replica-processes", type=int, default=8, help="(3)/(4): processes serving R replicas")
+    parser.add_argument("--curve-feeders", type=int, nargs="*", default=[1, 2, 8, 16, 32, 64])
     parser.add_argument("--num-cpus", type=int, default=2)
+    parser.add_argument("--skip-real", action="store_true")
     parser.add_argument("--json", default=None)
 
 
-def simulate(replicas: int, shards: int, clips_per_shard: int, windows: int, batch_windows: int,
-             nodes: int) -> dict:
-    """(1): the scheduler over a zero-latency cluster; CPU-ms of decisions and Ray calls per clip."""
+def _load() -> str:
+    return f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+
+
+def simulate(replicas: int, shards: int, clips_per_shard: int, windows: int, batch_windows: int) -> dict:
+    """(1): the scheduler's decisions over a zero-latency cluster (every action completes at once)."""
     from service.runtime import scheduler as sch
 
     cfg = sch.SchedulerConfig(max_shards_in_flight=max(2, replicas // 4), max_clips_in_flight=max(8, 4 * replicas),
@@ -64,33 +68,23 @@ def simulate(replicas: int, shards: int, clips_per_shard: int, windows: int, bat
     for i in range(shards):
         s.add_shard(f"s{i}", f"/in/s{i}.tar")
     for r in range(replicas):
-        s.add_replica((r % max(1, nodes), r), ready=True)  # (node, replica): spread over simulated nodes
+        s.add_replica(r, ready=True)
     listing = {f"s{i}": [f"s{i}-{j}" for j in range(clips_per_shard)] for i in range(shards)}
-    calls = 0
-    loops = 0
     t0 = time.process_time()
     while not s.done:
-        loops += 1
-        calls += RAY_CALLS["Loop"]
         for a in s.step():
             if isinstance(a, sch.ListShard):
-                calls += RAY_CALLS["ListShard"]
                 s.listed(a.shard, listing[a.shard.id])
             elif isinstance(a, sch.Prepare):
-                calls += RAY_CALLS["Prepare"]
                 s.prepared(a.clip, windows)
             elif isinstance(a, sch.Infer):
-                calls += RAY_CALLS["InferCall"] + RAY_CALLS["InferClip"] * len(a.clips)
                 s.call_done(a.replica)
                 for c in a.clips:
                     s.acked(c, ok=True)
             elif isinstance(a, sch.Commit):
-                calls += RAY_CALLS["Commit"]
                 s.committed(a.shard)
     cpu = time.process_time() - t0
-    clips = shards * clips_per_shard
-    return {"replicas": replicas, "clips": clips, "decision_ms_per_clip": 1000 * cpu / clips,
-            "ray_calls_per_clip": calls / clips, "loops": loops}
+    return {"replicas": replicas, "decision_ms_per_clip": 1000 * cpu / (shards * clips_per_shard)}
 
 
 def ray_call_price(calls: int) -> dict:
@@ -119,39 +113,74 @@ def ray_call_price(calls: int) -> dict:
             "per_call_us": 1e6 * (submit + collect) / calls}
 
 
-def real_job(replicas: int, clips: int, workdir: str) -> dict:
-    """(3): the real driver on the local cluster, zero-latency stand-in, tiny clips."""
+def _spec(shards: str, out: str, replicas: int, replicas_per_feeder: int):
     from jobs.spec import load_spec
-    from service.bench import make_shards
-    from service.runtime import WarmPool, run_job
 
-    per_shard = 8
-    shards = make_shards(Path(workdir) / f"cp-shards-{clips}", max(1, clips // per_shard), per_shard, 4, 16, 24)
-    spec = load_spec({
+    return load_spec({
         "inputs": {"shards": [shards]},
-        "output": {"url": os.path.join(workdir, f"cp-out-{replicas}-{time.time_ns()}")},
+        "output": {"url": out},
         "model": {"name": "stand_in", "stand_in_latency_s": 0.0, "batch_windows": 16},
         "flow": {"name": "none"}, "tracks": {"enabled": False},
         "windows": {"size": 2, "overlap": 1},
         "resolution": {"height": 16, "width": 24, "resize": "none"},
         "limits": {"min_side": 16},
         "resources": {"model_replicas": replicas, "cpus_per_replica": 0, "cpus_per_decode": 0.25,
-                      "cpus_per_finish": 0.25, "max_clips_in_flight": 32, "max_shards_in_flight": 4},
+                      "cpus_per_finish": 0.25, "max_clips_in_flight": max(32, 4 * replicas),
+                      "max_shards_in_flight": 2, "replicas_per_feeder": replicas_per_feeder},
     })
+
+
+def real_job(replicas: int, feeders: int, args, workdir: str) -> dict:
+    """(3) feeders == 1 / (4) feeders > 1: the real driver on the local cluster, zero-latency stand-in."""
+    from service.bench import make_shards
+    from service.runtime import WarmPool, run_job
+    from service.runtime.pool import new_replica, replica_key
+
+    shards = make_shards(Path(workdir) / "cp-shards", args.real_shards, args.real_clips_per_shard, 4, 16, 24)
+    per_feeder = replicas if feeders <= 1 else -(-replicas // feeders)
+    spec = _spec(shards, os.path.join(workdir, f"cp-out-{replicas}-{feeders}-{time.time_ns()}"), replicas,
+                 max(per_feeder, 1) if feeders > 1 else 4096)
     pool = WarmPool()
-    seen: dict = {}
+    procs = [new_replica(spec, i + 1) for i in range(min(replicas, args.replica_processes))]
+    pool._idle[replica_key(spec)] = [procs[i % len(procs)] for i in range(replicas)]  # R entries, few processes
     try:
-        pool.warm(spec)
-        t0, c0 = time.perf_counter(), time.process_time()
-        summary = run_job(spec, warm_pool=pool, on_event=lambda kind, info: seen.update(
-            calls=dict(info["driver"].ray_calls)) if kind == "done" else None)
-        cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+        pool.warm(spec, count=replicas)
+        t0 = time.perf_counter()
+        summary = run_job(spec, warm_pool=pool)
+        wall = time.perf_counter() - t0
     finally:
         pool.shutdown()
     n = max(1, summary.clips_ok + summary.clips_failed)
-    return {"replicas": replicas, "clips": n, "driver_cpu_ms_per_clip": 1000 * cpu / n,
-            "ray_calls_per_clip": sum(seen.get("calls", {}).values()) / n, "clips_per_s_wall": n / wall,
-            "calls": seen.get("calls", {})}
+    out = {"replicas": replicas, "feeders": len(summary.feeders) or 1, "dispatch": summary.dispatch, "clips": n,
+           "shards": summary.shards_committed, "wall_s": wall, "clips_per_s_wall": n / wall,
+           "load": os.getloadavg()[0]}
+    calls = summary.ray_calls
+
+    def submits(c: dict) -> int:  # calls that start work (not the loop's wait/get, which scale with turns)
+        return sum(v for k, v in c.items() if k not in ("wait", "get"))
+    if summary.dispatch == "single":
+        out.update(loop_cpu_ms_per_clip=1000 * summary.driver_busy_cpu_s / n,
+                   loop_all_cpu_ms_per_clip=1000 * summary.driver_cpu_s / n,
+                   ray_calls_per_clip=sum(calls.values()) / n, submits_per_clip=submits(calls) / n, calls=calls)
+    else:
+        fs = [f for f in summary.feeders if f.get("clips")]
+        fclips = sum(f["clips"] for f in fs) or 1
+        fcalls: dict = {}
+        for f in fs:
+            for k, v in f.get("ray_calls", {}).items():
+                fcalls[k] = fcalls.get(k, 0) + v
+        out.update(feeder_loop_cpu_ms_per_clip=1000 * sum(f["busy_cpu_s"] for f in fs) / fclips,
+                   feeder_all_cpu_ms_per_clip=1000 * sum(f["loop_cpu_s"] for f in fs) / fclips,
+                   feeder_ray_calls_per_clip=sum(fcalls.values()) / fclips, feeder_calls=fcalls,
+                   feeder_submits_per_clip=submits(fcalls) / fclips,
+                   top_cpu_ms_per_shard=1000 * summary.driver_busy_cpu_s / max(1, summary.shards_committed),
+                   top_all_cpu_ms_per_shard=1000 * summary.driver_cpu_s / max(1, summary.shards_committed),
+                   top_ray_calls_per_shard=sum(calls.values()) / max(1, summary.shards_committed),
+                   top_exchanges_per_s=calls.get("exchange", 0) / max(1e-9, wall), top_calls=calls,
+                   top_us_per_empty_exchange=1e6 * summary.exchange_poll.get("cpu_s", 0.0)
+                   / max(1, summary.exchange_poll.get("empty_exchanges", 0)),
+                   clips_per_feeder=[f["clips"] for f in fs])
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -159,15 +188,13 @@ def run(args: argparse.Namespace) -> int:
 
     import ray
 
-    figures: dict = {"simulated": [], "ray": None, "real": []}
-    print("(1) decisions on a zero-latency simulated cluster "
-          f"({args.shards} shards x {args.clips_per_shard} clips, {args.windows_per_clip} windows/clip, "
-          f"{args.nodes} nodes)")
-    for r in args.replicas:
-        sim = simulate(r, args.shards, args.clips_per_shard, args.windows_per_clip, args.batch_windows, args.nodes)
+    figures: dict = {"load_start": os.getloadavg()[0], "simulated": [], "ray": None, "single": [], "hier": []}
+    print(f"(1) decisions alone (MEASURED, no Ray): {args.shards} shards x {args.clips_per_shard} clips, "
+          f"{args.windows_per_clip} windows/clip, batches of {args.batch_windows} windows")
+    for r in args.sim_replicas:
+        sim = simulate(r, args.shards, args.clips_per_shard, args.windows_per_clip, args.batch_windows)
         figures["simulated"].append(sim)
-        print(f"    {r:4d} replicas: {sim['decision_ms_per_clip']:.4f} CPU-ms/clip of decisions, "
-              f"{sim['ray_calls_per_clip']:.2f} Ray calls/clip")
+        print(f"    {r:5d} replicas in one loop: {sim['decision_ms_per_clip']:.4f} CPU-ms/clip of decisions")
     own = not ray.is_initialized()
     if own:
         ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False,
@@ -175,41 +202,70 @@ def run(args: argparse.Namespace) -> int:
     try:
         price = ray_call_price(args.calls)
         figures["ray"] = price
-        print(f"(2) Ray on this machine: submit {price['submit_us']:.0f} us, collect {price['collect_us']:.0f} us "
-              f"-> {price['per_call_us']:.0f} driver CPU-us per call (load average "
-              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
-        if args.real_clips:
+        print(f"(2) Ray's price (MEASURED): submit {price['submit_us']:.0f} us + collect {price['collect_us']:.0f} us "
+              f"= {price['per_call_us']:.0f} driver CPU-us per call ({_load()})")
+        if not args.skip_real:
             with tempfile.TemporaryDirectory() as tmp:
-                for r in args.real_replicas:
-                    real = real_job(r, args.real_clips, tmp)
-                    figures["real"].append(real)
-                    print(f"(3) real driver, {r} zero-latency replica(s), {real['clips']} clips: "
-                          f"{real['driver_cpu_ms_per_clip']:.2f} driver CPU-ms/clip, "
-                          f"{real['ray_calls_per_clip']:.2f} Ray calls/clip, {real['clips_per_s_wall']:.1f} clips/s "
-                          f"wall on this machine; calls {real['calls']}")
+                for r in args.replicas:
+                    one = real_job(r, 1, args, tmp)
+                    figures["single"].append(one)
+                    print(f"(3) single loop (MEASURED), {r} replica(s), {one['clips']} clips: "
+                          f"{one['loop_cpu_ms_per_clip']:.3f} driver CPU-ms/clip busy "
+                          f"({one['loop_all_cpu_ms_per_clip']:.2f} all), {one['ray_calls_per_clip']:.2f} Ray "
+                          f"calls/clip ({one['submits_per_clip']:.2f} submits + wait/get per turn) -> sustains {1000 / one['loop_cpu_ms_per_clip']:.0f} clips/s; wall here "
+                          f"{one['clips_per_s_wall']:.1f} clips/s (load {one['load']:.1f}); calls {one['calls']}",
+                          flush=True)
+                for r in args.replicas:
+                    if r < args.feeders:
+                        continue
+                    h = real_job(r, args.feeders, args, tmp)
+                    figures["hier"].append(h)
+                    print(f"(4) hierarchical (MEASURED), {r} replicas over {h['feeders']} feeders, {h['clips']} clips "
+                          f"(per feeder {h['clips_per_feeder']}): feeder loop {h['feeder_loop_cpu_ms_per_clip']:.3f} "
+                          f"CPU-ms/clip busy ({h['feeder_all_cpu_ms_per_clip']:.2f} all), "
+                          f"{h['feeder_ray_calls_per_clip']:.2f} Ray calls/clip ({h['feeder_submits_per_clip']:.2f} "
+                          "submits); top driver "
+                          f"{h['top_cpu_ms_per_shard']:.2f} CPU-ms/shard busy ({h['top_all_cpu_ms_per_shard']:.1f} all), "
+                          f"{h['top_ray_calls_per_shard']:.1f} Ray "
+                          f"calls/shard, {h['top_exchanges_per_s']:.1f} exchanges/s (an empty one costs the top "
+                          f"{h['top_us_per_empty_exchange']:.0f} CPU-us); wall here "
+                          f"{h['clips_per_s_wall']:.1f} clips/s (load {h['load']:.1f}); feeder calls "
+                          f"{h['feeder_calls']}, top calls {h['top_calls']}", flush=True)
     finally:
         if own:
             ray.shutdown()
-    goal = 1000 * 100 / 40
-    per_call_ms = figures["ray"]["per_call_us"] / 1000
-    print(f"\nclips/s one driver sustains (goal {goal:.0f} clips/s = 1,000 replicas x 100 frames/s / 40 frames):")
-    print("    replicas | CPU-ms/clip (decisions + calls x price) | single loop clips/s | hierarchical clips/s "
-          f"(1 feeder per {args.replicas_per_feeder} replicas)")
-    curve = []
-    for sim in figures["simulated"]:
-        ms = sim["decision_ms_per_clip"] + sim["ray_calls_per_clip"] * per_call_ms
-        single = 1000 / ms
-        feeders = max(1, -(-sim["replicas"] // args.replicas_per_feeder))
-        top = 1000 / (SHARD_CALLS * per_call_ms) * args.clips_per_shard  # clips/s the top driver hands out
-        hier = min(feeders * single, top)
-        curve.append({"replicas": sim["replicas"], "cpu_ms_per_clip": ms, "single_loop": single,
-                      "feeders": feeders, "hierarchical": hier})
-        print(f"    {sim['replicas']:8d} | {ms:10.3f} | {single:10.0f} | {hier:10.0f} ({feeders} feeders)")
-    figures["curve"] = curve
+    if figures["single"] and figures["hier"]:
+        _curve(args, figures)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(figures, f, indent=2)
+            json.dump(figures, f, indent=2, default=str)
     return 0
+
+
+def _curve(args, figures: dict) -> None:
+    per_call_ms = figures["ray"]["per_call_us"] / 1000
+    print(f"\n(5) the curve (COMPOSED from the measured per-level costs above; goal {GOAL:.0f} clips/s = "
+          f"1,000 replicas x 100 frames/s / 40 frames; {args.clips_per_shard} clips per shard):")
+    print("    single loop, measured: " + ", ".join(
+        f"{s['replicas']} replicas -> {1000 / s['loop_cpu_ms_per_clip']:.0f} clips/s" for s in figures["single"]))
+    feeder_ms = max(h["feeder_loop_cpu_ms_per_clip"] for h in figures["hier"])  # worst measured (busy)
+    top_ms = max(h["top_cpu_ms_per_shard"] for h in figures["hier"])
+    poll_ms = max(max(h["top_us_per_empty_exchange"] for h in figures["hier"]) / 1000, per_call_ms)
+    print(f"    per level (worst measured, busy): feeder {feeder_ms:.3f} CPU-ms/clip, top {top_ms:.2f} CPU-ms/shard "
+          f"+ at most 2 empty exchange long-polls/s per feeder at {poll_ms * 1000:.0f} us each")
+    curve = []
+    for F in args.curve_feeders:
+        feeders_cap = F * 1000 / feeder_ms
+        top_cpu_left = max(1e-9, 1000 - F * 2 * poll_ms)  # top CPU-ms per s left after the feeders' long-polls
+        top_cap = top_cpu_left / top_ms * args.clips_per_shard
+        total = min(feeders_cap, top_cap)
+        curve.append({"feeders": F, "feeders_cap": feeders_cap, "top_cap": top_cap, "total": total})
+        print(f"    F={F:3d} feeders: feeders {feeders_cap:8.0f} clips/s, top driver {top_cap:9.0f} clips/s "
+              f"-> {total:8.0f} clips/s ({'meets' if total >= GOAL else 'below'} the goal)")
+    need = -(-GOAL // (1000 / feeder_ms))
+    print(f"    feeders needed for {GOAL:.0f} clips/s at the measured feeder cost: {need:.0f} "
+          f"(replicas_per_feeder <= {1000 // max(1, need):.0f} for 1,000 replicas)")
+    figures["curve"] = curve
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -63,6 +63,8 @@ class JobSummary:
     dispatch: str = "single"  # "single": one driver loop; "hierarchical": feeders (service.runtime.feeder)
     feeders: list[dict] = field(default_factory=list)  # hierarchical: per feeder {index, shards, clips, cpu_s, ...}
     driver_cpu_s: float = 0.0  # CPU seconds of the driver process inside its loop (control-plane cost)
+    driver_busy_cpu_s: float = 0.0  # of which in loop turns that did something (decided, submitted or collected)
+    exchange_poll: dict = field(default_factory=dict)  # hierarchical: top CPU of turns with only empty exchanges
 
     @property
     def frames_per_s(self) -> float:
@@ -172,6 +174,8 @@ class Driver:
         self.canonical: dict[str, str] = {}
         self.fingerprint: dict[str, str] = {}
         self.loop_cpu_s = 0.0
+        self.busy_cpu_s = 0.0  # loop turns that did something (the cost a saturated loop pays per clip)
+        self._last_ready = 0
 
     # -- events
     def _emit(self, kind: str, **info) -> None:
@@ -303,6 +307,7 @@ class Driver:
                 self.bar.close()
         self.summary.ray_calls = dict(self.ray_calls)
         self.summary.driver_cpu_s = self.loop_cpu_s
+        self.summary.driver_busy_cpu_s = self.busy_cpu_s
         self.summary.wall_s = time.perf_counter() - t0
         self.sink.write_summary(self.summary.to_dict())
         self._emit("done")
@@ -340,12 +345,16 @@ class Driver:
                 self._intake()
                 if self.sched.done and not self._wait_for_work():
                     break
+                turn = time.process_time()
                 now = time.monotonic()
                 self._follow_cluster(now)
-                for action in self.sched.step(now):
+                actions = self.sched.step(now)
+                for action in actions:
                     self._execute(action)
                 self._recycle()
                 finished = self._poll()
+                if actions or self._last_ready:
+                    self.busy_cpu_s += time.process_time() - turn
                 if self.bar is not None and finished:
                     self.bar.update(finished)
                     fps = self.summary_live["frames"] / max(1e-9, time.perf_counter() - self.t0)
@@ -404,6 +413,8 @@ class Driver:
         self.summary.shard_retries += c["shard_retries"] + c["shards_reassigned"]
         self.summary.duplicate_clips = list(self.dispatch.duplicates)
         self.loop_cpu_s = fs.loop_cpu_s
+        self.busy_cpu_s = fs.busy_cpu_s
+        self.summary.exchange_poll = {"cpu_s": fs.poll_cpu_s, "empty_exchanges": fs.empty_exchanges}
 
     @staticmethod
     def _fingerprints(urls: list[str]) -> list[str]:
@@ -547,12 +558,14 @@ class Driver:
         for rep in self.replicas:
             if rep["probe"] is not None and rep["probe"] not in self.watch:
                 self.watch[rep["probe"]] = ("probe", rep)
+        self._last_ready = 0
         if not self.watch:
             time.sleep(self.poll_s)
             return 0
         refs = list(self.watch)
         ready, _ = ray.wait(refs, num_returns=len(refs), timeout=self.poll_s, fetch_local=False)
         self.ray_calls["wait"] += 1
+        self._last_ready = len(ready)
         if not ready:
             return 0
         try:  # one get for every ready result; only when one of them failed, get them one by one

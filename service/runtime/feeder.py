@@ -94,7 +94,7 @@ class FeederLoop(Driver):
     def stats(self) -> dict:
         c = self.sched.counters if hasattr(self, "sched") else {}
         return {"index": self.index, "shards": self.shards_done, "clips": self.clips_done,
-                "loop_cpu_s": self.loop_cpu_s, "process_cpu_s": time.process_time(),
+                "loop_cpu_s": self.loop_cpu_s, "busy_cpu_s": self.busy_cpu_s,
                 "ray_calls": dict(self.ray_calls), "shard_retries": c.get("shard_retries", 0),
                 "clip_retries": c.get("clip_retries", 0), "clips_readded": c.get("clips_readded", 0),
                 "replicas_started": self.summary.replicas_started, "busy_s": self.busy_total,
@@ -167,6 +167,10 @@ class FeederSet:
         self.lost = 0
         self.watch: dict = {}
         self.loop_cpu_s = 0.0
+        self.busy_cpu_s = 0.0  # loop turns that listed, handed out or accounted a shard
+        self.poll_cpu_s = 0.0  # loop turns that only collected empty `exchange` answers (F feeders x 2/s)
+        self.empty_exchanges = 0
+        self._turn_empty = 0
         self.replica_wish = driver._replica_wish()
 
     # -- feeders
@@ -303,14 +307,21 @@ class FeederSet:
         try:
             self._follow_cluster(time.monotonic())
             while not self.disp.done:
+                turn = time.process_time()
                 now = time.monotonic()
                 self._follow_cluster(now)
-                for a in self.disp.step(now):
+                actions = self.disp.step(now)
+                for a in actions:
                     self._execute(a)
                 for f in self.feeders.values():
                     if f["exchange"] is None and f["index"] in self.disp.live_feeders:
                         self._exchange(f, f.pop("send", []))
-                self._poll()  # stalls: each feeder's own scheduler reports them (a JobError through exchange)
+                self._turn_empty = 0
+                ready = self._poll()  # stalls: each feeder's own scheduler reports them (a JobError via exchange)
+                if actions or ready > self._turn_empty:
+                    self.busy_cpu_s += time.process_time() - turn
+                elif ready:
+                    self.poll_cpu_s += time.process_time() - turn
                 d.summary.wall_s = time.perf_counter() - d.t0
                 d.metrics.set("fps", d.summary.frames_per_s)
             self._stop()
@@ -340,16 +351,16 @@ class FeederSet:
         self.d.ray_calls["exchange"] += 1
         self.watch[f["exchange"]] = ("exchange", f)
 
-    def _poll(self) -> None:
+    def _poll(self) -> int:
         d = self.d
         if not self.watch:
             time.sleep(d.poll_s)
-            return
+            return 0
         refs = list(self.watch)
         ready, _ = ray.wait(refs, num_returns=len(refs), timeout=d.poll_s, fetch_local=False)
         d.ray_calls["wait"] += 1
         if not ready:
-            return
+            return 0
         try:
             results = list(zip(ready, ray.get(ready), [None] * len(ready)))
             d.ray_calls["get"] += 1
@@ -366,6 +377,7 @@ class FeederSet:
             if entry is None:
                 continue
             self._on_result(*entry, value, error)
+        return len(ready)
 
     def _on_result(self, kind: str, obj, value, error) -> None:
         from egomono4d.io.shard_codec import ShardFormatError
@@ -397,6 +409,9 @@ class FeederSet:
                 self._lost(f, error)
                 return
             f["stats"] = value["stats"]
+            if not value["finished"]:
+                self.empty_exchanges += 1
+                self._turn_empty += 1
             for rec in value["finished"]:
                 self._account(rec)
             if value.get("error"):
