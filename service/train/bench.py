@@ -197,7 +197,9 @@ def print_figures(fig: dict, log=print) -> None:
     if fig.get("val"):
         log("== validation (held-out clips) ==")
         for r in fig["val"]:
-            log(f"  step {r['step']}: val loss_total {r['val_loss_total']:.6g}")
+            extra = "".join(f", {k[4:]} {r[k]:.4g}" for k in ("val_abs_rel_pct", "val_delta_1.25_pct", "val_ate_mm",
+                                                             "val_fscore_2.5cm_pct") if k in r)  # fmt: skip
+            log(f"  step {r['step']}: val loss_total {r['val_loss_total']:.6g}{extra}")
     log("== held-out reconstruction (F-score @ 2.5 cm in %, higher is better; ATE mm, AbsRel %, lower) ==")
     rec = fig["reconstruction"]
     for label, r in rec.items():
