@@ -122,7 +122,7 @@ class ValidationSpec(_Section):
     best_by: the validation value that picks `<run>/best/` (`loss_total`, or a metric: `abs_rel_pct`,
     `delta_1.25_pct`, `rmse_mm`, `ate_mm`, `rpe_trans_mm`, `rpe_rot_deg`, `fscore_2.5cm_pct`, `chamfer_mm`;
     lower is better except δ and F-score); a metric needs ground truth in the held-out clips (else the run
-    stops at its first validation with an error naming it)."""
+    and `--dry-run` stop before training with an error naming what is missing)."""
 
     every_steps: int = Field(default=500, ge=1)
     max_clips: int = Field(default=16, ge=1)
