@@ -4,7 +4,8 @@ For each clip length T (default 24 and 400 frames, the project's renderer at 144
 and forth, so views are revisited) two modes are reconstructed with windows of 4 frames overlapping by 1:
   * provided: `ProvidedDepthPredictor` on the clip's own metric depth + K + DIS flow (RGB-D mode);
     "before" = the old stitching (Umeyama per window: a scale per window), "after" = refine_clip with
-    fixed_scale (SE(3) graph, scale 1);
+    fixed_scale (SE(3) graph, scale 1) and the clip's frames (keyframe, loop and frame-pose edges);
+    "after + BA" = the same with `bundle_adjustment: on` (unless --no-ba);
   * simulated model: ground-truth windows with a random scale per window (±20 %) and pose noise that
     accumulates inside each window (0.5° and 4 mm per frame; `egomono4d.reconstruction.simulate`);
     "before" = greedy stitching, "after" = refine_clip.
@@ -15,8 +16,11 @@ trajectory's scale error |log s| of the Sim(3) fit (the issue's "6.6 % too large
 share of the injected drift removed (1 − ATE_after / ATE_before); seconds of refinement per 100 frames.
 Track coverage at the last frame: the share of its textured static pixels (|∇I| > 8 grey levels, not
 moving) within 8 px of a visible track, with one query frame and with seeding.
-The cost ratio: refinement seconds per window vs one network forward of a window (vitl14 at 288×384 on
-this CPU, random weights), with `--model-preset`.
+The cost ratio (unless --cost-frames 0): a clip of --cost-frames frames rendered at 288×384, refined in
+provided mode; its refinement seconds per window (wall and process CPU) vs one network forward of a
+4-frame window at 288×384 (each preset of --model-presets, random weights, wall and process CPU) on this
+machine. The refinement's cost is per window (a fixed number of flow pairs and fits per window), so the
+per-window ratio is the clip's ratio.
 """
 
 from __future__ import annotations
@@ -61,17 +65,42 @@ def _metrics(clip, extrinsics, true_last_scale: float | None, recon) -> dict[str
     return out
 
 
-def _model_forward_seconds(preset: str, height: int, width: int) -> float:
-    """Wall seconds of one forward_window of a 4-frame window (random weights)."""
+def _model_forward_seconds(preset: str, height: int, width: int) -> tuple[float, float]:
+    """(wall, process CPU) seconds of one forward_window of a 4-frame window (random weights)."""
     from egomono4d.model import build_model
 
     model = build_model(preset)
     videos = torch.rand(1, 4, 3, height, width)
     flows = torch.zeros(1, 3, height, width, 2)
     with torch.no_grad():
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         model.forward_window(videos, flows, flows)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
+
+
+def _refine_cost(num_frames: int, seed: int) -> tuple[float, float, int]:
+    """(wall, process CPU) seconds of refine_clip per window on a provided-depth clip at 288×384, windows."""
+    from egomono4d.correspondence import DISFlowProvider, FlowConfig
+    from egomono4d.geometry import plan_windows
+    from egomono4d.reconstruction import (
+        ProvidedDepthPredictor,
+        RefineConfig,
+        StitchConfig,
+        make_windows,
+        predict_windows,
+        refine_clip,
+    )
+    from egomono4d.synthetic import SceneConfig, render_clip
+
+    clip = render_clip(SceneConfig(num_frames=num_frames, height=288, width=384), seed=seed)
+    flows = DISFlowProvider(FlowConfig(name="dis")).compute(clip.frames)
+    plan = plan_windows(num_frames, 4, 1)
+    extras = ProvidedDepthPredictor.clip_extras(clip.depth, clip.intrinsics, flows.backward_valid.astype(np.float32))
+    batch = make_windows(clip.frames, flows.forward, flows.backward, window=4, overlap=1, extras=extras)
+    outs = predict_windows(ProvidedDepthPredictor(), batch)
+    t0, c0 = time.perf_counter(), time.process_time()
+    refine_clip(outs, plan, frames=clip.frames, config=RefineConfig(), stitch=StitchConfig(fixed_scale=True))
+    return (time.perf_counter() - t0) / len(plan), (time.process_time() - c0) / len(plan), len(plan)
 
 
 def run_bench(args: argparse.Namespace) -> dict[str, object]:
@@ -108,7 +137,8 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
         outs = predict_windows(ProvidedDepthPredictor(), batch)
         before = stitch_windows(outs, plan, config=StitchConfig(fixed_scale=False))
         t1, c1 = time.perf_counter(), time.process_time()
-        after = refine_clip(outs, plan, tracks=tracks, config=RefineConfig(), stitch=StitchConfig(fixed_scale=True))
+        after = refine_clip(outs, plan, tracks=tracks, frames=clip.frames, config=RefineConfig(),
+                            stitch=StitchConfig(fixed_scale=True))
         seconds, cpu = time.perf_counter() - t1, time.process_time() - c1
         row["provided_refine_cpu_s_per_100"] = cpu / num_frames * 100
         row["provided_before"] = _metrics(clip, before.extrinsics, None, before)
@@ -117,13 +147,20 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
         row["provided_after"]["scale_drift"] = abs(float(np.log(after.windows[-1].scale)))
         row["provided_refine_s_per_100"] = seconds / num_frames * 100
         row["provided_report"] = after.refinement.to_dict()
+        if args.ba:
+            t1 = time.perf_counter()
+            ba = refine_clip(outs, plan, tracks=tracks, frames=clip.frames, config=RefineConfig(bundle_adjustment="on"),
+                             stitch=StitchConfig(fixed_scale=True))
+            row["provided_ba"] = _metrics(clip, ba.extrinsics, None, ba)
+            row["provided_ba"]["scale_drift"] = abs(float(np.log(ba.windows[-1].scale)))
+            row["provided_ba_s_per_100"] = (time.perf_counter() - t1) / num_frames * 100
         # simulated model mode
         sim, scales = simulated_windows(clip.depth, clip.intrinsics, clip.extrinsics, plan, scale_jitter=0.2,
                                         rotation_noise_deg=0.5, translation_noise=0.004, dynamic=clip.dynamic_mask,
                                         seed=args.seed)
         greedy = stitch_windows(sim, plan)
         t1, c1 = time.perf_counter(), time.process_time()
-        refined = refine_clip(sim, plan, tracks=tracks)
+        refined = refine_clip(sim, plan, tracks=tracks, frames=clip.frames)
         seconds, cpu = time.perf_counter() - t1, time.process_time() - c1
         row["simulated_refine_cpu_s_per_100"] = cpu / num_frames * 100
         row["simulated_refine_cpu_s_per_window"] = cpu / len(plan)
@@ -134,26 +171,33 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
         row["simulated_refine_s_per_100"] = seconds / num_frames * 100
         row["simulated_refine_s_per_window"] = seconds / len(plan)
         row["simulated_report"] = refined.refinement.to_dict()
+        if args.ba:
+            ba = refine_clip(sim, plan, tracks=tracks, frames=clip.frames, config=RefineConfig(bundle_adjustment="on"))
+            row["simulated_ba"] = _metrics(clip, ba.extrinsics, ratio, ba)
         rows.append(row)
         _print_row(row)
     result: dict[str, object] = {"rows": rows}
-    if args.model_preset != "none":
-        forward = _model_forward_seconds(args.model_preset, 288, 384)
-        result["model_forward_s_per_window"] = forward
-        print(f"network forward ({args.model_preset}, 288x384, 4 frames, {args.threads} threads): {forward:.2f} s/window")
-        for row in rows:
-            # refinement cost per window at 288x384 ≈ measured per window (its cost is per window and per track,
-            # not per pixel, except the stitching passes) — stated, not extrapolated further
-            print(f"  T={row['frames']}: refinement / inference = {row['simulated_refine_s_per_window'] / forward:.3f} (wall), "
-                  f"{row['simulated_refine_cpu_s_per_window'] / forward:.3f} (refinement CPU / forward wall) "
-                  f"(refinement at {args.height}x{args.width})")
+    if args.cost_frames > 0:
+        wall, cpu, count = _refine_cost(args.cost_frames, args.seed)
+        result["refine_288x384_s_per_window"] = {"wall": wall, "cpu": cpu, "windows": count}
+        print(f"\nrefinement at 288x384 ({args.cost_frames} frames, {count} windows, provided depth): "
+              f"{wall:.2f} s wall / {cpu:.2f} s CPU per window", flush=True)
+        for preset in args.model_presets:
+            f_wall, f_cpu = _model_forward_seconds(preset, 288, 384)
+            result[f"forward_{preset}_s_per_window"] = {"wall": f_wall, "cpu": f_cpu}
+            print(f"network forward ({preset}, 288x384, 4 frames, {args.threads} threads): {f_wall:.2f} s wall / "
+                  f"{f_cpu:.2f} s CPU per window -> refinement / inference = {wall / f_wall:.3f} (wall), "
+                  f"{cpu / f_cpu:.3f} (CPU)", flush=True)
     return result
 
 
 def _print_row(row: dict) -> None:
     print(f"\n== T = {row['frames']} frames ({row['windows']} windows) ==")
     print(f"{'mode':<22}{'ATE/extent':>12}{'RPE mm':>9}{'RPE deg':>9}{'scale drift':>13}{'traj. scale err':>17}")
-    for name in ("provided_before", "provided_after", "simulated_before", "simulated_after"):
+    for name in ("provided_before", "provided_after", "provided_ba", "simulated_before", "simulated_after",
+                 "simulated_ba"):
+        if name not in row:
+            continue
         m = row[name]
         print(f"{name:<22}{m['ate_over_extent']:>12.2e}{m['rpe_mm']:>9.2f}{m['rpe_deg']:>9.3f}{m.get('scale_drift', float('nan')):>13.2e}"
               f"{m['trajectory_scale_error']:>17.2e}")
@@ -162,8 +206,11 @@ def _print_row(row: dict) -> None:
           f"{row['provided_refine_cpu_s_per_100']:.1f}, simulated {row['simulated_refine_s_per_100']:.1f} | "
           f"{row['simulated_refine_cpu_s_per_100']:.1f}")
     rp = row["simulated_report"]
-    print(f"edges {rp['num_edges']} (overlap {rp['num_overlap_edges']}, track {rp['num_track_edges']}), tracks "
-          f"{rp['num_tracks']}, solver {rp['solver']}, residual {rp['residual_before']:.2e} -> {rp['residual_after']:.2e}")
+    print(f"edges {rp['num_edges']} (overlap {rp['num_overlap_edges']}, keyframe {rp['num_keyframe_edges']}/"
+          f"{rp['keyframe_pairs_tried']}, loop {rp['num_loop_edges']}/{rp['loop_pairs_tried']}, track "
+          f"{rp['num_track_edges']}), frames posed {rp['frame_posed_frames']}, tracks {rp['num_tracks']}, solver "
+          f"{rp['solver']}, residual {rp['residual_before']:.2e} -> {rp['residual_after']:.2e}, deviation "
+          f"{rp['deviation']:.2e}, rejected {rp['rejected']} (provided: {row['provided_report']['rejected']})")
     print(f"track coverage at the last frame: single query {row['coverage_single']:.3f}, seeded {row['coverage_seeded']:.3f}",
           flush=True)
 
@@ -174,7 +221,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=192)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
-    parser.add_argument("--model-preset", default="vitl14", help="network for the cost ratio (none: skip)")
+    parser.add_argument("--model-presets", nargs="*", default=["tiny", "vits14"],
+                        help="networks timed for the cost ratio (tiny, vits14, vitl14)")
+    parser.add_argument("--cost-frames", type=int, default=24, help="frames of the 288x384 cost clip (0: skip)")
+    parser.add_argument("--no-ba", dest="ba", action="store_false", help="skip the bundle-adjustment rows")
 
 
 def run(args: argparse.Namespace) -> int:

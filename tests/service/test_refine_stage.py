@@ -58,6 +58,8 @@ def test_finish_stage_refines_and_records(shard, tmp_path, method):
     (result, row), = _run(spec, url)
     report = json.loads(row["refine_json"])
     assert report["solver"] == "gtsam" and report["fixed_scale"] and report["num_edges"] >= 4
+    assert report["num_keyframe_edges"] > 0 and report["frame_posed_frames"] > 0  # the stage passes the frames
+    assert not report["rejected"]
     # metric depth: no per-window scale, depth exactly the clip's (float32 of it)
     scales = [np.cbrt(np.linalg.det(np.asarray(m).reshape(4, 4)[:3, :3])) for m in row["window_sim3"]]
     np.testing.assert_allclose(scales, 1.0, atol=1e-9)
@@ -79,3 +81,15 @@ def test_refine_disabled_keeps_stitching(shard, tmp_path):
     np.testing.assert_allclose(scales, 1.0, atol=1e-9)  # provided depth: rigid stitching even without refinement
     with pytest.raises(Exception, match=r"refine\.solver"):
         _spec(url, str(tmp_path), refine={"solver": "ceres"})
+
+
+def test_rejected_refinement_is_recorded_and_keeps_the_stitching(shard, tmp_path):
+    """A refinement over its deviation bound is not applied: the clip gets the unrefined stitching (the same
+    window placements and poses as `refine.enabled: false`) and refine_json says why."""
+    url, _ = shard
+    (result, row), = _run(_spec(url, str(tmp_path), refine={"max_deviation": 1e-12}), url)
+    report = json.loads(row["refine_json"])
+    assert report["rejected"] and "max_deviation" in report["reject_reason"] and report["deviation"] > 1e-12
+    (plain, plain_row), = _run(_spec(url, str(tmp_path / "off"), refine={"enabled": False}), url)
+    np.testing.assert_allclose(np.asarray(row["window_sim3"]), np.asarray(plain_row["window_sim3"]), atol=1e-12)
+    np.testing.assert_allclose(result.extrinsics, plain.extrinsics, atol=1e-9)

@@ -1,0 +1,126 @@
+"""refine_clip on a long rendered clip that goes out and comes back over the same views (provided depth, DIS
+flow): refinement never makes it worse than the greedy stitching and meets a bound against the renderer's
+poses; loop-closure edges found by appearance on the revisit match the true relative poses (and the chain
+does not); a refinement that fails its checks is rejected, recorded, and leaves the unrefined stitching."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from egomono4d.correspondence import DISFlowProvider, FlowConfig
+from egomono4d.geometry import plan_windows
+from egomono4d.reconstruction import (
+    ProvidedDepthPredictor,
+    RefineConfig,
+    StitchConfig,
+    make_windows,
+    predict_windows,
+    refine_clip,
+    stitch_windows,
+)
+from egomono4d.reconstruction import pose_graph as pg
+from egomono4d.reconstruction import refine as refine_module
+from egomono4d.reconstruction.keyframes import keyframe_edges, keyframe_images, loop_candidates
+from egomono4d.reconstruction.stitching import _split
+
+pytest.importorskip("gtsam")
+OUT = 45  # frames out; the clip then plays them back (a revisit of every view), 2 * OUT - 1 frames in all
+STITCH = StitchConfig(fixed_scale=True)
+
+
+@pytest.fixture(scope="module")
+def loop_clip():
+    from egomono4d.synthetic import SceneConfig, render_clip
+
+    clip = render_clip(SceneConfig(num_frames=OUT, height=72, width=96, num_moving_bodies=1), seed=4)
+    order = np.r_[np.arange(OUT), np.arange(OUT - 2, -1, -1)]
+    frames, depth, c2w = clip.frames[order], clip.depth[order], clip.extrinsics[order]
+    flows = DISFlowProvider(FlowConfig()).compute(frames)
+    extras = ProvidedDepthPredictor.clip_extras(depth, clip.intrinsics, flows.backward_valid.astype(np.float32))
+    batch = make_windows(frames, flows.forward, flows.backward, window=4, overlap=1, extras=extras)
+    outs = _split(predict_windows(ProvidedDepthPredictor(), batch))
+    plan = plan_windows(len(order), 4, 1)
+    return {"frames": frames, "c2w": c2w, "outs": outs, "plan": plan, "extent": clip.scene_extent}
+
+
+def _ate(data, extrinsics) -> float:
+    from egomono4d.metrics import camera_metrics
+
+    gt = torch.from_numpy(data["c2w"]).double()
+    return camera_metrics(gt[:1] @ torch.as_tensor(extrinsics).double(), gt).ate_rmse_mm / 1000.0 / data["extent"]
+
+
+def _true_window_poses(data) -> np.ndarray:
+    c2w = np.linalg.inv(data["c2w"][0]) @ data["c2w"]
+    return np.stack([c2w[s] for s, _ in data["plan"]])
+
+
+def test_long_clip_refinement_is_never_worse_and_meets_the_bound(loop_clip):
+    greedy = stitch_windows(loop_clip["outs"], loop_clip["plan"], config=STITCH)
+    refined = refine_clip(loop_clip["outs"], loop_clip["plan"], frames=loop_clip["frames"], stitch=STITCH)
+    report = refined.refinement
+    before, after = _ate(loop_clip, greedy.extrinsics), _ate(loop_clip, refined.extrinsics)
+    assert not report.rejected and report.num_loop_edges > 0 and report.num_keyframe_edges > 0
+    assert after < before, (before, after)
+    assert after < 1e-3, after  # the issue's 400-frame bound (ATE / extent), here on a 89-frame revisit
+    assert report.residual_after < report.residual_before
+    assert all(abs(w.scale - 1.0) < 1e-9 for w in refined.windows)  # metric windows: scale 1 by construction
+
+
+def test_loop_edges_on_a_revisit_match_the_true_relative_poses(loop_clip):
+    outs, plan = loop_clip["outs"], loop_clip["plan"]
+    work = [o.to(dtype=torch.float64) for o in outs]
+    flying = refine_module._flying(work, STITCH)
+    height, width = work[0].depths.shape[-2:]
+    images = keyframe_images(loop_clip["frames"], [s for s, _ in plan], height, width)
+    candidates = loop_candidates(images, 8, 2, 0.8)
+    truth = _true_window_poses(loop_clip)
+    # appearance finds the revisits: windows far apart in time whose true cameras are close
+    assert len(candidates) >= 5 and all(j - i > 8 for i, j, _ in candidates)
+    assert np.median([np.linalg.norm(truth[i, :3, 3] - truth[j, :3, 3]) for i, j, _ in candidates]) < 0.01 * loop_clip["extent"]
+    overlap = [e for e in pg.overlap_edges(work, plan, flying, fixed_scale=True) if e is not None]
+    chain = pg.chain_initial(len(plan), overlap)
+    edges, stats = keyframe_edges(work, plan, flying, images, chain, pairs=[(i, j) for i, j, _ in candidates],
+                                  fixed_scale=True)
+    assert stats.loop_tried == len(candidates) and stats.loop_kept == len(edges) >= 0.8 * len(candidates)
+    loop_err, chain_err = [], []
+    for e in edges:
+        true = np.linalg.inv(truth[e.i]) @ truth[e.j]
+        loop_err.append(np.linalg.norm((np.linalg.inv(e.measurement) @ true)[:3, 3]))
+        chain_err.append(np.linalg.norm((np.linalg.inv(np.linalg.solve(chain[e.i], chain[e.j])) @ true)[:3, 3]))
+    assert e.kind == "loop" and max(loop_err) < 2e-3 * loop_clip["extent"], max(loop_err)
+    assert np.median(loop_err) < 0.25 * np.median(chain_err), (np.median(loop_err), np.median(chain_err))
+    # geometric verification: a keyframe replaced by noise gives no edge
+    i, j, _ = candidates[0]
+    noisy = list(images)
+    noisy[j] = np.random.default_rng(0).integers(0, 256, images[j].shape, dtype=np.uint8)
+    none, stats = keyframe_edges(work, plan, flying, noisy, chain, pairs=[(i, j)], fixed_scale=True)
+    assert none == [] and stats.loop_tried == 1 and stats.loop_kept == 0
+
+
+def test_rejected_refinement_is_recorded_and_not_applied(loop_clip, monkeypatch):
+    outs, plan = loop_clip["outs"][:4], plan_windows(13, 4, 1)
+    frames = loop_clip["frames"][:13]
+    greedy = stitch_windows(outs, plan, config=STITCH)
+    tight = refine_clip(outs, plan, frames=frames, config=RefineConfig(max_deviation=1e-12), stitch=STITCH)
+    report = tight.refinement
+    assert report.rejected and "max_deviation" in report.reject_reason and report.deviation > 1e-12
+    torch.testing.assert_close(tight.extrinsics, greedy.extrinsics, rtol=0, atol=0)
+    # a solver result that fits the edges worse than the greedy chain is rejected too
+    original = refine_module.solve_pose_graph
+
+    def worse(*args, **kwargs):
+        result = original(*args, **kwargs)
+        result.sims[1:, :3, 3] += 0.05 * loop_clip["extent"]
+        return result
+
+    monkeypatch.setattr(refine_module, "solve_pose_graph", worse)
+    bad = refine_clip(outs, plan, frames=frames, stitch=STITCH)
+    assert bad.refinement.rejected and "fits its edges worse" in bad.refinement.reject_reason
+    torch.testing.assert_close(bad.extrinsics, greedy.extrinsics, rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"refine: frames must have shape \(T=13"):
+        refine_clip(outs, plan, frames=frames[:5], stitch=STITCH)
+    with pytest.raises(ValueError, match="keyframe_gaps"):
+        RefineConfig(keyframe_gaps=(0, 2))
