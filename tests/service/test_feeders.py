@@ -20,7 +20,7 @@ from tests.service.conftest import as_clip, render
 from tests.service.test_faults import stand_in_spec
 from tests.service.test_pipeline import assert_exactly_once
 
-pytestmark = [pytest.mark.ray]
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 
 def _spec(inputs, output: str, *, feeders: bool, latency: float = 0.0, **over):
