@@ -92,7 +92,16 @@ class FeederLoop(Driver):
             self.cond.notify_all()
 
     def stats(self) -> dict:
-        c = self.sched.counters if hasattr(self, "sched") else {}
+        """Cumulative figures (read from the `exchange` thread while the loop runs: copies retried)."""
+        for _ in range(5):
+            try:
+                return self._stats()
+            except RuntimeError:  # a counter dict grew while being copied
+                time.sleep(0.001)
+        return {"index": self.index}
+
+    def _stats(self) -> dict:
+        c = dict(self.sched.counters) if hasattr(self, "sched") else {}
         return {"index": self.index, "shards": self.shards_done, "clips": self.clips_done,
                 "loop_cpu_s": self.loop_cpu_s, "busy_cpu_s": self.busy_cpu_s,
                 "ray_calls": dict(self.ray_calls), "shard_retries": c.get("shard_retries", 0),
