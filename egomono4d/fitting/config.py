@@ -32,11 +32,18 @@ class FitConfig:
     focal_pairs:         first frame pairs the candidates are scored on
     focal_search_steps:  steps with the softmin focal; afterwards one regressed focal (initialised with
                          the mean softmin focal of the last `focal_search_steps // 4` steps)
-    points_per_pair:     random pixels per pair and step for the pose fits and the flow loss (None = all);
-                         the final poses and residuals use every pixel
+    points_per_pair:     random pixels per pair for the pose fits and the flow loss (None = all); the
+                         final poses and residuals use every pixel
+    resample_points:     draw new pixels at every step (True) or one fixed set for the whole fit (False,
+                         default: a deterministic objective; redrawing made Adam's steps noisy and slowed
+                         the depth's convergence — AbsRel 0.24 vs 0.18 on the unit test's clip)
     huber_delta_px:      Huber threshold of the induced-flow loss, pixels
     flow_weight, flow3d_weight, track_weight, shape_weight: loss weights; the 3D flow and track terms use
                          `egomono4d.losses` when installed and need tracks; shape only with a prior
+    track2d_weight:      weight of the 2D track reprojection loss (FlowMap-style: every track point lifted
+                         with its frame's depth, moved by the chained poses into the other frames it is seen
+                         in and compared with its tracked position there, Huber in pixels); needs tracks
+    track_max_gap:       largest frame gap of that loss (None: all pairs of frames)
     patience, min_improvement: early stopping when the flow residual has not improved by
                          `min_improvement` (relative) for `patience` steps
     target_residual_px:  stop as soon as the mean induced-flow residual falls below this (pixels)
@@ -60,12 +67,15 @@ class FitConfig:
     focal_pairs: int = 2
     focal_search_steps: int = 60
     points_per_pair: int | None = 4096
+    resample_points: bool = False
     huber_delta_px: float = 1.0
     flow_weight: float = 1.0
     flow3d_weight: float = 0.0
     track_weight: float = 100.0
     shape_weight: float = 0.0
-    patience: int = 60
+    track2d_weight: float = 1.0
+    track_max_gap: int | None = None
+    patience: int = 100
     min_improvement: float = 1e-3
     target_residual_px: float = 0.0
     max_frames: int = 48
@@ -97,7 +107,8 @@ class FitConfig:
         need(self.focal_search_steps >= 0, "focal_search_steps", "must be >= 0")
         need(self.points_per_pair is None or self.points_per_pair >= 3, "points_per_pair", "must be >= 3 or None")
         need(self.huber_delta_px > 0, "huber_delta_px", "must be > 0")
-        for f in ("flow_weight", "flow3d_weight", "track_weight", "shape_weight"):
+        need(self.track_max_gap is None or self.track_max_gap >= 1, "track_max_gap", "must be >= 1 or None")
+        for f in ("flow_weight", "flow3d_weight", "track_weight", "shape_weight", "track2d_weight"):
             need(getattr(self, f) >= 0, f, "must be >= 0")
         need(self.patience >= 1, "patience", "must be >= 1")
         need(self.min_improvement >= 0, "min_improvement", "must be >= 0")

@@ -190,6 +190,7 @@ def fit_window(
     lr = config.learning_rate if config.parametrization == "explicit" else min(config.learning_rate, 1e-4)
     optimizer = torch.optim.Adam(parameters, lr=lr)
     extra_terms = _extra_terms(config, forward, backward, fvalid, bvalid, track_xy, track_visible, height, width)
+    reprojection = _track_reprojection(config, track_xy, track_visible)
     num_pairs = num_frames - 1
     pair_ids = torch.arange(num_pairs)
     search_pairs = min(config.focal_pairs, num_pairs)
@@ -224,6 +225,8 @@ def fit_window(
         residual = ((err_f * fv_s).sum() + (err_b * bv_s).sum()) / mass
         relative = make_transform(rotation, translation)
         loss = loss * config.flow_weight
+        if reprojection is not None:
+            loss = loss + config.track2d_weight * reprojection(param, K, chain_relative_poses(relative))
         if extra_terms is not None:
             # the 3D terms shape depth and poses; they would also pull the focal towards a degenerate
             # (very wide) camera, so the focal is learnt from the 2D flow loss only
@@ -234,9 +237,11 @@ def fit_window(
     history: list[tuple[int, float]] = []
     best, since_best, stopped_early, step = math.inf, 0, False, 0
     initial = math.nan
+    fixed_points = None if config.resample_points else sample_pixels(height, width, config.points_per_pair, generator)
     for step in range(config.steps):
         optimizer.zero_grad(set_to_none=True)
-        terms = evaluate(step, sample_pixels(height, width, config.points_per_pair, generator))
+        points = fixed_points if fixed_points is not None else sample_pixels(height, width, config.points_per_pair, generator)
+        terms = evaluate(step, points)
         loss, value = terms["loss"], float(terms["residual"].detach())
         if not (math.isfinite(float(loss.detach())) and math.isfinite(value)):
             raise FitError(f"{what}: the fit's objective became non-finite at step {step} (degenerate geometry)")
@@ -297,6 +302,44 @@ def fit_window(
         seconds=time.perf_counter() - started,
         history=history,
     )
+
+
+def _track_reprojection(
+    config: FitConfig, track_xy: Tensor | None, track_visible: Tensor | None
+) -> Callable[[Any, Tensor, Tensor], Tensor] | None:
+    """FlowMap-style 2D track loss as f(param, K, camera-to-world poses (F, 4, 4)), or None.
+
+    Every track point seen in frame a is lifted with frame a's depth, moved by the chained poses into
+    every other frame b it is seen in (|a − b| ≤ `track_max_gap`) and projected; the loss is the Huber
+    (`huber_delta_px`) of the pixel distance to its tracked position there, averaged over the (a, b, track)
+    triples. Long frame gaps carry the parallax that adjacent flow lacks."""
+    if config.track2d_weight <= 0 or track_xy is None or track_visible is None:
+        return None
+    txy = track_xy.to(torch.float32)
+    vis = track_visible > 0.5
+    frames = txy.shape[0]
+    ids = torch.arange(frames)
+    gap = (ids[:, None] - ids[None, :]).abs()
+    max_gap = frames if config.track_max_gap is None else config.track_max_gap
+    pair_ok = (gap > 0) & (gap <= max_gap)  # (b, a)
+    mask = (vis[:, None, :] & vis[None, :, :] & pair_ok[..., None]).to(torch.float32)  # (b, a, N)
+    if float(mask.sum()) < 1:
+        return None
+
+    def term(param: Any, K: Tensor, poses: Tensor) -> Tensor:
+        z = param.depth_at(ids, txy)  # (F, N)
+        rot, trans = poses[:, :3, :3], poses[:, :3, 3]
+        world = lift(txy, z, K) @ rot.transpose(-1, -2) + trans[:, None]  # (a, N, 3)
+        in_b = (world[None] - trans[:, None, None]) @ rot[:, None]  # (b, a, N, 3): R_b^T (X - t_b)
+        depth_b = in_b[..., 2:3]
+        focal = torch.stack([K[0, 0], K[1, 1]])
+        centre = torch.stack([K[0, 2], K[1, 2]])
+        projected = in_b[..., :2] / depth_b.clamp_min(1e-6) * focal + centre
+        error = (projected - txy[:, None]).norm(dim=-1)
+        weight = mask * (depth_b[..., 0] > 1e-6).to(torch.float32)
+        return (_huber(error, config.huber_delta_px) * weight).sum() / weight.sum().clamp_min(1.0)
+
+    return term
 
 
 def _extra_terms(

@@ -39,9 +39,12 @@ def _absrel(pred: np.ndarray, gt: np.ndarray) -> float:
 def fitted(scene):
     clip, flows, tracks = scene
     torch.set_num_threads(2)
-    return fit_clip(clip.frames, flows, config=FitConfig(steps=150), tracks=tracks, intrinsics_pixels=clip.intrinsics)
+    # flow loss + 2D track reprojection (the 3D track term off: it costs CPU and is not needed for these bounds)
+    config = FitConfig(steps=300, track_weight=0.0, track2d_weight=1.0, patience=300)
+    return fit_clip(clip.frames, flows, config=config, tracks=tracks, intrinsics_pixels=clip.intrinsics)
 
 
+@pytest.mark.timeout(1800)  # ~1 CPU minute idle; 14 min wall were measured at load 20-30
 def test_fit_recovers_poses_and_depth_of_a_synthetic_clip(scene, fitted):
     clip, _, _ = scene
     rec = fitted.reconstruction
@@ -50,10 +53,10 @@ def test_fit_recovers_poses_and_depth_of_a_synthetic_clip(scene, fitted):
     ate_fraction = cam.ate_rmse_mm / 1000 / clip.scene_extent
     absrel = _absrel(rec.depths.numpy().astype(np.float64), clip.depth.astype(np.float64))
     constant = _absrel(np.ones_like(clip.depth, dtype=np.float64), clip.depth.astype(np.float64))
+    # the bounds against the renderer's depth and poses (measured: ATE 0.18 % of the extent, AbsRel 0.18;
+    # a constant depth scores 0.39; before the 2D track loss and the fixed pixel sample the fit reached 0.26)
     assert ate_fraction <= 0.05, ate_fraction
-    # measured on this clip: ATE 0.23 % of the extent, AbsRel 0.26 against 0.39 for a constant depth. The issue's
-    # AbsRel <= 0.2 is NOT reached (docs/fitting.md); the test holds the fit to a third better than the floor.
-    assert absrel <= 0.8 * constant, (absrel, constant)
+    assert absrel <= 0.2, (absrel, constant)
     # residuals are reported in pixels, finite, and the fit improved on its constant-depth start
     assert np.isfinite(fitted.residual_px) and fitted.residual_px < fitted.problems[0]["initial_residual_px"]
     assert len(fitted.residual_per_pair) == T - 1
@@ -120,3 +123,33 @@ def test_predictor_has_the_window_signature(scene):
     assert out.depths.shape == (1, 4, H, W) and torch.isfinite(out.extrinsics).all()
     torch.testing.assert_close(out.extrinsics[0, 0], torch.eye(4))
     assert len(predictor.fits) == 1 and predictor.fits[0].steps == 3
+
+
+def test_track_reprojection_is_zero_for_the_true_geometry_and_grows_with_a_wrong_depth():
+    from egomono4d.fitting.fit import _track_reprojection
+
+    # hand-built: 3 frames, the camera moves 0.1 along +x per frame (camera-to-world), points on a plane z = 2
+    K = torch.tensor([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    poses = torch.eye(4).repeat(3, 1, 1)
+    poses[:, 0, 3] = torch.tensor([0.0, 0.1, 0.2])
+    rng = np.random.default_rng(0)
+    world = np.stack([rng.uniform(-0.5, 0.5, 20), rng.uniform(-0.4, 0.4, 20), np.full(20, 2.0)], -1)
+    xy = np.stack([(world[:, :2] - [x, 0]) / 2.0 * 50 + [32, 24] for x in (0.0, 0.1, 0.2)])  # (3, 20, 2)
+    track_xy = torch.as_tensor(xy, dtype=torch.float32)
+    visible = torch.ones(3, 20)
+
+    class Plane:
+        def __init__(self, z):
+            self.z = z
+
+        def depth_at(self, frames, points):
+            return torch.full(points.shape[:-1], self.z)
+
+    term = _track_reprojection(FitConfig(track2d_weight=1.0), track_xy, visible)
+    assert float(term(Plane(2.0), K, poses)) < 1e-6
+    # at twice the depth a 0.1 / 0.2 m baseline moves a point by 1.25 / 2.5 px less than tracked (Huber, delta 1 px)
+    expected = np.mean([1.25 - 0.5] * 4 + [2.5 - 0.5] * 2)
+    assert float(term(Plane(4.0), K, poses)) == pytest.approx(expected, rel=1e-4)
+    assert _track_reprojection(FitConfig(track2d_weight=0.0), track_xy, visible) is None
+    with pytest.raises(ValueError, match=r"FitConfig\.track_max_gap"):
+        FitConfig(track_max_gap=0)
