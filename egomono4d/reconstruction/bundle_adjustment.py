@@ -18,6 +18,8 @@ stitched depths (`world = T_f · unproject(depth_f, K)`); the depth maps are kep
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
@@ -35,7 +37,8 @@ _PER_FRAME = 80
 def _select_tracks(visible: np.ndarray, world: np.ndarray, min_frames: int, budget: int) -> np.ndarray:
     """Indices of the tracks used (see module docstring)."""
     counts = visible.sum(0)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():  # tracks never visible: all-NaN, unused
+        warnings.simplefilter("ignore", RuntimeWarning)
         centre = np.nanmedian(np.where(visible[..., None], world, np.nan), axis=0)
         spread = np.nanmedian(np.linalg.norm(world - centre[None], axis=-1) * np.where(visible, 1.0, np.nan), axis=0)
     ok = (counts >= min_frames) & np.isfinite(spread)
