@@ -98,6 +98,45 @@ def resolve_output_root(spec: ReconstructJob, hash_: str) -> str:
     return sink.root
 
 
+def request_replica_resources(spec: ReconstructJob) -> None:
+    """Ask the autoscaler (KubeRay) once for the job's fixed replica count (`model_replicas: N`); no-op for
+    `auto` or a replica that asks for nothing, and when no autoscaler runs."""
+    want = spec.resources.model_replicas
+    bundle = {k: v for k, v in {"CPU": spec.resources.cpus_per_replica,
+                                "GPU": spec.resources.gpus_per_replica,
+                                **spec.resources.replica_resources}.items() if v}
+    if want != "auto" and bundle:
+        try:
+            from ray.autoscaler.sdk import request_resources
+
+            request_resources(bundles=[bundle] * want)
+        except Exception:
+            pass
+
+
+def wait_ready(watch: dict, poll_s: float, ray_calls) -> list[tuple[object, object, BaseException | None]]:
+    """One `ray.wait` over the watched refs, then ONE `ray.get` for all that are ready (one by one only when
+    one of them failed): [(ref, value, error)]; [] when nothing became ready within poll_s seconds.
+    `ray_calls` (a Counter) counts the calls made."""
+    refs = list(watch)
+    ready, _ = ray.wait(refs, num_returns=len(refs), timeout=poll_s, fetch_local=False)
+    ray_calls["wait"] += 1
+    if not ready:
+        return []
+    try:
+        results = list(zip(ready, ray.get(ready), [None] * len(ready)))
+        ray_calls["get"] += 1
+    except Exception:
+        results = []
+        for ref in ready:
+            try:
+                results.append((ref, ray.get(ref), None))
+            except Exception as exc:
+                results.append((ref, None, exc))
+            ray_calls["get"] += 1
+    return results
+
+
 def run_job(
     spec: ReconstructJob,
     *,
@@ -244,17 +283,7 @@ class Driver:
             self._add_replica()
         if not self._requested:
             self._requested = True
-            want = self.spec.resources.model_replicas
-            bundle = {k: v for k, v in {"CPU": self.spec.resources.cpus_per_replica,
-                                        "GPU": self.spec.resources.gpus_per_replica,
-                                        **self.spec.resources.replica_resources}.items() if v}
-            if want != "auto" and bundle:
-                try:
-                    from ray.autoscaler.sdk import request_resources
-
-                    request_resources(bundles=[bundle] * want)
-                except Exception:
-                    pass
+            request_replica_resources(self.spec)
 
     # -- the loop
     def run(self) -> JobSummary:
@@ -562,23 +591,10 @@ class Driver:
         if not self.watch:
             time.sleep(self.poll_s)
             return 0
-        refs = list(self.watch)
-        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=self.poll_s, fetch_local=False)
-        self.ray_calls["wait"] += 1
-        self._last_ready = len(ready)
-        if not ready:
+        results = wait_ready(self.watch, self.poll_s, self.ray_calls)
+        self._last_ready = len(results)
+        if not results:
             return 0
-        try:  # one get for every ready result; only when one of them failed, get them one by one
-            results = list(zip(ready, ray.get(ready), [None] * len(ready)))
-            self.ray_calls["get"] += 1
-        except Exception:
-            results = []
-            for ref in ready:
-                try:
-                    results.append((ref, ray.get(ref), None))
-                except Exception as exc:
-                    results.append((ref, None, exc))
-                self.ray_calls["get"] += 1
         finished_shards = 0
         for ref, value, error in results:
             entry = self.watch.pop(ref, None)

@@ -30,7 +30,7 @@ import time
 import ray
 
 from service.runtime import feeder_dispatch as fd
-from service.runtime.driver import Driver, _as_ray_error
+from service.runtime.driver import Driver, _as_ray_error, request_replica_resources, wait_ready
 from service.runtime.errors import JobError
 from service.runtime.pool import WarmPool
 from service.runtime.tasks import list_task
@@ -229,18 +229,7 @@ class FeederSet:
             self._request_resources()
 
     def _request_resources(self) -> None:
-        d = self.d
-        want = d.spec.resources.model_replicas
-        bundle = {k: v for k, v in {"CPU": d.spec.resources.cpus_per_replica,
-                                    "GPU": d.spec.resources.gpus_per_replica,
-                                    **d.spec.resources.replica_resources}.items() if v}
-        if want != "auto" and bundle:
-            try:
-                from ray.autoscaler.sdk import request_resources
-
-                request_resources(bundles=[bundle] * want)
-            except Exception:
-                pass
+        request_replica_resources(self.d.spec)
 
     def _lost(self, f: dict, error: BaseException | str) -> None:
         """The feeder died: count what it committed (manifests), hand the rest back."""
@@ -365,28 +354,15 @@ class FeederSet:
         if not self.watch:
             time.sleep(d.poll_s)
             return 0
-        refs = list(self.watch)
-        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=d.poll_s, fetch_local=False)
-        d.ray_calls["wait"] += 1
-        if not ready:
+        results = wait_ready(self.watch, d.poll_s, d.ray_calls)
+        if not results:
             return 0
-        try:
-            results = list(zip(ready, ray.get(ready), [None] * len(ready)))
-            d.ray_calls["get"] += 1
-        except Exception:
-            results = []
-            for ref in ready:
-                try:
-                    results.append((ref, ray.get(ref), None))
-                except Exception as exc:
-                    results.append((ref, None, exc))
-                d.ray_calls["get"] += 1
         for ref, value, error in results:
             entry = self.watch.pop(ref, None)
             if entry is None:
                 continue
             self._on_result(*entry, value, error)
-        return len(ready)
+        return len(results)
 
     def _on_result(self, kind: str, obj, value, error) -> None:
         from egomono4d.io.shard_codec import ShardFormatError
