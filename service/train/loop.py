@@ -40,7 +40,7 @@ class _DDPForward:
 def make_training_data(d, shards: list[str], labels_url: str, augment: bool | None = None):
     """The training data (`egomono4d.training.data.TrainingData`) of the spec's `data` section over `shards`
     (patterns expanded) and the pseudo-labels at `labels_url`; `augment=False` for held-out clips."""
-    from egomono4d.correspondence import FlowConfig, TrackConfig
+    from egomono4d.correspondence import TrackConfig
     from egomono4d.training.data import TrainDataConfig, TrainingData
     from egomono4d.training.sampling import SamplingConfig
     from service.shards import list_shards
@@ -49,8 +49,7 @@ def make_training_data(d, shards: list[str], labels_url: str, augment: bool | No
     off = {} if augment else {"p_reverse": 0.0, "p_flip": 0.0, "jitter": 0.0}
     cfg = TrainDataConfig(
         sampling=SamplingConfig(frames=d.frames, max_interval=d.max_interval, **off),
-        flow=FlowConfig(name=d.flow.name, dis_preset=d.flow.dis_preset, weights=d.flow.weights,
-                        device=d.flow.device, num_threads=1),
+        flow=d.flow.config(num_threads=1),
         track_grid=d.track_grid,
         tracker=TrackConfig(name="flow_chain", grid_size=d.track_grid, query_frame=0),
     )  # fmt: skip
