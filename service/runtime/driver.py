@@ -137,6 +137,16 @@ def wait_ready(watch: dict, poll_s: float, ray_calls) -> list[tuple[object, obje
     return results
 
 
+def listing_failure(shard, error: BaseException) -> tuple[str, bool, dict]:
+    """A shard's listing failed: (one-line reason naming the shard URL, permanent?, described exception).
+    A malformed shard (`ShardFormatError`) is permanent; anything else may be retried. Keeps the traceback
+    in `shard.data["traceback"]` for the quarantine record."""
+    info = stages.describe_exception(error)
+    shard.data["traceback"] = info["traceback"]
+    reason = info["error"] if shard.url in info["error"] else f"{shard.url}: {info['error']}"
+    return reason, isinstance(stages.root_cause(error), ShardFormatError), info
+
+
 def run_job(
     spec: ReconstructJob,
     *,
@@ -629,12 +639,9 @@ class Driver:
         if kind == "list":
             s = obj
             if error is not None:
-                cause = stages.root_cause(error)
-                info = stages.describe_exception(error)
-                s.data["traceback"] = info["traceback"]
-                reason = info["error"] if s.url in info["error"] else f"{s.url}: {info['error']}"
-                self.sched.shard_failed(s, reason, permanent=isinstance(cause, ShardFormatError))
-                if isinstance(cause, ShardFormatError) or s.attempt > self.cfg.max_attempts:
+                reason, permanent, info = listing_failure(s, error)
+                self.sched.shard_failed(s, reason, permanent=permanent)
+                if permanent or s.attempt > self.cfg.max_attempts:
                     return 1
                 self._emit("attempt_failed", shard=s.id, attempt=s.attempt - 1, error=info["error"])
                 return 0

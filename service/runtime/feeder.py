@@ -30,7 +30,13 @@ import time
 import ray
 
 from service.runtime import feeder_dispatch as fd
-from service.runtime.driver import Driver, _as_ray_error, request_replica_resources, wait_ready
+from service.runtime.driver import (
+    Driver,
+    _as_ray_error,
+    listing_failure,
+    request_replica_resources,
+    wait_ready,
+)
 from service.runtime.errors import JobError
 from service.runtime.pool import WarmPool
 from service.runtime.tasks import list_task
@@ -365,18 +371,12 @@ class FeederSet:
         return len(results)
 
     def _on_result(self, kind: str, obj, value, error) -> None:
-        from egomono4d.io.shard_codec import ShardFormatError
-        from service import stages
-
         d = self.d
         if kind == "list":
             s = obj
             if error is not None:
-                cause = stages.root_cause(error)
-                info = stages.describe_exception(error)
-                s.data["traceback"] = info["traceback"]
-                reason = info["error"] if s.url in info["error"] else f"{s.url}: {info['error']}"
-                self.disp.list_failed(s, reason, permanent=isinstance(cause, ShardFormatError))
+                reason, permanent, _ = listing_failure(s, error)
+                self.disp.list_failed(s, reason, permanent=permanent)
                 return
             keys = [r.key for r in value]
             if len(set(keys)) != len(keys):
