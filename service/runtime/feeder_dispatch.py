@@ -32,7 +32,7 @@ import random
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
-from service.runtime.scheduler import backoff_delay
+from service.runtime.scheduler import backoff_delay, claim_keys
 
 
 class TopState(enum.Enum):
@@ -156,14 +156,7 @@ class Dispatcher:
             return shard.keys or []
         self.listing -= 1
         self.last_progress = self.clock()
-        own = []
-        for key in keys:
-            owner = self.keys.get(key)
-            if owner is not None and owner != shard.id:
-                self.duplicates.append({"clip_key": key, "shards": [owner, shard.id], "skipped_in": shard.id})
-                continue
-            self.keys[key] = shard.id
-            own.append(key)
+        own = claim_keys(self.keys, self.duplicates, shard.id, keys)
         shard.keys = own
         shard.state = TopState.READY
         self.ready.append(shard)

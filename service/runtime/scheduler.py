@@ -87,6 +87,21 @@ def backoff_delay(attempt: int, base_s: float, max_s: float, jitter: float, rng:
     return d * (1.0 - jitter) + d * jitter * rng.random()
 
 
+def claim_keys(owners: dict[str, str], duplicates: list[dict], shard_id: str, keys: Iterable[str]) -> list[str]:
+    """Job-wide clip-key uniqueness: the keys of `keys` (listing order) that `shard_id` owns. A key that
+    another shard listed or committed first (`owners`: key -> shard id, updated here) is appended to
+    `duplicates` as {"clip_key", "shards": [owner, shard_id], "skipped_in"} and left out."""
+    own = []
+    for key in keys:
+        owner = owners.get(key)
+        if owner is not None and owner != shard_id:
+            duplicates.append({"clip_key": key, "shards": [owner, shard_id], "skipped_in": shard_id})
+            continue
+        owners[key] = shard_id
+        own.append(key)
+    return own
+
+
 @dataclass(eq=False, slots=True)
 class Clip:
     shard: Shard
@@ -261,12 +276,7 @@ class Scheduler:
         self._progress()
         kept = {c.key: c for c in shard.clips or [] if c.kept}
         clips = []
-        for key in keys:
-            owner = self.keys.get(key)
-            if owner is not None and owner != shard.id:
-                self.duplicates.append({"clip_key": key, "shards": [owner, shard.id], "skipped_in": shard.id})
-                continue
-            self.keys[key] = shard.id
+        for key in claim_keys(self.keys, self.duplicates, shard.id, keys):
             old = kept.get(key)
             if old is not None:
                 old.index = len(clips)
