@@ -147,6 +147,13 @@ def listing_failure(shard, error: BaseException) -> tuple[str, bool, dict]:
     return reason, isinstance(stages.root_cause(error), ShardFormatError), info
 
 
+def listed_twice(url: str, keys: list[str]) -> str | None:
+    """The reason a shard's listing is refused when it lists a clip key more than once (None: keys unique)."""
+    counts = collections.Counter(keys)
+    dup = sorted(k for k, n in counts.items() if n > 1)
+    return f"{url}: clip keys listed twice in the shard: {dup[:5]}" if dup else None
+
+
 def run_job(
     spec: ReconstructJob,
     *,
@@ -573,7 +580,9 @@ class Driver:
                 pass
         self.active_runs[:] = self.sched.open
 
-    def _quarantine(self, s: sch.Shard, error: str) -> None:
+    def _record_quarantine(self, s, error: str) -> None:
+        """Write the shard's quarantine record (sink), count it, tell the dashboard and the listeners.
+        `s`: a scheduler `Shard` or the top dispatcher's `TopShard` (id, url, attempt, data)."""
         record = {
             "shard_id": s.id,
             "input_url": s.url,
@@ -588,6 +597,9 @@ class Driver:
         self.summary.quarantined.append(s.url)
         self.metrics.inc("shards", status="quarantined")
         self._emit("quarantined", shard=s.id, error=error)
+
+    def _quarantine(self, s: sch.Shard, error: str) -> None:
+        self._record_quarantine(s, error)
         self.active_runs[:] = self.sched.open
         self._shard_finished({"shard_id": s.id, "status": "quarantined", "url": s.url, "error": error,
                               "attempt": s.attempt})
@@ -647,9 +659,9 @@ class Driver:
                 return 0
             s.data["refs"] = {r.key: r for r in value}
             keys = [r.key for r in value]
-            if len(set(keys)) != len(keys):
-                dup = sorted({k for k in keys if keys.count(k) > 1})
-                self.sched.shard_failed(s, f"{s.url}: clip keys listed twice in the shard: {dup[:5]}", permanent=True)
+            twice = listed_twice(s.url, keys)
+            if twice:
+                self.sched.shard_failed(s, twice, permanent=True)
                 return 1
             self.sched.listed(s, keys)
             self._emit("listed", shard=s.id, clips=len(keys))

@@ -33,6 +33,7 @@ from service.runtime import feeder_dispatch as fd
 from service.runtime.driver import (
     Driver,
     _as_ray_error,
+    listed_twice,
     listing_failure,
     request_replica_resources,
     wait_ready,
@@ -232,10 +233,7 @@ class FeederSet:
                 self._start_feeder(split[i])
         if not d._requested:  # the whole job's replicas, asked once (as the single loop does)
             d._requested = True
-            self._request_resources()
-
-    def _request_resources(self) -> None:
-        request_replica_resources(self.d.spec)
+            request_replica_resources(d.spec)
 
     def _lost(self, f: dict, error: BaseException | str) -> None:
         """The feeder died: count what it committed (manifests), hand the rest back."""
@@ -293,16 +291,9 @@ class FeederSet:
         self._account_counts(rec)
 
     def _quarantine(self, s: fd.TopShard, error: str) -> None:
-        d = self.d
-        d.sink.quarantine(s.id, {"shard_id": s.id, "input_url": s.url, "attempts": s.attempt, "error": error,
-                                 "traceback": s.data.get("traceback", ""), "spec_hash": d.hash,
-                                 "time": time.time()})
-        d.summary.shards_quarantined += 1
-        d.summary.quarantined.append(s.url)
-        d.metrics.inc("shards", status="quarantined")
-        d._emit("quarantined", shard=s.id, error=error)
-        if d.bar is not None:
-            d.bar.update(1)
+        self.d._record_quarantine(s, error)
+        if self.d.bar is not None:
+            self.d.bar.update(1)
 
     # -- the loop
     def run(self) -> None:
@@ -379,9 +370,9 @@ class FeederSet:
                 self.disp.list_failed(s, reason, permanent=permanent)
                 return
             keys = [r.key for r in value]
-            if len(set(keys)) != len(keys):
-                dup = sorted({k for k in keys if keys.count(k) > 1})
-                self.disp.list_failed(s, f"{s.url}: clip keys listed twice in the shard: {dup[:5]}", permanent=True)
+            twice = listed_twice(s.url, keys)
+            if twice:
+                self.disp.list_failed(s, twice, permanent=True)
                 return
             s.data["listing"] = value
             self.disp.listed(s, keys)
@@ -450,17 +441,11 @@ class FeederSet:
             sm.replicas_started += st.get("replicas_started", 0)
             busy += st.get("busy_s", 0.0)
             alive += st.get("alive_s", 0.0)
-            sm.feeders.append({k: v for k, v in dict(st, index=f["index"], replicas=f["replicas"]).items()})
-            if not f.get("done"):
-                try:
-                    ray.kill(f["actor"], no_restart=True)
-                except Exception:
-                    pass
+            sm.feeders.append(dict(st, index=f["index"], replicas=f["replicas"]))
         sm.replica_busy_fraction = busy / alive if alive else 0.0
-        # the feeders' actors exit with their loops; their replicas and committers go with them
+        # every feeder's actor goes (finished or not); its replicas and committers go with it
         for f in self.feeders.values():
-            if f.get("done"):
-                try:
-                    ray.kill(f["actor"], no_restart=True)
-                except Exception:
-                    pass
+            try:
+                ray.kill(f["actor"], no_restart=True)
+            except Exception:
+                pass
