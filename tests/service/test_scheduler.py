@@ -354,3 +354,13 @@ def test_feeder_count_and_split():
     assert fd.feeder_count(1, 64) == fd.feeder_count(64, 64) == 1  # single loop up to replicas_per_feeder
     assert fd.feeder_count(65, 64) == 2 and fd.feeder_count(1000, 64) == 16
     assert fd.split_replicas(1000, 16) == [63] * 8 + [62] * 8 and sum(fd.split_replicas(7, 3)) == 7
+
+
+def test_a_shard_listing_a_clip_key_twice_is_refused_with_the_keys():
+    """A tar that holds two members sets with the same key: the listing is refused (permanently, by the
+    driver loop and the feeder set alike) with the shard URL and the repeated keys; unique keys pass."""
+    from service.runtime.driver import listed_twice
+
+    assert listed_twice("s3://b/a.tar", ["k1", "k2", "k3"]) is None
+    assert listed_twice("s3://b/a.tar", ["k2", "k1", "k2", "k3", "k1"]) == (
+        "s3://b/a.tar: clip keys listed twice in the shard: ['k1', 'k2']")
