@@ -9,8 +9,6 @@ library's configs (`egomono4d.pseudolabel.PriorConfig`, `StaticMaskConfig`). The
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 from typing import Any, Literal
 
@@ -32,9 +30,11 @@ from jobs.spec import (
     _Section,
     apply_overrides,
     check_flow,
+    content_hash,
     format_validation_error,
     provenance,
     read_spec_source,
+    without_weight_paths,
 )
 
 # The library's configs are the spec's sections (one type each; the old names stay as aliases).
@@ -104,12 +104,8 @@ def pseudolabel_hash(spec: PseudoLabelJob) -> str:
     content = {k: data[k] for k in PSEUDOLABEL_HASHED}
     content["prior"] = {k: v for k, v in content["prior"].items() if k not in ("device", "batch_frames")}
     content["flow"] = {k: v for k, v in content["flow"].items() if k != "device"}
-    for section, name in PSEUDOLABEL_WEIGHT_FIELDS:  # by contents (provenance), not by path
-        if content[section].get(name):
-            content[section] = dict(content[section], **{name: "<sha256>"})
-    content["provenance"] = pseudolabel_provenance(spec)
-    blob = json.dumps(content, sort_keys=True, separators=(",", ":")).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
+    content = without_weight_paths(content, PSEUDOLABEL_WEIGHT_FIELDS)
+    return content_hash(dict(content, provenance=pseudolabel_provenance(spec)))
 
 
 def _resolve_prior_paths(data: dict, base: Path) -> dict:

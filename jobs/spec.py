@@ -310,10 +310,22 @@ def hashed_content(spec: ReconstructJob) -> dict:
     data = spec.model_dump(mode="json")
     content = {k: data[k] for k in HASHED_SECTIONS}
     content["model"] = {k: v for k, v in content["model"].items() if k not in EXECUTION_ONLY_MODEL_FIELDS}
-    for section, name in WEIGHT_FIELDS:  # a weight file counts by its contents (`provenance`), not its path
+    return without_weight_paths(content, WEIGHT_FIELDS)
+
+
+def without_weight_paths(content: dict, fields: tuple[tuple[str, str], ...]) -> dict:
+    """`content` (a spec dump) with each named weight file (`fields`: (section, field)) replaced by
+    "<sha256>": a weight file counts by its contents (`provenance`), not by its path."""
+    for section, name in fields:
         if isinstance(content.get(section), dict) and content[section].get(name):
             content[section] = dict(content[section], **{name: "<sha256>"})
     return content
+
+
+def content_hash(content: dict) -> str:
+    """SHA-256 (hex, 16 chars) of a JSON-able dict, key order independent: the spec hashes of every kind."""
+    blob = json.dumps(content, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
 
 
 def weight_digests(spec: BaseModel, fields: tuple[tuple[str, str], ...] = WEIGHT_FIELDS) -> dict[str, str]:
@@ -364,9 +376,7 @@ def provenance(spec: BaseModel, fields: tuple[tuple[str, str], ...] = WEIGHT_FIE
 def spec_hash(spec: ReconstructJob) -> str:
     """SHA-256 (hex, 16 chars) of the output-determining part of the spec, the weight files'
     contents and the package version (`provenance`)."""
-    content = dict(hashed_content(spec), provenance=provenance(spec))
-    blob = json.dumps(content, sort_keys=True, separators=(",", ":")).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
+    return content_hash(dict(hashed_content(spec), provenance=provenance(spec)))
 
 
 def format_validation_error(exc: ValidationError) -> str:
