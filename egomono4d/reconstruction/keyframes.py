@@ -128,6 +128,19 @@ def _predicted_flow(m_ij: Tensor, surface_j: Tensor, k_i: Tensor, grid: Tensor) 
     return np.ascontiguousarray(flow.numpy().astype(np.float32)), float(ok.to(torch.float64).mean())
 
 
+def _guided_dis(dis, m_ab: Tensor, surface_a: Tensor, k_a: Tensor, image_a: np.ndarray, surface_b: Tensor,
+                k_b: Tensor, image_b: np.ndarray, grid: Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """DIS flow b → a and a → b, (H, W, 2) float32 px each, started from where the estimate m_ab (a's frame
+    from b's) puts the pixels; from zero both ways when either predicted in-image share is below
+    `_GUIDE_MIN_OVERLAP` (the estimate does not see one image from the other). surface_*: (H, W, 3) points
+    in each camera's frame; k_*: (3, 3) pixel intrinsics; image_*: grey (H, W) uint8."""
+    guide_ba, share_ba = _predicted_flow(m_ab, surface_b, k_a, grid)
+    guide_ab, share_ab = _predicted_flow(torch.linalg.inv(m_ab), surface_a, k_b, grid)
+    if min(share_ba, share_ab) < _GUIDE_MIN_OVERLAP:
+        guide_ba = guide_ab = None
+    return dis.calc(image_b, image_a, guide_ba), dis.calc(image_a, image_b, guide_ab)
+
+
 def _measure(i: int, j: int, kind: str, flow_ji: np.ndarray, flow_ij: np.ndarray, surface_i: Tensor,
              surface_j: Tensor, fly_i: Tensor, fly_j: Tensor, grid: Tensor, fixed_scale: bool,
              min_inliers: float, inlier_tolerance: float) -> PoseGraphEdge | None:
@@ -205,12 +218,8 @@ def keyframe_edges(
     for i, j in todo:
         kind = "keyframe" if j - i <= max_gap else "loop"
         m_ij = torch.from_numpy(np.linalg.solve(estimate[i], estimate[j]))
-        guide_ji, share_ji = _predicted_flow(m_ij, surfaces[j], intrinsics[i], grid)
-        guide_ij, share_ij = _predicted_flow(torch.linalg.inv(m_ij), surfaces[i], intrinsics[j], grid)
-        if min(share_ji, share_ij) < _GUIDE_MIN_OVERLAP:
-            guide_ji = guide_ij = None  # the estimate does not see one keyframe from the other: DIS from scratch
-        flow_ji = dis.calc(images[j], images[i], guide_ji)
-        flow_ij = dis.calc(images[i], images[j], guide_ij)
+        flow_ji, flow_ij = _guided_dis(dis, m_ij, surfaces[i], intrinsics[i], images[i], surfaces[j],
+                                       intrinsics[j], images[j], grid)
         edge = _measure(i, j, kind, flow_ji, flow_ij, surfaces[i], surfaces[j], flying[i][0], flying[j][0], grid,
                         fixed_scale, min_inliers, inlier_tolerance)
         if kind == "keyframe":
@@ -271,13 +280,8 @@ def frame_poses(
                 if m >= len(windows):
                     continue
                 guide = np.linalg.solve(sims[m], prior[f] @ to_clip)  # x_m ≈ guide · x_f (window units)
-                guide_t = torch.from_numpy(guide)
-                guide_f2m, share_f2m = _predicted_flow(guide_t, surface, key_k[m], grid)
-                guide_m2f, share_m2f = _predicted_flow(torch.linalg.inv(guide_t), keys[m], k_f, grid)
-                if min(share_f2m, share_m2f) < _GUIDE_MIN_OVERLAP:
-                    guide_f2m = guide_m2f = None
-                flow_fm = dis.calc(images[f], images[starts[m]], guide_f2m)
-                flow_mf = dis.calc(images[starts[m]], images[f], guide_m2f)
+                flow_fm, flow_mf = _guided_dis(dis, torch.from_numpy(guide), keys[m], key_k[m], images[starts[m]],
+                                               surface, k_f, images[f], grid)
                 edge = _measure(m, k, "frame", flow_fm, flow_mf, keys[m], surface, flying[m][0], flying[k][local],
                                 grid, fixed_scale or m == k, min_inliers, inlier_tolerance)
                 if edge is None:
