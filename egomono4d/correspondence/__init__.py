@@ -9,7 +9,7 @@ Units follow docs/conventions.md: flows and tracks in **pixels** (xy, pixel cent
 - Masks:  `epipolar_dynamic_masks`, `flow_residual_dynamic_masks`, `merge_segmenter_masks` -> `DynamicMasks`
           and `flying_pixel_masks` (numpy adapter of `egomono4d.geometry.flying_pixel_mask`)
 - 3D flow labels: `lift_tracks_to_3d(tracks, world_points, extrinsics, ...) -> Tracks3D`
-- Bench:  `egomono4d bench correspondence` (`egomono4d.correspondence.bench`)
+- Bench:  `egomono4d bench correspondence` (`service.bench.correspondence`)
 """
 
 from .flow import DISFlowProvider, FlowConfig, FlowProvider, GMFlowProvider, get_flow_provider

@@ -27,14 +27,14 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("train",): ("service.train.cmd_train", "train / fine-tune the network on Ray Train (kind: train)"),
     ("view",): ("service.cli.cmd_view", "4D view of one clip of an output"),
     ("export",): ("service.cli.cmd_export", "export outputs as COLMAP, PLY, TUM or depth PNGs"),
-    ("bench", "correspondence"): ("egomono4d.correspondence.bench", "flow/track/mask accuracy and speed"),
-    ("bench", "consistency"): ("egomono4d.reconstruction.bench", "long clips: drift before/after refinement, track coverage"),
-    ("bench", "fit"): ("egomono4d.fitting.bench", "per-clip fitting vs ground truth: ATE, AbsRel, focal, ADE, time"),
-    ("bench", "metrics"): ("egomono4d.metrics.bench", "time the paper's metrics on a synthetic sequence"),
-    ("bench", "model"): ("egomono4d.model.bench", "forward_window speed and memory"),
-    ("bench", "pipeline"): ("service.bench", "pipeline efficiency, scaling, memory, bytes per frame"),
-    ("bench", "control-plane"): ("service.bench_control_plane", "driver CPU and Ray calls per clip, clips/s one driver feeds"),
-    ("bench", "train"): ("service.train.bench", "training on synthetic shards: losses, accuracy before/after, speed"),
+    ("bench", "correspondence"): ("service.bench.correspondence", "flow/track/mask accuracy and speed"),
+    ("bench", "consistency"): ("service.bench.consistency", "long clips: drift before/after refinement, track coverage"),
+    ("bench", "fit"): ("service.bench.fit", "per-clip fitting vs ground truth: ATE, AbsRel, focal, ADE, time"),
+    ("bench", "metrics"): ("service.bench.metrics", "time the paper's metrics on a synthetic sequence"),
+    ("bench", "model"): ("service.bench.model", "forward_window speed and memory"),
+    ("bench", "pipeline"): ("service.bench.pipeline", "pipeline efficiency, scaling, memory, bytes per frame"),
+    ("bench", "control-plane"): ("service.bench.control_plane", "driver CPU and Ray calls per clip, clips/s one driver feeds"),
+    ("bench", "train"): ("service.bench.train", "training on synthetic shards: losses, accuracy before/after, speed"),
 }
 
 

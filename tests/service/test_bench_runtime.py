@@ -75,7 +75,7 @@ def test_forward_calls_counts_like_infer_clips():
 def test_warm_pool_reuses_replicas_and_committers_across_jobs(ray_cluster, tmp_path):
     import ray
 
-    from service.bench import _spec, make_shards
+    from service.bench.pipeline import _spec, make_shards
     from service.runtime import run_job
 
     shards = make_shards(tmp_path / "shards", 2, 2, 8, 32, 48)

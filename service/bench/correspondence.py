@@ -34,12 +34,12 @@ import torch
 
 from egomono4d import geometry
 
-from .consistency import forward_backward_valid
-from .flow import FlowConfig, get_flow_provider
-from .lift import lift_tracks_to_3d
-from .masks import epipolar_dynamic_masks, flow_residual_dynamic_masks
-from .planar_scene import PlanarSceneConfig, render_planar_scene
-from .tracks import TrackConfig, Tracks2D, get_track_provider, query_grid
+from egomono4d.correspondence.consistency import forward_backward_valid
+from egomono4d.correspondence.flow import FlowConfig, get_flow_provider
+from egomono4d.correspondence.lift import lift_tracks_to_3d
+from egomono4d.correspondence.masks import epipolar_dynamic_masks, flow_residual_dynamic_masks
+from egomono4d.correspondence.planar_scene import PlanarSceneConfig, render_planar_scene
+from egomono4d.correspondence.tracks import TrackConfig, Tracks2D, get_track_provider, query_grid
 
 GOALS = {
     "pair_ms_dis_fb_unloaded_bound": ("≤", 40.0),

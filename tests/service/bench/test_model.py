@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from egomono4d.model import bench
+from service.bench import model as bench
 
 
 def test_bench_tiny_writes_figures_and_autocast_errors(tmp_path, capsys):

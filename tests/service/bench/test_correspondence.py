@@ -3,7 +3,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from egomono4d.correspondence import bench
+from service.bench import correspondence as bench
 
 
 def _args(**overrides) -> argparse.Namespace:

@@ -132,7 +132,7 @@ def _spec(shards: str, out: str, replicas: int, replicas_per_feeder: int):
 
 def real_job(replicas: int, feeders: int, args, workdir: str) -> dict:
     """(3) feeders == 1 / (4) feeders > 1: the real driver on the local cluster, zero-latency stand-in."""
-    from service.bench import make_shards
+    from service.bench.pipeline import make_shards
     from service.runtime import WarmPool, run_job
     from service.runtime.pool import new_replica, replica_key
 

@@ -105,8 +105,8 @@ def _time(model, inputs, device, repeats: int, warmup: int, dtype: torch.dtype |
 
 
 def run(args: argparse.Namespace) -> int:
-    from .loading import load_official_state_dict
-    from .network import build_model
+    from egomono4d.model.loading import load_official_state_dict
+    from egomono4d.model.network import build_model
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
