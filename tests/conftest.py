@@ -1,4 +1,10 @@
-"""Shared fixtures: the parity folder, the real-data folder, and one local Ray cluster per session."""
+"""Shared fixtures: the parity folder, the real-data folder, and one local Ray cluster per session.
+
+Also the skip guard: a test (or module) that skips for a reason not on `ALLOWED_SKIP_REASONS`
+fails the run, so a missing optional package (gtsam, pycolmap, s3fs/moto, duckdb…) or a missing
+shared fixture cannot turn the suite green by skipping. `EGOMONO4D_ALLOW_SKIPS=1` lets a user
+without the extras run the rest (the skips are still listed).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +17,75 @@ from tests.s3_fixtures import s3_bucket, s3_server  # noqa: F401  (moto S3 serve
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("EGOMONO4D_SHARED", REPO_ROOT.parent / "shared"))
+
+# The reviewed allow-list: a skip whose reason contains one of these does not fail the run.
+# Keep it short; a missing package or fixture never belongs here.
+ALLOWED_SKIP_REASONS: tuple[str, ...] = (
+    "needs a CUDA device",  # CUDA-only tests on a CPU machine
+    # test_sink.py: parametrized cases that are deliberately not run on every filesystem
+    "filesystem-independent logic: local and memory:// cover it",
+    "one corrupt form is enough on the (slow) S3 server",
+)
+ALLOW_SKIPS_ENV = "EGOMONO4D_ALLOW_SKIPS"
+
+
+def skip_reason(report) -> str:
+    """The reason text of a skipped test/collection report ("Skipped: " prefix removed)."""
+    longrepr = report.longrepr
+    reason = longrepr[2] if isinstance(longrepr, tuple) and len(longrepr) == 3 else str(longrepr)
+    return reason.removeprefix("Skipped: ")
+
+
+def disallowed_skip(report) -> str | None:
+    """The reason of a skip that is not on the allow-list, else None (also for xfail and passes)."""
+    if not report.skipped or hasattr(report, "wasxfail"):
+        return None
+    reason = skip_reason(report)
+    if any(allowed in reason for allowed in ALLOWED_SKIP_REASONS):
+        return None
+    return reason
+
+
+_DISALLOWED_SKIPS: list[tuple[str, str]] = []
+
+
+def _note_skip(report) -> None:
+    reason = disallowed_skip(report)
+    if reason is not None:
+        _DISALLOWED_SKIPS.append((report.nodeid, reason))
+
+
+def pytest_runtest_logreport(report):
+    _note_skip(report)
+
+
+def pytest_collectreport(report):
+    _note_skip(report)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _DISALLOWED_SKIPS and os.environ.get(ALLOW_SKIPS_ENV) != "1" and session.exitstatus in (
+        pytest.ExitCode.OK,
+        pytest.ExitCode.NO_TESTS_COLLECTED,
+    ):
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    if not _DISALLOWED_SKIPS:
+        return
+    allowed = os.environ.get(ALLOW_SKIPS_ENV) == "1"
+    terminalreporter.section("skips not on the allow-list (tests/conftest.py ALLOWED_SKIP_REASONS)")
+    for nodeid, reason in _DISALLOWED_SKIPS:
+        terminalreporter.line(f"{nodeid}: {reason}")
+    if allowed:
+        terminalreporter.line(f"{ALLOW_SKIPS_ENV}=1: these skips do not fail the run")
+    else:
+        terminalreporter.line(
+            f"FAILED: {len(_DISALLOWED_SKIPS)} skip(s) not on the allow-list. Install the extras "
+            f"(`make setup`: .[dev,metrics,test]) and the shared fixtures, or set {ALLOW_SKIPS_ENV}=1 "
+            "to run without them knowingly."
+        )
 
 
 @pytest.fixture(scope="session")
@@ -37,7 +112,7 @@ def ray_cluster():
 
     Uses address="local" so it never attaches to some other cluster on the machine.
     """
-    ray = pytest.importorskip("ray")
+    import ray  # a core dependency: never a skip
     if ray.is_initialized():
         ray.shutdown()
     # A loaded machine can miss Ray's default raylet start window: wait longer, and try once more.

@@ -30,7 +30,8 @@ def provided_spec(inputs: str, output: str, **over) -> dict:
 
 
 def assert_exactly_once(out_dir, expected_keys):
-    duckdb = pytest.importorskip("duckdb")
+    import duckdb  # a test dependency (`test` extra): never skip the exactly-once check
+
     con = duckdb.connect()
     rows = con.execute(
         f"SELECT clip_key, count(*), count(DISTINCT frame_index) FROM read_parquet('{out_dir}/frames/*.parquet') GROUP BY 1"

@@ -125,8 +125,9 @@ def test_config_errors():
 
 
 def test_gmflow_provider_from_weights_file(tmp_path):
-    gmflow = pytest.importorskip("egomono4d.model.gmflow")
     from safetensors.torch import save_file
+
+    from egomono4d.model import gmflow
 
     torch.manual_seed(0)
     model = gmflow.GMFlow()
