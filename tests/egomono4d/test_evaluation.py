@@ -20,6 +20,7 @@ from egomono4d.evaluation import (
 from egomono4d.export import ReconstructedClip
 from egomono4d.metrics import sample_tracks
 from egomono4d.synthetic import SceneConfig, render_clip
+from tests.tolerances import F64_RTOL
 
 T, H, W = 6, 48, 64
 
@@ -63,7 +64,7 @@ def test_known_3d_flow_error(scene):
     assert 10 < n <= n_all
     assert values["FDE_mm"] == pytest.approx(200.0 / n, rel=1e-6)
     assert values["ADE_mm"] == pytest.approx(200.0 / (T * n), rel=1e-6)
-    assert values["P5_pct"] == pytest.approx(100.0 * (1 - 1 / (T * n)), rel=1e-9)
+    assert values["P5_pct"] == pytest.approx(100.0 * (1 - 1 / (T * n)), rel=F64_RTOL)
 
 
 def test_scaled_and_moved_prediction_is_aligned_away(scene):

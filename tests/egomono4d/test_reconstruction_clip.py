@@ -15,6 +15,7 @@ from egomono4d.reconstruction import (
     predict_windows,
     reconstruct_clip,
 )
+from tests.tolerances import F64_ATOL, F64_SHORT
 
 H, W, FX = 10, 12, 10.0
 K = np.array([[FX, 0, W / 2], [0, FX, H / 2], [0, 0, 1]], dtype=np.float64)
@@ -156,15 +157,15 @@ def test_provided_depth_recovers_translation_and_masks_out_of_image():
     batch = make_windows(frames, forward, backward, window=3, extras=extras)
     out = predict_windows(ProvidedDepthPredictor(), batch)
     expected = make_transform(torch.eye(3, dtype=torch.float64), torch.tensor([0.1, 0.0, 0.0], dtype=torch.float64))
-    assert torch.allclose(out.extrinsics[0, 1], expected, atol=1e-9)
-    assert torch.allclose(out.extrinsics[0, 2], expected @ expected, atol=1e-9)
+    assert torch.allclose(out.extrinsics[0, 1], expected, atol=F64_ATOL)
+    assert torch.allclose(out.extrinsics[0, 2], expected @ expected, atol=F64_ATOL)
     assert out.weights.shape == (1, 2, H, W)
     # flow of +0.5 px: the last column's samples land at x = 12.0 (still the image edge) → kept;
     # a bigger motion pushes columns out of the image
     frames2, _depths2, forward2, backward2, extras2 = _provided_window(2, dx=0.6)  # +3 px
     out2 = predict_windows(ProvidedDepthPredictor(), make_windows(frames2, forward2, backward2, window=2, extras=extras2))
     assert (out2.weights[0, 0, :, -2:] == 0).all() and (out2.weights[0, 0, :, :-3] == 1).all()
-    assert torch.allclose(out2.extrinsics[0, 1, 0, 3], torch.tensor(0.6, dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(out2.extrinsics[0, 1, 0, 3], torch.tensor(0.6, dtype=torch.float64), atol=F64_ATOL)
     assert torch.allclose(out.intrinsics[0, 0], torch.tensor([[FX / W, 0, 0.5], [0, FX / H, 0.5], [0, 0, 1]], dtype=torch.float64))
 
 
@@ -183,14 +184,14 @@ def test_provided_depth_zero_weight_for_bad_depth_and_given_weights():
     assert w[7, 6] == 0 and w[7, 7] == 0  # sample at x+0.5 px touches the inf pixel (7, 7)
     assert w[1, 1] == 1
     assert torch.isfinite(out.extrinsics).all()
-    assert torch.allclose(out.extrinsics[0, 1, 0, 3], torch.tensor(0.1, dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(out.extrinsics[0, 1, 0, 3], torch.tensor(0.1, dtype=torch.float64), atol=F64_ATOL)
 
 
 def test_provided_depth_subsampled_points_and_single_frame():
     frames, depths, forward, backward, extras = _provided_window(2)
     predictor = ProvidedDepthPredictor(ProvidedDepthConfig(num_points=30))
     out = predict_windows(predictor, make_windows(frames, forward, backward, window=2, extras=extras))
-    assert torch.allclose(out.extrinsics[0, 1, 0, 3], torch.tensor(0.1, dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(out.extrinsics[0, 1, 0, 3], torch.tensor(0.1, dtype=torch.float64), atol=F64_ATOL)
     one = ProvidedDepthPredictor().forward_window(
         torch.zeros(1, 1, 3, H, W), torch.zeros(1, 0, H, W, 2), torch.zeros(1, 0, H, W, 2),
         depths=torch.from_numpy(depths[:1])[None], intrinsics_pixels=torch.from_numpy(K).expand(1, 1, 3, 3),
@@ -252,11 +253,10 @@ def test_reconstruct_clip_flow_sources():
 @pytest.mark.slow
 def test_reconstruct_clip_with_tiny_network_batched_equals_one_at_a_time():
     """The real window network (random `tiny` weights): several windows per forward = one at a time."""
-    model_module = pytest.importorskip("egomono4d.model")
-    if not hasattr(model_module, "build_model"):
-        pytest.skip("egomono4d.model.build_model not available yet")
+    from egomono4d.model import build_model
+
     torch.manual_seed(0)
-    model = model_module.build_model("tiny").eval()
+    model = build_model("tiny").eval()
     g = np.random.default_rng(2)
     frames = g.integers(0, 256, size=(5, 28, 42, 3), dtype=np.uint8)
     flows = (np.zeros((4, 28, 42, 2), np.float32), np.zeros((4, 28, 42, 2), np.float32))
@@ -280,5 +280,5 @@ def test_reconstruct_clip_batched_equals_one_at_a_time_provided_depth():
     ]
     for other in runs[1:]:
         for name in ("depths", "extrinsics", "world_points", "confidence", "flying"):
-            assert torch.allclose(getattr(runs[0], name).double(), getattr(other, name).double(), atol=1e-10), name
-        assert [w.scale for w in other.windows] == pytest.approx([w.scale for w in runs[0].windows], abs=1e-12)
+            assert torch.allclose(getattr(runs[0], name).double(), getattr(other, name).double(), atol=F64_ATOL), name
+        assert [w.scale for w in other.windows] == pytest.approx([w.scale for w in runs[0].windows], abs=F64_SHORT)

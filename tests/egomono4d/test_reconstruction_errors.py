@@ -14,6 +14,7 @@ from egomono4d.reconstruction import (
     resolve_flows,
     stitch_windows,
 )
+from tests.tolerances import F64_ATOL, F64_SHORT
 
 H, W = 6, 8
 K = torch.tensor([[8.0, 0, 4], [0, 8.0, 3], [0, 0, 1]], dtype=torch.float64)
@@ -104,7 +105,7 @@ def test_scene_extent_skips_non_finite_and_masked_points():
     grid = torch.stack(torch.meshgrid(*[torch.linspace(0, 1, 21)] * 3, indexing="ij"), -1).reshape(-1, 3)
     clean = scene_extent(grid)
     q = torch.quantile(grid.double(), torch.tensor([0.01, 0.99], dtype=torch.float64), dim=0)
-    assert abs(clean - float(torch.linalg.norm(q[1] - q[0]))) < 1e-9 and clean > 1.5
+    assert abs(clean - float(torch.linalg.norm(q[1] - q[0]))) < F64_ATOL and clean > 1.5
     dirty = torch.cat([grid, torch.tensor([[float("nan"), 0, 0], [float("inf"), 5, 5], [1e9, 1e9, 1e9]])])
     mask = torch.ones(dirty.shape[0], dtype=torch.bool)
     mask[-1] = False  # masked out; the two non-finite rows are dropped by the finiteness test
@@ -112,4 +113,4 @@ def test_scene_extent_skips_non_finite_and_masked_points():
     assert scene_extent(torch.full((4, 3), float("nan"))) == 0.0
     cloud = torch.randn(5001, 3, dtype=torch.float64) * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
     q = torch.quantile(cloud, torch.tensor([0.01, 0.99], dtype=torch.float64), dim=0)  # selection == full sort
-    assert abs(scene_extent(cloud) - float(torch.linalg.norm(q[1] - q[0]))) < 1e-12
+    assert abs(scene_extent(cloud) - float(torch.linalg.norm(q[1] - q[0]))) < F64_SHORT

@@ -14,6 +14,7 @@ from egomono4d.geometry import (
 )
 from egomono4d.model.output import WindowOutput
 from egomono4d.reconstruction import StitchConfig, stitch_windows, validate_windows
+from tests.tolerances import F64_ATOL
 
 H, W = 12, 16
 
@@ -88,7 +89,7 @@ def test_stitching_recovers_trajectory_with_random_window_scales(num_frames, win
         assert w.residual < 1e-8 and not w.drift and w.fit_valid
     # poses are rigid and the Sim(3) record reproduces the window placement
     rot = rec.extrinsics[:, :3, :3]
-    assert torch.allclose(rot.transpose(-1, -2) @ rot, torch.eye(3, dtype=torch.float64).expand_as(rot), atol=1e-10)
+    assert torch.allclose(rot.transpose(-1, -2) @ rot, torch.eye(3, dtype=torch.float64).expand_as(rot), atol=F64_ATOL)
     assert np.allclose(rec.windows[0].matrix(), np.eye(4))
 
 
@@ -154,7 +155,7 @@ def test_flying_masks_are_ored_on_overlap_and_alignment_ignores_them():
     assert rec.flying[3, :2].all() and not rec.flying[3, 2:].any()  # OR-ed in from window 1
     assert not rec.flying[:3].any() and not rec.flying[4:].any()
     assert rec.windows[1].residual < 1e-8  # the corrupted row had zero weight in the fit
-    assert abs(rec.windows[1].scale - 1 / 1.5) < 1e-9
+    assert abs(rec.windows[1].scale - 1 / 1.5) < F64_ATOL
 
 
 def test_confidence_layout():
@@ -243,7 +244,7 @@ def test_zero_confidence_overlap_falls_back_to_uniform_weights_and_flags():
     rec = stitch_windows(outs, plan)
     assert rec.drift_flags == [False, True, False]
     assert not rec.windows[1].fit_valid and rec.windows[2].fit_valid
-    assert abs(rec.windows[1].scale - 0.5) < 1e-9  # still aligned correctly, with uniform weights
+    assert abs(rec.windows[1].scale - 0.5) < F64_ATOL  # still aligned correctly, with uniform weights
     assert (rec.extrinsics - poses).abs().max() < 1e-6
 
 

@@ -11,6 +11,7 @@ import pytest
 
 from egomono4d.io.shard_codec import read_shard
 from service.ingest import IngestConfig, Preprocessing, discover, make_shards, plan_clips, read_index
+from tests.tolerances import F64_RTOL
 
 H, W = 40, 56
 
@@ -81,7 +82,7 @@ def test_reference_preprocessing_and_intrinsics(epic, tmp_path):
     assert clip.frames.shape == (5, 288, 384, 3)
     sx, sy = 400 / W, 300 / H
     expected = np.array([[K[0, 0] * sx, 0, K[0, 2] * sx - 8], [0, K[1, 1] * sy, K[1, 2] * sy - 6], [0, 0, 1]])
-    np.testing.assert_allclose(clip.metadata.intrinsics, expected, rtol=1e-9)
+    np.testing.assert_allclose(clip.metadata.intrinsics, expected, rtol=F64_RTOL)
     # the left half is blue: after resize + centre crop the boundary sits at 200 - 8 = 192
     assert clip.frames[0, 100, 180, 2] > 150 and clip.frames[0, 100, 200, 2] < 50
 

@@ -7,14 +7,15 @@ import json
 
 import numpy as np
 import pytest
+from service.reconstruct.predictors import get_predictor
 
 from egomono4d.io import ClipShardWriter
 from egomono4d.io.outputs import clips_batch, tracks_batch
 from egomono4d.io.shard_codec import list_shard
 from jobs.spec import load_spec
-from service import stages
-from service.predictors import get_predictor
+from service.reconstruct import stages
 from tests.service.conftest import as_clip, render
+from tests.tolerances import F32_ATOL
 
 pytest.importorskip("gtsam")
 T_CLIP = 13
@@ -62,7 +63,7 @@ def test_finish_stage_refines_and_records(shard, tmp_path, method):
     assert not report["rejected"]
     # metric depth: no per-window scale, depth exactly the clip's (float32 of it)
     scales = [np.cbrt(np.linalg.det(np.asarray(m).reshape(4, 4)[:3, :3])) for m in row["window_sim3"]]
-    np.testing.assert_allclose(scales, 1.0, atol=1e-9)
+    np.testing.assert_allclose(scales, 1.0, atol=F32_ATOL)  # the window fits ran on float32 points: det(R) = 1 to float32 precision
     np.testing.assert_allclose(result.depths, syn.depth, rtol=1e-6)
     cm = camera_metrics(result.extrinsics, syn.extrinsics.astype(np.float64))
     assert cm.ate_rmse_mm / 1000.0 < 1e-3 * syn.scene_extent
@@ -78,7 +79,7 @@ def test_refine_disabled_keeps_stitching(shard, tmp_path):
     (_, row), = _run(_spec(url, str(tmp_path), refine={"enabled": False}), url)
     assert row["refine_json"] is None
     scales = [np.cbrt(np.linalg.det(np.asarray(m).reshape(4, 4)[:3, :3])) for m in row["window_sim3"]]
-    np.testing.assert_allclose(scales, 1.0, atol=1e-9)  # provided depth: rigid stitching even without refinement
+    np.testing.assert_allclose(scales, 1.0, atol=F32_ATOL)  # provided depth: rigid stitching even without refinement
     with pytest.raises(Exception, match=r"refine\.solver"):
         _spec(url, str(tmp_path), refine={"solver": "ceres"})
 
@@ -91,5 +92,5 @@ def test_rejected_refinement_is_recorded_and_keeps_the_stitching(shard, tmp_path
     report = json.loads(row["refine_json"])
     assert report["rejected"] and "max_deviation" in report["reject_reason"] and report["deviation"] > 1e-12
     (plain, plain_row), = _run(_spec(url, str(tmp_path / "off"), refine={"enabled": False}), url)
-    np.testing.assert_allclose(np.asarray(row["window_sim3"]), np.asarray(plain_row["window_sim3"]), atol=1e-12)
-    np.testing.assert_allclose(result.extrinsics, plain.extrinsics, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(row["window_sim3"]), np.asarray(plain_row["window_sim3"]), atol=1e-12)  # exact: rejected = the unrefined stitching, same code path and inputs
+    np.testing.assert_allclose(result.extrinsics, plain.extrinsics, atol=1e-9)  # the same stitching path on the same inputs

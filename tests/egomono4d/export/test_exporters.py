@@ -17,6 +17,7 @@ from egomono4d.export import (
     rotation_to_quaternion,
 )
 from egomono4d.export.exporters import ply_selection
+from tests.tolerances import F64_ATOL, F64_SHORT
 
 
 def test_quaternion_round_trip_and_sign():
@@ -25,12 +26,12 @@ def test_quaternion_round_trip_and_sign():
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     q[q[:, 3] < 0] *= -1
     R = quaternion_to_rotation(q)
-    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
-    np.testing.assert_allclose(rotation_to_quaternion(R), q, atol=1e-12)
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=F64_SHORT)
+    np.testing.assert_allclose(rotation_to_quaternion(R), q, atol=F64_SHORT)
     # 180° turns (trace = -1) take the non-w branches
     for axis in np.eye(3):
         Rpi = 2 * np.outer(axis, axis) - np.eye(3)
-        np.testing.assert_allclose(quaternion_to_rotation(rotation_to_quaternion(Rpi)), Rpi, atol=1e-12)
+        np.testing.assert_allclose(quaternion_to_rotation(rotation_to_quaternion(Rpi)), Rpi, atol=F64_SHORT)
 
 
 def test_tum_round_trip(clip, tmp_path):
@@ -130,7 +131,7 @@ def test_colmap_round_trip(clip, tmp_path):
     assert float(cam_line[6]) == pytest.approx(clip.intrinsics[0, 0, 2])
     image_line = (sparse / "images.txt").read_text().splitlines()[5].split()  # image 2
     w2c = np.linalg.inv(clip.extrinsics[1])
-    np.testing.assert_allclose([float(v) for v in image_line[5:8]], w2c[:3, 3], atol=1e-9)
+    np.testing.assert_allclose([float(v) for v in image_line[5:8]], w2c[:3, 3], atol=F64_ATOL)
     # points: the 12 static tracks (the moving one is dropped), each seen in >= 2 views
     assert len(model.points) == 12
     np.testing.assert_allclose(model.points, clip.tracks_3d[1, :12], atol=1e-6)

@@ -11,6 +11,7 @@ import pytest
 from egomono4d.export import get_exporter, make_export_config
 from egomono4d.export.exporters import INDEX_FILE, folder_name
 from tests.egomono4d.export.sample_clip import make_clip
+from tests.tolerances import F64_ATOL, F64_SHORT
 
 pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is in the `test` extra")
 
@@ -58,10 +59,10 @@ def test_pycolmap_image_centre_is_the_principal_point(tmp_path):
     c2w = clip.extrinsics[2]
     on_axis = c2w[:3, :3] @ np.array([0.0, 0.0, 2.5]) + c2w[:3, 3]
     np.testing.assert_allclose(camera.img_from_cam(image.cam_from_world() * on_axis),
-                               [clip.width / 2, clip.height / 2], atol=1e-9)  # fmt: skip
+                               [clip.width / 2, clip.height / 2], atol=F64_ATOL)  # fmt: skip
     # and COLMAP's ray through the image centre is the optical axis
     np.testing.assert_allclose(
-        camera.cam_from_img(np.array([clip.width / 2, clip.height / 2])), [0, 0], atol=1e-12
+        camera.cam_from_img(np.array([clip.width / 2, clip.height / 2])), [0, 0], atol=F64_SHORT
     )
 
 

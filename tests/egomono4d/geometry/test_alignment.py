@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from egomono4d.geometry import make_transform, transform_points, weighted_procrustes, weighted_umeyama
+from tests.tolerances import F64_ATOL, F64_SHORT
 
 from .helpers import random_rotation
 
@@ -17,7 +18,7 @@ def _problem(*batch, n=50, seed=0, scale=None):
     return src, transform_points(T, src), w, R, t
 
 
-def _is_rotation(R, atol=1e-9):
+def _is_rotation(R, atol=F64_ATOL):
     eye = torch.eye(3, dtype=R.dtype).expand_as(R)
     return torch.allclose(R.transpose(-1, -2) @ R, eye, atol=atol) and bool(
         (torch.linalg.det(R) > 0.999).all()
@@ -29,7 +30,7 @@ def test_procrustes_recovers_known_se3_batched():
     fit = weighted_procrustes(src, dst, w)
     assert fit.matrix.shape == (4, 3, 4, 4) and fit.valid.shape == (4, 3) and fit.valid.all()
     assert (fit.rotation - R).abs().max() < 1e-5 and (fit.translation - t).abs().max() < 1e-5
-    assert (fit.rotation - R).abs().max() < 1e-12  # float64 is far better than the 1e-5 contract
+    assert (fit.rotation - R).abs().max() < F64_SHORT  # float64 is far better than the 1e-5 contract
     assert torch.allclose(fit.matrix[..., :3, :3], fit.rotation) and torch.allclose(fit.matrix[..., :3, 3], fit.translation)
 
 
@@ -37,9 +38,9 @@ def test_umeyama_recovers_known_sim3():
     src, dst, w, R, t = _problem(5, seed=2, scale=2.7)
     fit = weighted_umeyama(src, dst, w)
     assert fit.valid.all()
-    assert (fit.scale - 2.7).abs().max() < 1e-12
-    assert (fit.rotation - R).abs().max() < 1e-12 and (fit.translation - t).abs().max() < 1e-12
-    assert torch.allclose(transform_points(fit.matrix, src), dst, atol=1e-12)
+    assert (fit.scale - 2.7).abs().max() < F64_SHORT
+    assert (fit.rotation - R).abs().max() < F64_SHORT and (fit.translation - t).abs().max() < F64_SHORT
+    assert torch.allclose(transform_points(fit.matrix, src), dst, atol=F64_SHORT)
 
 
 def test_float32_accuracy_and_uniform_weights():
@@ -56,7 +57,7 @@ def test_weights_select_inliers():
     w = w.clone()
     w[:10] = 0
     fit = weighted_procrustes(src, corrupted, w)
-    assert (fit.rotation - R).abs().max() < 1e-12 and fit.valid
+    assert (fit.rotation - R).abs().max() < F64_SHORT and fit.valid
     unweighted = weighted_procrustes(src, corrupted)
     assert (unweighted.rotation - R).abs().max() > 1e-3
 
@@ -135,7 +136,7 @@ def test_degenerate_collinear_points(fitter):
     assert not fit.valid
     assert torch.isfinite(fit.matrix).all() and _is_rotation(fit.rotation)
     # the line itself is still mapped correctly
-    assert torch.allclose(transform_points(fit.matrix, src), dst, atol=1e-9)
+    assert torch.allclose(transform_points(fit.matrix, src), dst, atol=F64_ATOL)
     src.requires_grad_(True)
     fitter(src, dst).matrix.sum().backward()
     assert torch.isfinite(src.grad).all()
@@ -161,7 +162,7 @@ def test_non_finite_points_get_zero_weight(fitter):
     w[7] = float("nan")
     fit = fitter(src, dst, w)
     assert fit.valid and torch.isfinite(fit.matrix).all()
-    assert (fit.rotation - R).abs().max() < 1e-12
+    assert (fit.rotation - R).abs().max() < F64_SHORT
     all_bad = fitter(torch.full_like(src, float("nan")), dst, w)
     _assert_identity_fallback(all_bad)
 

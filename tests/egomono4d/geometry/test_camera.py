@@ -12,6 +12,7 @@ from egomono4d.geometry import (
     resize_intrinsics,
     unproject,
 )
+from tests.tolerances import F64_SHORT
 
 from .helpers import pinhole
 
@@ -112,7 +113,7 @@ def test_crop_intrinsics_against_actual_crop():
     depth = _render_depth_of_plane(K, height, width)
     cropped = depth[top : top + 10, left : left + 12]
     K_crop = crop_intrinsics(K, top, left)
-    assert torch.allclose(cropped, _render_depth_of_plane(K_crop, 10, 12), atol=1e-12)
+    assert torch.allclose(cropped, _render_depth_of_plane(K_crop, 10, 12), atol=F64_SHORT)
     assert K_crop[0, 2] == K[0, 2] - left and K_crop[1, 2] == K[1, 2] - top
 
 

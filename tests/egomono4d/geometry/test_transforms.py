@@ -10,6 +10,7 @@ from egomono4d.geometry import (
     relative_pose,
     transform_points,
 )
+from tests.tolerances import F64_SHORT
 
 from .helpers import random_rotation, random_se3
 
@@ -42,7 +43,7 @@ def test_chain_relative_poses_recovers_trajectory():
     rel = relative_pose(poses[:, :-1], poses[:, 1:])
     chained = chain_relative_poses(rel)
     assert chained.shape == (3, 6, 4, 4)
-    assert torch.allclose(chained, poses, atol=1e-12)
+    assert torch.allclose(chained, poses, atol=F64_SHORT)
     single = chain_relative_poses(torch.zeros(2, 0, 4, 4))
     assert single.shape == (2, 1, 4, 4) and torch.equal(single[0, 0], torch.eye(4))
     with pytest.raises(ValueError, match="rel must have shape"):

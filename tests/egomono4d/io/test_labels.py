@@ -12,15 +12,8 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from egomono4d.io import (
-    Clip,
-    ClipMetadata,
-    ClipResult,
-    ClipShardWriter,
-    ShardOutputWriter,
-    Tracks3D,
-    clip_row,
-)
+from egomono4d.commit import ShardOutputWriter
+from egomono4d.io import Clip, ClipMetadata, ClipResult, ClipShardWriter, Tracks3D, clip_row
 from egomono4d.io.labels import LabelDataset
 from tests.egomono4d.export.sample_clip import make_clip
 

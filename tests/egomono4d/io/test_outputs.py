@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egomono4d.io import ClipResult, ShardOutputWriter, Tracks3D, clip_row, open_output
+from egomono4d.commit import ShardOutputWriter
+from egomono4d.io import ClipResult, Tracks3D, clip_row, open_output
 from egomono4d.io.outputs import SCHEMA_VERSION
+from tests.tolerances import F64_ATOL
 
 
 def make_result(key: str, T: int = 4, H: int = 12, W: int = 16, N: int = 5) -> ClipResult:
@@ -95,7 +97,7 @@ def test_third_party_readers(tmp_path):
     n = con.execute(f"SELECT count(*) FROM read_parquet('{frames_glob}') WHERE clip_key = 'a'").fetchall()[0][0]
     assert n == 4
     e = con.execute(f"SELECT extrinsics FROM read_parquet('{frames_glob}') ORDER BY clip_key, frame_index").fetchall()
-    assert len(e) == 8 and len(e[1][0]) == 16 and abs(e[1][0][3] - 0.1) < 1e-9
+    assert len(e) == 8 and len(e[1][0]) == 16 and abs(e[1][0][3] - 0.1) < F64_ATOL
     df = pd.read_parquet(tmp_path / "clips" / "s0.parquet")
     assert sorted(df["clip_key"]) == ["a", "b", "c"]
     assert set(df.loc[df.clip_key == "c", "status"]) == {"failed"}

@@ -21,6 +21,7 @@ from egomono4d.losses import (
     shape_loss,
     tracking_3d_loss,
 )
+from tests.tolerances import F64_RTOL
 
 H, W = 12, 16
 SHIFT = 0.3  # flow in pixels along x and y: support {floor, floor + 1} with weights 0.7 / 0.3
@@ -145,7 +146,7 @@ def test_flow_3d_value_and_drop_rule_match_numpy():
                 den += w.sum()
     expected = num / den
     loss = flow_3d_loss(_t(surfaces), _t(poses), _t(masks), _t(fwd), _t(bwd), _t(fmask), _t(bmask))
-    assert float(loss) == pytest.approx(expected, rel=1e-9)
+    assert float(loss) == pytest.approx(expected, rel=F64_RTOL)
     # the same in float32 (the training precision)
     loss32 = flow_3d_loss(*(_t(a, torch.float32) for a in (surfaces, poses, masks, fwd, bwd, fmask, bmask)))
     assert loss32.dtype == torch.float32
@@ -203,7 +204,7 @@ def test_tracking_3d_matches_numpy():
                 num += (w * res).sum()
                 den += w.sum()
     loss = tracking_3d_loss(_t(surfaces), _t(poses), _t(masks), _t(xy), torch.as_tensor(vis))
-    assert float(loss) == pytest.approx(num / den, rel=1e-9)
+    assert float(loss) == pytest.approx(num / den, rel=F64_RTOL)
 
 
 def test_dynamic_area_matches_numpy_bce_with_clamped_target():
@@ -234,7 +235,7 @@ def test_dynamic_area_matches_numpy_bce_with_clamped_target():
                        + (1 - target) * np.maximum(np.log(1 - p), -100)).sum()  # fmt: skip
     expected = total / (b * (f - 1) * H * W)
     loss = dynamic_area_loss(_t(weights), _t(masks), _t(bwd))
-    assert float(loss) == pytest.approx(expected, rel=1e-9)
+    assert float(loss) == pytest.approx(expected, rel=F64_RTOL)
 
 
 def test_dynamic_area_target_above_one_is_clamped():
@@ -285,7 +286,7 @@ def test_shape_loss_matches_numpy_umeyama():
             s, R, tr = _umeyama_numpy(src, dst, w)
             num += (w * ((s * src @ R.T + tr - dst) ** 2).sum(-1)).sum()
     expected = num / weights.sum()
-    assert float(shape_loss(_t(pred), _t(prior), _t(weights))) == pytest.approx(expected, rel=1e-9)
+    assert float(shape_loss(_t(pred), _t(prior), _t(weights))) == pytest.approx(expected, rel=F64_RTOL)
     # an exact similarity is fitted to zero, and pixels with weight 0 do not count
     exact = pred.copy()
     for i in range(b):
@@ -322,7 +323,7 @@ def test_degenerate_frame_gets_zero_weight_and_finite_gradients(bad):
         value = flow_3d_loss(*args, *flows)
         weight = 2 * (frames - 1) * H * W  # all flow-mask weights are 1 and nothing is dropped
         num, den = num + float(value) * weight, den + weight
-    assert float(loss.detach()) == pytest.approx(num / den, rel=1e-9)
+    assert float(loss.detach()) == pytest.approx(num / den, rel=F64_RTOL)
 
     tracks = torch.rand(2, 3, 20, 2, dtype=torch.float64) * 0.8 + 0.1
     vis = torch.ones(2, 3, 20, dtype=torch.bool)

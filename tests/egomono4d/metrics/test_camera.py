@@ -7,6 +7,7 @@ import pytest
 
 from egomono4d.metrics import camera_metrics, check_camera_to_world, rotation_angle_deg
 from tests.egomono4d.metrics.helpers import numpy_umeyama, random_rotation, random_sim3
+from tests.tolerances import F64_ATOL, F64_RTOL
 
 
 def _rot_z(deg: float) -> np.ndarray:
@@ -38,7 +39,7 @@ def test_hand_derived_errors_without_alignment() -> None:
     assert m.rpe_trans_rmse_mm == pytest.approx(1000 * np.sqrt(0.18 / 3))
     assert m.rpe_rot_mean_deg == pytest.approx(10.0 / 3)
     assert m.rpe_rot_rmse_deg == pytest.approx(np.sqrt(100.0 / 3))
-    np.testing.assert_allclose(m.per_frame_ate_mm, [0, 0, 300, 0], atol=1e-9)
+    np.testing.assert_allclose(m.per_frame_ate_mm, [0, 0, 300, 0], atol=F64_ATOL)
 
 
 def test_matches_textbook_umeyama_on_a_noisy_trajectory() -> None:
@@ -52,16 +53,16 @@ def test_matches_textbook_umeyama_on_a_noisy_trajectory() -> None:
     aligned = s * pred_pos @ rot.T + trans
     err = np.linalg.norm(aligned - gt_pos, axis=1)
     m = camera_metrics(pred, gt)
-    assert m.ate_rmse_mm == pytest.approx(1000 * np.sqrt((err**2).mean()), rel=1e-9)
-    assert m.ate_mean_mm == pytest.approx(1000 * err.mean(), rel=1e-9)
-    assert m.scale == pytest.approx(s, rel=1e-9)
+    assert m.ate_rmse_mm == pytest.approx(1000 * np.sqrt((err**2).mean()), rel=F64_RTOL)
+    assert m.ate_mean_mm == pytest.approx(1000 * err.mean(), rel=F64_RTOL)
+    assert m.scale == pytest.approx(s, rel=F64_RTOL)
     # RPE by the evo definition, written out with the textbook alignment
     ap = _poses([rot @ pred[i, :3, :3] for i in range(t)], aligned)
     trans_err = []
     for i in range(t - 1):
         e = np.linalg.inv(np.linalg.inv(gt[i]) @ gt[i + 1]) @ (np.linalg.inv(ap[i]) @ ap[i + 1])
         trans_err.append(np.linalg.norm(e[:3, 3]))
-    assert m.rpe_trans_mean_mm == pytest.approx(1000 * np.mean(trans_err), rel=1e-9)
+    assert m.rpe_trans_mean_mm == pytest.approx(1000 * np.mean(trans_err), rel=F64_RTOL)
     assert m.rpe_rot_mean_deg < 1e-6  # rotations equal gt, the alignment rotation cancels
 
 
@@ -76,7 +77,7 @@ def test_prediction_equal_up_to_sim3_scores_perfectly() -> None:
     m = camera_metrics(pred, gt)
     for value in m.as_dict().values():
         assert value < 1e-6
-    assert m.scale == pytest.approx(1 / s, rel=1e-9)
+    assert m.scale == pytest.approx(1 / s, rel=F64_RTOL)
 
 
 def test_rotation_angle_small_and_large() -> None:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from egomono4d.metrics import video_depth_metrics
+from tests.tolerances import F64_ATOL, F64_RTOL
 
 
 def test_matches_numpy_least_squares_and_hand_computed_statistics() -> None:
@@ -19,9 +20,9 @@ def test_matches_numpy_least_squares_and_hand_computed_statistics() -> None:
     d = s * p + b
     ratio = np.maximum(g / d, d / g)
     m = video_depth_metrics(pred, gt, valid)
-    assert m.scale == pytest.approx(s, rel=1e-9) and m.shift == pytest.approx(b, rel=1e-9)
-    assert m.abs_rel_pct == pytest.approx(100 * np.mean(np.abs(d - g) / g), rel=1e-9)
-    assert m.rmse_mm == pytest.approx(1000 * np.sqrt(np.mean((d - g) ** 2)), rel=1e-9)
+    assert m.scale == pytest.approx(s, rel=F64_RTOL) and m.shift == pytest.approx(b, rel=F64_RTOL)
+    assert m.abs_rel_pct == pytest.approx(100 * np.mean(np.abs(d - g) / g), rel=F64_RTOL)
+    assert m.rmse_mm == pytest.approx(1000 * np.sqrt(np.mean((d - g) ** 2)), rel=F64_RTOL)
     for thr in (1.025, 1.05, 1.1, 1.25, 1.25**2):
         assert m.delta_pct[thr] == pytest.approx(100 * np.mean(ratio < thr))
     assert 0 < m.delta_pct[1.025] < 100  # the thresholds discriminate
@@ -32,7 +33,7 @@ def test_affine_prediction_scores_perfectly() -> None:
     rng = np.random.default_rng(1)
     gt = rng.uniform(0.5, 4.0, size=(4, 6, 8))
     m = video_depth_metrics(3.0 * gt - 0.7, gt)
-    assert m.abs_rel_pct < 1e-9 and m.rmse_mm < 1e-6
+    assert m.abs_rel_pct < F64_ATOL and m.rmse_mm < 1e-6
     assert all(v == 100.0 for v in m.delta_pct.values())
     assert m.scale == pytest.approx(1 / 3) and m.shift == pytest.approx(0.7 / 3)
 

@@ -8,6 +8,7 @@ import torch
 
 from egomono4d.metrics import flow3d_metrics, sample_tracks
 from tests.egomono4d.metrics.helpers import random_sim3
+from tests.tolerances import F64_RTOL
 
 
 def _tracks(rng: np.random.Generator, t: int = 5, n: int = 30) -> np.ndarray:
@@ -48,7 +49,7 @@ def test_sim3_fit_on_frame_zero_only() -> None:
     pred = (gt - trans) @ rot / s  # gt = s R pred + t
     perfect = flow3d_metrics(pred, gt)
     assert perfect.ade_mm < 1e-6 and perfect.within_pct[5.0] == 100.0
-    assert perfect.scale == pytest.approx(s, rel=1e-9)
+    assert perfect.scale == pytest.approx(s, rel=F64_RTOL)
     # an error after frame 0 does not move the frame-0 alignment: it is measured in full (scaled by s)
     later = pred.copy()
     later[4, 0] += np.array([0.1, 0, 0]) / s  # 10 cm in the GT frame's units after alignment

@@ -9,6 +9,7 @@ import torch
 from egomono4d.metrics import nearest_neighbor_distances
 from egomono4d.metrics import neighbors as nn_module
 from tests.egomono4d.metrics.helpers import brute_nn
+from tests.tolerances import F64_SHORT
 
 BACKENDS = ["torch", "kdtree", "auto"]
 
@@ -33,7 +34,7 @@ def test_backends_match_brute_force(backend: str, monkeypatch: pytest.MonkeyPatc
     queries, points = _surface_and_noise(rng)
     got = nearest_neighbor_distances(queries, points, backend=backend)
     assert got.dtype == torch.float64 and got.shape == (len(queries),)
-    np.testing.assert_allclose(got.numpy(), brute_nn(queries, points), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.numpy(), brute_nn(queries, points), rtol=0, atol=F64_SHORT)
 
 
 def test_torch_grid_path_with_duplicates_and_exact_hits(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -44,7 +45,7 @@ def test_torch_grid_path_with_duplicates_and_exact_hits(monkeypatch: pytest.Monk
     got = nearest_neighbor_distances(torch.from_numpy(queries).float(), points, backend="torch").numpy()
     assert (got[:20] < 1e-6).all()
     np.testing.assert_allclose(
-        got, brute_nn(queries.astype(np.float32).astype(np.float64), points), atol=1e-12
+        got, brute_nn(queries.astype(np.float32).astype(np.float64), points), atol=F64_SHORT
     )
 
 
@@ -78,4 +79,4 @@ def test_torch_grid_path_with_sampled_cell_size(monkeypatch: pytest.MonkeyPatch)
     points = np.c_[rng.uniform(-1, 1, (800, 2)), np.zeros(800)]
     queries = points[rng.integers(0, 800, 2000)] + rng.normal(scale=0.05, size=(2000, 3))
     got = nearest_neighbor_distances(queries, points, backend="torch").numpy()
-    np.testing.assert_allclose(got, brute_nn(queries, points), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got, brute_nn(queries, points), rtol=0, atol=F64_SHORT)

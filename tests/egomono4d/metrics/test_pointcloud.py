@@ -7,6 +7,7 @@ import pytest
 
 from egomono4d.metrics import pointcloud_metrics
 from tests.egomono4d.metrics.helpers import brute_nn, random_sim3
+from tests.tolerances import F64_ATOL, F64_RTOL, F64_SHORT
 
 
 def _clouds(rng: np.random.Generator, t: int = 3, n: int = 60) -> tuple[np.ndarray, np.ndarray]:
@@ -41,10 +42,10 @@ def test_matches_brute_force_without_alignment() -> None:
     pred[~valid] = 1e3  # masked points must not matter
     cd, cd2, fs, fk = _reference(pred, gt, valid, 0.025)
     got = pointcloud_metrics(pred, gt, valid, align=False, radii_m=(0.025,), backend="torch")
-    assert got.chamfer_mm == pytest.approx(1000 * cd, rel=1e-12)
-    assert got.chamfer_squared_m2 == pytest.approx(cd2, rel=1e-12)
-    assert got.chamfer_squared_reference == pytest.approx(1000 * cd2, rel=1e-12)
-    assert got.fscore_pct[0.025] == pytest.approx(fs, rel=1e-12)
+    assert got.chamfer_mm == pytest.approx(1000 * cd, rel=F64_SHORT)
+    assert got.chamfer_squared_m2 == pytest.approx(cd2, rel=F64_SHORT)
+    assert got.chamfer_squared_reference == pytest.approx(1000 * cd2, rel=F64_SHORT)
+    assert got.fscore_pct[0.025] == pytest.approx(fs, rel=F64_SHORT)
     assert 5.0 < got.fscore_pct[0.025] < 95.0  # the threshold actually splits the points
     kaolin = pointcloud_metrics(pred, gt, valid, align=False, radii_m=(0.025,), fscore_variant="kaolin")
     assert kaolin.fscore_pct[0.025] == pytest.approx(fk, rel=1e-6)
@@ -57,10 +58,10 @@ def test_one_sim3_over_the_sequence_is_undone() -> None:
     s, rot, trans = random_sim3(rng)
     pred = (gt - trans) @ rot / s  # so that gt = s R pred + t
     got = pointcloud_metrics(pred, gt, backend="torch")
-    assert got.chamfer_mm < 1e-6 and got.chamfer_squared_m2 < 1e-12
+    assert got.chamfer_mm < 1e-6 and got.chamfer_squared_m2 < F64_SHORT
     assert all(v == pytest.approx(100.0) for v in got.fscore_pct.values())
-    assert got.scale == pytest.approx(s, rel=1e-9) and got.alignment_valid
-    np.testing.assert_allclose(got.alignment[:3, 3], trans, atol=1e-9)
+    assert got.scale == pytest.approx(s, rel=F64_RTOL) and got.alignment_valid
+    np.testing.assert_allclose(got.alignment[:3, 3], trans, atol=F64_ATOL)
     # the metric uses ONE Sim(3) for the sequence: per-frame different transforms are penalised
     moved = pred.copy()
     moved[2] = moved[2] * 1.3
@@ -74,7 +75,7 @@ def test_point_maps_and_kdtree_backend_agree() -> None:
     pred = gt + rng.normal(scale=0.01, size=gt.shape)
     a = pointcloud_metrics(pred, gt, backend="torch")
     b = pointcloud_metrics(pred, gt, backend="kdtree")
-    assert a.chamfer_mm == pytest.approx(b.chamfer_mm, rel=1e-12)
+    assert a.chamfer_mm == pytest.approx(b.chamfer_mm, rel=F64_SHORT)
     assert a.fscore_pct == pytest.approx(b.fscore_pct)
     assert set(a.as_dict()) == {
         "pcd_chamfer_mm",

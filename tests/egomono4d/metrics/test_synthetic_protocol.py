@@ -17,6 +17,7 @@ from egomono4d.geometry import (
 )
 from egomono4d.metrics import camera_metrics, flow3d_metrics, pointcloud_metrics, video_depth_metrics
 from egomono4d.synthetic import SceneConfig, SyntheticClip, render_clip
+from tests.tolerances import F64_ATOL
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +66,7 @@ def test_gt_depth_and_flow_recover_the_trajectory_and_point_clouds(clip: Synthet
     assert pcd.fscore_pct[0.01] > 99.0
     assert pcd.chamfer_mm < 5.0
     # the GT depth itself is a perfect video depth; GT tracks are perfect 3D flow
-    assert video_depth_metrics(2.0 * depth + 1.0, depth).abs_rel_pct < 1e-9
+    assert video_depth_metrics(2.0 * depth + 1.0, depth).abs_rel_pct < F64_ATOL
     flow = flow3d_metrics(clip.tracks_3d, clip.tracks_3d, clip.tracks_visible)
     assert flow.ade_mm < 1e-6 and flow.num_tracks > 20
 

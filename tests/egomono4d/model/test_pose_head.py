@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from egomono4d.model.pose_head import alignment_indices, procrustes_poses, procrustes_relative_poses
+from tests.tolerances import F64_ATOL
 
 
 def _rotation(axis: tuple[float, float, float], angle: float) -> torch.Tensor:
@@ -49,9 +50,9 @@ def test_recovers_known_motion_through_backward_flow():
     weights[0, 0, : h - dy, : w - dx] = 1.0  # pixels whose flow lands inside frame t
     poses = procrustes_poses(surfaces, flows, weights, num_points=None)
     torch.testing.assert_close(poses[0, 0], torch.eye(4, dtype=torch.float64))
-    torch.testing.assert_close(poses[0, 1], T01, rtol=0, atol=1e-9)
+    torch.testing.assert_close(poses[0, 1], T01, rtol=0, atol=F64_ATOL)
     # the same with the reference's 1000 linspace pixels (fewer points, still exact)
-    torch.testing.assert_close(procrustes_poses(surfaces, flows, weights)[0, 1], T01, rtol=0, atol=1e-9)
+    torch.testing.assert_close(procrustes_poses(surfaces, flows, weights)[0, 1], T01, rtol=0, atol=F64_ATOL)
 
 
 @pytest.mark.parametrize(("batch", "frames"), [(1, 2), (2, 4), (1, 5)])
@@ -75,7 +76,7 @@ def test_chains_relative_poses_from_identity(batch, frames):
         torch.testing.assert_close(poses[b, 0], expected)
         for t in range(frames - 1):
             expected = expected @ rel[b][t]
-            torch.testing.assert_close(poses[b, t + 1], expected, rtol=0, atol=1e-9)
+            torch.testing.assert_close(poses[b, t + 1], expected, rtol=0, atol=F64_ATOL)
 
 
 def _reference_align_rigid(p, q, weights):

@@ -24,6 +24,7 @@ from egomono4d.reconstruction import pose_graph as pg
 from egomono4d.reconstruction import refine as refine_module
 from egomono4d.reconstruction.keyframes import keyframe_edges, keyframe_images, loop_candidates
 from egomono4d.reconstruction.stitching import _split
+from tests.tolerances import F64_ATOL
 
 pytest.importorskip("gtsam")
 OUT = 45  # frames out; the clip then plays them back (a revisit of every view), 2 * OUT - 1 frames in all
@@ -66,7 +67,7 @@ def test_long_clip_refinement_is_never_worse_and_meets_the_bound(loop_clip):
     assert after < before, (before, after)
     assert after < 1e-3, after  # the 400-frame bound (ATE / extent), here on a 89-frame revisit
     assert report.residual_after < report.residual_before
-    assert all(abs(w.scale - 1.0) < 1e-9 for w in refined.windows)  # metric windows: scale 1 by construction
+    assert all(abs(w.scale - 1.0) < F64_ATOL for w in refined.windows)  # metric windows: scale 1 by construction
 
 
 def test_loop_edges_on_a_revisit_match_the_true_relative_poses(loop_clip):

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from egomono4d.reconstruction import pose_graph
 from egomono4d.reconstruction.pose_graph import PoseGraphEdge, chain_initial, resolve_solver, solve_pose_graph
+from tests.tolerances import F64_ATOL
 
 pytest.importorskip("gtsam")
 
@@ -59,7 +60,7 @@ def test_noisy_graph_recovered_by_gtsam_and_scipy(fixed):
         assert result.cost_after < result.cost_before
         np.testing.assert_allclose(result.sims[0], np.eye(4), atol=1e-6)
         if fixed:
-            np.testing.assert_allclose(np.linalg.det(result.sims[:, :3, :3]), 1.0, atol=1e-9)
+            np.testing.assert_allclose(np.linalg.det(result.sims[:, :3, :3]), 1.0, atol=F64_ATOL)
     # the two solvers minimise nearly the same objective (GTSAM's Sim(3) Logmap couples the translation
     # part with rotation and scale; scipy's residual uses the plain translation): answers agree within the
     # edges' own noise (5 mm per edge, positions of metres)

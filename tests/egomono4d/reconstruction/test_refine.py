@@ -12,6 +12,7 @@ from egomono4d.geometry import flying_pixel_mask, plan_windows, transform_points
 from egomono4d.model.output import WindowOutput
 from egomono4d.reconstruction import RefineConfig, StitchConfig, refine_clip, stitch_windows
 from egomono4d.reconstruction.simulate import simulated_windows
+from tests.tolerances import F64_ATOL
 
 pytest.importorskip("gtsam")
 
@@ -69,7 +70,7 @@ def test_metric_windows_keep_scale_one_and_the_graph_matches_the_truth(clip, tra
     assert report.num_keyframe_edges == report.keyframe_pairs_tried > 0 and not report.rejected
     assert report.num_edges == (report.num_overlap_edges + report.num_track_edges + report.num_keyframe_edges
                                 + report.num_loop_edges)
-    assert all(abs(w.scale - 1.0) < 1e-9 for w in recon.windows)  # SE(3) graph: scale 1 by construction
+    assert all(abs(w.scale - 1.0) < F64_ATOL for w in recon.windows)  # SE(3) graph: scale 1 by construction
     np.testing.assert_allclose(recon.depths.numpy(), clip.depth, rtol=1e-6)  # metric depth never rescaled
     greedy = stitch_windows(outs, plan, config=stitch)
     assert _ate(clip, recon.extrinsics) < _ate(clip, greedy.extrinsics)

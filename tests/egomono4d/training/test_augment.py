@@ -18,6 +18,7 @@ from egomono4d.training.augment import (
     reverse_time,
 )
 from egomono4d.training.data import track_queries
+from tests.tolerances import F32_ATOL
 
 H, W = 48, 64
 
@@ -65,7 +66,7 @@ def _points(depth, K):
 def test_flip_cx_matches_unprojecting_the_mirrored_depth():
     clip = _clip()
     flipped = flip_horizontal(clip)
-    np.testing.assert_allclose(flipped.prior_intrinsics[:, 0, 2], 1 - clip.prior_intrinsics[:, 0, 2], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(flipped.prior_intrinsics[:, 0, 2], 1 - clip.prior_intrinsics[:, 0, 2], rtol=0, atol=F32_ATOL)  # float32 intrinsics: 1 - cx rounds in float32
     # the mirrored scene seen by the mirrored camera: x → −x, pixels mirrored
     expected = _points(clip.prior_depth, clip.prior_intrinsics)[:, :, ::-1] * np.array([-1, 1, 1], np.float32)
     np.testing.assert_allclose(_points(flipped.prior_depth, flipped.prior_intrinsics), expected, rtol=1e-5, atol=1e-6)

@@ -18,6 +18,7 @@ from egomono4d.model.output import WindowOutput
 from egomono4d.training.data import ClipGroundTruth, ClipLabels, InMemorySource, TrainDataConfig, TrainingData
 from egomono4d.training.sampling import SamplingConfig
 from egomono4d.training.validation import is_better, validate, window_metrics
+from tests.tolerances import F64_RTOL
 
 H, W, T = 24, 36, 8
 SCALE = 0.37  # the network's arbitrary window scale
@@ -78,9 +79,9 @@ def test_known_depth_perturbation_gives_the_hand_derived_numbers():
     gt = _ground_truth()
     idx = [0, 1, 2, 3]
     m = window_metrics(*_prediction(gt, idx, PERTURBED), gt.frames(idx))
-    assert m["abs_rel_pct"] == pytest.approx(ABS_REL_PCT, rel=1e-9)
-    assert m["delta_1.25_pct"] == pytest.approx(DELTA_PCT, rel=1e-9)
-    assert m["rmse_mm"] == pytest.approx(RMSE_MM, rel=1e-9)
+    assert m["abs_rel_pct"] == pytest.approx(ABS_REL_PCT, rel=F64_RTOL)
+    assert m["delta_1.25_pct"] == pytest.approx(DELTA_PCT, rel=F64_RTOL)
+    assert m["rmse_mm"] == pytest.approx(RMSE_MM, rel=F64_RTOL)
     assert m["ate_mm"] == pytest.approx(0.0, abs=1e-4)  # the poses are still exact
     assert m["fscore_2.5cm_pct"] < 100.0  # the third of the points at 3 m are off by 1/14 m after the fit
 
