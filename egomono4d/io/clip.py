@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from egomono4d.io.annotation import Annotation
 from egomono4d.io.failures import ClipFailure, ClipValidationError
 
 __all__ = ["Clip", "ClipFailure", "ClipLimits", "ClipMetadata", "ClipValidationError", "GroundTruth"]
@@ -51,6 +52,8 @@ class ClipMetadata:
     source_video: where the frames came from (path or id), free text.
     start_frame: index of the clip's first frame in the source video.
     intrinsics: optional (3, 3) **pixel** intrinsics of the stored frames.
+    annotation: the dataset's annotation of the clip (`egomono4d.io.annotation.Annotation`: video id,
+        participant, segment frames/times, narration, verb/noun, critical frames), JSON key "annotation".
     extra: every other key of the JSON, kept verbatim.
     """
 
@@ -59,9 +62,12 @@ class ClipMetadata:
     start_frame: int = 0
     intrinsics: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    annotation: Annotation | None = None
 
     def to_json_dict(self) -> dict:
         out = dict(self.extra)
+        if self.annotation is not None:
+            out["annotation"] = self.annotation.to_json_dict()
         out.update(fps=float(self.fps), source_video=self.source_video, start_frame=int(self.start_frame))
         if self.intrinsics is not None:
             out["intrinsics"] = np.asarray(self.intrinsics, dtype=np.float64).reshape(3, 3).tolist()
@@ -99,7 +105,14 @@ class ClipMetadata:
                     f"{member}: intrinsics must be a finite 3x3 pixel matrix with fx, fy > 0, got {K.tolist()}",
                     member=member,
                 )
-        return ClipMetadata(fps=fps, source_video=source, start_frame=start, intrinsics=K, extra=data)
+        annotation = data.pop("annotation", None)
+        if annotation is not None:
+            try:
+                annotation = Annotation.from_json_dict(annotation, member=f"{member}: annotation")
+            except ValueError as exc:
+                raise ClipValidationError(str(exc), member=member) from None
+        return ClipMetadata(fps=fps, source_video=source, start_frame=start, intrinsics=K, extra=data,
+                            annotation=annotation)  # fmt: skip
 
 
 @dataclass

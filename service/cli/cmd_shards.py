@@ -1,4 +1,7 @@
-"""`egomono4d shards make INPUT... --output DIR`: frame folders / videos → clip shards (on local Ray)."""
+"""`egomono4d shards make INPUT... --output DIR`: frame folders / videos → clip shards (on local Ray).
+
+`egomono4d shards make ROOT --dataset epic-kitchens-100|ego4d|hoi4d …`: a dataset as its publisher
+ships it → one clip per action segment / narration / sequence (docs/datasets.md)."""
 
 from __future__ import annotations
 
@@ -7,7 +10,8 @@ import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("inputs", nargs="+", help="image folders (any tree, e.g. rgb_frames/) and/or video files")
+    parser.add_argument("inputs", nargs="+",
+                        help="image folders (any tree, e.g. rgb_frames/) and/or video files; with --dataset: its ROOT")  # fmt: skip
     parser.add_argument("--output", "-o", required=True, help="folder or fsspec URL for the shards")
     parser.add_argument("--clip-length", type=int, default=16, help="frames per clip after subsampling (16)")
     parser.add_argument("--clip-stride", type=int, default=None, help="subsampled frames between clip starts")
@@ -28,6 +32,51 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prefix", default="clips", help="shard name prefix (clips-000000.tar, ...)")
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray cluster")
     parser.add_argument("--no-ray", action="store_true", help="write shards in this process (no Ray)")
+    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                        help="progress bar of shards written (default: on a terminal)")  # fmt: skip
+    data = parser.add_argument_group("datasets as distributed (docs/datasets.md)")
+    data.add_argument("--dataset", choices=("epic-kitchens-100", "ego4d", "hoi4d"), default=None,
+                      help="read ROOT in this dataset's layout: one clip per annotated segment")  # fmt: skip
+    data.add_argument("--annotations", nargs="+", default=[], help="EPIC: EPIC_100_train.csv / EPIC_100_validation.csv")
+    data.add_argument("--participants", nargs="+", default=[], help="EPIC: only these participants (P01 ...)")
+    data.add_argument("--videos", nargs="+", default=[], help="EPIC video ids / Ego4D video_uids to keep")
+    source = data.add_mutually_exclusive_group()
+    source.add_argument("--narrations", action="store_const", dest="ego4d_source", const="narrations",
+                        help="Ego4D: a clip around each narration (default)")  # fmt: skip
+    source.add_argument("--fho", action="store_const", dest="ego4d_source", const="fho",
+                        help="Ego4D: a clip per FHO narrated action (fho_main.json, with critical frames)")  # fmt: skip
+    data.add_argument("--narration-passes", nargs="+", default=["narration_pass_1"], help="Ego4D narration passes")
+    data.add_argument("--window", type=float, nargs=2, default=(1.0, 1.0), metavar=("BEFORE", "AFTER"),
+                      help="Ego4D narrations: seconds before / after the timestamp (1 1)")  # fmt: skip
+    data.add_argument("--context", type=float, nargs=2, default=(0.0, 0.0), metavar=("BEFORE", "AFTER"),
+                      help="seconds of context added before / after every segment (0 0)")  # fmt: skip
+    data.add_argument("--max-seconds", type=float, default=None,
+                      help="longest clip: longer segments become overlapping, linked parts")  # fmt: skip
+    data.add_argument("--overlap-seconds", type=float, default=0.5, help="overlap of consecutive parts (0.5)")
+    data.add_argument("--dry-run", action="store_true", help="print clips, frames and a compute estimate; write nothing")
+    data.add_argument("--seconds-per-frame", type=float, default=None,
+                      help="reconstruction cost per frame for the dry run's budget (from `egomono4d bench pipeline`)")  # fmt: skip
+
+
+def _dataset_plan(args: argparse.Namespace):
+    from egomono4d.datasets.plan import SegmentPlanConfig
+    from service.ingest.datasets import Ego4DConfig, EpicKitchensConfig, HOI4DConfig, get_dataset_plan
+
+    if len(args.inputs) != 1:
+        raise ValueError(f"--dataset {args.dataset}: give exactly one ROOT, got {len(args.inputs)} inputs")
+    root = args.inputs[0]
+    if args.dataset == "epic-kitchens-100":
+        cfg = EpicKitchensConfig(root=root, annotations=tuple(args.annotations), participants=tuple(args.participants),
+                                 videos=tuple(args.videos))  # fmt: skip
+    elif args.dataset == "ego4d":
+        cfg = Ego4DConfig(root=root, source=args.ego4d_source or "narrations", passes=tuple(args.narration_passes),
+                          before=args.window[0], after=args.window[1], videos=tuple(args.videos))  # fmt: skip
+    else:
+        cfg = HOI4DConfig(root=root)
+    segment = SegmentPlanConfig(context_before=args.context[0], context_after=args.context[1],
+                                target_fps=args.target_fps, max_seconds=args.max_seconds,
+                                overlap_seconds=args.overlap_seconds, min_frames=args.min_clip_frames)  # fmt: skip
+    return get_dataset_plan(cfg, segment)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,13 +92,29 @@ def run(args: argparse.Namespace) -> int:
             frame_format=args.frame_format, shard_prefix=args.prefix,
             depth_units_per_metre=args.depth_units_per_metre,
         )  # fmt: skip
-        sequences, problems = discover(args.inputs, fps=args.fps, depth_root=args.depth_root, intrinsics=K)
-    except ValueError as error:
+        dataset = None
+        if args.dataset is not None:
+            dataset = _dataset_plan(args)
+            sequences, problems = [], []
+        else:
+            sequences, problems = discover(args.inputs, fps=args.fps, depth_root=args.depth_root, intrinsics=K)
+    except (ValueError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    if dataset is not None:
+        from service.ingest.datasets import ASSUMED_SECONDS_PER_FRAME, dry_run_summary
+
+        for issue in dataset.issues:
+            print(f"warning: [{issue.kind}] {issue.message}", file=sys.stderr)
+        print(dry_run_summary(dataset, args.seconds_per_frame or ASSUMED_SECONDS_PER_FRAME))
+        if args.dry_run:
+            return 0
+        if not dataset.clips:
+            print(f"error: --dataset {args.dataset}: no clip left to write (see the warnings above)", file=sys.stderr)
+            return 2
     for problem in problems:
         print(f"warning: {problem}", file=sys.stderr)
-    if not sequences:
+    if not sequences and dataset is None:
         print("error: no image folders or readable videos found in " + ", ".join(args.inputs), file=sys.stderr)
         return 2
     executor = "local" if args.no_ray else "ray"
@@ -62,7 +127,10 @@ def run(args: argparse.Namespace) -> int:
                      configure_logging=False)  # fmt: skip
             started_ray = True
     try:
-        report = make_shards(sequences, config, args.output, executor=executor, problems=problems)
+        report = make_shards(
+            sequences, config, args.output, executor=executor, problems=problems, progress=args.progress,
+            clips=None if dataset is None else dataset.clips, dataset=None if dataset is None else dataset.report(),
+        )
     finally:
         if started_ray:
             import ray

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from egomono4d.datasets.source import SourceVideo
+from egomono4d.io.annotation import Annotation
 from egomono4d.io.preprocess import Preprocessing
 from service.ingest.sources import Sequence, UnreadableInput, read_depth, read_image, read_video_frames
 
@@ -83,6 +85,9 @@ class ClipPlan:
     indices: list[int]
     fps: float
     numbers: list[int] = field(default_factory=list)
+    # a dataset clip (service.ingest.datasets): its source video (read by position) and annotation
+    source: SourceVideo | None = None
+    annotation: Annotation | None = None
 
     def __post_init__(self) -> None:
         if not self.numbers:
@@ -104,7 +109,8 @@ class ShardPlan:
             "config": _config_dict(config),
             "clips": [
                 {"key": c.key, "indices": c.indices, "numbers": c.numbers, "fps": c.fps,
-                 "source": _source_names(sequences[c.sequence], c)}
+                 "source": [c.source.path] if c.source is not None else _source_names(sequences[c.sequence], c),
+                 "annotation": None if c.annotation is None else c.annotation.to_json_dict()}
                 for c in self.clips
             ],
         }
@@ -138,8 +144,10 @@ def clip_key(sequence_name: str, first_index: int) -> str:
     return f"{safe}-{first_index:07d}"
 
 
-def plan_clips(sequences: list[Sequence], config: IngestConfig) -> list[ClipPlan]:
-    """Cut every sequence into clips of `clip_length` subsampled frames (tail kept if long enough)."""
+def plan_clips(sequences: list[Sequence], config: IngestConfig, dropped: list[str] | None = None) -> list[ClipPlan]:
+    """Cut every sequence into clips of `clip_length` subsampled frames (tail kept if long enough).
+
+    dropped: if given, gets one message per tail clip dropped as shorter than `min_clip_frames`."""
     clips: list[ClipPlan] = []
     for seq in sequences:
         step = config.step_for(seq.fps)
@@ -148,6 +156,9 @@ def plan_clips(sequences: list[Sequence], config: IngestConfig) -> list[ClipPlan
         for start in range(0, len(kept), stride):
             indices = kept[start : start + config.clip_length]
             if len(indices) < min(config.min_clip_frames, config.clip_length):
+                if dropped is not None:
+                    dropped.append(f"{seq.name}: tail of {len(indices)} frames from position {indices[0] if indices else start} "
+                                   f"< min_clip_frames={config.min_clip_frames}; dropped")  # fmt: skip
                 break
             numbers = [seq.frame_number(i) for i in indices]
             clips.append(ClipPlan(clip_key(seq.name, numbers[0]), seq.name, indices, seq.fps / step, numbers))
@@ -179,7 +190,21 @@ def estimate_frame_bytes(sequences: list[Sequence], config: IngestConfig) -> int
 
 
 def plan_shards(clips: list[ClipPlan], config: IngestConfig, frame_bytes: int) -> list[ShardPlan]:
-    """Group consecutive clips into shards `<prefix>-000000.tar`, … of about `target_shard_mb`."""
+    """Group consecutive clips into shards `<prefix>-000000.tar`, … of about `target_shard_mb`.
+
+    Dataset clips (with a `source`) have their own lengths: a shard takes consecutive clips (sorted by
+    key: a video's clips together) until their frames x `frame_bytes` reach the target."""
+    if config.clips_per_shard is None and any(c.source is not None for c in clips):
+        groups: list[list[ClipPlan]] = [[]]
+        size = 0.0
+        for clip in clips:
+            clip_bytes = len(clip.indices) * frame_bytes
+            if groups[-1] and size + clip_bytes > config.target_shard_mb * 1e6:
+                groups.append([])
+                size = 0.0
+            groups[-1].append(clip)
+            size += clip_bytes
+        return [ShardPlan(f"{config.shard_prefix}-{i:06d}.tar", g) for i, g in enumerate(groups) if g]
     if config.clips_per_shard is not None:
         per_shard = config.clips_per_shard
     else:
@@ -205,13 +230,18 @@ def write_shard(
     url = _join(output, shard.name)
     with ClipShardWriter(url, frame_format=config.frame_format, quality=config.jpeg_quality) as writer:
         for plan in shard.clips:
-            clip = _read_clip(plan, sequences[plan.sequence], config, problems)
+            if plan.source is not None:
+                clip = _read_dataset_clip(plan, config, problems)
+                source_video = plan.source.video_id
+            else:
+                clip = _read_clip(plan, sequences[plan.sequence], config, problems)
+                source_video = str(sequences[plan.sequence].video or plan.sequence)
             if clip is None:
                 continue
             frames, depth, K, extra = clip
             metadata = ClipMetadata(
-                fps=plan.fps, source_video=str(sequences[plan.sequence].video or plan.sequence),
-                start_frame=plan.start_frame, intrinsics=K, extra=extra,
+                fps=plan.fps, source_video=source_video, start_frame=plan.start_frame, intrinsics=K, extra=extra,
+                annotation=plan.annotation,
             )  # fmt: skip
             writer.write(Clip(key=plan.key, frames=frames, metadata=metadata, depth=depth))
             keys.append(plan.key)
@@ -233,16 +263,29 @@ def make_shards(
     executor: str = "ray",
     problems: list[str] | None = None,
     log=print,
+    clips: list[ClipPlan] | None = None,
+    dataset: dict | None = None,
+    progress: bool | None = None,
 ) -> IngestReport:
     """Plan and write all shards under `output` (local path or fsspec URL); skip finished ones.
 
     executor: "ray" (one task per shard on the current/local Ray cluster) or "local" (in-process).
+    clips: an already made plan (a dataset's: `service.ingest.datasets`), instead of cutting `sequences`;
+    dataset: what the dataset plan reported (`{"name", "counts", "issues"}`), stored in index.json.
+    progress: a progress bar of shards written (None: only on a terminal).
     """
+    from tqdm import tqdm
+
     started = time.perf_counter()
     problems = list(problems or [])
     by_name = {s.name: s for s in sequences}
-    clips = plan_clips(sequences, config)
-    shards = plan_shards(clips, config, estimate_frame_bytes(sequences, config) if clips else 1)
+    dropped_tails: list[str] = []
+    if clips is None:
+        clips = plan_clips(sequences, config, dropped=dropped_tails)
+        frame_bytes = estimate_frame_bytes(sequences, config) if clips else 1
+    else:
+        frame_bytes = estimate_dataset_frame_bytes(clips, config) if clips else 1
+    shards = plan_shards(clips, config, frame_bytes)
     digests = {s.name: s.digest(config, by_name) for s in shards}
     records: dict[str, dict] = {}
     todo: list[ShardPlan] = []
@@ -263,20 +306,25 @@ def make_shards(
         task = ray.remote(num_cpus=1, max_retries=2)(write_shard)
         pending = {}
         for shard in todo:
-            needed = {c.sequence: by_name[c.sequence] for c in shard.clips}
+            needed = {c.sequence: by_name[c.sequence] for c in shard.clips if c.source is None}
             pending[task.remote(shard, needed, config, output, digests[shard.name])] = shard.name
-        while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            name = pending.pop(ready[0])
-            records[name] = ray.get(ready[0])
-            log(f"  wrote {name}: {records[name]['clips']} clips, {records[name]['frames']} frames "
-                f"({len(records)}/{len(shards)})")  # fmt: skip
+        with tqdm(total=len(todo), desc="shards make", unit="shard", disable=_no_bar(progress)) as bar:
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                name = pending.pop(ready[0])
+                records[name] = ray.get(ready[0])
+                bar.update(1)
+                log(f"  wrote {name}: {records[name]['clips']} clips, {records[name]['frames']} frames "
+                    f"({len(records)}/{len(shards)})")  # fmt: skip
     elif executor == "local":
-        for shard in todo:
+        for shard in tqdm(todo, desc="shards make", unit="shard", disable=_no_bar(progress)):
             records[shard.name] = write_shard(shard, by_name, config, output, digests[shard.name])
             log(f"  wrote {shard.name}: {records[shard.name]['clips']} clips ({len(records)}/{len(shards)})")
     elif todo:
         raise ValueError(f"shards make: executor must be 'ray' or 'local', got {executor!r}")
+    if dropped_tails:
+        log(f"shards make: {len(dropped_tails)} tail clip(s) shorter than min_clip_frames={config.min_clip_frames} "
+            "dropped (counted in index.json: dropped_short_tails)")  # fmt: skip
     ordered = [records[s.name] for s in shards]
     for record in ordered:
         problems.extend(record.get("problems", []))
@@ -289,9 +337,72 @@ def make_shards(
             "keys": {r["name"]: r["keys"] for r in ordered},
             "num_shards": len(ordered), "num_clips": report.num_clips, "num_frames": report.num_frames,
             "problems": problems,
+            "dropped_short_tails": {"count": len(dropped_tails), "clips": dropped_tails},
+            **({"dataset": dataset} if dataset is not None else {}),
         },
     )
     return report
+
+
+def _no_bar(progress: bool | None) -> bool | None:
+    """tqdm's `disable`: None = only on a terminal."""
+    return None if progress is None else not progress
+
+
+def estimate_dataset_frame_bytes(clips: list[ClipPlan], config: IngestConfig) -> int:
+    """Bytes of one encoded frame (+ depth) of a dataset plan, from the first readable clip's first frame."""
+    import cv2
+
+    from egomono4d.datasets.source import read_source_depth, read_source_frames
+
+    for clip in clips[:8]:
+        frames, _ = read_source_frames(clip.source, clip.indices[:1])
+        if not frames:
+            continue
+        image = config.preprocessing.image(next(iter(frames.values())))
+        _ok, buffer = cv2.imencode(".png" if config.frame_format == "png" else ".jpg", image[..., ::-1],
+                                  [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality])  # fmt: skip
+        has_depth = bool(clip.source.depth) and read_source_depth(clip.source, clip.indices[0]) is not None
+        return int(len(buffer) * 1.05) + (image.shape[0] * image.shape[1] * 4 if has_depth else 0) + 1024
+    return 100_000
+
+
+def _read_dataset_clip(plan: ClipPlan, config: IngestConfig, problems: list[str]):
+    """A dataset clip's (frames, depth | None, K | None, extra), or None (named in `problems`) when unreadable."""
+    from egomono4d.datasets.source import read_source_depth, read_source_frames
+
+    pre = config.preprocessing
+    source = plan.source
+    decoded, read_problems = read_source_frames(source, plan.indices)
+    problems.extend(f"{plan.key}: {p}" for p in read_problems)
+    native_hw = next((f.shape[:2] for f in decoded.values()), None)
+    frames, depths, used = [], [], []
+    for i in plan.indices:
+        frame = decoded.get(i)
+        if frame is None or frame.shape[:2] != native_hw:
+            continue
+        if source.depth:
+            depth = read_source_depth(source, i)
+            if depth is None or depth.shape != native_hw:
+                problems.append(f"{plan.key}: {source.depth}/{source.depth_pattern % (i + source.first_number)}: "
+                                "missing, unreadable or not the frame's size; frame skipped")  # fmt: skip
+                continue
+            depths.append(pre.depth(depth))
+        frames.append(pre.image(frame))
+        used.append(i)
+    if len(frames) < min(config.min_clip_frames, len(plan.indices)):
+        problems.append(f"{plan.key}: only {len(frames)} of {len(plan.indices)} frames readable "
+                        f"(< min_clip_frames={config.min_clip_frames}); clip skipped")  # fmt: skip
+        return None
+    K0 = source.intrinsics_array()
+    K = None if K0 is None else pre.intrinsics(K0, native_hw)
+    # frame_indices: the source frames kept, in the dataset's numbering (`numbers`)
+    number = dict(zip(plan.indices, plan.numbers))
+    extra = {"frame_indices": [number[i] for i in used], "native_hw": list(native_hw),
+             "preprocessing": pre.name, "sequence": source.video_id}  # fmt: skip
+    if len(used) < len(plan.indices):
+        extra["dropped_frames"] = [number[i] for i in plan.indices if i not in set(used)]
+    return np.stack(frames), (np.stack(depths).astype(np.float32) if source.depth else None), K, extra
 
 
 def _read_clip(plan: ClipPlan, seq: Sequence, config: IngestConfig, problems: list[str]):

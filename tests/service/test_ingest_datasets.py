@@ -1,0 +1,141 @@
+"""`shards make --dataset`: EPIC-KITCHENS-100 / Ego4D fixture trees in the publishers' layouts (numbered
+H.264 videos at 60 and 50 fps, the official CSV columns / JSON keys) → one clip per segment, read back
+with tarfile + json (not the project's shard reader): the first frame is the annotated one, the
+annotation rides in `{key}.json`, every edge case is counted by name in index.json, reruns skip."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tarfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("av")
+
+from service.cli.main import main
+from tests.egomono4d.datasets.numbered_video import read_number, write_numbered_video
+
+FIXTURES = Path(__file__).parents[1] / "egomono4d" / "datasets" / "fixtures"
+
+
+def _read_tars(folder: Path) -> dict[str, dict]:
+    """{key: {"json": dict, "frames": [(H, W, 3) RGB]}} straight from the tars."""
+    out: dict[str, dict] = {}
+    for path in sorted(folder.glob("*.tar")):
+        with tarfile.open(path) as tar:
+            for member in tar.getmembers():
+                key, _, ext = member.name.partition(".")
+                data = tar.extractfile(member).read()
+                entry = out.setdefault(key, {"frames": {}})
+                if ext == "json":
+                    entry["json"] = json.loads(data.decode("utf-8"))
+                elif ext.endswith("jpg") or ext.endswith("png"):
+                    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+                    entry["frames"][ext] = image[..., ::-1]
+    for entry in out.values():
+        entry["frames"] = [entry["frames"][k] for k in sorted(entry["frames"])]
+    return out
+
+
+@pytest.fixture
+def epic_root(tmp_path) -> Path:
+    root = tmp_path / "EPIC-KITCHENS"
+    write_numbered_video(root / "P01" / "videos" / "P01_01.MP4", 300, 60, gop=40, first=1)
+    write_numbered_video(root / "P01" / "videos" / "P01_101.MP4", 400, 50, gop=40, first=1)
+    write_numbered_video(root / "P03" / "videos" / "P03_01.MP4", 300, 30, gop=40, first=1)  # nominal 60
+    (root / "P02" / "videos").mkdir(parents=True)  # P02_01 missing
+    shutil.copy(FIXTURES / "EPIC_100_train.csv", root / "EPIC_100_train.csv")
+    return root
+
+
+def _make(root: Path, out: Path, *extra: str) -> int:
+    return main(["shards", "make", str(root), "--dataset", "epic-kitchens-100", "--annotations",
+                 str(root / "EPIC_100_train.csv"), "-o", str(out), "--keep-native", "--no-ray", "--no-progress",
+                 "--target-fps", "10", "--context", "0.1", "0", "--max-seconds", "1.5", "--overlap-seconds", "0.2",
+                 "--min-clip-frames", "4", "--frame-format", "png", *extra])  # fmt: skip
+
+
+def test_epic_dataset_to_shards(epic_root, tmp_path, capsys):
+    out = tmp_path / "shards"
+    assert _make(epic_root, out, "--dry-run") == 0
+    dry = capsys.readouterr()
+    assert "epic-kitchens-100: 9 clips, 94 frames from 3 videos" in dry.out and "estimated compute" in dry.out
+    assert not out.exists()  # nothing decoded or written
+    assert "[missing_video]" in dry.err and "P02_01" in dry.err
+
+    assert _make(epic_root, out) == 0
+    capsys.readouterr()
+    clips = _read_tars(out)
+    assert len(clips) == 9
+    # the hand-derived plan of tests/egomono4d/datasets/test_plan.py: first position 24 (frame 25 in 1-based
+    # numbering) for P01_01_0 (start_frame 31, 0.1 s = 6 frames of context at 60 fps), step 6
+    first = clips["P01_01-000000030-P01_01_0"]
+    assert [read_number(f) for f in first["frames"]] == list(range(25, 61, 6))
+    meta = first["json"]
+    assert meta["fps"] == pytest.approx(10.0) and meta["start_frame"] == 25 and meta["source_video"] == "P01_01"
+    a = meta["annotation"]
+    assert (a["annotation_id"], a["video_id"], a["participant_id"]) == ("P01_01_0", "P01_01", "P01")
+    assert (a["start_frame"], a["stop_frame"], a["verb"], a["noun"], a["verb_class"]) == (31, 60, "open", "drawer", 3)
+    french = clips["P01_101-000000050-P01_101_0"]
+    assert french["json"]["annotation"]["narration"] == "ouvrir le tiroir – café"
+    assert [read_number(f) for f in french["frames"]] == list(range(46, 77, 5))  # 50 fps, step 5
+    # 30 fps where EPIC's rule says 60: located by timestamps (1.0 s → position 30), context 3, step 3
+    slow = clips["P03_01-000000030-P03_01_0"]
+    assert read_number(slow["frames"][0]) == 28
+    parts = sorted(k for k in clips if "P01_101_3" in k)
+    assert [clips[k]["json"]["annotation"]["part"] for k in parts] == [0, 1, 2]
+    assert {clips[k]["json"]["annotation"]["parent_id"] for k in parts} == {"P01_101-000000250-P01_101_3"}
+
+    index = json.loads((out / "index.json").read_text(encoding="utf-8"))
+    counts = index["dataset"]["counts"]
+    for kind in ("missing_video", "stop_before_start", "past_video_end", "too_short", "truncated_at_video_end",
+                 "frame_base_mismatch", "fps_differs_from_nominal", "overlapping_segments", "non_ascii_narration",
+                 "split_long"):  # fmt: skip
+        assert counts[kind] == 1, kind
+    assert index["num_clips"] == 9
+    names = {(i["kind"], i["annotation_id"]) for i in index["dataset"]["issues"]}
+    assert ("past_video_end", "P01_01_4") in names and ("stop_before_start", "P01_01_2") in names
+
+    # resumable: a rerun writes nothing
+    assert _make(epic_root, out) == 0
+    assert "1 shards (0 written, 1 already done), 9 clips" in capsys.readouterr().out
+
+
+def test_epic_dataset_errors_are_named(tmp_path, capsys):
+    (tmp_path / "root").mkdir()
+    code = main(["shards", "make", str(tmp_path / "root"), "--dataset", "epic-kitchens-100", "-o", str(tmp_path / "o")])
+    assert code == 2 and "--annotations" in capsys.readouterr().err
+    code = main(["shards", "make", str(tmp_path / "root"), "--dataset", "epic-kitchens-100", "--annotations",
+                 str(tmp_path / "nope.csv"), "-o", str(tmp_path / "o")])  # fmt: skip
+    assert code == 2 and "nope.csv: cannot open" in capsys.readouterr().err
+
+
+def test_ego4d_narrations_to_shards(tmp_path, capsys):
+    root = tmp_path / "ego4d"
+    write_numbered_video(root / "v2" / "full_scale" / "vid-1.mp4", 150, 30, gop=30)
+    (root / "ego4d.json").write_text(json.dumps({"videos": [
+        {"video_uid": "vid-1", "duration_sec": 5.0, "video_metadata": {"fps": 30.0, "num_frames": 150}},
+        {"video_uid": "vid-gone", "duration_sec": 5.0, "video_metadata": {"fps": 30.0, "num_frames": 150}},
+    ]}))  # fmt: skip
+    (root / "v2" / "annotations").mkdir(parents=True)
+    (root / "v2" / "annotations" / "narration.json").write_text(json.dumps({
+        "vid-1": {"narration_pass_1": {"narrations": [
+            {"timestamp_sec": 2.0, "timestamp_frame": 60, "narration_text": "#C C opens the drawer", "annotation_uid": "u-1"}]}},
+        "vid-gone": {"narration_pass_1": {"narrations": [
+            {"timestamp_sec": 1.0, "timestamp_frame": 30, "narration_text": "#C C waits", "annotation_uid": "u-2"}]}},
+    }))  # fmt: skip
+    out = tmp_path / "shards"
+    code = main(["shards", "make", str(root), "--dataset", "ego4d", "--narrations", "--window", "0.5", "0.5",
+                 "-o", str(out), "--keep-native", "--no-ray", "--frame-format", "png"])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    clips = _read_tars(out)
+    (key,) = clips
+    assert key == "vid-1-000000045-u-1"
+    assert [read_number(f) for f in clips[key]["frames"]] == list(range(45, 76))
+    assert clips[key]["json"]["annotation"]["narration"] == "#C C opens the drawer"
+    assert json.loads((out / "index.json").read_text())["dataset"]["counts"]["missing_video"] == 1
+
