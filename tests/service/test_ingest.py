@@ -226,3 +226,15 @@ def test_frame_numbers_come_from_file_names(tmp_path):
     assert frame_numbers([Path("a_1_cam3.jpg"), Path("a_2_cam3.jpg")]) is None
     assert frame_numbers([Path("x.jpg"), Path("y.jpg")]) is None
     assert frame_numbers([Path("P01_01_000042.png"), Path("P01_01_000043.png")]) == [42, 43]
+
+
+def test_dropped_short_tails_are_counted_in_the_index(epic, tmp_path):
+    sequences, _ = discover([epic], fps=60)
+    cfg = IngestConfig(clip_length=4, frame_step=2, preprocessing=Preprocessing("native"), clips_per_shard=2)
+    said = []
+    make_shards(sequences, cfg, str(tmp_path / "out"), executor="local", log=said.append, progress=False)
+    index = read_index(tmp_path / "out")
+    # P01: kept 0,2,..,10 -> clip [0..6] + a tail of 2 (dropped); P02: 3 frames < 4 (dropped)
+    assert index["dropped_short_tails"]["count"] == 2
+    assert [m.split(":")[0] for m in index["dropped_short_tails"]["clips"]] == ["P01/P01_01", "P02/P02_03"]
+    assert any("2 tail clip(s) shorter than min_clip_frames=4 dropped" in line for line in said)
