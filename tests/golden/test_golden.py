@@ -1,0 +1,140 @@
+"""Golden outputs (issue 18, Done when): a fixed reconstruct job (RGB-D synthetic shard: provided depth, supplied K,
+DIS flow, re-seeded flow-chain tracks, refinement on, points on), a fixed pseudo-label job and 3 training steps give
+today the outputs recorded from the base commit 8ad2807 (`tests/golden/fixtures`, made by `record.py`): every
+committed Parquet table column by column (pyarrow equality; NaN equals NaN), every label array, every weight
+tensor (sha256) and every step loss / validation metric.
+
+A change of outputs that is meant is written HERE, by name, with its reason — never tolerated silently:
+
+    ADDED_COLUMNS    {(table, column): reason}  a column added after the fixture: not in the fixture, skipped
+    CONVERTED        {(table, column): (function, reason)}  a changed layout: the function turns the fixture's
+                     column into today's layout before the comparison
+    TOLERANT         {(table, column): reason}  removing a round trip changed float rounding: equal within
+                     1e-6 relative (REL) instead of exactly
+    TOLERANT_LABELS / TOLERANT_WEIGHTS / TOLERANT_TRAIN  the same for label arrays, weight tensors, train scalars
+
+Run-dependent values (clock, temporary paths) are removed on both sides by `golden_jobs.normalize`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.golden import golden_jobs
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+FIXTURES = Path(__file__).parent / "fixtures"
+REL = 1e-6
+
+ADDED_COLUMNS: dict[tuple[str, str], str] = {}
+CONVERTED: dict[tuple[str, str], tuple[object, str]] = {}
+TOLERANT: dict[tuple[str, str], str] = {}
+TOLERANT_LABELS: dict[str, str] = {}  # "<clip key>/<field>" -> reason
+TOLERANT_WEIGHTS: dict[str, str] = {}  # state-dict name prefix -> reason (compared by sum and projections)
+TOLERANT_TRAIN: dict[str, str] = {}  # "losses" / "validation" -> reason
+# schema-metadata keys whose value may change on purpose, with the reason
+CHANGED_METADATA: dict[tuple[str, str], str] = {}
+
+
+def _values(column) -> tuple[np.ndarray, np.ndarray]:
+    """(flat values as float64, list offsets / validity signature) of a numeric column or a (nested) list of
+    numbers, for a NaN-aware comparison."""
+    import pyarrow as pa
+
+    arr = column.combine_chunks() if hasattr(column, "combine_chunks") else column
+    shape = [np.asarray(arr.is_valid()).astype(np.int64)]
+    while pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type):
+        if not pa.types.is_fixed_size_list(arr.type):
+            shape.append(np.asarray(arr.offsets))
+        arr = arr.flatten()
+    return np.asarray(arr.to_numpy(zero_copy_only=False), np.float64), np.concatenate(shape)
+
+
+def _same_column(table: str, name: str, recorded, current) -> None:
+    import pyarrow as pa
+
+    where = f"{table}.{name}"
+    if recorded.equals(current):
+        return
+    assert recorded.type == current.type, f"{where}: type {current.type}, recorded {recorded.type}"
+    base = recorded.type
+    while pa.types.is_list(base) or pa.types.is_fixed_size_list(base) or pa.types.is_large_list(base):
+        base = base.value_type
+    assert pa.types.is_floating(base), f"{where}: values differ from the recorded ones"
+    (a, sa), (b, sb) = _values(recorded), _values(current)
+    assert np.array_equal(sa, sb), f"{where}: list lengths / nulls differ from the recorded ones"
+    if (table, name) in TOLERANT:
+        np.testing.assert_allclose(b, a, rtol=REL, atol=0, equal_nan=True, err_msg=where)
+    else:
+        assert np.array_equal(a, b, equal_nan=True), (
+            f"{where}: max |diff| {np.nanmax(np.abs(a - b)):.3g} (not exact; name it in TOLERANT with the reason)")
+
+
+@pytest.fixture(scope="module")
+def outputs(ray_cluster, tmp_path_factory):
+    work = tmp_path_factory.mktemp("golden")
+    tables = golden_jobs.reconstruct_job(work)
+    labels = golden_jobs.pseudolabel_job(work)
+    return tables, labels, golden_jobs.train_steps(work)
+
+
+def test_reconstruct_tables_equal_the_recorded(outputs):
+    import pyarrow.parquet as pq
+
+    tables, _, _ = outputs
+    recorded = {p.stem: pq.read_table(p) for p in sorted((FIXTURES / "reconstruct").glob("*.parquet"))}
+    assert sorted(tables) == sorted(recorded), "committed tables differ from the recorded ones"
+    for name, want in recorded.items():
+        got = tables[name]
+        added = [c for c in got.column_names if (name, c) in ADDED_COLUMNS]
+        assert [c for c in got.column_names if c not in added] == want.column_names, (
+            f"{name}: columns {got.column_names}, recorded {want.column_names} (name added ones in ADDED_COLUMNS)")
+        assert got.num_rows == want.num_rows, f"{name}: {got.num_rows} rows, recorded {want.num_rows}"
+        for column in want.column_names:
+            expected = want.column(column)
+            if (name, column) in CONVERTED:
+                expected = CONVERTED[(name, column)][0](expected)
+            _same_column(name, column, expected, got.column(column))
+        meta_want, meta_got = want.schema.metadata or {}, got.schema.metadata or {}
+        for key in sorted(set(meta_want) | set(meta_got)):
+            if (name, key.decode()) not in CHANGED_METADATA:
+                assert meta_got.get(key) == meta_want.get(key), f"{name}: schema metadata {key.decode()} changed"
+
+
+def test_pseudolabel_arrays_equal_the_recorded(outputs):
+    _, labels, _ = outputs
+    with np.load(FIXTURES / "labels.npz") as z:
+        recorded = {k: z[k] for k in z.files}
+    assert sorted(labels) == sorted(recorded)
+    for key, want in recorded.items():
+        got = labels[key]
+        assert got.dtype == want.dtype and got.shape == want.shape, (key, got.dtype, got.shape, want.dtype, want.shape)
+        if key in TOLERANT_LABELS:
+            np.testing.assert_allclose(got, want, rtol=REL, atol=0, err_msg=key)
+        else:
+            assert np.array_equal(got, want, equal_nan=True), f"{key}: differs from the recorded labels"
+
+
+def test_three_training_steps_give_the_recorded_weights(outputs):
+    _, _, train = outputs
+    recorded = json.loads((FIXTURES / "train.json").read_text())
+    assert sorted(train["weights"]) == sorted(recorded["weights"])
+    for name, want in recorded["weights"].items():
+        got = train["weights"][name]
+        assert (got["shape"], got["dtype"]) == (want["shape"], want["dtype"]), name
+        if any(name.startswith(p) for p in TOLERANT_WEIGHTS):
+            np.testing.assert_allclose([got["sum"], got["abs_sum"], *got["projection"]],
+                                       [want["sum"], want["abs_sum"], *want["projection"]], rtol=REL, err_msg=name)
+        else:
+            assert got["sha256"] == want["sha256"], f"{name}: weights differ from the recorded ones"
+    for part in ("losses", "validation"):
+        if part in TOLERANT_TRAIN:
+            flat = lambda v: np.asarray([x for d in (v if isinstance(v, list) else [v]) for x in d.values()])  # noqa: E731
+            np.testing.assert_allclose(flat(train[part]), flat(recorded[part]), rtol=REL, err_msg=part)
+        else:
+            assert train[part] == recorded[part], f"{part} differ from the recorded ones"
