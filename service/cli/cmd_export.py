@@ -20,6 +20,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--merged-stride", type=int, default=2, help="PLY: pixel stride of the merged cloud")
     parser.add_argument("--min-confidence", type=float, default=0.0, help="PLY: drop pixels below this confidence")
     parser.add_argument("--mask-flying", action="store_true", help="depth-png: write 0 at flying pixels")
+    gf = parser.add_argument_group("general-flow (egomono4d/export/general_flow.py, docs/datasets.md)")
+    gf.add_argument("--action", default="", help="instruction verb (default: each clip's annotation verb)")
+    gf.add_argument("--object", default="", help="instruction object (default: each clip's annotation noun)")
+    gf.add_argument("--horizon-seconds", type=float, default=1.5, help="trajectory span after the query frame (1.5)")
+    gf.add_argument("--steps", type=int, default=4, help="positions per trajectory (4)")
+    gf.add_argument("--queries", choices=("dynamic", "visible"), default="dynamic",
+                    help="tracks on the hand / manipulated object (default) or every visible track")  # fmt: skip
+    gf.add_argument("--split", choices=("auto", "train", "val", "test"), default="auto",
+                    help="auto: train / val / test by video (80/10/10, every split non-empty from 3 videos)")  # fmt: skip
+    gf.add_argument("--depth-colors", action="store_true", help="without --frames: colour by depth (flagged)")
+    gf.add_argument("--allow-up-to-scale", action="store_true", help="export up-to-scale depth (flagged)")
 
 
 def _options(args: argparse.Namespace) -> dict:
@@ -28,6 +39,13 @@ def _options(args: argparse.Namespace) -> dict:
                 "min_confidence": args.min_confidence}  # fmt: skip
     if args.format == "depth-png":
         return {"mask_flying": args.mask_flying}
+    if args.format == "general-flow":
+        from egomono4d.export.general_flow import video_splits_of_output
+
+        splits = video_splits_of_output(args.output) if args.split == "auto" else {}
+        return {"action": args.action, "object": args.object, "horizon_seconds": args.horizon_seconds,
+                "steps": args.steps, "queries": args.queries, "split": args.split, "video_splits": splits,
+                "colors": "depth" if args.depth_colors else "frames", "allow_up_to_scale": args.allow_up_to_scale}  # fmt: skip
     return {}
 
 
