@@ -31,8 +31,11 @@ def _read_general_flow(root, split="train"):
 def test_general_flow_layout_read_back(tmp_path):
     first, second = make_clip(num_frames=7, seed=0), make_clip(num_frames=7, seed=1)
     second.key = "kitchen/P02"
+    # the pre-issue-21 sampling, asked for explicitly (the defaults now query the hand / object, voxelize
+    # at 2 cm and span 1.5 s; tests/egomono4d/export/test_general_flow_loader.py covers those)
     exporter = get_exporter(
-        make_export_config("general-flow", steps=4, stride=1, action="open", object="Drawer")
+        make_export_config("general-flow", steps=4, stride=1, action="open", object="Drawer", queries="visible",
+                           voxel_size=None, horizon_seconds=None, split="train")
     )
     exporter(first, tmp_path)
     exporter(second, tmp_path)
@@ -71,7 +74,9 @@ def test_general_flow_layout_read_back(tmp_path):
 
 def test_general_flow_refuses_what_it_cannot_write(tmp_path):
     clip = make_clip()
-    exporter = get_exporter(make_export_config("general-flow"))
+    exporter = get_exporter(
+        make_export_config("general-flow", action="open", object="drawer", horizon_seconds=None, queries="visible")
+    )
     exporter(clip, tmp_path)
     with pytest.raises(ValueError, match="already in"):
         exporter(clip, tmp_path)
@@ -80,7 +85,7 @@ def test_general_flow_refuses_what_it_cannot_write(tmp_path):
     with pytest.raises(ValueError, match="needs 3D tracks"):
         exporter(clip, tmp_path)
     with pytest.raises(ValueError, match="query_frame 4 must leave frames"):
-        get_exporter(make_export_config("general-flow", query_frame=4))(make_clip(), tmp_path / "x")
+        get_exporter(make_export_config("general-flow", query_frame=4, action="open"))(make_clip(), tmp_path / "x")
 
 
 def test_export_command_writes_general_flow_from_an_output_root(tmp_path):
@@ -90,7 +95,11 @@ def test_export_command_writes_general_flow_from_an_output_root(tmp_path):
     clips = [make_clip(seed=0), make_clip(seed=1)]
     clips[1].key = "kitchen/P01_02-000"
     root = write_output_root(tmp_path / "out", clips)
-    assert main(["export", root, "--format", "general-flow", "--out", str(tmp_path / "gf")]) == 0
+    # no annotation, no frames in this output: say so (the defaults would refuse both, by name)
+    assert main(["export", root, "--format", "general-flow", "--out", str(tmp_path / "refused")]) == 1
+    assert main(["export", root, "--format", "general-flow", "--out", str(tmp_path / "gf"), "--action", "open",
+                 "--object", "drawer", "--depth-colors", "--queries", "visible", "--split", "train",
+                 "--horizon-seconds", "0.4"]) == 0  # fmt: skip
     samples = _read_general_flow(tmp_path / "gf")
     assert sorted(s["meta"]["index"] for s in samples) == sorted(c.key for c in clips)
     for sample in samples:
