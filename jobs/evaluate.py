@@ -32,7 +32,7 @@ class DatasetSpec(_Section):
         """`ground_truth` expanded like `inputs.shards` (globs `*.tar` listed through fsspec, brace ranges
         `gt-{000..009}.tar`), sorted per pattern, de-duplicated. `FileNotFoundError` names the dataset and
         the pattern that matches no file."""
-        from service.shards import list_shards
+        from egomono4d.io.shards import list_shards
 
         try:
             return list_shards(self.ground_truth)

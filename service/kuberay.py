@@ -1,8 +1,8 @@
-"""The Ray cluster a KubeRay manifest offers (`RayCluster` or `RayJob`), as `service.plan` resources.
+"""The Ray cluster a KubeRay manifest offers (`RayCluster` or `RayJob`), as `service.runtime.plan` resources.
 
 `cluster_of_manifest(path_or_dict)` → `{node name: {"CPU": n, "GPU": g, "memory": bytes, ...}}` with the
 head node and every worker group at its largest size (`maxReplicas` × `numOfHosts` pods), so
-`service.plan.check_feasibility(spec, cluster)` can tell before anything is deployed whether a job
+`service.runtime.plan.check_feasibility(spec, cluster)` can tell before anything is deployed whether a job
 spec's replicas and stage tasks fit the manifests. Per pod, like KubeRay: `rayStartParams`
 `num-cpus` / `num-gpus` / `memory` / `resources` win, else the Ray container's resource limits
 (then requests): `cpu`, `nvidia.com/gpu`, `memory`.

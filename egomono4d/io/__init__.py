@@ -1,10 +1,11 @@
-"""egomono4d.io: the clip-shard sample codec + validation, and the Parquet output format.
+"""egomono4d.io: the clip-shard sample codec + validation, the Parquet output format and its readers.
 
 Input (webdataset tar shards, one clip per sample): `Clip`, `ClipShardWriter`,
 `write_clip_sample`, `read_shard` / `iter_shard` (-> `Clip` | `ClipFailure`),
-`ShardFormatError` for files that are not (complete) tars.
-Output (per-shard Parquet `frames`, `tracks3d`, `clips`): `open_sink(url, ...)` -> `OutputSink`
-(lease, job.json, manifests, quarantine, `shard_writer(...)` -> `ShardOutputWriter`), `open_output(url)`.
+`ShardFormatError` for files that are not (complete) tars; `list_shards(patterns)` (brace ranges, globs).
+Output (per-shard Parquet `frames`, `tracks3d`, `clips`): the schemas (`outputs`), `open_output(url)` and
+`read_manifest` (committed shards only). Writing an output (lease, job.json, manifests, quarantine, the
+shard writers) is the commit protocol, `egomono4d.commit` (`open_sink`), which builds on this package.
 Identity: `canonical_url`, `shard_id`, `shard_fingerprint`, `file_sha256`. One failure type:
 `ClipFailure`. See docs/formats.md.
 """
@@ -12,9 +13,8 @@ Identity: `canonical_url`, `shard_id`, `shard_fingerprint`, `file_sha256`. One f
 from egomono4d.io.clip import Clip, ClipLimits, ClipMetadata, GroundTruth
 from egomono4d.io.failures import ClipFailure, ClipValidationError, clean_reason, describe_error
 from egomono4d.io.identity import canonical_url, dedupe_shard_urls, file_sha256, shard_fingerprint, shard_id
-from egomono4d.io.lease import LeaseHeldError, LeaseLostError
+from egomono4d.io.manifests import read_manifest
 from egomono4d.io.output_reader import OutputReader, open_output
-from egomono4d.io.output_writer import ShardOutputWriter, read_manifest, write_json_atomic
 from egomono4d.io.outputs import SCHEMA_VERSION, ClipResult, Tracks3D, clip_row
 from egomono4d.io.shard_codec import (
     ClipShardWriter,
@@ -27,16 +27,7 @@ from egomono4d.io.shard_codec import (
     read_shard,
     write_clip_sample,
 )
-from egomono4d.io.sink import (
-    DuplicateClipError,
-    ManifestState,
-    OutputNotWritableError,
-    OutputSink,
-    ShardStatus,
-    SpecChangedError,
-    check_writable,
-    open_sink,
-)
+from egomono4d.io.shards import expand_braces, list_shards
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -47,39 +38,29 @@ __all__ = [
     "ClipResult",
     "ClipShardWriter",
     "ClipValidationError",
-    "DuplicateClipError",
     "GroundTruth",
-    "LeaseHeldError",
-    "LeaseLostError",
-    "ManifestState",
-    "OutputNotWritableError",
     "OutputReader",
-    "OutputSink",
     "SampleRef",
     "ShardFormatError",
-    "ShardOutputWriter",
-    "ShardStatus",
-    "SpecChangedError",
     "Tracks3D",
     "canonical_url",
-    "check_writable",
     "clean_reason",
     "clip_row",
     "decode_clip",
     "dedupe_shard_urls",
+    "expand_braces",
     "describe_error",
     "file_sha256",
     "iter_shard",
     "list_shard",
+    "list_shards",
     "load_sample",
     "open_output",
-    "open_sink",
     "read_manifest",
     "read_shard",
     "shard_fingerprint",
     "shard_id",
     "write_clip_sample",
-    "write_json_atomic",
 ]
 
 

@@ -37,7 +37,7 @@ class OutputReader:
         self._root = self._root.rstrip("/")
         if not self.fs.isdir(self._root):
             raise FileNotFoundError(f"open_output: output root {url!r} does not exist")
-        from egomono4d.io.sink import read_manifests
+        from egomono4d.io.manifests import read_manifests
 
         manifests, self.problems = read_manifests(self.url)
         order = sorted(manifests.items(), key=lambda kv: (kv[1].get("committed_at", 0), kv[0]))

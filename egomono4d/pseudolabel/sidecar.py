@@ -1,7 +1,7 @@
 """Side-car label shards: `<root>/labels/<shard_id>.tar`, committed exactly once (manifest last).
 
 Layout of a pseudo-label output root (the same sink and commit protocol as reconstructions,
-`egomono4d.io.OutputSink` / `ShardAttempt`, docs/formats.md):
+`egomono4d.commit.OutputSink` / `ShardAttempt`, docs/formats.md):
     <root>/job.json, _lease.json, summary.json, quarantine/   as for reconstructions
     <root>/_staging/<shard>.<attempt>/labels/<shard>.tar      an attempt's tar while it is written (local disk)
     <root>/labels/<shard>.tar         webdataset tar, one sample per input clip, SAME `__key__`:
@@ -13,7 +13,7 @@ Layout of a pseudo-label output root (the same sink and commit protocol as recon
     <root>/manifests/<shard>.json     written LAST: {"kind": "pseudolabel", "clips_ok": [...], "clips_failed":
                                       {key: reason}, "input_url", "fingerprint", "spec_hash", "files", "bytes",
                                       "provenance", ...}; the shard is committed iff it exists and is valid
-`shard_id` is `service.shards.shard_id(input_url)`. Readers only read committed shards.
+`shard_id` is `egomono4d.io.shard_id(input_url)`. Readers only read committed shards.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import tarfile
 import fsspec
 import numpy as np
 
-from egomono4d.io.output_writer import join_url, manifest_url, read_manifest
+from egomono4d.io.manifests import join_url, manifest_url, read_manifest
 
 from .labels import PseudoLabels
 
@@ -64,7 +64,7 @@ class LabelShardWriter:
 
     def __init__(self, root: str, shard_id: str, *, spec_hash: str, input_url: str = "", fingerprint: str = "",
                  sink=None):
-        from egomono4d.io.attempt import ShardAttempt
+        from egomono4d.commit.attempt import ShardAttempt
 
         self.root = root.rstrip("/")
         self.shard_id = shard_id
@@ -190,7 +190,7 @@ class LabelStore:
     and the last `cache_shards` kept in memory."""
 
     def __init__(self, root: str, cache_shards: int = 2):
-        from egomono4d.io.sink import read_manifests
+        from egomono4d.io.manifests import read_manifests
 
         self.root = root.rstrip("/")
         fs, path = fsspec.core.url_to_fs(join_url(self.root, "manifests"))

@@ -135,10 +135,10 @@ def stage_throughput(spec, inputs: str, clips: int = 3) -> dict[str, float]:
     decode, correspond, finish (stand-in windows), encode+commit (a local writer)."""
     import glob
 
-    from egomono4d.io import ShardOutputWriter
+    from egomono4d.commit import ShardOutputWriter
     from egomono4d.io.shard_codec import list_shard
-    from service import stages
-    from service.predictors import SerializedPredictor, get_predictor
+    from service.reconstruct import stages
+    from service.reconstruct.predictors import SerializedPredictor, get_predictor
 
     url = sorted(glob.glob(inputs))[0]
     refs = list_shard(url)[:clips]

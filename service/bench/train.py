@@ -221,7 +221,7 @@ def print_figures(fig: dict, log=print) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.train.cluster import init_ray
+    from service.runtime.cluster import init_ray
 
     started = init_ray(args.address, 2, attempts=10)  # one cluster for every job of the bench
     try:

@@ -63,7 +63,7 @@ def dry_run_command(spec, *, address=None, num_cpus=None, num_gpus=None, manifes
     """Inputs, the plan's resource demands against the cluster (`--address`, else this machine) and
     the output's writability; an impossible plan or an unwritable output exits 2 with the numbers."""
     from jobs.spec import SpecError
-    from service.plan import check_feasibility, check_output_writable, cluster_of_ray, dry_run, local_cluster
+    from service.runtime.plan import check_feasibility, check_output_writable, cluster_of_ray, dry_run, local_cluster
 
     try:
         report = dry_run(spec)
@@ -111,7 +111,7 @@ def run_spec(spec, *, address=None, num_cpus=None, num_gpus=None, progress=True,
 
     from jobs.spec import SpecError
     from service.runtime import JobError, run_job
-    from service.train.cluster import init_ray
+    from service.runtime.cluster import init_ray
 
     started_here = init_ray(address, num_cpus, num_gpus, dashboard=dashboard)  # one cluster start for every command
     try:

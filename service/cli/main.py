@@ -23,7 +23,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("stop",): ("service.cli.cmd_jobs", "stop a submitted job"),
     ("shards", "make"): ("service.cli.cmd_shards", "make clip shards from frame folders or videos"),
     ("eval",): ("service.cli.cmd_eval", "evaluate outputs against ground truth (paper tables)"),
-    ("pseudolabel",): ("service.train.cmd_pseudolabel", "pseudo-label clip shards for training (kind: pseudolabel)"),
+    ("pseudolabel",): ("service.pseudolabel.cmd_pseudolabel", "pseudo-label clip shards for training (kind: pseudolabel)"),
     ("train",): ("service.train.cmd_train", "train / fine-tune the network on Ray Train (kind: train)"),
     ("view",): ("service.cli.cmd_view", "4D view of one clip of an output"),
     ("export",): ("service.cli.cmd_export", "export outputs as COLMAP, PLY, TUM or depth PNGs"),

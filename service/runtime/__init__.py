@@ -1,32 +1,47 @@
-"""The job runtime on Ray Core (package): a Ray-free scheduler and a thin driver around it.
+"""The job runtime on Ray Core (package): what every job kind shares — a Ray-free scheduler, the executor
+that runs its actions as Ray calls, replicas, committers, metrics, feeders.
 
     scheduler  the decisions, as a state machine with no Ray in it (unit-tested alone)
     driver     executes the scheduler's actions as Ray calls; `run_job`
     tasks      list / prepare / finish tasks          replica    model replicas (batched, clip-isolated)
     committer  per-shard committers                   pool       `WarmPool`, actor constructors
     metrics    dashboard metrics                      errors     `JobError` and friends (exit code 2)
-    kinds      what differs between job kinds (reconstruct, pseudolabel): `get_kind(spec)`
+    kinds      the `JobKind` interface + registry: `get_kind(spec)` (the kinds live in `service.reconstruct`,
+               `service.pseudolabel`)
+    plan       resource demands, replica placement, feasibility, the dry run
+
+Importing the package imports none of them: each name below is loaded from its module on first use, so
+`import service.runtime.scheduler` needs neither Ray nor torch.
 """
 
-from service.runtime.committer import ShardCommitter
-from service.runtime.driver import Driver, JobSummary, resolve_output_root, run_job
-from service.runtime.errors import JobError, SpecChangedError, UnschedulableError
-from service.runtime.pool import WarmPool, replica_key
-from service.runtime.replica import ModelReplica, _forward_calls, _ForwardOrder, _TurnPredictor
+from __future__ import annotations
 
-__all__ = [
-    "Driver",
-    "JobError",
-    "JobSummary",
-    "ModelReplica",
-    "ShardCommitter",
-    "SpecChangedError",
-    "UnschedulableError",
-    "WarmPool",
-    "_ForwardOrder",
-    "_TurnPredictor",
-    "_forward_calls",
-    "replica_key",
-    "resolve_output_root",
-    "run_job",
-]
+import importlib
+
+_EXPORTS = {
+    "Driver": "service.runtime.driver",
+    "JobSummary": "service.runtime.driver",
+    "resolve_output_root": "service.runtime.driver",
+    "run_job": "service.runtime.driver",
+    "JobError": "service.runtime.errors",
+    "SpecChangedError": "service.runtime.errors",
+    "UnschedulableError": "service.runtime.errors",
+    "ModelReplica": "service.runtime.replica",
+    "ShardCommitter": "service.runtime.committer",
+    "WarmPool": "service.runtime.pool",
+    "replica_key": "service.runtime.pool",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'service.runtime' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

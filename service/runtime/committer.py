@@ -6,8 +6,9 @@ import os
 
 import ray
 
-from egomono4d.io import ShardOutputWriter
-from service.stages import describe_exception
+from egomono4d.commit import ShardOutputWriter
+from service.runtime.errors import describe_exception
+from service.runtime.kinds import kind_named
 
 # Declared to Ray per committer: the writer's own bound (`ShardOutputWriter.memory_bytes()`: its buffers,
 # one encoded row group, object-store upload buffers; 192 MB at the default 64 MB row groups) plus a margin
@@ -35,11 +36,9 @@ class ShardCommitter:
         return os.getpid()
 
     def begin(self, sink, shard: str, url: str, fingerprint: str, kind: str, options: dict) -> None:
-        """Start an attempt of `shard` through the job's sink (`egomono4d.io.OutputSink`: staging, commit
+        """Start an attempt of `shard` through the job's sink (`egomono4d.commit.OutputSink`: staging, commit
         protocol, lease fence, duplicate-key check at commit) with the writer of job kind `kind`
         (`service.runtime.kinds`: Parquet tables, side-car label tars, ...; `options` = its `writer_options`)."""
-        from service.runtime.kinds import kind_named
-
         if self.writer is not None:
             self.writer.abort()
         self.url = url

@@ -22,19 +22,25 @@ from dataclasses import dataclass, field
 
 import ray
 
+from egomono4d import commit
 from egomono4d import io as eio
+from egomono4d.io import ClipFailure, shard_id
 from egomono4d.io.shard_codec import ShardFormatError
+from egomono4d.io.shards import list_shards
 from jobs.spec import ReconstructJob
-from service import stages
 from service.runtime import feeder_dispatch as fd
 from service.runtime import scheduler as sch
-from service.runtime.errors import JobError, SpecChangedError, UnschedulableError
-from service.runtime.kinds import get_kind
+from service.runtime.errors import (
+    JobError,
+    SpecChangedError,
+    UnschedulableError,
+    describe_exception,
+    root_cause,
+)
+from service.runtime.kinds import correspond_on_replica, get_kind
 from service.runtime.metrics import DriverMetrics
 from service.runtime.pool import WarmPool, new_committer, new_replica, replica_options
-from service.runtime.replica import correspond_on_replica
 from service.runtime.tasks import finish_task, list_task, prepare_task
-from service.shards import list_shards, shard_id
 
 CLUSTER_CHECK_S = 2.0
 
@@ -78,14 +84,14 @@ class JobSummary:
 
 
 def open_job_sink(spec: ReconstructJob, hash_: str, prov: dict):
-    """The job's `egomono4d.io.OutputSink` (spec-change policy, single-writer lease, job.json, sweep of
+    """The job's `egomono4d.commit.OutputSink` (spec-change policy, single-writer lease, job.json, sweep of
     leftovers). Every reason the output cannot be used is a one-line `JobError`."""
     try:
-        return eio.open_sink(spec.output.url, spec_hash=hash_, spec=spec.model_dump(mode="json"),
+        return commit.open_sink(spec.output.url, spec_hash=hash_, spec=spec.model_dump(mode="json"),
                              on_spec_change=spec.output.on_spec_change, job=spec.name, provenance=prov)
-    except eio.SpecChangedError as exc:
+    except commit.SpecChangedError as exc:
         raise SpecChangedError(str(exc)) from exc
-    except (eio.LeaseHeldError, eio.OutputNotWritableError) as exc:
+    except (commit.LeaseHeldError, commit.OutputNotWritableError) as exc:
         raise JobError(str(exc)) from exc
     except OSError as exc:
         raise JobError(f"output.url {spec.output.url!r} is not writable: {type(exc).__name__}: {exc}") from exc
@@ -141,10 +147,10 @@ def listing_failure(shard, error: BaseException) -> tuple[str, bool, dict]:
     """A shard's listing failed: (one-line reason naming the shard URL, permanent?, described exception).
     A malformed shard (`ShardFormatError`) is permanent; anything else may be retried. Keeps the traceback
     in `shard.data["traceback"]` for the quarantine record."""
-    info = stages.describe_exception(error)
+    info = describe_exception(error)
     shard.data["traceback"] = info["traceback"]
     reason = info["error"] if shard.url in info["error"] else f"{shard.url}: {info['error']}"
-    return reason, isinstance(stages.root_cause(error), ShardFormatError), info
+    return reason, isinstance(root_cause(error), ShardFormatError), info
 
 
 def listed_twice(url: str, keys: list[str]) -> str | None:
@@ -178,7 +184,7 @@ def feeder_count(spec, replicas: int) -> int:
 
 
 def _as_ray_error(exc: BaseException) -> str:
-    return stages.describe_exception(exc)["error"]
+    return describe_exception(exc)["error"]
 
 
 class Driver:
@@ -242,7 +248,7 @@ class Driver:
 
     # -- replicas
     def _target_replicas(self) -> int:
-        from service.plan import cluster_of_ray, place_replicas
+        from service.runtime.plan import cluster_of_ray, place_replicas
 
         n = self.spec.resources.model_replicas
         try:
@@ -323,7 +329,7 @@ class Driver:
         states = self.sink.manifest_states(dict(self.fingerprint))
         known_keys = {k: sid for k, sid in self.sink.committed_keys().items()}
         for sid, st in states.items():
-            if st.status in (eio.ShardStatus.CORRUPT, eio.ShardStatus.CHANGED):
+            if st.status in (commit.ShardStatus.CORRUPT, commit.ShardStatus.CHANGED):
                 self._emit("manifest_" + st.status.name.lower(), shard=sid, reason=st.reason)
                 self.summary.shards_redone.append({"shard_id": sid, "reason": st.reason})
                 for key in [k for k, owner in known_keys.items() if owner == sid]:
@@ -487,7 +493,7 @@ class Driver:
             self._open(a.shard)
         elif isinstance(a, sch.AddFailure):
             s = a.clip.shard
-            failed = stages.clip_failure(s.id, a.clip.key, a.reason)
+            failed = ClipFailure(a.clip.key, a.reason, shard_id=s.id)
             ref = s.data["committer"].add.remote(self.kind.failure_row(self.hash, failed, self.spec))
             self.ray_calls["add"] += 1
             a.clip.data.pop("prepared", None)
@@ -700,10 +706,10 @@ class Driver:
         if kind == "commit":
             s = obj
             if error is not None:
-                cause = stages.root_cause(error)
-                if isinstance(cause, eio.LeaseLostError):
+                cause = root_cause(error)
+                if isinstance(cause, commit.LeaseLostError):
                     raise JobError(f"lost the output lease of {self.root}: {_as_ray_error(error)}")
-                if isinstance(cause, eio.DuplicateClipError):  # never retried: the same keys clash again
+                if isinstance(cause, commit.DuplicateClipError):  # never retried: the same keys clash again
                     return self._attempt_failed(s, error, permanent=True)
                 return self._attempt_failed(s, error)
             manifest = value
@@ -730,7 +736,7 @@ class Driver:
     def _attempt_failed(self, s: sch.Shard, error: BaseException, *, permanent: bool = False) -> int:
         if s.state not in sch.OPEN_SHARD:
             return 0
-        info = stages.describe_exception(error)
+        info = describe_exception(error)
         s.data["traceback"] = info["traceback"]
         attempt = s.attempt
         self.sched.shard_failed(s, info["error"], permanent=permanent)
@@ -765,7 +771,7 @@ class Driver:
 
     def unschedulable(self) -> list[str]:
         """Pending work whose resource demand no alive node can offer, beside the running replicas."""
-        from service.plan import _fits, _fmt, cluster_of_ray, stage_demands
+        from service.runtime.plan import _fits, _fmt, cluster_of_ray, stage_demands
 
         try:
             cluster = cluster_of_ray()

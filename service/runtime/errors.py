@@ -1,14 +1,18 @@
-"""Job-level errors: the job cannot run at all (exit code 2, one line), as opposed to a quarantined shard."""
+"""Job-level errors: the job cannot run at all (exit code 2, one line), as opposed to a quarantined shard;
+and the one-line description of any exception a stage, task or actor raised (`describe_exception`)."""
 
 from __future__ import annotations
+
+import re
+import traceback
 
 
 class JobError(RuntimeError):
     """The job cannot run: unwritable output, a spec the output refuses, work no node can schedule."""
 
 
-try:  # one type for both layers: `except egomono4d.io.SpecChangedError` catches the runtime's too
-    from egomono4d.io import SpecChangedError as _IoSpecChanged
+try:  # one type for both layers: `except egomono4d.commit.SpecChangedError` catches the runtime's too
+    from egomono4d.commit import SpecChangedError as _IoSpecChanged
 except ImportError:  # pragma: no cover
     _IoSpecChanged = RuntimeError
 
@@ -19,3 +23,31 @@ class SpecChangedError(JobError, _IoSpecChanged):
 
 class UnschedulableError(JobError):
     """Some stage's resource demand cannot be met by any node of the cluster (named in the message)."""
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
+def root_cause(exc: BaseException) -> BaseException:
+    """The exception a Ray error wraps (`RayTaskError.cause`), else `exc`."""
+    seen = 0
+    while seen < 8:
+        cause = getattr(exc, "cause", None)
+        if not isinstance(cause, BaseException) or cause is exc:
+            return exc
+        exc, seen = cause, seen + 1
+    return exc
+
+
+def describe_exception(exc: BaseException) -> dict:
+    """{"error": "Type: message" (one line, no ANSI codes, no doubled "Type: Type:" prefix), "traceback"}."""
+    cause = root_cause(exc)
+    name = type(cause).__name__
+    if name.startswith("RayTaskError(") and name.endswith(")"):
+        name = name[len("RayTaskError("):-1]
+    lines = [ln.strip() for ln in _ANSI.sub("", str(cause)).splitlines() if ln.strip()]
+    message = "; ".join(lines)
+    while message.startswith(f"{name}: "):
+        message = message[len(name) + 2:]
+    tb = _ANSI.sub("", "".join(traceback.format_exception(exc)))
+    return {"error": f"{name}: {message}" if message else name, "traceback": tb}

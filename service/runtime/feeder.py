@@ -38,7 +38,7 @@ from service.runtime.driver import (
     request_replica_resources,
     wait_ready,
 )
-from service.runtime.errors import JobError
+from service.runtime.errors import JobError, root_cause
 from service.runtime.pool import WarmPool
 from service.runtime.tasks import list_task
 
@@ -398,8 +398,6 @@ class FeederSet:
                 f["stats"] = value
                 f["done"] = True
                 return
-            from service.stages import root_cause
-
             cause = root_cause(error)
             if isinstance(cause, JobError):
                 raise JobError(str(cause)) from error

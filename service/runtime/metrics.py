@@ -55,7 +55,7 @@ class DriverMetrics:
     """Driver-side metrics: clips/shards by status, frames, fps, queue depth per stage, retries, replicas."""
 
     def __init__(self, names: dict | None = None, tags: dict[str, str] | None = None):
-        """names: {"clips" | "shards": (metric name, description, tag keys)} of a job kind that counts its
+        """names: {"clips" | "shards": `MetricSpec`} of a job kind that counts its
         clips/shards under its own names (`service.runtime.kinds.JobKind.metric_names`); tags: values of
         those extra tag keys (e.g. {"job": spec.name})."""
         self.ok = True
@@ -63,9 +63,9 @@ class DriverMetrics:
         try:
             self.clips = metric("counter", "egomono4d_clips_total", "clips finished", ("status",))
             self.shards = metric("counter", "egomono4d_shards_total", "shards finished", ("status",))
-            for attr, (name, description, keys) in (names or {}).items():
-                setattr(self, attr, metric("counter", name, description, keys))
-                self.extra_tags[attr] = {k: v for k, v in (tags or {}).items() if k in keys}
+            for attr, spec in (names or {}).items():
+                setattr(self, attr, metric(spec.kind, spec.name, spec.description, spec.tag_keys))
+                self.extra_tags[attr] = {k: v for k, v in (tags or {}).items() if k in spec.tag_keys}
             self.frames = metric("counter", "egomono4d_frames_total", "frames committed")
             self.retries = metric("counter", "egomono4d_retries_total", "retries", ("unit",))
             self.fps = metric("gauge", "egomono4d_frames_per_second", "committed frames per second")

@@ -1,7 +1,7 @@
 """The job's Ray tasks: list a shard, prepare a clip (decode [+ correspond]), finish a clip.
 
 Thin wrappers: the work is the job kind's (`service.runtime.kinds`: reconstruct = the stage functions of
-`service.stages`, pseudolabel = decode/flow and masks); these only time them."""
+`service.reconstruct.stages`, pseudolabel = `service.pseudolabel.kind`); these only time them."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import time
 
 import ray
 
+from egomono4d.io import ClipFailure
 from egomono4d.io.shard_codec import SampleRef, list_shard
-from service import stages
 from service.runtime.kinds import get_kind
 from service.runtime.metrics import record_latency
 
@@ -28,7 +28,7 @@ def prepare_task(spec, shard: str, url: str, ref: SampleRef, correspond: bool):
     kind = get_kind(spec)
     out = kind.prepare(spec, shard, url, ref, correspond)
     record_latency("prepare", time.perf_counter() - t0)
-    if isinstance(out, stages.ClipFailure):
+    if isinstance(out, ClipFailure):
         return {"ok": False, "key": out.key, "reason": out.reason}, None
     return {"ok": True, "key": out.key, "windows": kind.units(out), "frames": out.num_frames}, out
 

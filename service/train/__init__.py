@@ -1,2 +1,2 @@
-"""Training on Ray: the `kind: pseudolabel` job (on the service runtime, `service.runtime.kinds`) and the
-`kind: train` job (Ray Train)."""
+"""The `kind: train` job on Ray Train: the driver (`driver`), the per-worker loop (`loop`), the cluster it
+asks for (`cluster`), its dashboard metrics (`metrics`) and the `egomono4d train` command (`cmd_train`)."""

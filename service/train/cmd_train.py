@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         return 0 if not report.problems else 2
     import ray
 
-    from service.train.cluster import init_ray
+    from service.runtime.cluster import init_ray
 
     started = init_ray(args.address, args.num_cpus, args.num_gpus, dashboard=args.dashboard, log_to_driver=True)
     try:

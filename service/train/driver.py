@@ -92,9 +92,9 @@ class DryRunReport:
 def dry_run(spec: TrainJob) -> DryRunReport:
     """Validate the inputs (shards listed, pseudo-labels found), count samples and steps; start nothing."""
     from egomono4d.io.shard_codec import list_shard
+    from egomono4d.io.shards import list_shards
     from egomono4d.pseudolabel import LabelStore
     from egomono4d.pseudolabel.sidecar import LabelFormatError
-    from service.shards import list_shards
 
     report = DryRunReport(0, 0)
 

@@ -41,9 +41,9 @@ def make_training_data(d, shards: list[str], labels_url: str, augment: bool | No
     """The training data (`egomono4d.training.data.TrainingData`) of the spec's `data` section over `shards`
     (patterns expanded) and the pseudo-labels at `labels_url`; `augment=False` for held-out clips."""
     from egomono4d.correspondence import TrackConfig
+    from egomono4d.io.shards import list_shards
     from egomono4d.training.data import TrainDataConfig, TrainingData
     from egomono4d.training.sampling import SamplingConfig
-    from service.shards import list_shards
 
     augment = d.augment if augment is None else augment
     off = {} if augment else {"p_reverse": 0.0, "p_flip": 0.0, "jitter": 0.0}
@@ -133,7 +133,7 @@ def train_loop_per_worker(config: dict) -> None:
 
     from egomono4d.losses import losses_on_batch
     from egomono4d.training.checkpoint import load_train_checkpoint, save_train_checkpoint
-    from egomono4d.training.metrics import TrainMetricsSink
+    from service.train.metrics import TrainMetricsSink
     from egomono4d.training.optim import freeze_for_training, init_model, make_optimizer, trainable_parameters
     from egomono4d.training.step import NonFiniteGuard, train_step
     from egomono4d.training.validation import is_better, validate

@@ -1,6 +1,6 @@
 """deploy/: the KubeRay manifests against KubeRay v1.7.0's own CRD schemas, token auth wired from a Secret,
 no client port, the dashboard only through the head Service, every ready job spec fits the manifests'
-cluster (service.plan.check_feasibility), and the image/entrypoint/scrape config point at the real things."""
+cluster (service.runtime.plan.check_feasibility), and the image/entrypoint/scrape config point at the real things."""
 
 from __future__ import annotations
 
@@ -124,7 +124,7 @@ def _ready_reconstruct_specs() -> list[Path]:
 
 @pytest.mark.parametrize("path", _ready_reconstruct_specs(), ids=lambda p: p.name)
 def test_every_ready_job_spec_fits_the_raycluster(path):
-    from service.plan import check_feasibility
+    from service.runtime.plan import check_feasibility
 
     raw = yaml.safe_load(path.read_text())
     model = raw.get("model") or {}
@@ -142,7 +142,7 @@ def test_every_ready_job_spec_fits_the_raycluster(path):
 
 
 def test_rayjob_spec_fits_its_own_cluster_and_a_smaller_one_is_refused():
-    from service.plan import check_feasibility
+    from service.runtime.plan import check_feasibility
 
     job = _load("kuberay/rayjob.yaml")
     spec = load_spec(_rayjob_spec_path(job))

@@ -9,7 +9,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from service.runtime import WarmPool, _forward_calls, _ForwardOrder, _TurnPredictor, replica_key
+from service.reconstruct.worker import _forward_calls, _ForwardOrder, _TurnPredictor
+from service.runtime import WarmPool, replica_key
 
 
 class _Recorder:

@@ -9,8 +9,8 @@ import pytest
 from egomono4d.io import Clip, ClipMetadata, ClipShardWriter
 from egomono4d.io.outputs import decode_frames, frames_batch
 from jobs.spec import load_spec
-from service import stages
-from service.predictors import ProvidedDepthWindowPredictor, StandInPredictor
+from service.reconstruct import stages
+from service.reconstruct.predictors import ProvidedDepthWindowPredictor, StandInPredictor
 from tests.service.test_intrinsics_source import run_stages
 
 H, W, T = 96, 128, 8

@@ -73,9 +73,9 @@ def test_fit_spec_errors_name_the_field(tmp_path):
 def test_fit_stages_without_ray(tmp_path):
     """decode → correspond → replica (per clip) → finish, as the runtime chains them: one clip fails alone."""
     from egomono4d.io.shard_codec import list_shard
-    from service import stages
-    from service.fit_predictor import FitClipPredictor
-    from service.predictors import get_predictor
+    from service.reconstruct import stages
+    from service.reconstruct.fit_predictor import FitClipPredictor
+    from service.reconstruct.predictors import get_predictor
 
     url, _ = _shard(tmp_path)
     spec = load_spec(_spec(url, str(tmp_path / "out")))

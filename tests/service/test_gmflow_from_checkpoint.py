@@ -24,7 +24,7 @@ def _spec(tmp_path, **flow):
 
 
 def test_stage_uses_the_checkpoints_gmflow_unless_weights_are_given(tmp_path):
-    from service import stages
+    from service.reconstruct import stages
 
     torch.manual_seed(7)
     inside = GMFlow().state_dict()

@@ -11,8 +11,8 @@ from egomono4d.io import Clip, ClipMetadata, ClipShardWriter
 from egomono4d.io.outputs import clips_batch
 from egomono4d.io.shard_codec import list_shard
 from jobs.spec import load_spec
-from service import stages
-from service.predictors import NetworkPredictor
+from service.reconstruct import stages
+from service.reconstruct.predictors import NetworkPredictor
 from tests.service.conftest import render
 
 T_CLIP = 7  # two windows (0, 4), (3, 7): the stitching between them depends on the poses

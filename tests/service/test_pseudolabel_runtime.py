@@ -1,4 +1,4 @@
-"""The pseudo-label job on the service runtime (`service.runtime.kinds.PseudoLabelKind`): over synthetic
+"""The pseudo-label job on the service runtime (`service.pseudolabel.kind.PseudoLabelKind`): over synthetic
 shards with the `provided` prior each shard is committed exactly once (through the sink: lease, manifest
 last), a clip without depth fails alone with its reason, an unreadable shard is quarantined with its reason, a second driver on the same output is refused by
 the lease, a rerun resumes without recomputing anything, the training dataset reads the labels, and the
@@ -83,8 +83,9 @@ def test_prior_worker_batches_clips_and_a_bad_clip_fails_alone():
     """UniDepth-like batching: frames of all clips of a call in one prior pass; a failing pass is retried
     clip by clip, so only the clip that cannot be labelled fails (with its reason)."""
     from jobs.pseudolabel import load_pseudolabel_spec
-    from service.runtime.kinds import KINDS, PreparedLabelClip
-    from service.runtime.replica import PriorWorker
+    from service.pseudolabel.kind import PreparedLabelClip
+    from service.runtime.kinds import KINDS
+    from service.pseudolabel.worker import PriorWorker
 
     spec = load_pseudolabel_spec({"inputs": {"shards": ["/a.tar"]}, "output": {"url": "/o"}})
 
@@ -122,7 +123,7 @@ def test_pseudolabel_job_on_the_runtime(shards, ray_cluster, monkeypatch):
     from jobs.pseudolabel import load_pseudolabel_spec, pseudolabel_hash
     from service.runtime import JobError
     from service.runtime import metrics as rm
-    from service.train.pseudolabel import run_pseudolabel_job
+    from service.pseudolabel.job import run_pseudolabel_job
 
     counts: dict[tuple, float] = {}
 
@@ -200,7 +201,7 @@ def test_pseudolabel_job_on_the_runtime(shards, ray_cluster, monkeypatch):
 def test_spec_errors_name_the_field(tmp_path, ray_cluster):
     from jobs.pseudolabel import load_pseudolabel_spec
     from jobs.spec import SpecError
-    from service.train.pseudolabel import run_pseudolabel_job
+    from service.pseudolabel.job import run_pseudolabel_job
 
     base = {"inputs": {"shards": [str(tmp_path / "a.tar")]}, "output": {"url": str(tmp_path / "out")}}
     with pytest.raises(SpecError, match=r"GMFlow needs a weights file, or model\.checkpoint"):  # the shared check
@@ -227,7 +228,7 @@ def test_cli_dry_run_checks_the_plan_and_starts_nothing(shards, tmp_path, capsys
 
     import yaml
 
-    from service.train import cmd_pseudolabel
+    from service.pseudolabel import cmd_pseudolabel
 
     def main(*argv) -> int:
         parser = argparse.ArgumentParser()

@@ -15,7 +15,7 @@ import pytest
 from egomono4d.io import Clip, ClipMetadata, ClipShardWriter, open_output
 from egomono4d.io.shard_codec import add_tar_member, clip_members
 from jobs.spec import load_spec
-from service.stages import infer_isolated
+from service.reconstruct.stages import infer_isolated
 from tests.service.conftest import as_clip, render
 from tests.service.test_stages import Recording, prepared
 
@@ -61,7 +61,7 @@ def test_a_failed_batch_is_retried_clip_by_clip():
 def test_feasibility_names_the_numbers_and_the_gpu_plan_no_longer_deadlocks():
     """Old behaviour: every correspondence task of jobs/epic-kitchens-frames.yaml asked for a whole GPU
     while 8 one-GPU replicas held all 8: the job waited forever. Now correspondence runs on the replica."""
-    from service.plan import check_feasibility, stage_demands
+    from service.runtime.plan import check_feasibility, stage_demands
 
     spec = load_spec(os.path.join(REPO, "jobs", "epic-kitchens-frames.yaml"))
     assert spec.flow.device == "cuda" and spec.resources.gpus_per_replica == 1
@@ -158,7 +158,7 @@ def test_isolation_identity_duplicates_and_quarantine_reasons(ray_cluster, input
 @pytest.mark.ray
 def test_job_level_errors_exit_2_with_one_line(ray_cluster, synthetic_shards, tmp_path, capsys):
     """Old behaviour: an output under a regular file gave a traceback and exit 1 ("quarantined")."""
-    from egomono4d.io import open_sink
+    from egomono4d.commit import open_sink
     from service.cli.cmd_run import run_spec
     from service.runtime import JobError, run_job
 

@@ -21,7 +21,7 @@ import pytest
 import yaml
 
 from egomono4d.io import open_output, read_shard
-from service.shards import list_shards
+from egomono4d.io.shards import list_shards
 from tests.service.conftest import T
 
 pytestmark = [pytest.mark.ray]

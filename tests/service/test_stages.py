@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from egomono4d.io.clip import ClipMetadata
-from service.predictors import SerializedPredictor, StandInPredictor
-from service.stages import PreparedClip, infer_clips
+from service.reconstruct.predictors import SerializedPredictor, StandInPredictor
+from service.reconstruct.stages import PreparedClip, infer_clips
 
 
 class Recording(StandInPredictor):

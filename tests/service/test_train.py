@@ -49,7 +49,7 @@ def ray_cluster():
 def data(tmp_path_factory, ray_cluster):
     from egomono4d.io import Clip, ClipMetadata, ClipShardWriter
     from jobs.pseudolabel import load_pseudolabel_spec
-    from service.train.pseudolabel import run_pseudolabel_job
+    from service.pseudolabel.job import run_pseudolabel_job
     from service.train.synthetic import write_synthetic_shard
 
     root = tmp_path_factory.mktemp("train")
@@ -95,7 +95,7 @@ def _same(a: dict, b: dict) -> bool:
 
 def test_pseudolabel_job_resumes_and_records_the_failed_clip(data, ray_cluster):
     from jobs.pseudolabel import load_pseudolabel_spec
-    from service.train.pseudolabel import PseudoLabelSpecChanged, run_pseudolabel_job
+    from service.pseudolabel.job import PseudoLabelSpecChanged, run_pseudolabel_job
 
     manifests = sorted((data / "labels-train/manifests").glob("*.json"))
     failed = {k: v for m in manifests for k, v in json.loads(m.read_text())["clips_failed"].items()}

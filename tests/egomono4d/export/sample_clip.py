@@ -51,7 +51,8 @@ def make_clip(num_frames: int = 5, height: int = 24, width: int = 32, seed: int 
 
 def write_output_root(root, clips: list[ReconstructedClip], shard_id: str = "clips-000000") -> str:
     """Commit `clips` as one shard of an output root with the io writer (what a job leaves behind)."""
-    from egomono4d.io import ClipResult, ShardOutputWriter, Tracks3D, clip_row
+    from egomono4d.commit import ShardOutputWriter
+    from egomono4d.io import ClipResult, Tracks3D, clip_row
 
     writer = ShardOutputWriter(str(root), shard_id, spec_hash="test", depth_units="metric")
     for clip in clips:

@@ -10,7 +10,8 @@ import fsspec
 import numpy as np
 import pyarrow.parquet as pq
 
-from egomono4d.io import ClipResult, clip_row, open_output, open_sink
+from egomono4d.commit import open_sink
+from egomono4d.io import ClipResult, clip_row, open_output
 
 
 def _result(key: str, value: float) -> ClipResult:

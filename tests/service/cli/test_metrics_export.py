@@ -62,7 +62,7 @@ def test_prometheus_names_rule():
 
 
 def test_declared_metrics_exported_and_dashboard_panels_name_them(live_head, synthetic_shards, tmp_path):
-    import egomono4d.training.metrics as training_metrics
+    import service.train.metrics as training_metrics
     import service.runtime.metrics as runtime_metrics
 
     runtime = _declared(runtime_metrics)

@@ -2,7 +2,7 @@
 
 decode:     shard bytes of one sample -> validated `Clip` -> frames/depth/K at model resolution
 correspond: frames -> bidirectional flow (+ 2D tracks)               (egomono4d.correspondence)
-infer:      windows of several clips -> compact window outputs        (service.predictors, in a replica)
+infer:      windows of several clips -> compact window outputs        (service.reconstruct.predictors, in a replica)
 finish:     window outputs -> stitched clip, 3D tracks -> `ClipResult` (egomono4d.reconstruction)
 Stages are thin adapters: no geometry or model code lives here.
 """
@@ -10,51 +10,19 @@ Stages are thin adapters: no geometry or model code lives here.
 from __future__ import annotations
 
 import json
-import re
 import time
-import traceback
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from egomono4d.io import ClipFailure, ClipLimits, ClipResult, ClipValidationError, Tracks3D, clip_row
+from egomono4d.io import ClipFailure, ClipResult, ClipValidationError, Tracks3D, clip_row
 from egomono4d.io.clip import ClipMetadata
 from egomono4d.io.shard_codec import SampleRef, load_sample
 from jobs.spec import ReconstructJob
-
-
-class ClipStageError(RuntimeError):
-    """A clip-level, deterministic failure (bad input for this clip): the clip fails, the shard goes on."""
-
-
-@dataclass
-class PreparedClip:
-    """One clip at model resolution, ready for inference.
-
-    frames (T, H, W, 3) uint8; depth (T, H, W) float32 metres | None; K_pixels (3, 3) pixels at
-    H×W | None (from the clip's JSON); intrinsics_source: "supplied" when K_pixels goes to the
-    predictor (spec `intrinsics.source`), else "predicted"; dynamic_supplied (T, H, W) bool | None
-    (the clip's `{key}.dynamic.npy` hand-object masks at H×W); flows: `FlowResult` (pixels) | None; tracks2d: `Tracks2D` | None;
-    windows: [(start, stop)] of `plan_windows`.
-    """
-
-    shard_id: str
-    key: str
-    frames: np.ndarray
-    metadata: ClipMetadata
-    windows: list[tuple[int, int]]
-    depth: np.ndarray | None = None
-    K_pixels: np.ndarray | None = None
-    intrinsics_source: str = "predicted"
-    dynamic_supplied: np.ndarray | None = None
-    flows: object | None = None
-    tracks2d: object | None = None
-    timings: dict = field(default_factory=dict)
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.frames.shape[0])
+from service.reconstruct.predictors import plan_windows_for
+from service.reconstruct.records import ClipStageError, CompactWindows, PreparedClip
+from service.runtime.errors import describe_exception
+from service.runtime.kinds import limits_of
 
 
 def clip_failure(shard_id: str, key: str, reason: str, metadata: ClipMetadata | None = None) -> ClipFailure:
@@ -68,31 +36,6 @@ def clip_failure(shard_id: str, key: str, reason: str, metadata: ClipMetadata | 
 
 
 ClipFailed = ClipFailure  # the old name (one type now)
-
-
-@dataclass
-class CompactWindows:
-    """A clip's window outputs as numpy (shipped from a replica to the finish stage).
-
-    depths (n, F, H, W) float32; intrinsics (n, F, 3, 3) normalized; extrinsics (n, F, 4, 4) c2w;
-    weights (n, F-1, H, W) float16. Surfaces are recomputed as unproject(depths, K).
-    intrinsics_source: the windows' `WindowOutput.intrinsics_source` ("predicted" | "supplied")."""
-
-    depths: np.ndarray
-    intrinsics: np.ndarray
-    extrinsics: np.ndarray
-    weights: np.ndarray
-    model: str
-    checkpoint_hash: str
-    infer_s: float = 0.0
-    intrinsics_source: str = "predicted"
-    flows: object | None = None  # set when correspondence ran on the replica (flow.device: cuda)
-    tracks2d: object | None = None
-    row_extra: dict = field(default_factory=dict)  # extra `clips` columns from the predictor (e.g. fit_json)
-
-
-def limits_of(spec: ReconstructJob) -> ClipLimits:
-    return ClipLimits(**spec.limits.model_dump())
 
 
 # ----------------------------------------------------------------------------- decode
@@ -114,7 +57,6 @@ def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) 
     """Read + validate one sample, decoded straight to model resolution (`egomono4d.io.load_sample`
     with `resize=`: sizes are checked from headers before anything is allocated). Bad input ->
     `ClipFailure` with the reason (every decoder error is the clip's own failure)."""
-    from service.predictors import plan_windows_for
 
     t0 = time.perf_counter()
     try:
@@ -430,31 +372,3 @@ def failure_row(spec_hash: str, failed: ClipFailure, spec: ReconstructJob, shard
         depth_source=spec.depth.source,
         spec_hash=spec_hash,
     )
-
-
-_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
-
-
-def root_cause(exc: BaseException) -> BaseException:
-    """The exception a Ray error wraps (`RayTaskError.cause`), else `exc`."""
-    seen = 0
-    while seen < 8:
-        cause = getattr(exc, "cause", None)
-        if not isinstance(cause, BaseException) or cause is exc:
-            return exc
-        exc, seen = cause, seen + 1
-    return exc
-
-
-def describe_exception(exc: BaseException) -> dict:
-    """{"error": "Type: message" (one line, no ANSI codes, no doubled "Type: Type:" prefix), "traceback"}."""
-    cause = root_cause(exc)
-    name = type(cause).__name__
-    if name.startswith("RayTaskError(") and name.endswith(")"):
-        name = name[len("RayTaskError("):-1]
-    lines = [ln.strip() for ln in _ANSI.sub("", str(cause)).splitlines() if ln.strip()]
-    message = "; ".join(lines)
-    while message.startswith(f"{name}: "):
-        message = message[len(name) + 2:]
-    tb = _ANSI.sub("", "".join(traceback.format_exception(exc)))
-    return {"error": f"{name}: {message}" if message else name, "traceback": tb}

@@ -23,7 +23,7 @@ import uuid
 
 import fsspec
 
-from egomono4d.io.storage import is_local, write_bytes_atomic
+from egomono4d.commit.storage import is_local, write_bytes_atomic
 
 LEASE_FILE = "_lease.json"
 log = logging.getLogger(__name__)

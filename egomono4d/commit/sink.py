@@ -17,7 +17,6 @@ Layout and guarantees per filesystem: docs/formats.md ("Output layout", "Commit 
 from __future__ import annotations
 
 import enum
-import json
 import logging
 import os
 import time
@@ -27,11 +26,19 @@ from dataclasses import dataclass
 
 import fsspec
 
-from egomono4d.io.attempt import ShardAttempt
-from egomono4d.io.lease import Lease, LeaseHeldError, LeaseLostError
-from egomono4d.io.output_writer import STAGING_DIR, ShardOutputWriter, join_url, manifest_url
-from egomono4d.io.outputs import JOB_FILE, MANIFEST_DIR, QUARANTINE_DIR, SUMMARY_FILE, TABLES
-from egomono4d.io.storage import is_local, read_json, write_json_atomic
+from egomono4d.commit.attempt import STAGING_DIR, ShardAttempt
+from egomono4d.commit.lease import Lease, LeaseHeldError, LeaseLostError
+from egomono4d.commit.output_writer import ShardOutputWriter
+from egomono4d.commit.storage import is_local, write_json_atomic
+from egomono4d.io.manifests import (
+    join_url,
+    manifest_url,
+    parse_json,
+    read_json,
+    read_manifests,
+    with_protocol,
+)
+from egomono4d.io.outputs import JOB_FILE, QUARANTINE_DIR, SUMMARY_FILE, TABLES
 
 log = logging.getLogger(__name__)
 
@@ -191,7 +198,7 @@ class OutputSink:
             urls = {sid: manifest_url(self.root, sid) for sid, _ in items}
             paths = {sid: fsspec.core.url_to_fs(u)[1] for sid, u in urls.items()}
             raw = fs.cat(list(paths.values()), on_error="return")
-            states = [_state(sid, fp, urls[sid], *_parse_json(urls[sid], raw.get(paths[sid]))) for sid, fp in items]
+            states = [_state(sid, fp, urls[sid], *parse_json(urls[sid], raw.get(paths[sid]))) for sid, fp in items]
         else:
             with ThreadPoolExecutor(max_workers=max(1, min(self.max_workers, len(items) or 1))) as pool:
                 states = list(pool.map(lambda kv: self.manifest_state(*kv), items))
@@ -286,7 +293,7 @@ class OutputSink:
             return out
         for name in names:
             if name.endswith(".json"):
-                obj, _ = read_json(_with_proto(self.root, name))
+                obj, _ = read_json(with_protocol(self.root, name))
                 if isinstance(obj, dict):
                     out[os.path.basename(name)[: -len(".json")]] = obj
         return out
@@ -338,59 +345,28 @@ def _state(shard_id: str, fingerprint: str | None, url: str, obj, err: str | Non
     return ManifestState(shard_id, ShardStatus.COMMITTED, obj)
 
 
-def _with_proto(root: str, path: str) -> str:
-    return f"{root.split('://')[0]}://{path}" if "://" in root else path
-
-
 def _dup_message(shard_id: str, clashes: list[tuple[str, str]]) -> str:
     shown = ", ".join(f"{k!r} (already in shard {o})" for k, o in clashes[:5])
     more = f" and {len(clashes) - 5} more" if len(clashes) > 5 else ""
     return f"shard {shard_id}: duplicate clip keys {shown}{more}; clip keys must be unique across the job"
 
 
-def _parse_json(url: str, raw) -> tuple[object | None, str | None]:
-    """`storage.read_json`'s answer for bytes already fetched (or the exception fetching them raised)."""
-    if isinstance(raw, FileNotFoundError) or raw is None:
-        return None, None
-    if isinstance(raw, BaseException):
-        return None, f"{url}: unreadable ({type(raw).__name__}: {raw})"
-    if not raw.strip():
-        return None, f"{url}: empty file ({len(raw)} bytes)"
-    try:
-        return json.loads(raw), None
-    except (ValueError, UnicodeDecodeError) as exc:
-        return None, f"{url}: not valid JSON ({exc})"
-
-
-def read_manifests(root: str, *, max_workers: int = 32) -> tuple[dict[str, dict], list[str]]:
-    """({shard_id: manifest} of every valid manifest under root, [problem per corrupt one]), in parallel."""
-    fs, path = fsspec.core.url_to_fs(root.rstrip("/"))
-    mdir = f"{path.rstrip('/')}/{MANIFEST_DIR}"
-    try:
-        names = [n for n in fs.ls(mdir, detail=False) if n.endswith(".json")]
-    except FileNotFoundError:
-        return {}, []
-    names.sort()
-
-    def load(name: str):
-        return name, read_json(_with_proto(root, name))
-
-    if getattr(fs, "async_impl", False) and names:  # s3fs/gcsfs: one batched, concurrent request set
-        raw = fs.cat(names, on_error="return")
-        loaded = [(name, _parse_json(_with_proto(root, name), raw.get(name))) for name in names]
-    else:
-        with ThreadPoolExecutor(max_workers=max(1, min(max_workers, len(names) or 1))) as pool:
-            loaded = list(pool.map(load, names))
-    manifests, problems = {}, []
-    for name, (obj, err) in loaded:
-        sid = os.path.basename(name)[: -len(".json")]
-        if err is not None:
-            problems.append(f"corrupt manifest {err}")
-        elif not isinstance(obj, dict) or obj.get("shard_id") != sid or not isinstance(obj.get("clips_ok"), list):
-            problems.append(f"corrupt manifest {name}: not a manifest of {sid}")
-        else:
-            manifests[sid] = obj
-    return manifests, problems
+def check_spec_owner(url: str, spec_hash: str, on_spec_change: str = "refuse") -> dict | None:
+    """Read-only: the root's job.json (None: a new root) when a job of `spec_hash` may write into `url`; raises
+    `SpecChangedError` when it holds another spec's outputs and `on_spec_change` is `refuse` (the message the
+    run and `--dry-run` both print). With `new_version` another hash is returned: write under `v-<hash>`."""
+    if on_spec_change not in ("refuse", "new_version"):
+        raise ValueError(f"on_spec_change {on_spec_change!r}: expected 'refuse' or 'new_version'")
+    root = url.rstrip("/")
+    existing, err = read_json(join_url(root, JOB_FILE))
+    if err is not None:
+        raise SpecChangedError(f"output.url {root!r}: unreadable {JOB_FILE} ({err}); refusing to write into it")
+    if isinstance(existing, dict) and existing.get("spec_hash") != spec_hash and on_spec_change == "refuse":
+        raise SpecChangedError(
+            f"output.url {root!r} holds outputs of spec hash {existing.get('spec_hash')} but this spec hashes to "
+            f"{spec_hash}: refusing to mix (use a new output.url, or output.on_spec_change: new_version)"
+        )
+    return existing if isinstance(existing, dict) else None
 
 
 def open_sink(
@@ -411,22 +387,13 @@ def open_sink(
     on_spec_change: `refuse` (raise `SpecChangedError` when the root holds another spec hash) or
     `new_version` (write under `<url>/v-<spec_hash>`). Raises `OutputNotWritableError`,
     `SpecChangedError`, `LeaseHeldError` (another live driver: its owner, host, pid, heartbeat age)."""
-    if on_spec_change not in ("refuse", "new_version"):
-        raise ValueError(f"on_spec_change {on_spec_change!r}: expected 'refuse' or 'new_version'")
     check_writable(url)
     root = url.rstrip("/")
-    existing, err = read_json(join_url(root, JOB_FILE))
-    if err is not None:
-        raise SpecChangedError(f"output.url {root!r}: unreadable {JOB_FILE} ({err}); refusing to write into it")
-    if isinstance(existing, dict) and existing.get("spec_hash") != spec_hash:
-        if on_spec_change == "new_version":
-            return open_sink(f"{root}/v-{spec_hash}", spec_hash=spec_hash, spec=spec, on_spec_change="refuse",
-                             owner=owner, lease_timeout_s=lease_timeout_s, heartbeat=heartbeat, job=job,
-                             provenance=provenance, sweep=sweep)
-        raise SpecChangedError(
-            f"output.url {root!r} holds outputs of spec hash {existing.get('spec_hash')} but this spec hashes to "
-            f"{spec_hash}: refusing to mix (use a new output.url, or output.on_spec_change: new_version)"
-        )
+    existing = check_spec_owner(root, spec_hash, on_spec_change)
+    if existing is not None and existing.get("spec_hash") != spec_hash:  # on_spec_change: new_version
+        return open_sink(f"{root}/v-{spec_hash}", spec_hash=spec_hash, spec=spec, on_spec_change="refuse",
+                         owner=owner, lease_timeout_s=lease_timeout_s, heartbeat=heartbeat, job=job,
+                         provenance=provenance, sweep=sweep)
     lease = Lease(root, owner, timeout_s=lease_timeout_s, job=job).acquire()
     sink = OutputSink(root, spec_hash=spec_hash, lease=lease)
     sink._is_driver = True

@@ -7,7 +7,6 @@ with each window's frame 0 = identity, weights (B,F-1,H,W) in (0,1).
 
 from __future__ import annotations
 
-import hashlib
 import time
 
 import numpy as np
@@ -16,6 +15,8 @@ import torch
 from egomono4d.geometry import unproject
 from egomono4d.model.output import WindowOutput
 from jobs.spec import ReconstructJob
+from service.reconstruct.fit_predictor import FitClipPredictor
+from service.reconstruct.records import ClipStageError, checkpoint_hash
 
 
 class StandInPredictor:
@@ -92,16 +93,6 @@ class SerializedPredictor:
                 self.busy_s += time.perf_counter() - t0
 
 
-def _file_hash(path: str) -> str:
-    import fsspec
-
-    h = hashlib.sha256()
-    with fsspec.open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:16]
-
-
 def _resolve_device(device: str) -> str:
     if device == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
@@ -121,7 +112,7 @@ class NetworkPredictor:
         net = model_lib.build_model(spec.model.preset)
         if spec.model.checkpoint:
             model_lib.load_official_state_dict(net, spec.model.checkpoint)
-            self.checkpoint_hash = _file_hash(spec.model.checkpoint)
+            self.checkpoint_hash = checkpoint_hash(spec.model.checkpoint)
         elif spec.model.allow_random_weights:
             self.checkpoint_hash = "random-init"
         else:  # the spec refuses this too; a replica never serves a network with random weights by accident
@@ -134,7 +125,6 @@ class NetworkPredictor:
         """`intrinsics` = the clip's normalized K (T, 3, 3) when `prepared.intrinsics_source == "supplied"`
         (used for unprojection and poses); else none."""
         from egomono4d.geometry import normalize_intrinsics
-        from service.stages import ClipStageError
 
         if prepared.intrinsics_source != "supplied":
             return None
@@ -186,8 +176,6 @@ class ProvidedDepthWindowPredictor:
 def predictor_type(spec: ReconstructJob) -> type:
     """The predictor class for this spec (one place that maps spec -> predictor)."""
     if spec.depth.source == "fit":
-        from service.fit_predictor import FitClipPredictor
-
         return FitClipPredictor
     if spec.depth.source == "provided":
         return ProvidedDepthWindowPredictor

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from service.shards import expand_braces, list_shards, shard_id
+from egomono4d.io import expand_braces, list_shards, shard_id
 
 
 def test_expand_braces():

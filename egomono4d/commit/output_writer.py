@@ -1,6 +1,6 @@
 """Write one input shard's outputs (three Parquet files) and commit them exactly once.
 
-The files are those of one `egomono4d.io.attempt.ShardAttempt` (its module doc gives the commit
+The files are those of one `egomono4d.commit.attempt.ShardAttempt` (its module doc gives the commit
 protocol per filesystem: local stage + fsync + rename, object stores' invisible uploads completed at
 commit, manifest `<root>/manifests/<shard>.json` LAST; docs/formats.md, "Commit protocol").
 
@@ -16,10 +16,9 @@ from typing import TYPE_CHECKING
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from egomono4d.io.attempt import STAGING_DIR, ShardAttempt, commit_mode
+from egomono4d.commit.attempt import ShardAttempt
 from egomono4d.io.failures import ClipFailure, ClipValidationError
 from egomono4d.io.outputs import (
-    MANIFEST_DIR,
     SCHEMAS,
     TABLES,
     ClipResult,
@@ -28,28 +27,11 @@ from egomono4d.io.outputs import (
     frames_batch,
     tracks_batch,
 )
-from egomono4d.io.storage import read_json, write_json_atomic
 
 if TYPE_CHECKING:
-    from egomono4d.io.sink import OutputSink
+    from egomono4d.commit.sink import OutputSink
 
-__all__ = ["STAGING_DIR", "ShardOutputWriter", "commit_mode", "join_url", "manifest_url", "read_manifest",
-           "write_json_atomic"]
-
-
-def join_url(root: str, *parts: str) -> str:
-    return "/".join([root.rstrip("/"), *parts])
-
-
-def manifest_url(root: str, shard_id: str) -> str:
-    return join_url(root, MANIFEST_DIR, f"{shard_id}.json")
-
-
-def read_manifest(root: str, shard_id: str) -> dict | None:
-    """The committed manifest of a shard, or None when absent OR unreadable (empty, corrupt JSON):
-    an unreadable manifest means "not committed" (`OutputSink.manifest_state` gives the reason)."""
-    obj, _err = read_json(manifest_url(root, shard_id))
-    return obj if isinstance(obj, dict) and "shard_id" in obj else None
+__all__ = ["ShardOutputWriter"]
 
 
 class ShardOutputWriter:

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from egomono4d.io.output_writer import read_manifest
+from egomono4d.io import shard_id
+from egomono4d.io.manifests import read_manifest
 from egomono4d.io.shard_codec import ShardFormatError, list_shard, load_sample
+from egomono4d.io.shards import list_shards
 from jobs.spec import ReconstructJob
-from service.shards import list_shards, shard_id
-from service.stages import limits_of
+from service.runtime.kinds import correspond_on_replica, limits_of
 
 
 @dataclass
@@ -90,8 +91,6 @@ def _clean(d: dict[str, float]) -> dict[str, float]:
 def stage_demands(spec: ReconstructJob) -> dict[str, dict[str, float]]:
     """Ray resources of one unit of each stage: {"replica": ..., "prepare": ..., "finish": ...}.
     `prepare` = decode, fused with correspondence unless that runs on the replica (flow on a GPU)."""
-    from service.runtime.replica import correspond_on_replica
-
     r = spec.resources
     on_replica = correspond_on_replica(spec)
     prepare = {"CPU": r.cpus_per_decode if on_replica else max(r.cpus_per_decode, r.cpus_per_correspond)}
@@ -198,8 +197,8 @@ def local_cluster(num_cpus: int | None = None, num_gpus: int | None = None) -> C
 
 def check_output_writable(url: str) -> str | None:
     """None if `url` can be an output root, else the one-line reason (the sink's own check:
-    `egomono4d.io.check_writable`; a dry run creates nothing locally)."""
-    from egomono4d.io import OutputNotWritableError, check_writable
+    `egomono4d.commit.check_writable`; a dry run creates nothing locally)."""
+    from egomono4d.commit import OutputNotWritableError, check_writable
 
     try:
         check_writable(url)

@@ -1,21 +1,14 @@
-"""Training metrics: the declared names (importable without Ray) and the sink that writes them to the
-Ray dashboard (`ray.util.metrics`; Prometheus names: a gauge `g` is `ray_g_1`, a counter `c` is `ray_c_1_total`,
+"""Training metrics: the declared names (importable without Ray; `MetricSpec` of `service.runtime.metrics`)
+and the sink that writes them to the Ray dashboard (`ray.util.metrics`; Prometheus names: a gauge `g` is `ray_g_1`, a counter `c` is `ray_c_1_total`,
 see docs/operations.md "Metrics") and to TensorBoard event files
 (rank 0 only; needs the `train` extra: `pip install egomono4d[train]`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
-
-@dataclass(frozen=True)
-class MetricSpec:
-    name: str
-    kind: str  # "counter" | "gauge" | "histogram"
-    description: str
-    tag_keys: tuple[str, ...] = ()
+from service.runtime.metrics import MetricSpec, metric
 
 
 DECLARED_METRICS: tuple[MetricSpec, ...] = (
@@ -33,8 +26,6 @@ DECLARED_METRICS: tuple[MetricSpec, ...] = (
     MetricSpec("egomono4d_val_metric", "gauge", "paper metric of the held-out clips' window predictions (where "
                "they have ground truth), per metric: abs_rel_pct, delta_1.25_pct, ate_mm, fscore_2.5cm_pct, ...",
                ("metric", "run")),
-    MetricSpec("egomono4d_pseudolabel_clips", "counter", "pseudo-labelled clips", ("status", "job")),
-    MetricSpec("egomono4d_pseudolabel_shards", "counter", "pseudo-label shards", ("status", "job")),
 )
 
 _BY_NAME = {m.name: m for m in DECLARED_METRICS}
@@ -49,11 +40,8 @@ class RayMetrics:
 
     def _get(self, name: str):
         if name not in self._objects:
-            from ray.util import metrics
-
             spec = _BY_NAME[name]
-            cls = {"counter": metrics.Counter, "gauge": metrics.Gauge, "histogram": metrics.Histogram}[spec.kind]
-            self._objects[name] = cls(name, description=spec.description, tag_keys=spec.tag_keys)
+            self._objects[name] = metric(spec.kind, spec.name, spec.description, spec.tag_keys)
         return self._objects[name]
 
     def set(self, name: str, value: float, **tags: str) -> None:

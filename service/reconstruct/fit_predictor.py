@@ -17,14 +17,14 @@ import numpy as np
 import torch
 
 from jobs.spec import ReconstructJob
+from service.reconstruct.records import ClipStageError, CompactWindows, checkpoint_hash
+from service.runtime.metrics import metric
 
 __all__ = ["FitClipPredictor"]
 
 
 def _record(kind: str, name: str, description: str, value: float, tags: dict) -> None:
     try:
-        from service.runtime.metrics import metric
-
         m = metric(kind, name, description, tuple(tags))
         (m.inc if kind == "counter" else m.set)(value, tags=tags)
     except Exception:  # metrics never break a fit (no Ray in library use, old metrics module, ...)
@@ -48,10 +48,8 @@ class FitClipPredictor:
 
             self.network = model_lib.build_model(self.config.network_preset)
             if self.config.init == "checkpoint":
-                from service.predictors import _file_hash
-
                 model_lib.load_official_state_dict(self.network, spec.model.checkpoint)
-                self.checkpoint_hash = _file_hash(spec.model.checkpoint)
+                self.checkpoint_hash = checkpoint_hash(spec.model.checkpoint)
             else:
                 self.checkpoint_hash = "random-init"
         self.replica = f"fit-{id(self):x}"
@@ -77,8 +75,6 @@ class FitClipPredictor:
             extras["track_visible"] = np.asarray(tracks.visible, np.float32)
         if prepared.intrinsics_source == "supplied":
             if prepared.K_pixels is None:
-                from service.stages import ClipStageError
-
                 raise ClipStageError(f"{prepared.key}: intrinsics.source='supplied' but the clip has no intrinsics")
             T = prepared.frames.shape[0]
             extras["intrinsics_pixels"] = np.broadcast_to(np.asarray(prepared.K_pixels, np.float32), (T, 3, 3)).copy()
@@ -88,7 +84,6 @@ class FitClipPredictor:
         """Fit every window of `prepared` → `CompactWindows` (one entry per window) with `row_extra`."""
         from egomono4d.fitting import FitError, FitPredictor
         from egomono4d.reconstruction import make_windows, predict_windows
-        from service.stages import CompactWindows
 
         started = time.perf_counter()
         if prepared.flows is None:

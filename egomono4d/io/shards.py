@@ -1,11 +1,15 @@
 """Listing input shards: brace ranges, globs and plain fsspec URLs -> a sorted list, de-duplicated by
-canonical URL (`egomono4d.io.canonical_url`: `file://x`, `x` and a symlink to it are one shard)."""
+canonical URL (`egomono4d.io.canonical_url`: `file://x`, `x` and a symlink to it are one shard). A shard's
+output name is `egomono4d.io.shard_id(url)`."""
 
 from __future__ import annotations
 
 import re
+from concurrent.futures import ThreadPoolExecutor
 
 import fsspec
+
+from egomono4d.io.identity import dedupe_shard_urls
 
 _BRACE_RANGE = re.compile(r"\{(\d+)\.\.(\d+)\}")
 _BRACE_LIST = re.compile(r"\{([^{}]*,[^{}]*)\}")
@@ -40,8 +44,6 @@ def list_shards(patterns: list[str], *, check_exists: bool = True, max_workers: 
     """Expand every pattern; globs are listed through fsspec; the existence of plain URLs (e.g. a
     100k-shard brace range on an object store) is checked in parallel. Raises `FileNotFoundError`
     naming a pattern that matches nothing (a typo must not silently run an empty job)."""
-    from concurrent.futures import ThreadPoolExecutor
-
     def expand(url: str) -> list[str]:
         fs, path = fsspec.core.url_to_fs(url)
         protocol = url.split("://")[0] + "://" if "://" in url else ""
@@ -61,14 +63,4 @@ def list_shards(patterns: list[str], *, check_exists: bool = True, max_workers: 
         if not matched:
             raise FileNotFoundError(f"inputs.shards: pattern {pattern!r} matches no file")
         urls.extend(matched)
-    from egomono4d.io import dedupe_shard_urls
-
     return dedupe_shard_urls(urls)
-
-
-def shard_id(url: str) -> str:
-    """Output name of an input shard: its file stem + 8 hex of SHA-1 of its canonical URL
-    (`egomono4d.io.shard_id`: the same shard under another spelling has the same id)."""
-    from egomono4d.io import shard_id as io_shard_id
-
-    return io_shard_id(url)

@@ -1,7 +1,7 @@
 """The `kind: pseudolabel` job: clip shards → side-car label shards, on the service runtime.
 
 There is no pseudo-label driver of its own any more: the job runs through `service.runtime.run_job`
-like a reconstruction, with the pseudolabel job kind (`service.runtime.kinds.PseudoLabelKind`):
+like a reconstruction, with the pseudolabel job kind (`service.pseudolabel.kind.PseudoLabelKind`):
 
     prepare   (CPU task)  one sample → `PreparedLabelClip` at the label resolution (+ flow on CPU)
     replica   (actor)     the prior, built once: UniDepth V2 on the replica's GPU/CPU, frames of several clips

@@ -64,19 +64,3 @@ def write_bytes_atomic(url: str, data: bytes) -> None:
 def write_json_atomic(url: str, obj: object) -> None:
     """`write_bytes_atomic` of indented, key-sorted JSON."""
     write_bytes_atomic(url, json.dumps(obj, indent=2, sort_keys=True, default=str).encode())
-
-
-def read_json(url: str) -> tuple[object | None, str | None]:
-    """(object, None), (None, None) when absent, or (None, reason) when the file is empty/corrupt."""
-    fs, path = fsspec.core.url_to_fs(url)
-    try:
-        with fs.open(path, "rb") as f:
-            raw = f.read()
-    except FileNotFoundError:
-        return None, None
-    if not raw.strip():
-        return None, f"{url}: empty file ({len(raw)} bytes)"
-    try:
-        return json.loads(raw), None
-    except (ValueError, UnicodeDecodeError) as exc:
-        return None, f"{url}: not valid JSON ({exc})"

@@ -26,11 +26,11 @@ from typing import IO, TYPE_CHECKING
 
 import fsspec
 
+from egomono4d.commit.storage import fsync_dir, is_local, write_json_atomic
 from egomono4d.io.outputs import MANIFEST_DIR, SCHEMA_VERSION
-from egomono4d.io.storage import fsync_dir, is_local, write_json_atomic
 
 if TYPE_CHECKING:
-    from egomono4d.io.sink import OutputSink
+    from egomono4d.commit.sink import OutputSink
 
 DEFERRED_PROTOCOLS = ("s3", "s3a", "gs", "gcs", "abfs", "az", "adl", "oci", "r2")
 STAGING_DIR = "_staging"
