@@ -20,6 +20,10 @@ Sample (a dict; numpy arrays become tensors with `as_tensors=True`, the default)
     tracks_visible:    (L, N) bool
     query_points:      (N, 2) float32 pixels at the query frame; query_frame: (N,) int64
     (N = 0 when the output has no tracks.)
+    annotation:        {column: value} the clip's dataset annotation from the `clips` table (video_id,
+                       narration, verb, noun, classes, segment frames, critical frames; see
+                       egomono4d.io.annotation.ANNOTATION_COLUMNS; all_nouns joined by ","); strings ""
+                       and integers -1 where the clip has none, so a DataLoader collates them
 
 Sharding: the clips (sorted by output shard, then key) are cut into contiguous blocks, one per
 (DDP rank, DataLoader worker) — rank and world size from the arguments, else from an
@@ -36,6 +40,10 @@ from typing import Any
 import numpy as np
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
+
+from egomono4d.io.output_reader import open_output
+from egomono4d.io.preprocess import Preprocessing
+from egomono4d.io.shard_codec import list_shard, load_sample
 
 
 class LabelDataset(IterableDataset):
@@ -64,8 +72,6 @@ class LabelDataset(IterableDataset):
         world_size: int | None = None,
         as_tensors: bool = True,
     ) -> None:
-        from egomono4d.io import open_output
-
         super().__init__()
         if window is not None and window < 1:
             raise ValueError(f"LabelDataset: window must be ≥ 1 frames, got {window}")
@@ -132,8 +138,6 @@ class LabelDataset(IterableDataset):
 
     # -- reading
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        from egomono4d.io import open_output
-
         if self._reader is None:
             self._reader = open_output(self.output)
         for shard, key, num_frames in self.my_clips():
@@ -147,9 +151,6 @@ class LabelDataset(IterableDataset):
                 yield _to_tensors(sample) if self.as_tensors else sample
 
     def _frames(self, shard: str, key: str, out_hw: tuple[int, int]) -> np.ndarray:
-        from egomono4d.io.preprocess import Preprocessing
-        from egomono4d.io.shard_codec import list_shard, load_sample
-
         candidates = [self.input_urls.get(shard)] if self.input_urls.get(shard) else []
         candidates += [url for url in self.shards if url not in candidates]
         for url in candidates:
@@ -220,7 +221,18 @@ def _window(result, shard: str, start: int, length: int, frames: np.ndarray | No
     }
     if frames is not None:
         sample["frames"] = np.ascontiguousarray(frames[sl])
+    sample["annotation"] = _annotation(result.info or {})
     return sample
+
+
+def _annotation(info: dict) -> dict[str, Any]:
+    from egomono4d.io.annotation import ANNOTATION_COLUMNS
+
+    missing = {"string": "", "int64": -1, "float64": float("nan"), "list<string>": ""}
+    out = {name: missing[kind] if info.get(name) is None else info[name] for name, kind in ANNOTATION_COLUMNS}
+    if isinstance(out["all_nouns"], list):  # a DataLoader collates strings, not lists of varying length
+        out["all_nouns"] = ",".join(out["all_nouns"])
+    return out
 
 
 def _to_tensors(sample: dict[str, Any]) -> dict[str, Any]:

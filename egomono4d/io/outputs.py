@@ -24,8 +24,13 @@ import numpy as np
 import pyarrow as pa
 
 from egomono4d.correspondence.lift import Tracks3D  # the one 3D-track type (re-exported here)
+from egomono4d.io.annotation import ANNOTATION_COLUMNS, Annotation, annotation_row
 
-SCHEMA_VERSION = "1.3"  # 1.1: clips.dynamic_source; 1.2: clips.fit_json, clips.refine_json; 1.3: tracks3d.start_frame
+_ARROW_TYPES = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(), "list<string>": pa.list_(pa.string())}
+
+# 1.1: clips.dynamic_source; 1.2: clips.fit_json, clips.refine_json; 1.3: tracks3d.start_frame;
+# 1.4: clips annotation columns (egomono4d.io.annotation.ANNOTATION_COLUMNS: video_id, narration, verb, noun, ...)
+SCHEMA_VERSION = "1.4"
 TABLES = ("frames", "tracks3d", "clips")
 MANIFEST_DIR = "manifests"
 QUARANTINE_DIR = "quarantine"
@@ -104,6 +109,8 @@ CLIPS_SCHEMA = pa.schema(
         # schema >= 1.2, null unless used: depth.source == "fit" residuals (egomono4d.fitting), refinement report
         ("fit_json", pa.string()),
         ("refine_json", pa.string()),
+        # schema >= 1.4, null for clips without a dataset annotation (`shards make --dataset`, docs/datasets.md)
+        *((name, _ARROW_TYPES[kind]) for name, kind in ANNOTATION_COLUMNS),
     ]
 )
 
@@ -209,10 +216,13 @@ def tracks_batch(result: ClipResult) -> pa.RecordBatch:
     return pa.RecordBatch.from_pydict(cols, schema=TRACKS_SCHEMA)
 
 
-def clip_row(key: str, shard: str, status: str, **fields) -> dict:
-    """One `clips` row as a dict with every column (missing ones null)."""
+def clip_row(key: str, shard: str, status: str, *, annotation: Annotation | None = None, **fields) -> dict:
+    """One `clips` row as a dict with every column (missing ones null); `annotation` (the clip's
+    `ClipMetadata.annotation`) fills the annotation columns."""
     row = dict.fromkeys(CLIPS_SCHEMA.names)
     row.update(clip_key=key, shard=shard, status=status)
+    if annotation is not None:
+        row.update(annotation_row(annotation))
     unknown = set(fields) - set(CLIPS_SCHEMA.names)
     if unknown:
         raise KeyError(f"clip_row: unknown clips columns {sorted(unknown)}")

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from egomono4d.io.annotation import ANNOTATION_COLUMNS
 from tests.golden import golden_jobs
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
@@ -31,14 +32,20 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow]
 FIXTURES = Path(__file__).parent / "fixtures"
 REL = 1e-6
 
-ADDED_COLUMNS: dict[tuple[str, str], str] = {}
+ADDED_COLUMNS: dict[tuple[str, str], str] = {
+    **{("clips", name): "issue 21: the clip's dataset annotation (schema 1.4), null for the golden job's "
+       "unannotated synthetic clips" for name, _ in ANNOTATION_COLUMNS},
+}
 CONVERTED: dict[tuple[str, str], tuple[object, str]] = {}
 TOLERANT: dict[tuple[str, str], str] = {}
 TOLERANT_LABELS: dict[str, str] = {}  # "<clip key>/<field>" -> reason
 TOLERANT_WEIGHTS: dict[str, str] = {}  # state-dict name prefix -> reason (compared by sum and projections)
 TOLERANT_TRAIN: dict[str, str] = {}  # "losses" / "validation" -> reason
 # schema-metadata keys whose value may change on purpose, with the reason
-CHANGED_METADATA: dict[tuple[str, str], str] = {}
+CHANGED_METADATA: dict[tuple[str, str], str] = {
+    **{(table, "egomono4d.schema_version"): "issue 21: 1.3 -> 1.4, the clips annotation columns"
+       for table in ("frames", "tracks3d", "clips")},
+}
 
 
 def _values(column) -> tuple[np.ndarray, np.ndarray]:
