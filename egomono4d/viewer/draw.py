@@ -33,6 +33,42 @@ def depth_preview(depth: np.ndarray, valid: np.ndarray | None = None) -> np.ndar
     return colorize(depth, None if valid is None else valid & (depth > 0))
 
 
+FLYING_COLOR = (255, 0, 255)  # magenta: flying pixels on the depth panel
+
+
+def depth_range(depth: np.ndarray, valid: np.ndarray | None = None) -> tuple[float, float]:
+    """The (near, far) of a depth map's colour map: percentiles 2 and 98 of its valid positive depths."""
+    depth = np.asarray(depth, np.float64)
+    ok = np.isfinite(depth) & (depth > 0) & (True if valid is None else np.asarray(valid, bool))
+    if not ok.any():
+        return 0.0, 1.0
+    lo, hi = np.percentile(depth[ok], (2, 98))
+    return float(lo), float(max(hi, lo + 1e-9))
+
+
+def color_bar(width: int, lo: float, hi: float, unit: str, *, colormap: int = cv2.COLORMAP_TURBO,
+              height: int = 34) -> np.ndarray:
+    """A horizontal colour bar (height, width, 3) uint8: the colour map from `lo` (left) to `hi` (right),
+    both values labelled in `unit`."""
+    bar = np.full((height, width, 3), 255, np.uint8)
+    ramp = cv2.applyColorMap(np.linspace(0, 255, width).astype(np.uint8)[None], colormap)[0, :, ::-1]
+    bar[2:14] = ramp[None]
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.38
+    left, right = f"{lo:.3g} {unit}".strip(), f"{hi:.3g} {unit}".strip()
+    cv2.putText(bar, left, (2, height - 6), font, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    (tw, _), _ = cv2.getTextSize(right, font, scale, 1)
+    cv2.putText(bar, right, (width - tw - 2, height - 6), font, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return bar
+
+
+def legend_swatch(width: int, color, text: str, height: int = 20) -> np.ndarray:
+    """A one-line legend (height, width, 3) uint8: a `color` square then `text`."""
+    out = np.full((height, width, 3), 255, np.uint8)
+    cv2.rectangle(out, (3, 4), (15, height - 4), tuple(int(c) for c in color), -1)
+    cv2.putText(out, text, (20, height - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+    return out
+
+
 def confidence_preview(confidence: np.ndarray) -> np.ndarray:
     """(H, W) confidence in [0, 1] → grey-to-yellow colour map on the fixed range [0, 1]."""
     return colorize(confidence, lo=0.0, hi=1.0, colormap=cv2.COLORMAP_VIRIDIS)

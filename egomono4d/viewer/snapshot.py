@@ -15,12 +15,17 @@ import numpy as np
 
 from egomono4d.export.clip import ReconstructedClip
 from egomono4d.viewer.draw import (
+    FLYING_COLOR,
     PALETTE,
+    color_bar,
+    colorize,
     confidence_preview,
     depth_preview,
+    depth_range,
     draw_tracks,
     grid,
     label,
+    legend_swatch,
     trajectory_plot,
 )
 
@@ -105,8 +110,47 @@ def frustum_lines(clip: ReconstructedClip, frame: int, depth: float) -> list[np.
     return [np.stack([centre, c]) for c in world] + [np.concatenate([world, world[:1]])]
 
 
-def snapshot(clip: ReconstructedClip, *, width: int = 640, max_points: int = 150_000, frame: int = 0) -> np.ndarray:
-    """The clip's 4D snapshot as one (H, W, 3) uint8 RGB image."""
+def default_frame(clip: ReconstructedClip) -> int:
+    """The frame the 2D panels show by default: 1 when frame 0 has no confidence (no previous frame to pair
+    with), so every panel shows the same frame; else 0."""
+    return 1 if clip.confidence is not None and clip.num_frames > 1 else 0
+
+
+def depth_panel(clip: ReconstructedClip, frame: int, panel_hw: tuple[int, int], unit: str) -> np.ndarray:
+    """The depth of `frame` (turbo, near blue → far red) with flying pixels in magenta, a colour bar in
+    `unit` and the flying-pixel legend below it."""
+    depth, valid = clip.depths[frame], clip.valid_mask()[frame]
+    positive = np.isfinite(depth) & (depth > 0)
+    lo, hi = depth_range(depth, valid)
+    image = colorize(depth, positive, lo=lo, hi=hi)
+    flying = clip.flying[frame] if clip.flying is not None else np.zeros(depth.shape, bool)
+    image[flying & positive] = FLYING_COLOR
+    image = cv2.resize(image, panel_hw[::-1], interpolation=cv2.INTER_NEAREST)
+    image = label(image, f"depth (frame {frame})")
+    bar = color_bar(panel_hw[1], lo, hi, unit)
+    share = 100.0 * float((flying & positive).sum()) / max(1, int(positive.sum()))
+    text = f"flying pixels ({share:.1f}%)" if clip.flying is not None else "flying pixels: not in this output"
+    legend = legend_swatch(panel_hw[1], FLYING_COLOR, text + ", black = no depth")
+    return np.concatenate([image, bar, legend], axis=0)
+
+
+def confidence_panel(clip: ReconstructedClip, frame: int, panel_hw: tuple[int, int]) -> np.ndarray:
+    """The confidence of `frame` on [0, 1]; frame 0 has none (its pair (t-1, t) does not exist): a grey panel
+    that says so, never another frame's confidence under this frame's label."""
+    if frame == 0 and clip.num_frames > 1:
+        image = np.full((*panel_hw, 3), 200, np.uint8)
+        return np.concatenate([label(image, "confidence (frame 0: none, no previous frame)"),
+                               color_bar(panel_hw[1], 0.0, 1.0, "", colormap=cv2.COLORMAP_VIRIDIS)], axis=0)
+    image = cv2.resize(confidence_preview(clip.confidence[frame]), panel_hw[::-1], interpolation=cv2.INTER_NEAREST)
+    return np.concatenate([label(image, f"confidence (frame {frame})"),
+                           color_bar(panel_hw[1], 0.0, 1.0, "", colormap=cv2.COLORMAP_VIRIDIS)], axis=0)
+
+
+def snapshot(clip: ReconstructedClip, *, width: int = 640, max_points: int = 150_000,
+             frame: int | None = None) -> np.ndarray:
+    """The clip's 4D snapshot as one (H, W, 3) uint8 RGB image; the 2D panels (frame + tracks, depth with its
+    colour bar and flying-pixel legend, confidence) all show `frame` (default `default_frame`)."""
+    frame = default_frame(clip) if frame is None else frame
     height = int(width * 0.75)
     points, valid = clip.world_points(), clip.valid_mask()
     colors = clip.frames if clip.frames is not None else np.stack([depth_preview(d, v) for d, v in zip(clip.depths, valid)])
@@ -135,13 +179,13 @@ def snapshot(clip: ReconstructedClip, *, width: int = 640, max_points: int = 150
         rgb = draw_tracks(rgb, tracks_2d, clip.tracks_visible)
     panel_hw = (round(384 * clip.height / clip.width), 384)
     big = lambda image: cv2.resize(image, panel_hw[::-1], interpolation=cv2.INTER_NEAREST)
-    panels = [label(big(rgb), f"frame {frame} + 2D tracks"),
-              label(big(depth_preview(clip.depths[frame], valid[frame])), "depth")]  # fmt: skip
-    if clip.confidence is not None:  # frame 0 has no pair (t-1, t): show frame 1's confidence then
-        cf = frame if frame > 0 or clip.num_frames == 1 else 1
-        panels.append(label(big(confidence_preview(clip.confidence[cf])), f"confidence (frame {cf})"))
     unit = "m" if clip.metric else "units (up to scale)"
+    panels = [label(big(rgb), f"frame {frame} + 2D tracks"), depth_panel(clip, frame, panel_hw, unit)]
+    if clip.confidence is not None:
+        panels.append(confidence_panel(clip, frame, panel_hw))
     panels.append(trajectory_plot({"camera": clip.extrinsics[:, :3, 3]}, size=panel_hw, title="top view", unit=unit))
+    tall = max(p.shape[0] for p in panels)  # legends under some panels: pad the others (white), never squash
+    panels = [np.pad(p, ((0, tall - p.shape[0]), (0, 0), (0, 0)), constant_values=255) for p in panels]
     side = grid(panels, columns=2)
     side = cv2.resize(side, (int(side.shape[1] * height / side.shape[0]), height), interpolation=cv2.INTER_AREA)
     return np.concatenate([scene, side], axis=1)
