@@ -52,6 +52,23 @@ class FitConfig:
     min_texture_fraction: fraction of pixels that must have an intensity gradient ≥ `texture_gradient`
                          (0–255 units per pixel) for a clip to count as textured
     min_valid_flow_fraction: fraction of forward-backward-consistent flow pixels required
+    smooth_weight:       weight of the weight-free depth prior (`egomono4d.fitting.prior.EdgeAwareSmoothness`:
+                         edge-aware smoothness of the log-depth on a lattice every `smooth_stride` pixels;
+                         0 = off); smooth_order 2: second difference of inverse depth (planes cost 0),
+                         1: log-depth gradient; smooth_edge: image step (grey in [0, 1] per lattice step)
+                         at which a neighbour's weight falls to 1/e
+    coarse_to_fine:      explicit grids: start with the coarsest grid only and add the next finer one each
+                         time the flow residual has not improved by `min_improvement` for `level_patience`
+                         steps (False: all grids from the start)
+    flow_gaps:           candidate frame gaps g > 1 of extra flow pairs (t, t+g) (`egomono4d.fitting.gaps`:
+                         DIS flow, forward-backward checked), kept when g × the median adjacent flow
+                         (pixels per frame, the measured baseline) is ≤ `gap_max_flow_px`; their induced
+                         flow uses the chained adjacent poses; weight `gap_weight` (same Huber, pixels)
+    irls:                residual-based reweighting (`egomono4d.fitting.robust`): Cauchy weights
+                         1 / (1 + (e / (irls_c σ))²), σ the robust scale of each term's residuals, on the
+                         flow, gap-flow and 2D track terms and the pose fits, from step `irls_start`
+                         (None: when the focal search ends); pixels above irls_c σ at the end are the
+                         window's dynamic mask
     seed:                seed of the random initialisation
     """
 
@@ -83,6 +100,18 @@ class FitConfig:
     min_texture_fraction: float = 0.02
     texture_gradient: float = 2.0
     min_valid_flow_fraction: float = 0.05
+    smooth_weight: float = 0.0
+    smooth_order: int = 2
+    smooth_stride: int = 4
+    smooth_edge: float = 0.05
+    coarse_to_fine: bool = False
+    level_patience: int = 20
+    flow_gaps: tuple[int, ...] = ()
+    gap_max_flow_px: float = 24.0
+    gap_weight: float = 1.0
+    irls: bool = False
+    irls_c: float = 3.0
+    irls_start: int | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -117,3 +146,13 @@ class FitConfig:
         need(1 <= self.chunk_overlap < self.max_frames, "chunk_overlap", "must be in [1, max_frames)")
         need(0 <= self.min_texture_fraction <= 1, "min_texture_fraction", "must be in [0, 1]")
         need(0 <= self.min_valid_flow_fraction <= 1, "min_valid_flow_fraction", "must be in [0, 1]")
+        need(self.smooth_weight >= 0, "smooth_weight", "must be >= 0")
+        need(self.smooth_order in (1, 2), "smooth_order", "must be 1 or 2")
+        need(self.smooth_stride >= 1, "smooth_stride", "must be >= 1")
+        need(self.smooth_edge > 0, "smooth_edge", "must be > 0")
+        need(self.level_patience >= 1, "level_patience", "must be >= 1")
+        need(all(isinstance(g, int) and g >= 2 for g in self.flow_gaps), "flow_gaps", "must be ints >= 2")
+        need(self.gap_max_flow_px > 0, "gap_max_flow_px", "must be > 0")
+        need(self.gap_weight >= 0, "gap_weight", "must be >= 0")
+        need(self.irls_c > 0, "irls_c", "must be > 0")
+        need(self.irls_start is None or self.irls_start >= 0, "irls_start", "must be >= 0 or None")

@@ -31,7 +31,10 @@ from egomono4d.model.output import WindowOutput
 from .config import FitConfig, FitError
 from .depth import ExplicitDepth, NetworkDepth
 from .focal import FocalModel
+from .gaps import GapFlows, choose_gaps, gap_flows
 from .poses import lift, move_project, pair_poses, sample_pixels
+from .prior import EdgeAwareSmoothness
+from .robust import cauchy_weights, robust_scale
 
 __all__ = ["FitResult", "FittedWindow", "check_fittable", "fit_clip", "fit_window"]
 
@@ -46,7 +49,9 @@ class FittedWindow:
     residual_px: final mean induced-flow end-point error (pixels) over valid pixels, both directions;
     residual_per_pair: (F-1) the same per pair; initial_residual_px: at step 0; steps: steps run;
     stopped_early: the residual stopped improving (or reached the target) before `steps`;
-    focal_px: final fx (= fy) in pixels; focal_source: "supplied" | "softmin" | "regressed"; seconds: wall time.
+    focal_px: final fx (= fy) in pixels; focal_source: "supplied" | "softmin" | "regressed"; seconds: wall time;
+    dynamic: (F, H, W) bool pixels the reweighting found no rigid explanation for (None without `irls`);
+    gaps: the frame gaps > 1 whose flow pairs were fitted; levels: explicit grids active at the end.
     """
 
     output: WindowOutput
@@ -59,13 +64,17 @@ class FittedWindow:
     focal_source: str
     seconds: float
     history: list[tuple[int, float]] = field(default_factory=list)
+    dynamic: Tensor | None = None
+    gaps: list[int] = field(default_factory=list)
+    levels: int = 0
 
 
 @dataclass
 class FitResult:
     """A fitted clip: `reconstruction` (egomono4d.reconstruction.ClipReconstruction, up to scale) and the
     fit's figures. residual_px: frame-weighted mean over the problems (chunks); problems: one
-    `FittedWindow` summary per chunk (without its output); windows: the chunks' (start, stop)."""
+    `FittedWindow` summary per chunk (without its output); windows: the chunks' (start, stop);
+    dynamic: (T, H, W) bool, the reweighting's dynamic mask (OR over the chunks; None without `irls`)."""
 
     reconstruction: Any
     residual_px: float
@@ -76,6 +85,7 @@ class FitResult:
     seconds: float
     windows: list[tuple[int, int]]
     problems: list[dict] = field(default_factory=list)
+    dynamic: Tensor | None = None
 
     def summary(self) -> dict:
         """JSON-ready figures (for logs and the `clips` table)."""
@@ -195,18 +205,29 @@ def fit_window(
     pair_ids = torch.arange(num_pairs)
     search_pairs = min(config.focal_pairs, num_pairs)
     bounds = torch.tensor([float(width), float(height)])
+    chosen = choose_gaps(forward, fvalid, config.flow_gaps, config.gap_max_flow_px, num_frames)
+    gaps: GapFlows | None = gap_flows(videos, chosen) if config.gap_weight > 0 else None
+    prior = None
+    if config.smooth_weight > 0:
+        prior = EdgeAwareSmoothness(videos, config.smooth_stride, config.smooth_edge, config.smooth_order)
+    irls_start = config.focal_search_steps if config.irls_start is None else config.irls_start
+    state: dict[str, Tensor] = {}  # the previous step's IRLS weights of the pose fits (fixed sample only)
 
-    def evaluate(step: int, xy: Tensor) -> dict[str, Tensor]:
+    def evaluate(step: int, xy: Tensor, final: bool = False) -> dict[str, Tensor]:
         ix, iy = xy[:, 0].long(), xy[:, 1].long()
         xy_p = xy.expand(num_pairs, -1, -1)
         fwd_s, bwd_s = _pair_index(forward, ix, iy), _pair_index(backward, ix, iy)
         fv_s, bv_s = _pair_index(fvalid, ix, iy), _pair_index(bvalid, ix, iy)
+        reweight = config.irls and step >= irls_start
         param.refresh()
         z_later = param.depth_at(pair_ids + 1, xy_p)
         xy_partner = xy_p + bwd_s
         inside = ((xy_partner >= 0) & (xy_partner <= bounds)).all(-1).to(torch.float32)
         z_partner = param.depth_at(pair_ids, xy_partner)
         weights = param.weight_at(pair_ids, xy_p) * bv_s * inside
+        pose_irls = state.get("pose") if reweight and not final else None
+        if pose_irls is not None and pose_irls.shape == weights.shape:
+            weights = weights * pose_irls
         scores = None
         if focal.searching:
             k = search_pairs
@@ -221,23 +242,41 @@ def fit_window(
         err_f = (move_project(own, inverse_rotation, inverse_translation, K) - xy_p - fwd_s).norm(dim=-1)
         mass = (fv_s.sum() + bv_s.sum()).clamp_min(1.0)
         delta = config.huber_delta_px
-        loss = ((_huber(err_f, delta) * fv_s).sum() + (_huber(err_b, delta) * bv_s).sum()) / mass
+        w_f, w_b = torch.ones_like(err_f), torch.ones_like(err_b)
+        if reweight:  # one robust scale for both directions of the adjacent pairs
+            scale = config.irls_c * robust_scale(torch.cat([err_f, err_b]), torch.cat([fv_s, bv_s]))
+            w_f, w_b = cauchy_weights(err_f, scale), cauchy_weights(err_b, scale)
+            state["pose"] = w_b
+            state["scale"] = scale
+        robust_mass = ((fv_s * w_f).sum() + (bv_s * w_b).sum()).clamp_min(1.0)
+        loss = ((_huber(err_f, delta) * fv_s * w_f).sum() + (_huber(err_b, delta) * bv_s * w_b).sum()) / robust_mass
         residual = ((err_f * fv_s).sum() + (err_b * bv_s).sum()) / mass
         relative = make_transform(rotation, translation)
         loss = loss * config.flow_weight
+        poses_w = chain_relative_poses(relative)
+        if gaps is not None and config.gap_weight > 0:
+            loss = loss + config.gap_weight * _gap_loss(gaps, param, K, poses_w, xy, ix, iy, delta, reweight, config.irls_c)
         if reprojection is not None:
-            loss = loss + config.track2d_weight * reprojection(param, K, chain_relative_poses(relative))
+            loss = loss + config.track2d_weight * reprojection(param, K, poses_w, reweight)
+        if prior is not None:
+            loss = loss + config.smooth_weight * prior(param)
         if extra_terms is not None:
             # the 3D terms shape depth and poses; they would also pull the focal towards a degenerate
             # (very wide) camera, so the focal is learnt from the 2D flow loss only
             loss = loss + extra_terms(param, K.detach(), chain_relative_poses(relative))
         per_pair = ((err_f * fv_s).sum(-1) + (err_b * bv_s).sum(-1)) / (fv_s.sum(-1) + bv_s.sum(-1)).clamp_min(1.0)
-        return {"loss": loss, "residual": residual, "K": K, "relative": relative, "per_pair": per_pair}
+        out = {"loss": loss, "residual": residual, "K": K, "relative": relative, "per_pair": per_pair}
+        if final:
+            out.update(err_f=err_f, err_b=err_b, fv=fv_s, bv=bv_s)
+        return out
 
     history: list[tuple[int, float]] = []
     best, since_best, stopped_early, step = math.inf, 0, False, 0
     initial = math.nan
     fixed_points = None if config.resample_points else sample_pixels(height, width, config.points_per_pair, generator)
+    grids = list(param.grids) if isinstance(param, ExplicitDepth) else []
+    levels = 1 if (config.coarse_to_fine and grids) else len(grids)
+    level_best, level_since = math.inf, 0
     for step in range(config.steps):
         optimizer.zero_grad(set_to_none=True)
         points = fixed_points if fixed_points is not None else sample_pixels(height, width, config.points_per_pair, generator)
@@ -254,14 +293,24 @@ def fit_window(
         if value < config.target_residual_px:
             stopped_early = True
             break
+        if levels < len(grids):  # coarse to fine: the next finer grid once this level's residual stalls
+            if value < level_best * (1 - config.min_improvement):
+                level_best, level_since = value, 0
+            else:
+                level_since += 1
+            if level_since >= config.level_patience and not focal.searching:
+                levels, level_best, level_since = levels + 1, math.inf, 0
+                best, since_best = math.inf, 0
         if value < best * (1 - config.min_improvement):
             best, since_best = value, 0
         else:
             since_best += 1
-            if since_best >= config.patience and not focal.searching:
+            if since_best >= config.patience and not focal.searching and levels >= len(grids):
                 stopped_early = True
                 break
         loss.backward()
+        for grid in grids[levels:]:
+            grid.grad = None
         for p in parameters:
             if p.grad is not None:
                 torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
@@ -269,7 +318,7 @@ def fit_window(
 
     with torch.no_grad():
         everything = sample_pixels(height, width, None)
-        final = evaluate(config.steps, everything)  # poses and residuals from every pixel
+        final = evaluate(config.steps, everything, final=True)  # poses and residuals from every pixel
         frame_ids = torch.arange(num_frames)
         depths = param.depth_at(frame_ids, everything.expand(num_frames, -1, -1)).reshape(num_frames, height, width)
         weights = param.weight_at(pair_ids, everything.expand(num_pairs, -1, -1)).reshape(pairs_shape)
@@ -287,6 +336,12 @@ def fit_window(
             weights=(weights * bvalid).clamp(0, 1)[None],
             intrinsics_source="supplied" if K_fixed is not None else "predicted",
         )
+        dynamic = None
+        if config.irls:  # pixels the rigid motion leaves unexplained (residual > irls_c σ): frame t+1 from pair t
+            scale = config.irls_c * robust_scale(torch.cat([final["err_f"], final["err_b"]]), torch.cat([final["fv"], final["bv"]]))
+            later = (final["err_b"] > scale) & (final["bv"] > 0.5)
+            first = (final["err_f"][:1] > scale) & (final["fv"][:1] > 0.5)
+            dynamic = torch.cat([first, later]).reshape(num_frames, height, width)
     history.append((step + 1, value))
     if progress is not None:
         progress(step + 1, value)
@@ -301,7 +356,34 @@ def fit_window(
         focal_source=focal.source,
         seconds=time.perf_counter() - started,
         history=history,
+        dynamic=dynamic,
+        gaps=chosen if gaps is not None else [],
+        levels=levels,
     )
+
+
+def _gap_loss(gaps: GapFlows, param: Any, K: Tensor, poses: Tensor, xy: Tensor, ix: Tensor, iy: Tensor,
+              delta: float, reweight: bool, irls_c: float) -> Tensor:  # fmt: skip
+    """Huber (pixels) of the flow of the gap pairs against the flow induced by the depth and the chained
+    camera-to-world poses (F, 4, 4), both directions, at the sample pixels xy (N, 2) ((iy, ix) integer)."""
+    src, dst = gaps.source, gaps.target
+    xy_g = xy.expand(gaps.num_pairs, -1, -1)
+    fwd, bwd = gaps.forward[:, iy, ix], gaps.backward[:, iy, ix]
+    fv, bv = gaps.forward_valid[:, iy, ix], gaps.backward_valid[:, iy, ix]
+    relative = torch.linalg.solve(poses[src], poses[dst])  # camera dst -> camera src: P_src⁻¹ P_dst
+    rot, trans = relative[:, :3, :3], relative[:, :3, 3]
+    inv_rot = rot.transpose(-1, -2)
+    inv_trans = -(inv_rot @ trans[..., None])[..., 0]
+    later = lift(xy_g, param.depth_at(dst, xy_g), K)
+    earlier = lift(xy_g, param.depth_at(src, xy_g), K)
+    err_b = (move_project(later, rot, trans, K) - xy_g - bwd).norm(dim=-1)
+    err_f = (move_project(earlier, inv_rot, inv_trans, K) - xy_g - fwd).norm(dim=-1)
+    w_f, w_b = torch.ones_like(err_f), torch.ones_like(err_b)
+    if reweight:
+        scale = irls_c * robust_scale(torch.cat([err_f, err_b]), torch.cat([fv, bv]))
+        w_f, w_b = cauchy_weights(err_f, scale), cauchy_weights(err_b, scale)
+    mass = ((fv * w_f).sum() + (bv * w_b).sum()).clamp_min(1.0)
+    return ((_huber(err_f, delta) * fv * w_f).sum() + (_huber(err_b, delta) * bv * w_b).sum()) / mass
 
 
 def _track_reprojection(
@@ -326,7 +408,7 @@ def _track_reprojection(
     if float(mask.sum()) < 1:
         return None
 
-    def term(param: Any, K: Tensor, poses: Tensor) -> Tensor:
+    def term(param: Any, K: Tensor, poses: Tensor, reweight: bool = False) -> Tensor:
         z = param.depth_at(ids, txy)  # (F, N)
         rot, trans = poses[:, :3, :3], poses[:, :3, 3]
         world = lift(txy, z, K) @ rot.transpose(-1, -2) + trans[:, None]  # (a, N, 3)
@@ -337,6 +419,8 @@ def _track_reprojection(
         projected = in_b[..., :2] / depth_b.clamp_min(1e-6) * focal + centre
         error = (projected - txy[:, None]).norm(dim=-1)
         weight = mask * (depth_b[..., 0] > 1e-6).to(torch.float32)
+        if reweight:  # IRLS: tracks on moving bodies stop pulling the depth
+            weight = weight * cauchy_weights(error, config.irls_c * robust_scale(error, weight))
         return (_huber(error, config.huber_delta_px) * weight).sum() / weight.sum().clamp_min(1.0)
 
     return term
@@ -470,8 +554,14 @@ def fit_clip(
     for f, (start, _stop) in zip(fits, batch.windows):
         for i, r in enumerate(f.residual_per_pair):
             per_pair[start + i] = r if math.isnan(per_pair[start + i]) else per_pair[start + i]
+    dynamic = None
+    if all(f.dynamic is not None for f in fits):
+        dynamic = torch.zeros(num_frames, _height, _width, dtype=torch.bool)
+        for f, (start, stop) in zip(fits, batch.windows):
+            dynamic[start:stop] |= f.dynamic
     return FitResult(
         reconstruction=reconstruction,
+        dynamic=dynamic,
         residual_px=float(residual),
         residual_per_pair=per_pair,
         steps=sum(f.steps for f in fits),
@@ -481,7 +571,8 @@ def fit_clip(
         windows=list(batch.windows),
         problems=[
             {"start": s, "stop": e, "residual_px": f.residual_px, "initial_residual_px": f.initial_residual_px,
-             "steps": f.steps, "stopped_early": f.stopped_early, "focal_px": f.focal_px, "seconds": f.seconds}
+             "steps": f.steps, "stopped_early": f.stopped_early, "focal_px": f.focal_px, "seconds": f.seconds,
+             "gaps": f.gaps, "levels": f.levels}
             for f, (s, e) in zip(fits, batch.windows)
         ],
     )

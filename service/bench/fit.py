@@ -1,16 +1,28 @@
 """`egomono4d bench fit`: accuracy and cost of per-clip fitting on synthetic clips with exact ground truth.
 
-For each seed a synthetic egocentric clip (`egomono4d.synthetic.render_clip`, head-mounted camera
-motion, moving hands/objects) is rendered; DIS flow and flow-chain 2D tracks are computed as the service
-does; then, in the same run, three reconstructions of the same clip:
-  * `fit`:       `egomono4d.fitting.fit_clip` (RGB + flow + tracks only; focal by FlowMap's search);
-  * `provided`:  the RGB-D path (`ProvidedDepthPredictor` with the clip's GT depth and K) — the upper bound;
-  * `constant`:  the RGB-D path on a constant depth (GT K) — the floor (poses of planes, no depth).
+Seeds: the fit was developed on `DEVELOPMENT_SEEDS` (every default of `FitConfig` was chosen on them);
+the table is reported on `REPORTING_SEEDS`, disjoint and fixed here, never used while developing
+(`--split report`, the default; `--split development` reruns the development clips; `--seeds` any
+others, labelled "custom"). Both lists are printed. The reporting clips are also not the development
+clips' camera: each reporting seed draws its horizontal field of view from U(60°, 80°) (development
+clips: the renderer's 70°), so a focal tuned to one camera shows.
+
+For each seed a synthetic egocentric clip (`egomono4d.synthetic.render_clip`: head-mounted camera
+motion, 2 moving bodies) is rendered; DIS flow and flow-chain 2D tracks are computed with the
+service's defaults (`jobs.spec.TracksSpec`: grid 35, new queries every 8 frames where no track is);
+then, in the same run and on the same flow and tracks, four reconstructions of the same clip:
+  * `fit`:          `egomono4d.fitting.fit_clip` with today's `FitConfig()` (RGB + flow + tracks only,
+                    intrinsics not supplied: FlowMap's focal search);
+  * `fit (previous)`: the same with the previous defaults (`PREVIOUS_DEFAULTS`: before the depth prior,
+                    the gap flows, coarse-to-fine and IRLS; with the 3D track loss);
+  * `provided`:     the RGB-D path (`ProvidedDepthPredictor` with the clip's GT depth and K) — the upper bound;
+  * `constant`:     the RGB-D path on a constant depth (GT K) — the floor (poses of planes, no depth).
 Figures per method (mean over seeds, worst in brackets): ATE RMSE after a Sim(3) fit on camera
 positions as a fraction of the scene extent; AbsRel after one (median-ratio) scale per clip; focal
 error |f − f_gt| / f_gt; 3D-flow ADE (the reconstruction sampled at the GT 2D tracks vs the GT 3D
-tracks, Sim(3) on frame 0; `egomono4d.metrics.flow3d_metrics`) as a fraction of the extent; wall
-seconds per clip (torch threads = --threads) and fit steps. Goals of issue 12 are printed beside.
+tracks, Sim(3) on frame 0; `egomono4d.metrics.flow3d_metrics`) as a fraction of the extent; CPU
+seconds per clip (`time.process_time`, all threads; the figure to compare on a shared machine — wall
+seconds are printed beside, with the load average at the start and the end). Goals of issue 23 beside.
 Prints; asserts nothing.
 """
 
@@ -18,25 +30,67 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
 
-GOALS = {"ate_frac": 0.02, "absrel": 0.10, "focal_err": 0.05, "ade_frac": 0.03}
+GOALS = {"ate_frac": 0.01, "absrel": 0.10, "focal_err": 0.05, "ade_frac": 0.03, "cpu_seconds": 60.0}
+#: clips every default of FitConfig was developed on (this and earlier sessions)
+DEVELOPMENT_SEEDS = (0, 1, 2)
+#: clips the table is reported on: disjoint from DEVELOPMENT_SEEDS, never used while developing
+REPORTING_SEEDS = (7301, 7302, 7303)
+REPORTING_FOV_DEG = (60.0, 80.0)
+#: FitConfig fields whose defaults changed with issue 23, at their previous values
+PREVIOUS_DEFAULTS = {
+    "track_weight": 100.0,
+    "smooth_weight": 0.0,
+    "coarse_to_fine": False,
+    "flow_gaps": (),
+    "irls": False,
+}
+METHODS = ("fit", "fit (previous)", "provided", "constant")
+
+assert not set(DEVELOPMENT_SEEDS) & set(REPORTING_SEEDS), "development and reporting seeds must be disjoint"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--split", choices=("report", "development"), default="report",
+                        help=f"report: seeds {list(REPORTING_SEEDS)} (default); development: {list(DEVELOPMENT_SEEDS)}")  # fmt: skip
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, help="other seeds (labelled custom)")
     parser.add_argument("--frames", type=int, default=24)
     parser.add_argument("--height", type=int, default=144)
     parser.add_argument("--width", type=int, default=192)
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate of the rendered clip (motion per frame)")
-    parser.add_argument("--steps", type=int, default=None, help="fit steps (default: FitConfig's)")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (the goal is for 2 CPUs)")
+    parser.add_argument("--steps", type=int, default=None, help="fit steps of both fits (default: FitConfig's)")
+    parser.add_argument("--fits", nargs="+", choices=("fit", "previous"), default=["fit", "previous"],
+                        help="which fits to run: today's defaults and/or the previous defaults")
+    parser.add_argument("--previous-json", type=str, default=None,
+                        help="take the previous defaults' rows from this earlier --json of the same seeds and sizes "
+                             "(printed with that run's load) instead of fitting them again")  # fmt: skip
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per clip")
     parser.add_argument("--json", type=str, default=None, help="also write the per-clip rows to this JSON file")
     parser.add_argument("--processes", type=int, default=1,
                         help="clips benchmarked in parallel processes (each with --threads); on a shared machine "
-                             "report the CPU seconds column")  # fmt: skip
+                             "compare the CPU seconds column")  # fmt: skip
+
+
+def scene_for(seed: int, frames: int, height: int, width: int, fps: float):
+    """The `SceneConfig` of a benchmark clip: reporting seeds draw their field of view (see the module docstring)."""
+    from egomono4d.synthetic import SceneConfig
+
+    fov = 70.0
+    if seed not in DEVELOPMENT_SEEDS:
+        fov = float(np.random.default_rng([seed, 23]).uniform(*REPORTING_FOV_DEG))
+    return SceneConfig(num_frames=frames, height=height, width=width, fps=fps, horizontal_fov_deg=fov)
+
+
+def fit_configs(steps: int | None = None):
+    """{"fit": today's FitConfig, "fit (previous)": the previous defaults} (steps overridden when given)."""
+    from egomono4d.fitting import FitConfig
+
+    extra = {} if steps is None else {"steps": steps}
+    return {"fit": FitConfig(**extra), "fit (previous)": FitConfig(**PREVIOUS_DEFAULTS, **extra)}
 
 
 def _metrics(clip, depths, extrinsics, focal_px) -> dict:
@@ -73,35 +127,48 @@ def _metrics(clip, depths, extrinsics, focal_px) -> dict:
 
 
 def _bench_seed(job: tuple[argparse.Namespace, int]) -> list[dict]:
-    """fit / provided / constant rows of one seed's clip (wall and CPU seconds include flow + tracks)."""
+    """The rows (one per method) of one seed's clip (wall and CPU seconds include flow + tracks)."""
     import torch
 
-    from egomono4d.correspondence import FlowConfig, TrackConfig, get_flow_provider, get_track_provider
-    from egomono4d.fitting import FitConfig, fit_clip
+    from egomono4d.correspondence import FlowConfig, get_flow_provider, get_track_provider
+    from egomono4d.fitting import fit_clip
     from egomono4d.reconstruction import ProvidedDepthPredictor, reconstruct_clip
-    from egomono4d.synthetic import SceneConfig, render_clip
+    from egomono4d.synthetic import render_clip
+    from jobs.spec import TracksSpec
 
     args, seed = job
     torch.set_num_threads(args.threads)
-    config = FitConfig() if args.steps is None else FitConfig(steps=args.steps)
     rows = []
-    scene = SceneConfig(num_frames=args.frames, height=args.height, width=args.width, fps=args.fps)
-    clip = render_clip(scene, seed=seed)
+    clip = render_clip(scene_for(seed, args.frames, args.height, args.width, args.fps), seed=seed)
     t0, c0 = time.perf_counter(), time.process_time()
     flows = get_flow_provider(FlowConfig()).compute(clip.frames)
-    tracks = get_track_provider(TrackConfig()).track(clip.frames, flows=flows)
+    tracks = get_track_provider(TracksSpec().config()).track(clip.frames, flows=flows)
     correspond_s, correspond_cpu = time.perf_counter() - t0, time.process_time() - c0
 
-    t0, c0 = time.perf_counter(), time.process_time()
-    fit = fit_clip(clip.frames, flows, config=config, tracks=tracks, key=f"seed{seed}")
-    fit_s, fit_cpu = time.perf_counter() - t0, time.process_time() - c0
-    rec = fit.reconstruction
-    row = {"seed": seed, "method": "fit", "seconds": fit_s + correspond_s, "cpu_seconds": fit_cpu + correspond_cpu,
-           "steps": fit.steps, "residual_px": fit.residual_px,
-           "initial_residual_px": fit.problems[0]["initial_residual_px"], "focal_px": fit.focal_px,
-           "focal_gt_px": float(clip.intrinsics[0, 0]),
-           **_metrics(clip, rec.depths.numpy(), rec.extrinsics.numpy(), fit.focal_px)}  # fmt: skip
-    rows.append(row)
+    configs = fit_configs(args.steps)
+    if "fit" not in args.fits:
+        configs.pop("fit")
+    if "previous" not in args.fits or args.previous_json:
+        configs.pop("fit (previous)")
+    for method, config in configs.items():
+        t0, c0 = time.perf_counter(), time.process_time()
+        fit = fit_clip(clip.frames, flows, config=config, tracks=tracks, key=f"seed{seed}")
+        fit_s, fit_cpu = time.perf_counter() - t0, time.process_time() - c0
+        rec = fit.reconstruction
+        row = {"seed": seed, "method": method, "seconds": fit_s + correspond_s, "cpu_seconds": fit_cpu + correspond_cpu,
+               "steps": fit.steps, "residual_px": fit.residual_px,
+               "initial_residual_px": fit.problems[0]["initial_residual_px"], "focal_px": fit.focal_px,
+               "focal_gt_px": float(clip.intrinsics[0, 0]), "gaps": fit.problems[0]["gaps"],
+               **_metrics(clip, rec.depths.numpy(), rec.extrinsics.numpy(), fit.focal_px)}  # fmt: skip
+        if fit.dynamic is not None:
+            gt, est = clip.dynamic_mask.astype(bool), fit.dynamic.numpy()
+            row["dynamic_iou"] = float((gt & est).sum() / max(1, (gt | est).sum()))
+        rows.append(row)
+        print(f"  seed {seed} {method}: ATE {100 * row['ate_frac']:.2f} % AbsRel {row['absrel']:.3f} focal "
+              f"{fit.focal_px:.1f} vs {clip.intrinsics[0, 0]:.1f} px ADE {100 * row['ade_frac']:.2f} %; "
+              f"{fit_cpu:.0f} s CPU ({fit_s:.0f} s wall), {fit.steps} steps, residual {fit.residual_px:.3f} px "
+              f"(from {row['initial_residual_px']:.3f}), gaps {row['gaps']}"
+              + (f", dynamic-mask IoU {row['dynamic_iou']:.2f}" if "dynamic_iou" in row else ""), flush=True)  # fmt: skip
 
     for method, depth in (("provided", clip.depth), ("constant", np.full_like(clip.depth, float(np.median(clip.depth))))):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -111,38 +178,17 @@ def _bench_seed(job: tuple[argparse.Namespace, int]) -> list[dict]:
                      "cpu_seconds": time.process_time() - c0 + correspond_cpu, "steps": 0,
                      "residual_px": float("nan"), "initial_residual_px": float("nan"),
                      **_metrics(clip, out.depths.numpy(), out.extrinsics.numpy(), None)})  # fmt: skip
-    print(f"  seed {seed}: " + "; ".join(
-        f"{r['method']} ATE {100 * r['ate_frac']:.2f}% AbsRel {r['absrel']:.3f} ADE {100 * r['ade_frac']:.2f}%"
-        for r in rows) + f"; fit {fit_s:.0f} s ({fit_cpu:.0f} s CPU), {fit.steps} steps, residual {fit.residual_px:.3f} px "
-        f"(from {row['initial_residual_px']:.3f}), focal {fit.focal_px:.1f} vs {clip.intrinsics[0, 0]:.1f} px", flush=True)  # fmt: skip
     return rows
 
 
-def run(args: argparse.Namespace) -> int:
-    from egomono4d.fitting import FitConfig
-
-    config = FitConfig() if args.steps is None else FitConfig(steps=args.steps)
-    print(f"bench fit: {len(args.seeds)} synthetic clips, {args.frames} frames at {args.height}x{args.width}, "
-          f"{args.fps:g} fps, torch threads {args.threads}; fit config: steps={config.steps}, "
-          f"parametrization={config.parametrization}, track_weight={config.track_weight}, "
-          f"track2d_weight={config.track2d_weight}, points_per_pair={config.points_per_pair}, "
-          f"resample_points={config.resample_points}; processes {args.processes}")  # fmt: skip
-    rows: list[dict] = []
-    if args.processes > 1:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(args.processes, mp_context=multiprocessing.get_context("spawn")) as pool:
-            for seed_rows in pool.map(_bench_seed, [(args, seed) for seed in args.seeds]):
-                rows.extend(seed_rows)
-    else:
-        for seed in args.seeds:
-            rows.extend(_bench_seed((args, seed)))
-    print()
-    print("| method | ATE / extent | AbsRel (1 scale) | focal error | 3D-flow ADE / extent | s per clip | CPU s per clip | steps |")
-    print("|---|---|---|---|---|---|---|---|")
-    for method in ("fit", "provided", "constant"):
+def table(rows: list[dict]) -> list[str]:
+    """Markdown lines of the table (mean over the seeds, worst in brackets) and the goals."""
+    lines = ["| method | ATE / extent | AbsRel (1 scale) | focal error | 3D-flow ADE / extent | CPU s per clip | wall s per clip | steps |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for method in METHODS:
         sel = [r for r in rows if r["method"] == method]
+        if not sel:
+            continue
 
         def cell(key: str, pct: bool = True, sel=sel) -> str:
             values = np.array([r[key] for r in sel])
@@ -150,17 +196,68 @@ def run(args: argparse.Namespace) -> int:
                 return f"{100 * values.mean():.2f} % ({100 * values.max():.2f})"
             return f"{values.mean():.3f} ({values.max():.3f})"
 
-        focal = cell("focal_err") if method == "fit" else "given"
-        steps = f"{np.mean([r['steps'] for r in sel]):.0f}" if method == "fit" else "–"
-        print(f"| {method} | {cell('ate_frac')} | {cell('absrel', False)} | {focal} | {cell('ade_frac')} | "
-              f"{np.mean([r['seconds'] for r in sel]):.1f} | {np.mean([r['cpu_seconds'] for r in sel]):.1f} | {steps} |")  # fmt: skip
-    print(f"| goal (fit) | ≤ {100 * GOALS['ate_frac']:.0f} % | ≤ {GOALS['absrel']:.2f} | ≤ {100 * GOALS['focal_err']:.0f} % | "
-          f"≤ {100 * GOALS['ade_frac']:.0f} % | ≤ 300 (idle 2 CPUs) | | |")  # fmt: skip
-    print("(mean over seeds, worst in brackets; seconds include flow + tracks; the provided/constant rows use the GT K; "
-          "CPU s = process CPU time, all threads)")
+        fitted = method.startswith("fit")
+        focal = cell("focal_err") if fitted else "given"
+        steps = f"{np.mean([r['steps'] for r in sel]):.0f}" if fitted else "–"
+        cpu = np.array([r["cpu_seconds"] for r in sel])
+        lines.append(f"| {method} | {cell('ate_frac')} | {cell('absrel', False)} | {focal} | {cell('ade_frac')} | "
+                     f"{cpu.mean():.1f} ({cpu.max():.1f}) | {np.mean([r['seconds'] for r in sel]):.1f} | {steps} |")  # fmt: skip
+    lines.append(f"| goal (fit) | ≤ {100 * GOALS['ate_frac']:.0f} % | ≤ {GOALS['absrel']:.2f} | ≤ {100 * GOALS['focal_err']:.0f} % | "
+                 f"≤ {100 * GOALS['ade_frac']:.0f} % | ≤ {GOALS['cpu_seconds']:.0f} | | |")  # fmt: skip
+    return lines
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.seeds is not None:
+        seeds, split = list(args.seeds), "custom"
+        if set(seeds) & set(DEVELOPMENT_SEEDS):
+            split = "custom, includes development seeds"
+    elif args.split == "development":
+        seeds, split = list(DEVELOPMENT_SEEDS), "development"
+    else:
+        seeds, split = list(REPORTING_SEEDS), "reporting"
+    configs = fit_configs(args.steps)
+    load_start = os.getloadavg()
+    print(f"bench fit: {len(seeds)} synthetic clips ({split} seeds {seeds}; development seeds {list(DEVELOPMENT_SEEDS)}, "
+          f"reporting seeds {list(REPORTING_SEEDS)}), {args.frames} frames at {args.height}x{args.width}, {args.fps:g} fps, "
+          f"torch threads {args.threads}, processes {args.processes}; load average {load_start[0]:.1f}")  # fmt: skip
+    print(f"  fit: {configs['fit']}")
+    print(f"  fit (previous): the same with {PREVIOUS_DEFAULTS}")
+    rows: list[dict] = []
+    if args.processes > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(args.processes, mp_context=multiprocessing.get_context("spawn")) as pool:
+            for seed_rows in pool.map(_bench_seed, [(args, seed) for seed in seeds]):
+                rows.extend(seed_rows)
+    else:
+        for seed in seeds:
+            rows.extend(_bench_seed((args, seed)))
+    load_end = os.getloadavg()
+    note = ""
+    if args.previous_json:
+        with open(args.previous_json) as f:
+            earlier = json.load(f)
+        same = (earlier["seeds"] == seeds and earlier.get("size") == [args.frames, args.height, args.width, args.fps]
+                and earlier.get("steps") == args.steps)  # fmt: skip
+        if not same:
+            raise SystemExit(f"--previous-json {args.previous_json}: another run's seeds or sizes ({earlier['seeds']}, "
+                             f"{earlier.get('size')}, steps {earlier.get('steps')}), not {seeds}")  # fmt: skip
+        rows.extend(r for r in earlier["rows"] if r["method"] == "fit (previous)")
+        note = (f"; the fit (previous) rows are from an earlier run of this bench ({args.previous_json}, load average "
+                f"{earlier['load_average'][0]:.1f} -> {earlier['load_average'][1]:.1f})")  # fmt: skip
+    print()
+    print("\n".join(table(rows)))
+    print(f"(mean over the {split} seeds {seeds}, worst in brackets; seconds include flow + tracks; intrinsics not "
+          "supplied to the fits, the provided/constant rows use the GT K; CPU s = process CPU time, all threads; "
+          f"load average {load_start[0]:.1f} at the start, {load_end[0]:.1f} at the end{note})")  # fmt: skip
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+            json.dump({"split": split, "seeds": seeds, "development_seeds": list(DEVELOPMENT_SEEDS),
+                       "reporting_seeds": list(REPORTING_SEEDS), "load_average": [load_start[0], load_end[0]],
+                       "size": [args.frames, args.height, args.width, args.fps], "steps": args.steps,
+                       "rows": rows}, f, indent=1)  # fmt: skip
     return 0
 
 
