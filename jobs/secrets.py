@@ -24,6 +24,8 @@ from collections.abc import Iterator
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit
 
+from jobs.errors import SpecError
+
 _SECRET_NAMES = {
     "key", "secret", "token", "password", "passwd", "pwd", "apikey", "accesskey", "accesskeyid", "secretkey",
     "secretaccesskey", "sessiontoken", "securitytoken", "awsaccesskeyid", "awssecretaccesskey", "awssessiontoken",
@@ -103,8 +105,6 @@ def refuse_embedded_secrets(data: Any, what: str = "job spec") -> None:
     """Raise `jobs.spec.SpecError` naming every field that embeds a credential (values never shown)."""
     problems = find_embedded_secrets(data)
     if problems:
-        from jobs.spec import SpecError
-
         raise SpecError(
             f"{what} embeds credentials (refused; the value is not shown):\n  " + "\n  ".join(problems)
             + "\n  Credentials come only from the environment (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, "

@@ -50,6 +50,7 @@ from typing import Literal
 import numpy as np
 
 from egomono4d.export.clip import ReconstructedClip
+from egomono4d.export.colors import clip_colors
 
 METADATA_FILE = "metadata.json"
 SPLITS = ("train", "val", "test")
@@ -156,8 +157,6 @@ def voxel_downsample(points: np.ndarray, size: float) -> np.ndarray:
 
 
 def export_general_flow(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
-    from egomono4d.export.exporters import _colors
-
     if cfg.steps < 2 or cfg.stride < 1:
         raise ValueError(f"general-flow export: steps must be ≥ 2 and stride ≥ 1, got {cfg.steps}, {cfg.stride}")
     if cfg.horizon_seconds is not None and cfg.horizon_seconds <= 0:
@@ -223,7 +222,7 @@ def export_general_flow(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, d
                     normalized=False).numpy()  # fmt: skip
     keep = np.zeros((H, W), bool)
     keep[:: cfg.stride, :: cfg.stride] = clip.valid_mask()[q][:: cfg.stride, :: cfg.stride]
-    rgb = _colors(clip)[q].astype(np.float32) / 255.0
+    rgb = clip_colors(clip)[q].astype(np.float32) / 255.0
     pcd = np.concatenate([cam[keep], rgb[keep], labels[keep, None]], axis=1).astype(np.float32)
     if cfg.voxel_size is not None and len(pcd):
         pcd = pcd[voxel_downsample(pcd[:, :3].astype(np.float64), cfg.voxel_size)]

@@ -1,60 +1,22 @@
 """The `kind: pseudolabel` job kind (`service.runtime.kinds.JobKind`): decode (+ flow) -> prior on a replica
--> masks -> side-car label tar. `PreparedLabelClip` is what `prepare` hands the replica, `PriorOutput` its
-answer (`service.pseudolabel.worker.PriorWorker`)."""
+-> masks -> side-car label tar. `prepare` hands the replica a `PreparedLabelClip`, the replica
+(`service.pseudolabel.worker.PriorWorker`) answers a `PriorOutput` (`service.pseudolabel.records`)."""
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal
-
-import numpy as np
+from typing import ClassVar, Literal
 
 from egomono4d.io import ClipFailure, ClipValidationError
 from egomono4d.io.preprocess import Preprocessing
 from egomono4d.io.shard_codec import load_sample
 from egomono4d.pseudolabel import LabelShardWriter, make_labels
 from jobs.pseudolabel import PseudoLabelJob, pseudolabel_hash, pseudolabel_provenance
+from service.pseudolabel.records import PreparedLabelClip
 from service.reconstruct.stages import flow_provider
 from service.runtime.errors import describe_exception
 from service.runtime.kinds import JobKind, limits_of
 from service.runtime.metrics import MetricSpec
-
-
-@dataclass
-class PreparedLabelClip:
-    """One clip at the label resolution H×W, ready for the prior.
-
-    frames (T, H, W, 3) uint8; depth (T, H, W) float32 metres | None (the clip's own, `provided` prior);
-    K_pixels (3, 3) pixel intrinsics at H×W | None; dynamic (T, H, W) bool | None (supplied
-    `{key}.dynamic.npy`, True = dynamic); flows: `FlowResult` (pixels) | None; native_hw: stored size."""
-
-    shard_id: str
-    key: str
-    frames: np.ndarray
-    native_hw: tuple[int, int]
-    depth: np.ndarray | None = None
-    K_pixels: np.ndarray | None = None
-    dynamic: np.ndarray | None = None
-    flows: Any = None
-    metadata: Any = None
-    timings: dict = field(default_factory=dict)
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.frames.shape[0])
-
-
-@dataclass
-class PriorOutput:
-    """The replica's answer for one clip: depth (T, H, W) float32 z-depth, intrinsics (T, 3, 3) normalized;
-    flows when the flow ran on the replica (`flow.device: cuda`)."""
-
-    depth: np.ndarray
-    intrinsics: np.ndarray
-    prior: str
-    flows: Any = None
-    prior_s: float = 0.0
 
 
 def _pseudolabel_row(key: str, status: str, error: str | None = None) -> dict:

@@ -11,7 +11,7 @@ import numpy as np
 
 from egomono4d.io import ClipFailure
 from egomono4d.pseudolabel import get_prior
-from service.pseudolabel.kind import PriorOutput
+from service.pseudolabel.records import PriorOutput
 from service.runtime.errors import describe_exception
 from service.runtime.kinds import correspond_on_replica
 

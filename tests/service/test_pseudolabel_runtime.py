@@ -83,9 +83,9 @@ def test_prior_worker_batches_clips_and_a_bad_clip_fails_alone():
     """UniDepth-like batching: frames of all clips of a call in one prior pass; a failing pass is retried
     clip by clip, so only the clip that cannot be labelled fails (with its reason)."""
     from jobs.pseudolabel import load_pseudolabel_spec
-    from service.pseudolabel.kind import PreparedLabelClip
-    from service.runtime.kinds import KINDS
+    from service.pseudolabel.records import PreparedLabelClip
     from service.pseudolabel.worker import PriorWorker
+    from service.runtime.kinds import KINDS
 
     spec = load_pseudolabel_spec({"inputs": {"shards": ["/a.tar"]}, "output": {"url": "/o"}})
 
@@ -121,9 +121,9 @@ def test_pseudolabel_job_on_the_runtime(shards, ray_cluster, monkeypatch):
     from egomono4d.pseudolabel import LabelStore
     from egomono4d.training.data import SamplingConfig, TrainDataConfig, TrainingData
     from jobs.pseudolabel import load_pseudolabel_spec, pseudolabel_hash
+    from service.pseudolabel.job import run_pseudolabel_job
     from service.runtime import JobError
     from service.runtime import metrics as rm
-    from service.pseudolabel.job import run_pseudolabel_job
 
     counts: dict[tuple, float] = {}
 
