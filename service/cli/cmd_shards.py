@@ -10,9 +10,11 @@ import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("inputs", nargs="+",
+    parser.add_argument("inputs", nargs="*",
                         help="image folders (any tree, e.g. rgb_frames/) and/or video files; with --dataset: its ROOT")  # fmt: skip
-    parser.add_argument("--output", "-o", required=True, help="folder or fsspec URL for the shards")
+    parser.add_argument("--output", "-o", default=None, help="folder or fsspec URL for the shards")
+    parser.add_argument("--spec", default=None,
+                        help="a `kind: ingest` spec (jobs/*.ingest.yaml): dataset, clips and shards options")  # fmt: skip
     parser.add_argument("--clip-length", type=int, default=16, help="frames per clip after subsampling (16)")
     parser.add_argument("--clip-stride", type=int, default=None, help="subsampled frames between clip starts")
     parser.add_argument("--frame-step", type=int, default=1, help="keep every k-th source frame (1)")
@@ -79,9 +81,35 @@ def _dataset_plan(args: argparse.Namespace):
     return get_dataset_plan(cfg, segment)
 
 
+def _apply_spec(args: argparse.Namespace) -> None:
+    """Fill the dataset options of `args` from a `kind: ingest` spec (jobs/ingest.py)."""
+    from jobs.ingest import load_ingest_spec
+
+    spec = load_ingest_spec(args.spec)
+    d, c, s = spec.dataset, spec.clips, spec.shards
+    args.inputs, args.dataset, args.annotations = [d.root], d.name, list(d.annotations)
+    args.participants, args.videos, args.ego4d_source = list(d.participants), list(d.videos), d.source
+    args.narration_passes, args.window = list(d.passes), tuple(d.window)
+    args.context, args.target_fps, args.max_seconds = tuple(c.context), c.target_fps, c.max_seconds
+    args.overlap_seconds, args.min_clip_frames = c.overlap_seconds, c.min_frames
+    args.output = args.output or s.output
+    args.frame_format, args.target_shard_mb, args.keep_native = s.frame_format, s.target_shard_mb, s.preprocessing == "native"
+
+
 def run(args: argparse.Namespace) -> int:
+    from jobs.errors import SpecError
     from service.ingest import IngestConfig, Preprocessing, discover, load_intrinsics, make_shards
 
+    try:
+        if args.spec:
+            _apply_spec(args)
+        if not args.inputs:
+            raise ValueError("give input folders / videos (or a dataset ROOT with --dataset, or --spec FILE)")
+        if not args.output:
+            raise ValueError("give --output DIR (or a spec with shards.output)")
+    except (ValueError, SpecError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     try:
         K = load_intrinsics(args.intrinsics) if args.intrinsics else None
         config = IngestConfig(
