@@ -306,6 +306,7 @@ def finish_stage(
         fps=prepared.metadata.fps,
         source_video=prepared.metadata.source_video,
         start_frame=prepared.metadata.start_frame,
+        annotation=prepared.metadata.annotation,
         depth_source=spec.depth.source,
         depth_units=spec.depth_units,
         intrinsics_source=windows.intrinsics_source,
@@ -369,6 +370,7 @@ def failure_row(spec_hash: str, failed: ClipFailure, spec: ReconstructJob, shard
         fps=None if m is None else m.fps,
         source_video=None if m is None else m.source_video,
         start_frame=None if m is None else m.start_frame,
+        annotation=None if m is None else m.annotation,
         depth_source=spec.depth.source,
         spec_hash=spec_hash,
     )
