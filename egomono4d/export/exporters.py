@@ -6,6 +6,7 @@ Each exporter writes one `ReconstructedClip` under `directory` and returns the p
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,11 +16,19 @@ import numpy as np
 
 from egomono4d.export.clip import ReconstructedClip
 from egomono4d.export.colmap import write_colmap_text
-from egomono4d.export.colors import clip_colors
 from egomono4d.export.depth_png import write_depth_png
 from egomono4d.export.general_flow import GeneralFlowExportConfig, export_general_flow
 from egomono4d.export.ply import write_ply
 from egomono4d.export.tum import write_tum
+
+
+class NearEmptyExportWarning(UserWarning):
+    """An export wrote (almost) nothing of what its format is for: e.g. a COLMAP model with a handful of
+    3D points from many tracks. `egomono4d export` prints it as a `warning:` line."""
+
+
+NEAR_EMPTY_POINTS = 8  # fewer points than this (COLMAP, PLY) is near-empty
+NEAR_EMPTY_FRACTION = 0.05  # COLMAP: or fewer than this share of the clip's tracks
 
 
 @dataclass
@@ -114,7 +123,7 @@ def ply_selection(cfg: PlyExportConfig, clip: ReconstructedClip) -> np.ndarray:
 def export_ply(cfg: PlyExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
     if cfg.stride < 1 or cfg.merged_stride < 1:
         raise ValueError(f"ply export: stride and merged_stride must be ≥ 1, got {cfg.stride}, {cfg.merged_stride}")
-    points, keep, colors = clip.world_points(), ply_selection(cfg, clip), clip_colors(clip)
+    points, keep, colors = clip.world_points(), ply_selection(cfg, clip), _colors(clip)
     folder = Path(directory) / _safe(clip.key, Path(directory)) / "ply"
     written: list[Path] = []
     merged_parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -129,6 +138,12 @@ def export_ply(cfg: PlyExportConfig, clip: ReconstructedClip, directory: Path) -
                 written.append(write_ply(folder / f"frame_{index:05d}.ply", part[0], part[1]))
             else:
                 merged_parts.append(part)
+    kept = int(keep[:, :: cfg.stride, :: cfg.stride].sum())
+    if kept < NEAR_EMPTY_POINTS:
+        warnings.warn(NearEmptyExportWarning(
+            f"clip {clip.key!r}: the PLY export keeps {kept} point(s) of {keep.size} pixels "
+            f"(--points {cfg.points}, --min-confidence {cfg.min_confidence:g}, valid depth only)"
+        ), stacklevel=2)
     if cfg.merged:
         pts, cols, frame = (np.concatenate([p[k] for p in merged_parts]) for k in range(3))
         written.append(write_ply(folder / f"merged_{cfg.points}.ply", pts, cols, {"frame": frame}))
@@ -152,7 +167,7 @@ def colmap_points(
     spread = np.where(seen, np.linalg.norm(tracks - mean[None], axis=-1), 0.0).max(0)
     scale = float(np.median(clip.depths[clip.valid_mask()])) if clip.valid_mask().any() else 1.0
     keep = (count >= cfg.min_observations) & (spread <= cfg.static_tolerance * scale)
-    colors = clip_colors(clip)
+    colors = _colors(clip)
     points, cols, observations = [], [], []
     for n in np.flatnonzero(keep):
         frames = np.flatnonzero(seen[:, n])
@@ -170,6 +185,13 @@ def export_colmap(cfg: ColmapExportConfig, clip: ReconstructedClip, directory: P
     folder = Path(directory) / _safe(clip.key, Path(directory)) / "colmap"
     names = [f"{index:05d}.png" for index in range(clip.num_frames)]
     points, colors, observations = colmap_points(cfg, clip)
+    tracks = 0 if clip.tracks_3d is None else int(clip.tracks_3d.shape[1])
+    if len(points) < max(NEAR_EMPTY_POINTS, NEAR_EMPTY_FRACTION * tracks):
+        warnings.warn(NearEmptyExportWarning(
+            f"clip {clip.key!r}: the COLMAP model has {len(points)} 3D point(s) from {tracks} track(s) "
+            f"(a track becomes a point when it is static within static_tolerance={cfg.static_tolerance:g} of the "
+            f"median depth and seen in >= {cfg.min_observations} frames); cameras and images are written"
+        ), stacklevel=2)
     written = write_colmap_text(
         folder / "sparse" / "0", clip.intrinsics, clip.extrinsics, clip.width, clip.height, names,
         points, colors, observations,
@@ -207,6 +229,19 @@ def get_exporter(cfg: ExportConfig) -> Exporter:
     """The exporter for `cfg`: a callable `(clip, directory) -> written paths`."""
     function = _REGISTRY[cfg.name][1]
     return lambda clip, directory: function(cfg, clip, Path(directory))
+
+
+def _colors(clip: ReconstructedClip) -> np.ndarray:
+    """(T, H, W, 3) uint8 colours: the frames, else a depth colour map."""
+    if clip.frames is not None:
+        return clip.frames
+    import cv2
+
+    valid = clip.valid_mask()
+    lo, hi = (np.percentile(clip.depths[valid], (2, 98)) if valid.any() else (0.0, 1.0))
+    scaled = np.clip((clip.depths - lo) / max(hi - lo, 1e-9), 0, 1)
+    gray = (scaled * 255).astype(np.uint8).reshape(-1, clip.width)
+    return cv2.applyColorMap(gray, cv2.COLORMAP_TURBO)[..., ::-1].reshape((*clip.depths.shape, 3))
 
 
 INDEX_FILE = "export_index.json"
