@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
         except (FileNotFoundError, ValueError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        print("\n".join(report.lines(spec)))
+        print("\n".join(report.lines()))
         return 0 if not report.problems else 2
     import ray
 

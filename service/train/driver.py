@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
 
 from jobs.train import TrainJob
+from service.runtime.dry_run import DryRunReport
 
 
 class TrainSpecChanged(RuntimeError):
@@ -65,38 +65,16 @@ def _check_run_spec(spec: TrainJob) -> None:
                                   indent=1).encode())  # fmt: skip
 
 
-@dataclass
-class DryRunReport:
-    train_clips: int
-    val_clips: int
-    skipped: list[tuple[str, str]] = field(default_factory=list)
-    steps: int = 0
-    samples: int = 0
-    epochs: float = 0.0
-    problems: list[str] = field(default_factory=list)
-
-    def lines(self, spec: TrainJob) -> list[str]:
-        out = [
-            f"train spec {spec.name!r}: preset {spec.model.preset}, init {spec.model.init}",
-            f"training clips with pseudo-labels: {self.train_clips}; held-out clips: {self.val_clips}",
-            f"steps: {self.steps} x {spec.scaling.num_workers} worker(s) x {spec.optim.batch_size} sample(s) "
-            f"= {self.samples} samples ({self.epochs:.2f} epochs)",
-            f"checkpoints: every {spec.checkpoints.every_steps} steps to {spec.checkpoints.storage}/{spec.name} "
-            f"(keep last {spec.checkpoints.keep_last})",
-        ]
-        out += [f"skipped clip {k}: {r}" for k, r in self.skipped[:20]]
-        out += [f"problem: {p}" for p in self.problems]
-        return out
-
-
 def dry_run(spec: TrainJob) -> DryRunReport:
-    """Validate the inputs (shards listed, pseudo-labels found), count samples and steps; start nothing."""
+    """Validate the inputs (shards listed, pseudo-labels found), count samples and steps; start nothing.
+    The one dry-run report of every kind (`service.runtime.dry_run.DryRunReport`): `facts` and `problems`."""
     from egomono4d.io.shard_codec import list_shard
     from egomono4d.io.shards import list_shards
     from egomono4d.pseudolabel import LabelStore
     from egomono4d.pseudolabel.sidecar import LabelFormatError
 
-    report = DryRunReport(0, 0)
+    report = DryRunReport(shard_job=False)
+    skipped: list[tuple[str, str]] = []
 
     def count(shards, labels_url) -> int:
         try:
@@ -110,22 +88,28 @@ def dry_run(spec: TrainJob) -> DryRunReport:
                 if ref.key in store:
                     n += 1
                 else:
-                    report.skipped.append((ref.key, store.failed.get(ref.key, "no pseudo-labels")))
+                    skipped.append((ref.key, store.failed.get(ref.key, "no pseudo-labels")))
         return n
 
-    report.train_clips = count(spec.data.shards, spec.data.labels)
-    if spec.data.val_shards:
-        report.val_clips = count(spec.data.val_shards, spec.data.val_labels)
-    if report.train_clips == 0 and not report.problems:
+    train_clips = count(spec.data.shards, spec.data.labels)
+    val_clips = count(spec.data.val_shards, spec.data.val_labels) if spec.data.val_shards else 0
+    if train_clips == 0 and not report.problems:
         report.problems.append("no training clip has pseudo-labels")
     if not report.problems:
         try:
             check_best_by(spec)
         except MissingGroundTruth as exc:
             report.problems.append(str(exc))
-    report.steps = spec.optim.steps
-    report.samples = spec.optim.steps * spec.scaling.num_workers * spec.optim.batch_size
-    report.epochs = report.samples / report.train_clips if report.train_clips else math.inf
+    samples = spec.optim.steps * spec.scaling.num_workers * spec.optim.batch_size
+    epochs = samples / train_clips if train_clips else math.inf
+    report.facts = [
+        f"train spec {spec.name!r}: preset {spec.model.preset}, init {spec.model.init}",
+        f"training clips with pseudo-labels: {train_clips}; held-out clips: {val_clips}",
+        f"steps: {spec.optim.steps} x {spec.scaling.num_workers} worker(s) x {spec.optim.batch_size} sample(s) "
+        f"= {samples} samples ({epochs:.2f} epochs)",
+        f"checkpoints: every {spec.checkpoints.every_steps} steps to {spec.checkpoints.storage}/{spec.name} "
+        f"(keep last {spec.checkpoints.keep_last})",
+    ] + [f"skipped clip {k}: {r}" for k, r in skipped[:20]]
     return report
 
 
