@@ -1,18 +1,27 @@
-"""`egomono4d export OUTPUT --format colmap|ply|tum|depth-png`: outputs → files other tools read."""
+"""`egomono4d export OUTPUT --format colmap|ply|tum|depth-png|general-flow --out DIR`: outputs → files other
+tools read, one folder per clip under DIR (COLMAP: `DIR/<clip>/colmap/sparse/0/{cameras,images,points3D}.txt`
+and `DIR/<clip>/colmap/images/`). Exit codes (docs/operations.md): 0 every clip exported; 1 some clip
+failed; 2 nothing could be exported (bad output, format or --out) — one line on stderr. A near-empty
+export (a COLMAP model with a handful of points) is exported with a `warning:` line."""
 
 from __future__ import annotations
 
 import argparse
 import sys
+import warnings
+from pathlib import Path
+
+from egomono4d.export.exporters import NearEmptyExportWarning
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from egomono4d.export import FORMATS
 
     parser.add_argument("output", help="output root of a reconstruct job (folder or fsspec URL)")
-    parser.add_argument("--format", "-f", required=True, choices=FORMATS)
+    parser.add_argument("--format", "-f", required=True, choices=FORMATS, metavar="FORMAT",
+                        help="one of: " + ", ".join(FORMATS) + " (docs/formats.md)")
     parser.add_argument("--clip", action="append", default=None, help="clip key (repeatable; default: all clips)")
-    parser.add_argument("--out", "-o", required=True, help="folder to write into")
+    parser.add_argument("--out", "-o", required=True, help="folder to write into (one sub-folder per clip)")
     parser.add_argument("--frames", nargs="*", default=None, metavar="SHARD",
                         help="input shards to take RGB frames from (PLY colours, COLMAP images)")  # fmt: skip
     parser.add_argument("--points", choices=("all", "static", "dynamic"), default="all", help="PLY: which pixels")
@@ -20,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--merged-stride", type=int, default=2, help="PLY: pixel stride of the merged cloud")
     parser.add_argument("--min-confidence", type=float, default=0.0, help="PLY: drop pixels below this confidence")
     parser.add_argument("--mask-flying", action="store_true", help="depth-png: write 0 at flying pixels")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (also off when not a TTY)")
     gf = parser.add_argument_group("general-flow (egomono4d/export/general_flow.py, docs/datasets.md)")
     gf.add_argument("--action", default="", help="instruction verb (default: each clip's annotation verb)")
     gf.add_argument("--object", default="", help="instruction object (default: each clip's annotation noun)")
@@ -62,14 +72,41 @@ def run(args: argparse.Namespace) -> int:
     if not keys:
         print(f"error: {args.output} has no committed clips to export", file=sys.stderr)
         return 2
+    problem = out_folder_problem(args.out)
+    if problem:
+        print(f"error: --out {args.out!r}: {problem}", file=sys.stderr)
+        return 2
+    from service.cli.progress import clip_progress
+
     failures = 0
-    for key in keys:
-        try:
-            clip = load_clip(args.output, key, args.frames)
-            written = exporter(clip, args.out)
-        except (KeyError, ValueError) as error:
-            print(f"error: {key}: {error.args[0] if error.args else error}", file=sys.stderr)
-            failures += 1
-            continue
-        print(f"{key}: {len(written)} files ({args.format}) under {args.out}")
+    with clip_progress(len(keys), "export", enabled=not args.no_progress) as bar:
+        for key in keys:
+            try:
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always", NearEmptyExportWarning)
+                    clip = load_clip(args.output, key, args.frames)
+                    written = exporter(clip, args.out)
+            except (KeyError, ValueError) as error:
+                bar.write(f"error: {key}: {error.args[0] if error.args else error}", err=True)
+                failures += 1
+                bar.clip_done(ok=False)
+                continue
+            for w in caught:
+                if issubclass(w.category, NearEmptyExportWarning):
+                    bar.write(f"warning: {w.message}", err=True)
+            where = sorted({str(Path(p).parent) for p in written})
+            bar.write(f"{key}: {len(written)} files ({args.format}) in {where[0] if len(where) == 1 else args.out}")
+            bar.clip_done(ok=True, frames=clip.num_frames)
     return 1 if failures else 0
+
+
+def out_folder_problem(out: str) -> str | None:
+    """Why the folder `out` cannot be created or written into (None: it can): it, or a folder above it, is a file."""
+    path = Path(out)
+    for p in (path, *path.parents):
+        if p.exists():
+            if p.is_dir():
+                return None
+            return f"{str(p)!r} is a file, not a folder" if p == path else \
+                f"{str(p)!r} is a file, so nothing can be created under it"
+    return None

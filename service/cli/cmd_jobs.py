@@ -33,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--working-dir", default=None,
                             help="uploaded as the job's working dir (default: the spec's folder)")
         parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="spec override")
-        parser.add_argument("--submission-id", default=None)
+        parser.add_argument("--submission-id", default=None,
+                            help="the job's id on the cluster (default: one the Jobs API makes up, printed)")
         parser.add_argument("--no-wait", action="store_true", help="return after submitting")
     else:
         parser.add_argument("job", help="the submission id printed by `egomono4d submit`")
@@ -78,15 +79,20 @@ def _unknown_job(exc: Exception) -> bool:
     return "404" in text or "does not exist" in text
 
 
-def _submit(client, args: argparse.Namespace) -> int:
+def _check_spec(args: argparse.Namespace) -> str | None:
+    """The local check `submit` makes before it builds a Jobs client: None, or the one-line reason the
+    spec (with its `--set` overrides) cannot run (the same refusal `egomono4d run` gives)."""
     from jobs.spec import SpecError, load_spec
     from service.cli.cmd_run import parse_overrides
 
     try:
         load_spec(args.spec, parse_overrides(args.set))  # fail fast, locally, with field names
     except (SpecError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return str(exc)
+    return None
+
+
+def _submit(client, args: argparse.Namespace) -> int:
     spec_path = Path(args.spec).resolve()
     working_dir = Path(args.working_dir).resolve() if args.working_dir else spec_path.parent
     try:
@@ -110,6 +116,11 @@ def _submit(client, args: argparse.Namespace) -> int:
 
 def run(args: argparse.Namespace) -> int:
     words = tuple(args._words)
+    if words == ("submit",):
+        problem = _check_spec(args)  # before any connection: a bad spec is a bad spec, not an unreachable API
+        if problem:
+            print(f"error: {problem}", file=sys.stderr)
+            return 2
     try:
         client = _client(args.address)
     except Exception as exc:  # connection refused, bad address, auth

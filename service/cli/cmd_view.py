@@ -1,4 +1,7 @@
-"""`egomono4d view OUTPUT --clip KEY`: a Rerun `.rrd` recording (optional extra) or a `--png` snapshot."""
+"""`egomono4d view OUTPUT --clip KEY`: a Rerun `.rrd` recording (optional extra) or a `--png` snapshot.
+
+Exit codes (docs/operations.md): 0 written; 2 nothing written — an unknown clip or output, `--frames`
+that are not clip shards, a PNG path under a file, the `viewer` extra missing for `.rrd` (one line)."""
 
 from __future__ import annotations
 
@@ -15,15 +18,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write a Rerun recording (needs the 'viewer' extra); default <clip>.rrd")  # fmt: skip
     parser.add_argument("--frames", nargs="*", default=None, metavar="SHARD",
                         help="input shards to take the RGB frames from (colours)")  # fmt: skip
-    parser.add_argument("--frame", type=int, default=0, help="frame shown in the PNG's 2D panels")
+    parser.add_argument("--frame", type=int, default=None,
+                        help="frame shown in the PNG's 2D panels (default: 1, the first with a confidence)")
 
 
 def run(args: argparse.Namespace) -> int:
     from egomono4d.export import load_clip
+    from egomono4d.io import ShardFormatError
     from egomono4d.viewer import ViewerExtraMissing, export_rrd, snapshot, write_png
+    from service.cli.cmd_export import out_folder_problem
 
+    for flag, path in (("--png", args.png), ("--rrd", args.rrd)):
+        problem = out_folder_problem(str(Path(path).parent)) if path else None
+        if problem:
+            print(f"error: view {flag} {path!r}: {problem}", file=sys.stderr)
+            return 2
     try:
         clip = load_clip(args.output, args.clip, args.frames)
+    except ShardFormatError as error:
+        print(f"error: --frames: {error} (give the clip shards the job read, e.g. shards/*.tar; a video or a "
+              "frame folder becomes shards with `egomono4d shards make`)", file=sys.stderr)
+        return 2
     except (KeyError, FileNotFoundError, ValueError) as error:
         print(f"error: {error.args[0] if error.args else error}", file=sys.stderr)
         return 2
@@ -39,6 +54,6 @@ def run(args: argparse.Namespace) -> int:
             export_rrd(clip, path)
         except ViewerExtraMissing as error:
             print(f"error: {error}", file=sys.stderr)
-            return 3
+            return 2
         print(f"wrote {path}; open it with: rerun {path}")
     return 0

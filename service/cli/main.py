@@ -22,11 +22,15 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("logs",): ("service.cli.cmd_jobs", "print the logs of a submitted job"),
     ("stop",): ("service.cli.cmd_jobs", "stop a submitted job"),
     ("shards", "make"): ("service.cli.cmd_shards", "make clip shards from frame folders or videos"),
+    ("shards", "synth"): ("service.cli.cmd_synth", "make synthetic RGB-D clip shards (exact depth + poses): the docs' data"),
     ("eval",): ("service.cli.cmd_eval", "evaluate outputs against ground truth (paper tables)"),
     ("pseudolabel",): ("service.pseudolabel.cmd_pseudolabel", "pseudo-label clip shards for training (kind: pseudolabel)"),
     ("train",): ("service.train.cmd_train", "train / fine-tune the network on Ray Train (kind: train)"),
     ("view",): ("service.cli.cmd_view", "4D view of one clip of an output"),
     ("export",): ("service.cli.cmd_export", "export outputs as COLMAP, PLY, TUM or depth PNGs"),
+    ("ls",): ("service.cli.cmd_ls", "list an output's clips: status, size, residuals; quarantined shards"),
+    ("inspect",): ("service.cli.cmd_inspect", "a clip shard's samples, members, sizes, and each clip validated"),
+    ("report",): ("service.cli.cmd_report", "a markdown report (pictures, camera paths, clip table) of an output"),
     ("bench", "correspondence"): ("service.bench.correspondence", "flow/track/mask accuracy and speed"),
     ("bench", "consistency"): ("service.bench.consistency", "long clips: drift before/after refinement, track coverage"),
     ("bench", "fit"): ("service.bench.fit", "per-clip fitting vs ground truth: ATE, AbsRel, focal, ADE, time"),
@@ -57,10 +61,32 @@ def build_parser(load_modules: tuple[str, ...] | None = None) -> argparse.Argume
             sub = groups[words[0]].add_parser(words[1], help=help_text)
         sub.set_defaults(_module=module_name, _words=words)
         if load_modules is not None and words == load_modules:
+            parser.set_defaults(_command_parser=sub)  # its usage, not the top-level one, on a bad flag
             module = _load(module_name)
             if hasattr(module, "add_arguments"):
                 module.add_arguments(sub)
     return parser
+
+
+def _unrecognized(command_parser: argparse.ArgumentParser, extra: list[str]) -> str:
+    """'unrecognized arguments: --dryrun (did you mean --dry-run?)'."""
+    import difflib
+
+    flags = [o for a in command_parser._actions for o in a.option_strings]
+    hints = []
+    for word in extra:
+        close = difflib.get_close_matches(word.split("=")[0], flags, n=1, cutoff=0.6) if word.startswith("-") else []
+        hints.append(f"{word} (did you mean {close[0]}?)" if close else word)
+    return "unrecognized arguments: " + " ".join(hints)
+
+
+# What a command raises for bad user input it did not catch itself: one line and exit 2, never a traceback
+# (EGOMONO4D_TRACEBACK=1 shows it). OSError: a path under a regular file, an existing file where a folder
+# goes, a missing file; ShardFormatError: a file that is not a clip shard.
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from egomono4d.io.shard_codec import ShardFormatError
+
+    return (OSError, ShardFormatError)
 
 
 def _command_words(argv: list[str]) -> tuple[str, ...] | None:
@@ -74,12 +100,25 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     words = _command_words(argv)
     parser = build_parser(words)
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        command_parser = getattr(args, "_command_parser", None) or parser
+        command_parser.error(_unrecognized(command_parser, extra))  # exits 2 with the command's usage
     if not getattr(args, "_module", None):
         parser.print_help()
         return 0 if not argv else 2
     module = _load(args._module)
-    return int(module.run(args) or 0)
+    try:
+        return int(module.run(args) or 0)
+    except _user_errors() as exc:
+        import os
+
+        if os.environ.get("EGOMONO4D_TRACEBACK"):
+            raise
+        detail = str(exc) if isinstance(exc, OSError) and exc.filename is None else \
+            f"{exc.strerror or exc}: {exc.filename!r}" if isinstance(exc, OSError) else str(exc)
+        print(f"error: {' '.join(args._words)}: {detail}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

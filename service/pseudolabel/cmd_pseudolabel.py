@@ -3,9 +3,9 @@
 options, `--dry-run` (inputs, a few clips decoded, the plan against the cluster, the output's writability)
 and exit codes.
 
-Exit codes: 0 every shard committed; 1 some shard quarantined; 2 bad spec or inputs, an unwritable output,
-a plan the cluster cannot schedule, another driver holding the output's lease, or an output of another spec
-(one line on stderr). Rerunning resumes.
+Exit codes (docs/operations.md): 0 every clip labelled; 1 some shard quarantined; 2 bad spec or inputs, an
+unwritable output, a plan the cluster cannot schedule, another driver holding the output's lease, or an output
+of another spec (one line on stderr); 3 clips failed (`--allow-failed-clips` accepts some). Rerunning resumes.
 """
 
 from __future__ import annotations
@@ -26,18 +26,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from jobs.pseudolabel import load_pseudolabel_spec
     from jobs.spec import SpecError
-    from service.cli.cmd_run import dry_run_command, parse_overrides, run_spec
+    from service.cli.cmd_run import parse_overrides, run_or_dry_run
+    from service.cli.exit_codes import FailedClipsAllowance
 
     try:
         overrides = parse_overrides(args.set)
         if args.output:
             overrides["output.url"] = args.output
         spec = load_pseudolabel_spec(args.spec, overrides)
+        allowance = FailedClipsAllowance.parse(args.allow_failed_clips)
     except (SpecError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.dry_run:
-        return dry_run_command(spec, address=args.address, num_cpus=args.num_cpus, num_gpus=args.num_gpus,
-                               manifest=args.cluster_manifest)
-    return run_spec(spec, address=args.address, num_cpus=args.num_cpus, num_gpus=args.num_gpus,
-                    progress=not args.no_progress, dashboard=args.dashboard)
+    return run_or_dry_run(spec, args, allowance)  # the same preflight, dry run, progress, summary and exit codes

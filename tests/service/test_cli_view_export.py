@@ -29,7 +29,7 @@ def test_view_png(output, tmp_path, capsys):
 def test_view_rrd_without_extra(output, tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "rerun", None)
     root, clip = output
-    assert main(["view", root, "--clip", clip.key, "--rrd", str(tmp_path / "v.rrd")]) == 3
+    assert main(["view", root, "--clip", clip.key, "--rrd", str(tmp_path / "v.rrd")]) == 2  # exit codes: docs/operations.md
     assert "egomono4d[viewer]" in capsys.readouterr().err
 
 

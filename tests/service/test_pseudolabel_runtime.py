@@ -237,7 +237,10 @@ def test_cli_dry_run_checks_the_plan_and_starts_nothing(shards, tmp_path, capsys
 
     path = tmp_path / "pl.yaml"
     path.write_text(yaml.safe_dump(_spec(shards, "dry-labels")))
-    assert main(str(path), "--dry-run", "--num-cpus", "2") == 0
+    assert main(str(path), "--dry-run", "--num-cpus", "2") == 3  # the clip without depth fails, as in the run
+    out = capsys.readouterr().out
+    assert "prior.source='provided' but the clip has no c-nodepth.depth.npy" in out
+    assert main(str(path), "--dry-run", "--num-cpus", "2", "--allow-failed-clips", "50%") == 0
     out = capsys.readouterr().out
     assert "feasible on 1 node(s)" in out and not (shards / "dry-labels").exists()
     assert main(str(path), "--dry-run", "--num-cpus", "2", "--num-gpus", "0", "--set",
