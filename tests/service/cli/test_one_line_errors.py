@@ -58,14 +58,14 @@ def test_export_out_under_a_file(output, a_file, capsys):
 
 def test_view_png_under_a_file(output, a_file, capsys):
     """Before: FileExistsError traceback."""
-    root, clip = output
+    root, _ = output
     assert main(["view", root, "--png", str(a_file / "x.png")]) == 2
     assert "view --png" in one_line_error(capsys)
 
 
 def test_view_frames_from_a_video(output, tmp_path, capsys):
     """Before: ShardFormatError traceback."""
-    root, clip = output
+    root, _ = output
     video = tmp_path / "clip.mp4"
     video.write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"\x00" * 64)
     assert main(["view", root, "--frames", str(video), "--png", str(tmp_path / "v.png")]) == 2
