@@ -14,8 +14,6 @@ import cv2
 import numpy as np
 import pytest
 
-pytest.importorskip("av")
-
 from service.cli.main import main
 from tests.egomono4d.datasets.numbered_video import read_number, write_numbered_video
 

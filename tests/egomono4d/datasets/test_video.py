@@ -5,11 +5,10 @@ folder and tar layouts (EPIC frame numbers are 1-based: frame_0000000001.jpg is 
 from __future__ import annotations
 
 import tarfile
+from pathlib import Path
 
 import cv2
 import pytest
-
-pytest.importorskip("av")
 
 from egomono4d.datasets.epic_kitchens import find_epic_videos
 from egomono4d.datasets.plan import SegmentPlanConfig, plan_segment_clips
@@ -75,3 +74,26 @@ def test_unreadable_video_is_a_named_missing_video(tmp_path):
     assert "cannot open this video" in plan.issues[0].message
     with pytest.raises(ValueError, match="no such video file"):
         probe_video(tmp_path / "absent.mp4")
+
+
+def test_missing_frame_files_are_named(tmp_path):
+    folder = tmp_path / "P02" / "rgb_frames" / "P02_04"
+    folder.mkdir(parents=True)
+    for n in range(1, 11):
+        cv2.imwrite(str(folder / f"frame_{n:010d}.jpg"), paint_number(n))
+    (folder / "frame_0000000005.jpg").unlink()
+    (folder / "frame_0000000006.jpg").write_bytes(b"broken")
+    source = find_epic_videos(tmp_path, ["P02_04"])["P02_04"]
+    frames, problems = read_source_frames(source, list(range(3, 8)))
+    assert sorted(frames) == [3, 6, 7] and [read_number(frames[p]) for p in (3, 6, 7)] == [4, 7, 8]
+    assert [Path(p.split(":")[0]).name for p in problems] == ["frame_0000000005.jpg", "frame_0000000006.jpg"]
+
+
+def test_missing_pyav_names_the_extra(monkeypatch):
+    import sys
+
+    from egomono4d.datasets.video import require_av
+
+    monkeypatch.setitem(sys.modules, "av", None)
+    with pytest.raises(ImportError, match=r"egomono4d\[video\]"):
+        require_av()
