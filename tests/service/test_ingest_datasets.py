@@ -137,3 +137,17 @@ def test_ego4d_narrations_to_shards(tmp_path, capsys):
     assert clips[key]["json"]["annotation"]["narration"] == "#C C opens the drawer"
     assert json.loads((out / "index.json").read_text())["dataset"]["counts"]["missing_video"] == 1
 
+
+
+def test_dataset_shards_are_sized_by_bytes_and_keep_a_videos_clips_together():
+    from egomono4d.datasets.source import SourceVideo
+    from service.ingest import ClipPlan, IngestConfig, plan_shards
+
+    videos = {v: SourceVideo(v, "video", f"{v}.MP4", 1000, 50.0) for v in ("P01_01", "P01_02")}
+    lengths = [("P01_01", 40), ("P01_01", 30), ("P01_01", 50), ("P01_02", 20), ("P01_02", 60)]
+    clips = [ClipPlan(f"{v}-{i:09d}-x", v, list(range(n)), 10.0, source=videos[v]) for i, (v, n) in enumerate(lengths)]
+    # 1 MB per frame, 100 MB shards: 40+30 | 50+20 | 60 — consecutive clips (sorted by key: video, time)
+    shards = plan_shards(clips, IngestConfig(target_shard_mb=100), frame_bytes=1_000_000)
+    assert [[len(c.indices) for c in s.clips] for s in shards] == [[40, 30], [50, 20], [60]]
+    assert [s.name for s in shards] == ["clips-000000.tar", "clips-000001.tar", "clips-000002.tar"]
+    assert [c.key for s in shards for c in s.clips] == [c.key for c in clips]
