@@ -58,6 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     data.add_argument("--dry-run", action="store_true", help="print clips, frames and a compute estimate; write nothing")
     data.add_argument("--seconds-per-frame", type=float, default=None,
                       help="reconstruction cost per frame for the dry run's budget (from `egomono4d bench pipeline`)")  # fmt: skip
+    data.add_argument("--bench-json", default=None,
+                      help="the budget from an `egomono4d bench pipeline --json FILE` result (its end_to_end_fps)")  # fmt: skip
 
 
 def _dataset_plan(args: argparse.Namespace):
@@ -130,11 +132,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     if dataset is not None:
-        from service.ingest.datasets import ASSUMED_SECONDS_PER_FRAME, dry_run_summary
+        from service.ingest.datasets import dry_run_summary, seconds_per_frame_from_bench
 
         for issue in dataset.issues:
             print(f"warning: [{issue.kind}] {issue.message}", file=sys.stderr)
-        print(dry_run_summary(dataset, args.seconds_per_frame or ASSUMED_SECONDS_PER_FRAME))
+        try:
+            cost, where = args.seconds_per_frame, "--seconds-per-frame"
+            if args.bench_json:
+                cost, where = seconds_per_frame_from_bench(args.bench_json), f"measured: {args.bench_json}"
+        except ValueError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        print(dry_run_summary(dataset, cost, where if cost is not None else ""))
         if args.dry_run:
             return 0
         if not dataset.clips:

@@ -18,7 +18,7 @@ from service.ingest.make import ClipPlan
 
 __all__ = [
     "DatasetConfig", "DatasetPlan", "Ego4DConfig", "EpicKitchensConfig", "HOI4DConfig",
-    "dry_run_summary", "get_dataset_plan",
+    "dry_run_summary", "get_dataset_plan", "seconds_per_frame_from_bench",
 ]  # fmt: skip
 
 # What one frame costs to reconstruct, for the dry run's budget: an assumption to replace with your own
@@ -136,16 +136,42 @@ def get_dataset_plan(cfg: DatasetConfig, segment: SegmentPlanConfig) -> DatasetP
     return DatasetPlan(cfg.name, clips, plan, reader_issues)
 
 
-def dry_run_summary(plan: DatasetPlan, seconds_per_frame: float = ASSUMED_SECONDS_PER_FRAME) -> str:
-    """Clips, frames, videos and an estimated compute budget (frames x seconds_per_frame), before decoding."""
+def seconds_per_frame_from_bench(path: str | Path) -> float:
+    """1 / `end_to_end_fps` of an `egomono4d bench pipeline --json FILE` result (the key anywhere in it)."""
+    import json
+
+    try:
+        figures = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"--bench-json {path}: cannot read ({error})") from None
+    stack, found = [figures], []
+    while stack:
+        node = stack.pop()
+        if isinstance(node, dict):
+            found += [v for k, v in node.items() if k == "end_to_end_fps" and isinstance(v, int | float) and v > 0]
+            stack += list(node.values())
+        elif isinstance(node, list):
+            stack += node
+    if not found:
+        raise ValueError(f"--bench-json {path}: no positive end_to_end_fps (write it with `egomono4d bench pipeline --json`)")
+    return 1.0 / max(found)
+
+
+def dry_run_summary(plan: DatasetPlan, seconds_per_frame: float | None = None, source: str = "") -> str:
+    """Clips, frames, videos and an estimated compute budget (frames x seconds_per_frame), before decoding.
+
+    seconds_per_frame: measured (`source` says where from), else ASSUMED_SECONDS_PER_FRAME, printed as an assumption."""
     frames = sum(len(c.indices) for c in plan.clips)
     videos = len({c.sequence for c in plan.clips})
+    where = source or "given"
+    if seconds_per_frame is None:
+        seconds_per_frame = ASSUMED_SECONDS_PER_FRAME
+        where = "assumed; measure yours with `egomono4d bench pipeline --json F` and pass --bench-json F"
     hours = frames * seconds_per_frame / 3600
     lines = [
         f"{plan.name}: {len(plan.clips)} clips, {frames} frames from {videos} videos",
-        f"estimated compute: {hours:.2f} replica-hours at {seconds_per_frame:g} s/frame "
-        f"({'assumed; measure yours with `egomono4d bench pipeline` and pass --seconds-per-frame' if seconds_per_frame == ASSUMED_SECONDS_PER_FRAME else 'given'})",
-    ]  # fmt: skip
+        f"estimated compute: {hours:.2f} replica-hours at {seconds_per_frame:.4g} s/frame ({where})",
+    ]
     counts = {k: v for k, v in plan.report()["counts"].items() if v}
     if counts:
         lines.append("issues: " + ", ".join(f"{k}={v}" for k, v in counts.items()))

@@ -151,3 +151,16 @@ def test_dataset_shards_are_sized_by_bytes_and_keep_a_videos_clips_together():
     assert [[len(c.indices) for c in s.clips] for s in shards] == [[40, 30], [50, 20], [60]]
     assert [s.name for s in shards] == ["clips-000000.tar", "clips-000001.tar", "clips-000002.tar"]
     assert [c.key for s in shards for c in s.clips] == [c.key for c in clips]
+
+
+def test_dry_run_budget_from_a_bench_result(epic_root, tmp_path, capsys):
+    bench = tmp_path / "bench.json"
+    bench.write_text(json.dumps({"pipeline": {"replicas_1": {"end_to_end_fps": 20.0}}}))
+    assert _make(epic_root, tmp_path / "o", "--dry-run") == 0
+    assert "at 0.25 s/frame (assumed;" in capsys.readouterr().out
+    assert _make(epic_root, tmp_path / "o", "--dry-run", "--bench-json", str(bench)) == 0
+    # 94 frames x 1/20 s = 4.7 s = 0.0013 h
+    assert f"estimated compute: 0.00 replica-hours at 0.05 s/frame (measured: {bench})" in capsys.readouterr().out
+    bench.write_text("{}")
+    assert _make(epic_root, tmp_path / "o", "--dry-run", "--bench-json", str(bench)) == 2
+    assert "no positive end_to_end_fps" in capsys.readouterr().err
