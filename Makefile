@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.egomono4d-installed
 TORCH  ?= torch==2.13.0
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo test lint bench gpu-check clean
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -29,6 +29,11 @@ lint: setup
 
 bench: setup
 	$(VENV)/bin/egomono4d bench --help
+
+# one CUDA GPU, <= 8 minutes: CUDA tests, GPU parity, bench model, GMFlow, a GPU job, 20 training steps
+# (docs/model.md, GPU check); skips cleanly without CUDA
+gpu-check: setup
+	$(PY) -m service.bench.gpu_check --json gpu-check.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -39,6 +39,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("bench", "pipeline"): ("service.bench.pipeline", "pipeline efficiency, scaling, memory, bytes per frame"),
     ("bench", "control-plane"): ("service.bench.control_plane", "driver CPU and Ray calls per clip, clips/s one driver feeds"),
     ("bench", "train"): ("service.bench.train", "training on synthetic shards: losses, accuracy before/after, speed"),
+    ("bench", "gpu-check"): ("service.bench.gpu_check", "one CUDA GPU: CUDA tests, parity, model, GMFlow, GPU job, training"),
 }
 
 
