@@ -121,8 +121,12 @@ def find_epic_videos(
         if video is not None:
             found[video_id] = SourceVideo.from_video_file(video_id, video, nominal)
         elif frames.is_dir():
-            count = sum(1 for p in frames.iterdir() if p.name.startswith("frame_") and p.suffix == ".jpg")
-            found[video_id] = SourceVideo(video_id, "frames", str(frames), count, nominal, nominal)
+            numbers = [int(p.stem[6:]) for p in frames.iterdir()
+                       if p.name.startswith("frame_") and p.suffix == ".jpg" and p.stem[6:].isdigit()]  # fmt: skip
+            # EPIC's extraction numbers from 1; a folder numbered from 0 is read by position (the plan says so)
+            first = min(numbers, default=1)
+            found[video_id] = SourceVideo(video_id, "frames", str(frames), len(numbers), nominal, nominal,
+                                          first_number=first)  # fmt: skip
         elif tar.is_file():
             found[video_id] = _tar_source(video_id, tar, nominal)
         else:

@@ -34,7 +34,8 @@ ISSUE_KINDS = {
     "invalid_action": "an Ego4D FHO action marked rejected or not valid (by the dataset reader)",
     # kept, adjusted or flagged
     "truncated_at_video_end": "the segment ran past the video's end; cut at its last frame",
-    "frame_base_mismatch": "a frame number below the dataset's first frame number (0 in a 1-based file)",
+    "frame_base_mismatch": "a frame number below the dataset's first frame number (0 in a 1-based file), or frame "
+    "files numbered from another base than the annotations (read by position)",
     "fps_differs_from_nominal": "the video's fps differs from the dataset's nominal; frames located by timestamp",
     "overlapping_segments": "the segment overlaps an earlier one of the same video (kept: both clips)",
     "non_ascii_narration": "the narration has non-ASCII characters (kept verbatim, UTF-8)",
@@ -140,6 +141,11 @@ def plan_segment_clips(
             continue
         fps = video.fps
         start, stop = a.start_frame - a.frame_base, a.stop_frame - a.frame_base
+        if video.kind != "video" and video.first_number != a.frame_base:
+            issue("frame_base_mismatch", a,
+                  f"{name}: the frame files of {a.video_id} are numbered from {video.first_number}, the annotations "
+                  f"from {a.frame_base}; read by position (annotation frame {a.start_frame} = file number "
+                  f"{start + video.first_number})")  # fmt: skip
         if video.nominal_fps and abs(fps - video.nominal_fps) > config.fps_tolerance * video.nominal_fps:
             if a.stop_time > a.start_time >= 0 or (a.stop_time == a.start_time and a.start_time > 0):
                 start, stop = round(a.start_time * fps), round(a.stop_time * fps)

@@ -97,3 +97,18 @@ def test_missing_pyav_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "av", None)
     with pytest.raises(ImportError, match=r"egomono4d\[video\]"):
         require_av()
+
+
+def test_a_zero_based_frame_folder_is_read_by_position_and_named(tmp_path):
+    folder = tmp_path / "P03" / "rgb_frames" / "P03_02"
+    folder.mkdir(parents=True)
+    for n in range(12):  # extracted 0-based: frame_0000000000.jpg is the first frame
+        cv2.imwrite(str(folder / f"frame_{n:010d}.jpg"), paint_number(n))
+    source = find_epic_videos(tmp_path, ["P03_02"])["P03_02"]
+    assert (source.first_number, source.num_frames) == (0, 12)
+    plan = plan_segment_clips([_segment("P03_02", 5, 9)], {"P03_02": source}, SegmentPlanConfig())
+    (clip,) = plan.clips
+    assert plan.counts["frame_base_mismatch"] == 1 and "numbered from 0" in plan.issues[0].message
+    frames, _ = read_source_frames(source, list(clip.positions))
+    # EPIC frame 5 (1-based) is the fifth frame: file frame_0000000004.jpg here
+    assert [read_number(frames[p]) for p in clip.positions] == [4, 5, 6, 7, 8]
