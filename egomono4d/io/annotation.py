@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 
-__all__ = ["ANNOTATION_COLUMNS", "Annotation", "annotation_row"]
+__all__ = ["ANNOTATION_COLUMNS", "Annotation", "annotation_from_row", "annotation_row"]
 
 
 @dataclass(frozen=True)
@@ -116,12 +116,15 @@ ANNOTATION_COLUMNS: tuple[tuple[str, str], ...] = (
     ("noun", "string"),
     ("noun_class", "int64"),
     ("all_nouns", "list<string>"),
+    ("all_noun_classes", "list<int64>"),
+    ("frame_base", "int64"),
     ("pre_frame", "int64"),
     ("pnr_frame", "int64"),
     ("post_frame", "int64"),
     ("annotation_split", "string"),
     ("part", "int64"),
     ("num_parts", "int64"),
+    ("parent_id", "string"),
 )
 
 
@@ -136,7 +139,27 @@ def annotation_row(annotation: Annotation | None) -> dict:
         "segment_stop_frame": a.stop_frame, "segment_start_time": a.start_time,
         "segment_stop_time": a.stop_time, "narration": a.narration, "verb": a.verb,
         "verb_class": a.verb_class, "noun": a.noun, "noun_class": a.noun_class,
-        "all_nouns": list(a.all_nouns), "pre_frame": a.critical_frames.get("pre_frame"),
+        "all_nouns": list(a.all_nouns), "all_noun_classes": list(a.all_noun_classes), "frame_base": a.frame_base,
+        "pre_frame": a.critical_frames.get("pre_frame"),
         "pnr_frame": a.critical_frames.get("pnr_frame"), "post_frame": a.critical_frames.get("post_frame"),
-        "annotation_split": a.split, "part": a.part, "num_parts": a.num_parts,
+        "annotation_split": a.split, "part": a.part, "num_parts": a.num_parts, "parent_id": a.parent_id,
     }  # fmt: skip
+
+
+def annotation_from_row(row: dict) -> Annotation | None:
+    """The `Annotation` of a `clips` row (`open_output(url).clip(key).info`, a DuckDB / pyarrow row), or None
+    when the clip has none. Inverse of `annotation_row` (times and frames as stored)."""
+    if not row or row.get("annotation_id") is None:
+        return None
+    critical = {k: int(row[k]) for k in ("pre_frame", "pnr_frame", "post_frame") if row.get(k) is not None}
+    get = lambda name, default: default if row.get(name) is None else row[name]
+    return Annotation(
+        dataset=get("dataset", ""), annotation_id=row["annotation_id"], video_id=get("video_id", ""),
+        participant_id=get("participant_id", ""), start_frame=int(get("segment_start_frame", 0)),
+        stop_frame=int(get("segment_stop_frame", 0)), start_time=float(get("segment_start_time", 0.0)),
+        stop_time=float(get("segment_stop_time", 0.0)), narration=get("narration", ""), verb=get("verb", ""),
+        verb_class=int(get("verb_class", -1)), noun=get("noun", ""), noun_class=int(get("noun_class", -1)),
+        all_nouns=tuple(get("all_nouns", ())), all_noun_classes=tuple(int(c) for c in get("all_noun_classes", ())),
+        frame_base=int(get("frame_base", 0)), critical_frames=critical, split=get("annotation_split", ""),
+        part=int(get("part", 0)), num_parts=int(get("num_parts", 1)), parent_id=get("parent_id", ""),
+    )  # fmt: skip

@@ -22,7 +22,7 @@ Sample (a dict; numpy arrays become tensors with `as_tensors=True`, the default)
     (N = 0 when the output has no tracks.)
     annotation:        {column: value} the clip's dataset annotation from the `clips` table (video_id,
                        narration, verb, noun, classes, segment frames, critical frames; see
-                       egomono4d.io.annotation.ANNOTATION_COLUMNS; all_nouns joined by ","); strings ""
+                       egomono4d.io.annotation.ANNOTATION_COLUMNS; all_nouns / all_noun_classes joined by ","); strings ""
                        and integers -1 where the clip has none, so a DataLoader collates them
 
 Sharding: the clips (sorted by output shard, then key) are cut into contiguous blocks, one per
@@ -228,10 +228,11 @@ def _window(result, shard: str, start: int, length: int, frames: np.ndarray | No
 def _annotation(info: dict) -> dict[str, Any]:
     from egomono4d.io.annotation import ANNOTATION_COLUMNS
 
-    missing = {"string": "", "int64": -1, "float64": float("nan"), "list<string>": ""}
+    missing = {"string": "", "int64": -1, "float64": float("nan"), "list<string>": "", "list<int64>": ""}
     out = {name: missing[kind] if info.get(name) is None else info[name] for name, kind in ANNOTATION_COLUMNS}
-    if isinstance(out["all_nouns"], list):  # a DataLoader collates strings, not lists of varying length
-        out["all_nouns"] = ",".join(out["all_nouns"])
+    for name in ("all_nouns", "all_noun_classes"):  # a DataLoader collates strings, not lists of varying length
+        if isinstance(out[name], list):
+            out[name] = ",".join(str(v) for v in out[name])
     return out
 
 

@@ -26,7 +26,8 @@ import pyarrow as pa
 from egomono4d.correspondence.lift import Tracks3D  # the one 3D-track type (re-exported here)
 from egomono4d.io.annotation import ANNOTATION_COLUMNS, Annotation, annotation_row
 
-_ARROW_TYPES = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(), "list<string>": pa.list_(pa.string())}
+_ARROW_TYPES = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(), "list<string>": pa.list_(pa.string()),
+                "list<int64>": pa.list_(pa.int64())}
 
 # 1.1: clips.dynamic_source; 1.2: clips.fit_json, clips.refine_json; 1.3: tracks3d.start_frame;
 # 1.4: clips annotation columns (egomono4d.io.annotation.ANNOTATION_COLUMNS: video_id, narration, verb, noun, ...)

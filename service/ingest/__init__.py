@@ -2,7 +2,9 @@
 
 `discover` finds sequences, `make_shards` plans clips/shards deterministically and writes
 them with the io codec on Ray tasks; `Preprocessing` (re-exported from `egomono4d.io.preprocess`)
-is the reference resize + crop.
+is the reference resize + crop. Datasets as their publishers ship them (EPIC-KITCHENS-100, Ego4D,
+HOI4D: one clip per annotated action) go through `service.ingest.datasets.get_dataset_plan` →
+`make_shards(clips=...)` (docs/datasets.md).
 """
 
 from egomono4d.io.preprocess import Preprocessing

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from egomono4d.io.annotation import Annotation, annotation_row
+from egomono4d.io.annotation import Annotation, annotation_from_row, annotation_row
 from egomono4d.io.clip import ClipMetadata, ClipValidationError
 
 
@@ -22,6 +22,9 @@ def test_annotation_round_trips_through_clip_json():
     row = annotation_row(a)
     assert (row["pnr_frame"], row["narration"], row["all_nouns"]) == (70, "#C C öffnet die Schublade", ["drawer"])
     assert annotation_row(None)["verb"] is None
+    # the clips row back to the same Annotation
+    assert annotation_from_row({"clip_key": "k", **row}) == a
+    assert annotation_from_row({"clip_key": "k", **annotation_row(None)}) is None
 
 
 def test_malformed_annotation_is_named():
