@@ -68,6 +68,15 @@ def _dataset_plan(args: argparse.Namespace):
 
     if len(args.inputs) != 1:
         raise ValueError(f"--dataset {args.dataset}: give exactly one ROOT, got {len(args.inputs)} inputs")
+    # options of the fixed-length cutting that a dataset's own segments replace: refused, never ignored
+    ignored = [flag for flag, value, default in (
+        ("--clip-length", args.clip_length, 16), ("--clip-stride", args.clip_stride, None),
+        ("--frame-step", args.frame_step, 1), ("--fps", args.fps, 30.0), ("--depth-root", args.depth_root, None),
+        ("--intrinsics", args.intrinsics, None)) if value != default]  # fmt: skip
+    if ignored:
+        raise ValueError(f"--dataset {args.dataset}: {', '.join(ignored)} do not apply (clips are the dataset's "
+                         "segments; fps, depth and intrinsics come from its files) — use --target-fps, --context, "
+                         "--max-seconds")  # fmt: skip
     root = args.inputs[0]
     if args.dataset == "epic-kitchens-100":
         cfg = EpicKitchensConfig(root=root, annotations=tuple(args.annotations), participants=tuple(args.participants),

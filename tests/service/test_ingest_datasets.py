@@ -110,6 +110,9 @@ def test_epic_dataset_errors_are_named(tmp_path, capsys):
     code = main(["shards", "make", str(tmp_path / "root"), "--dataset", "epic-kitchens-100", "--annotations",
                  str(tmp_path / "nope.csv"), "-o", str(tmp_path / "o")])  # fmt: skip
     assert code == 2 and "nope.csv: cannot open" in capsys.readouterr().err
+    code = main(["shards", "make", str(tmp_path / "root"), "--dataset", "hoi4d", "--clip-length", "8", "--fps", "15",
+                 "-o", str(tmp_path / "o")])  # fmt: skip
+    assert code == 2 and "--clip-length, --fps do not apply" in capsys.readouterr().err
 
 
 def test_ego4d_narrations_to_shards(tmp_path, capsys):
