@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from egomono4d.io.clip import GroundTruth
+
 TABLES = ("pointcloud", "flow3d", "camera", "depth")
 
 
@@ -49,16 +51,6 @@ class EvaluationConfig:
     def __post_init__(self) -> None:
         if self.camera_statistic not in ("mean", "rmse"):
             raise ValueError(f"camera_statistic must be 'mean' or 'rmse', got {self.camera_statistic!r}")
-
-
-@dataclass
-class GroundTruthClip:
-    """Ground truth of one clip: extrinsics (T, 4, 4) c2w, depth (T, H, W) metres, intrinsics (T, 3, 3) pixels."""
-
-    key: str
-    extrinsics: np.ndarray | None = None
-    depth: np.ndarray | None = None
-    intrinsics: np.ndarray | None = None
 
 
 @dataclass
@@ -93,7 +85,7 @@ def world_points_from_depth(depth: np.ndarray, K: np.ndarray, c2w: np.ndarray) -
     return transform_points(as64(c2w), cam.reshape(t, h * w, 3)).reshape(t, h, w, 3)
 
 
-def fit_ground_truth(gt: GroundTruthClip, height: int, width: int) -> GroundTruthClip:
+def fit_ground_truth(gt: GroundTruth, height: int, width: int) -> GroundTruth:
     """GT depth / K at the output resolution (scale to cover, centre crop; depth nearest-neighbour)."""
     if gt.depth is None or gt.depth.shape[1:] == (height, width):
         return gt
@@ -103,10 +95,10 @@ def fit_ground_truth(gt: GroundTruthClip, height: int, width: int) -> GroundTrut
     pre = Preprocessing.to_resolution((h, w), (height, width), "crop")
     depth = np.stack([pre.depth(d) for d in gt.depth])
     K = None if gt.intrinsics is None else pre.intrinsics(gt.intrinsics, (h, w))
-    return GroundTruthClip(gt.key, gt.extrinsics, depth.astype(np.float32), K)
+    return GroundTruth(extrinsics=gt.extrinsics, depth=depth.astype(np.float32), intrinsics=K)
 
 
-def evaluate_clip(pred, gt: GroundTruthClip, config: EvaluationConfig = EvaluationConfig(), dataset: str = "") -> ClipEvaluation:
+def evaluate_clip(pred, gt: GroundTruth, config: EvaluationConfig = EvaluationConfig(), dataset: str = "") -> ClipEvaluation:
     """All tables for one clip. `pred`: a `ReconstructedClip` (depths, intrinsics, extrinsics, flying, tracks)."""
     from egomono4d.metrics import (
         camera_metrics,
@@ -188,11 +180,11 @@ def evaluate_clip(pred, gt: GroundTruthClip, config: EvaluationConfig = Evaluati
 # ----------------------------------------------------------------------------- datasets
 
 
-def load_ground_truth(shard_urls: Iterable[str]) -> tuple[dict[str, GroundTruthClip], list[str]]:
-    """{key: GroundTruthClip} of every clip with a `gt.npz` in the shards, and problems (unreadable shards, clips)."""
+def load_ground_truth(shard_urls: Iterable[str]) -> tuple[dict[str, GroundTruth], list[str]]:
+    """{key: GroundTruth} (pixel K as float64) of every clip with a `gt.npz` in the shards, and problems (unreadable shards, clips)."""
     from egomono4d.io import ShardFormatError, read_shard
 
-    found: dict[str, GroundTruthClip] = {}
+    found: dict[str, GroundTruth] = {}
     problems: list[str] = []
     for url in shard_urls:
         try:
@@ -204,7 +196,7 @@ def load_ground_truth(shard_urls: Iterable[str]) -> tuple[dict[str, GroundTruthC
                 if g is None:
                     continue
                 K = None if g.intrinsics is None else np.asarray(g.intrinsics, np.float64)
-                found[item.key] = GroundTruthClip(item.key, g.extrinsics, g.depth, K)
+                found[item.key] = GroundTruth(extrinsics=g.extrinsics, depth=g.depth, intrinsics=K)
         except ShardFormatError as error:
             problems.append(f"ground-truth shard {error}")
     return found, problems

@@ -16,6 +16,7 @@ from egomono4d.commit.lease import LeaseHeldError, LeaseLostError
 from egomono4d.commit.output_writer import ShardOutputWriter
 from egomono4d.commit.sink import (
     DuplicateClipError,
+    JobError,
     ManifestState,
     OutputNotWritableError,
     OutputSink,
@@ -29,6 +30,7 @@ from egomono4d.commit.storage import write_json_atomic
 
 __all__ = [
     "DuplicateClipError",
+    "JobError",
     "LeaseHeldError",
     "LeaseLostError",
     "ManifestState",

@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "DuplicateClipError",
+    "JobError",
     "LeaseHeldError",
     "LeaseLostError",
     "ManifestState",
@@ -56,8 +57,14 @@ __all__ = [
 ]
 
 
-class SpecChangedError(RuntimeError):
-    """The output root holds results of a different spec (hash); refusing to mix."""
+class JobError(RuntimeError):
+    """The job cannot run at all (one line; the CLI's exit code 2), as opposed to a quarantined shard:
+    unwritable output, a spec the output refuses, work no node can schedule."""
+
+
+class SpecChangedError(JobError):
+    """THE spec-changed error of every job kind: the output root (reconstruct, pseudo-label) or the run folder
+    (train) holds results of a different spec; refusing to mix."""
 
 
 class OutputNotWritableError(OSError):

@@ -17,6 +17,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+IntrinsicsArray = Tensor | np.ndarray  # (..., 3, 3), numpy or torch: the intrinsics conversions take either
+
 __all__ = [
     "crop_intrinsics",
     "denormalize_intrinsics",
@@ -120,16 +122,33 @@ def _scale_rows(K: Tensor, sx: float | Tensor, sy: float | Tensor) -> Tensor:
     return K * scale
 
 
-def normalize_intrinsics(K_pixels: Tensor, height: int, width: int) -> Tensor:
-    """Pixel K (..., 3, 3) → normalized K (first row / W, second row / H) for an H×W image."""
+def _float_copy(K: IntrinsicsArray) -> IntrinsicsArray:
+    if isinstance(K, np.ndarray):
+        return K.astype(np.result_type(K.dtype, np.float32), copy=True)
+    return K.clone() if K.is_floating_point() else K.to(torch.get_default_dtype())
+
+
+def normalize_intrinsics(K_pixels: IntrinsicsArray, height: int, width: int) -> IntrinsicsArray:
+    """Pixel K (..., 3, 3) → normalized K (first row / W, second row / H) for an H×W image.
+
+    THE pixel→normalized conversion (numpy array or torch tensor in, the same kind and float dtype out;
+    integer input becomes float32 / torch's default dtype). Divides (not × 1/W), so the result is the
+    correctly rounded quotient in the input's precision."""
     _check_matrix("K_pixels", K_pixels, 3)
-    return _scale_rows(K_pixels, 1.0 / width, 1.0 / height)
+    K = _float_copy(K_pixels)
+    K[..., 0, :] /= width
+    K[..., 1, :] /= height
+    return K
 
 
-def denormalize_intrinsics(K_normalized: Tensor, height: int, width: int) -> Tensor:
-    """Normalized K (..., 3, 3) → pixel K for an H×W image (first row · W, second row · H)."""
+def denormalize_intrinsics(K_normalized: IntrinsicsArray, height: int, width: int) -> IntrinsicsArray:
+    """Normalized K (..., 3, 3) → pixel K for an H×W image (first row · W, second row · H); numpy or torch
+    in, the same kind out (`normalize_intrinsics`' inverse)."""
     _check_matrix("K_normalized", K_normalized, 3)
-    return _scale_rows(K_normalized, float(width), float(height))
+    K = _float_copy(K_normalized)
+    K[..., 0, :] *= width
+    K[..., 1, :] *= height
+    return K
 
 
 def resize_intrinsics(K_pixels: Tensor, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> Tensor:

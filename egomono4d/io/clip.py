@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from jaxtyping import Float
 
 from egomono4d.io.annotation import Annotation
 from egomono4d.io.failures import ClipFailure, ClipValidationError
@@ -117,12 +118,42 @@ class ClipMetadata:
 
 @dataclass
 class GroundTruth:
-    """Contents of `{key}.gt.npz` (any subset): extrinsics (T, 4, 4) camera-to-world,
-    depth (T, H, W) float32 metres, intrinsics (3, 3) or (T, 3, 3) pixels."""
+    """THE ground truth of a clip (any subset): the contents of `{key}.gt.npz`, what evaluation compares the
+    outputs with and what training's validation metrics use (at the labels' resolution).
 
-    extrinsics: np.ndarray | None = None
-    depth: np.ndarray | None = None
-    intrinsics: np.ndarray | None = None
+    extrinsics: (T, 4, 4) camera-to-world, metres. depth: (T, H, W) float32 z-depth, metres (0 / NaN = none).
+    intrinsics: (3, 3) or (T, 3, 3) **pixel** K of the H×W frames — always pixels; `intrinsics_normalized`
+    is the normalized view. Only these three fields (the `gt.npz` members are `vars(self)`).
+    """
+
+    extrinsics: Float[np.ndarray, "frame 4 4"] | None = None
+    depth: Float[np.ndarray, "frame height width"] | None = None
+    intrinsics: Float[np.ndarray, "*frame 3 3"] | None = None
+
+    def intrinsics_normalized(self, height: int, width: int) -> np.ndarray | None:
+        """The normalized view of `intrinsics` (fx/W, fy/H, cx/W, cy/H) for H×W frames, float64; None
+        without intrinsics (`egomono4d.geometry.normalize_intrinsics`)."""
+        if self.intrinsics is None:
+            return None
+        from egomono4d.geometry import normalize_intrinsics
+
+        return normalize_intrinsics(np.asarray(self.intrinsics, np.float64), height, width)
+
+    def validate(self, key: str, t: int, h: int, w: int) -> GroundTruth:
+        """`self` when every field present fits T frames of H×W; ValueError naming the clip and field else."""
+        for name, shapes in (("depth", [(t, h, w)]), ("extrinsics", [(t, 4, 4)]), ("intrinsics", [(t, 3, 3), (3, 3)])):
+            value = getattr(self, name)
+            if value is not None and tuple(np.shape(value)) not in shapes:
+                raise ValueError(f"{key}: ground-truth {name} has shape {tuple(np.shape(value))}, the frames need "
+                                 f"{shapes[0]}")  # fmt: skip
+        return self
+
+    def frames(self, indices) -> GroundTruth:
+        """The ground truth of the frames `indices` (a sub-clip); a (3, 3) K serves every frame."""
+        idx = np.asarray(indices, dtype=np.int64)
+        pick = lambda a, per_frame=True: None if a is None else (np.asarray(a)[idx] if per_frame else a)
+        K = self.intrinsics
+        return GroundTruth(pick(self.extrinsics), pick(self.depth), pick(K, K is not None and np.ndim(K) == 3))
 
 
 @dataclass

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..geometry import unproject
+from ..geometry import normalize_intrinsics, unproject
 from .confidence import correspondence_weights, make_correspondence_weighter, make_dino_projector
 from .config import EgoMono4DConfig, get_config
 from .output import WindowOutput
@@ -160,14 +160,10 @@ class EgoMono4D(nn.Module):
         depths = depth.reshape(b, f, height, width)
 
         # Window-averaged intrinsics: pixel K at H×W (predicted at the network size / ratio), normalized.
-        K_pixels = outs["K"].reshape(b, f, 3, 3).mean(dim=1) / ratio
-        K_norm = torch.zeros(b, 3, 3, device=videos.device)
-        K_norm[:, 0, 0] = K_pixels[:, 0, 0] / width
-        K_norm[:, 1, 1] = K_pixels[:, 1, 1] / height
-        K_norm[:, 0, 2] = K_pixels[:, 0, 2] / width
-        K_norm[:, 1, 2] = K_pixels[:, 1, 2] / height
-        K_norm[:, 2, 2] = 1.0
-        K_norm = K_norm[:, None].expand(-1, f, -1, -1)
+        # The decoder's K is pinhole ([0, 0, 1] last row), so only its first two rows scale by 1 / ratio.
+        K_network = outs["K"].reshape(b, f, 3, 3).mean(dim=1)
+        K_pixels = torch.cat([K_network[:, :2] / ratio, K_network[:, 2:]], dim=1)
+        K_norm = normalize_intrinsics(K_pixels, height, width)[:, None].expand(-1, f, -1, -1)
         source = "predicted"
         if intrinsics is not None:
             K_norm = self._supplied_intrinsics(intrinsics.to(videos.device, torch.float32), b, f)

@@ -13,6 +13,8 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from egomono4d.geometry import normalize_intrinsics
+
 
 class PriorConfig(BaseModel):
     """Where the per-frame depth/intrinsics prior comes from (`get_prior(cfg)`; the pseudo-label spec's `prior`).
@@ -42,13 +44,6 @@ class PriorError(ValueError):
     """A clip cannot be labelled by this prior (e.g. `provided` without depth): the clip fails alone."""
 
 
-def _normalize(K_pixels: np.ndarray, height: int, width: int) -> np.ndarray:
-    K = np.array(K_pixels, dtype=np.float64, copy=True)
-    K[..., 0, :] /= width
-    K[..., 1, :] /= height
-    return K.astype(np.float32)
-
-
 class ProvidedPrior:
     """The clip's own depth (RGB-D rigs, synthetic clips) and pixel intrinsics."""
 
@@ -64,7 +59,7 @@ class ProvidedPrior:
         if depth.shape != (t, h, w):
             raise PriorError(f"{key}: depth {depth.shape} does not match the frames {(t, h, w)}")
         K = np.broadcast_to(np.asarray(K_pixels, np.float64), (t, 3, 3))
-        return depth, _normalize(K, h, w)
+        return depth, normalize_intrinsics(K, h, w).astype(np.float32)
 
 
 class UniDepthPrior:
@@ -93,7 +88,7 @@ class UniDepthPrior:
         depth_all = np.concatenate(depths).astype(np.float32)
         if not np.isfinite(depth_all).all():
             raise PriorError(f"{key}: UniDepth gave non-finite depth")
-        return depth_all, _normalize(np.concatenate(Ks), h, w)
+        return depth_all, normalize_intrinsics(np.concatenate(Ks), h, w).astype(np.float32)
 
 
 def get_prior(source: str | PriorConfig, weights: str | None = None, config: str | None = None, device: str = "auto",

@@ -39,6 +39,7 @@ import torch
 
 from ..correspondence import FlowConfig, FlowResult, TrackConfig, get_flow_provider, get_track_provider
 from ..geometry import unproject
+from ..io.clip import GroundTruth
 from .augment import SubClip, augment_pair
 from .sampling import (
     SamplePlan,
@@ -91,39 +92,13 @@ class TrainDataConfig:
 
 
 @dataclass
-class ClipGroundTruth:
-    """A clip's ground truth at the labels' resolution (any subset; used by validation's paper metrics).
-
-    depth: (T, H, W) float32 z-depth in metres (0 / NaN = none); extrinsics: (T, 4, 4) camera-to-world,
-    metres; intrinsics: (T, 3, 3) **normalized**.
-    """
-
-    depth: np.ndarray | None = None
-    extrinsics: np.ndarray | None = None
-    intrinsics: np.ndarray | None = None
-
-    def validate(self, key: str, t: int, h: int, w: int) -> ClipGroundTruth:
-        for name, shape in (("depth", (t, h, w)), ("extrinsics", (t, 4, 4)), ("intrinsics", (t, 3, 3))):
-            value = getattr(self, name)
-            if value is not None and tuple(np.shape(value)) != shape:
-                raise ValueError(f"{key}: ground-truth {name} has shape {tuple(np.shape(value))}, the frames need {shape}")
-        return self
-
-    def frames(self, indices) -> ClipGroundTruth:
-        """The ground truth of the frames `indices` (a sub-clip)."""
-        idx = np.asarray(indices, dtype=np.int64)
-        pick = lambda a: None if a is None else np.asarray(a)[idx]
-        return ClipGroundTruth(pick(self.depth), pick(self.extrinsics), pick(self.intrinsics))
-
-
-@dataclass
 class ClipLabels:
     """One clip's frames and pseudo-labels at the labels' resolution (T frames, H×W).
 
     frames: (T, H, W, 3) uint8 RGB; prior_depth (T, H, W) z-depth (float16/32); prior_intrinsics (T, 3, 3)
     **normalized**; non_flying, static (T, H, W) bool or {0, 1} (static: 1 = not moving by itself);
-    ground_truth: optional `ClipGroundTruth` (synthetic clips, RGB-D rigs with poses) — never used by the
-    losses, only by validation's metrics.
+    ground_truth: optional `egomono4d.io.GroundTruth` at the labels' resolution (pixel K; synthetic clips,
+    RGB-D rigs with poses) — never used by the losses, only by validation's metrics.
     """
 
     key: str
@@ -132,7 +107,7 @@ class ClipLabels:
     prior_intrinsics: np.ndarray
     non_flying: np.ndarray
     static: np.ndarray
-    ground_truth: ClipGroundTruth | None = None
+    ground_truth: GroundTruth | None = None
 
     @property
     def num_frames(self) -> int:
@@ -228,10 +203,9 @@ class ShardSource:
         ).validate()
 
 
-def _ground_truth(clip, out_hw: tuple[int, int], mode: str) -> ClipGroundTruth | None:
+def _ground_truth(clip, out_hw: tuple[int, int], mode: str) -> GroundTruth | None:
     """The clip's `{key}.gt.npz` (native resolution) brought to the labels' resolution like its frames:
-    depth nearest-neighbour resized + cropped, intrinsics resized/cropped then normalized."""
-    from ..geometry import normalize_intrinsics
+    depth nearest-neighbour resized + cropped, pixel intrinsics (T, 3, 3) resized/cropped."""
     from ..io.preprocess import Preprocessing
 
     gt = clip.ground_truth
@@ -245,10 +219,9 @@ def _ground_truth(clip, out_hw: tuple[int, int], mode: str) -> ClipGroundTruth |
     if gt.intrinsics is not None:
         k = np.asarray(gt.intrinsics, np.float64)
         k = np.broadcast_to(k, (t, 3, 3)) if k.ndim == 2 else k
-        k = pre.intrinsics(np.ascontiguousarray(k), native)
-        K = normalize_intrinsics(torch.as_tensor(k), *out_hw).numpy().astype(np.float32)
+        K = pre.intrinsics(np.ascontiguousarray(k), native)
     E = None if gt.extrinsics is None else np.asarray(gt.extrinsics, np.float64)
-    return ClipGroundTruth(depth, E, K)
+    return GroundTruth(extrinsics=E, depth=depth, intrinsics=K)
 
 
 # ------------------------------------------------------------------------------------------------ samples
@@ -401,7 +374,7 @@ class TrainingData:
                     self._cache.popitem(last=False)
         return clip
 
-    def ground_truth(self, clip_index: int) -> ClipGroundTruth | None:
+    def ground_truth(self, clip_index: int) -> GroundTruth | None:
         """The ground truth of clip `clip_index` (None when it has none or cannot be loaded)."""
         try:
             return self._load(self.source.keys[clip_index]).ground_truth

@@ -4,7 +4,7 @@ paper's metrics (`egomono4d.metrics`) of the network's window predictions.
 Per held-out clip i (at most `max_clips`): the un-augmented sample i of epoch 0 under `seed` (two
 sub-clips of `frames` frames, the training data's own pipeline: flows, masks, tracks), one eval-mode
 forward without gradients, the losses on it; then for each sub-clip whose frames have ground truth
-(`ClipGroundTruth`, e.g. the `{key}.gt.npz` of synthetic shards), the paper's protocols on that window:
+(`egomono4d.io.GroundTruth` at the labels' resolution, e.g. the `{key}.gt.npz` of synthetic shards), the paper's protocols on that window:
 
 - depth (`video_depth_metrics`): one least-squares scale and shift over the window's frames, pixels with
   GT depth > 0 → `abs_rel_pct`, `delta_1.25_pct` (% of pixels with max(d/gt, gt/d) < 1.25), `rmse_mm`;
@@ -29,8 +29,9 @@ import torch
 from torch import Tensor, nn
 
 from ..geometry import transform_points, unproject
+from ..io.clip import GroundTruth
 from ..metrics import camera_metrics, pointcloud_metrics, video_depth_metrics
-from .data import ClipGroundTruth, TrainingData, collate
+from .data import TrainingData, collate
 
 METRIC_NAMES = (
     "abs_rel_pct", "delta_1.25_pct", "rmse_mm", "ate_mm", "rpe_trans_mm", "rpe_rot_deg", "fscore_2.5cm_pct",
@@ -51,12 +52,13 @@ def is_better(name: str, value: float, best: float | None) -> bool:
 
 
 def window_metrics(
-    depths: Tensor, extrinsics: Tensor, intrinsics: Tensor, gt: ClipGroundTruth
+    depths: Tensor, extrinsics: Tensor, intrinsics: Tensor, gt: GroundTruth
 ) -> dict[str, float]:
     """The paper's metrics of one predicted window against its ground truth (whatever `gt` holds).
 
     depths: (F, H, W) predicted z-depth (any scale); extrinsics: (F, 4, 4) predicted camera-to-world;
-    intrinsics: (F, 3, 3) predicted **normalized** K; gt: the same F frames (`ClipGroundTruth.frames`).
+    intrinsics: (F, 3, 3) predicted **normalized** K; gt: the same F frames (`GroundTruth.frames`, pixel K:
+    compared through its normalized view).
     Returns a subset of `METRIC_NAMES` (units in the names); {} without ground truth.
     """
     out: dict[str, float] = {}
@@ -76,7 +78,7 @@ def window_metrics(
             out.update({"ate_mm": c.ate_mean_mm, "rpe_trans_mm": c.rpe_trans_mean_mm, "rpe_rot_deg": c.rpe_rot_mean_deg})
     if gt.depth is not None and gt.extrinsics is not None and gt.intrinsics is not None and bool(valid.any()):
         gt_E = torch.as_tensor(np.asarray(gt.extrinsics, np.float64))
-        gt_K = torch.as_tensor(np.asarray(gt.intrinsics, np.float64))
+        gt_K = torch.as_tensor(gt.intrinsics_normalized(*depths.shape[-2:]))
         gt_points = transform_points(gt_E, unproject(gt_depth.nan_to_num(0.0), gt_K, normalized=True))
         points = transform_points(extrinsics, unproject(depths, intrinsics, normalized=True))
         p = pointcloud_metrics(points, gt_points, valid)

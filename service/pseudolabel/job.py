@@ -19,9 +19,6 @@ fps, queue and replica gauges) are the reconstruction's.
 from __future__ import annotations
 
 from jobs.pseudolabel import PseudoLabelJob
-from service.runtime.errors import SpecChangedError
-
-PseudoLabelSpecChanged = SpecChangedError  # the old name: the output root holds labels of another spec
 
 
 def run_pseudolabel_job(spec: PseudoLabelJob, *, progress: bool = True, on_event=None, warm_pool=None,

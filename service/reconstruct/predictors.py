@@ -12,7 +12,7 @@ import time
 import numpy as np
 import torch
 
-from egomono4d.geometry import unproject
+from egomono4d.geometry import normalize_intrinsics, unproject
 from egomono4d.model.output import WindowOutput
 from jobs.spec import ReconstructJob
 from service.reconstruct.fit_predictor import FitClipPredictor
@@ -44,9 +44,7 @@ class StandInPredictor:
         B, F, _, H, W = videos.shape
         K_pix = extras.get("intrinsics_pixels")
         if K_pix is not None:
-            K = K_pix.to(torch.float32).clone()
-            K[..., 0, :] /= W
-            K[..., 1, :] /= H
+            K = normalize_intrinsics(K_pix.to(torch.float32), H, W)
         else:
             f = 0.5 * W / float(np.tan(np.radians(30.0)))
             K = torch.tensor([[f / W, 0, 0.5], [0, f / H, 0.5], [0, 0, 1.0]]).expand(B, F, 3, 3).clone()
@@ -124,8 +122,6 @@ class NetworkPredictor:
     def window_extras(prepared) -> dict | None:
         """`intrinsics` = the clip's normalized K (T, 3, 3) when `prepared.intrinsics_source == "supplied"`
         (used for unprojection and poses); else none."""
-        from egomono4d.geometry import normalize_intrinsics
-
         if prepared.intrinsics_source != "supplied":
             return None
         if prepared.K_pixels is None:

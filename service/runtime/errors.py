@@ -6,19 +6,9 @@ from __future__ import annotations
 import re
 import traceback
 
+from egomono4d.commit.sink import JobError, SpecChangedError  # the one definition of each, re-exported
 
-class JobError(RuntimeError):
-    """The job cannot run: unwritable output, a spec the output refuses, work no node can schedule."""
-
-
-try:  # one type for both layers: `except egomono4d.commit.SpecChangedError` catches the runtime's too
-    from egomono4d.commit import SpecChangedError as _IoSpecChanged
-except ImportError:  # pragma: no cover
-    _IoSpecChanged = RuntimeError
-
-
-class SpecChangedError(JobError, _IoSpecChanged):
-    """The output root holds results of a different spec (hash); refusing to mix."""
+__all__ = ["JobError", "SpecChangedError", "UnschedulableError", "describe_exception", "root_cause"]
 
 
 class UnschedulableError(JobError):

@@ -32,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
     except (SpecError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from service.train.driver import MissingGroundTruth, TrainSpecChanged, dry_run, run_training
+    from egomono4d.commit import SpecChangedError
+    from service.train.driver import MissingGroundTruth, dry_run, run_training
 
     if args.dry_run:
         try:
@@ -49,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     started = init_ray(args.address, args.num_cpus, args.num_gpus, dashboard=args.dashboard, log_to_driver=True)
     try:
         result = run_training(spec)
-    except (TrainSpecChanged, MissingGroundTruth, FileNotFoundError) as exc:
+    except (SpecChangedError, MissingGroundTruth, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # the run failed (after FailureConfig's restarts): say why, exit 1

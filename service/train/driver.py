@@ -12,14 +12,9 @@ from __future__ import annotations
 import json
 import math
 
+from egomono4d.commit import SpecChangedError
 from jobs.train import TrainJob
 from service.runtime.dry_run import DryRunReport
-
-
-class TrainSpecChanged(RuntimeError):
-    """The run folder holds a run of a different spec (other than `optim.steps`, scaling, validation, faults,
-    `model.decoder_checkpoint_frames`)."""
-
 
 RESUMABLE_CHANGES = ("scaling", "faults", "validation")
 
@@ -55,7 +50,7 @@ def _check_run_spec(spec: TrainJob) -> None:
         with fs.open(file, "rb") as f:
             old = json.loads(f.read())
         if old.get("identity") != _identity(spec):
-            raise TrainSpecChanged(
+            raise SpecChangedError(  # the run folder holds a run of another spec: refusing to mix
                 f"{run_url(spec)} holds a run of a different train spec; only optim.steps, scaling, validation, "
                 "faults and model.decoder_checkpoint_frames may change on a rerun (use a new `name` to start another run)"
             )

@@ -12,12 +12,12 @@ import yaml
 
 from egomono4d.evaluation import (
     EvaluationConfig,
-    GroundTruthClip,
     evaluate_clip,
     fit_ground_truth,
     world_points_from_depth,
 )
 from egomono4d.export import ReconstructedClip
+from egomono4d.io import GroundTruth
 from egomono4d.metrics import sample_tracks
 from egomono4d.synthetic import SceneConfig, render_clip
 from tests.tolerances import F64_RTOL
@@ -30,8 +30,8 @@ def scene():
     return render_clip(SceneConfig(num_frames=T, height=H, width=W, track_grid=8), 0)
 
 
-def _gt(scene) -> GroundTruthClip:
-    return GroundTruthClip("c", scene.extrinsics.astype(np.float64), scene.depth, scene.intrinsics.astype(np.float64))
+def _gt(scene) -> GroundTruth:
+    return GroundTruth(scene.extrinsics.astype(np.float64), scene.depth, scene.intrinsics.astype(np.float64))
 
 
 def _exact_prediction(scene) -> ReconstructedClip:

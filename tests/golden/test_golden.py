@@ -40,7 +40,11 @@ CONVERTED: dict[tuple[str, str], tuple[object, str]] = {}
 TOLERANT: dict[tuple[str, str], str] = {}
 TOLERANT_LABELS: dict[str, str] = {}  # "<clip key>/<field>" -> reason
 TOLERANT_WEIGHTS: dict[str, str] = {}  # state-dict name prefix -> reason (compared by sum and projections)
-TOLERANT_TRAIN: dict[str, str] = {}  # "losses" / "validation" -> reason
+TOLERANT_TRAIN: dict[str, str] = {  # "losses" / "validation" -> reason
+    "validation": "issue 18 (B): the held-out ground truth keeps its pixel K (float64, `GroundTruth`) and the metric "
+    "takes its normalized view by division, instead of a float32 copy normalized by x (1/W) at load: chamfer_mm "
+    "moved by 8e-9 relative (the losses and every other metric are bitwise equal)",
+}
 # schema-metadata keys whose value may change on purpose, with the reason
 CHANGED_METADATA: dict[tuple[str, str], str] = {
     **{(table, "egomono4d.schema_version"): "issue 21: 1.3 -> 1.4, the clips annotation columns"
@@ -141,7 +145,7 @@ def test_three_training_steps_give_the_recorded_weights(outputs):
             assert got["sha256"] == want["sha256"], f"{name}: weights differ from the recorded ones"
     for part in ("losses", "validation"):
         if part in TOLERANT_TRAIN:
-            flat = lambda v: np.asarray([x for d in (v if isinstance(v, list) else [v]) for x in d.values()])  # noqa: E731
+            flat = lambda v: np.asarray([x for d in (v if isinstance(v, list) else [v]) for x in d.values()])
             np.testing.assert_allclose(flat(train[part]), flat(recorded[part]), rtol=REL, err_msg=part)
         else:
             assert train[part] == recorded[part], f"{part} differ from the recorded ones"

@@ -94,8 +94,9 @@ def _same(a: dict, b: dict) -> bool:
 
 
 def test_pseudolabel_job_resumes_and_records_the_failed_clip(data, ray_cluster):
+    from egomono4d.commit import SpecChangedError
     from jobs.pseudolabel import load_pseudolabel_spec
-    from service.pseudolabel.job import PseudoLabelSpecChanged, run_pseudolabel_job
+    from service.pseudolabel.job import run_pseudolabel_job
 
     manifests = sorted((data / "labels-train/manifests").glob("*.json"))
     failed = {k: v for m in manifests for k, v in json.loads(m.read_text())["clips_failed"].items()}
@@ -105,7 +106,7 @@ def test_pseudolabel_job_resumes_and_records_the_failed_clip(data, ray_cluster):
             "resolution": {"height": 48, "width": 64, "resize": "none"}}  # fmt: skip
     again = run_pseudolabel_job(load_pseudolabel_spec(spec), progress=False)
     assert (again.shards_skipped, again.shards_committed) == (2, 0)  # committed shards are not redone
-    with pytest.raises(PseudoLabelSpecChanged, match="refusing to mix"):  # the sink's spec-change policy
+    with pytest.raises(SpecChangedError, match="refusing to mix"):  # the sink's spec-change policy
         run_pseudolabel_job(load_pseudolabel_spec({**spec, "static": {"quantile": 0.7}}), progress=False)
 
 

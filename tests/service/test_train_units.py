@@ -57,7 +57,7 @@ def test_relative_paths_resolve_against_the_spec_file(tmp_path):
 
 def test_best_by_a_metric_needs_held_out_clips_with_that_ground_truth(monkeypatch):
     import service.train.loop as loop
-    from egomono4d.training.data import ClipGroundTruth
+    from egomono4d.io import GroundTruth
     from service.train.driver import MissingGroundTruth, check_best_by
 
     check_best_by(load_train_spec(BASE))  # loss_total: nothing to check
@@ -68,7 +68,7 @@ def test_best_by_a_metric_needs_held_out_clips_with_that_ground_truth(monkeypatc
         num_clips = 2
 
         def ground_truth(self, i):
-            return ClipGroundTruth(depth=torch.ones(2, 4, 4).numpy())
+            return GroundTruth(depth=torch.ones(2, 4, 4).numpy())
 
     monkeypatch.setattr(loop, "make_training_data", lambda *a, **k: Held())
     data = {**BASE["data"], "val_shards": ["/x/val.tar"], "val_labels": "/x/lv"}

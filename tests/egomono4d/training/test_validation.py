@@ -13,9 +13,10 @@ import torch
 from torch import nn
 
 from egomono4d.geometry import unproject
+from egomono4d.io import GroundTruth
 from egomono4d.losses import losses_on_batch
 from egomono4d.model.output import WindowOutput
-from egomono4d.training.data import ClipGroundTruth, ClipLabels, InMemorySource, TrainDataConfig, TrainingData
+from egomono4d.training.data import ClipLabels, InMemorySource, TrainDataConfig, TrainingData
 from egomono4d.training.sampling import SamplingConfig
 from egomono4d.training.validation import is_better, validate, window_metrics
 from tests.tolerances import F64_RTOL
@@ -40,17 +41,17 @@ def _rot(axis: int, deg: float) -> np.ndarray:
     return R
 
 
-def _ground_truth() -> ClipGroundTruth:
+def _ground_truth() -> GroundTruth:
     depth = np.tile(np.array([1.0, 2.0, 3.0], np.float32), W // 3)[None, None].repeat(H, 1).repeat(T, 0)
     E = np.tile(np.eye(4), (T, 1, 1))
     for t in range(T):  # a non-degenerate (not collinear) trajectory with some rotation
         E[t, :3, :3] = _rot(1, 3.0 * t) @ _rot(0, 1.5 * t)
         E[t, :3, 3] = [0.5 + 0.08 * t, -0.2 + 0.05 * math.sin(t), 1.0 + 0.01 * t * t]
     K = np.tile(np.array([[0.9, 0, 0.5], [0, 1.3, 0.5], [0, 0, 1]], np.float32), (T, 1, 1))
-    return ClipGroundTruth(depth=depth, extrinsics=E, intrinsics=K)
+    return GroundTruth(depth=depth, extrinsics=E, intrinsics=K * np.array([[W], [H], [1]], np.float32))  # pixel K
 
 
-def _prediction(gt: ClipGroundTruth, indices, depth_map=None):
+def _prediction(gt: GroundTruth, indices, depth_map=None):
     """The window's prediction: GT depth (optionally remapped) and poses relative to the window's first
     frame, both × SCALE; GT intrinsics."""
     idx = np.asarray(indices)
@@ -59,7 +60,7 @@ def _prediction(gt: ClipGroundTruth, indices, depth_map=None):
         depth = np.vectorize(lambda v: depth_map[round(v)])(depth)
     E = np.linalg.inv(gt.extrinsics[idx[0]]) @ gt.extrinsics[idx]
     E[:, :3, 3] *= SCALE
-    return torch.as_tensor(SCALE * depth), torch.as_tensor(E), torch.as_tensor(gt.intrinsics[idx], dtype=torch.float64)
+    return torch.as_tensor(SCALE * depth), torch.as_tensor(E), torch.as_tensor(gt.intrinsics_normalized(H, W)[idx], dtype=torch.float64)
 
 
 def test_prediction_equal_up_to_scale_scores_perfectly():
@@ -90,10 +91,10 @@ def test_a_window_without_ground_truth_has_no_metrics_and_partial_truth_gives_it
     gt = _ground_truth()
     idx = [0, 1, 2, 3]
     pred = _prediction(gt, idx)
-    assert window_metrics(*pred, ClipGroundTruth()) == {}
-    depth_only = window_metrics(*pred, ClipGroundTruth(depth=gt.depth[idx]))
+    assert window_metrics(*pred, GroundTruth()) == {}
+    depth_only = window_metrics(*pred, GroundTruth(depth=gt.depth[idx]))
     assert set(depth_only) == {"abs_rel_pct", "delta_1.25_pct", "rmse_mm"}
-    poses_only = window_metrics(*pred, ClipGroundTruth(extrinsics=gt.extrinsics[idx]))
+    poses_only = window_metrics(*pred, GroundTruth(extrinsics=gt.extrinsics[idx]))
     assert set(poses_only) == {"ate_mm", "rpe_trans_mm", "rpe_rot_deg"}
 
 
@@ -110,7 +111,7 @@ class _GroundTruthNetwork(nn.Module):
     """Predicts from what the test clip encodes in its colours: red = 50 · GT depth (m), green = 20 · frame
     index; depth (remapped by `depth_map`) and poses relative to the window's first frame, × SCALE."""
 
-    def __init__(self, gt: ClipGroundTruth, depth_map=None):
+    def __init__(self, gt: GroundTruth, depth_map=None):
         super().__init__()
         self.gt, self.depth_map = gt, depth_map
         self.weight = nn.Parameter(torch.zeros(()))
@@ -136,7 +137,7 @@ class _GroundTruthNetwork(nn.Module):
         )
 
 
-def _clip(key: str, gt: ClipGroundTruth | None) -> ClipLabels:
+def _clip(key: str, gt: GroundTruth | None) -> ClipLabels:
     truth = _ground_truth()
     rng = np.random.default_rng(0)
     frames = np.zeros((T, H, W, 3), np.uint8)
@@ -144,7 +145,7 @@ def _clip(key: str, gt: ClipGroundTruth | None) -> ClipLabels:
     frames[..., 1] = (20 * np.arange(T))[:, None, None]
     frames[..., 2] = rng.integers(0, 255, (H, W))[None]  # texture for the flow
     ones = np.ones((T, H, W), bool)
-    return ClipLabels(key, frames, truth.depth.copy(), truth.intrinsics.copy(), ones, ones.copy(), ground_truth=gt)
+    return ClipLabels(key, frames, truth.depth.copy(), truth.intrinsics_normalized(H, W).astype(np.float32), ones, ones.copy(), ground_truth=gt)
 
 
 def _held_out(with_gt: bool, clips: int = 3) -> TrainingData:
@@ -207,5 +208,6 @@ def test_shard_source_brings_the_ground_truth_to_the_labels_resolution(tmp_path)
     data = TrainingData(TrainDataConfig(), [shard], str(tmp_path / "labels"))
     gt = data.ground_truth(0)
     np.testing.assert_array_equal(gt.depth, blocks)
-    np.testing.assert_allclose(gt.intrinsics, K_norm, atol=1e-6)
+    np.testing.assert_allclose(gt.intrinsics_normalized(H, W), K_norm, atol=1e-6)
+    np.testing.assert_allclose(gt.intrinsics, np.tile(K_px / [[2], [2], [1]], (T, 1, 1)), rtol=1e-12)  # pixel K, halved
     np.testing.assert_array_equal(gt.extrinsics, truth.extrinsics)
