@@ -28,7 +28,9 @@ class ClipLimits:
     max_decoded_bytes bounds T*H*W*3 of the native frames (images or video: duration x size),
     max_npz_bytes the decompressed size of `gt.npz`, max_members_per_shard the tar's member
     count. fps must lie in [min_fps, max_fps]; pixel focal lengths in
-    [min_focal_ratio, max_focal_ratio] x max(H, W) of the stored frames.
+    [min_focal_ratio, max_focal_ratio] x max(H, W) of the stored frames. max_clip_memory_bytes bounds
+    what the clip's stages hold at once, `clip_memory_bytes(T, H, W)` at the resolution the frames are
+    decoded to (the model's), also checked before decoding.
     """
 
     min_frames: int = 2
@@ -43,6 +45,22 @@ class ClipLimits:
     max_fps: float = 10000.0
     min_focal_ratio: float = 0.05
     max_focal_ratio: float = 100.0
+    max_clip_memory_bytes: int = 16 * 1024**3
+
+
+# What a clip's stages hold per pixel of each frame at the model's resolution, measured: peak RSS of the
+# decode + correspond + finish + encode stages on one RGB-D loop clip at 96×128 (issue 19): 0.74 GB at 100
+# frames, 1.6 GB at 400 → (1.6 − 0.74) GB / 300 frames / 12,288 pixels ≈ 233 bytes, rounded up. By
+# parts: frames 3, flows and their masks 26, the windows' outputs ~27, the refinement's float64 copy of
+# them ~53, the stitched depth / confidence / points / masks 22, 2D and 3D tracks (the rest, growing with
+# the clip's length while tracks store every frame).
+CLIP_BYTES_PER_PIXEL_FRAME = 240
+
+
+def clip_memory_bytes(num_frames: int, height: int, width: int) -> int:
+    """Bytes the stages of a clip of num_frames frames of height × width (model resolution) hold at their
+    peak: `CLIP_BYTES_PER_PIXEL_FRAME` per pixel per frame."""
+    return int(num_frames) * int(height) * int(width) * CLIP_BYTES_PER_PIXEL_FRAME
 
 
 @dataclass

@@ -26,7 +26,7 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from egomono4d.io.clip import Clip, ClipLimits, ClipMetadata, GroundTruth
+from egomono4d.io.clip import CLIP_BYTES_PER_PIXEL_FRAME, Clip, ClipLimits, ClipMetadata, GroundTruth, clip_memory_bytes
 from egomono4d.io.failures import ClipValidationError, describe_error
 from egomono4d.io.headers import image_size, npy_header, npz_members
 from egomono4d.io.validate import validate_depth, validate_intrinsics
@@ -174,6 +174,14 @@ def _plan(native_hw, T, resize, metadata, key, limits):
     if pre is not None and getattr(pre, "name", None) == "native":
         pre = None
     h, w = pre.output_hw(native_hw) if pre is not None else native_hw
+    need = clip_memory_bytes(T, h, w)
+    if need > limits.max_clip_memory_bytes:
+        raise _fail(key, f"{T} frames at {int(w)}x{int(h)} (WxH, the model's resolution) need about "
+                         f"{need / 1024**3:.1f} GiB in the clip's stages ({CLIP_BYTES_PER_PIXEL_FRAME} bytes per "
+                         f"pixel per frame), exceeds max_clip_memory_bytes={limits.max_clip_memory_bytes} "
+                         f"({limits.max_clip_memory_bytes / 1024**3:.1f} GiB): at most "
+                         f"{limits.max_clip_memory_bytes // max(1, clip_memory_bytes(1, h, w))} frames fit; split "
+                         f"the clip or lower the resolution (refused before decoding)")
     return pre, np.empty((T, int(h), int(w), 3), np.uint8)
 
 
