@@ -3,7 +3,8 @@
 A *sequence* is one ordered run of frames: a folder of images (sorted by the numbers in
 their names, e.g. Epic-Kitchens `rgb_frames/P01/P01_01/frame_0000000001.jpg`; those numbers are
 the frames' source numbers, used in clip keys and `start_frame`) or one video file
-(mp4/mkv/webm/avi/mov, decoded with OpenCV; frame numbers are positions). Any folder tree works: every folder
+(mp4/mkv/webm/avi/mov, probed with OpenCV, decoded frame-accurately with PyAV where installed;
+frame numbers are positions). Any folder tree works: every folder
 holding images is a sequence, named by its path relative to the input root.
 
 Optional per-sequence extras:
@@ -210,8 +211,18 @@ def read_depth(path: Path, units_per_metre: float = 1000.0) -> np.ndarray:
 def read_video_frames(path: Path, indices: list[int]) -> dict[int, np.ndarray]:
     """Frames `indices` (sorted source indices) of a video as {index: (H, W, 3) uint8 RGB}.
 
-    Seeks once to the first index and decodes forward; frames past the real end are absent.
+    With PyAV (the `video` extra): frame-accurate, from the keyframe before the first index, frames named
+    by timestamp (`egomono4d.datasets.video.read_video_segment`). Without it, OpenCV: seeks once to the
+    first index when the seek is exact, else decodes from the start. Frames past the real end are absent.
     """
+    try:
+        from egomono4d.datasets.video import VideoReadError, read_video_segment
+
+        return read_video_segment(path, indices)
+    except ImportError:
+        pass
+    except VideoReadError as error:
+        raise UnreadableInput(str(error)) from None
     out: dict[int, np.ndarray] = {}
     if not indices:
         return out

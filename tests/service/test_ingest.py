@@ -238,3 +238,18 @@ def test_dropped_short_tails_are_counted_in_the_index(epic, tmp_path):
     assert index["dropped_short_tails"]["count"] == 2
     assert [m.split(":")[0] for m in index["dropped_short_tails"]["clips"]] == ["P01/P01_01", "P02/P02_03"]
     assert any("2 tail clip(s) shorter than min_clip_frames=4 dropped" in line for line in said)
+
+
+def test_video_inputs_are_read_frame_accurately(tmp_path):
+    from tests.egomono4d.datasets.numbered_video import read_number, write_numbered_video
+
+    video = write_numbered_video(tmp_path / "videos" / "long.mp4", 200, 50, gop=48)
+    sequences, problems = discover([tmp_path / "videos"])
+    assert problems == [] and sequences[0].num_frames == 200
+    cfg = IngestConfig(clip_length=10, clip_stride=37, preprocessing=Preprocessing("native"), frame_format="png")
+    make_shards(sequences, cfg, str(tmp_path / "out"), executor="local", log=lambda *_: None, progress=False)
+    clips = _clips(tmp_path / "out")
+    assert video.exists() and sorted(c.metadata.start_frame for c in clips.values()) == [0, 37, 74, 111, 148, 185]
+    for clip in clips.values():  # mid-GOP starts: the seek lands on the right frame
+        first = clip.metadata.start_frame
+        assert [read_number(f) for f in clip.frames] == list(range(first, first + 10))
