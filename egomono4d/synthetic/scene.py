@@ -18,13 +18,14 @@ import numpy as np
 
 from egomono4d.synthetic.config import SceneConfig
 
-ROOM_LOW = np.array([-2.0, 0.0, -2.0])
-ROOM_HIGH = np.array([2.0, 2.6, 2.5])
+# The defaults of SceneConfig's layout (room_low/high, camera_start, camera_pitch_deg; table_offset 0).
+ROOM_LOW = np.array(SceneConfig.room_low)
+ROOM_HIGH = np.array(SceneConfig.room_high)
 TABLE_TOP_Y = 0.75
 TABLE_LOW = np.array([-0.65, TABLE_TOP_Y - 0.04, 0.15])
 TABLE_HIGH = np.array([0.65, TABLE_TOP_Y, 1.05])
-CAMERA_START = np.array([0.0, 1.5, -0.65])
-CAMERA_PITCH_DEG = 38.0
+CAMERA_START = np.array(SceneConfig.camera_start)
+CAMERA_PITCH_DEG = SceneConfig.camera_pitch_deg
 DRIFT_PERIOD_S = 24.0
 MAX_DRIFT_M = 1.0
 
@@ -114,27 +115,35 @@ def _texture(rng: np.random.Generator, base: np.ndarray | None = None, num_waves
     )
 
 
+def _table_box(config: SceneConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) corners of the table top (world metres), shifted by `config.table_offset`."""
+    shift = np.array([config.table_offset[0], 0.0, config.table_offset[1]])
+    return TABLE_LOW + shift, TABLE_HIGH + shift
+
+
 def _static_primitives(config: SceneConfig, seed: int) -> list[Primitive]:
     tex = _rng(seed, _STREAM_TEXTURE)
+    room_low, room_high = np.array(config.room_low, np.float64), np.array(config.room_high, np.float64)
+    table_low, table_high = _table_box(config)
     prims = [
         Primitive(
             kind="room",
-            size=(ROOM_HIGH - ROOM_LOW) / 2,
+            size=(room_high - room_low) / 2,
             body=-1,
-            pose=_pose(np.eye(3), (ROOM_HIGH + ROOM_LOW) / 2),
+            pose=_pose(np.eye(3), (room_high + room_low) / 2),
             texture=_texture(tex, base=tex.uniform(0.45, 0.75, size=3)),
         ),
         Primitive(
             kind="box",
-            size=(TABLE_HIGH - TABLE_LOW) / 2,
+            size=(table_high - table_low) / 2,
             body=-1,
-            pose=_pose(np.eye(3), (TABLE_HIGH + TABLE_LOW) / 2),
+            pose=_pose(np.eye(3), (table_high + table_low) / 2),
             texture=_texture(tex, base=np.array([0.55, 0.38, 0.22]) + tex.uniform(-0.08, 0.08, size=3)),
         ),
     ]
-    leg_half = np.array([0.03, (TABLE_LOW[1]) / 2, 0.03])
-    for lx in (TABLE_LOW[0] + 0.06, TABLE_HIGH[0] - 0.06):
-        for lz in (TABLE_LOW[2] + 0.06, TABLE_HIGH[2] - 0.06):
+    leg_half = np.array([0.03, (table_low[1]) / 2, 0.03])
+    for lx in (table_low[0] + 0.06, table_high[0] - 0.06):
+        for lz in (table_low[2] + 0.06, table_high[2] - 0.06):
             prims.append(
                 Primitive(
                     kind="box",
@@ -146,8 +155,8 @@ def _static_primitives(config: SceneConfig, seed: int) -> list[Primitive]:
             )
     objects = _rng(seed, _STREAM_OBJECTS)
     for _ in range(config.num_static_objects):
-        x = objects.uniform(TABLE_LOW[0] + 0.1, TABLE_HIGH[0] - 0.1)
-        z = objects.uniform(TABLE_LOW[2] + 0.1, TABLE_HIGH[2] - 0.1)
+        x = objects.uniform(table_low[0] + 0.1, table_high[0] - 0.1)
+        z = objects.uniform(table_low[2] + 0.1, table_high[2] - 0.1)
         if objects.uniform() < 0.5:
             half = objects.uniform(0.03, 0.09, size=3)
             rot = _rotation(np.array([0.0, 1.0, 0.0]), objects.uniform(0, np.pi))
@@ -174,6 +183,7 @@ def _moving_bodies(config: SceneConfig, seed: int, times: np.ndarray) -> tuple[l
     """Rigid bodies above the table: smooth Lissajous translation + constant-rate spin."""
     prims: list[Primitive] = []
     poses = np.zeros((config.num_moving_bodies, len(times), 4, 4))
+    shift = np.array([config.table_offset[0], 0.0, config.table_offset[1]])  # the bodies stay above the table
     for k in range(config.num_moving_bodies):
         rng = _rng(seed, _STREAM_BODIES, k)
         size = config.body_size * rng.uniform(0.8, 1.25)
@@ -183,7 +193,7 @@ def _moving_bodies(config: SceneConfig, seed: int, times: np.ndarray) -> tuple[l
             half = size * np.array([1.0, rng.uniform(0.5, 0.9), rng.uniform(1.2, 1.8)])
             prim = Primitive("box", half, k, np.eye(4), _texture(rng))
         prims.append(prim)
-        centre = np.array([rng.uniform(-0.3, 0.3), rng.uniform(0.92, 1.1), rng.uniform(0.3, 0.7)])
+        centre = np.array([rng.uniform(-0.3, 0.3), rng.uniform(0.92, 1.1), rng.uniform(0.3, 0.7)]) + shift
         amplitude = rng.uniform(0.06, 0.16, size=3)
         frequency = rng.uniform(0.3, 0.8, size=3)  # Hz
         phase = rng.uniform(0, 2 * np.pi, size=3)
@@ -219,27 +229,32 @@ def _smooth_noise(
 
 
 def _camera_path(config: SceneConfig, seed: int, times: np.ndarray) -> np.ndarray:
-    """(T, 4, 4) camera-to-world: forward drift ~0.15 m/s (a slow back-and-forth of period
-    DRIFT_PERIOD_S or shorter, at most ±MAX_DRIFT_M from the start, so that clips of any length
-    stay inside the room), head yaw ±12°, pitch ±6°, roll ±3°,
-    plus small fast jitter (±4 mm, ±0.6°), all scaled by `camera_motion`."""
+    """(T, 4, 4) camera-to-world from `config.camera_start`: with camera_path "drift", a forward drift
+    ~0.15 m/s (a slow back-and-forth of period DRIFT_PERIOD_S or shorter, at most ±MAX_DRIFT_M from the
+    start, so that clips of any length stay inside the room); with "loop", a horizontal circle of
+    `loop_radius` m per `loop_period_s` s (the place is revisited every period); then head yaw ±12°,
+    pitch ±6° about `camera_pitch_deg`, roll ±3°, plus small fast jitter (±4 mm, ±0.6°), all scaled by
+    `camera_motion`. The head noise is not periodic: a revisit never repeats a frame."""
     rng = _rng(seed, _STREAM_CAMERA)
     m = config.camera_motion
     drift_dir = np.array([rng.uniform(-0.4, 0.4), 0.0, 1.0])
     speed = m * 0.15
     omega = max(2.0 * np.pi / DRIFT_PERIOD_S, speed / MAX_DRIFT_M)
     drift = speed * (np.sin(omega * times) / omega)[:, None] * drift_dir[None]
+    if config.camera_path == "loop":
+        angle = 2.0 * np.pi * times / config.loop_period_s
+        drift = m * config.loop_radius * np.stack([np.sin(angle), np.zeros_like(angle), 1.0 - np.cos(angle)], axis=1)
     bob = m * 0.02 * _smooth_noise(rng, times, (0.8, 1.6))
     jitter = m * 0.004 * np.stack([_smooth_noise(rng, times, (3.0, 6.0)) for _ in range(3)], axis=1)
     yaw = m * np.deg2rad(12.0) * _smooth_noise(rng, times, (0.15, 0.4))
-    pitch = np.deg2rad(CAMERA_PITCH_DEG) + m * np.deg2rad(6.0) * _smooth_noise(rng, times, (0.2, 0.5))
+    pitch = np.deg2rad(config.camera_pitch_deg) + m * np.deg2rad(6.0) * _smooth_noise(rng, times, (0.2, 0.5))
     roll = m * np.deg2rad(3.0) * _smooth_noise(rng, times, (0.2, 0.6))
     rot_jitter = (
         m * np.deg2rad(0.6) * np.stack([_smooth_noise(rng, times, (3.0, 6.0)) for _ in range(3)], axis=1)
     )
     poses = np.zeros((len(times), 4, 4))
     for i in range(len(times)):
-        position = CAMERA_START + drift[i] + jitter[i] + np.array([0.0, bob[i], 0.0])
+        position = np.array(config.camera_start, np.float64) + drift[i] + jitter[i] + np.array([0.0, bob[i], 0.0])
         rotation = look_rotation(
             yaw[i] + rot_jitter[i, 0], pitch[i] + rot_jitter[i, 1], roll[i] + rot_jitter[i, 2]
         )
