@@ -35,8 +35,9 @@ label, and conditions on CLIP(`action + ' ' + object`). Hence:
 - colours: the frames' own (input shards, `--frames`); without them refused unless
   `colors="depth"` (a colour map of depth, flagged as such in the entry).
 
-Each call appends its sample to `metadata.json` (the next free id), so exporting a whole output
-clip by clip builds one dataset.
+One sample per clip, observed at `query_frame`, or one every `query_every_seconds` while the horizon
+fits. Each call appends its samples to `metadata.json` (the next free ids), so exporting a whole
+output clip by clip builds one dataset.
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ class GeneralFlowExportConfig:
     steps: positions per trajectory (General Flow's HOI4D labels: 4, the query frame first);
     horizon_seconds: time the trajectory spans after the query frame (1.5 s); None = to the clip's end;
     query_frame: the observation frame (point cloud and trajectory start);
+    query_every_seconds: also a sample every this many seconds after it while the horizon fits (None: one);
     queries: "dynamic" (tracks starting on the hand / manipulated object) or "visible" (every visible track);
     stride: pixel stride of the point cloud before voxelization; voxel_size: metres (None: no downsampling);
     split: "auto" (by video: `video_splits`, else a stable hash of the video id) or a fixed list;
@@ -77,6 +79,7 @@ class GeneralFlowExportConfig:
     steps: int = 4
     horizon_seconds: float | None = 1.5
     query_frame: int = 0
+    query_every_seconds: float | None = None
     queries: Literal["dynamic", "visible"] = "dynamic"
     stride: int = 1
     voxel_size: float | None = 0.02
@@ -161,6 +164,9 @@ def export_general_flow(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, d
         raise ValueError(f"general-flow export: steps must be ≥ 2 and stride ≥ 1, got {cfg.steps}, {cfg.stride}")
     if cfg.horizon_seconds is not None and cfg.horizon_seconds <= 0:
         raise ValueError(f"general-flow export: horizon_seconds must be > 0, got {cfg.horizon_seconds}")
+    if cfg.query_every_seconds is not None and (cfg.query_every_seconds <= 0 or cfg.horizon_seconds is None):
+        raise ValueError("general-flow export: query_every_seconds needs horizon_seconds and must be > 0, "
+                         f"got {cfg.query_every_seconds}")  # fmt: skip
     q = cfg.query_frame
     if not 0 <= q < clip.num_frames - 1:
         raise ValueError(f"clip {clip.key!r}: query_frame {q} must leave frames after it (clip has {clip.num_frames})")
@@ -176,19 +182,66 @@ def export_general_flow(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, d
     if not (action or obj):
         raise ValueError(f"clip {clip.key!r}: no action / object text (the clip has no annotation verb / noun): "
                          "ingest with --dataset, or pass action= / object= (--action / --object)")  # fmt: skip
-    if cfg.horizon_seconds is None:
-        last = clip.num_frames - 1
+    span = clip.num_frames - 1 - q if cfg.horizon_seconds is None else round(cfg.horizon_seconds * clip.fps)
+    if q + span > clip.num_frames - 1:
+        raise ValueError(f"clip {clip.key!r}: {clip.num_frames} frames at {clip.fps:g} fps from query frame {q} "
+                         f"are shorter than the horizon {cfg.horizon_seconds:g} s ({span} frames)")  # fmt: skip
+    if cfg.query_every_seconds is None:
+        query_frames = [q]
     else:
-        last = q + round(cfg.horizon_seconds * clip.fps)
-        if last > clip.num_frames - 1:
-            raise ValueError(f"clip {clip.key!r}: {clip.num_frames} frames at {clip.fps:g} fps from query frame {q} "
-                             f"are shorter than the horizon {cfg.horizon_seconds:g} s ({last - q} frames)")  # fmt: skip
-    frames = np.unique(np.round(np.linspace(q, last, cfg.steps)).astype(int))
-    if len(frames) < cfg.steps:
-        raise ValueError(f"clip {clip.key!r}: {cfg.steps} steps over {last - q} frames repeat frames "
-                         f"(fps {clip.fps:g}); lower steps or raise horizon_seconds")  # fmt: skip
+        every = max(1, round(cfg.query_every_seconds * clip.fps))
+        query_frames = list(range(q, clip.num_frames - span, every))
     video = clip_video_id(clip)
     split = cfg.split if cfg.split != "auto" else (cfg.video_splits.get(video) or hash_split(video, cfg.split_fractions))
+
+    samples, skipped = [], []
+    for frame in query_frames:
+        try:
+            samples.append(_sample(cfg, clip, frame, span))
+        except ValueError as error:
+            if len(query_frames) == 1:
+                raise
+            skipped.append(str(error))
+    if not samples:
+        raise ValueError(f"clip {clip.key!r}: no query frame gives a sample ({skipped[0]})")
+
+    root = Path(directory)
+    root.mkdir(parents=True, exist_ok=True)
+    meta_path = root / METADATA_FILE
+    metadata = json.loads(meta_path.read_text()) if meta_path.is_file() else {s: [] for s in SPLITS}
+    for s in SPLITS:
+        metadata.setdefault(s, [])
+    if any(entry["index"] == clip.key for s in SPLITS for entry in metadata[s]):
+        raise ValueError(f"general-flow export: clip {clip.key!r} is already in {meta_path}")
+    next_id = max((entry["id"] for s in SPLITS for entry in metadata[s]), default=-1) + 1
+    written = []
+    for sample_id, (arrays, frames) in enumerate(samples, start=next_id):
+        folder = root / "data" / str(sample_id)
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, array in arrays.items():
+            np.save(folder / name, array)
+            written.append(folder / name)
+        metadata[split].append({
+            "id": sample_id, "index": clip.key, "action": action, "object": obj, "img": int(frames[0]), "kpst_part": [],
+            "frames": frames.tolist(), "fps": clip.fps,
+            "horizon_seconds": float((frames[-1] - frames[0]) / clip.fps), "steps": len(frames),
+            "depth_units": "metric" if clip.metric else "up_to_scale", "video_id": video, "narration": narration,
+            "hand_labels": clip.extra.get("hand_mask") is not None,
+            "colors": "frames" if clip.frames is not None else "depth", "voxel_size": cfg.voxel_size,
+        })  # fmt: skip
+    tmp = meta_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(metadata, indent=1, ensure_ascii=False))
+    tmp.replace(meta_path)
+    return [*written, meta_path]
+
+
+def _sample(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, q: int, span: int) -> tuple[dict, np.ndarray]:
+    """({file name: array}, trajectory frames) of the sample observed at frame `q` (ValueError when it has
+    no query or its steps repeat frames)."""
+    frames = np.unique(np.round(np.linspace(q, q + span, cfg.steps)).astype(int))
+    if len(frames) < cfg.steps:
+        raise ValueError(f"clip {clip.key!r}: {cfg.steps} steps over {span} frames repeat frames "
+                         f"(fps {clip.fps:g}); lower steps or raise horizon_seconds")  # fmt: skip
 
     # labels of the query frame's pixels: 0 static, 1 dynamic (manipulated object), 2 hand
     H, W = clip.height, clip.width
@@ -226,32 +279,5 @@ def export_general_flow(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, d
     pcd = np.concatenate([cam[keep], rgb[keep], labels[keep, None]], axis=1).astype(np.float32)
     if cfg.voxel_size is not None and len(pcd):
         pcd = pcd[voxel_downsample(pcd[:, :3].astype(np.float64), cfg.voxel_size)]
-
-    root = Path(directory)
-    root.mkdir(parents=True, exist_ok=True)
-    meta_path = root / METADATA_FILE
-    metadata = json.loads(meta_path.read_text()) if meta_path.is_file() else {s: [] for s in SPLITS}
-    for s in SPLITS:
-        metadata.setdefault(s, [])
-    if any(entry["index"] == clip.key for s in SPLITS for entry in metadata[s]):
-        raise ValueError(f"general-flow export: clip {clip.key!r} is already in {meta_path}")
-    sample_id = max((entry["id"] for s in SPLITS for entry in metadata[s]), default=-1) + 1
-    folder = root / "data" / str(sample_id)
-    folder.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, array in (("pcd.npy", pcd), ("kpst_traj.npy", traj), ("kpst_part_id.npy", part),
-                        ("kpst_visible.npy", visible)):  # fmt: skip
-        np.save(folder / name, array)
-        written.append(folder / name)
-    metadata[split].append({
-        "id": sample_id, "index": clip.key, "action": action, "object": obj, "img": q, "kpst_part": [],
-        "frames": frames.tolist(), "fps": clip.fps,
-        "horizon_seconds": float((frames[-1] - q) / clip.fps), "steps": len(frames),
-        "depth_units": "metric" if clip.metric else "up_to_scale", "video_id": video, "narration": narration,
-        "hand_labels": hand_mask is not None, "colors": "frames" if clip.frames is not None else "depth",
-        "voxel_size": cfg.voxel_size,
-    })  # fmt: skip
-    tmp = meta_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(metadata, indent=1, ensure_ascii=False))
-    tmp.replace(meta_path)
-    return [*written, meta_path]
+    arrays = {"pcd.npy": pcd, "kpst_traj.npy": traj, "kpst_part_id.npy": part, "kpst_visible.npy": visible}
+    return arrays, frames

@@ -35,6 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     gf.add_argument("--object", default="", help="instruction object (default: each clip's annotation noun)")
     gf.add_argument("--horizon-seconds", type=float, default=1.5, help="trajectory span after the query frame (1.5)")
     gf.add_argument("--steps", type=int, default=4, help="positions per trajectory (4)")
+    gf.add_argument("--query-every-seconds", type=float, default=None,
+                    help="a sample every this many seconds of each clip while the horizon fits (default: one, frame 0)")  # fmt: skip
     gf.add_argument("--queries", choices=("dynamic", "visible"), default="dynamic",
                     help="tracks on the hand / manipulated object (default) or every visible track")  # fmt: skip
     gf.add_argument("--split", choices=("auto", "train", "val", "test"), default="auto",
@@ -54,7 +56,7 @@ def _options(args: argparse.Namespace) -> dict:
 
         splits = video_splits_of_output(args.output) if args.split == "auto" else {}
         return {"action": args.action, "object": args.object, "horizon_seconds": args.horizon_seconds,
-                "steps": args.steps, "queries": args.queries, "split": args.split, "video_splits": splits,
+                "steps": args.steps, "query_every_seconds": args.query_every_seconds, "queries": args.queries, "split": args.split, "video_splits": splits,
                 "colors": "depth" if args.depth_colors else "frames", "allow_up_to_scale": args.allow_up_to_scale}  # fmt: skip
     return {}
 

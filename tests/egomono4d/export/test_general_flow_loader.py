@@ -33,7 +33,7 @@ def _scene_clip(video: str, verb: str, noun: str, seed: int) -> ReconstructedCli
         dynamic[t, 20:40, c : c + 14] = True
         hand[t, 40:52, c : c + 10] = True
         depths[t, 40:52, c : c + 10] = 0.62
-    pixels = [(45.5, 28.5), (60.5, 8.5)] + [(c + 0.5, r + 0.5) for r, c in ((25, 33), (30, 36), (35, 40))] + [
+    pixels = [(70.5, 8.5), (60.5, 8.5)] + [(c + 0.5, r + 0.5) for r, c in ((25, 33), (30, 36), (35, 40))] + [
         (34.5, 45.5)]  # wall, wall, 3 on the object, 1 on the hand  # fmt: skip
     z = [2.5, 2.5, 0.6, 0.6, 0.6, 0.62]
     start = np.array([[(u - W / 2) * d / 70.0, (v - H / 2) * d / 70.0, d] for (u, v), d in zip(pixels, z)])
@@ -140,3 +140,17 @@ def test_refusals_name_the_clip(tmp_path):
     clip.dynamic[:], clip.extra["hand_mask"] = False, None
     with pytest.raises(ValueError, match="no hand / object track"):
         export(clip, action="open", object="drawer")
+
+
+def test_a_sample_every_query_interval(tmp_path):
+    clip = _scene_clip("P07_01", "open", "drawer", 7)
+    get_exporter(make_export_config("general-flow", query_every_seconds=0.2, split="val"))(clip, tmp_path)
+    samples = _general_flow_load(tmp_path, "val")
+    # 20 frames at 10 fps, 1.5 s = 15 frames of horizon: observations at frames 0, 2, 4
+    assert [s["meta"]["img"] for s in samples] == [0, 2, 4] and [s["meta"]["id"] for s in samples] == [0, 1, 2]
+    for sample in samples:
+        q = sample["meta"]["img"]
+        assert sample["meta"]["frames"] == [q, q + 5, q + 10, q + 15]
+        # each observation's own camera frame: the object's tracks start where they are at frame q
+        np.testing.assert_allclose(sample["traj"][:3, 0, 0] - clip.tracks_3d[0, 2:5, 0], 0.01 * q, atol=1e-5)
+        assert sample["text"] == "open drawer" and len(sample["points"]) > 40
