@@ -61,3 +61,18 @@ def test_every_documented_command_parses():
         argv = shlex.split(line)[1:]
         args = build_parser(_command_words(argv)).parse_args(argv)  # a bad flag exits (fails the test)
         assert args._words == _command_words(argv), line
+
+
+def test_label_dataset_samples_collate_with_their_annotation(tmp_path):
+    from torch.utils.data import DataLoader, default_collate
+
+    from egomono4d.io import LabelDataset
+
+    _write_output(tmp_path / "out")
+    # the clips' track counts differ, so only the annotation is batched here (by torch's default collate)
+    loader = DataLoader(LabelDataset(str(tmp_path / "out")), batch_size=4,
+                        collate_fn=lambda samples: default_collate([s["annotation"] for s in samples]))  # fmt: skip
+    (batch,) = list(loader)
+    assert batch["verb"] == ["open", "open", "close", "open"]
+    assert batch["all_nouns"] == ["drawer", "cupboard", "drawer", "cupboard,drawer"]
+    assert batch["segment_start_frame"].tolist() == [1, 101, 201, 301] and batch["pnr_frame"].tolist() == [-1] * 4
