@@ -1,10 +1,10 @@
 """docs/datasets.md: its DuckDB query ("every `open` of a `drawer`") runs against an output whose clips
-carry annotations and selects exactly those tracks; every command line in it parses with the CLI."""
+carry annotations and selects exactly those tracks (its command lines are parsed by tests/docs); the same
+output's LabelDataset samples batch with their annotation."""
 
 from __future__ import annotations
 
 import re
-import shlex
 from pathlib import Path
 
 import numpy as np
@@ -49,18 +49,6 @@ def test_the_drawer_query_selects_every_open_of_a_drawer(tmp_path):
     assert [(r[0], r[5]) for r in rows] == [("P01_01-000000000-P01_01_0", i) for i in range(3)] + [
         ("P02_01-000000300-P02_01_5", 0)]  # fmt: skip
     assert rows[0][2] == "open drawer" and rows[0][3:5] == (1, 30)
-
-
-def test_every_documented_command_parses():
-    from service.cli.main import _command_words, build_parser
-
-    commands = [line for block in _blocks("bash") for line in block.replace("\\\n", " ").splitlines()
-                if line.strip().startswith("egomono4d ")]  # fmt: skip
-    assert len(commands) >= 6
-    for line in commands:
-        argv = shlex.split(line)[1:]
-        args = build_parser(_command_words(argv)).parse_args(argv)  # a bad flag exits (fails the test)
-        assert args._words == _command_words(argv), line
 
 
 def test_label_dataset_samples_collate_with_their_annotation(tmp_path):
