@@ -73,8 +73,9 @@ def read_ego4d_narrations(
                     frame = int(item.get("timestamp_frame", round(t * fps)))
                     annotations.append(Annotation(
                         dataset=DATASET, annotation_id=str(own), video_id=video_uid,
-                        start_frame=frame - round(before * fps), stop_frame=frame + round(after * fps),
-                        start_time=t - before, stop_time=t + after, frame_base=0,
+                        # the window is clipped at the video's start (a narration in its first second)
+                        start_frame=max(0, frame - round(before * fps)), stop_frame=frame + round(after * fps),
+                        start_time=max(0.0, t - before), stop_time=t + after, frame_base=0,
                         narration=str(item.get("narration_text", "")), split=name,
                     ))  # fmt: skip
                 except (KeyError, TypeError, ValueError) as error:

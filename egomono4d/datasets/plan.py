@@ -147,7 +147,7 @@ def plan_segment_clips(
                   f"from {a.frame_base}; read by position (annotation frame {a.start_frame} = file number "
                   f"{start + video.first_number})")  # fmt: skip
         if video.nominal_fps and abs(fps - video.nominal_fps) > config.fps_tolerance * video.nominal_fps:
-            if a.stop_time > a.start_time >= 0 or (a.stop_time == a.start_time and a.start_time > 0):
+            if a.stop_time > a.start_time >= 0:
                 start, stop = round(a.start_time * fps), round(a.stop_time * fps)
                 how = f"frames {start}-{stop} located by timestamp"
             else:

@@ -118,6 +118,7 @@ def _ego4d_fixture(root: Path) -> None:
         "narration_pass_1": {"narrations": [
             {"timestamp_sec": 2.0, "timestamp_frame": 60, "narration_text": "#C C opens the drawer", "annotation_uid": "n-0001"},
             {"timestamp_sec": 19.9, "timestamp_frame": 597, "narration_text": "#C C closes the drawer", "annotation_uid": "n-0002"},
+            {"timestamp_sec": 0.2, "timestamp_frame": 6, "narration_text": "#C C looks around", "annotation_uid": "n-0003"},
         ]},
         "narration_pass_2": {"narrations": [
             {"timestamp_sec": 5.0, "timestamp_frame": 150, "narration_text": "#C C picks a cup", "annotation_uid": "n-0101"},
@@ -140,7 +141,8 @@ def test_ego4d_narration_windows_and_fho_actions(tmp_path):
     metadata = read_ego4d_metadata(tmp_path / "ego4d.json")
     narrations, issues = read_ego4d_narrations(tmp_path / "v2/annotations/narration.json", metadata,
                                                before=1.0, after=0.5, passes=("narration_pass_1", "narration_pass_2"))  # fmt: skip
-    assert issues == [] and [a.annotation_id for a in narrations] == ["n-0001", "n-0002", "n-0101"]
+    assert issues == [] and [a.annotation_id for a in narrations] == ["n-0001", "n-0002", "n-0003", "n-0101"]
+    assert (narrations[2].start_frame, narrations[2].start_time) == (0, 0.0)  # clipped at the video's start
     videos = {"0a1b-video": SourceVideo("0a1b-video", "video", "x.mp4", 600, 30.0, 30.0)}
     plan = plan_segment_clips(narrations, videos, SegmentPlanConfig(target_fps=15, min_frames=4))
     # 60 ± (30, 15) frames, step 2; 597 + 15 runs past the 600-frame video: cut at 599
@@ -148,8 +150,9 @@ def test_ego4d_narration_windows_and_fho_actions(tmp_path):
         "0a1b-video-000000030-n-0001": tuple(range(30, 76, 2)),
         "0a1b-video-000000120-n-0101": tuple(range(120, 166, 2)),
         "0a1b-video-000000567-n-0002": tuple(range(567, 600, 2)),
+        "0a1b-video-000000000-n-0003": tuple(range(0, 22, 2)),  # 6 + 15
     }
-    assert plan.counts["truncated_at_video_end"] == 1
+    assert plan.counts["truncated_at_video_end"] == 1 and plan.counts["frame_base_mismatch"] == 0
     fho, fho_issues = read_ego4d_fho(tmp_path / "v2/annotations/fho_main.json")
     assert [(i.kind, i.annotation_id) for i in fho_issues] == [("invalid_action", "fho-2")]
     (action,) = fho
