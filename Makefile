@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.egomono4d-installed
 TORCH  ?= torch==2.13.0
 
-.PHONY: setup demo test lint bench gpu-check clean
+.PHONY: setup demo test test-fast lint bench gpu-check clean
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,13 @@ demo: setup
 test: setup
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q
+
+# the inner loop (<= 3 min on 2 cores): pure units, no Ray (ray.init fails under EGOMONO4D_TEST_FAST=1),
+# nothing marked slow; CI and `make test` still run everything
+FAST_TESTS := tests/egomono4d tests/jobs tests/test_skip_guard.py tests/service/test_scheduler.py \
+              tests/service/test_train_units.py
+test-fast: setup
+	EGOMONO4D_TEST_FAST=1 $(PY) -m pytest -q -m "not slow and not ray" $(FAST_TESTS)
 
 lint: setup
 	$(VENV)/bin/ruff check .

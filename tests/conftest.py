@@ -49,6 +49,24 @@ def disallowed_skip(report) -> str | None:
 _DISALLOWED_SKIPS: list[tuple[str, str]] = []
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _no_ray_in_the_fast_tier():
+    """`make test-fast` (EGOMONO4D_TEST_FAST=1) runs no Ray: a test that starts a cluster fails by name."""
+    if os.environ.get("EGOMONO4D_TEST_FAST") != "1":
+        yield
+        return
+    import ray
+
+    original = ray.init
+
+    def refuse(*args, **kwargs):
+        raise RuntimeError("make test-fast runs no Ray: mark this test `ray` or `slow` (it stays in make test)")
+
+    ray.init = refuse
+    yield
+    ray.init = original
+
+
 def _note_skip(report) -> None:
     reason = disallowed_skip(report)
     if reason is not None:

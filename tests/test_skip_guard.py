@@ -30,7 +30,7 @@ def _inner_suite(tmp_path: Path, body: str) -> Path:
     """A folder whose conftest is the project's (its hooks), with one test file `test_inner.py`."""
     (tmp_path / "conftest.py").write_text("from tests.conftest import *  # noqa: F403\n"
                                           "from tests.conftest import pytest_collectreport, pytest_runtest_logreport,"
-                                          " pytest_sessionfinish, pytest_terminal_summary  # noqa: F401\n")
+                                          " pytest_sessionfinish, pytest_terminal_summary, _no_ray_in_the_fast_tier  # noqa: F401\n")
     (tmp_path / "test_inner.py").write_text(textwrap.dedent(body))
     return tmp_path
 
@@ -75,3 +75,11 @@ def test_suite_file_fails_when_gtsam_is_missing(tmp_path):
     out = hidden.stdout + hidden.stderr
     assert hidden.returncode == 1, out
     assert "gtsam" in out and "not on the allow-list" in out, out
+
+
+def test_fast_tier_refuses_ray(tmp_path):
+    """`make test-fast` (EGOMONO4D_TEST_FAST=1): a test that starts Ray fails and says how to move it."""
+    folder = _inner_suite(tmp_path, "import ray\ndef test_a():\n    ray.init(address='local', num_cpus=1)\n")
+    result = _pytest(["test_inner.py"], cwd=folder, env_extra={"EGOMONO4D_TEST_FAST": "1"})
+    out = result.stdout + result.stderr
+    assert result.returncode == 1 and "make test-fast runs no Ray" in out, out
