@@ -6,9 +6,13 @@ and forth, so views are revisited) two modes are reconstructed with windows of 4
     "before" = the old stitching (Umeyama per window: a scale per window), "after" = refine_clip with
     fixed_scale (SE(3) graph, scale 1) and the clip's frames (keyframe, loop and frame-pose edges);
     "after + BA" = the same with `bundle_adjustment: on` (unless --no-ba);
-  * simulated model: ground-truth windows with a random scale per window (±20 %) and pose noise that
-    accumulates inside each window (0.5° and 4 mm per frame; `egomono4d.reconstruction.simulate`);
-    "before" = greedy stitching, "after" = refine_clip.
+  * simulated model: ground-truth windows with a random scale per window (±20 %), pose noise that
+    accumulates inside each window (0.5° and 4 mm per frame) and a network's other errors: a bent depth
+    shape (±--sim-shape), a focal off by exp(N(0, --sim-focal²)) per window, soft and wrong dynamic masks
+    (--sim-mask-px; `egomono4d.reconstruction.simulate`); "before" = greedy stitching, "after" = refine_clip.
+Seeds: DEVELOPMENT_SEEDS (the clips the refinement was designed and tuned on) and REPORTING_SEEDS (never
+looked at while developing) are disjoint and fixed here; the default run uses the reporting seeds, and
+every run prints both sets and which one it used.
 Tracks: flow-chain tracks on the DIS flow, grid 35, seeded every 8 frames. Figures: ATE / extent (RMSE of
 camera positions after a Sim(3) fit, `egomono4d.metrics.camera_metrics`), RPE (translation, mm, and
 rotation, degrees, per frame), scale drift end-to-start |log(scale of the last window / true)|, the
@@ -31,7 +35,21 @@ import time
 import numpy as np
 import torch
 
-__all__ = ["add_arguments", "run", "run_bench"]
+__all__ = ["DEVELOPMENT_SEEDS", "REPORTING_SEEDS", "add_arguments", "run", "run_bench"]
+
+DEVELOPMENT_SEEDS: tuple[int, ...] = (0,)  # the refinement's defaults were chosen on seed 0 (docs/conventions.md)
+REPORTING_SEEDS: tuple[int, ...] = (1001, 1002, 1003)
+assert not set(DEVELOPMENT_SEEDS) & set(REPORTING_SEEDS)
+
+
+def seed_set_name(seeds) -> str:
+    """"reporting", "development" or "mixed/other" for the seeds of a run."""
+    seeds = set(seeds)
+    if seeds <= set(REPORTING_SEEDS):
+        return "reporting"
+    if seeds <= set(DEVELOPMENT_SEEDS):
+        return "development"
+    return "mixed/other"
 
 
 def _coverage(tracks, clip, radius: float = 8.0) -> float:
@@ -119,17 +137,20 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
     from egomono4d.synthetic import SceneConfig, render_clip
 
     torch.set_num_threads(args.threads)
+    seeds = list(args.seeds) if args.seeds else list(DEVELOPMENT_SEEDS if args.development else REPORTING_SEEDS)
+    print(f"seeds: development {list(DEVELOPMENT_SEEDS)}, reporting {list(REPORTING_SEEDS)}; this run: {seeds} "
+          f"({seed_set_name(seeds)})", flush=True)
     rows = []
-    for num_frames in args.frames:
+    for seed, num_frames in [(s, n) for s in seeds for n in args.frames]:
         t0 = time.perf_counter()
-        clip = render_clip(SceneConfig(num_frames=num_frames, height=args.height, width=args.width), seed=args.seed)
+        clip = render_clip(SceneConfig(num_frames=num_frames, height=args.height, width=args.width), seed=seed)
         flows = DISFlowProvider(FlowConfig(name="dis")).compute(clip.frames)
         single = get_track_provider(TrackConfig(grid_size=35)).track(clip.frames, flows=flows)
         tracks = get_track_provider(TrackConfig(grid_size=35, seed_every=8)).track(clip.frames, flows=flows)
         print(f"T={num_frames}: rendered + flow + tracks in {time.perf_counter() - t0:.1f}s "
               f"({tracks.num_tracks} tracks, {single.num_tracks} without seeding)", flush=True)
         plan = plan_windows(num_frames, 4, 1)
-        row: dict[str, object] = {"frames": num_frames, "windows": len(plan),
+        row: dict[str, object] = {"seed": seed, "frames": num_frames, "windows": len(plan),
                                   "coverage_single": _coverage(single, clip), "coverage_seeded": _coverage(tracks, clip)}
         # provided depth (RGB-D)
         extras = ProvidedDepthPredictor.clip_extras(clip.depth, clip.intrinsics, flows.backward_valid.astype(np.float32))
@@ -157,7 +178,8 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
         # simulated model mode
         sim, scales = simulated_windows(clip.depth, clip.intrinsics, clip.extrinsics, plan, scale_jitter=0.2,
                                         rotation_noise_deg=0.5, translation_noise=0.004, dynamic=clip.dynamic_mask,
-                                        seed=args.seed)
+                                        seed=seed, depth_shape_noise=args.sim_shape, focal_noise=args.sim_focal,
+                                        mask_noise_px=args.sim_mask_px)
         greedy = stitch_windows(sim, plan)
         t1, c1 = time.perf_counter(), time.process_time()
         refined = refine_clip(sim, plan, tracks=tracks, frames=clip.frames)
@@ -176,9 +198,12 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
             row["simulated_ba"] = _metrics(clip, ba.extrinsics, ratio, ba)
         rows.append(row)
         _print_row(row)
-    result: dict[str, object] = {"rows": rows}
+    result: dict[str, object] = {"rows": rows, "seeds": seeds, "seed_set": seed_set_name(seeds),
+                                 "development_seeds": list(DEVELOPMENT_SEEDS), "reporting_seeds": list(REPORTING_SEEDS)}
+    if len(seeds) > 1:
+        _print_summary(rows)
     if args.cost_frames > 0:
-        wall, cpu, count = _refine_cost(args.cost_frames, args.seed)
+        wall, cpu, count = _refine_cost(args.cost_frames, seeds[0])
         result["refine_288x384_s_per_window"] = {"wall": wall, "cpu": cpu, "windows": count}
         print(f"\nrefinement at 288x384 ({args.cost_frames} frames, {count} windows, provided depth): "
               f"{wall:.2f} s wall / {cpu:.2f} s CPU per window", flush=True)
@@ -191,8 +216,18 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
     return result
 
 
+def _print_summary(rows: list[dict]) -> None:
+    """Mean and spread (min–max) over seeds of ATE/extent per clip length and mode."""
+    print("\n== over seeds: ATE/extent, mean [min, max] ==")
+    for frames in sorted({r["frames"] for r in rows}):
+        group = [r for r in rows if r["frames"] == frames]
+        for name in ("provided_before", "provided_after", "simulated_before", "simulated_after"):
+            v = np.array([r[name]["ate_over_extent"] for r in group])
+            print(f"T={frames:<5}{name:<20}{v.mean():>10.2e} [{v.min():.2e}, {v.max():.2e}]  ({len(v)} seeds)")
+
+
 def _print_row(row: dict) -> None:
-    print(f"\n== T = {row['frames']} frames ({row['windows']} windows) ==")
+    print(f"\n== seed {row['seed']}, T = {row['frames']} frames ({row['windows']} windows) ==")
     print(f"{'mode':<22}{'ATE/extent':>12}{'RPE mm':>9}{'RPE deg':>9}{'scale drift':>13}{'traj. scale err':>17}")
     for name in ("provided_before", "provided_after", "provided_ba", "simulated_before", "simulated_after",
                  "simulated_ba"):
@@ -219,7 +254,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, nargs="+", default=[24, 400], help="clip lengths")
     parser.add_argument("--height", type=int, default=144)
     parser.add_argument("--width", type=int, default=192)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help=f"scene seeds (default: the reporting seeds {list(REPORTING_SEEDS)})")
+    parser.add_argument("--development", action="store_true",
+                        help=f"run the development seeds {list(DEVELOPMENT_SEEDS)} instead")
+    parser.add_argument("--sim-shape", type=float, default=0.05, help="simulated model: depth shape bend (relative)")
+    parser.add_argument("--sim-focal", type=float, default=0.05, help="simulated model: std of the log focal")
+    parser.add_argument("--sim-mask-px", type=float, default=2.0, help="simulated model: mask error (pixels)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--model-presets", nargs="*", default=["tiny", "vits14"],
                         help="networks timed for the cost ratio (tiny, vits14, vitl14)")
