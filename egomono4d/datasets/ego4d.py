@@ -7,8 +7,8 @@ narration.json: {video_uid: {"narration_pass_1": {"narrations": [{"timestamp_sec
 narration is a point in time: its clip is a window `before` / `after` seconds around it.
 fho_main.json: {"videos": [{"video_uid", "annotated_intervals": [{"clip_uid", "narrated_actions":
 [{"narration_annotation_uid", "narration_text", "start_sec", "end_sec", "start_frame",
-"end_frame", "structured_verb", "critical_frames": {"pre_frame", "pnr_frame", "post_frame"},
-"is_valid_action", "is_rejected", "frames": [{"boxes": [{"object_type", "structured_noun"}]}]}]}]}]}.
+"end_frame", "structured_verb", "critical_frames": {"pre_frame", "contact_frame", "pnr_frame",
+"post_frame"}, "is_valid_action", "is_rejected", "is_invalid_annotation", "frames": [{"boxes": [{"object_type", "structured_noun"}]}]}]}]}]}.
 Frames are 0-based positions in the full-scale video.
 """
 
@@ -100,12 +100,13 @@ def read_ego4d_fho(
         for interval in video.get("annotated_intervals") or []:
             for index, action in enumerate(interval.get("narrated_actions") or []):
                 own = str(action.get("narration_annotation_uid") or f"{video_uid}_{interval.get('clip_uid')}_{index}")
-                if valid_only and (action.get("is_rejected") or action.get("is_valid_action") is False):
+                if valid_only and (action.get("is_rejected") or action.get("is_invalid_annotation")
+                                   or action.get("is_valid_action") is False):  # fmt: skip
                     issues.append(PlanIssue("invalid_action", own, f"{path}: {own} is rejected or not a valid action; skipped"))
                     continue
                 try:
                     critical = {k: int(v) for k, v in (action.get("critical_frames") or {}).items()
-                                if k in ("pre_frame", "pnr_frame", "post_frame") and v is not None}  # fmt: skip
+                                if k in ("pre_frame", "contact_frame", "pnr_frame", "post_frame") and v is not None}  # fmt: skip
                     nouns = [box.get("structured_noun") for frame in action.get("frames") or []
                              for box in frame.get("boxes") or [] if box.get("object_type") == "object_of_change"]  # fmt: skip
                     noun = next((n for n in nouns if n), "")

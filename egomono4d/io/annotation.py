@@ -30,7 +30,7 @@ class Annotation:
     start_time / stop_time: seconds in the source video (the annotation's own timestamps when it has them).
     narration: free text, verbatim (UTF-8; non-ASCII kept).
     verb / noun and their classes (-1 = none), all_nouns / all_noun_classes (EPIC's lists).
-    critical_frames: Ego4D FHO `pre_frame` / `pnr_frame` / `post_frame` (dataset numbering), if any.
+    critical_frames: Ego4D FHO `pre_frame` / `contact_frame` / `pnr_frame` / `post_frame` (dataset numbering), if any.
     split: the dataset's split of the annotation file ("train", "validation", ...), or "".
     part / num_parts: a long segment split into several clips (0-based part of num_parts);
         `parent_id` is then the whole segment's clip key.
@@ -119,6 +119,7 @@ ANNOTATION_COLUMNS: tuple[tuple[str, str], ...] = (
     ("all_noun_classes", "list<int64>"),
     ("frame_base", "int64"),
     ("pre_frame", "int64"),
+    ("contact_frame", "int64"),
     ("pnr_frame", "int64"),
     ("post_frame", "int64"),
     ("annotation_split", "string"),
@@ -140,7 +141,7 @@ def annotation_row(annotation: Annotation | None) -> dict:
         "segment_stop_time": a.stop_time, "narration": a.narration, "verb": a.verb,
         "verb_class": a.verb_class, "noun": a.noun, "noun_class": a.noun_class,
         "all_nouns": list(a.all_nouns), "all_noun_classes": list(a.all_noun_classes), "frame_base": a.frame_base,
-        "pre_frame": a.critical_frames.get("pre_frame"),
+        "pre_frame": a.critical_frames.get("pre_frame"), "contact_frame": a.critical_frames.get("contact_frame"),
         "pnr_frame": a.critical_frames.get("pnr_frame"), "post_frame": a.critical_frames.get("post_frame"),
         "annotation_split": a.split, "part": a.part, "num_parts": a.num_parts, "parent_id": a.parent_id,
     }  # fmt: skip
@@ -151,7 +152,8 @@ def annotation_from_row(row: dict) -> Annotation | None:
     when the clip has none. Inverse of `annotation_row` (times and frames as stored)."""
     if not row or row.get("annotation_id") is None:
         return None
-    critical = {k: int(row[k]) for k in ("pre_frame", "pnr_frame", "post_frame") if row.get(k) is not None}
+    critical = {k: int(row[k]) for k in ("pre_frame", "contact_frame", "pnr_frame", "post_frame")
+                if row.get(k) is not None}  # fmt: skip
     get = lambda name, default: default if row.get(name) is None else row[name]
     return Annotation(
         dataset=get("dataset", ""), annotation_id=row["annotation_id"], video_id=get("video_id", ""),

@@ -128,10 +128,12 @@ def _ego4d_fixture(root: Path) -> None:
         "video_uid": "0a1b-video", "annotated_intervals": [{"clip_uid": "c-01", "narrated_actions": [
             {"narration_annotation_uid": "fho-1", "narration_text": "#C C opens the drawer", "start_sec": 1.5,
              "end_sec": 3.5, "start_frame": 45, "end_frame": 105, "structured_verb": "open", "is_valid_action": True,
-             "is_rejected": False, "critical_frames": {"pre_frame": 50, "pnr_frame": 70, "post_frame": 100},
+             "is_rejected": False, "critical_frames": {"pre_frame": 50, "contact_frame": 60, "pnr_frame": 70, "post_frame": 100},
              "frames": [{"boxes": [{"object_type": "object_of_change", "structured_noun": "drawer"}]}]},
             {"narration_annotation_uid": "fho-2", "narration_text": "#C C waves", "start_sec": 6, "end_sec": 7,
              "start_frame": 180, "end_frame": 210, "is_valid_action": False, "is_rejected": False},
+            {"narration_annotation_uid": "fho-3", "narration_text": "#C C taps", "start_sec": 8, "end_sec": 9,
+             "start_frame": 240, "end_frame": 270, "is_valid_action": True, "is_invalid_annotation": True},
         ]}],
     }]}))  # fmt: skip
 
@@ -154,10 +156,10 @@ def test_ego4d_narration_windows_and_fho_actions(tmp_path):
     }
     assert plan.counts["truncated_at_video_end"] == 1 and plan.counts["frame_base_mismatch"] == 0
     fho, fho_issues = read_ego4d_fho(tmp_path / "v2/annotations/fho_main.json")
-    assert [(i.kind, i.annotation_id) for i in fho_issues] == [("invalid_action", "fho-2")]
+    assert [(i.kind, i.annotation_id) for i in fho_issues] == [("invalid_action", "fho-2"), ("invalid_action", "fho-3")]
     (action,) = fho
     assert (action.verb, action.noun, action.instruction) == ("open", "drawer", "open drawer")
-    assert action.critical_frames == {"pre_frame": 50, "pnr_frame": 70, "post_frame": 100}
+    assert action.critical_frames == {"pre_frame": 50, "contact_frame": 60, "pnr_frame": 70, "post_frame": 100}
     (clip,) = plan_segment_clips(fho, videos, SegmentPlanConfig()).clips
     assert clip.positions == tuple(range(45, 106)) and clip.annotation.critical_frames["pnr_frame"] == 70
 
