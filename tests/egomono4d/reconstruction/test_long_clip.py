@@ -1,7 +1,9 @@
-"""refine_clip on a long rendered clip that goes out and comes back over the same views (provided depth, DIS
-flow): refinement never makes it worse than the greedy stitching and meets a bound against the renderer's
-poses; loop-closure edges found by appearance on the revisit match the true relative poses (and the chain
-does not); a refinement that fails its checks is rejected, recorded, and leaves the unrefined stitching."""
+"""refine_clip on a long rendered clip whose head circles a loop (the renderer's `camera_path="loop"`, 200
+frames, scene seed 11 — not the benchmark's seed 0): places are revisited, frames never repeat (the head
+noise is not periodic; checked below). Provided depth, DIS flow: refinement never makes it worse than the
+greedy stitching and meets a bound against the renderer's poses; loop-closure edges found by appearance
+on the revisits match the true relative poses (and the chain does not); a refinement that fails its
+checks is rejected, recorded, and leaves the unrefined stitching."""
 
 from __future__ import annotations
 
@@ -26,8 +28,9 @@ from egomono4d.reconstruction.keyframes import keyframe_edges, keyframe_images, 
 from egomono4d.reconstruction.stitching import _split
 from tests.tolerances import F64_ATOL
 
-pytest.importorskip("gtsam")
-OUT = 45  # frames out; the clip then plays them back (a revisit of every view), 2 * OUT - 1 frames in all
+pytestmark = pytest.mark.slow  # a 200-frame clip refined: in make test, not in make test-fast
+FRAMES = 200  # 30 fps, a 4 s loop: 1.7 loops, the second pass revisits the first
+SEED = 11
 STITCH = StitchConfig(fixed_scale=True)
 
 
@@ -35,14 +38,14 @@ STITCH = StitchConfig(fixed_scale=True)
 def loop_clip():
     from egomono4d.synthetic import SceneConfig, render_clip
 
-    clip = render_clip(SceneConfig(num_frames=OUT, height=72, width=96, num_moving_bodies=1), seed=4)
-    order = np.r_[np.arange(OUT), np.arange(OUT - 2, -1, -1)]
-    frames, depth, c2w = clip.frames[order], clip.depth[order], clip.extrinsics[order]
+    clip = render_clip(SceneConfig(num_frames=FRAMES, height=72, width=96, num_moving_bodies=1,
+                                   camera_path="loop"), seed=SEED)
+    frames, depth, c2w = clip.frames, clip.depth, clip.extrinsics
     flows = DISFlowProvider(FlowConfig()).compute(frames)
     extras = ProvidedDepthPredictor.clip_extras(depth, clip.intrinsics, flows.backward_valid.astype(np.float32))
     batch = make_windows(frames, flows.forward, flows.backward, window=4, overlap=1, extras=extras)
     outs = _split(predict_windows(ProvidedDepthPredictor(), batch))
-    plan = plan_windows(len(order), 4, 1)
+    plan = plan_windows(FRAMES, 4, 1)
     return {"frames": frames, "c2w": c2w, "outs": outs, "plan": plan, "extent": clip.scene_extent}
 
 
@@ -58,6 +61,18 @@ def _true_window_poses(data) -> np.ndarray:
     return np.stack([c2w[s] for s, _ in data["plan"]])
 
 
+def test_the_clip_revisits_places_without_repeating_frames(loop_clip):
+    """What makes loop closure non-trivial here: cameras >= 60 frames apart come within 2 cm of each
+    other, and no such revisit is pixel-identical (unlike a clip played forward then backward)."""
+    p = loop_clip["c2w"][:, :3, 3]
+    i, j = np.triu_indices(FRAMES, 60)
+    close = np.linalg.norm(p[i] - p[j], axis=-1) < 0.02
+    assert close.sum() >= 50
+    f = loop_clip["frames"].astype(np.float32)
+    diff = np.abs(f[i[close]] - f[j[close]]).mean(axis=(1, 2, 3))
+    assert diff.min() > 5.0, diff.min()  # grey levels: every revisit looks different
+
+
 def test_long_clip_refinement_is_never_worse_and_meets_the_bound(loop_clip):
     greedy = stitch_windows(loop_clip["outs"], loop_clip["plan"], config=STITCH)
     refined = refine_clip(loop_clip["outs"], loop_clip["plan"], frames=loop_clip["frames"], stitch=STITCH)
@@ -65,7 +80,7 @@ def test_long_clip_refinement_is_never_worse_and_meets_the_bound(loop_clip):
     before, after = _ate(loop_clip, greedy.extrinsics), _ate(loop_clip, refined.extrinsics)
     assert not report.rejected and report.num_loop_edges > 0 and report.num_keyframe_edges > 0
     assert after < before, (before, after)
-    assert after < 1e-3, after  # the issue's 400-frame bound (ATE / extent), here on a 89-frame revisit
+    assert after < 1e-3, (before, after)  # the issue's 400-frame bound (ATE / extent), here on 200 frames
     assert report.residual_after < report.residual_before
     assert all(abs(w.scale - 1.0) < F64_ATOL for w in refined.windows)  # metric windows: scale 1 by construction
 
@@ -91,8 +106,11 @@ def test_loop_edges_on_a_revisit_match_the_true_relative_poses(loop_clip):
         true = np.linalg.inv(truth[e.i]) @ truth[e.j]
         loop_err.append(np.linalg.norm((np.linalg.inv(e.measurement) @ true)[:3, 3]))
         chain_err.append(np.linalg.norm((np.linalg.inv(np.linalg.solve(chain[e.i], chain[e.j])) @ true)[:3, 3]))
-    assert e.kind == "loop" and max(loop_err) < 2e-3 * loop_clip["extent"], max(loop_err)
-    assert np.median(loop_err) < 0.25 * np.median(chain_err), (np.median(loop_err), np.median(chain_err))
+    figures = (max(loop_err), np.median(loop_err), np.median(chain_err), loop_clip["extent"], len(edges))
+    # a real revisit (another frame, another head pose) is measured, not copied: at 72×96 the worst loop
+    # edge is off by ~3e-3 of the extent (14.5 mm of 4.9 m when written), the chain by far more
+    assert e.kind == "loop" and max(loop_err) < 4e-3 * loop_clip["extent"], figures
+    assert np.median(loop_err) < 0.25 * np.median(chain_err), figures
     # geometric verification: a keyframe replaced by noise gives no edge
     i, j, _ = candidates[0]
     noisy = list(images)
