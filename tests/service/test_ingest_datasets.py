@@ -167,3 +167,20 @@ def test_dry_run_budget_from_a_bench_result(epic_root, tmp_path, capsys):
     bench.write_text("{}")
     assert _make(epic_root, tmp_path / "o", "--dry-run", "--bench-json", str(bench)) == 2
     assert "no positive end_to_end_fps" in capsys.readouterr().err
+
+
+@pytest.mark.ray
+def test_dataset_shards_on_ray_tasks_equal_the_local_ones(epic_root, tmp_path, ray_cluster):
+    from egomono4d.datasets.plan import SegmentPlanConfig
+    from service.ingest import IngestConfig, Preprocessing, make_shards
+    from service.ingest.datasets import EpicKitchensConfig, get_dataset_plan
+
+    cfg = EpicKitchensConfig(root=str(epic_root), annotations=(str(epic_root / "EPIC_100_train.csv"),))
+    plan = get_dataset_plan(cfg, SegmentPlanConfig(target_fps=10, min_frames=4))
+    ingest = IngestConfig(preprocessing=Preprocessing("native"), clips_per_shard=3, frame_format="png")
+    reports = {ex: make_shards([], ingest, str(tmp_path / ex), executor=ex, clips=plan.clips, dataset=plan.report(),
+                               log=lambda *_: None, progress=False) for ex in ("ray", "local")}  # fmt: skip
+    assert len(reports["ray"].shards) == 3
+    for a, b in zip(reports["ray"].shards, reports["local"].shards):
+        assert a["keys"] == b["keys"] and a["digest"] == b["digest"]
+        assert (tmp_path / "ray" / a["name"]).read_bytes() == (tmp_path / "local" / b["name"]).read_bytes()
