@@ -3,7 +3,8 @@
 
     kind: ingest
     dataset: {name: epic-kitchens-100 | ego4d | hoi4d, root, annotations: [...], participants: [...],
-              videos: [...], source: narrations | fho, passes: [...], window: [before_s, after_s]}
+              videos: [...], source: narrations | fho, passes: [...], window: [before_s, after_s],
+              canonical_clips: false}
     clips:   {context: [before_s, after_s], target_fps, max_seconds, overlap_seconds, min_frames}
     shards:  {output, frame_format: jpg | png | mp4, target_shard_mb, preprocessing: reference | native}
 
@@ -41,6 +42,7 @@ class DatasetSection(_Section):
     source: Literal["narrations", "fho"] = "narrations"
     passes: list[str] = Field(default_factory=lambda: ["narration_pass_1"])
     window: tuple[float, float] = (1.0, 1.0)
+    canonical_clips: bool = False
 
 
 class ClipsSection(_Section):

@@ -85,10 +85,14 @@ def read_ego4d_narrations(
 
 
 def read_ego4d_fho(
-    path: str | Path, *, videos: list[str] | None = None, valid_only: bool = True
+    path: str | Path, *, videos: list[str] | None = None, valid_only: bool = True, canonical_clips: bool = False
 ) -> tuple[list[Annotation], list[PlanIssue]]:
     """One annotation per FHO narrated action (start_frame..end_frame, verb, object of change, critical
-    frames); rejected or invalid actions are skipped when `valid_only` (counted as `invalid_action`)."""
+    frames); rejected or invalid actions are skipped when `valid_only` (counted as `invalid_action`).
+
+    canonical_clips: locate the actions in the canonical clips `v2/clips/<clip_uid>.mp4` instead of the
+    full-scale videos — `video_id` is then the interval's `clip_uid`, the frames `clip_start_frame` /
+    `clip_end_frame` and the critical frames `clip_critical_frames` (`videos` filters by video_uid)."""
     data = _load(Path(path), "FHO annotations")
     if not isinstance(data, dict) or not isinstance(data.get("videos"), list):
         raise ValueError(f"Ego4D FHO annotations {path}: expected {{'videos': [...]}}")
@@ -105,15 +109,18 @@ def read_ego4d_fho(
                     issues.append(PlanIssue("invalid_action", own, f"{path}: {own} is rejected or not a valid action; skipped"))
                     continue
                 try:
-                    critical = {k: int(v) for k, v in (action.get("critical_frames") or {}).items()
+                    prefix = "clip_" if canonical_clips else ""
+                    critical = {k: int(v) for k, v in (action.get(f"{prefix}critical_frames") or {}).items()
                                 if k in ("pre_frame", "contact_frame", "pnr_frame", "post_frame") and v is not None}  # fmt: skip
                     nouns = [box.get("structured_noun") for frame in action.get("frames") or []
                              for box in frame.get("boxes") or [] if box.get("object_type") == "object_of_change"]  # fmt: skip
                     noun = next((n for n in nouns if n), "")
                     annotations.append(Annotation(
-                        dataset=DATASET, annotation_id=own, video_id=video_uid,
-                        start_frame=int(action["start_frame"]), stop_frame=int(action["end_frame"]),
-                        start_time=float(action.get("start_sec") or 0.0), stop_time=float(action.get("end_sec") or 0.0),
+                        dataset=DATASET, annotation_id=own,
+                        video_id=str(interval["clip_uid"]) if canonical_clips else video_uid,
+                        start_frame=int(action[f"{prefix}start_frame"]), stop_frame=int(action[f"{prefix}end_frame"]),
+                        start_time=float(action.get(f"{prefix}start_sec") or 0.0),
+                        stop_time=float(action.get(f"{prefix}end_sec") or 0.0),
                         narration=str(action.get("narration_text", "")),
                         verb=str(action.get("structured_verb") or action.get("freeform_verb") or ""),
                         noun=str(noun), critical_frames=critical, split="fho",
@@ -123,12 +130,15 @@ def read_ego4d_fho(
     return annotations, issues
 
 
-def find_ego4d_videos(root: str | Path, video_uids: list[str], metadata: dict[str, dict]) -> dict[str, SourceVideo]:
-    """Each video_uid → `<root>/v2/full_scale/<uid>.mp4` (the metadata's fps as nominal), or a missing entry."""
+def find_ego4d_videos(
+    root: str | Path, video_uids: list[str], metadata: dict[str, dict], *, canonical_clips: bool = False
+) -> dict[str, SourceVideo]:
+    """Each video_uid → `<root>/v2/full_scale/<uid>.mp4` (the metadata's fps as nominal), or a missing entry;
+    with `canonical_clips` each id is a clip_uid → `<root>/v2/clips/<uid>.mp4` (canonical clips: 30 fps)."""
     root = Path(root)
     out = {}
     for uid in sorted(set(video_uids)):
-        nominal = (metadata.get(uid) or {}).get("fps")
-        path = root / "v2" / "full_scale" / f"{uid}.mp4"
+        nominal = DEFAULT_FPS if canonical_clips else (metadata.get(uid) or {}).get("fps")
+        path = root / "v2" / ("clips" if canonical_clips else "full_scale") / f"{uid}.mp4"
         out[uid] = SourceVideo.from_video_file(uid, path, nominal) if path.is_file() else SourceVideo.missing(uid, [path], nominal)
     return out

@@ -47,6 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Ego4D: a clip around each narration (default)")  # fmt: skip
     source.add_argument("--fho", action="store_const", dest="ego4d_source", const="fho",
                         help="Ego4D: a clip per FHO narrated action (fho_main.json, with critical frames)")  # fmt: skip
+    data.add_argument("--canonical-clips", action="store_true",
+                      help="Ego4D --fho: read v2/clips/<clip_uid>.mp4 (clip-relative frames) instead of v2/full_scale")  # fmt: skip
     data.add_argument("--narration-passes", nargs="+", default=["narration_pass_1"], help="Ego4D narration passes")
     data.add_argument("--window", type=float, nargs=2, default=(1.0, 1.0), metavar=("BEFORE", "AFTER"),
                       help="Ego4D narrations: seconds before / after the timestamp (1 1)")  # fmt: skip
@@ -83,7 +85,8 @@ def _dataset_plan(args: argparse.Namespace):
                                  videos=tuple(args.videos))  # fmt: skip
     elif args.dataset == "ego4d":
         cfg = Ego4DConfig(root=root, source=args.ego4d_source or "narrations", passes=tuple(args.narration_passes),
-                          before=args.window[0], after=args.window[1], videos=tuple(args.videos))  # fmt: skip
+                          before=args.window[0], after=args.window[1], videos=tuple(args.videos),
+                          canonical_clips=args.canonical_clips)  # fmt: skip
     else:
         cfg = HOI4DConfig(root=root)
     segment = SegmentPlanConfig(context_before=args.context[0], context_after=args.context[1],
@@ -100,7 +103,7 @@ def _apply_spec(args: argparse.Namespace) -> None:
     d, c, s = spec.dataset, spec.clips, spec.shards
     args.inputs, args.dataset, args.annotations = [d.root], d.name, list(d.annotations)
     args.participants, args.videos, args.ego4d_source = list(d.participants), list(d.videos), d.source
-    args.narration_passes, args.window = list(d.passes), tuple(d.window)
+    args.narration_passes, args.window, args.canonical_clips = list(d.passes), tuple(d.window), d.canonical_clips
     args.context, args.target_fps, args.max_seconds = tuple(c.context), c.target_fps, c.max_seconds
     args.overlap_seconds, args.min_clip_frames = c.overlap_seconds, c.min_frames
     args.output = args.output or s.output

@@ -49,6 +49,7 @@ class Ego4DConfig:
     before: float = 1.0
     after: float = 1.0
     videos: tuple[str, ...] = ()
+    canonical_clips: bool = False  # FHO: read v2/clips/<clip_uid>.mp4 (clip-relative frames) instead of full_scale
 
 
 @dataclass(frozen=True)
@@ -107,14 +108,19 @@ def _read(cfg: DatasetConfig):
     if isinstance(cfg, Ego4DConfig):
         metadata = ego4d.read_ego4d_metadata(root / "ego4d.json")
         only = list(cfg.videos) or None
+        if cfg.canonical_clips and cfg.source != "fho":
+            raise ValueError("--dataset ego4d: --canonical-clips needs --fho (narrations are timed in the full-scale videos)")
         if cfg.source == "fho":
-            annotations, issues = ego4d.read_ego4d_fho(root / "v2" / "annotations" / "fho_main.json", videos=only)
+            annotations, issues = ego4d.read_ego4d_fho(root / "v2" / "annotations" / "fho_main.json", videos=only,
+                                                       canonical_clips=cfg.canonical_clips)  # fmt: skip
         else:
             annotations, issues = ego4d.read_ego4d_narrations(
                 root / "v2" / "annotations" / "narration.json", metadata, before=cfg.before, after=cfg.after,
                 passes=cfg.passes, videos=only,
             )  # fmt: skip
-        return annotations, ego4d.find_ego4d_videos(root, [a.video_id for a in annotations], metadata), issues
+        videos = ego4d.find_ego4d_videos(root, [a.video_id for a in annotations], metadata,
+                                         canonical_clips=cfg.canonical_clips)  # fmt: skip
+        return annotations, videos, issues
     annotations, videos = hoi4d.find_hoi4d_sequences(root)
     if not annotations:
         raise ValueError(f"--dataset hoi4d: no ZY*/H*/C*/N*/S*/s*/T*/align_rgb sequence under {root}")

@@ -184,3 +184,28 @@ def test_dataset_shards_on_ray_tasks_equal_the_local_ones(epic_root, tmp_path, r
     for a, b in zip(reports["ray"].shards, reports["local"].shards):
         assert a["keys"] == b["keys"] and a["digest"] == b["digest"]
         assert (tmp_path / "ray" / a["name"]).read_bytes() == (tmp_path / "local" / b["name"]).read_bytes()
+
+
+def test_ego4d_fho_in_the_canonical_clips(tmp_path, capsys):
+    root = tmp_path / "ego4d"
+    write_numbered_video(root / "v2" / "clips" / "clip-7.mp4", 300, 30, gop=30)  # only the canonical clip
+    (root / "ego4d.json").write_text(json.dumps({"videos": [{"video_uid": "vid-9", "video_metadata": {"fps": 30.0}}]}))
+    (root / "v2" / "annotations").mkdir(parents=True)
+    (root / "v2" / "annotations" / "fho_main.json").write_text(json.dumps({"videos": [{
+        "video_uid": "vid-9", "annotated_intervals": [{"clip_uid": "clip-7", "narrated_actions": [{
+            "narration_annotation_uid": "fho-9", "narration_text": "#C C opens the tap", "structured_verb": "open",
+            "start_frame": 5100, "end_frame": 5130, "clip_start_frame": 100, "clip_end_frame": 130,
+            "start_sec": 170.0, "end_sec": 171.0, "clip_start_sec": 3.333, "clip_end_sec": 4.333,
+            "critical_frames": {"pnr_frame": 5115}, "clip_critical_frames": {"pnr_frame": 115},
+            "is_valid_action": True, "is_rejected": False,
+            "frames": [{"boxes": [{"object_type": "object_of_change", "structured_noun": "tap"}]}]}]}]}]}))  # fmt: skip
+    out = tmp_path / "shards"
+    code = main(["shards", "make", str(root), "--dataset", "ego4d", "--fho", "--canonical-clips", "-o", str(out),
+                 "--keep-native", "--no-ray", "--frame-format", "png"])  # fmt: skip
+    assert code == 0, capsys.readouterr().err
+    (clip,) = _read_tars(out).values()
+    assert [read_number(f) for f in clip["frames"]] == list(range(100, 131))
+    a = clip["json"]["annotation"]
+    assert (a["video_id"], a["critical_frames"], a["verb"], a["noun"]) == ("clip-7", {"pnr_frame": 115}, "open", "tap")
+    code = main(["shards", "make", str(root), "--dataset", "ego4d", "--canonical-clips", "-o", str(tmp_path / "n")])
+    assert code == 2 and "--canonical-clips needs --fho" in capsys.readouterr().err
