@@ -54,7 +54,6 @@ def model_spec(url: str, out: str, source: str):
 @pytest.fixture(scope="module")
 def shard(tmp_path_factory):
     """One shard: `with_k` (pixel K in its JSON, native 96×128) and `no_k` (no intrinsics)."""
-    pytest.importorskip("egomono4d.model")
     syn = render(seed=7, T=T_CLIP)
     url = str(tmp_path_factory.mktemp("intrinsics") / "shard-000000.tar")
     with ClipShardWriter(url, frame_format="png") as w:
