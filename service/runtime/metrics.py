@@ -51,6 +51,15 @@ def record_latency(stage: str, seconds: float) -> None:
         pass
 
 
+# The label values each driver counter is incremented with (DriverMetrics.inc): exported at 0 at job start.
+COUNTER_LABELS: dict[str, tuple[dict[str, str], ...]] = {
+    "clips": ({"status": "ok"}, {"status": "failed"}),
+    "shards": ({"status": "committed"}, {"status": "quarantined"}),
+    "frames": ({},),
+    "retries": ({"unit": "shard"}, {"unit": "clip"}),
+}
+
+
 class DriverMetrics:
     """Driver-side metrics: clips/shards by status, frames, fps, queue depth per stage, retries, replicas."""
 
@@ -73,6 +82,20 @@ class DriverMetrics:
             self.replicas = metric("gauge", "egomono4d_replicas", "model replicas", ("state",))
         except Exception:
             self.ok = False
+        self.export_zeros()
+
+    def export_zeros(self) -> None:
+        """Export every counter at 0 for each label value the job will use, when the job starts: Ray exports a
+        counter only once it has moved, so Prometheus' first sample would already be 1 and `increase()` /
+        `rate()` (the dashboard's panels) would never count the first retry, shard or commit of a job."""
+        if not self.ok:
+            return
+        for name, label_sets in COUNTER_LABELS.items():
+            for tags in label_sets:
+                try:
+                    getattr(self, name)._record(0.0, tags={**self.extra_tags.get(name, {}), **tags} or None)
+                except Exception:  # metrics must never break the job
+                    pass
 
     def inc(self, name: str, value: float = 1.0, **tags) -> None:
         if self.ok and value > 0:

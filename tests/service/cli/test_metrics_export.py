@@ -62,8 +62,8 @@ def test_prometheus_names_rule():
 
 
 def test_declared_metrics_exported_and_dashboard_panels_name_them(live_head, synthetic_shards, tmp_path):
-    import service.train.metrics as training_metrics
     import service.runtime.metrics as runtime_metrics
+    import service.train.metrics as training_metrics
 
     runtime = _declared(runtime_metrics)
     assert {n for n, _ in runtime} >= {"egomono4d_frames_total", "egomono4d_clips_total", "egomono4d_shards_total",
@@ -95,12 +95,15 @@ def test_declared_metrics_exported_and_dashboard_panels_name_them(live_head, syn
     # Scrape all along: a gauge is exported while its process keeps reporting it (Ray drops a gauge
     # ~2 report intervals after its last report, e.g. a replica's once the job has ended).
     names: set[str] = set()
+    bodies: list[str] = []  # every scrape, in order: Prometheus' samples of the job
     stop = threading.Event()
 
     def scrape_all_along():
         while not stop.is_set():
             try:
-                names.update(_scrape(live_head.metrics_url)[0])
+                found, body = _scrape(live_head.metrics_url)
+                names.update(found)
+                bodies.append(body)
             except OSError:
                 pass
             stop.wait(0.5)
@@ -112,6 +115,22 @@ def test_declared_metrics_exported_and_dashboard_panels_name_them(live_head, syn
         assert line, f"driver ended without a summary: {driver.stderr.read()[-3000:]}"
         summary = json.loads(line)
         assert summary["committed"] == 2 and summary["quarantined"] == 1 and summary["retries"] >= 1, summary
+        time.sleep(3)  # a report interval or two: the driver's last increments reach the agent
+        # (`(?:_1)?`: the unit suffix depends on the OpenTelemetry exporter's version; the names are checked below)
+        # issue 20 item 10: every counter is exported at 0 when the job starts, for each label value it uses, so
+        # the Retries panel's own expression, increase() over the job's scrapes, counts the job's shard retry
+        from service.runtime.metrics import COUNTER_LABELS
+
+        for metric, label_sets in COUNTER_LABELS.items():  # the attribute is the metric's name part
+            for tags in label_sets:
+                label = "".join(f'[^}}]*{k}="{v}"' for k, v in tags.items())
+                pattern = rf"^ray_egomono4d_{metric}(?:_1)?_total\{{{label}[^}}]*\}} (\S+)$" if tags else \
+                    rf"^ray_egomono4d_{metric}(?:_1)?_total(?:\{{[^}}]*\}})? (\S+)$"
+                assert any(re.search(pattern, b, re.M) for b in bodies), f"{metric}{tags} never exported"
+        retries = [sum(float(v) for v in re.findall(r'^ray_egomono4d_retries(?:_1)?_total\{[^}]*unit="shard"[^}]*\} (\S+)$',
+                                                      b, re.M)) for b in bodies if 'unit="shard"' in b]
+        assert retries and retries[-1] - retries[0] >= 1, f"increase(retries{{unit=shard}}) over the job: {retries}"
+
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and not expected <= names:
             time.sleep(1)
