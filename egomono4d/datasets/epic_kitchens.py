@@ -20,13 +20,16 @@ from egomono4d.datasets.plan import PlanIssue
 from egomono4d.datasets.source import SourceVideo
 from egomono4d.io.annotation import Annotation
 
-__all__ = ["COLUMNS", "DATASET", "find_epic_videos", "nominal_fps", "parse_timestamp", "read_epic_annotations"]
+__all__ = ["COLUMNS", "DATASET", "SEGMENT_COLUMNS", "find_epic_videos", "nominal_fps", "parse_timestamp", "read_epic_annotations"]
 
 DATASET = "epic-kitchens-100"
 FRAME_BASE = 1
 COLUMNS = ("narration_id", "participant_id", "video_id", "narration_timestamp", "start_timestamp",
            "stop_timestamp", "start_frame", "stop_frame", "narration", "verb", "verb_class", "noun",
            "noun_class", "all_nouns", "all_noun_classes")  # fmt: skip
+# the segment columns every EPIC-100 file has (EPIC_100_test_timestamps.csv has only these, no language)
+SEGMENT_COLUMNS = ("narration_id", "participant_id", "video_id", "start_timestamp", "stop_timestamp", "start_frame",
+                   "stop_frame")  # fmt: skip
 VIDEO_INFO = "EPIC_100_video_info.csv"
 
 
@@ -54,6 +57,7 @@ def read_epic_annotations(
 ) -> tuple[list[Annotation], list[PlanIssue]]:
     """The action segments of one EPIC-100 annotation CSV (optionally only some participants / videos).
 
+    `EPIC_100_test_timestamps.csv` (segments without language) gives annotations with blank text.
     A file without the official columns raises ValueError naming the file and the missing columns;
     a row whose values cannot be parsed is a `PlanIssue("unparsable_row")` and the rest go on.
     """
@@ -66,25 +70,30 @@ def read_epic_annotations(
     split = _split_of(path)
     with handle:
         reader = csv.DictReader(handle)
-        missing = [c for c in COLUMNS if c not in (reader.fieldnames or [])]
-        if missing:
-            raise ValueError(f"EPIC annotations {path}: missing column(s) {', '.join(missing)} "
-                             f"(has {', '.join(reader.fieldnames or [])})")  # fmt: skip
+        names = reader.fieldnames or []
+        missing = [c for c in SEGMENT_COLUMNS if c not in names]
+        language = all(c in names for c in COLUMNS)
+        if missing or not (language or "test" in split):
+            absent = missing or [c for c in COLUMNS if c not in names]
+            raise ValueError(f"EPIC annotations {path}: missing column(s) {', '.join(absent)} "
+                             f"(has {', '.join(names)})")  # fmt: skip
         for line, row in enumerate(reader, start=2):
             if participants and row["participant_id"] not in participants:
                 continue
             if videos and row["video_id"] not in videos:
                 continue
             try:
+                text = {} if not language else dict(
+                    narration=row["narration"], verb=row["verb"], verb_class=int(row["verb_class"]),
+                    noun=row["noun"], noun_class=int(row["noun_class"]),
+                    all_nouns=tuple(str(n) for n in ast.literal_eval(row["all_nouns"])),
+                    all_noun_classes=tuple(int(n) for n in ast.literal_eval(row["all_noun_classes"])),
+                )  # fmt: skip
                 annotations.append(Annotation(
                     dataset=DATASET, annotation_id=row["narration_id"], video_id=row["video_id"],
                     participant_id=row["participant_id"], start_frame=int(row["start_frame"]),
                     stop_frame=int(row["stop_frame"]), start_time=parse_timestamp(row["start_timestamp"]),
-                    stop_time=parse_timestamp(row["stop_timestamp"]), frame_base=FRAME_BASE,
-                    narration=row["narration"], verb=row["verb"], verb_class=int(row["verb_class"]),
-                    noun=row["noun"], noun_class=int(row["noun_class"]),
-                    all_nouns=tuple(str(n) for n in ast.literal_eval(row["all_nouns"])),
-                    all_noun_classes=tuple(int(n) for n in ast.literal_eval(row["all_noun_classes"])), split=split,
+                    stop_time=parse_timestamp(row["stop_timestamp"]), frame_base=FRAME_BASE, split=split, **text,
                 ))  # fmt: skip
             except (ValueError, SyntaxError, TypeError) as error:
                 issues.append(PlanIssue("unparsable_row", row.get("narration_id") or f"line {line}",

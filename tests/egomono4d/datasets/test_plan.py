@@ -94,6 +94,15 @@ def test_epic_unparsable_row_and_missing_columns_are_named(tmp_path):
     assert [a.annotation_id for a in annotations] == ["P01_01_0"] and annotations[0].split == "validation"
     assert [(i.kind, i.annotation_id) for i in issues] == [("unparsable_row", "P01_01_1")]
     assert "EPIC_100_validation.csv:3" in issues[0].message
+    # the test split's timestamps: segments without language, read with blank text
+    test = tmp_path / "EPIC_100_test_timestamps.csv"
+    test.write_text("narration_id,participant_id,video_id,start_timestamp,stop_timestamp,start_frame,stop_frame\n"
+                    "P01_11_0,P01,P01_11,00:00:00.500,00:00:01.000,31,60\n")  # fmt: skip
+    (segment,), none = read_epic_annotations(test)
+    assert none == [] and (segment.start_frame, segment.split, segment.verb, segment.instruction) == (31, "test", "", "")
+    (tmp_path / "EPIC_100_train_no_text.csv").write_text(test.read_text())
+    with pytest.raises(ValueError, match=r"missing column\(s\) narration_timestamp"):
+        read_epic_annotations(tmp_path / "EPIC_100_train_no_text.csv")
     (tmp_path / "short.csv").write_text("narration_id,video_id\nx,y\n")
     with pytest.raises(ValueError, match=r"short.csv: missing column\(s\) participant_id"):
         read_epic_annotations(tmp_path / "short.csv")
