@@ -123,6 +123,19 @@ def check_output_owner(spec) -> str | None:
     return None
 
 
+def output_root(spec, spec_hash: str) -> str:
+    """Where the run would write: `output.url`, or `<url>/v-<hash>` when it holds another spec's results and
+    `output.on_spec_change: new_version` (the sink's rule, `check_spec_owner`)."""
+    from egomono4d.commit import SpecChangedError, check_spec_owner
+
+    url = spec.output.url.rstrip("/")
+    try:
+        existing = check_spec_owner(url, spec_hash, spec.output.on_spec_change)
+    except (SpecChangedError, OSError, ValueError):
+        return url
+    return f"{url}/v-{spec_hash}" if existing is not None and existing.get("spec_hash") != spec_hash else url
+
+
 def preflight(spec) -> str | None:
     """What the run refuses before starting Ray (and the dry run too): None, or the one-line reason."""
     return check_inputs_are_shards(spec) or check_output_owner(spec)
@@ -139,7 +152,7 @@ def dry_run(spec, *, sample_shards: int = 3, sample_clips: int = 2) -> DryRunRep
     kind = get_kind(spec)
     urls = list_shards(list(spec.inputs.shards))
     report = DryRunReport(spec_hash=kind.spec_hash(spec), shards=urls)
-    root = spec.output.url
+    root = output_root(spec, report.spec_hash)
     for url in urls:
         try:
             if read_manifest(root, shard_id(url)) is not None:

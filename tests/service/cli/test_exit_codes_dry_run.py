@@ -4,6 +4,7 @@ with the same message and code. The failing job is the issue's: `resize: none` a
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import yaml
@@ -131,3 +132,30 @@ def test_an_unreadable_tar_is_exit_1_in_both(tmp_path, capsys):
     spec = write(tmp_path, stand_in([f"{tmp_path}/*.tar"], str(tmp_path / "out")))
     assert main(["run", spec, "--dry-run"]) == ec.SHARDS_QUARANTINED
     assert "UNREADABLE shard" in capsys.readouterr().out
+
+
+def test_new_version_outputs_are_not_refused_and_counted_in_their_version_folder(tmp_path, synthetic_shards, capsys):
+    from egomono4d.io import shard_id
+    from service.runtime.dry_run import output_root
+
+    folder, _ = synthetic_shards(1, 2)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "job.json").write_text(json.dumps({"spec_hash": "0123456789abcdef", "spec": {}}))
+    spec_dict = stand_in([f"{folder}/*.tar"], str(out))
+    spec_dict["output"]["on_spec_change"] = "new_version"
+    spec = write(tmp_path, spec_dict)
+    from jobs.spec import load_spec
+    from service.runtime.kinds import get_kind
+
+    loaded = load_spec(spec)
+    h = get_kind(loaded).spec_hash(loaded)
+    assert output_root(loaded, h) == f"{out}/v-{h}"
+    from egomono4d.io.manifests import manifest_url
+
+    sid = shard_id(str(next(folder.glob("*.tar"))))
+    manifest = Path(manifest_url(f"{out}/v-{h}", sid))
+    manifest.parent.mkdir(parents=True)
+    manifest.write_text(json.dumps({"shard_id": sid, "clips_ok": [], "clips_failed": [], "num_frames": 0}))
+    assert main(["run", spec, "--dry-run"]) == ec.OK
+    assert "1 (1 already committed, 0 to do)" in capsys.readouterr().out
