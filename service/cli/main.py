@@ -49,7 +49,10 @@ def _load(module_name: str):
 
 def build_parser(load_modules: tuple[str, ...] | None = None) -> argparse.ArgumentParser:
     """Build the parser; only the command named by `load_modules` gets its full arguments."""
-    parser = argparse.ArgumentParser(prog="egomono4d", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="egomono4d", description=__doc__.splitlines()[0],
+        epilog="exit codes (every command; docs/operations.md): 0 everything ok, 1 shards quarantined, "
+               "2 could not run (one line on stderr), 3 the job finished but clips failed")
     top = parser.add_subparsers(dest="command", metavar="COMMAND")
     groups: dict[str, argparse._SubParsersAction] = {}
     for words, (module_name, help_text) in COMMANDS.items():
