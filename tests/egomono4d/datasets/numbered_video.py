@@ -1,5 +1,5 @@
 """Fixture videos whose frames carry their own index, painted as a binary code of 16x16 blocks
-(white = 1, most significant bit first), robust to H.264 compression; written with PyAV (libx264)."""
+(white = 1, most significant bit first), robust to H.264 compression; written with PyAV (libx264, else mpeg4)."""
 
 from __future__ import annotations
 
@@ -39,10 +39,14 @@ def write_numbered_video(path: Path, num_frames: int, fps: int, *, gop: int = 25
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=Fraction(fps))
+        try:  # H.264 with B-frames (what cameras write); MPEG-4 part 2 where an FFmpeg build lacks libx264
+            stream = container.add_stream("libx264", rate=Fraction(fps))
+            stream.options = {"g": str(gop), "keyint_min": str(gop), "sc_threshold": "0", "crf": "28", "bf": "2"}
+        except (ValueError, av.error.FFmpegError):
+            stream = container.add_stream("mpeg4", rate=Fraction(fps))
+            stream.options = {"g": str(gop), "bf": "2", "qscale": "4"}
         stream.width, stream.height = COLUMNS * BLOCK, 2 * BLOCK
         stream.pix_fmt = "yuv420p"
-        stream.options = {"g": str(gop), "keyint_min": str(gop), "sc_threshold": "0", "crf": "28", "bf": "2"}
         for i in range(num_frames):
             frame = av.VideoFrame.from_ndarray(paint_number(first + i), format="rgb24")
             for packet in stream.encode(frame):
