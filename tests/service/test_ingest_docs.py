@@ -34,7 +34,7 @@ def _write_output(root: Path) -> None:
                             intrinsics=np.tile(np.eye(3), (T, 1, 1)), extrinsics=np.tile(np.eye(4), (T, 1, 1)),
                             flying=np.zeros((T, 4, 4), bool), tracks=tracks)  # fmt: skip
         a = Annotation("epic-kitchens-100", own, video, 100 * i + 1, 100 * i + 30, verb=verb, noun=noun,
-                       all_nouns=nouns, narration=f"{verb} {noun}", frame_base=1)  # fmt: skip
+                       all_nouns=nouns, narration=f"{verb} {noun} – ½ café", frame_base=1)  # fmt: skip
         writer.add_clip(result, clip_row(key, "clips-000000", "ok", num_frames=T, annotation=a))
     writer.commit()
 
@@ -48,7 +48,7 @@ def test_the_drawer_query_selects_every_open_of_a_drawer(tmp_path):
     # P01_01_0 (open drawer, 3 tracks) and P02_01_5 (open cupboard, drawer among all_nouns, 1 track)
     assert [(r[0], r[5]) for r in rows] == [("P01_01-000000000-P01_01_0", i) for i in range(3)] + [
         ("P02_01-000000300-P02_01_5", 0)]  # fmt: skip
-    assert rows[0][2] == "open drawer" and rows[0][3:5] == (1, 30)
+    assert rows[0][2] == "open drawer – ½ café" and rows[0][3:5] == (1, 30)  # non-ASCII, unchanged
 
 
 def test_label_dataset_samples_collate_with_their_annotation(tmp_path):
