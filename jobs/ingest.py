@@ -89,7 +89,7 @@ def load_ingest_spec(source: str | Path | dict[str, Any], overrides: dict[str, A
     try:
         return IngestSpec.model_validate(data)
     except ValidationError as error:
-        raise SpecError(format_validation_error(error, IngestSpec).replace("job spec", what, 1)) from None
+        raise SpecError(format_validation_error(error).replace("job spec", what, 1)) from None
 
 
 def _resolve(value: Any, base: Path) -> Any:
