@@ -29,10 +29,15 @@ class ClipProgress:
         self.total = total
         self.bar = None
         if enabled:
+            import shutil
+
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, desc=f"egomono4d {desc}", unit=unit, file=sys.stderr, dynamic_ncols=True,
-                            smoothing=0.1)
+            # a terminal that reports a 0x0 size (a pty without one: `script`, some CI runners) would get no bar
+            # at all from tqdm: $COLUMNS/$LINES, else the terminal's size, else 100x20
+            size = shutil.get_terminal_size((100, 20))
+            self.bar = tqdm(total=total, desc=f"egomono4d {desc}", unit=unit, file=sys.stderr,
+                            ncols=size.columns or 100, nrows=size.lines or 20, smoothing=0.1)
 
     def set_total(self, total: int) -> None:
         self.total = total
@@ -106,7 +111,7 @@ class JobProgress:
             if total is not None:
                 self.bar.set_total(total)
         elif kind == "clip":
-            live = getattr(info.get("driver"), "summary_live", None) or {}
+            live = info.get("live") or getattr(info.get("driver"), "summary_live", None) or {}
             frames = int(live.get("frames", self._frames_seen))
             self.bar.clip_done(ok=bool(info.get("ok", True)), frames=frames - self._frames_seen)
             self._frames_seen = frames

@@ -46,3 +46,18 @@ def test_a_one_shard_job_moves_the_bar_per_clip_before_the_commit(ray_cluster, s
     first_clip = next(i for i, (kind, _, _) in enumerate(seen) if kind == "clip")
     assert seen[first_clip][1] == 1 and seen[first_clip][2] == 2  # moved after one clip, total known from listing
     assert bar.frames == summary.frames == 16
+
+
+def test_a_terminal_without_a_size_still_gets_a_bar(monkeypatch):
+    """A pty that reports 0x0 (`script`, some CI runners): tqdm alone draws nothing there."""
+    import os
+    import shutil
+    import sys
+
+    stream = TTY()
+    monkeypatch.setattr(sys, "stderr", stream)
+    monkeypatch.setattr(shutil, "get_terminal_size", lambda fallback=(80, 24): os.terminal_size((0, 0)))
+    bar = ClipProgress(3, "reconstruct", enabled=True)
+    bar.clip_done(frames=8)
+    bar.close()
+    assert "1/3" in stream.getvalue() and "frames=8" in stream.getvalue()
