@@ -7,6 +7,7 @@ export (a COLMAP model with a handful of points) is exported with a `warning:` l
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -96,8 +97,8 @@ def run(args: argparse.Namespace) -> int:
             for w in caught:
                 if issubclass(w.category, NearEmptyExportWarning):
                     bar.write(f"warning: {w.message}", err=True)
-            where = sorted({str(Path(p).parent) for p in written})
-            bar.write(f"{key}: {len(written)} files ({args.format}) in {where[0] if len(where) == 1 else args.out}")
+            where = os.path.commonpath([str(Path(p).parent) for p in written]) if written else args.out
+            bar.write(f"{key}: {len(written)} files ({args.format}) in {where}/")
             bar.clip_done(ok=True, frames=clip.num_frames)
     return 1 if failures else 0
 
