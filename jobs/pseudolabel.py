@@ -26,14 +26,12 @@ from jobs.spec import (
     ResourcesSpec,
     RetriesSpec,
     SpecError,
-    _resolve_relative,
     _Section,
-    apply_overrides,
     check_flow,
     content_hash,
     format_validation_error,
+    load_raw_spec,
     provenance,
-    read_spec_source,
     without_weight_paths,
 )
 
@@ -108,27 +106,12 @@ def pseudolabel_hash(spec: PseudoLabelJob) -> str:
     return content_hash(dict(content, provenance=pseudolabel_provenance(spec)))
 
 
-def _resolve_prior_paths(data: dict, base: Path) -> dict:
-    for section, keys in (("prior", ("weights", "config")), ("model", ("checkpoint",)), ("flow", ("weights",))):
-        sec = data.get(section)
-        if isinstance(sec, dict):
-            sec = dict(sec)
-            for key in keys:
-                value = sec.get(key)
-                if isinstance(value, str) and "://" not in value and not value.startswith("/"):
-                    sec[key] = str((base / value).resolve())
-            data = dict(data, **{section: sec})
-    return data
-
-
 def load_pseudolabel_spec(
     source: str | Path | dict[str, Any], overrides: dict[str, Any] | None = None
 ) -> PseudoLabelJob:
     """Load and validate a pseudo-label spec (YAML/JSON file or dict); `SpecError` names field and value."""
-    data, base = read_spec_source(source, "pseudolabel spec")
-    apply_overrides(data, overrides, "pseudolabel spec")
-    data = _resolve_prior_paths(_resolve_relative(data, base), base)
+    data = load_raw_spec(source, overrides, "pseudolabel", "pseudolabel spec")  # THE PATH RULE (jobs/spec.py)
     try:
         return PseudoLabelJob.model_validate(data)
     except ValidationError as exc:
-        raise SpecError(format_validation_error(exc)) from exc
+        raise SpecError(format_validation_error(exc, PseudoLabelJob)) from exc

@@ -376,7 +376,51 @@ def spec_hash(spec: ReconstructJob) -> str:
     return content_hash(dict(hashed_content(spec), provenance=provenance(spec)))
 
 
-def format_validation_error(exc: ValidationError) -> str:
+def _fields_at(model: Any, loc: tuple) -> list[str]:
+    """The field names of the section at `loc` (a pydantic model or dataclass, walked from `model`)."""
+    import dataclasses
+    import typing
+
+    def section(tp: Any) -> Any:
+        for arg in (typing.get_args(tp) or ()):
+            found = section(arg)
+            if found is not None:
+                return found
+        return tp if (isinstance(tp, type) and (issubclass(tp, BaseModel) or dataclasses.is_dataclass(tp))) else None
+
+    node = model
+    for part in loc:
+        if node is None:
+            return []
+        if isinstance(part, int):
+            continue
+        if isinstance(node, type) and issubclass(node, BaseModel):
+            info = node.model_fields.get(str(part))
+            node = section(info.annotation) if info is not None else None
+        elif dataclasses.is_dataclass(node):
+            hints = typing.get_type_hints(node)
+            node = section(hints.get(str(part)))
+        else:
+            return []
+    if isinstance(node, type) and issubclass(node, BaseModel):
+        return list(node.model_fields)
+    if node is not None and dataclasses.is_dataclass(node):
+        return [f.name for f in dataclasses.fields(node)]
+    return []
+
+
+def did_you_mean(word: str, choices: list[str]) -> str:
+    """' (did you mean "x"?)' for the closest of `choices` to a typo'd `word`, else ''."""
+    import difflib
+
+    close = difflib.get_close_matches(str(word), [str(c) for c in choices], n=1, cutoff=0.6)
+    return f' (did you mean "{close[0]}"?)' if close else ""
+
+
+def format_validation_error(exc: ValidationError, model: Any = None) -> str:
+    """`invalid job spec:` then one `field: value: problem` line per error. With `model` (the spec's
+    class), an unknown field names the closest known one ("did you mean ..."). A whole-spec check
+    (no field) is its own message, without pydantic's `<root>: value {...}: Value error,` prefix."""
     lines = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"]) or "<root>"
@@ -385,26 +429,102 @@ def format_validation_error(exc: ValidationError) -> str:
         if len(shown) > 120:
             shown = shown[:117] + "..."
         msg = err["msg"]
-        if err["type"] == "extra_forbidden":
-            msg = "unknown field (not allowed)"
+        if err["type"] in ("extra_forbidden", "unexpected_keyword_argument"):
+            known = _fields_at(model, tuple(err["loc"][:-1])) if model is not None else []
+            msg = "unknown field (not allowed)" + did_you_mean(str(err["loc"][-1]), known)
+        elif err["type"] == "literal_error" and isinstance(value, str):
+            expected = str((err.get("ctx") or {}).get("expected", ""))
+            msg += did_you_mean(value, [c.strip(" '\"") for c in expected.replace(" or ", ",").split(",")])
+        if err["type"] == "value_error" and msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+            if not err["loc"]:  # a check of the whole spec: its message names its fields
+                lines.append(msg)
+                continue
         lines.append(f"{loc}: value {shown}: {msg}")
     return "invalid job spec:\n  " + "\n  ".join(lines)
 
 
-def _resolve_relative(data: dict, base: Path) -> dict:
-    """Resolve relative local input/output paths against the spec file's folder."""
+# The command that runs each spec kind (a spec given to another command is refused naming this one).
+KIND_COMMANDS = {"reconstruct": "egomono4d run", "pseudolabel": "egomono4d pseudolabel",
+                 "train": "egomono4d train", "evaluate": "egomono4d eval"}
 
-    def fix(url: str) -> str:
-        if "://" in url or url.startswith("/"):
-            return url
-        return str((base / url).resolve()) if not url.startswith("{") else url
+# THE PATH RULE (docs/job-spec.md "Paths"): every local path inside a spec file resolves against the
+# spec file's folder; every path given on the command line (`--output`, a `--set` of a path field)
+# against the current directory. URLs (`s3://...`) and absolute paths are left as they are. These are
+# the path fields of each kind (dotted; a list value is resolved item by item).
+PATH_FIELDS: dict[str, tuple[str, ...]] = {
+    "reconstruct": ("inputs.shards", "output.url", "model.checkpoint", "flow.weights"),
+    "pseudolabel": ("inputs.shards", "output.url", "model.checkpoint", "flow.weights", "prior.weights",
+                    "prior.config"),
+    "train": ("data.shards", "data.val_shards", "data.labels", "data.val_labels", "model.weights",
+              "model.unidepth_config", "checkpoints.storage"),
+}
 
+
+def resolve_path(url: Any, base: Path) -> Any:
+    """A relative local path resolved against `base`; URLs, absolute paths and non-strings unchanged."""
+    if not isinstance(url, str) or not url or "://" in url or url.startswith(("/", "{")):
+        return url
+    return str((base / url).resolve())
+
+
+def resolve_spec_paths(data: dict, base: Path, fields: tuple[str, ...]) -> dict:
+    """`data` (a raw spec mapping, not changed) with every path field in `fields` resolved against `base`."""
     data = dict(data)
-    if isinstance(data.get("inputs"), dict) and isinstance(data["inputs"].get("shards"), list):
-        data["inputs"] = dict(data["inputs"], shards=[fix(s) if isinstance(s, str) else s for s in data["inputs"]["shards"]])
-    if isinstance(data.get("output"), dict) and isinstance(data["output"].get("url"), str):
-        data["output"] = dict(data["output"], url=fix(data["output"]["url"]))
+    for dotted in fields:
+        *parents, leaf = dotted.split(".")
+        node = data
+        for p in parents:
+            if not isinstance(node.get(p), dict):
+                node = None
+                break
+            node[p] = dict(node[p])
+            node = node[p]
+        if node is not None and leaf in node:
+            v = node[leaf]
+            node[leaf] = [resolve_path(x, base) for x in v] if isinstance(v, list) else resolve_path(v, base)
     return data
+
+
+def resolve_override_paths(overrides: dict[str, Any] | None, fields: tuple[str, ...]) -> dict[str, Any]:
+    """Command-line overrides with their path fields resolved against the current directory."""
+    cwd = Path.cwd()
+    out = {}
+    for key, v in (overrides or {}).items():
+        if key in fields:
+            v = [resolve_path(x, cwd) for x in v] if isinstance(v, list) else resolve_path(v, cwd)
+        out[key] = v
+    return out
+
+
+def check_kind(data: dict, expected: str, where: str) -> None:
+    """Refuse a spec of another kind naming the command that runs it, and a typo'd kind with the closest."""
+    kind = data.get("kind", expected)
+    if kind == expected:
+        return
+    if kind in KIND_COMMANDS:
+        raise SpecError(f"{where} is a `kind: {kind}` spec — use `{KIND_COMMANDS[kind]} SPEC` "
+                        f"(`{KIND_COMMANDS[expected]}` runs `kind: {expected}` specs)")
+    raise SpecError(f"{where}: kind: value {json.dumps(kind, default=str)}: unknown kind"
+                    f"{did_you_mean(str(kind), list(KIND_COMMANDS))}; one of {', '.join(KIND_COMMANDS)}")
+
+
+def load_raw_spec(source: str | Path | dict[str, Any], overrides: dict[str, Any] | None, kind: str,
+                  what: str) -> dict[str, Any]:
+    """The raw mapping of a `kind` spec with THE PATH RULE applied: file paths against the spec's folder,
+    command-line overrides (applied after) against the current directory; another kind is refused."""
+    data, base = read_spec_source(source, what)
+    where = f"{what} {str(source)!r}" if not isinstance(source, dict) else what
+    check_kind(data, kind, where)
+    fields = PATH_FIELDS.get(kind, ())
+    data = resolve_spec_paths(data, base, fields)
+    apply_overrides(data, resolve_override_paths(overrides, fields), what)
+    return data
+
+
+def _resolve_relative(data: dict, base: Path) -> dict:
+    """Resolve relative local input/output paths against `base` (THE PATH RULE, `resolve_spec_paths`)."""
+    return resolve_spec_paths(data, base, ("inputs.shards", "output.url"))
 
 
 def read_spec_source(source: str | Path | dict[str, Any], what: str) -> tuple[dict[str, Any], Path]:
@@ -449,13 +569,11 @@ def load_spec(source: str | Path | dict[str, Any], overrides: dict[str, Any] | N
 
     overrides: dotted keys to set before validation, e.g. {"output.url": "/tmp/out"}.
     """
-    data, base = read_spec_source(source, "job spec")
-    apply_overrides(data, overrides, "job spec")
-    data = _resolve_relative(data, base)
+    data = load_raw_spec(source, overrides, "reconstruct", "job spec")
     try:
         return ReconstructJob.model_validate(data)
     except ValidationError as exc:
-        raise SpecError(format_validation_error(exc)) from exc
+        raise SpecError(format_validation_error(exc, ReconstructJob)) from exc
 
 
 def spec_json_schema() -> dict:

@@ -18,9 +18,8 @@ from jobs.spec import (
     LimitsSpec,
     SpecError,
     _Section,
-    apply_overrides,
     format_validation_error,
-    read_spec_source,
+    load_raw_spec,
 )
 
 
@@ -167,42 +166,12 @@ class TrainJob(_Section):
         return self
 
 
-def _fix_path(value: Any, base: Path) -> Any:
-    if not isinstance(value, str) or "://" in value or value.startswith(("/", "{")):
-        return value
-    return str((base / value).resolve())
-
-
-def _resolve_train_paths(data: dict, base: Path) -> dict:
-    data = dict(data)
-    if isinstance(data.get("data"), dict):
-        d = dict(data["data"])
-        for key in ("shards", "val_shards"):
-            if isinstance(d.get(key), list):
-                d[key] = [_fix_path(s, base) for s in d[key]]
-        for key in ("labels", "val_labels"):
-            d[key] = _fix_path(d.get(key), base)
-        data["data"] = d
-    if isinstance(data.get("model"), dict):
-        m = dict(data["model"])
-        for key in ("weights", "unidepth_config"):
-            m[key] = _fix_path(m.get(key), base)
-        data["model"] = m
-    if isinstance(data.get("checkpoints"), dict):
-        c = dict(data["checkpoints"])
-        c["storage"] = _fix_path(c.get("storage"), base)
-        data["checkpoints"] = c
-    return data
-
-
 def load_train_spec(source: str | Path | dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainJob:
     """Load and validate a train spec (YAML/JSON file or dict); `SpecError` names field and value.
 
     overrides: dotted keys set before validation, e.g. {"optim.steps": 10}."""
-    data, base = read_spec_source(source, "train spec")
-    apply_overrides(data, overrides, "train spec")
-    data = _resolve_train_paths(data, base)
+    data = load_raw_spec(source, overrides, "train", "train spec")  # THE PATH RULE (jobs/spec.py)
     try:
         return TrainJob.model_validate(data)
     except ValidationError as exc:
-        raise SpecError(format_validation_error(exc)) from exc
+        raise SpecError(format_validation_error(exc, TrainJob)) from exc
