@@ -26,6 +26,7 @@ from typing import IO, TYPE_CHECKING
 
 import fsspec
 
+from egomono4d import __version__
 from egomono4d.commit.storage import fsync_dir, is_local, write_json_atomic
 from egomono4d.io.outputs import MANIFEST_DIR, SCHEMA_VERSION
 
@@ -126,8 +127,6 @@ class ShardAttempt:
         "clips_ok" / "clips_failed" key lists; this adds shard_id, attempt, files, bytes, committed_at,
         commit_mode, writer, schema and package versions. `keys` (default: ok + failed) are checked
         for job-wide uniqueness first."""
-        from egomono4d import __version__
-
         if self.state in ("committed", "aborted"):
             raise RuntimeError(f"shard {self.shard_id}: attempt already {self.state}")
         self.close_files()

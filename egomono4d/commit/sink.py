@@ -26,8 +26,9 @@ from dataclasses import dataclass
 
 import fsspec
 
+from egomono4d import __version__
 from egomono4d.commit.attempt import STAGING_DIR, ShardAttempt
-from egomono4d.commit.lease import Lease, LeaseHeldError, LeaseLostError
+from egomono4d.commit.lease import Lease
 from egomono4d.commit.output_writer import ShardOutputWriter
 from egomono4d.commit.storage import is_local, write_json_atomic
 from egomono4d.io.manifests import (
@@ -41,20 +42,6 @@ from egomono4d.io.manifests import (
 from egomono4d.io.outputs import JOB_FILE, QUARANTINE_DIR, SUMMARY_FILE, TABLES
 
 log = logging.getLogger(__name__)
-
-__all__ = [
-    "DuplicateClipError",
-    "JobError",
-    "LeaseHeldError",
-    "LeaseLostError",
-    "ManifestState",
-    "OutputNotWritableError",
-    "OutputSink",
-    "ShardStatus",
-    "SpecChangedError",
-    "check_writable",
-    "open_sink",
-]
 
 
 class JobError(RuntimeError):
@@ -406,8 +393,6 @@ def open_sink(
     sink._is_driver = True
     try:
         if existing is None:
-            from egomono4d import __version__
-
             write_json_atomic(join_url(root, JOB_FILE), {
                 "spec_hash": spec_hash, "spec": spec or {}, "egomono4d_version": __version__,
                 "provenance": provenance or {}, "created_at": time.time(),

@@ -6,8 +6,9 @@ induced flow explains the observed flow. `FitPredictor` is the same fit as a `Wi
 service's replicas host it for `depth: {source: fit}`). Without Ray; CPU or GPU.
 """
 
+from .clip import fit_clip
 from .config import FitConfig, FitError
-from .fit import FitResult, FittedWindow, check_fittable, fit_clip, fit_window
+from .fit import FitResult, FittedWindow, check_fittable, fit_window
 from .predictor import FitPredictor
 
 __all__ = ["FitConfig", "FitError", "FitPredictor", "FitResult", "FittedWindow", "check_fittable", "fit_clip", "fit_window"]

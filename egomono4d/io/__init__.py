@@ -67,7 +67,7 @@ __all__ = [
 def __getattr__(name: str):
     """`LabelDataset` (egomono4d.io.labels, a torch IterableDataset) is imported on first use."""
     if name == "LabelDataset":
-        from egomono4d.io.labels import LabelDataset
+        from egomono4d.io.labels import LabelDataset  # torch: only for a caller that reads labels
 
         return LabelDataset
     raise AttributeError(f"module 'egomono4d.io' has no attribute {name!r}")

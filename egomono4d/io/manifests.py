@@ -41,12 +41,7 @@ def read_json(url: str) -> tuple[object | None, str | None]:
             raw = f.read()
     except FileNotFoundError:
         return None, None
-    if not raw.strip():
-        return None, f"{url}: empty file ({len(raw)} bytes)"
-    try:
-        return json.loads(raw), None
-    except (ValueError, UnicodeDecodeError) as exc:
-        return None, f"{url}: not valid JSON ({exc})"
+    return parse_json(url, raw)
 
 
 def with_protocol(root: str, path: str) -> str:
@@ -54,7 +49,7 @@ def with_protocol(root: str, path: str) -> str:
 
 
 def parse_json(url: str, raw) -> tuple[object | None, str | None]:
-    """`storage.read_json`'s answer for bytes already fetched (or the exception fetching them raised)."""
+    """`read_json`'s answer for bytes already fetched (or the exception fetching them raised)."""
     if isinstance(raw, FileNotFoundError) or raw is None:
         return None, None
     if isinstance(raw, BaseException):

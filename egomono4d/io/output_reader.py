@@ -19,8 +19,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from egomono4d.io.manifests import read_manifests
 from egomono4d.io.outputs import (
     JOB_FILE,
+    SCHEMAS,
     SUMMARY_FILE,
     ClipResult,
     decode_frames,
@@ -37,8 +39,6 @@ class OutputReader:
         self._root = self._root.rstrip("/")
         if not self.fs.isdir(self._root):
             raise FileNotFoundError(f"open_output: output root {url!r} does not exist")
-        from egomono4d.io.manifests import read_manifests
-
         manifests, self.problems = read_manifests(self.url)
         order = sorted(manifests.items(), key=lambda kv: (kv[1].get("committed_at", 0), kv[0]))
         self.manifests: dict[str, dict] = dict(order)
@@ -97,9 +97,7 @@ class OutputReader:
     def dataset(self, table: str):
         """A lazy `pyarrow.dataset.Dataset` over one table's committed files (filter/scan it; nothing is
         read until then)."""
-        import pyarrow.dataset as ds
-
-        from egomono4d.io.outputs import SCHEMAS
+        import pyarrow.dataset as ds  # pyarrow's dataset layer only for scans
 
         paths = [f"{self._root}/{m['files'][table]}" for m in self.manifests.values()]
         return ds.dataset(paths, schema=SCHEMAS[table], format="parquet", filesystem=self.fs)

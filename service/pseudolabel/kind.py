@@ -1,5 +1,5 @@
 """The `kind: pseudolabel` job kind (`service.runtime.kinds.JobKind`): decode (+ flow) -> prior on a replica
--> masks -> side-car label tar. `prepare` hands the replica a `PreparedLabelClip`, the replica
+-> masks -> side-car label tar. `prepare` hands the replica a `PreparedClip`, the replica
 (`service.pseudolabel.worker.PriorWorker`) answers a `PriorOutput` (`service.pseudolabel.records`)."""
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ from egomono4d.io.preprocess import Preprocessing
 from egomono4d.io.shard_codec import load_sample
 from egomono4d.pseudolabel import LabelShardWriter, make_labels
 from jobs.pseudolabel import PseudoLabelJob, pseudolabel_hash, pseudolabel_provenance
-from service.pseudolabel.records import PreparedLabelClip
 from service.reconstruct.stages import flow_provider
 from service.runtime.errors import describe_exception
 from service.runtime.kinds import JobKind, limits_of
 from service.runtime.metrics import MetricSpec
+from service.runtime.records import PreparedClip
 
 
 def _pseudolabel_row(key: str, status: str, error: str | None = None) -> dict:
@@ -71,7 +71,7 @@ class PseudoLabelKind(JobKind):
                 problem = f"{key}: prior.source='provided' but {key}.json has no intrinsics"
             if problem:
                 return ClipFailure(key, f"labels: {problem}", shard_id=shard_id, metadata=clip.metadata, stage="decode")
-        prepared = PreparedLabelClip(
+        prepared = PreparedClip(
             shard_id=shard_id, key=key, frames=clip.frames, native_hw=tuple(clip.native_hw or clip.frames.shape[1:3]),
             depth=clip.depth if spec.prior.source == "provided" else None, K_pixels=clip.intrinsics,
             dynamic=clip.dynamic, metadata=clip.metadata, timings={"decode_s": time.perf_counter() - t0},
@@ -80,7 +80,7 @@ class PseudoLabelKind(JobKind):
             return self.correspond(spec, prepared)
         return prepared
 
-    def correspond(self, spec, prepared: PreparedLabelClip):
+    def correspond(self, spec, prepared: PreparedClip):
         if spec.static.method != "epipolar" or spec.flow.name == "none":
             return prepared
         t0 = time.perf_counter()
@@ -96,9 +96,7 @@ class PseudoLabelKind(JobKind):
         return prepared.num_frames
 
     def build_worker(self, spec):
-        from service.pseudolabel.worker import (
-            PriorWorker,  # the prior's model code loads in the replica, not the driver
-        )
+        from service.pseudolabel.worker import PriorWorker  # the prior's model loads in the replica only
 
         return PriorWorker(spec, self)
 

@@ -35,9 +35,7 @@ class ReconstructKind(JobKind):
         return len(prepared.windows)
 
     def build_worker(self, spec):
-        from service.reconstruct.worker import (
-            ReconstructWorker,  # the model code loads in the replica, not the driver
-        )
+        from service.reconstruct.worker import ReconstructWorker  # the model loads in the replica only
 
         return ReconstructWorker(spec)
 

@@ -1,8 +1,13 @@
 """The job runtime on Ray Core (package): what every job kind shares — a Ray-free scheduler, the executor
 that runs its actions as Ray calls, replicas, committers, metrics, feeders.
 
-    scheduler  the decisions, as a state machine with no Ray in it (unit-tested alone)
-    driver     executes the scheduler's actions as Ray calls; `run_job`
+    scheduler  one loop's decisions, a state machine with no Ray in it (unit-tested alone)
+    feeder_dispatch  the top driver's decisions under hierarchical dispatch (no Ray either)
+    lifecycle  the shard lifecycle both share (queue, retry with backoff, quarantine, key claims)
+    driver     the top of a job: `run_job`, `Driver` (output, shard listing, one executor or feeders)
+    executor   one loop's actions as Ray calls (typed pending records)   feeder   feeders (hierarchical)
+    fleet      a loop's model replicas            reporter   events, progress, `JobSummary`, stalls
+    context    `JobContext` (spec, kind, sink, scheduler config, task options)
     tasks      list / prepare / finish tasks          replica    model replicas (batched, clip-isolated)
     committer  per-shard committers                   pool       `WarmPool`, actor constructors
     metrics    dashboard metrics                      errors     `JobError` and friends (exit code 2)

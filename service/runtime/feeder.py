@@ -1,7 +1,7 @@
 """Hierarchical dispatch: feeder actors, each running the ordinary driver loop over handed-out shards.
 
     top driver (Driver._run_hierarchical -> FeederSet)            feeders (actors, SPREAD over nodes)
-      list shards (list tasks), job-wide duplicate-key check  ->  Feeder: a `FeederLoop` (the Driver's loop:
+      list shards (list tasks), job-wide duplicate-key check  ->  Feeder: a `FeederLoop` (an `Executor`:
       `feeder_dispatch.Dispatcher` decides what to hand out        scheduler, prepare/finish tasks, its own
       one `exchange(new shards)` call per feeder at a time    <-    replicas and committers) + per-shard records
       follows the cluster (feeders up to the replica wish)
@@ -24,39 +24,45 @@ once and are never redone — and hands the rest to a live or a fresh feeder.
 
 from __future__ import annotations
 
+import collections
+import os
 import threading
 import time
 
 import ray
 
 from service.runtime import feeder_dispatch as fd
-from service.runtime.driver import (
-    Driver,
-    _as_ray_error,
-    listed_twice,
-    listing_failure,
-    request_replica_resources,
-    wait_ready,
-)
-from service.runtime.errors import JobError, root_cause
+from service.runtime import scheduler as sch
+from service.runtime.context import JobContext
+from service.runtime.errors import JobError, describe_exception, root_cause
+from service.runtime.executor import Executor, listed_twice, listing_failure, wait_ready
+from service.runtime.fleet import ReplicaFleet, request_replica_resources, target_replicas
+from service.runtime.metrics import DriverMetrics
 from service.runtime.pool import WarmPool
+from service.runtime.reporter import JobSummary, Reporter
 from service.runtime.tasks import list_task
 
 EXCHANGE_WAIT_S = 0.5  # a feeder's `exchange` answers at once when a shard finished, else after this
+CLUSTER_CHECK_S = 2.0
 
 
-class FeederLoop(Driver):
-    """The Driver's scheduler loop inside a feeder: shards arrive from the top driver (listed, keys
-    checked job-wide), results leave as one record per finished shard."""
-
-    role = "feeder"
+class FeederLoop:
+    """A feeder's loop: an `Executor` (scheduler, prepare/finish tasks, its own replicas and committers) whose
+    shards arrive from the top driver (listed, keys checked job-wide) and whose results leave as one record
+    per finished shard. It is the executor's `ShardFeed`."""
 
     def __init__(self, spec, sink, hash_: str, prov: dict, index: int, replicas: list, poll_s: float):
         pool = WarmPool()
         for handle in replicas:  # warm replicas handed down by the top driver's WarmPool
             pool.give(spec, handle)
-        super().__init__(spec, progress=False, on_event=None, poll_s=poll_s, warm_pool=pool, sink=sink,
-                         hash_=hash_, prov=prov)
+        self.pool = pool
+        ctx = JobContext.build(spec, sink, hash_, prov, pool=pool, poll_s=poll_s)
+        summary = JobSummary(output=sink.root, spec_hash=hash_)
+        reporter = Reporter(summary, sink=sink, spec_hash=hash_, rates=False,
+                            metrics=DriverMetrics(ctx.kind.metric_names, ctx.kind.metric_tags(spec)))
+        self.fleet = ReplicaFleet(spec, pool, request=False)  # the top driver talks to the autoscaler
+        self.executor = Executor(ctx, reporter, self.fleet, feed=self)
+        self.ctx = ctx
         self.index = index
         self.cond = threading.Condition()
         self.inbox: list[dict] = []
@@ -64,34 +70,32 @@ class FeederLoop(Driver):
         self.stopping = False
         self.finished_loop = False
         self.error: str | None = None
-        self.bar = None
-        self.t0 = time.perf_counter()
-        self._requested = True  # the top driver talks to the autoscaler
-        self._next_cluster_check = 0.0
         self.shards_done = 0
         self.clips_done = 0
 
-    def _intake(self) -> None:
+    # -- the executor's ShardFeed
+    def intake(self) -> None:
         with self.cond:
             items, self.inbox = self.inbox, []
+        ex = self.executor
         for item in items:
             sid = item["id"]
-            self.listings[sid] = item["refs"]
-            self.canonical[sid] = item["canonical"]
-            self.fingerprint[sid] = item["fingerprint"]
-            self.sched.add_shard(sid, item["url"])
+            ex.listings[sid] = item["refs"]
+            self.ctx.canonical[sid] = item["canonical"]
+            self.ctx.fingerprint[sid] = item["fingerprint"]
+            ex.sched.add_shard(sid, item["url"])
         if items:
-            self.sched.last_progress = self.sched.clock()  # waiting for work is not a stall
+            ex.sched.last_progress = ex.sched.clock()  # waiting for work is not a stall
 
-    def _wait_for_work(self) -> bool:
+    def wait_for_work(self) -> bool:
         with self.cond:
             if self.stopping and not self.inbox:
                 return False
-            self.cond.wait_for(lambda: self.inbox or self.stopping, timeout=self.poll_s * 4)
+            self.cond.wait_for(lambda: self.inbox or self.stopping, timeout=self.ctx.poll_s * 4)
             return True
 
-    def _shard_finished(self, record: dict) -> None:
-        self.listings.pop(record["shard_id"], None)
+    def finished(self, record: dict) -> None:
+        self.executor.listings.pop(record["shard_id"], None)
         self.shards_done += 1
         self.clips_done += record.get("clips_ok", 0) + record.get("clips_failed", 0)
         with self.cond:
@@ -108,30 +112,28 @@ class FeederLoop(Driver):
         return {"index": self.index}
 
     def _stats(self) -> dict:
-        c = dict(self.sched.counters) if hasattr(self, "sched") else {}
+        ex, fleet = self.executor, self.fleet
+        c = dict(ex.sched.counters) if ex.sched is not None else {}
         return {"index": self.index, "shards": self.shards_done, "clips": self.clips_done,
-                "loop_cpu_s": self.loop_cpu_s, "busy_cpu_s": self.busy_cpu_s,
-                "ray_calls": dict(self.ray_calls), "shard_retries": c.get("shard_retries", 0),
+                "loop_cpu_s": ex.loop_cpu_s, "busy_cpu_s": ex.busy_cpu_s,
+                "ray_calls": dict(ex.ray_calls), "shard_retries": c.get("shard_retries", 0),
                 "clip_retries": c.get("clip_retries", 0), "clips_readded": c.get("clips_readded", 0),
-                "replicas_started": self.summary.replicas_started, "busy_s": self.busy_total,
-                "alive_s": self.alive_total, "replicas": len(self.replicas)}
+                "replicas_started": fleet.started, "busy_s": fleet.busy_total,
+                "alive_s": fleet.alive_total, "replicas": len(fleet.replicas)}
 
     def run_feeder(self) -> dict:
-        from service.runtime import scheduler as sch
-
-        self.sched = sch.Scheduler(self.cfg)
-        self.by_index = {}
-        self.watch = {}
+        ex = self.executor
+        ex.start(sch.Scheduler(self.ctx.cfg))
         try:
-            self._follow_cluster(time.monotonic())  # replicas start before the first shard arrives
-            self._loop()
+            self.fleet.follow_cluster(time.monotonic())  # replicas start before the first shard arrives
+            ex.loop()
         except BaseException as exc:
             with self.cond:
-                self.error = f"feeder {self.index}: {_as_ray_error(exc) if not isinstance(exc, JobError) else exc}"
+                self.error = f"feeder {self.index}: {describe_exception(exc)['error'] if not isinstance(exc, JobError) else exc}"
                 self.cond.notify_all()
             raise
         finally:
-            self._teardown()
+            ex.teardown()
             with self.cond:
                 self.finished_loop = True
                 self.cond.notify_all()
@@ -150,8 +152,6 @@ class Feeder:
         self.loop = FeederLoop(spec, sink, hash_, prov, index, replicas, poll_s)
 
     def pid(self) -> int:
-        import os
-
         return os.getpid()
 
     def run(self) -> dict:
@@ -174,56 +174,58 @@ class FeederSet:
     (list tasks, hand-outs through `exchange`), starts feeders (one per `replicas_per_feeder` replicas,
     more when `model_replicas: auto` grows, a fresh one for each lost one), and accounts the records."""
 
-    def __init__(self, driver: Driver, feeders: int):
-        self.d = driver
-        self.disp: fd.Dispatcher = driver.dispatch
+    def __init__(self, ctx: JobContext, reporter: Reporter, dispatch: fd.Dispatcher, feeders: int):
+        self.ctx, self.reporter, self.disp = ctx, reporter, dispatch
         self.wanted = feeders
         self.feeders: dict[int, dict] = {}  # index -> {"actor", "run", "exchange", "out": [...], "stats"}
         self.seq = 0
         self.lost = 0
         self.watch: dict = {}
+        self.ray_calls = collections.Counter()
         self.loop_cpu_s = 0.0
         self.busy_cpu_s = 0.0  # loop turns that listed, handed out or accounted a shard
         self.poll_cpu_s = 0.0  # loop turns that only collected empty `exchange` answers (F feeders x 2/s)
         self.empty_exchanges = 0
         self._turn_empty = 0
-        self.replica_wish = driver._replica_wish()
+        self._next_check = 0.0
+        self._requested = False
+        self.replica_wish = target_replicas(ctx.spec)
 
     # -- feeders
     def _start_feeder(self, replicas: int) -> None:
-        d = self.d
+        ctx = self.ctx
         self.seq += 1
         handles = []
-        if d.pool is not None:
+        if ctx.pool is not None:
             for _ in range(replicas):
-                h = d.pool.take(d.spec)
+                h = ctx.pool.take(ctx.spec)
                 if h is None:
                     break
                 handles.append(h)
-        r = d.spec.resources
-        spec = d.spec.model_copy(update={"resources": r.model_copy(update={"model_replicas": replicas})})
+        r = ctx.spec.resources
+        spec = ctx.spec.model_copy(update={"resources": r.model_copy(update={"model_replicas": replicas})})
         actor = Feeder.options(num_cpus=0, scheduling_strategy="SPREAD").remote(
-            spec, d.sink, d.hash, d.provenance, self.seq, handles, d.poll_s)
+            spec, ctx.sink, ctx.hash, ctx.provenance, self.seq, handles, ctx.poll_s)
         f = {"actor": actor, "index": self.seq, "exchange": None, "stats": {}, "replicas": replicas,
              "handles": handles}
         f["run"] = actor.run.remote()
-        d.ray_calls["feeder"] += 2
+        self.ray_calls["feeder"] += 2
         self.watch[f["run"]] = ("run", f)
         self.feeders[self.seq] = f
         self.disp.add_feeder(self.seq)
-        d._emit("feeder_started", feeder=self.seq, replicas=replicas)
+        self.reporter.emit("feeder_started", feeder=self.seq, replicas=replicas)
 
     def _follow_cluster(self, now: float) -> None:
-        d = self.d
-        if now < d._next_cluster_check:
+        spec = self.ctx.spec
+        if now < self._next_check:
             return
-        d._next_cluster_check = now + 2.0
-        if d.spec.resources.model_replicas == "auto":
-            self.replica_wish = max(self.replica_wish, d._target_replicas())
-            self.wanted = max(self.wanted, fd.feeder_count(self.replica_wish, d.spec.resources.replicas_per_feeder))
+        self._next_check = now + CLUSTER_CHECK_S
+        if spec.resources.model_replicas == "auto":
+            self.replica_wish = max(self.replica_wish, target_replicas(spec))
+            self.wanted = max(self.wanted, fd.feeder_count(self.replica_wish, spec.resources.replicas_per_feeder))
         live = len(self.disp.live_feeders)
         if live < self.wanted:
-            if self.seq >= self.wanted * (1 + d.cfg.max_attempts):
+            if self.seq >= self.wanted * (1 + self.ctx.cfg.max_attempts):
                 if live == 0:
                     raise JobError(f"lost {self.lost} feeder(s); no feeder left to run the remaining "
                                    f"{self.disp.unfinished()} shard(s)")
@@ -231,19 +233,19 @@ class FeederSet:
             split = fd.split_replicas(self.replica_wish, self.wanted)
             for i in range(live, self.wanted):
                 self._start_feeder(split[i])
-        if not d._requested:  # the whole job's replicas, asked once (as the single loop does)
-            d._requested = True
-            request_replica_resources(d.spec)
+        if not self._requested:  # the whole job's replicas, asked once (as the single loop does)
+            self._requested = True
+            request_replica_resources(spec)
 
     def _lost(self, f: dict, error: BaseException | str) -> None:
         """The feeder died: count what it committed (manifests), hand the rest back."""
-        d = self.d
+        ctx = self.ctx
         if f["index"] not in self.disp.live_feeders:
             return
         self.lost += 1
-        reason = error if isinstance(error, str) else _as_ray_error(error)
+        reason = error if isinstance(error, str) else describe_exception(error)["error"]
         shards = self.disp.assigned_to(f["index"])
-        states = d.sink.manifest_states({s.id: d.fingerprint.get(s.id, "") for s in shards}) if shards else {}
+        states = ctx.sink.manifest_states({s.id: ctx.fingerprint.get(s.id, "") for s in shards}) if shards else {}
         committed = {}
         for s in shards:
             st = states.get(s.id)
@@ -259,8 +261,8 @@ class FeederSet:
         for ref in [r for r, (_k, o) in self.watch.items() if o is f]:
             del self.watch[ref]
         f["stats"]["lost"] = reason
-        d._emit("feeder_lost", feeder=f["index"], error=reason, recovered=sorted(committed),
-                reassigned=[s.id for s in back])
+        self.reporter.emit("feeder_lost", feeder=f["index"], error=reason, recovered=sorted(committed),
+                           reassigned=[s.id for s in back])
         try:
             ray.kill(f["actor"], no_restart=True)
         except Exception:
@@ -268,36 +270,29 @@ class FeederSet:
 
     # -- accounting
     def _account_counts(self, rec: dict) -> None:
-        sm = self.d.summary
+        sm = self.reporter.summary
         sm.shards_committed += 1
         sm.clips_ok += rec.get("clips_ok", 0)
         sm.clips_failed += rec.get("clips_failed", 0)
         sm.frames += rec.get("frames", 0)
-        self.d._emit("committed", shard=rec["shard_id"], record=rec)
-        if self.d.bar is not None:
-            self.d.bar.update(1)
+        self.reporter.emit("committed", shard=rec["shard_id"], record=rec)
+        self.reporter.shards_done(1)
 
     def _account(self, rec: dict) -> None:
         s = self.disp.finished(rec["shard_id"], rec)
         if s is None:
             return
         if rec["status"] == "quarantined":  # the feeder wrote the quarantine record
-            self.d.summary.shards_quarantined += 1
-            self.d.summary.quarantined.append(rec.get("url", s.url))
-            self.d._emit("quarantined", shard=s.id, error=rec.get("error", ""))
-            if self.d.bar is not None:
-                self.d.bar.update(1)
+            sm = self.reporter.summary
+            sm.shards_quarantined += 1
+            sm.quarantined.append(rec.get("url", s.url))
+            self.reporter.emit("quarantined", shard=s.id, error=rec.get("error", ""))
+            self.reporter.shards_done(1)
             return
         self._account_counts(rec)
 
-    def _quarantine(self, s: fd.TopShard, error: str) -> None:
-        self.d._record_quarantine(s, error)
-        if self.d.bar is not None:
-            self.d.bar.update(1)
-
     # -- the loop
     def run(self) -> None:
-        d = self.d
         c0 = time.process_time()
         try:
             self._follow_cluster(time.monotonic())
@@ -317,17 +312,16 @@ class FeederSet:
                     self.busy_cpu_s += time.process_time() - turn
                 elif ready:
                     self.poll_cpu_s += time.process_time() - turn
-                d.summary.wall_s = time.perf_counter() - d.t0
-                d.metrics.set("fps", d.summary.frames_per_s)
+                self.reporter.tick()
             self._stop()
         finally:
             self.loop_cpu_s = time.process_time() - c0
 
     def _execute(self, a) -> None:
-        d = self.d
-        if isinstance(a, fd.ListTop):
+        ctx = self.ctx
+        if isinstance(a, fd.ListShard):
             ref = list_task.remote(a.shard.url)
-            d.ray_calls["list"] += 1
+            self.ray_calls["list"] += 1
             self.watch[ref] = ("list", a.shard)
         elif isinstance(a, fd.Assign):
             f = self.feeders[a.feeder]
@@ -335,34 +329,30 @@ class FeederSet:
             for s in a.shards:
                 listing = s.data["listing"]
                 own = set(s.keys or [])
-                send.append({"id": s.id, "url": s.url, "canonical": d.canonical.get(s.id, s.url),
-                             "fingerprint": d.fingerprint.get(s.id, ""),
+                send.append({"id": s.id, "url": s.url, "canonical": ctx.canonical.get(s.id, s.url),
+                             "fingerprint": ctx.fingerprint.get(s.id, ""),
                              "refs": [r for r in listing if r.key in own]})
-        elif isinstance(a, fd.QuarantineTop):
-            self._quarantine(a.shard, a.error)
+        elif isinstance(a, fd.Quarantine):
+            self.reporter.quarantine(a.shard, a.error)
+            self.reporter.shards_done(1)
 
     def _exchange(self, f: dict, shards: list[dict], stop: bool = False) -> None:
         f["exchange"] = f["actor"].exchange.remote(shards, stop)
-        self.d.ray_calls["exchange"] += 1
+        self.ray_calls["exchange"] += 1
         self.watch[f["exchange"]] = ("exchange", f)
 
     def _poll(self) -> int:
-        d = self.d
         if not self.watch:
-            time.sleep(d.poll_s)
+            time.sleep(self.ctx.poll_s)
             return 0
-        results = wait_ready(self.watch, d.poll_s, d.ray_calls)
-        if not results:
-            return 0
+        results = wait_ready(self.watch, self.ctx.poll_s, self.ray_calls)
         for ref, value, error in results:
             entry = self.watch.pop(ref, None)
-            if entry is None:
-                continue
-            self._on_result(*entry, value, error)
+            if entry is not None:
+                self._on_result(*entry, value, error)
         return len(results)
 
     def _on_result(self, kind: str, obj, value, error) -> None:
-        d = self.d
         if kind == "list":
             s = obj
             if error is not None:
@@ -376,7 +366,7 @@ class FeederSet:
                 return
             s.data["listing"] = value
             self.disp.listed(s, keys)
-            d._emit("listed", shard=s.id, clips=len(keys))
+            self.reporter.emit("listed", shard=s.id, clips=len(keys))
             return
         f = obj
         if kind == "exchange":
@@ -404,7 +394,7 @@ class FeederSet:
             if isinstance(error, ray.exceptions.RayActorError):
                 self._lost(f, error)
                 return
-            raise JobError(f"feeder {f['index']} failed: {_as_ray_error(error)}") from error
+            raise JobError(f"feeder {f['index']} failed: {describe_exception(error)['error']}") from error
 
     def _stop(self) -> None:
         """Every shard finished: stop the live feeders and collect their final stats (and parked replicas)."""
@@ -421,18 +411,17 @@ class FeederSet:
                 f["stats"] = ray.get(f["run"], timeout=120)
                 f["done"] = True
             except Exception as exc:
-                f["stats"]["lost"] = _as_ray_error(exc)
+                f["stats"]["lost"] = describe_exception(exc)["error"]
 
     def teardown(self) -> None:
-        d = self.d
-        sm = d.summary
+        ctx, sm = self.ctx, self.reporter.summary
         busy = alive = 0.0
         for f in self.feeders.values():
             st = f["stats"] or {}
             parked = st.pop("parked", [])
-            if d.pool is not None:
+            if ctx.pool is not None:
                 for h in parked:
-                    d.pool.give(d.spec, h)
+                    ctx.pool.give(ctx.spec, h)
             sm.clip_retries += st.get("clip_retries", 0)
             sm.clips_readded += st.get("clips_readded", 0)
             sm.shard_retries += st.get("shard_retries", 0)

@@ -7,7 +7,7 @@ clip costs the loop a few Ray calls; `egomono4d bench control-plane`). The job t
 The top driver only lists shards, hands them out and collects one record per finished shard. This
 module decides what the top driver does next; `service.runtime.driver` executes it:
 
-shard:  PENDING -> LISTING -> READY -> ASSIGNED -> DONE (committed or quarantined by its feeder)
+shard:  PENDING -> LISTING -> READY -> ASSIGNED -> COMMITTED | QUARANTINED (by its feeder)   (`service.runtime.lifecycle`)
                       \\-> BACKOFF -> PENDING       \\-> READY (its feeder was lost; attempt + 1)
                       \\-> QUARANTINED (unreadable shard / attempts exhausted)
 
@@ -18,7 +18,7 @@ shard:  PENDING -> LISTING -> READY -> ASSIGNED -> DONE (committed or quarantine
   feeders' backlogs need (a 100k-shard job never holds 100k listings); each feeder holds at most
   `backlog` assigned, unfinished shards (enough to keep its own `max_shards_in_flight` busy).
 * A lost feeder (its actor died: node loss, OOM, kill): the driver checks which of its assigned
-  shards did commit before it died (manifests; those are DONE, never redone) and reports the rest
+  shards did commit before it died (manifests; those are COMMITTED, never redone) and reports the rest
   here; they go back to READY with attempt + 1 (listing kept) and are handed to a live feeder.
   A shard that has lost `max_attempts` feeders is quarantined (a shard that kills its feeder is
   not retried forever).
@@ -27,22 +27,11 @@ shard:  PENDING -> LISTING -> READY -> ASSIGNED -> DONE (committed or quarantine
 from __future__ import annotations
 
 import collections
-import enum
 import random
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
-from service.runtime.scheduler import backoff_delay, claim_keys
-
-
-class TopState(enum.Enum):
-    PENDING = "pending"
-    LISTING = "listing"
-    BACKOFF = "backoff"
-    READY = "ready"
-    ASSIGNED = "assigned"
-    DONE = "done"
-    QUARANTINED = "quarantined"
+from service.runtime.lifecycle import ListShard, Quarantine, ShardBase, ShardQueue, ShardState, claim_keys
 
 
 @dataclass(frozen=True)
@@ -60,22 +49,13 @@ class DispatchConfig:
 
 
 @dataclass(eq=False)
-class TopShard:
-    id: str
-    url: str
-    state: TopState = TopState.PENDING
-    attempt: int = 1
-    not_before: float = 0.0
+class TopShard(ShardBase):
+    """A shard at the top driver (`ShardBase` + its own keys, its feeder, the feeder's record once
+    COMMITTED or QUARANTINED); `data` holds the listing refs."""
+
     keys: list[str] | None = None  # this shard's own keys (duplicates removed)
     feeder: object = None
-    error: str | None = None
-    record: dict | None = None  # the feeder's per-shard record once DONE
-    data: dict = field(default_factory=dict)  # driver's (listing refs); opaque here
-
-
-@dataclass(frozen=True, slots=True)
-class ListTop:
-    shard: TopShard
+    record: dict | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,13 +64,7 @@ class Assign:
     shards: tuple[TopShard, ...]
 
 
-@dataclass(frozen=True, slots=True)
-class QuarantineTop:
-    shard: TopShard
-    error: str
-
-
-TopAction = ListTop | Assign | QuarantineTop
+TopAction = ListShard | Assign | Quarantine
 
 
 @dataclass
@@ -112,14 +86,13 @@ class Dispatcher:
         self.clock = clock or time.monotonic
         self.rng = random.Random(seed)
         self.shards: dict[str, TopShard] = {}
-        self.pending: collections.deque[TopShard] = collections.deque()
+        self.counters = collections.Counter()
+        self.queue = ShardQueue(config, self.rng, self.clock, self.counters)  # PENDING / BACKOFF shards
         self.ready: collections.deque[TopShard] = collections.deque()
-        self.backoff: list[TopShard] = []
         self.listing = 0
         self.feeders: dict[object, _Feeder] = {}
         self.keys: dict[str, str] = dict(known_keys or {})  # clip key -> owning shard (job-wide)
         self.duplicates: list[dict] = []
-        self.counters = collections.Counter()
         self._outbox: list = []
         self.last_progress = self.clock()
 
@@ -127,7 +100,7 @@ class Dispatcher:
     def add_shard(self, shard_id: str, url: str) -> TopShard:
         s = TopShard(shard_id, url)
         self.shards[shard_id] = s
-        self.pending.append(s)
+        self.queue.add(s)
         return s
 
     def add_feeder(self, handle: object) -> None:
@@ -143,59 +116,52 @@ class Dispatcher:
 
     @property
     def done(self) -> bool:
-        return not self._outbox and all(s.state in (TopState.DONE, TopState.QUARANTINED) for s in self.shards.values())
+        return not self._outbox and all(s.state in (ShardState.COMMITTED, ShardState.QUARANTINED) for s in self.shards.values())
 
     def unfinished(self) -> int:
-        return sum(1 for s in self.shards.values() if s.state not in (TopState.DONE, TopState.QUARANTINED))
+        return sum(1 for s in self.shards.values() if s.state not in (ShardState.COMMITTED, ShardState.QUARANTINED))
 
     # -- events
     def listed(self, shard: TopShard, keys: Iterable[str]) -> list[str]:
         """The shard's clip keys in listing order; returns the shard's own keys (duplicates of a key
         another shard listed or committed first are reported in `duplicates`, not handed out)."""
-        if shard.state != TopState.LISTING:
+        if shard.state != ShardState.LISTING:
             return shard.keys or []
         self.listing -= 1
         self.last_progress = self.clock()
         own = claim_keys(self.keys, self.duplicates, shard.id, keys)
         shard.keys = own
-        shard.state = TopState.READY
+        shard.state = ShardState.READY
         self.ready.append(shard)
         return own
 
     def list_failed(self, shard: TopShard, error: str, *, permanent: bool = False) -> None:
-        if shard.state != TopState.LISTING:
+        if shard.state != ShardState.LISTING:
             return
         self.listing -= 1
         self.last_progress = self.clock()
-        shard.error = error
-        if permanent or shard.attempt >= self.cfg.max_attempts:
-            self._quarantine(shard, error)
-            return
-        shard.state = TopState.BACKOFF
-        shard.not_before = self.clock() + backoff_delay(shard.attempt, self.cfg.backoff_s, self.cfg.backoff_max_s,
-                                                         self.cfg.jitter, self.rng)
-        shard.attempt += 1
-        self.counters["shard_retries"] += 1
-        self.backoff.append(shard)
+        quarantine = self.queue.failed(shard, error, permanent=permanent)
+        if quarantine is not None:
+            self._outbox.append(quarantine)
 
     def finished(self, shard_id: str, record: dict) -> TopShard | None:
         """A feeder reports a shard committed or quarantined (its record). Unknown / repeated reports
         (a record of a shard already reassigned and finished elsewhere) are ignored: returns None."""
         s = self.shards.get(shard_id)
-        if s is None or s.state != TopState.ASSIGNED:
+        if s is None or s.state != ShardState.ASSIGNED:
             return None
         self.last_progress = self.clock()
         f = self.feeders.get(s.feeder)
         if f is not None and s in f.assigned:
             f.assigned.remove(s)
         s.record = record
-        s.state = TopState.QUARANTINED if record.get("status") == "quarantined" else TopState.DONE
-        self.counters["shards_" + ("quarantined" if s.state == TopState.QUARANTINED else "committed")] += 1
+        s.state = ShardState.QUARANTINED if record.get("status") == "quarantined" else ShardState.COMMITTED
+        self.counters["shards_" + ("quarantined" if s.state == ShardState.QUARANTINED else "committed")] += 1
         return s
 
     def feeder_lost(self, handle: object, committed: dict[str, dict] | None = None, reason: str = "") -> list[TopShard]:
         """The feeder died. `committed`: {shard_id: record} of its shards whose manifests show they
-        committed before it died (DONE now). The rest go back to READY (attempt + 1), or are
+        committed before it died (COMMITTED now). The rest go back to READY (attempt + 1), or are
         quarantined after `max_attempts` lost feeders. Returns the shards handed back."""
         f = self.feeders.get(handle)
         if f is None or not f.alive:
@@ -215,40 +181,27 @@ class Dispatcher:
                                     + (f" (last: {reason})" if reason else ""))
                 continue
             s.attempt += 1
-            s.state = TopState.READY
+            s.state = ShardState.READY
             self.counters["shards_reassigned"] += 1
             back.append(s)
         self.ready.extendleft(reversed(back))
         return back
 
     def _quarantine(self, shard: TopShard, error: str) -> None:
-        shard.state = TopState.QUARANTINED
-        shard.error = error
-        self.counters["shards_quarantined"] += 1
-        self._outbox.append(QuarantineTop(shard, error))
+        self._outbox.append(self.queue.quarantine(shard, error))
 
     # -- decisions
     def step(self, now: float | None = None) -> list[TopAction]:
         now = self.clock() if now is None else now
         out = self._outbox
         self._outbox = []
-        if self.backoff:
-            still = []
-            for s in self.backoff:
-                if s.not_before <= now:
-                    s.state = TopState.PENDING
-                    self.pending.appendleft(s)
-                else:
-                    still.append(s)
-            self.backoff = still
+        self.queue.wake(now)
         live = [f for f in self.feeders.values() if f.alive]
         # list ahead: enough READY shards to fill every live feeder's backlog once more
         want = sum(max(0, self.cfg.backlog - len(f.assigned)) for f in live) + self.cfg.backlog
-        while self.pending and self.listing < self.cfg.listing and len(self.ready) + self.listing < want:
-            s = self.pending.popleft()
-            s.state = TopState.LISTING
+        while self.queue.pending and self.listing < self.cfg.listing and len(self.ready) + self.listing < want:
             self.listing += 1
-            out.append(ListTop(s))
+            out.append(self.queue.next())
         # hand out one shard at a time to the feeder with the fewest assigned (then fewest ever given)
         batches: dict[object, list[TopShard]] = {}
         while self.ready and live:
@@ -256,7 +209,7 @@ class Dispatcher:
             if len(f.assigned) >= self.cfg.backlog:
                 break
             s = self.ready.popleft()
-            s.state = TopState.ASSIGNED
+            s.state = ShardState.ASSIGNED
             s.feeder = f.handle
             f.assigned.append(s)
             f.given += 1

@@ -4,7 +4,7 @@ The driver (`service.runtime.driver`) turns the scheduler's `Action`s into Ray c
 what Ray reports back as events (`listed`, `prepared`, `acked`, ...). Everything that decides
 *what happens next* lives here and is unit-tested without a cluster (tests/service/test_scheduler.py):
 
-shard:  PENDING -> LISTING -> FEEDING -> DRAINING -> COMMITTING -> COMMITTED
+shard:  PENDING -> LISTING -> FEEDING -> DRAINING -> COMMITTING -> COMMITTED   (`service.runtime.lifecycle`)
                      \\__________\\__________\\___________\\-> BACKOFF -> PENDING (attempt + 1)
                                                           \\-> QUARANTINED (attempts exhausted / bad shard)
 clip:   WAITING -> PREPARING -> QUEUED -> INFERRING -> DONE
@@ -34,16 +34,15 @@ import random
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
-
-class ShardState(enum.Enum):
-    PENDING = "pending"
-    LISTING = "listing"
-    FEEDING = "feeding"
-    DRAINING = "draining"
-    COMMITTING = "committing"
-    BACKOFF = "backoff"
-    COMMITTED = "committed"
-    QUARANTINED = "quarantined"
+from service.runtime.lifecycle import (
+    ListShard,
+    Quarantine,
+    ShardBase,
+    ShardQueue,
+    ShardState,
+    backoff_delay,
+    claim_keys,
+)
 
 
 class ClipState(enum.Enum):
@@ -79,29 +78,6 @@ class SchedulerConfig:
     stall_s: float = 30.0
 
 
-def backoff_delay(attempt: int, base_s: float, max_s: float, jitter: float, rng: random.Random) -> float:
-    """Delay before retry number `attempt` (1 = first retry): min(max_s, base_s * 2**(attempt-1)),
-    of which the share `jitter` is drawn uniformly (equal jitter), so clients that failed together
-    do not retry together."""
-    d = min(max_s, base_s * (2.0 ** max(0, attempt - 1)))
-    return d * (1.0 - jitter) + d * jitter * rng.random()
-
-
-def claim_keys(owners: dict[str, str], duplicates: list[dict], shard_id: str, keys: Iterable[str]) -> list[str]:
-    """Job-wide clip-key uniqueness: the keys of `keys` (listing order) that `shard_id` owns. A key that
-    another shard listed or committed first (`owners`: key -> shard id, updated here) is appended to
-    `duplicates` as {"clip_key", "shards": [owner, shard_id], "skipped_in"} and left out."""
-    own = []
-    for key in keys:
-        owner = owners.get(key)
-        if owner is not None and owner != shard_id:
-            duplicates.append({"clip_key": key, "shards": [owner, shard_id], "skipped_in": shard_id})
-            continue
-        owners[key] = shard_id
-        own.append(key)
-    return own
-
-
 @dataclass(eq=False, slots=True)
 class Clip:
     shard: Shard
@@ -118,17 +94,12 @@ class Clip:
 
 
 @dataclass(eq=False)
-class Shard:
-    id: str
-    url: str
-    state: ShardState = ShardState.PENDING
-    attempt: int = 1
-    not_before: float = 0.0
+class Shard(ShardBase):
+    """A shard in the job loop (`ShardBase` + its clips, the next one to feed, how many are done)."""
+
     clips: list[Clip] | None = None
     next_clip: int = 0
     done: int = 0
-    error: str | None = None
-    data: dict = field(default_factory=dict)
 
     @property
     def listed(self) -> bool:
@@ -136,11 +107,6 @@ class Shard:
 
 
 # ----------------------------------------------------------------------------- actions
-
-
-@dataclass(frozen=True, slots=True)
-class ListShard:
-    shard: Shard
 
 
 @dataclass(frozen=True, slots=True)
@@ -171,12 +137,6 @@ class Commit:
 
 
 @dataclass(frozen=True, slots=True)
-class Quarantine:
-    shard: Shard
-    error: str
-
-
-@dataclass(frozen=True, slots=True)
 class DropAttempt:
     """Forget a failed attempt's machinery (its committer); clips keep their kept results."""
 
@@ -204,8 +164,8 @@ class Scheduler:
         self.cfg = config
         self.clock = clock or time.monotonic
         self.rng = random.Random(seed)
-        self.pending: collections.deque[Shard] = collections.deque()
-        self.backoff_shards: list[Shard] = []
+        self.counters = collections.Counter()
+        self.queue = ShardQueue(config, self.rng, self.clock, self.counters)  # PENDING / BACKOFF shards
         self.open: list[Shard] = []
         self.finished: list[Shard] = []
         self.queued: collections.deque[Clip] = collections.deque()
@@ -216,14 +176,13 @@ class Scheduler:
         self.keys: dict[str, str] = dict(known_keys or {})
         self.duplicates: list[dict] = []
         self.last_progress = self.clock()
-        self.counters = collections.Counter()
         self._outbox: list = []  # actions produced by events, returned by the next step()
         self._outbox_direct: list = []  # actions produced while waking clips
 
     # -- inputs
     def add_shard(self, shard_id: str, url: str) -> Shard:
         s = Shard(shard_id, url)
-        self.pending.append(s)
+        self.queue.add(s)
         return s
 
     def add_replica(self, handle: object, *, ready: bool = False) -> None:
@@ -251,7 +210,7 @@ class Scheduler:
 
     @property
     def done(self) -> bool:
-        return not (self.pending or self.backoff_shards or self.open or self._outbox)
+        return not (self.queue or self.open or self._outbox)
 
     def _progress(self) -> None:
         self.last_progress = self.clock()
@@ -296,19 +255,10 @@ class Scheduler:
         if shard.state not in OPEN_SHARD:
             return
         self._close_attempt(shard)
-        shard.error = error
-        if permanent or shard.attempt >= self.cfg.max_attempts:
-            shard.state = ShardState.QUARANTINED
+        quarantine = self.queue.failed(shard, error, permanent=permanent)
+        if quarantine is not None:
             self.finished.append(shard)
-            self._outbox.append(Quarantine(shard, error))
-            self.counters["shards_quarantined"] += 1
-            return
-        shard.state = ShardState.BACKOFF
-        shard.not_before = self.clock() + backoff_delay(shard.attempt, self.cfg.backoff_s, self.cfg.backoff_max_s,
-                                                         self.cfg.jitter, self.rng)
-        shard.attempt += 1
-        self.counters["shard_retries"] += 1
-        self.backoff_shards.append(shard)
+            self._outbox.append(quarantine)
 
     def _close_attempt(self, shard: Shard) -> None:
         self.open.remove(shard)
@@ -402,15 +352,7 @@ class Scheduler:
         return out
 
     def _wake(self, now: float) -> None:
-        if self.backoff_shards:
-            still = []
-            for s in self.backoff_shards:
-                if s.not_before <= now:
-                    s.state = ShardState.PENDING
-                    self.pending.appendleft(s)
-                else:
-                    still.append(s)
-            self.backoff_shards = still
+        self.queue.wake(now)
         if self.backoff_clips:
             still = []
             for c in self.backoff_clips:
@@ -429,15 +371,14 @@ class Scheduler:
         out.extend(self._outbox_direct)
         self._outbox_direct.clear()
         limit = self.cfg.max_shards_in_flight
-        while self.pending:
+        while self.queue.pending:
             feeding = sum(1 for s in self.open if s.state in (ShardState.LISTING, ShardState.FEEDING))
             if feeding >= limit or len(self.open) >= 4 * limit:
                 return
-            s = self.pending.popleft()
-            s.state = ShardState.LISTING
-            s.error = None
-            self.open.append(s)
-            out.append(ListShard(s))
+            action = self.queue.next()
+            action.shard.error = None
+            self.open.append(action.shard)
+            out.append(action)
 
     def _feed(self, out: list) -> None:
         limit = self.cfg.max_clips_in_flight

@@ -12,9 +12,17 @@ from __future__ import annotations
 import json
 import math
 
+import fsspec
+from pyarrow.fs import FSSpecHandler, PyFileSystem
+
 from egomono4d.commit import SpecChangedError
+from egomono4d.io.shard_codec import list_shard
+from egomono4d.io.shards import list_shards
+from egomono4d.pseudolabel import LabelStore
+from egomono4d.pseudolabel.sidecar import LabelFormatError
 from jobs.train import TrainJob
 from service.runtime.dry_run import DryRunReport
+from service.train.loop import make_training_data, run_fs, run_url, train_loop_per_worker
 
 RESUMABLE_CHANGES = ("scaling", "faults", "validation")
 
@@ -33,17 +41,12 @@ def _storage(spec: TrainJob):
     url = spec.checkpoints.storage
     if "://" not in url or url.startswith("file://"):
         return url.removeprefix("file://"), None
-    import fsspec
-    from pyarrow.fs import FSSpecHandler, PyFileSystem
-
     fs, path = fsspec.core.url_to_fs(url)
     return path, PyFileSystem(FSSpecHandler(fs))
 
 
 def _check_run_spec(spec: TrainJob) -> None:
     """Write `<run>/train_spec.json` on the first run; refuse a rerun whose spec changed what it trains."""
-    from service.train.loop import run_fs, run_url
-
     fs, path = run_fs(run_url(spec))
     file = f"{path}/train_spec.json"
     if fs.exists(file):
@@ -63,11 +66,6 @@ def _check_run_spec(spec: TrainJob) -> None:
 def dry_run(spec: TrainJob) -> DryRunReport:
     """Validate the inputs (shards listed, pseudo-labels found), count samples and steps; start nothing.
     The one dry-run report of every kind (`service.runtime.dry_run.DryRunReport`): `facts` and `problems`."""
-    from egomono4d.io.shard_codec import list_shard
-    from egomono4d.io.shards import list_shards
-    from egomono4d.pseudolabel import LabelStore
-    from egomono4d.pseudolabel.sidecar import LabelFormatError
-
     report = DryRunReport(shard_job=False)
     skipped: list[tuple[str, str]] = []
 
@@ -125,8 +123,6 @@ def check_best_by(spec: TrainJob) -> None:
         return
     if not spec.data.val_shards:
         raise MissingGroundTruth(f"validation.best_by={by!r} needs held-out clips (data.val_shards)")
-    from service.train.loop import make_training_data
-
     data = make_training_data(spec.data, spec.data.val_shards, spec.data.val_labels, augment=False)
     for i in range(min(spec.validation.max_clips, data.num_clips)):
         gt = data.ground_truth(i)
@@ -139,10 +135,13 @@ def check_best_by(spec: TrainJob) -> None:
 
 
 def make_trainer(spec: TrainJob):
-    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train import (  # Ray Train: ~1 s, only to fit
+        CheckpointConfig,
+        FailureConfig,
+        RunConfig,
+        ScalingConfig,
+    )
     from ray.train.torch import TorchConfig, TorchTrainer
-
-    from service.train.loop import train_loop_per_worker
 
     storage_path, storage_fs = _storage(spec)
     s = spec.scaling
@@ -164,8 +163,6 @@ def make_trainer(spec: TrainJob):
 
 def run_training(spec: TrainJob) -> dict:
     """Fit (or resume) on the connected Ray cluster; returns {"metrics", "checkpoint", "final"} of the run."""
-    from service.train.loop import run_url
-
     check_best_by(spec)
     _check_run_spec(spec)
     result = make_trainer(spec).fit()

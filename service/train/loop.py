@@ -16,8 +16,22 @@ import tempfile
 import time
 from pathlib import Path
 
+import fsspec
 import torch
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+
+from egomono4d.correspondence import TrackConfig
+from egomono4d.io.shards import list_shards
+from egomono4d.losses import losses_on_batch
+from egomono4d.training.checkpoint import FILES, load_train_checkpoint, save_train_checkpoint
+from egomono4d.training.data import Prefetcher, TrainDataConfig, TrainingData
+from egomono4d.training.optim import freeze_for_training, init_model, make_optimizer, trainable_parameters
+from egomono4d.training.sampling import SamplingConfig
+from egomono4d.training.step import NonFiniteGuard, train_step
+from egomono4d.training.validation import is_better, validate
+from jobs.train import TrainJob
+from service.train.metrics import TrainMetricsSink
 
 
 class _DDPForward:
@@ -40,11 +54,6 @@ class _DDPForward:
 def make_training_data(d, shards: list[str], labels_url: str, augment: bool | None = None):
     """The training data (`egomono4d.training.data.TrainingData`) of the spec's `data` section over `shards`
     (patterns expanded) and the pseudo-labels at `labels_url`; `augment=False` for held-out clips."""
-    from egomono4d.correspondence import TrackConfig
-    from egomono4d.io.shards import list_shards
-    from egomono4d.training.data import TrainDataConfig, TrainingData
-    from egomono4d.training.sampling import SamplingConfig
-
     augment = d.augment if augment is None else augment
     off = {} if augment else {"p_reverse": 0.0, "p_flip": 0.0, "jitter": 0.0}
     cfg = TrainDataConfig(
@@ -59,8 +68,6 @@ def make_training_data(d, shards: list[str], labels_url: str, augment: bool | No
 def iterate_batches(data, seed: int, rank: int, world: int, batch_size: int, start: int, stop: int):
     """(step, batch, skipped, wait_s) for global steps [start, stop): step s is epoch s // steps_per_epoch,
     position s % steps_per_epoch of it; prepared ahead (`egomono4d.training.data.Prefetcher`)."""
-    from egomono4d.training.data import Prefetcher
-
     per_epoch = data.steps_per_epoch(world, batch_size)
 
     step = start
@@ -76,8 +83,6 @@ def iterate_batches(data, seed: int, rank: int, world: int, batch_size: int, sta
 
 def run_fs(url: str):
     """(fsspec filesystem, path) of a storage URL or local path."""
-    import fsspec
-
     return fsspec.core.url_to_fs(url)
 
 
@@ -95,8 +100,6 @@ def _put_dir(local: Path, url: str) -> None:
 
 def newest_complete_checkpoint(url: str) -> str | None:
     """The run folder's checkpoint with the most steps among those holding every file (path), or None."""
-    from egomono4d.training.checkpoint import FILES
-
     fs, path = run_fs(url)
     if not fs.isdir(path):
         return None
@@ -128,16 +131,7 @@ def read_history(url: str) -> list[dict]:
 
 
 def train_loop_per_worker(config: dict) -> None:
-    import ray.train
-    from torch.nn.parallel import DistributedDataParallel
-
-    from egomono4d.losses import losses_on_batch
-    from egomono4d.training.checkpoint import load_train_checkpoint, save_train_checkpoint
-    from service.train.metrics import TrainMetricsSink
-    from egomono4d.training.optim import freeze_for_training, init_model, make_optimizer, trainable_parameters
-    from egomono4d.training.step import NonFiniteGuard, train_step
-    from egomono4d.training.validation import is_better, validate
-    from jobs.train import TrainJob
+    import ray.train  # Ray Train (about a second to import) only inside a training worker
 
     spec = TrainJob.model_validate(config["spec"])
     ctx = ray.train.get_context()
@@ -146,7 +140,7 @@ def train_loop_per_worker(config: dict) -> None:
     torch.manual_seed(spec.seed)
     device = torch.device("cpu")
     if spec.scaling.use_gpu:
-        import ray.train.torch as ray_torch
+        import ray.train.torch as ray_torch  # with `import ray.train` above: only in a GPU worker
 
         device = ray_torch.get_device()
     m = spec.model

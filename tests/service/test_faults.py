@@ -92,7 +92,7 @@ def test_killed_replica_gives_identical_outputs(ray_cluster, synthetic_shards, t
 
     def kill_replica(kind, info):
         if kind == "clip" and not killed:
-            replica = info["driver"].replicas[0]["actor"]
+            replica = info["driver"].fleet.replicas[0].actor
             pid = ray_cluster.get(replica.pid.remote())
             os.kill(pid, signal.SIGKILL)
             killed.append(pid)

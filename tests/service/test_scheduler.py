@@ -268,7 +268,7 @@ def hand_out(d: fd.Dispatcher, listing: dict[str, list[str]], lists: list | None
     """One step with every listing answered at once; returns the Assign actions (of this and the next step)."""
     assigns = []
     for a in d.step():
-        if isinstance(a, fd.ListTop):
+        if isinstance(a, fd.ListShard):
             if lists is not None:
                 lists.append(a.shard.id)
             d.listed(a.shard, listing[a.shard.id])
@@ -282,7 +282,7 @@ def test_top_lists_ahead_only_as_far_as_the_backlogs_need_and_hands_out_round_ro
     d, _ = top(100, 2, backlog=3, listing=4)
     listing = {f"s{i}": [f"s{i}-c{j}" for j in range(2)] for i in range(100)}
     first = d.step()
-    assert [type(a) for a in first] == [fd.ListTop] * 4  # at most `listing` list calls at once
+    assert [type(a) for a in first] == [fd.ListShard] * 4  # at most `listing` list calls at once
     for a in first:
         d.listed(a.shard, listing[a.shard.id])
     lists: list[str] = []
@@ -317,8 +317,8 @@ def test_a_lost_feeder_hands_back_only_its_uncommitted_shards():
     mine = [s.id for s in d.assigned_to("f0")]
     assert mine == ["s0", "s2"]
     back = d.feeder_lost("f0", committed={"s0": {"status": "committed", "clips_ok": 1}}, reason="node died")
-    assert [s.id for s in back] == ["s2"] and d.shards["s0"].state == fd.TopState.DONE
-    assert d.shards["s2"].attempt == 2 and d.shards["s2"].state == fd.TopState.READY
+    assert [s.id for s in back] == ["s2"] and d.shards["s0"].state == fd.ShardState.COMMITTED
+    assert d.shards["s2"].attempt == 2 and d.shards["s2"].state == fd.ShardState.READY
     assert d.live_feeders == ["f1"]
     assert d.finished("s2", {"status": "committed"}) is None  # a stale report of the dead feeder: ignored
     d.add_feeder("f2")  # its replacement
@@ -326,7 +326,7 @@ def test_a_lost_feeder_hands_back_only_its_uncommitted_shards():
     assert assign.feeder == "f2" and [s.id for s in assign.shards] == ["s2"]
     # losing a second feeder with it exhausts its attempts: quarantined (a shard that kills feeders)
     assert d.feeder_lost("f2") == []
-    (q,) = [a for a in d.step() if isinstance(a, fd.QuarantineTop)]
+    (q,) = [a for a in d.step() if isinstance(a, fd.Quarantine)]
     assert q.shard.id == "s2" and "lost 2 feeder(s)" in q.error
     for sid in ("s1", "s3"):
         d.finished(sid, {"status": "committed"})
@@ -339,13 +339,13 @@ def test_top_listing_failures_back_off_then_quarantine():
     d.list_failed(s0, "throttled")
     d.list_failed(s1, "not a tar", permanent=True)
     (q,) = d.step()
-    assert isinstance(q, fd.QuarantineTop) and q.shard is s1 and q.error == "not a tar"
-    assert s0.state == fd.TopState.BACKOFF and d.step() == []  # 1 s backoff
+    assert isinstance(q, fd.Quarantine) and q.shard is s1 and q.error == "not a tar"
+    assert s0.state == fd.ShardState.BACKOFF and d.step() == []  # 1 s backoff
     clock.t = 1.0
     (again,) = d.step()
-    assert isinstance(again, fd.ListTop) and again.shard is s0 and s0.attempt == 2
+    assert isinstance(again, fd.ListShard) and again.shard is s0 and s0.attempt == 2
     d.list_failed(s0, "throttled")
-    assert s0.state == fd.TopState.QUARANTINED and d.done is False
+    assert s0.state == fd.ShardState.QUARANTINED and d.done is False
     d.step()
     assert d.done
 
@@ -359,7 +359,7 @@ def test_feeder_count_and_split():
 def test_a_shard_listing_a_clip_key_twice_is_refused_with_the_keys():
     """A tar that holds two members sets with the same key: the listing is refused (permanently, by the
     driver loop and the feeder set alike) with the shard URL and the repeated keys; unique keys pass."""
-    from service.runtime.driver import listed_twice
+    from service.runtime.executor import listed_twice
 
     assert listed_twice("s3://b/a.tar", ["k1", "k2", "k3"]) is None
     assert listed_twice("s3://b/a.tar", ["k2", "k1", "k2", "k3", "k1"]) == (
