@@ -83,14 +83,28 @@ class Tracks2D:
         )
 
 
-def query_grid(height: int, width: int, grid_size: int = 35) -> np.ndarray:
-    """(grid_size², 2) float32 pixel positions of a uniform grid: centres of a G×G partition of the image."""
+DEFAULT_TRACK_GRID = 35  # the reference's CoTracker grid (35 × 35 queries): THE default of every track grid
+
+
+def query_grid(height: int, width: int, grid_size: int = DEFAULT_TRACK_GRID,
+               layout: Literal["cells", "linspace"] = "cells") -> np.ndarray:
+    """(grid_size², 2) float32 continuous pixel positions of a uniform G×G query grid, row-major (x fastest).
+
+    THE track-grid rule, two named layouts: `cells` (trackers, reconstruct jobs): the centres of a G×G
+    partition of the image, (i + 0.5) · W / G; `linspace` (training; the reference's loss-parity tracks):
+    pixel centres linspace(0, W − 1, G) + 0.5 (the grid's corners are the corner pixels)."""
     if grid_size < 1:
         raise ValueError(f"grid_size must be ≥ 1, got {grid_size}")
-    xs = (np.arange(grid_size, dtype=np.float32) + 0.5) * (width / grid_size)
-    ys = (np.arange(grid_size, dtype=np.float32) + 0.5) * (height / grid_size)
+    if layout == "cells":
+        xs = (np.arange(grid_size, dtype=np.float32) + 0.5) * (width / grid_size)
+        ys = (np.arange(grid_size, dtype=np.float32) + 0.5) * (height / grid_size)
+    elif layout == "linspace":
+        xs = np.linspace(0, width - 1, grid_size, dtype=np.float64) + 0.5
+        ys = np.linspace(0, height - 1, grid_size, dtype=np.float64) + 0.5
+    else:
+        raise ValueError(f"query_grid layout must be 'cells' or 'linspace', got {layout!r}")
     gx, gy = np.meshgrid(xs, ys, indexing="xy")
-    return np.stack([gx.ravel(), gy.ravel()], axis=-1)
+    return np.stack([gx.ravel(), gy.ravel()], axis=-1).astype(np.float32)
 
 
 @dataclass
@@ -116,7 +130,7 @@ class TrackConfig:
     """
 
     name: Literal["flow_chain", "klt", "cotracker"] = "flow_chain"
-    grid_size: int = 35
+    grid_size: int = DEFAULT_TRACK_GRID
     query_frame: int = 0
     fb_threshold: float = 1.0
     appearance_threshold: float | None = 30.0

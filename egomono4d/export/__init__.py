@@ -2,7 +2,7 @@
 
 COLMAP text models, per-frame / merged PLY point clouds, TUM trajectories, 16-bit
 millimetre depth PNGs and 3D flow labels in General Flow's dataset layout. Input: a `ReconstructedClip` (built from an output mapping with
-`ReconstructedClip.from_mapping`); pick a format with `make_export_config(name, **options)`
+`from_result` from the stored `egomono4d.io.ClipResult`); pick a format with `make_export_config(name, **options)`
 and run `get_exporter(cfg)(clip, directory)`.
 """
 

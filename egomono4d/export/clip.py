@@ -1,9 +1,8 @@
 """`ReconstructedClip`: one clip of an output as plain numpy arrays, what exporters and the viewer read.
 
-Built from whatever `egomono4d.io.open_output(url)` returns for a clip (a mapping of
-arrays) by `ReconstructedClip.from_mapping`, which accepts the output's column names and
-the `ClipReconstruction` attribute names alike, and checks every shape once so that the
-writers never meet a malformed array.
+Built from the stored form `open_output(url).clip(key)` returns (`egomono4d.io.ClipResult`, also what
+`ClipReconstruction.to_numpy` makes) by `egomono4d.export.from_result` — one conversion, no alias table —
+which checks every shape once so that the writers never meet a malformed array.
 
 Conventions (docs/conventions.md): depth is z-depth (metres, or up to scale when the output
 says so), intrinsics are **pixel** intrinsics with pixel centres at `i + 0.5`, poses are
@@ -12,27 +11,10 @@ says so), intrinsics are **pixel** intrinsics with pixel centres at `i + 0.5`, p
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
-# name in a ReconstructedClip -> names it may carry in an output mapping, first match wins
-_ALIASES: dict[str, tuple[str, ...]] = {
-    "depths": ("depths", "depth"),
-    "intrinsics": ("intrinsics_pixels", "intrinsics", "K", "k_pixels"),
-    "extrinsics": ("extrinsics", "camera_to_world", "c2w", "poses"),
-    "confidence": ("confidence", "confidences", "conf"),
-    "flying": ("flying", "flying_mask", "fly"),
-    "dynamic": ("dynamic", "dynamic_mask"),
-    "frames": ("frames", "rgb", "images"),
-    "points": ("world_points", "points", "points_world"),
-    "tracks_3d": ("tracks_3d", "tracks3d", "tracks_world", "trajectories_world", "trajectories"),
-    "tracks_visible": ("tracks_visible", "visibility", "tracks_visibility", "visible"),
-    "tracks_2d": ("tracks_2d", "tracks2d"),
-    "timestamps": ("timestamps", "times"),
-}
 
 
 @dataclass
@@ -151,27 +133,6 @@ class ReconstructedClip:
         z = np.where(np.abs(cam[..., 2]) < 1e-12, 1e-12, cam[..., 2])
         uvw = np.einsum("tij,tnj->tni", self.intrinsics, cam / z[..., None])
         return uvw[..., :2]
-
-    @classmethod
-    def from_mapping(cls, key: str, arrays: Mapping[str, Any], **overrides: Any) -> ReconstructedClip:
-        """Build from an output mapping (column names or `ClipReconstruction` attribute names)."""
-        values: dict[str, Any] = {}
-        for name, aliases in _ALIASES.items():
-            for alias in aliases:
-                if alias in arrays and arrays[alias] is not None:
-                    values[name] = arrays[alias]
-                    break
-        missing = [name for name in ("depths", "intrinsics", "extrinsics") if name not in values]
-        if missing:
-            raise KeyError(
-                f"clip {key!r}: the output has no {', '.join(missing)} (has: {', '.join(sorted(arrays))})"
-            )
-        if arrays.get("fps") is not None:
-            values["fps"] = float(arrays["fps"])
-        if arrays.get("metric") is not None:
-            values["metric"] = bool(arrays["metric"])
-        values.update(overrides)
-        return cls(key=key, **values)
 
 
 def unproject_to_world(depths: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:

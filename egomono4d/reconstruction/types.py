@@ -9,6 +9,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from egomono4d.io.outputs import ClipResult
+
 
 @dataclass
 class WindowAlignment:
@@ -146,23 +148,21 @@ class ClipReconstruction:
     def drift_flags(self) -> list[bool]:
         return [w.drift for w in self.windows]
 
-    def to_numpy(self) -> dict[str, Any]:
-        """Plain numpy arrays (float32 maps, float64 K/poses, bool flying) plus `windows` as dicts.
+    def to_numpy(self, key: str) -> ClipResult:
+        """THE stored form of this clip (`egomono4d.io.ClipResult`: what the writer takes and `open_output`
+        reads back), nothing recomputed: depths, confidence, world points float32; pixel K and
+        camera-to-world poses float64; flying bool. What is not the reconstruction's (3D tracks, dynamic
+        masks, the `clips` row: `windows`, `refinement`) the finish stage adds."""
 
-        Keys are the attribute names, which `egomono4d.export.ReconstructedClip.from_mapping` accepts.
-        """
         def arr(x: Tensor, dtype: Any) -> np.ndarray:
             return x.detach().to("cpu", torch.float64 if dtype == np.float64 else x.dtype).numpy().astype(dtype)
 
-        return {
-            "depths": arr(self.depths, np.float32),
-            "intrinsics_normalized": arr(self.intrinsics_normalized, np.float64),
-            "intrinsics_pixels": arr(self.intrinsics_pixels, np.float64),
-            "extrinsics": arr(self.extrinsics, np.float64),
-            "confidence": arr(self.confidence, np.float32),
-            "flying": self.flying.detach().cpu().numpy().astype(bool),
-            "world_points": arr(self.world_points, np.float32),
-            "windows": [w.to_dict() for w in self.windows],
-            "scene_extent": float(self.scene_extent),
-            "refinement": None if self.refinement is None else self.refinement.to_dict(),
-        }
+        return ClipResult(
+            key=key,
+            depths=arr(self.depths, np.float32),
+            confidence=arr(self.confidence, np.float32),
+            intrinsics=arr(self.intrinsics_pixels, np.float64),
+            extrinsics=arr(self.extrinsics, np.float64),
+            flying=self.flying.detach().cpu().numpy().astype(bool),
+            world_points=arr(self.world_points, np.float32),
+        )

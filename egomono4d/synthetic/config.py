@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from egomono4d.correspondence.tracks import DEFAULT_TRACK_GRID
+
 
 @dataclass(frozen=True)
 class SceneConfig:
@@ -48,7 +50,7 @@ class SceneConfig:
     body_size: float = 0.08
     num_static_objects: int = 4
     image_noise: float = 0.0
-    track_grid: int = 35
+    track_grid: int = DEFAULT_TRACK_GRID
     query_frame: int = 0
     room_low: tuple[float, float, float] = (-2.0, 0.0, -2.0)
     room_high: tuple[float, float, float] = (2.0, 2.6, 2.5)

@@ -37,7 +37,15 @@ from typing import Literal, Protocol
 import numpy as np
 import torch
 
-from ..correspondence import FlowConfig, FlowResult, TrackConfig, get_flow_provider, get_track_provider
+from ..correspondence import (
+    FlowConfig,
+    FlowResult,
+    TrackConfig,
+    get_flow_provider,
+    get_track_provider,
+    query_grid,
+)
+from ..correspondence.tracks import DEFAULT_TRACK_GRID
 from ..geometry import unproject
 from ..io.clip import GroundTruth
 from .augment import SubClip, augment_pair
@@ -49,8 +57,6 @@ from .sampling import (
     plan_sample,
     steps_per_epoch,
 )
-
-TRACK_GRID = 35
 
 
 @dataclass
@@ -71,8 +77,8 @@ class TrainDataConfig:
     name: Literal["clips"] = "clips"
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
-    track_grid: int = TRACK_GRID
-    tracker: TrackConfig = field(default_factory=lambda: TrackConfig(name="flow_chain", grid_size=TRACK_GRID))
+    track_grid: int = DEFAULT_TRACK_GRID
+    tracker: TrackConfig = field(default_factory=lambda: TrackConfig(name="flow_chain", grid_size=DEFAULT_TRACK_GRID))
     prefetch: int = 2
     workers: int = 1
     max_attempts: int = 8
@@ -240,14 +246,6 @@ def cut_subclip(clip: ClipLabels, indices: tuple[int, ...]) -> SubClip:
     )
 
 
-def track_queries(height: int, width: int, grid: int = TRACK_GRID) -> np.ndarray:
-    """(grid², 2) continuous pixel positions: linspace(0, W−1, grid) × linspace(0, H−1, grid) pixel centres."""
-    xs = np.linspace(0, width - 1, grid, dtype=np.float64) + 0.5
-    ys = np.linspace(0, height - 1, grid, dtype=np.float64) + 0.5
-    gx, gy = np.meshgrid(xs, ys, indexing="xy")
-    return np.stack([gx.ravel(), gy.ravel()], -1).astype(np.float32)
-
-
 class Correspondences:
     """Flows (+ photometric masks) and frame-0 tracks of augmented sub-clips (built once per worker)."""
 
@@ -262,7 +260,7 @@ class Correspondences:
         with self._lock:
             flows: FlowResult = self._flow.compute(clip.frames)
         tracks = self._tracker.track(
-            clip.frames, queries=track_queries(h, w, self.cfg.track_grid), query_frames=0, flows=flows
+            clip.frames, queries=query_grid(h, w, self.cfg.track_grid, layout="linspace"), query_frames=0, flows=flows
         )
         return replace(
             clip,

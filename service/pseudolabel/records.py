@@ -1,36 +1,13 @@
-"""The records that cross the pseudo-label stages' boundaries: `PreparedLabelClip` (decode/flow -> replica) and
-`PriorOutput` (replica -> finish)."""
+"""The records that cross the pseudo-label stages' boundaries: `PreparedClip` (decode/flow -> replica; the one
+type every kind shares, `service.runtime.records`) and `PriorOutput` (replica -> finish)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
-
-@dataclass
-class PreparedLabelClip:
-    """One clip at the label resolution H×W, ready for the prior.
-
-    frames (T, H, W, 3) uint8; depth (T, H, W) float32 metres | None (the clip's own, `provided` prior);
-    K_pixels (3, 3) pixel intrinsics at H×W | None; dynamic (T, H, W) bool | None (supplied
-    `{key}.dynamic.npy`, True = dynamic); flows: `FlowResult` (pixels) | None; native_hw: stored size."""
-
-    shard_id: str
-    key: str
-    frames: np.ndarray
-    native_hw: tuple[int, int]
-    depth: np.ndarray | None = None
-    K_pixels: np.ndarray | None = None
-    dynamic: np.ndarray | None = None
-    flows: Any = None
-    metadata: Any = None
-    timings: dict = field(default_factory=dict)
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.frames.shape[0])
+from egomono4d.correspondence import FlowResult
 
 
 @dataclass
@@ -41,5 +18,5 @@ class PriorOutput:
     depth: np.ndarray
     intrinsics: np.ndarray
     prior: str
-    flows: Any = None
+    flows: FlowResult | None = None
     prior_s: float = 0.0

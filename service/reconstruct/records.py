@@ -1,48 +1,20 @@
-"""The records that cross the reconstruct stages' boundaries: `PreparedClip` (decode/correspond -> replica),
-`CompactWindows` (replica -> finish), `ClipStageError` (a clip-level, deterministic failure) and the
+"""The records that cross the reconstruct stages' boundaries: `PreparedClip` (decode/correspond -> replica; the
+one type every kind shares, `service.runtime.records`), `CompactWindows` (replica -> finish), `ClipStageError` (a clip-level, deterministic failure) and the
 `checkpoint_hash` a window output carries."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
+from egomono4d.correspondence import FlowResult, Tracks2D
 from egomono4d.io import file_sha256
-from egomono4d.io.clip import ClipMetadata
 
 
 class ClipStageError(RuntimeError):
     """A clip-level, deterministic failure (bad input for this clip): the clip fails, the shard goes on."""
-
-
-@dataclass
-class PreparedClip:
-    """One clip at model resolution, ready for inference.
-
-    frames (T, H, W, 3) uint8; depth (T, H, W) float32 metres | None; K_pixels (3, 3) pixels at
-    H×W | None (from the clip's JSON); intrinsics_source: "supplied" when K_pixels goes to the
-    predictor (spec `intrinsics.source`), else "predicted"; dynamic_supplied (T, H, W) bool | None
-    (the clip's `{key}.dynamic.npy` hand-object masks at H×W); flows: `FlowResult` (pixels) | None; tracks2d: `Tracks2D` | None;
-    windows: [(start, stop)] of `plan_windows`.
-    """
-
-    shard_id: str
-    key: str
-    frames: np.ndarray
-    metadata: ClipMetadata
-    windows: list[tuple[int, int]]
-    depth: np.ndarray | None = None
-    K_pixels: np.ndarray | None = None
-    intrinsics_source: str = "predicted"
-    dynamic_supplied: np.ndarray | None = None
-    flows: object | None = None
-    tracks2d: object | None = None
-    timings: dict = field(default_factory=dict)
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.frames.shape[0])
 
 
 @dataclass
@@ -60,9 +32,9 @@ class CompactWindows:
     model: str
     checkpoint_hash: str
     infer_s: float = 0.0
-    intrinsics_source: str = "predicted"
-    flows: object | None = None  # set when correspondence ran on the replica (flow.device: cuda)
-    tracks2d: object | None = None
+    intrinsics_source: Literal["predicted", "supplied"] = "predicted"
+    flows: FlowResult | None = None  # set when correspondence ran on the replica (flow.device: cuda)
+    tracks2d: Tracks2D | None = None
     row_extra: dict = field(default_factory=dict)  # extra `clips` columns from the predictor (e.g. fit_json)
 
 

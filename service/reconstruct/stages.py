@@ -20,9 +20,10 @@ from egomono4d.io.clip import ClipMetadata
 from egomono4d.io.shard_codec import SampleRef, load_sample
 from jobs.spec import ReconstructJob
 from service.reconstruct.predictors import plan_windows_for
-from service.reconstruct.records import ClipStageError, CompactWindows, PreparedClip
+from service.reconstruct.records import ClipStageError, CompactWindows
 from service.runtime.errors import describe_exception
 from service.runtime.kinds import limits_of
+from service.runtime.records import PreparedClip
 
 
 def clip_failure(shard_id: str, key: str, reason: str, metadata: ClipMetadata | None = None) -> ClipFailure:
@@ -80,7 +81,7 @@ def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) 
         depth=clip.depth if spec.depth.source == "provided" else None,
         K_pixels=K,
         intrinsics_source=spec.intrinsics.source,
-        dynamic_supplied=clip.dynamic,
+        dynamic=clip.dynamic,
         timings={"decode_s": time.perf_counter() - t0},
     )
 
@@ -251,10 +252,6 @@ def _window_outputs(windows: CompactWindows) -> list:
     return outs
 
 
-def _as_np(x) -> np.ndarray:
-    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
-
-
 def finish_stage(
     spec: ReconstructJob, spec_hash: str, prepared: PreparedClip, windows: CompactWindows
 ) -> tuple[ClipResult, dict]:
@@ -274,26 +271,10 @@ def finish_stage(
         num_frames=prepared.num_frames,
     )
     H, W = prepared.frames.shape[1:3]
-    depths = _as_np(recon.depths).astype(np.float32)
-    K_pix = _as_np(recon.intrinsics_pixels).astype(np.float64)
-    c2w = _as_np(recon.extrinsics).astype(np.float64)
-    world = _as_np(recon.world_points).astype(np.float32)
-    flying = _as_np(recon.flying).astype(bool)
-    tracks = None
+    result = recon.to_numpy(prepared.key)  # the stored form; tracks and dynamic masks are added from it
     if prepared.tracks2d is not None:
-        tracks = lift_tracks(prepared, world, c2w, depths, flying)
-    dynamic, dynamic_source = dynamic_masks(prepared, depths, K_pix, c2w)
-    result = ClipResult(
-        key=prepared.key,
-        depths=depths,
-        confidence=_as_np(recon.confidence).astype(np.float32),
-        intrinsics=K_pix,
-        extrinsics=c2w,
-        flying=flying,
-        dynamic=dynamic,
-        world_points=world,
-        tracks=tracks,
-    )
+        result.tracks = lift_tracks(prepared, result.world_points, result.extrinsics, result.depths, result.flying)
+    result.dynamic, dynamic_source = dynamic_masks(prepared, result.depths, result.intrinsics, result.extrinsics)
     timings = dict(prepared.timings, infer_s=windows.infer_s, finish_s=time.perf_counter() - t0)
     win = recon.windows
     row = clip_row(
@@ -340,7 +321,7 @@ def dynamic_masks(
     """
     from egomono4d.correspondence import flow_residual_dynamic_masks, merge_segmenter_masks
 
-    supplied = prepared.dynamic_supplied
+    supplied = prepared.dynamic
     if prepared.flows is None:
         return (None, "none") if supplied is None else (np.asarray(supplied, bool), "supplied")
     estimated = flow_residual_dynamic_masks(prepared.flows, depths, K_pixels, c2w)

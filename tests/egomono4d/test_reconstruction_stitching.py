@@ -189,15 +189,17 @@ def test_float32_outputs_keep_dtype():
 
 
 def test_to_numpy_is_readable_by_exporters():
-    from egomono4d.export.clip import ReconstructedClip
+    from egomono4d.export import from_result
 
     poses, depths = _trajectory(7), _depths(7)
     plan = plan_windows(7)
-    arrays = stitch_windows(_windows_from_truth(poses, depths, plan, [1.0, 2.0]), plan).to_numpy()
-    assert arrays["depths"].dtype == np.float32 and arrays["extrinsics"].dtype == np.float64
-    assert arrays["flying"].dtype == bool and len(arrays["windows"]) == 2
-    assert set(arrays["windows"][1]) >= {"scale", "rotation", "translation", "residual", "drift"}
-    clip = ReconstructedClip.from_mapping("c", arrays)
+    recon = stitch_windows(_windows_from_truth(poses, depths, plan, [1.0, 2.0]), plan)
+    stored = recon.to_numpy("c")
+    assert stored.depths.dtype == np.float32 and stored.extrinsics.dtype == np.float64
+    assert stored.flying.dtype == bool and len(recon.windows) == 2
+    assert set(recon.windows[1].to_dict()) >= {"scale", "rotation", "translation", "residual", "drift"}
+    np.testing.assert_array_equal(stored.depths, recon.depths.numpy().astype(np.float32))  # nothing recomputed
+    clip = from_result(stored)
     assert clip.depths.shape == (7, H, W) and np.allclose(clip.intrinsics[0], K_PIX.numpy())
 
 

@@ -9,6 +9,7 @@ A change of outputs that is meant is written HERE, by name, with its reason — 
     ADDED_COLUMNS    {(table, column): reason}  a column added after the fixture: not in the fixture, skipped
     CONVERTED        {(table, column): (function, reason)}  a changed layout: the function turns the fixture's
                      column into today's layout before the comparison
+    SPEC_HASH_CHANGES  [(new hash, reason)]  a change of the spec hash (a new hashed field): the newest is expected
     TOLERANT         {(table, column): reason}  removing a round trip changed float rounding: equal within
                      1e-6 relative (REL) instead of exactly
     TOLERANT_LABELS / TOLERANT_WEIGHTS / TOLERANT_TRAIN  the same for label arrays, weight tensors, train scalars
@@ -36,7 +37,23 @@ ADDED_COLUMNS: dict[tuple[str, str], str] = {
     **{("clips", name): "issue 21: the clip's dataset annotation (schema 1.4), null for the golden job's "
        "unannotated synthetic clips" for name, _ in ANNOTATION_COLUMNS},
 }
-CONVERTED: dict[tuple[str, str], tuple[object, str]] = {}
+# The golden reconstruct spec's hash (`jobs.spec.spec_hash`), recorded at 8ad2807, then changed on purpose by
+# (new hash, reason), newest last: `clips.spec_hash` and every table's `egomono4d.spec_hash` must be the newest.
+SPEC_HASH_CHANGES: list[tuple[str, str]] = [
+    ("3246efc660f6894a", "issue 23 (P, 33a6436): FitConfig gained hashed fields with their defaults (edge-aware "
+     "prior, gap flow pairs, coarse-to-fine grids, IRLS); the golden job does not fit, nothing else moved"),
+]
+
+
+def _spec_hash_today(column):
+    import pyarrow as pa
+
+    return pa.chunked_array([pa.array([SPEC_HASH_CHANGES[-1][0]] * len(column), pa.string())])
+
+
+CONVERTED: dict[tuple[str, str], tuple[object, str]] = {
+    ("clips", "spec_hash"): (_spec_hash_today, "the spec hash moves with SPEC_HASH_CHANGES (named there)"),
+}
 TOLERANT: dict[tuple[str, str], str] = {}
 TOLERANT_LABELS: dict[str, str] = {}  # "<clip key>/<field>" -> reason
 TOLERANT_WEIGHTS: dict[str, str] = {}  # state-dict name prefix -> reason (compared by sum and projections)
@@ -100,21 +117,28 @@ def test_reconstruct_tables_equal_the_recorded(outputs):
     tables, _, _ = outputs
     recorded = {p.stem: pq.read_table(p) for p in sorted((FIXTURES / "reconstruct").glob("*.parquet"))}
     assert sorted(tables) == sorted(recorded), "committed tables differ from the recorded ones"
+    problems: list[str] = []
     for name, want in recorded.items():
         got = tables[name]
         added = [c for c in got.column_names if (name, c) in ADDED_COLUMNS]
         assert [c for c in got.column_names if c not in added] == want.column_names, (
             f"{name}: columns {got.column_names}, recorded {want.column_names} (name added ones in ADDED_COLUMNS)")
         assert got.num_rows == want.num_rows, f"{name}: {got.num_rows} rows, recorded {want.num_rows}"
-        for column in want.column_names:
+        for column in want.column_names:  # every column checked; all differences reported together
             expected = want.column(column)
             if (name, column) in CONVERTED:
                 expected = CONVERTED[(name, column)][0](expected)
-            _same_column(name, column, expected, got.column(column))
+            try:
+                _same_column(name, column, expected, got.column(column))
+            except AssertionError as error:
+                problems.append(str(error).splitlines()[0])
         meta_want, meta_got = want.schema.metadata or {}, got.schema.metadata or {}
+        if SPEC_HASH_CHANGES and b"egomono4d.spec_hash" in meta_want:
+            meta_want = {**meta_want, b"egomono4d.spec_hash": SPEC_HASH_CHANGES[-1][0].encode()}
         for key in sorted(set(meta_want) | set(meta_got)):
-            if (name, key.decode()) not in CHANGED_METADATA:
-                assert meta_got.get(key) == meta_want.get(key), f"{name}: schema metadata {key.decode()} changed"
+            if (name, key.decode()) not in CHANGED_METADATA and meta_got.get(key) != meta_want.get(key):
+                problems.append(f"{name}: schema metadata {key.decode()} changed")
+    assert not problems, "\n".join(problems)
 
 
 def test_pseudolabel_arrays_equal_the_recorded(outputs):

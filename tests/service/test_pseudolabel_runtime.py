@@ -83,9 +83,9 @@ def test_prior_worker_batches_clips_and_a_bad_clip_fails_alone():
     """UniDepth-like batching: frames of all clips of a call in one prior pass; a failing pass is retried
     clip by clip, so only the clip that cannot be labelled fails (with its reason)."""
     from jobs.pseudolabel import load_pseudolabel_spec
-    from service.pseudolabel.records import PreparedLabelClip
     from service.pseudolabel.worker import PriorWorker
     from service.runtime.kinds import KINDS
+    from service.runtime.records import PreparedClip
 
     spec = load_pseudolabel_spec({"inputs": {"shards": ["/a.tar"]}, "output": {"url": "/o"}})
 
@@ -107,7 +107,7 @@ def test_prior_worker_batches_clips_and_a_bad_clip_fails_alone():
     import threading
 
     worker.lock = threading.Lock()
-    clips = [PreparedLabelClip("s", k, np.full((n, H, W, 3), v, np.uint8), (H, W))
+    clips = [PreparedClip("s", k, np.full((n, H, W, 3), v, np.uint8), ClipMetadata(), native_hw=(H, W))
              for k, n, v in (("a", 3, 1), ("bad", 2, 255), ("c", 4, 7))]  # fmt: skip
     out = worker.process(clips)
     assert Prior.calls == [9, 3, 2, 4]  # one pass over all 9 frames, then clip by clip

@@ -169,8 +169,8 @@ def test_unknown_format_and_option():
 def test_clip_shape_errors_name_the_array():
     with pytest.raises(ValueError, match="extrinsics must have shape"):
         ReconstructedClip(key="c", depths=np.ones((3, 4, 5)), intrinsics=np.eye(3), extrinsics=np.eye(4)[None])
-    with pytest.raises(KeyError, match="no extrinsics"):
-        ReconstructedClip.from_mapping("c", {"depths": np.ones((3, 4, 5)), "intrinsics": np.eye(3)})
+    with pytest.raises(ValueError, match="intrinsics must have shape"):
+        ReconstructedClip(key="c", depths=np.ones((3, 4, 5)), intrinsics=np.eye(4), extrinsics=np.eye(4)[None])
 
 
 def test_fit_frames_scales_to_cover_and_centre_crops():

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from egomono4d.correspondence import FlowConfig, TrackConfig, get_flow_provider, get_track_provider
+from egomono4d.correspondence import (
+    FlowConfig,
+    TrackConfig,
+    get_flow_provider,
+    get_track_provider,
+    query_grid,
+)
 from egomono4d.correspondence.consistency import photometric_mask
 from egomono4d.geometry import unproject
 from egomono4d.training.augment import (
@@ -17,7 +23,6 @@ from egomono4d.training.augment import (
     flip_horizontal,
     reverse_time,
 )
-from egomono4d.training.data import track_queries
 from tests.tolerances import F32_ATOL
 
 H, W = 48, 64
@@ -49,7 +54,7 @@ def _clip(seed=0, frames=4):
 def _with_flows(clip):
     flows = get_flow_provider(FlowConfig()).compute(clip.frames)
     tracks = get_track_provider(TrackConfig(grid_size=35)).track(
-        clip.frames, queries=track_queries(H, W), query_frames=0, flows=flows
+        clip.frames, queries=query_grid(H, W, layout="linspace"), query_frames=0, flows=flows
     )
     return SubClip(
         clip.frames, clip.prior_depth, clip.prior_intrinsics, clip.non_flying, clip.static,
@@ -108,7 +113,7 @@ def test_flip_tracks_match_tracking_the_mirrored_frames():
     assert both[-1].mean() > 0.5
     err = np.linalg.norm(positions - again.positions, axis=-1)[both]
     assert np.median(err) < 0.3
-    np.testing.assert_allclose(np.sort(positions[0, :, 0]), np.sort(track_queries(H, W)[:, 0]), atol=1e-4)
+    np.testing.assert_allclose(np.sort(positions[0, :, 0]), np.sort(query_grid(H, W, layout="linspace")[:, 0]), atol=1e-4)
 
 
 def test_time_reversal_flows_equal_flows_of_the_reversed_frames_exactly():

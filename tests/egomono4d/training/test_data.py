@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from egomono4d.correspondence import query_grid
 from egomono4d.geometry import unproject
 from egomono4d.losses import check_batch
 from egomono4d.training.data import (
@@ -17,7 +18,6 @@ from egomono4d.training.data import (
     Prefetcher,
     TrainDataConfig,
     TrainingData,
-    track_queries,
 )
 from egomono4d.training.sampling import (
     SamplingConfig,
@@ -161,7 +161,7 @@ def test_online_flows_and_masks_reproduce_the_parity_fixture(parity_dir):
     np.testing.assert_allclose(row["prior_points"], fixture["prior_points"][0], rtol=1e-5, atol=1e-6)
     # the track grid is the fixture's frame-0 grid
     np.testing.assert_allclose(row["track_xy"][0], fixture["track_xy"][0, 0], atol=1e-6)
-    np.testing.assert_allclose(track_queries(h, w)[:, 0] / w, fixture["track_xy"][0, 0, :, 0], atol=1e-6)
+    np.testing.assert_allclose(query_grid(h, w, layout="linspace")[:, 0] / w, fixture["track_xy"][0, 0, :, 0], atol=1e-6)
     assert row["track_visibility"][0].all()
 
 
