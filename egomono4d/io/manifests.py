@@ -15,7 +15,7 @@ import fsspec
 
 from egomono4d.io.outputs import MANIFEST_DIR
 
-__all__ = ["join_url", "manifest_url", "read_json", "read_manifest", "parse_json", "read_manifests", "with_protocol"]
+__all__ = ["join_url", "manifest_url", "parse_json", "read_json", "read_manifest", "read_manifests", "with_protocol"]
 
 
 def join_url(root: str, *parts: str) -> str:

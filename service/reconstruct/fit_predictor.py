@@ -18,15 +18,24 @@ import torch
 
 from jobs.spec import ReconstructJob
 from service.reconstruct.records import ClipStageError, CompactWindows, checkpoint_hash
-from service.runtime.metrics import metric
+from service.runtime.metrics import MetricSpec, metric
 
 __all__ = ["FitClipPredictor"]
 
 
-def _record(kind: str, name: str, description: str, value: float, tags: dict) -> None:
+# the fit's dashboard metrics, declared once (`service.runtime.metrics.MetricSpec`)
+FIT_METRICS: dict[str, MetricSpec] = {m.name: m for m in (
+    MetricSpec("egomono4d_fit_step", "gauge", "step of the clip being fitted", ("replica",)),
+    MetricSpec("egomono4d_fit_residual_px", "gauge", "induced-flow residual of the fit (px)", ("replica",)),
+    MetricSpec("egomono4d_fit_clips", "counter", "clips fitted, by status", ("status",)),
+)}
+
+
+def _record(name: str, value: float, tags: dict) -> None:
+    spec = FIT_METRICS[name]
     try:
-        m = metric(kind, name, description, tuple(tags))
-        (m.inc if kind == "counter" else m.set)(value, tags=tags)
+        m = metric(spec.kind, spec.name, spec.description, spec.tag_keys)
+        (m.inc if spec.kind == "counter" else m.set)(value, tags=tags)
     except Exception:  # metrics never break a fit (no Ray in library use, old metrics module, ...)
         pass
 
@@ -91,8 +100,8 @@ class FitClipPredictor:
         tags = {"replica": self.replica}
 
         def progress(step: int, residual: float) -> None:
-            _record("gauge", "egomono4d_fit_step", "step of the clip being fitted", float(step), tags)
-            _record("gauge", "egomono4d_fit_residual_px", "induced-flow residual of the fit (px)", residual, tags)
+            _record("egomono4d_fit_step", float(step), tags)
+            _record("egomono4d_fit_residual_px", residual, tags)
 
         fitter = FitPredictor(self.config, network=self.network, progress=progress, key=prepared.key)
         batch = make_windows(
@@ -102,9 +111,9 @@ class FitClipPredictor:
         try:
             out = predict_windows(fitter, batch, windows_per_batch=1)
         except FitError:
-            _record("counter", "egomono4d_fit_clips", "clips fitted, by status", 1.0, {"status": "failed"})
+            _record("egomono4d_fit_clips", 1.0, {"status": "failed"})
             raise
-        _record("counter", "egomono4d_fit_clips", "clips fitted, by status", 1.0, {"status": "ok"})
+        _record("egomono4d_fit_clips", 1.0, {"status": "ok"})
         fits = fitter.fits
         sizes = [stop - start for start, stop in prepared.windows]
         summary = {

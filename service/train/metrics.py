@@ -10,7 +10,6 @@ from pathlib import Path
 
 from service.runtime.metrics import MetricSpec, metric
 
-
 DECLARED_METRICS: tuple[MetricSpec, ...] = (
     MetricSpec("egomono4d_train_loss", "gauge", "training loss of the last step (rank 0), per loss", ("loss", "run")),
     MetricSpec("egomono4d_train_grad_norm", "gauge", "total gradient norm before clipping", ("run",)),

@@ -7,13 +7,13 @@ import json
 
 import numpy as np
 import pytest
-from service.reconstruct.predictors import get_predictor
 
 from egomono4d.io import ClipShardWriter
 from egomono4d.io.outputs import clips_batch, tracks_batch
 from egomono4d.io.shard_codec import list_shard
 from jobs.spec import load_spec
 from service.reconstruct import stages
+from service.reconstruct.predictors import get_predictor
 from tests.service.conftest import as_clip, render
 from tests.tolerances import F32_ATOL
 

@@ -14,7 +14,17 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from egomono4d.commit import DuplicateClipError, LeaseHeldError, LeaseLostError, OutputNotWritableError, ShardOutputWriter, ShardStatus, SpecChangedError, check_writable, open_sink
+from egomono4d.commit import (
+    DuplicateClipError,
+    LeaseHeldError,
+    LeaseLostError,
+    OutputNotWritableError,
+    ShardOutputWriter,
+    ShardStatus,
+    SpecChangedError,
+    check_writable,
+    open_sink,
+)
 from egomono4d.io import ClipFailure, clip_row, open_output
 from tests.egomono4d.io.test_outputs import make_result
 
