@@ -341,7 +341,7 @@ class Executor:
                 return self._listed(shard, value, error)
             case Preparing(clip):
                 if error is not None:
-                    self.sched.clip_error(clip, f"prepare: {describe_exception(error)['error']}")
+                    self._clip_error(clip, f"prepare: {describe_exception(error)['error']}")
                 elif value["ok"]:
                     self.sched.prepared(clip, value["windows"])
                 else:
@@ -388,10 +388,16 @@ class Executor:
         self.reporter.emit("listed", shard=s.id, clips=len(keys))
         return 0
 
+    def _clip_error(self, clip: sch.Clip, reason: str) -> None:
+        """A transient clip failure: the scheduler retries it (or fails it after `clip_attempts`); counted in
+        `summary.clip_retries` and on the dashboard as `retries{unit="clip"}` (the same count)."""
+        self.sched.clip_error(clip, reason)
+        self.reporter.metrics.inc("retries", unit="clip")
+
     def _acked(self, clip: sch.Clip, value: dict) -> int:
         if "retry" in value:
             clip.data.pop("finished", None)
-            self.sched.clip_error(clip, value["retry"])
+            self._clip_error(clip, value["retry"])
             self.reporter.emit("clip_retry", shard=clip.shard.id, key=clip.key, error=value["retry"])
             return 0
         self.sched.acked(clip, value["ok"], keep="finished" in clip.data)
