@@ -7,7 +7,10 @@ from measured per-level costs (2 cores cannot host 64 real feeders, nor 1,000 re
     zero-latency simulated cluster of R replicas: CPU-ms per clip of its decisions (no Ray at all).
 (2) Ray's price per call (measured): driver CPU-µs of a no-op actor submit and of collecting it.
 (3) single loop, real code (measured): the real driver on the local cluster, zero-latency stand-in
-    replicas, tiny clips; for R replicas: the driver loop's CPU-ms per clip — "busy" = process CPU of
+    replicas, the stated workload's shape (40-frame clips = 13 windows of 4 overlapping 1, 64-clip shards;
+    small 16×24 frames, the control plane never touches pixels); for R replicas: the driver PROCESS's
+    whole CPU time per clip (`time.process_time()` around `run_job`: every thread, Ray's background
+    threads included — the figure a saturated driver pays), the driver loop's CPU-ms per clip — "busy" = process CPU of
     the loop turns that decided, submitted or collected something (`JobSummary.driver_busy_cpu_s`: what
     a saturated loop pays per clip; on this loaded 2-core machine the loop mostly waits for workers, and
     its idle turns are reported apart as "all") —, Ray calls per clip (counted by the driver), clips/s
@@ -44,9 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--windows-per-clip", type=int, default=13, help="40 frames, windows of 4 overlapping 1")
     parser.add_argument("--batch-windows", type=int, default=16)
     parser.add_argument("--calls", type=int, default=2000, help="no-op actor calls timed in (2)")
-    parser.add_argument("--real-shards", type=int, default=8, help="(3)/(4): shards of the real job")
-    parser.add_argument("--real-clips-per-shard", type=int, default=16)
-    parser.add_argument("--feeders", type=int, default=2, help="(4): feeders of the hierarchical run")
+    parser.add_argument("--real-shards", type=int, default=4, help="(3)/(4): shards of the real job")
+    parser.add_argument("--real-clips-per-shard", type=int, default=64)
+    parser.add_argument("--real-frames", type=int, default=40, help="(3)/(4): frames per clip (13 windows of 4)")
+    parser.add_argument("--feeders", type=int, default=os.cpu_count() or 2,
+                        help="(4): feeders of the hierarchical run (default: one per core of this machine)")
     parser.add_argument("--replica-processes", type=int, default=8, help="(3)/(4): processes serving R replicas")
     parser.add_argument("--curve-feeders", type=int, nargs="*", default=[1, 2, 8, 16, 32, 64])
     parser.add_argument("--num-cpus", type=int, default=2)
@@ -121,7 +126,7 @@ def _spec(shards: str, out: str, replicas: int, replicas_per_feeder: int):
         "output": {"url": out},
         "model": {"name": "stand_in", "stand_in_latency_s": 0.0, "batch_windows": 16},
         "flow": {"name": "none"}, "tracks": {"enabled": False},
-        "windows": {"size": 2, "overlap": 1},
+        "windows": {"size": 4, "overlap": 1},
         "resolution": {"height": 16, "width": 24, "resize": "none"},
         "limits": {"min_side": 16},
         "resources": {"model_replicas": replicas, "cpus_per_replica": 0, "cpus_per_decode": 0.25,
@@ -136,7 +141,8 @@ def real_job(replicas: int, feeders: int, args, workdir: str) -> dict:
     from service.runtime import WarmPool, run_job
     from service.runtime.pool import new_replica, replica_key
 
-    shards = make_shards(Path(workdir) / "cp-shards", args.real_shards, args.real_clips_per_shard, 4, 16, 24)
+    shards = make_shards(Path(workdir) / f"cp-shards-{args.real_frames}", args.real_shards, args.real_clips_per_shard,
+                         args.real_frames, 16, 24)
     per_feeder = replicas if feeders <= 1 else -(-replicas // feeders)
     spec = _spec(shards, os.path.join(workdir, f"cp-out-{replicas}-{feeders}-{time.time_ns()}"), replicas,
                  max(per_feeder, 1) if feeders > 1 else 4096)
@@ -145,15 +151,16 @@ def real_job(replicas: int, feeders: int, args, workdir: str) -> dict:
     pool._idle[replica_key(spec)] = [procs[i % len(procs)] for i in range(replicas)]  # R entries, few processes
     try:
         pool.warm(spec, count=replicas)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         summary = run_job(spec, warm_pool=pool)
-        wall = time.perf_counter() - t0
+        wall, process_cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
         pool.shutdown()
     n = max(1, summary.clips_ok + summary.clips_failed)
     out = {"replicas": replicas, "feeders": len(summary.feeders) or 1, "dispatch": summary.dispatch, "clips": n,
            "shards": summary.shards_committed, "wall_s": wall, "clips_per_s_wall": n / wall,
-           "load": os.getloadavg()[0]}
+           "load": os.getloadavg()[0], "process_cpu_ms_per_clip": 1000 * process_cpu / n,
+           "process_cpu_ms_per_shard": 1000 * process_cpu / max(1, summary.shards_committed)}
     calls = summary.ray_calls
 
     def submits(c: dict) -> int:  # calls that start work (not the loop's wait/get, which scale with turns)
@@ -209,8 +216,11 @@ def run(args: argparse.Namespace) -> int:
                 for r in args.replicas:
                     one = real_job(r, 1, args, tmp)
                     figures["single"].append(one)
-                    print(f"(3) single loop (MEASURED), {r} replica(s), {one['clips']} clips: "
-                          f"{one['loop_cpu_ms_per_clip']:.3f} driver CPU-ms/clip busy "
+                    print(f"(3) single loop (MEASURED), {r} replica(s), {one['clips']} clips of {args.real_frames} "
+                          f"frames in {args.real_clips_per_shard}-clip shards: driver process "
+                          f"{one['process_cpu_ms_per_clip']:.3f} CPU-ms/clip (all threads) -> sustains "
+                          f"{1000 / one['process_cpu_ms_per_clip']:.0f} clips/s; loop "
+                          f"{one['loop_cpu_ms_per_clip']:.3f} CPU-ms/clip busy "
                           f"({one['loop_all_cpu_ms_per_clip']:.2f} all), {one['ray_calls_per_clip']:.2f} Ray "
                           f"calls/clip ({one['submits_per_clip']:.2f} submits + wait/get per turn) -> sustains {1000 / one['loop_cpu_ms_per_clip']:.0f} clips/s; wall here "
                           f"{one['clips_per_s_wall']:.1f} clips/s (load {one['load']:.1f}); calls {one['calls']}",
@@ -224,8 +234,9 @@ def run(args: argparse.Namespace) -> int:
                           f"(per feeder {h['clips_per_feeder']}): feeder loop {h['feeder_loop_cpu_ms_per_clip']:.3f} "
                           f"CPU-ms/clip busy ({h['feeder_all_cpu_ms_per_clip']:.2f} all), "
                           f"{h['feeder_ray_calls_per_clip']:.2f} Ray calls/clip ({h['feeder_submits_per_clip']:.2f} "
-                          "submits); top driver "
-                          f"{h['top_cpu_ms_per_shard']:.2f} CPU-ms/shard busy ({h['top_all_cpu_ms_per_shard']:.1f} all), "
+                          "submits); top driver process "
+                          f"{h['process_cpu_ms_per_shard']:.1f} CPU-ms/shard (all threads; listing included, "
+                          f"{args.real_clips_per_shard}-clip shards), loop {h['top_cpu_ms_per_shard']:.2f} CPU-ms/shard busy ({h['top_all_cpu_ms_per_shard']:.1f} all), "
                           f"{h['top_ray_calls_per_shard']:.1f} Ray "
                           f"calls/shard, {h['top_exchanges_per_s']:.1f} exchanges/s (an empty one costs the top "
                           f"{h['top_us_per_empty_exchange']:.0f} CPU-us); wall here "
@@ -246,12 +257,14 @@ def _curve(args, figures: dict) -> None:
     per_call_ms = figures["ray"]["per_call_us"] / 1000
     print(f"\n(5) the curve (COMPOSED from the measured per-level costs above; goal {GOAL:.0f} clips/s = "
           f"1,000 replicas x 100 frames/s / 40 frames; {args.clips_per_shard} clips per shard):")
-    print("    single loop, measured: " + ", ".join(
-        f"{s['replicas']} replicas -> {1000 / s['loop_cpu_ms_per_clip']:.0f} clips/s" for s in figures["single"]))
+    print("    single loop, MEASURED: " + ", ".join(
+        f"{s['replicas']} replicas -> {1000 / s['process_cpu_ms_per_clip']:.0f} clips/s (driver process, all threads; "
+        f"{1000 / s['loop_cpu_ms_per_clip']:.0f} by busy loop turns alone)" for s in figures["single"]))
     feeder_ms = max(h["feeder_loop_cpu_ms_per_clip"] for h in figures["hier"])  # worst measured (busy)
-    top_ms = max(h["top_cpu_ms_per_shard"] for h in figures["hier"])
+    top_ms = max(h["process_cpu_ms_per_shard"] for h in figures["hier"])  # the top's whole process, all threads
     poll_ms = max(max(h["top_us_per_empty_exchange"] for h in figures["hier"]) / 1000, per_call_ms)
-    print(f"    per level (worst measured, busy): feeder {feeder_ms:.3f} CPU-ms/clip, top {top_ms:.2f} CPU-ms/shard "
+    print(f"    per level (worst measured): feeder loop {feeder_ms:.3f} CPU-ms/clip (busy turns; the feeders' "
+          f"own processes are not measured whole), top driver process {top_ms:.2f} CPU-ms/shard (all threads) "
           f"+ at most 2 empty exchange long-polls/s per feeder at {poll_ms * 1000:.0f} us each")
     curve = []
     for F in args.curve_feeders:
@@ -260,8 +273,10 @@ def _curve(args, figures: dict) -> None:
         top_cap = top_cpu_left / top_ms * args.clips_per_shard
         total = min(feeders_cap, top_cap)
         curve.append({"feeders": F, "feeders_cap": feeders_cap, "top_cap": top_cap, "total": total})
-        print(f"    F={F:3d} feeders: feeders {feeders_cap:8.0f} clips/s, top driver {top_cap:9.0f} clips/s "
-              f"-> {total:8.0f} clips/s ({'meets' if total >= GOAL else 'below'} the goal)")
+        measured = [h for h in figures["hier"] if h["feeders"] == F]
+        seen = f"; MEASURED here with {F} feeders: {measured[0]['clips_per_s_wall']:.1f} clips/s wall" if measured else ""
+        print(f"    F={F:3d} feeders (COMPOSED): feeders {feeders_cap:8.0f} clips/s, top driver {top_cap:9.0f} clips/s "
+              f"-> {total:8.0f} clips/s ({'meets' if total >= GOAL else 'below'} the goal){seen}")
     need = -(-GOAL // (1000 / feeder_ms))
     print(f"    feeders needed for {GOAL:.0f} clips/s at the measured feeder cost: {need:.0f} "
           f"(replicas_per_feeder <= {1000 // max(1, need):.0f} for 1,000 replicas)")
