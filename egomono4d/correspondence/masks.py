@@ -146,6 +146,9 @@ def epipolar_dynamic_masks(
     return DynamicMasks(dynamic, determined, "epipolar", tuple(notes))
 
 
+_RIGID_CHUNK_POINTS = 1 << 20  # pixels per pass of rigid_flow (a few frames at a time, bounded temporaries)
+
+
 def rigid_flow(depth, intrinsics, extrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The flow the camera motion alone would cause, from z-depth and poses.
 
@@ -153,11 +156,13 @@ def rigid_flow(depth, intrinsics, extrinsics) -> tuple[np.ndarray, np.ndarray, n
     camera-to-world. Returns (forward, backward) (T-1, H, W, 2) pixels and their validity
     (T-1, H, W) bool (finite depth > 0, in front of the other camera). numpy in, numpy out.
     """
-    # Points and projections in float32 (pixel error ~1e-4 px at these sizes); the relative
-    # poses are formed in float64 so long camera paths do not lose precision.
-    depth_t = torch.tensor(np.asarray(depth), dtype=torch.float32)
-    k = torch.tensor(np.asarray(intrinsics), dtype=torch.float32)
-    poses = torch.tensor(np.asarray(extrinsics), dtype=torch.float64)
+    # Per pair one 3×3 map A = K_dst R K_src⁻¹ and offset b = K_dst t (formed in float64 so long camera
+    # paths do not lose precision): the target's homogeneous pixel is z · A [u, v, 1] + b, one (HW × 3)
+    # matmul and one multiply-add per pixel in float32 (pixel error ~1e-4 px at these sizes), a few frames
+    # at a time.
+    depth_t = torch.as_tensor(np.asarray(depth), dtype=torch.float32)
+    k = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float64)
+    poses = torch.as_tensor(np.asarray(extrinsics), dtype=torch.float64)
     t, h, w = depth_t.shape
     if k.ndim == 2:
         k = k.expand(t, 3, 3)
@@ -166,15 +171,28 @@ def rigid_flow(depth, intrinsics, extrinsics) -> tuple[np.ndarray, np.ndarray, n
             f"rigid_flow: depth {tuple(depth_t.shape)} needs extrinsics (T, 4, 4) and intrinsics (3, 3) or (T, 3, 3), "
             f"got {tuple(poses.shape)} and {tuple(k.shape)}"
         )
-    grid = geometry.pixel_grid(h, w, normalized=False, dtype=torch.float32)
-    points = geometry.unproject(depth_t, k, normalized=False)  # (T, H, W, 3) camera space
+    grid = geometry.pixel_grid(h, w, normalized=False, dtype=torch.float32).reshape(1, h * w, 2)
+    homogeneous = torch.cat([grid[0], torch.ones(h * w, 1)], dim=-1)  # (HW, 3)
+    k_inv = torch.linalg.inv(k)
+    step = max(1, _RIGID_CHUNK_POINTS // (h * w))
 
     def move(src: slice, dst: slice) -> tuple[np.ndarray, np.ndarray]:
-        relative = geometry.relative_pose(poses[dst], poses[src]).float()  # camera src -> camera dst
-        moved = geometry.transform_points(relative, points[src].reshape(-1, h * w, 3)).reshape(-1, h, w, 3)
-        xy, z = geometry.project(moved, k[dst], normalized=False)
-        ok = (z > 1e-6) & torch.isfinite(xy).all(-1) & (depth_t[src] > 0)
-        return (xy - grid).numpy(), ok.numpy()
+        relative = geometry.relative_pose(poses[dst], poses[src])  # camera src -> camera dst, float64
+        linear = (k[dst] @ relative[:, :3, :3] @ k_inv[src]).float().transpose(-1, -2)  # (N, 3, 3) Aᵀ
+        offset = (k[dst] @ relative[:, :3, 3:]).float().transpose(-1, -2)  # (N, 1, 3) bᵀ
+        z_src = depth_t[src].reshape(-1, h * w, 1)
+        flow = np.empty((z_src.shape[0], h, w, 2), np.float32)
+        ok = np.empty((z_src.shape[0], h, w), bool)
+        for first in range(0, z_src.shape[0], step):
+            c = slice(first, first + step)
+            image = torch.addcmul(offset[c], homogeneous @ linear[c], z_src[c])  # (n, HW, 3)
+            z = image[..., 2]
+            safe = torch.where(z.abs() < 1e-8, torch.full_like(z, 1e-8), z)
+            xy = image[..., :2] / safe[..., None]
+            good = (z > 1e-6) & torch.isfinite(xy).all(-1) & (z_src[c, :, 0] > 0)
+            flow[c] = (xy - grid).reshape(-1, h, w, 2).numpy()
+            ok[c] = good.reshape(-1, h, w).numpy()
+        return flow, ok
 
     forward, forward_ok = move(slice(0, t - 1), slice(1, t))
     backward, backward_ok = move(slice(1, t), slice(0, t - 1))
@@ -208,8 +226,8 @@ def flow_residual_dynamic_masks(
     rigid_fwd, rigid_bwd, ok_fwd, ok_bwd = rigid_flow(depth, intrinsics, extrinsics)
 
     def exceeds(measured, rigid, ok) -> np.ndarray:
-        residual = np.linalg.norm(measured - rigid, axis=-1)
-        return ok & (residual > threshold_px + relative * np.linalg.norm(rigid, axis=-1))
+        residual = np.hypot(measured[..., 0] - rigid[..., 0], measured[..., 1] - rigid[..., 1])
+        return ok & (residual > threshold_px + relative * np.hypot(rigid[..., 0], rigid[..., 1]))
 
     fwd = exceeds(flows.forward, rigid_fwd, ok_fwd & flows.forward_valid)  # on frames 0..T-2
     bwd = exceeds(flows.backward, rigid_bwd, ok_bwd & flows.backward_valid)  # on frames 1..T-1

@@ -26,6 +26,15 @@ windows further apart whose keyframe thumbnails (32×24 grey, blurred, zero-mean
 by at least `loop_min_similarity`: per window the `loop_candidates` most similar earlier keyframes.
 Appearance picks the candidates, so a loop is found even where the estimate has drifted away from it;
 the geometry (3, 4) decides.
+
+Resolution: at `level` > 0 (`match_level`) the dense DIS flow of step 1 runs on the images at pyramid
+level `level` (H / 2^level × W / 2^level, area-resized; the guide from surfaces averaged over 2^level
+blocks, `level_maps`), and only the matched points (keyframe j's stride grid of step 3) are then refined
+at the windows' resolution by pyramidal Lucas-Kanade started from that flow, both ways (the
+forward-backward check of step 2 on the refined points). Dense full-resolution DIS (level 0) costs
+4^level times the pixels; the sparse refinement keeps the full-resolution accuracy (docs/conventions.md,
+clip refinement). Frame poses reuse the clip's own consecutive flows (the correspondence stage's
+`FlowResult`) for a frame next to its keyframe instead of a new pair.
 """
 
 from __future__ import annotations
@@ -52,9 +61,11 @@ from egomono4d.model.output import WindowOutput
 
 from .pose_graph import PoseGraphEdge, _edge
 
-__all__ = ["KeyframeStats", "keyframe_edges", "keyframe_images", "loop_candidates"]
+__all__ = ["KeyframeStats", "frame_poses", "keyframe_edges", "keyframe_images", "level_maps", "loop_candidates",
+           "match_level"]
 
 _GUIDE_MIN_OVERLAP = 0.2  # below this predicted in-image share the flow starts from zero
+_BLOCK_SPREAD = 0.05  # a pyramid block whose depths spread by more than this (relative) straddles an edge
 _THUMB = (32, 24)  # thumbnail width, height for the appearance candidates
 _MAX_POINTS = 4096  # matches fitted per pair: keyframe j's pixels on a regular stride grid
 
@@ -67,6 +78,38 @@ class KeyframeStats:
     keyframe_kept: int = 0
     loop_tried: int = 0
     loop_kept: int = 0
+
+
+def match_level(height: int, width: int, level: int | str, min_height: int) -> int:
+    """The pyramid level the refinement matches at: `level` itself (an int, reduced while H or W is not a
+    multiple of 2^level), or for "auto" the coarsest level whose height is still >= `min_height`."""
+    wanted = 16 if level == "auto" else int(level)
+    chosen = 0
+    for candidate in range(1, wanted + 1):
+        f = 2**candidate
+        if height % f or width % f or (level == "auto" and height // f < min_height):
+            break
+        chosen = candidate
+    return chosen
+
+
+def level_maps(surface: Tensor, flying: Tensor, level: int) -> tuple[Tensor, Tensor]:
+    """(surface (H/2^l, W/2^l, 3), flying (H/2^l, W/2^l) bool) at pyramid level l of surface (H, W, 3)
+    camera-space points and flying (H, W) bool: points averaged over each 2^l × 2^l block; a block is
+    flying when any pixel is, when any point is not finite, or when its z spreads by more than
+    `_BLOCK_SPREAD` of its smallest z."""
+    if level == 0:
+        return surface, flying
+    f = 2**level
+    finite = torch.isfinite(surface).all(-1)
+    points = torch.where(finite[..., None], surface, torch.zeros_like(surface)).permute(2, 0, 1)[None]
+    coarse = torch.nn.functional.avg_pool2d(points, f)[0].permute(1, 2, 0)
+    z = points[:, 2:3]
+    zmax = torch.nn.functional.max_pool2d(z, f)[0, 0]
+    zmin = -torch.nn.functional.max_pool2d(-z, f)[0, 0]
+    bad = (flying | ~finite).to(surface.dtype)[None, None]
+    fly = (torch.nn.functional.max_pool2d(bad, f)[0, 0] > 0) | (zmax > zmin * (1 + _BLOCK_SPREAD))
+    return coarse.contiguous(), fly
 
 
 def keyframe_images(frames: np.ndarray, starts: Sequence[int], height: int, width: int) -> list[np.ndarray]:
@@ -129,29 +172,75 @@ def _predicted_flow(m_ij: Tensor, surface_j: Tensor, k_i: Tensor, grid: Tensor) 
 
 
 def _guided_dis(dis, m_ab: Tensor, surface_a: Tensor, k_a: Tensor, image_a: np.ndarray, surface_b: Tensor,
-                k_b: Tensor, image_b: np.ndarray, grid: Tensor) -> tuple[np.ndarray, np.ndarray]:
+                k_b: Tensor, image_b: np.ndarray, grid: Tensor, both: bool = True
+                ) -> tuple[np.ndarray, np.ndarray | None]:
     """DIS flow b → a and a → b, (H, W, 2) float32 px each, started from where the estimate m_ab (a's frame
     from b's) puts the pixels; from zero both ways when either predicted in-image share is below
     `_GUIDE_MIN_OVERLAP` (the estimate does not see one image from the other). surface_*: (H, W, 3) points
-    in each camera's frame; k_*: (3, 3) pixel intrinsics; image_*: grey (H, W) uint8."""
+    in each camera's frame; k_*: (3, 3) pixel intrinsics; image_*: grey (H, W) uint8 (all at one size).
+    both=False: only b → a (a → b is None)."""
     guide_ba, share_ba = _predicted_flow(m_ab, surface_b, k_a, grid)
     guide_ab, share_ab = _predicted_flow(torch.linalg.inv(m_ab), surface_a, k_b, grid)
     if min(share_ba, share_ab) < _GUIDE_MIN_OVERLAP:
         guide_ba = guide_ab = None
-    return dis.calc(image_b, image_a, guide_ba), dis.calc(image_a, image_b, guide_ab)
+    return dis.calc(image_b, image_a, guide_ba), dis.calc(image_a, image_b, guide_ab) if both else None
 
 
-def _measure(i: int, j: int, kind: str, flow_ji: np.ndarray, flow_ij: np.ndarray, surface_i: Tensor,
-             surface_j: Tensor, fly_i: Tensor, fly_j: Tensor, grid: Tensor, fixed_scale: bool,
-             min_inliers: float, inlier_tolerance: float) -> PoseGraphEdge | None:
+def _stride(h: int, w: int) -> int:
+    return max(1, int(np.ceil(np.sqrt(h * w / _MAX_POINTS))))
+
+
+def _dense_matches(flow_ji: np.ndarray, flow_ij: np.ndarray, grid: Tensor) -> tuple[Tensor, Tensor]:
+    """(xy (N, 2) px in image i of keyframe j's stride-grid pixels, consistent (N,) bool) from dense flows
+    j → i and i → j at the windows' resolution (forward-backward check, `forward_backward_valid`)."""
     h, w = grid.shape[:2]
-    stride = max(1, int(np.ceil(np.sqrt(h * w / _MAX_POINTS))))
+    stride = _stride(h, w)
     consistent = torch.from_numpy(forward_backward_valid(flow_ji, flow_ij, alpha=0.01, beta=0.5)[::stride, ::stride])
-    xy = (grid[::stride, ::stride] + torch.from_numpy(flow_ji[::stride, ::stride]).to(grid.dtype)).reshape(-1, 2)
+    xy = grid[::stride, ::stride] + torch.from_numpy(flow_ji[::stride, ::stride]).to(grid.dtype)
+    return xy.reshape(-1, 2), consistent.reshape(-1)
+
+
+# 9×9 windows, one pyramid level, 10 iterations: at 288×384 the same RGB-D ATE as 13×13 / 20 iterations
+# (2.44e-5 of the extent on the 24-frame clip) at 0.6 of its cost
+_LK = dict(winSize=(9, 9), maxLevel=1, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.01),
+           flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+
+
+def _sparse_matches(flow_ji: np.ndarray, level: int, image_i: np.ndarray, image_j: np.ndarray, grid: Tensor
+                    ) -> tuple[Tensor, Tensor]:
+    """`_dense_matches` from a coarse flow j → i at pyramid level `level`: keyframe j's stride-grid pixels
+    (windows' resolution) start at the coarse flow (bilinear, × 2^level) and are refined by pyramidal
+    Lucas-Kanade on the full-resolution grey images j → i, then tracked back i → j; consistent where both
+    converge and |forward + backward|² < 0.01 (|forward|² + |backward|²) + 0.5 px²."""
+    h, w = grid.shape[:2]
+    stride = _stride(h, w)
+    points = grid[::stride, ::stride].reshape(-1, 2)
+    coarse = torch.from_numpy(np.asarray(flow_ji, np.float64))
+    init, inside = sample_bilinear(coarse, points / 2**level)
+    start = points.numpy().astype(np.float32) - 0.5  # OpenCV: pixel centres at integers
+    guess = (start + init.numpy().astype(np.float32) * 2**level).reshape(-1, 1, 2)
+    src = start.reshape(-1, 1, 2)
+    fwd, ok_f, _ = cv2.calcOpticalFlowPyrLK(image_j, image_i, src, guess.copy(), **_LK)
+    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(image_i, image_j, fwd, src.copy(), **_LK)
+    fwd, back = fwd.reshape(-1, 2).astype(np.float64), back.reshape(-1, 2).astype(np.float64)
+    f, b = fwd - start, back - fwd
+    error = ((f + b) ** 2).sum(-1)
+    consistent = (ok_f.reshape(-1) > 0) & (ok_b.reshape(-1) > 0) & (error < 0.01 * ((f**2).sum(-1) + (b**2).sum(-1)) + 0.5)
+    consistent &= inside.numpy() & np.isfinite(fwd).all(-1)
+    return torch.from_numpy(fwd + 0.5), torch.from_numpy(consistent)
+
+
+def _measure(i: int, j: int, kind: str, xy: Tensor, consistent: Tensor, surface_i: Tensor,
+             surface_j: Tensor, fly_i: Tensor, fly_j: Tensor, fixed_scale: bool,
+             min_inliers: float, inlier_tolerance: float) -> PoseGraphEdge | None:
+    """The edge x_i ≈ M x_j from matches xy (N, 2) px in image i of keyframe j's stride-grid pixels
+    (`_dense_matches` / `_sparse_matches`) and their consistency (N,) bool; steps 3, 4 of the module docstring."""
+    h, w = surface_j.shape[:2]
+    stride = _stride(h, w)
     maps = torch.cat([surface_i, fly_i.to(surface_i.dtype)[..., None]], dim=-1)
-    sampled, inside = sample_bilinear(maps, xy)
+    sampled, inside = sample_bilinear(maps, xy.to(surface_i.dtype))
     dst, src = sampled[:, :3], surface_j[::stride, ::stride].reshape(-1, 3)
-    usable = inside & consistent.reshape(-1) & (sampled[:, 3] == 0) & ~fly_j[::stride, ::stride].reshape(-1)
+    usable = inside & consistent & (sampled[:, 3] == 0) & ~fly_j[::stride, ::stride].reshape(-1)
     usable &= torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1) & (src[:, 2] > 0) & (dst[:, 2] > 0)
     if int(usable.sum()) < 16:
         return None
@@ -176,6 +265,46 @@ def _measure(i: int, j: int, kind: str, flow_ji: np.ndarray, flow_ij: np.ndarray
     return _edge(i, j, kind, src, dst, inlier.to(src.dtype), fixed_scale)
 
 
+class _Pyramid:
+    """Per-pair inputs at the matching level, built once per image / window: grey images (area-resized),
+    surfaces and flying (`level_maps`), pixel K, and the pixel grid; level 0 passes the inputs through."""
+
+    def __init__(self, level: int, height: int, width: int):
+        self.level = level
+        self.height, self.width = height // 2**level, width // 2**level
+        self.grid = pixel_grid(self.height, self.width, normalized=False, dtype=torch.float64)
+        self._images: dict[int, np.ndarray] = {}
+
+    def image(self, key: int, full: np.ndarray) -> np.ndarray:
+        if self.level == 0:
+            return full
+        if key not in self._images:
+            self._images[key] = cv2.resize(full, (self.width, self.height), interpolation=cv2.INTER_AREA)
+        return self._images[key]
+
+    def surface(self, surface: Tensor, flying: Tensor) -> Tensor:
+        return level_maps(surface, flying, self.level)[0]
+
+    def intrinsics(self, k_normalized: Tensor) -> Tensor:
+        return denormalize_intrinsics(k_normalized.to(torch.float64), self.height, self.width)
+
+
+def _match(dis, pyramid: _Pyramid, m_ij: Tensor, a: tuple, b: tuple, grid: Tensor) -> tuple[Tensor, Tensor]:
+    """(xy, consistent) of b's stride-grid pixels in a (`_measure`'s input) from guided DIS, dense at level 0,
+    else coarse at the pyramid level + sparse full-resolution refinement. a, b: (key, surface (H, W, 3),
+    flying (H, W), normalized K (3, 3), grey image (H, W)) at the windows' resolution; m_ij: a's frame from b's."""
+    ka, sa, fa, kna, ia = a
+    kb, sb, fb, knb, ib = b
+    if pyramid.level == 0:
+        flow_ba, flow_ab = _guided_dis(dis, m_ij, sa, pyramid.intrinsics(kna), ia, sb, pyramid.intrinsics(knb), ib,
+                                       grid)
+        return _dense_matches(flow_ba, flow_ab, grid)
+    flow_ba, _ = _guided_dis(dis, m_ij, pyramid.surface(sa, fa), pyramid.intrinsics(kna), pyramid.image(ka, ia),
+                             pyramid.surface(sb, fb), pyramid.intrinsics(knb), pyramid.image(kb, ib), pyramid.grid,
+                             both=False)
+    return _sparse_matches(flow_ba, pyramid.level, ia, ib, grid)
+
+
 def keyframe_edges(
     outputs: Sequence[WindowOutput],
     windows: Sequence[tuple[int, int]],
@@ -191,17 +320,20 @@ def keyframe_edges(
     inlier_tolerance: float = 0.02,
     fixed_scale: bool = False,
     pairs: Sequence[tuple[int, int]] | None = None,
+    level: int = 0,
 ) -> tuple[list[PoseGraphEdge], KeyframeStats]:
     """Keyframe and loop edges (module docstring) and what was tried.
 
     outputs: one float64 WindowOutput (batch 1) per window; flying: (F, H, W) bool per window; images:
-    grey keyframe images (`keyframe_images`); estimate (K, 4, 4) world-from-window Sim(3)s (the greedy
-    chain or a solved graph) that guides the flow. pairs: only these (i, j) pairs, all "loop" beyond
-    max(gaps) (default: the gaps and the appearance candidates).
+    grey keyframe images (`keyframe_images`, the windows' resolution); estimate (K, 4, 4) world-from-window
+    Sim(3)s (the greedy chain or a solved graph) that guides the flow. pairs: only these (i, j) pairs, all
+    "loop" beyond max(gaps) (default: the gaps and the appearance candidates). level: the pyramid level of
+    the dense flow (module docstring, resolution).
     """
     num = len(windows)
     height, width = outputs[0].depths.shape[-2:]
     grid = pixel_grid(height, width, normalized=False, dtype=torch.float64)
+    pyramid = _Pyramid(level, height, width)
     stats = KeyframeStats()
     max_gap = max(gaps) if gaps else 0
     if pairs is None:
@@ -212,15 +344,14 @@ def keyframe_edges(
     else:
         todo = list(pairs)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    surfaces = [o.surfaces[0, 0].to(torch.float64) for o in outputs]
-    intrinsics = [denormalize_intrinsics(o.intrinsics[0, 0].to(torch.float64), height, width) for o in outputs]
+    keys = {k: (k, outputs[k].surfaces[0, 0].to(torch.float64), flying[k][0], outputs[k].intrinsics[0, 0], images[k])
+            for k in sorted({w for pair in todo for w in pair})}
     edges = []
     for i, j in todo:
         kind = "keyframe" if j - i <= max_gap else "loop"
         m_ij = torch.from_numpy(np.linalg.solve(estimate[i], estimate[j]))
-        flow_ji, flow_ij = _guided_dis(dis, m_ij, surfaces[i], intrinsics[i], images[i], surfaces[j],
-                                       intrinsics[j], images[j], grid)
-        edge = _measure(i, j, kind, flow_ji, flow_ij, surfaces[i], surfaces[j], flying[i][0], flying[j][0], grid,
+        xy, consistent = _match(dis, pyramid, m_ij, keys[i], keys[j], grid)
+        edge = _measure(i, j, kind, xy, consistent, keys[i][1], keys[j][1], keys[i][2], keys[j][2],
                         fixed_scale, min_inliers, inlier_tolerance)
         if kind == "keyframe":
             stats.keyframe_tried += 1
@@ -237,13 +368,16 @@ def frame_poses(
     outputs: Sequence[WindowOutput],
     windows: Sequence[tuple[int, int]],
     flying: Sequence[Tensor],
-    images: Sequence[np.ndarray],
+    images: Sequence[np.ndarray | None],
     sims: np.ndarray,
     prior: np.ndarray,
     *,
     min_inliers: float = 0.3,
     inlier_tolerance: float = 0.02,
     fixed_scale: bool = False,
+    level: int = 0,
+    flows=None,
+    only_windows: Sequence[int] | None = None,
 ) -> tuple[np.ndarray, int]:
     """(T, 4, 4) camera-to-world poses of the frames between keyframes, measured against the keyframes
     around them; the number of frames re-posed.
@@ -254,36 +388,53 @@ def frame_poses(
     against the keyframe's. Each kept match m gives a world pose S_m · M · diag(1/s_k) (the clip depth of
     f is window k's depth times s_k, the scale of S_k) whose rigid part is an estimate; the estimates are
     averaged with weights 1 / σ_t² (rotations by the weighted quaternion mean). Frames without a kept
-    match, and the keyframes, keep `prior` (the poses interpolated between keyframes). images: grey (H, W)
-    images of all T frames; sims (K, 4, 4) world-from-window; prior (T, 4, 4).
+    match, and the keyframes, keep `prior` (the poses interpolated between keyframes). images: grey
+    (H, W) images of all T frames at the windows' resolution (None for frames not measured); sims (K, 4, 4)
+    world-from-window; prior (T, 4, 4). level: the pyramid level of the dense flow (module docstring).
+    flows: the clip's consecutive `FlowResult` at the windows' resolution, or None: a frame next to its
+    keyframe takes that pair's flows instead of a new match. only_windows: the windows whose frames are
+    measured (default all).
     """
     from scipy.spatial.transform import Rotation
 
     height, width = outputs[0].depths.shape[-2:]
     grid = pixel_grid(height, width, normalized=False, dtype=torch.float64)
+    pyramid = _Pyramid(level, height, width)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    keys = [o.surfaces[0, 0].to(torch.float64) for o in outputs]
-    key_k = [denormalize_intrinsics(o.intrinsics[0, 0].to(torch.float64), height, width) for o in outputs]
     scales = np.cbrt(np.linalg.det(sims[:, :3, :3]))
     poses = np.asarray(prior, np.float64).copy()
     starts = [s for s, _ in windows]
+    todo = range(len(windows)) if only_windows is None else sorted(set(only_windows))
+
+    def key(m: int) -> tuple:
+        s = starts[m]
+        return (s, outputs[m].surfaces[0, 0].to(torch.float64), flying[m][0], outputs[m].intrinsics[0, 0], images[s])
+
     moved = 0
-    for k, (start, stop) in enumerate(windows):
+    for k in todo:
+        start, stop = windows[k]
         last = starts[k + 1] if k + 1 < len(windows) else stop
         for f in range(start + 1, last):
             local = f - start
-            surface = outputs[k].surfaces[0, local].to(torch.float64)
-            k_f = denormalize_intrinsics(outputs[k].intrinsics[0, local].to(torch.float64), height, width)
+            frame = (f, outputs[k].surfaces[0, local].to(torch.float64), flying[k][local],
+                     outputs[k].intrinsics[0, local], images[f])
             to_clip = np.diag([scales[k]] * 3 + [1.0])
             rotations, centres, weights = [], [], []
             for m in (k, k + 1):
                 if m >= len(windows):
                     continue
-                guide = np.linalg.solve(sims[m], prior[f] @ to_clip)  # x_m ≈ guide · x_f (window units)
-                flow_fm, flow_mf = _guided_dis(dis, torch.from_numpy(guide), keys[m], key_k[m], images[starts[m]],
-                                               surface, k_f, images[f], grid)
-                edge = _measure(m, k, "frame", flow_fm, flow_mf, keys[m], surface, flying[m][0], flying[k][local],
-                                grid, fixed_scale or m == k, min_inliers, inlier_tolerance)
+                keyframe = key(m)
+                if flows is not None and abs(f - starts[m]) == 1:  # neighbours: the clip's own flows
+                    t = min(f, starts[m])
+                    forward, backward = flows.forward[t], flows.backward[t]
+                    flow_fm, flow_mf = (backward, forward) if f > starts[m] else (forward, backward)
+                    xy, consistent = _dense_matches(np.asarray(flow_fm, np.float32), np.asarray(flow_mf, np.float32),
+                                                    grid)
+                else:
+                    guide = np.linalg.solve(sims[m], prior[f] @ to_clip)  # x_m ≈ guide · x_f (window units)
+                    xy, consistent = _match(dis, pyramid, torch.from_numpy(guide), keyframe, frame, grid)
+                edge = _measure(m, k, "frame", xy, consistent, keyframe[1], frame[1], keyframe[2], frame[2],
+                                fixed_scale or m == k, min_inliers, inlier_tolerance)
                 if edge is None:
                     continue
                 world = sims[m] @ edge.measurement @ np.diag([1 / scales[k]] * 3 + [1.0])

@@ -40,7 +40,7 @@ from egomono4d.geometry import flying_pixel_mask, transform_points, unproject
 from egomono4d.model.output import WindowOutput
 
 from .clip_camera import clip_intrinsics, with_intrinsics
-from .keyframes import frame_poses, keyframe_edges, keyframe_images, loop_candidates
+from .keyframes import frame_poses, keyframe_edges, keyframe_images, loop_candidates, match_level
 from .pose_graph import (
     chain_initial,
     edge_residuals,
@@ -77,6 +77,15 @@ class RefineConfig(BaseModel):
     `auto` (clips of at least `ba_min_frames` frames) over at most `ba_max_tracks` static tracks seen in at
     least `ba_min_track_frames` frames (off by default: measured not to help, docs/conventions.md (clip refinement)).
     The frames are needed for the keyframe, loop and frame steps (the service passes them).
+    `match_level`: the pyramid level (0 = the windows' resolution, each level halves H and W) of the dense
+    flow of the keyframe, loop and frame-pose matching, whose matched points are then refined sparsely at
+    the windows' resolution (`keyframes`, resolution); "auto" = the coarsest level whose height is still at
+    least `match_min_height` pixels (RGB-D ATE on 24-frame clips: 288×384 2.7e-5 of the extent dense at
+    level 0, 1.4e-5 at levels 1 and 2; 144×192 1.2e-4 dense, 5.7e-5 at levels 1 and 2). `reuse_flows`: a frame next to its keyframe is matched with the clip's own
+    consecutive flows (the correspondence stage's) instead of a new DIS pair. `frame_pose_min_px`: the
+    frames of a window are measured only when its chained poses disagree with the graph at the next
+    keyframe by at least this many pixels of image motion (rotation angle × focal length plus the centre
+    offset × focal length / median depth); 0 measures every window.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -100,6 +109,10 @@ class RefineConfig(BaseModel):
     loop_candidates: int = Field(default=2, ge=0, le=64)
     loop_min_similarity: float = Field(default=0.8, ge=-1.0, le=1.0)
     max_deviation: float = Field(default=0.05, gt=0.0)
+    match_level: int | Literal["auto"] = "auto"
+    match_min_height: int = Field(default=64, ge=16)
+    reuse_flows: bool = True
+    frame_pose_min_px: float = Field(default=0.5, ge=0.0)
 
     @field_validator("keyframe_gaps")
     @classmethod
@@ -139,35 +152,52 @@ def _rigid(sim: np.ndarray) -> np.ndarray:
 
 
 def _keyframe_poses(recon: ClipReconstruction, windows: Sequence[tuple[int, int]], sims: np.ndarray
-                    ) -> ClipReconstruction:
-    """Frame poses that meet the graph at every keyframe.
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 4, 4) float64 frame poses that meet the graph at every keyframe, and per window k < K-1 how far
+    its chained poses disagree with the graph at the next keyframe, in pixels of image motion (rotation
+    angle × focal length + centre offset × focal length / median depth; the last window: inf).
 
     Window k's frames carry its chained poses S_k · T_k(f); at the next window's first frame s' that chain
     ends at P = S_k · T_k(s'), where the graph puts the pose G = rigid(S_{k+1}). The correction
     Δ = G · P⁻¹ is spread over window k's frames s ≤ f ≤ s' as a fraction α = (f − s) / (s' − s) of its
     rotation (rotation vector times α, about the camera centre) and of its centre offset, so frame s'
-    gets G exactly and no frame jumps. World points follow each frame's depth."""
+    gets G exactly and no frame jumps (all frames of a window in one batched product)."""
     from scipy.spatial.transform import Rotation
 
     poses = recon.extrinsics.to(torch.float64).clone().numpy()
+    width = recon.depths.shape[-1]
+    focal = recon.intrinsics_normalized[:, 0, 0].to(torch.float64).numpy() * width
+    depth = recon.depths[[s for s, _ in windows]].to(torch.float64)
+    usable = torch.isfinite(depth) & (depth > 0) & ~recon.flying[[s for s, _ in windows]]
+    disagreement = np.full(len(windows), np.inf)
     for k in range(len(windows) - 1):
         start, nxt = windows[k][0], windows[k + 1][0]
         target = _rigid(sims[k + 1])
         chained = poses[nxt].copy()
         rotvec = Rotation.from_matrix(target[:3, :3] @ chained[:3, :3].T).as_rotvec()
         offset = target[:3, 3] - chained[:3, 3]
-        for f in range(start + 1, nxt + 1):
-            alpha = (f - start) / (nxt - start)
-            poses[f, :3, :3] = Rotation.from_rotvec(alpha * rotvec).as_matrix() @ poses[f, :3, :3]
-            poses[f, :3, 3] = poses[f, :3, 3] + alpha * offset
+        alpha = (np.arange(start + 1, nxt + 1) - start) / (nxt - start)
+        step = Rotation.from_rotvec(alpha[:, None] * rotvec).as_matrix()
+        poses[start + 1 : nxt + 1, :3, :3] = step @ poses[start + 1 : nxt + 1, :3, :3]
+        poses[start + 1 : nxt + 1, :3, 3] += alpha[:, None] * offset
         poses[nxt] = target
-    return _with_poses(recon, torch.from_numpy(poses))
+        d = depth[k + 1][usable[k + 1]]
+        z = float(d.median()) if d.numel() else 1.0
+        disagreement[k] = float(focal[nxt]) * (float(np.linalg.norm(rotvec)) + float(np.linalg.norm(offset)) / z)
+    return poses, disagreement
 
 
 def _with_poses(recon: ClipReconstruction, poses: torch.Tensor) -> ClipReconstruction:
-    """recon with camera-to-world poses (T, 4, 4) float64; world points recomputed from the depths."""
-    cam = unproject(recon.depths.to(torch.float64), recon.intrinsics_normalized.to(torch.float64), normalized=True)
-    world = transform_points(poses, cam).to(recon.world_points.dtype)
+    """recon with camera-to-world poses (T, 4, 4) float64; world points recomputed from the depths (float64,
+    stored in the world points' dtype), a few frames at a time."""
+    dtype = recon.world_points.dtype
+    world = torch.empty_like(recon.world_points)
+    step = 8
+    for first in range(0, recon.num_frames, step):
+        chunk = slice(first, first + step)
+        cam = unproject(recon.depths[chunk].to(torch.float64), recon.intrinsics_normalized[chunk].to(torch.float64),
+                        normalized=True)
+        world[chunk] = transform_points(poses[chunk].to(torch.float64), cam).to(dtype)
     return replace(recon, extrinsics=poses.to(recon.extrinsics.dtype), world_points=world)
 
 
@@ -180,13 +210,16 @@ def refine_clip(
     config: RefineConfig | None = None,
     stitch: StitchConfig | None = None,
     num_frames: int | None = None,
+    flows: Any = None,
 ) -> ClipReconstruction:
     """Stitch and refine one clip's windows (module docstring); the result carries a `RefineReport`.
 
     window_outputs / windows: as `stitch_windows`; tracks: a `Tracks2D` (positions (T, N, 2) pixels at the
     windows' resolution, visible (T, N)) or None; frames: the clip's (T, H, W, 3) uint8 RGB frames (any
     size; resized to the windows' resolution) for the keyframe and loop edges, or None (no such edges);
-    stitch: the stitching settings (flying rule, fixed_scale).
+    stitch: the stitching settings (flying rule, fixed_scale); flows: the clip's consecutive `FlowResult`
+    at the windows' resolution (forward/backward (T-1, H, W, 2) pixels) or None, reused for the frame poses
+    of frames next to a keyframe (`config.reuse_flows`).
     """
     config = config or RefineConfig()
     stitch = stitch or StitchConfig()
@@ -206,6 +239,10 @@ def refine_clip(
         report.num_tracks = int(visible.shape[1])
     if frames is not None and (np.ndim(frames) != 4 or np.shape(frames)[0] != total):
         raise ValueError(f"refine: frames must have shape (T={total}, H, W, 3), got {np.shape(frames)}")
+    if flows is not None and (np.shape(flows.forward)[0] != total - 1
+                              or np.shape(flows.forward)[1:3] != tuple(outputs[0].depths.shape[-2:])):
+        raise ValueError(f"refine: flows must be (T-1={total - 1}, H, W, 2) at the windows' resolution "
+                         f"{tuple(outputs[0].depths.shape[-2:])}, got {np.shape(flows.forward)}")
     if not config.enabled:
         return stitch_windows(outputs, windows, config=stitch, num_frames=total)
     solver = resolve_solver(config.solver)
@@ -223,13 +260,14 @@ def refine_clip(
     chain = chain_initial(len(windows), edges)
     more: list = []
     images = None
+    height, width = work[0].depths.shape[-2:]
+    level = match_level(height, width, config.match_level, config.match_min_height)
     if frames is not None and config.keyframe_edges and len(windows) > 1:
-        height, width = work[0].depths.shape[-2:]
         images = keyframe_images(np.asarray(frames), [s for s, _ in windows], height, width)
         found, stats = keyframe_edges(work, windows, flying, images, chain, gaps=config.keyframe_gaps,
                                       loop_closure=False, min_inliers=config.keyframe_min_inliers,
                                       inlier_tolerance=config.keyframe_inlier_tolerance,
-                                      fixed_scale=stitch.fixed_scale)
+                                      fixed_scale=stitch.fixed_scale, level=level)
         report.num_keyframe_edges, report.keyframe_pairs_tried = len(found), stats.keyframe_tried
         more += found
     if tracks is not None and config.track_edges and len(windows) > 1:
@@ -262,7 +300,7 @@ def refine_clip(
         loops, stats = keyframe_edges(work, windows, flying, images, result.sims, gaps=config.keyframe_gaps,
                                       min_inliers=config.keyframe_min_inliers,
                                       inlier_tolerance=config.keyframe_inlier_tolerance,
-                                      fixed_scale=stitch.fixed_scale, pairs=pairs)
+                                      fixed_scale=stitch.fixed_scale, pairs=pairs, level=level)
         report.num_loop_edges, report.loop_pairs_tried = len(loops), stats.loop_tried
         if loops:
             edges += loops
@@ -275,15 +313,21 @@ def refine_clip(
 
     recon = stitch_windows(outputs, windows, config=stitch, num_frames=total, sims=torch.from_numpy(result.sims))
     if len(windows) > 1:
-        recon = _keyframe_poses(recon, windows, result.sims)
+        poses, disagreement = _keyframe_poses(recon, windows, result.sims)
         if frames is not None and config.frame_poses:
-            height, width = work[0].depths.shape[-2:]
+            todo = [k for k in range(len(windows))
+                    if k + 1 >= len(windows) or disagreement[k] >= config.frame_pose_min_px]
+            needed = sorted({f for k in todo for f in range(windows[k][0], windows[min(k + 1, len(windows) - 1)][0]
+                                                            if k + 1 < len(windows) else windows[k][1])}
+                            | {s for s, _ in windows})
+            grey = dict(zip(needed, keyframe_images(np.asarray(frames), needed, height, width)))
             poses, report.frame_posed_frames = frame_poses(
-                work, windows, flying, keyframe_images(np.asarray(frames), range(total), height, width),
-                result.sims, recon.extrinsics.to(torch.float64).numpy(), min_inliers=config.keyframe_min_inliers,
-                inlier_tolerance=config.keyframe_inlier_tolerance, fixed_scale=stitch.fixed_scale,
+                work, windows, flying, [grey.get(f) for f in range(total)],
+                result.sims, poses, min_inliers=config.keyframe_min_inliers,
+                inlier_tolerance=config.keyframe_inlier_tolerance, fixed_scale=stitch.fixed_scale, level=level,
+                flows=flows if config.reuse_flows else None, only_windows=todo,
             )
-            recon = _with_poses(recon, torch.from_numpy(poses))
+        recon = _with_poses(recon, torch.from_numpy(poses))
     if tracks is not None and config.track_poses and len(windows) > 1:
         from .track_poses import track_anchored_poses
 

@@ -19,6 +19,13 @@ encoding, commits) is the measured window. `--cold` starts the actors inside eac
 (c) peak RSS of the driver and all Ray worker processes for 10 vs 100 (small) shards.
 (d) output bytes per frame (frames + tracks3d + clips files) at 288×384 without points, on rendered
     synthetic RGB-D clips through the provided-depth path (real depth/confidence/mask content).
+(e) the CPU stages on real geometry: rendered RGB-D clips (provided depth and K, so the refinement
+    matches real surfaces, not the stand-in's planes), all stages on (DIS fast flow, flow-chain tracks,
+    refinement, 3D tracks, dynamic masks), one thread: CPU ms per frame of each stage (process CPU time,
+    `stage_throughput` with the process clock) at each `--stage-hw` size. With `--baseline-tree DIR` (a
+    checkout of an earlier commit, e.g. `git worktree add /tmp/base 8ad2807`) the same clips are measured
+    by the same script in a subprocess on each tree, interleaved (baseline, this tree, per size), so before
+    and after come from one run on one machine. `--stages-only`: only (e).
 """
 
 from __future__ import annotations
@@ -44,10 +51,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scaling-hw", type=int, nargs=2, default=(96, 128), metavar=("H", "W"),
                         help="(b) is also measured at this CPU-light resolution")
     parser.add_argument("--memory-shards", type=int, nargs=2, default=(10, 100), metavar=("FEW", "MANY"))
-    parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d"], help="figures to skip")
+    parser.add_argument("--skip", nargs="*", default=[], choices=["a", "b", "c", "d", "e"], help="figures to skip")
     parser.add_argument("--workdir", default=None, help="where shards/outputs go (default: a temp dir)")
     parser.add_argument("--json", default=None, help="also write the figures as JSON here")
     parser.add_argument("--no-flow", action="store_true", help="flow and tracks off (CPU stages: decode, finish)")
+    parser.add_argument("--stage-hw", type=int, nargs="+", default=[288, 384, 96, 128], metavar="H W",
+                        help="(e) sizes, as H W pairs")
+    parser.add_argument("--stage-frames", type=int, default=24, help="(e) frames per RGB-D clip")
+    parser.add_argument("--stage-clips", type=int, default=2, help="(e) clips per size")
+    parser.add_argument("--baseline-tree", default=None,
+                        help="(e) also measure this checkout of an earlier commit (before/after in one run)")
+    parser.add_argument("--stages-only", action="store_true", help="only (e): no Ray job")
     parser.add_argument("--cold", action="store_true",
                         help="start the model replicas inside each measured job (default: warm replicas from a "
                              "WarmPool, started before the measured window, as a long-running service keeps them)")
@@ -170,6 +184,70 @@ def stage_throughput(spec, inputs: str, clips: int = 3) -> dict[str, float]:
     return {k: frames / v if v > 0 else float("inf") for k, v in t.items()}
 
 
+# (e): run by a subprocess on a tree (this one or --baseline-tree), whatever that tree's bench module is called
+_STAGE_SCRIPT = """
+import json, sys, time
+import cv2, torch
+torch.set_num_threads(1)
+cv2.setNumThreads(1)
+try:
+    from service.bench import pipeline as bench
+except ImportError:  # trees before the bench package
+    from service import bench
+url, out, height, width, clips = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+spec = bench._rgbd_spec(url, out, height, width)
+bench.stage_throughput(spec, url, clips=1)  # warm-up: imports, the flow provider, first-call caches
+time.perf_counter = time.process_time  # the stages' own clock reads process CPU time from here on
+fps = bench.stage_throughput(spec, url, clips=clips)
+print("STAGES " + json.dumps({k: 1000.0 / v for k, v in fps.items()}))
+"""
+
+
+def stage_cpu_ms(tree: str, shard: str, height: int, width: int, clips: int) -> dict[str, float]:
+    """CPU ms per frame of each CPU stage (decode, correspond, finish, encode_commit) on the RGB-D `shard`,
+    measured by `_STAGE_SCRIPT` in a fresh one-thread subprocess importing the code of `tree`."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=tree, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    with tempfile.TemporaryDirectory() as out:
+        done = subprocess.run([sys.executable, "-c", _STAGE_SCRIPT, shard, out, str(height), str(width), str(clips)],
+                              cwd=tree, env=env, capture_output=True, text=True, timeout=3600)
+    lines = [ln for ln in done.stdout.splitlines() if ln.startswith("STAGES ")]
+    if done.returncode != 0 or not lines:
+        raise RuntimeError(f"stage measurement on {tree} failed (exit {done.returncode}): {done.stderr[-2000:]}")
+    return json.loads(lines[-1][len("STAGES "):])
+
+
+def stage_table(args: argparse.Namespace, work: Path) -> dict:
+    """(e): {"HxW": {"before"?: {stage: ms}, "after": {stage: ms}, "load": [...]}} and prints the table."""
+    here = str(Path(__file__).resolve().parents[2])
+    sizes = list(zip(args.stage_hw[0::2], args.stage_hw[1::2]))
+    trees = ([("before", str(Path(args.baseline_tree).resolve()))] if args.baseline_tree else []) + [("after", here)]
+    table: dict = {}
+    for height, width in sizes:
+        shard = make_synthetic_rgbd_shard(work / f"rgbd-stages-{height}x{width}", args.stage_frames, height, width,
+                                          clips=args.stage_clips)
+        row: dict = {}
+        for name, tree in trees:
+            row[name] = stage_cpu_ms(tree, shard, height, width, args.stage_clips)
+            row[f"load_{name}"] = round(os.getloadavg()[0], 2)
+            row[name]["total"] = sum(row[name].values())
+        table[f"{height}x{width}"] = row
+    stages = ["decode", "correspond", "finish", "encode_commit", "total"]
+    print(f"(e) CPU ms per frame, RGB-D clips of {args.stage_frames} frames, one thread, all stages on"
+          + (f" (before = {args.baseline_tree})" if args.baseline_tree else ""))
+    head = f"{'size':<10}{'stage':<15}" + "".join(f"{n:>10}" for n, _ in trees)
+    print(head + ("     ratio" if len(trees) == 2 else ""))
+    for size, row in table.items():
+        for stage in stages:
+            values = [row[n][stage] for n, _ in trees]
+            ratio = f"{values[0] / values[1]:>10.2f}" if len(values) == 2 and values[1] > 0 else ""
+            print(f"{size:<10}{stage:<15}" + "".join(f"{v:>10.1f}" for v in values) + ratio)
+        print(f"{'':<10}{'load average':<15}" + "".join(f"{row[f'load_{n}']:>10.2f}" for n, _ in trees))
+    return table
+
+
 def _rss_tree(root_pid: int) -> tuple[int, int]:
     """(RSS of root_pid, summed RSS of root_pid and all its descendants) in bytes, from /proc."""
     children: dict[int, list[int]] = {}
@@ -230,6 +308,14 @@ def run(args: argparse.Namespace) -> int:
     figures: dict = {"load_average_start": round(os.getloadavg()[0], 2), "cpus": os.cpu_count()}
     print(f"load average at start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (figures are only as clean "
           "as the machine is idle)")
+    if args.stages_only or "e" not in args.skip:
+        figures["e_stage_cpu_ms_per_frame"] = stage_table(args, work)
+    if args.stages_only:
+        figures["load_average_end"] = round(os.getloadavg()[0], 2)
+        if args.json:
+            Path(args.json).write_text(json.dumps(figures, indent=2))
+        print(json.dumps(figures, indent=2))
+        return 0
     shards = make_shards(work / "shards", args.shards, args.clips_per_shard, T, H, W)
     windows_per_clip = len(plan_windows(T, 4, 1))
     ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)

@@ -269,6 +269,7 @@ def finish_stage(
         config=spec.refine,
         stitch=StitchConfig(fly_threshold=spec.products.flying_threshold, fixed_scale=spec.depth.source == "provided"),
         num_frames=prepared.num_frames,
+        flows=prepared.flows,  # frame poses next to a keyframe reuse the correspondence stage's flows
     )
     H, W = prepared.frames.shape[1:3]
     result = recon.to_numpy(prepared.key)  # the stored form; tracks and dynamic masks are added from it

@@ -42,6 +42,8 @@ ADDED_COLUMNS: dict[tuple[str, str], str] = {
 SPEC_HASH_CHANGES: list[tuple[str, str]] = [
     ("3246efc660f6894a", "issue 23 (P, 33a6436): FitConfig gained hashed fields with their defaults (edge-aware "
      "prior, gap flow pairs, coarse-to-fine grids, IRLS); the golden job does not fit, nothing else moved"),
+    ("ab237907b8ab5833", "issue 19 (T): RefineConfig gained hashed fields (match_level, match_min_height, "
+     "reuse_flows, frame_pose_min_px); the refined poses moved on purpose (MOVED)"),
 ]
 
 
@@ -55,6 +57,21 @@ CONVERTED: dict[tuple[str, str], tuple[object, str]] = {
     ("clips", "spec_hash"): (_spec_hash_today, "the spec hash moves with SPEC_HASH_CHANGES (named there)"),
 }
 TOLERANT: dict[tuple[str, str], str] = {}
+# values changed on purpose after the fixture: {(table, column): (largest |change| allowed, reason)} for float
+# columns (same type, list lengths and nulls), {(table, column): (JSON keys allowed to change, reason)} for JSON
+_ISSUE19 = ("issue 19 (T): the refinement's frame poses reuse the correspondence stage's flows next to a keyframe "
+            "and are measured only for windows whose chained poses disagree with the graph by >= 0.5 px "
+            "(RefineConfig.frame_pose_min_px); keyframe poses unchanged; the golden clips' ATE against the renderer "
+            "went 4.04e-4 -> 3.86e-4 and 4.38e-4 -> 3.79e-4 of the extent (accuracy: "
+            "tests/egomono4d/reconstruction/test_refine_resolution.py)")
+MOVED: dict[tuple[str, str], tuple[float, str]] = {
+    ("frames", "extrinsics"): (0.01, _ISSUE19),  # metres / rotation entries: 3.4e-3 measured
+    ("tracks3d", "xyz_world"): (0.01, _ISSUE19),  # metres: 3.5e-3 measured (the tracks follow the poses)
+    ("tracks3d", "xyz_camera0"): (0.01, _ISSUE19),
+}
+MOVED_JSON_KEYS: dict[tuple[str, str], tuple[tuple[str, ...], str]] = {
+    ("clips", "refine_json"): (("frame_posed_frames", "deviation"), _ISSUE19),  # 8 -> 3 frames posed per clip
+}
 TOLERANT_LABELS: dict[str, str] = {}  # "<clip key>/<field>" -> reason
 TOLERANT_WEIGHTS: dict[str, str] = {}  # state-dict name prefix -> reason (compared by sum and projections)
 TOLERANT_TRAIN: dict[str, str] = {  # "losses" / "validation" -> reason
@@ -83,6 +100,15 @@ def _values(column) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(arr.to_numpy(zero_copy_only=False), np.float64), np.concatenate(shape)
 
 
+def _without_keys(column, keys: tuple[str, ...]):
+    """A JSON string column with `keys` removed from each object."""
+    import pyarrow as pa
+
+    values = [None if v is None else json.dumps({k: x for k, x in json.loads(v).items() if k not in keys})
+              for v in column.to_pylist()]
+    return pa.chunked_array([pa.array(values, pa.string())])
+
+
 def _same_column(table: str, name: str, recorded, current) -> None:
     import pyarrow as pa
 
@@ -98,6 +124,11 @@ def _same_column(table: str, name: str, recorded, current) -> None:
     assert np.array_equal(sa, sb), f"{where}: list lengths / nulls differ from the recorded ones"
     if (table, name) in TOLERANT:
         np.testing.assert_allclose(b, a, rtol=REL, atol=0, equal_nan=True, err_msg=where)
+    elif (table, name) in MOVED:
+        bound = MOVED[(table, name)][0]
+        assert np.array_equal(np.isnan(a), np.isnan(b)), f"{where}: NaNs moved"
+        assert np.nanmax(np.abs(a - b), initial=0.0) <= bound, (
+            f"{where}: max |diff| {np.nanmax(np.abs(a - b)):.3g} > the {bound} named in MOVED")
     else:
         assert np.array_equal(a, b, equal_nan=True), (
             f"{where}: max |diff| {np.nanmax(np.abs(a - b)):.3g} (not exact; name it in TOLERANT with the reason)")
@@ -128,8 +159,11 @@ def test_reconstruct_tables_equal_the_recorded(outputs):
             expected = want.column(column)
             if (name, column) in CONVERTED:
                 expected = CONVERTED[(name, column)][0](expected)
+            current = got.column(column)
+            if (name, column) in MOVED_JSON_KEYS:
+                expected, current = (_without_keys(c, MOVED_JSON_KEYS[(name, column)][0]) for c in (expected, current))
             try:
-                _same_column(name, column, expected, got.column(column))
+                _same_column(name, column, expected, current)
             except AssertionError as error:
                 problems.append(str(error).splitlines()[0])
         meta_want, meta_got = want.schema.metadata or {}, got.schema.metadata or {}
