@@ -2,8 +2,8 @@
 subprocess by tests/service/test_multinode.py, so the session's local cluster is not disturbed).
 
     python -m tests.service.multinode_job SCENARIO SHARDS_GLOB OUT_DIR
-scenarios: node_removed (a worker node holding a replica is removed mid-job; also a clean run),
-node_joins (a node with the replica resource joins mid-job: `model_replicas: auto` starts one more),
+scenarios: node_removed (a worker node is removed while its replica has calls in flight; also a clean
+run), node_joins (a node with the replica resource joins mid-job: `model_replicas: auto` starts one more),
 fake_gpu (one fake GPU, `gpus_per_replica: 1`, `flow.device: cuda`: the job must finish).
 """
 
@@ -19,6 +19,61 @@ from jobs.spec import load_spec
 from service.runtime import run_job
 
 NODE = {"num_cpus": 1, "object_store_memory": 150 * 1024 * 1024}
+
+
+def _field(rep, name: str):
+    """A replica record's field (a dict in the old single-loop driver, a `Replica` dataclass in the fleet)."""
+    return rep[name] if isinstance(rep, dict) else getattr(rep, name)
+
+
+class Witness:
+    """What the job loop did, seen from its `on_event` hook (the loop object rides on every event as
+    info["driver"]): which replicas the scheduler marked lost (`Scheduler.replica_lost`), and how many clips
+    each replica's actor itself says it processed (`ModelReplica.stats()["clips"]`, asked just before the
+    loop retires it). Records only; the runtime decides everything."""
+
+    def __init__(self):
+        self.driver = None
+        self.lost: list[int] = []
+        self.processed: dict[int, dict] = {}
+
+    def _owner_of_replicas(self):
+        fleet = getattr(self.driver, "fleet", None)  # the ReplicaFleet, or (older layout) the driver itself
+        return fleet if fleet is not None else self.driver
+
+    def attach(self, driver) -> None:
+        if self.driver is driver or getattr(driver, "sched", None) is None:
+            return
+        self.driver = driver
+        sched = driver.sched
+        lost = sched.replica_lost
+
+        def replica_lost(handle):
+            self.lost.append(handle)
+            return lost(handle)
+
+        sched.replica_lost = replica_lost
+        owner = self._owner_of_replicas()
+        name = "retire" if hasattr(owner, "retire") else "_retire"
+        retire = getattr(owner, name)
+
+        def retire_and_count(rep, **kw):
+            try:
+                clips = ray.get(_field(rep, "actor").stats.remote(), timeout=10)["clips"]
+            except Exception:
+                clips = None  # a dead replica cannot answer
+            self.processed[_field(rep, "index")] = {"node": _field(rep, "node"), "clips": clips}
+            return retire(rep, **kw)
+
+        setattr(owner, name, retire_and_count)
+
+    def replica_on(self, node_id: str):
+        if self.driver is None:
+            return None
+        return next((r for r in self._owner_of_replicas().replicas if _field(r, "node") == node_id), None)
+
+    def inflight(self, rep) -> int:
+        return self.driver.sched.replicas[_field(rep, "index")].inflight
 
 
 def provided(pattern: str, out: str, **resources) -> dict:
@@ -60,30 +115,41 @@ def main(scenario: str, pattern: str, out: str) -> dict:
             cluster.wait_for_nodes()
             res = {"model_replicas": 2, "replica_resources": {"replica_slot": 1}}
             clean = run_job(load_spec(provided(pattern, f"{out}/clean", **res)))
-            removed = []
+            removed: dict = {}
+            witness = Witness()
 
             def remove(kind, info):
-                if kind == "clip" and not removed:
-                    removed.append(True)
+                witness.attach(info["driver"])
+                rep = witness.replica_on(doomed.node_id)
+                if removed or rep is None:
+                    return
+                inflight = witness.inflight(rep)
+                if inflight > 0:  # the fault must hit running work, not an idle node
+                    removed.update(index=_field(rep, "index"), inflight_calls=inflight, at_event=kind)
                     cluster.remove_node(doomed, allow_graceful=False)
 
             faulty = run_job(load_spec(provided(pattern, f"{out}/faulty", **res)), on_event=remove)
-            result = {"clean": clean.to_dict(), "faulty": faulty.to_dict(), "removed": bool(removed)}
+            result = {"clean": clean.to_dict(), "faulty": faulty.to_dict(), "removed": removed,
+                      "lost": witness.lost}
         elif scenario == "node_joins":
             cluster.add_node(**NODE, resources={"replica_slot": 1})
             ray.init(address=cluster.address, log_to_driver=False)
             cluster.wait_for_nodes()
-            joined = []
+            joined: list = []
+            witness = Witness()
 
             def join(kind, info):
-                if kind == "clip" and not joined:
-                    joined.append(True)
-                    cluster.add_node(**NODE, resources={"replica_slot": 1})
+                witness.attach(info["driver"])
+                if not joined:  # at the first event (a shard listed): the job's work is still ahead
+                    joined.append(cluster.add_node(**NODE, resources={"replica_slot": 1}).node_id)
 
-            spec = stand_in(pattern, f"{out}/joins", 0.25, model_replicas="auto",
+            # 1.5 s per window (3 per clip, 8 clips): enough work left for the replica that starts on
+            # the joined node (after the driver's next cluster check and the actor's start) to take some
+            spec = stand_in(pattern, f"{out}/joins", 1.5, model_replicas="auto",
                             replica_resources={"replica_slot": 1})
             summary = run_job(load_spec(spec), on_event=join)
-            result = {"summary": summary.to_dict(), "joined": bool(joined)}
+            result = {"summary": summary.to_dict(), "joined": joined[0] if joined else None,
+                      "processed": list(witness.processed.values())}
         elif scenario == "fake_gpu":
             cluster.add_node(num_cpus=1, num_gpus=1, object_store_memory=150 * 1024 * 1024)
             ray.init(address=cluster.address, log_to_driver=False)

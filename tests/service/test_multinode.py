@@ -27,9 +27,14 @@ def scenario(name: str, pattern: str, out: Path, timeout: float = 840) -> dict:
 
 
 def test_node_removed_mid_job_completes_with_a_clean_runs_outputs(synthetic_shards, tmp_path):
+    """The node is removed while its replica has calls in flight: those clips are retried (the fault
+    hit running work), the replica is marked lost, and the output equals a clean run's."""
     folder, clips = synthetic_shards(2, 2)
     r = scenario("node_removed", f"{folder}/*.tar", tmp_path)
-    assert r["removed"]
+    assert r["removed"] and r["removed"]["inflight_calls"] > 0, r["removed"]
+    assert r["removed"]["index"] in r["lost"], r  # the removed node's replica counted lost
+    assert r["clean"]["clip_retries"] == 0 and not r["clean"]["shards_redone"]
+    assert r["faulty"]["clip_retries"] > 0 or r["faulty"]["shard_retries"] > 0, r["faulty"]  # lost work redone
     assert r["faulty"]["shards_committed"] == 2 and r["faulty"]["shards_quarantined"] == 0
     assert r["faulty"]["clips_ok"] == r["clean"]["clips_ok"] == 4
     assert_exactly_once(tmp_path / "faulty", clips)
@@ -48,6 +53,9 @@ def test_replicas_follow_the_cluster_when_a_node_joins(synthetic_shards, tmp_pat
     s = r["summary"]
     assert r["joined"] and s["shards_committed"] == 4 and s["clips_ok"] == 8
     assert s["replicas_started"] == 2  # auto: one per node with the replica resource, the second after the join
+    on_joined = [p for p in r["processed"] if p["node"] == r["joined"]]
+    assert len(on_joined) == 1 and on_joined[0]["clips"] >= 1, r["processed"]  # the new replica did work
+    assert sum(p["clips"] for p in r["processed"]) >= 8
     assert_exactly_once(tmp_path / "joins", clips)
 
 
