@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
+from jaxtyping import Bool, Float
 
 from egomono4d.correspondence.lift import Tracks3D  # the one 3D-track type (re-exported here)
 from egomono4d.io.annotation import ANNOTATION_COLUMNS, Annotation, annotation_row
@@ -133,7 +134,9 @@ def file_metadata(table: str, *, spec_hash: str, depth_units: str, extra: dict |
 
 @dataclass
 class ClipResult:
-    """Everything stored for one successfully reconstructed clip (output resolution H×W).
+    """THE stored form of a reconstructed clip (output resolution H×W): what `ClipReconstruction.to_numpy(key)`
+    makes (plus the finish stage's tracks and dynamic masks), what the writer takes and what
+    `open_output(url).clip(key)` reads back.
 
     depths (T,H,W) z-depth; confidence (T,H,W) in [0,1]; intrinsics (T,3,3) pixels;
     extrinsics (T,4,4) camera-to-world; flying (T,H,W) bool; dynamic (T,H,W) bool | None;
@@ -141,13 +144,13 @@ class ClipResult:
     """
 
     key: str
-    depths: np.ndarray
-    confidence: np.ndarray
-    intrinsics: np.ndarray
-    extrinsics: np.ndarray
-    flying: np.ndarray
-    dynamic: np.ndarray | None = None
-    world_points: np.ndarray | None = None
+    depths: Float[np.ndarray, "frame height width"]
+    confidence: Float[np.ndarray, "frame height width"]
+    intrinsics: Float[np.ndarray, "frame 3 3"]
+    extrinsics: Float[np.ndarray, "frame 4 4"]
+    flying: Bool[np.ndarray, "frame height width"]
+    dynamic: Bool[np.ndarray, "frame height width"] | None = None
+    world_points: Float[np.ndarray, "frame height width 3"] | None = None
     tracks: Tracks3D | None = None
     info: dict = field(default_factory=dict)
 

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from jaxtyping import Bool, Float
 from torch import Tensor
 
 from egomono4d.io.outputs import ClipResult
@@ -129,13 +130,13 @@ class ClipReconstruction:
     refinement:            what `refine_clip` did (None: plain `stitch_windows`)
     """
 
-    depths: Tensor
-    intrinsics_normalized: Tensor
-    intrinsics_pixels: Tensor
-    extrinsics: Tensor
-    confidence: Tensor
-    flying: Tensor
-    world_points: Tensor
+    depths: Float[Tensor, "frame height width"]
+    intrinsics_normalized: Float[Tensor, "frame 3 3"]
+    intrinsics_pixels: Float[Tensor, "frame 3 3"]
+    extrinsics: Float[Tensor, "frame 4 4"]
+    confidence: Float[Tensor, "frame height width"]
+    flying: Bool[Tensor, "frame height width"]
+    world_points: Float[Tensor, "frame height width 3"]
     windows: list[WindowAlignment] = field(default_factory=list)
     scene_extent: float = 0.0
     refinement: RefineReport | None = None

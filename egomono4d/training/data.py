@@ -98,7 +98,7 @@ class TrainDataConfig:
 
 
 @dataclass
-class ClipLabels:
+class PseudoLabelledClip:
     """One clip's frames and pseudo-labels at the labels' resolution (T frames, H×W).
 
     frames: (T, H, W, 3) uint8 RGB; prior_depth (T, H, W) z-depth (float16/32); prior_intrinsics (T, 3, 3)
@@ -119,7 +119,7 @@ class ClipLabels:
     def num_frames(self) -> int:
         return int(self.frames.shape[0])
 
-    def validate(self) -> ClipLabels:
+    def validate(self) -> PseudoLabelledClip:
         """Raise ValueError naming the array when shapes disagree or values are unusable."""
         if self.frames.ndim != 4 or self.frames.shape[-1] != 3 or self.frames.dtype != np.uint8:
             raise ValueError(f"{self.key}: frames must be (T, H, W, 3) uint8, got {self.frames.shape} {self.frames.dtype}")
@@ -143,23 +143,23 @@ class ClipLabels:
 
 
 class ClipSource(Protocol):
-    """Clips by index: `keys` (fixed order) and `load(key) -> ClipLabels` (raises with a reason on failure)."""
+    """Clips by index: `keys` (fixed order) and `load(key) -> PseudoLabelledClip` (raises with a reason on failure)."""
 
     keys: list[str]
 
-    def load(self, key: str) -> ClipLabels: ...
+    def load(self, key: str) -> PseudoLabelledClip: ...
 
 
 class InMemorySource:
-    """Clips and labels held as arrays (tests, notebooks): `InMemorySource([ClipLabels, ...])`."""
+    """Clips and labels held as arrays (tests, notebooks): `InMemorySource([PseudoLabelledClip, ...])`."""
 
-    def __init__(self, clips: list[ClipLabels]) -> None:
+    def __init__(self, clips: list[PseudoLabelledClip]) -> None:
         self._clips = {c.key: c for c in clips}
         if len(self._clips) != len(clips):
             raise ValueError("InMemorySource: clip keys must be unique")
         self.keys = [c.key for c in clips]
 
-    def load(self, key: str) -> ClipLabels:
+    def load(self, key: str) -> PseudoLabelledClip:
         return self._clips[key].validate()
 
 
@@ -191,7 +191,7 @@ class ShardSource:
                     reason = self.store.failed.get(ref.key, "no pseudo-labels for this clip")
                     self.excluded[ref.key] = f"labels: {reason}"
 
-    def load(self, key: str) -> ClipLabels:
+    def load(self, key: str) -> PseudoLabelledClip:
         from ..io import load_sample
         from ..io.preprocess import Preprocessing
 
@@ -203,7 +203,7 @@ class ShardSource:
         clip = load_sample(url, ref, self.limits, resize=lambda hw: Preprocessing.to_resolution(hw, out_hw, mode))
         if clip.num_frames != labels.num_frames:
             raise ValueError(f"{key}: the clip has {clip.num_frames} frames, its pseudo-labels {labels.num_frames}")
-        return ClipLabels(
+        return PseudoLabelledClip(
             key, clip.frames, labels.prior_depth, labels.prior_intrinsics, labels.non_flying, labels.static,
             ground_truth=_ground_truth(clip, out_hw, mode),
         ).validate()
@@ -233,7 +233,7 @@ def _ground_truth(clip, out_hw: tuple[int, int], mode: str) -> GroundTruth | Non
 # ------------------------------------------------------------------------------------------------ samples
 
 
-def cut_subclip(clip: ClipLabels, indices: tuple[int, ...]) -> SubClip:
+def cut_subclip(clip: PseudoLabelledClip, indices: tuple[int, ...]) -> SubClip:
     """The frames `indices` of a clip as a `SubClip` (float32 labels)."""
     idx = np.asarray(indices, dtype=np.int64)
     return SubClip(
@@ -340,7 +340,7 @@ class TrainingData:
         self.source = source
         self.excluded: dict[str, str] = dict(getattr(source, "excluded", {}))
         self._correspondences = Correspondences(self.cfg)
-        self._cache: OrderedDict[str, ClipLabels] = OrderedDict()
+        self._cache: OrderedDict[str, PseudoLabelledClip] = OrderedDict()
         self._failed: dict[str, str] = {}
         self._lock = threading.Lock()
 
@@ -351,7 +351,7 @@ class TrainingData:
     def steps_per_epoch(self, world_size: int, batch_size: int) -> int:
         return steps_per_epoch(self.num_clips, world_size, batch_size)
 
-    def _load(self, key: str) -> ClipLabels:
+    def _load(self, key: str) -> PseudoLabelledClip:
         with self._lock:
             if key in self._failed:
                 raise ValueError(self._failed[key])
@@ -379,7 +379,7 @@ class TrainingData:
         except Exception:  # a clip that fails to load is skipped by `sample` with its reason
             return None
 
-    def build(self, clip: ClipLabels, plan: SamplePlan) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    def build(self, clip: PseudoLabelledClip, plan: SamplePlan) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """The two rows of one planned sample (augmentation, flows, tracks)."""
         subs = tuple(cut_subclip(clip, idx) for idx in plan.frame_indices)
         subs = augment_pair(subs, plan.jitter, plan.reverse, plan.flip)

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from jaxtyping import Float
 
 from egomono4d.correspondence import FlowResult, Tracks2D
 from egomono4d.io import file_sha256
@@ -25,10 +26,10 @@ class CompactWindows:
     weights (n, F-1, H, W) float16. Surfaces are recomputed as unproject(depths, K).
     intrinsics_source: the windows' `WindowOutput.intrinsics_source` ("predicted" | "supplied")."""
 
-    depths: np.ndarray
-    intrinsics: np.ndarray
-    extrinsics: np.ndarray
-    weights: np.ndarray
+    depths: Float[np.ndarray, "window frame height width"]
+    intrinsics: Float[np.ndarray, "window frame 3 3"]
+    extrinsics: Float[np.ndarray, "window frame 4 4"]
+    weights: Float[np.ndarray, "window pair height width"]
     model: str
     checkpoint_hash: str
     infer_s: float = 0.0
@@ -36,6 +37,17 @@ class CompactWindows:
     flows: FlowResult | None = None  # set when correspondence ran on the replica (flow.device: cuda)
     tracks2d: Tracks2D | None = None
     row_extra: dict = field(default_factory=dict)  # extra `clips` columns from the predictor (e.g. fit_json)
+
+    def __post_init__(self) -> None:
+        """The shapes above, checked where the replica's answer enters the record (ValueError naming the field)."""
+        shape = tuple(np.shape(self.depths))
+        if len(shape) != 4:
+            raise ValueError(f"window depths must be (windows, frames, H, W), got {shape}")
+        n, f, h, w = shape
+        for name, want in (("intrinsics", (n, f, 3, 3)), ("extrinsics", (n, f, 4, 4)), ("weights", (n, f - 1, h, w))):
+            if tuple(np.shape(getattr(self, name))) != want:
+                raise ValueError(f"window {name} must have shape {want} for depths {shape}, got "
+                                 f"{tuple(np.shape(getattr(self, name)))}")  # fmt: skip
 
 
 def checkpoint_hash(path: str) -> str:

@@ -31,3 +31,17 @@ def test_a_wrong_array_is_refused_by_name(field, value, message):
     kwargs = {"frames": np.zeros((T, H, W, 3), np.uint8), field: value}
     with pytest.raises(ValueError, match=message):
         PreparedClip("s", "k", metadata=ClipMetadata(), **kwargs)
+
+
+def test_the_window_record_checks_its_shapes():
+    from service.reconstruct.records import CompactWindows
+
+    n, f = 2, 4
+    ok = dict(depths=np.ones((n, f, H, W), np.float32), intrinsics=np.zeros((n, f, 3, 3), np.float32),
+              extrinsics=np.zeros((n, f, 4, 4), np.float32), weights=np.zeros((n, f - 1, H, W), np.float16),
+              model="m", checkpoint_hash="none")  # fmt: skip
+    assert CompactWindows(**ok).depths.shape == (n, f, H, W)
+    with pytest.raises(ValueError, match=r"window weights must have shape \(2, 3, 8, 10\)"):
+        CompactWindows(**{**ok, "weights": np.zeros((n, f, H, W), np.float16)})
+    with pytest.raises(ValueError, match=r"window depths must be \(windows, frames, H, W\)"):
+        CompactWindows(**{**ok, "depths": np.ones((f, H, W), np.float32)})

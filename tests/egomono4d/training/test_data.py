@@ -13,9 +13,9 @@ from egomono4d.correspondence import query_grid
 from egomono4d.geometry import unproject
 from egomono4d.losses import check_batch
 from egomono4d.training.data import (
-    ClipLabels,
     InMemorySource,
     Prefetcher,
+    PseudoLabelledClip,
     TrainDataConfig,
     TrainingData,
 )
@@ -40,7 +40,7 @@ def _synthetic_clip(key, seed, frames=12):
     depth = np.full((frames, H, W), 2.0, np.float32) + rng.uniform(0, 0.1)
     K = np.tile(np.array([[0.9, 0, 0.5], [0, 1.3, 0.5], [0, 0, 1]], np.float32), (frames, 1, 1))
     ones = np.ones((frames, H, W), bool)
-    return ClipLabels(key, video, depth, K, ones, ones.copy())
+    return PseudoLabelledClip(key, video, depth, K, ones, ones.copy())
 
 
 def _data(n=6, **sampling):
@@ -145,7 +145,7 @@ def test_online_flows_and_masks_reproduce_the_parity_fixture(parity_dir):
     h, w = frames.shape[1:3]
     depth = fixture["prior_points"][0, ..., 2]
     K = np.tile(np.array([[0.8, 0, 0.5], [0, 0.8 * 192 / 144, 0.5], [0, 0, 1]], np.float32), (4, 1, 1))
-    clip = ClipLabels("fixture", frames, depth, K, fixture["non_flying"][0], fixture["static_masks"][0])
+    clip = PseudoLabelledClip("fixture", frames, depth, K, fixture["non_flying"][0], fixture["static_masks"][0])
     cfg = TrainDataConfig(sampling=SamplingConfig(span=None, p_flip=0, p_reverse=0, jitter=0))
     data = TrainingData(cfg, source=InMemorySource([clip]))
     (row, _), plan, _ = data.sample(seed=0, epoch=0, global_index=0)

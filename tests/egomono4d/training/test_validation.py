@@ -16,7 +16,7 @@ from egomono4d.geometry import unproject
 from egomono4d.io import GroundTruth
 from egomono4d.losses import losses_on_batch
 from egomono4d.model.output import WindowOutput
-from egomono4d.training.data import ClipLabels, InMemorySource, TrainDataConfig, TrainingData
+from egomono4d.training.data import InMemorySource, PseudoLabelledClip, TrainDataConfig, TrainingData
 from egomono4d.training.sampling import SamplingConfig
 from egomono4d.training.validation import is_better, validate, window_metrics
 from tests.tolerances import F64_RTOL
@@ -137,7 +137,7 @@ class _GroundTruthNetwork(nn.Module):
         )
 
 
-def _clip(key: str, gt: GroundTruth | None) -> ClipLabels:
+def _clip(key: str, gt: GroundTruth | None) -> PseudoLabelledClip:
     truth = _ground_truth()
     rng = np.random.default_rng(0)
     frames = np.zeros((T, H, W, 3), np.uint8)
@@ -145,7 +145,7 @@ def _clip(key: str, gt: GroundTruth | None) -> ClipLabels:
     frames[..., 1] = (20 * np.arange(T))[:, None, None]
     frames[..., 2] = rng.integers(0, 255, (H, W))[None]  # texture for the flow
     ones = np.ones((T, H, W), bool)
-    return ClipLabels(key, frames, truth.depth.copy(), truth.intrinsics_normalized(H, W).astype(np.float32), ones, ones.copy(), ground_truth=gt)
+    return PseudoLabelledClip(key, frames, truth.depth.copy(), truth.intrinsics_normalized(H, W).astype(np.float32), ones, ones.copy(), ground_truth=gt)
 
 
 def _held_out(with_gt: bool, clips: int = 3) -> TrainingData:
