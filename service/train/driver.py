@@ -22,7 +22,7 @@ from egomono4d.pseudolabel import LabelStore
 from egomono4d.pseudolabel.sidecar import LabelFormatError
 from jobs.train import TrainJob
 from service.runtime.dry_run import DryRunReport
-from service.train.loop import make_training_data, run_fs, run_url, train_loop_per_worker
+from service.train import loop
 
 RESUMABLE_CHANGES = ("scaling", "faults", "validation")
 
@@ -47,14 +47,14 @@ def _storage(spec: TrainJob):
 
 def _check_run_spec(spec: TrainJob) -> None:
     """Write `<run>/train_spec.json` on the first run; refuse a rerun whose spec changed what it trains."""
-    fs, path = run_fs(run_url(spec))
+    fs, path = loop.run_fs(loop.run_url(spec))
     file = f"{path}/train_spec.json"
     if fs.exists(file):
         with fs.open(file, "rb") as f:
             old = json.loads(f.read())
         if old.get("identity") != _identity(spec):
             raise SpecChangedError(  # the run folder holds a run of another spec: refusing to mix
-                f"{run_url(spec)} holds a run of a different train spec; only optim.steps, scaling, validation, "
+                f"{loop.run_url(spec)} holds a run of a different train spec; only optim.steps, scaling, validation, "
                 "faults and model.decoder_checkpoint_frames may change on a rerun (use a new `name` to start another run)"
             )
         return
@@ -123,7 +123,7 @@ def check_best_by(spec: TrainJob) -> None:
         return
     if not spec.data.val_shards:
         raise MissingGroundTruth(f"validation.best_by={by!r} needs held-out clips (data.val_shards)")
-    data = make_training_data(spec.data, spec.data.val_shards, spec.data.val_labels, augment=False)
+    data = loop.make_training_data(spec.data, spec.data.val_shards, spec.data.val_labels, augment=False)
     for i in range(min(spec.validation.max_clips, data.num_clips)):
         gt = data.ground_truth(i)
         if gt is not None and all(getattr(gt, f) is not None for f in NEEDS[by]):
@@ -146,7 +146,7 @@ def make_trainer(spec: TrainJob):
     storage_path, storage_fs = _storage(spec)
     s = spec.scaling
     return TorchTrainer(
-        train_loop_per_worker,
+        loop.train_loop_per_worker,
         train_loop_config={"spec": spec.model_dump(mode="json")},
         torch_config=TorchConfig(backend="nccl" if s.use_gpu else "gloo"),
         scaling_config=ScalingConfig(num_workers=s.num_workers, use_gpu=s.use_gpu,
@@ -171,5 +171,5 @@ def run_training(spec: TrainJob) -> dict:
     return {
         "metrics": dict(result.metrics or {}),
         "checkpoint": result.checkpoint.path if result.checkpoint is not None else None,
-        "final": run_url(spec) + "/final/model.safetensors",
+        "final": loop.run_url(spec) + "/final/model.safetensors",
     }
