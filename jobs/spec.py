@@ -16,6 +16,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from egomono4d.correspondence.tracks import DEFAULT_TRACK_GRID
 from egomono4d.fitting.config import FitConfig
 from egomono4d.reconstruction.refine import RefineConfig
 from jobs.errors import SpecError
@@ -122,7 +123,7 @@ class TracksSpec(_Section):
 
     enabled: bool = True
     method: Literal["flow_chain", "klt"] = "flow_chain"
-    grid: int = Field(default=35, ge=1, le=256)
+    grid: int = Field(default=DEFAULT_TRACK_GRID, ge=1, le=256)
     query_frame: int = Field(default=0, ge=0)
     seed_every: int | None = Field(default=8, ge=1)
 

@@ -13,6 +13,7 @@ from typing import Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
+from egomono4d.correspondence.tracks import DEFAULT_TRACK_GRID
 from jobs.spec import (
     FlowSpec,
     LimitsSpec,
@@ -38,7 +39,7 @@ class TrainDataSpec(_Section):
     max_interval: int = Field(default=4, ge=1, le=16)
     augment: bool = True
     flow: FlowSpec = FlowSpec()
-    track_grid: int = Field(default=35, ge=2, le=128)
+    track_grid: int = Field(default=DEFAULT_TRACK_GRID, ge=2, le=128)
     limits: LimitsSpec = LimitsSpec()
 
     @model_validator(mode="after")
