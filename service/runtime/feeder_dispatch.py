@@ -27,11 +27,10 @@ shard:  PENDING -> LISTING -> READY -> ASSIGNED -> COMMITTED | QUARANTINED (by i
 from __future__ import annotations
 
 import collections
-import random
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
-from service.runtime.lifecycle import ListShard, Quarantine, ShardBase, ShardQueue, ShardState, claim_keys
+from service.runtime.lifecycle import ListShard, Quarantine, ShardBase, ShardMachine, ShardState, claim_keys
 
 
 @dataclass(frozen=True)
@@ -75,26 +74,16 @@ class _Feeder:
     given: int = 0  # shards ever handed to it (ties go to the feeder that got fewer: round robin)
 
 
-class Dispatcher:
+class Dispatcher(ShardMachine):
     """Decides the top driver's next actions. Feed events, call `step(now)`, execute its actions."""
 
     def __init__(self, config: DispatchConfig, *, clock: Callable[[], float] | None = None, seed: int = 0,
                  known_keys: dict[str, str] | None = None):
-        import time
-
-        self.cfg = config
-        self.clock = clock or time.monotonic
-        self.rng = random.Random(seed)
+        super().__init__(config, clock=clock, seed=seed, known_keys=known_keys)
         self.shards: dict[str, TopShard] = {}
-        self.counters = collections.Counter()
-        self.queue = ShardQueue(config, self.rng, self.clock, self.counters)  # PENDING / BACKOFF shards
         self.ready: collections.deque[TopShard] = collections.deque()
         self.listing = 0
         self.feeders: dict[object, _Feeder] = {}
-        self.keys: dict[str, str] = dict(known_keys or {})  # clip key -> owning shard (job-wide)
-        self.duplicates: list[dict] = []
-        self._outbox: list = []
-        self.last_progress = self.clock()
 
     # -- inputs
     def add_shard(self, shard_id: str, url: str) -> TopShard:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import collections
 import enum
 import random
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
@@ -137,3 +138,22 @@ class ShardQueue:
             else:
                 still.append(s)
         self.backoff = still
+
+
+class ShardMachine:
+    """What both decision machines (`Scheduler`, `Dispatcher`) hold: their config, a clock (injectable: the
+    tests' fake clock), a seeded rng (backoff jitter), counters, the `ShardQueue`, the job-wide clip-key
+    owners (`keys`: key -> shard id, committed earlier or listed first) and reported `duplicates`, the time
+    of the last progress, and the actions events produced for the next `step()` (`_outbox`)."""
+
+    def __init__(self, config, *, clock: Callable[[], float] | None = None, seed: int = 0,
+                 known_keys: dict[str, str] | None = None):
+        self.cfg = config
+        self.clock = clock or time.monotonic
+        self.rng = random.Random(seed)
+        self.counters = collections.Counter()
+        self.queue = ShardQueue(config, self.rng, self.clock, self.counters)  # PENDING / BACKOFF shards
+        self.keys: dict[str, str] = dict(known_keys or {})
+        self.duplicates: list[dict] = []
+        self._outbox: list = []  # actions produced by events, returned by the next step()
+        self.last_progress = self.clock()

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import collections
 import enum
-import random
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
@@ -38,7 +37,7 @@ from service.runtime.lifecycle import (
     ListShard,
     Quarantine,
     ShardBase,
-    ShardQueue,
+    ShardMachine,
     ShardState,
     backoff_delay,
     claim_keys,
@@ -154,29 +153,18 @@ class _Replica:
     draining: bool = False
 
 
-class Scheduler:
+class Scheduler(ShardMachine):
     """Decides the next actions of a job. Feed events, call `step(now)`, execute its actions."""
 
     def __init__(self, config: SchedulerConfig, *, clock: Callable[[], float] | None = None, seed: int = 0,
                  known_keys: dict[str, str] | None = None):
-        import time
-
-        self.cfg = config
-        self.clock = clock or time.monotonic
-        self.rng = random.Random(seed)
-        self.counters = collections.Counter()
-        self.queue = ShardQueue(config, self.rng, self.clock, self.counters)  # PENDING / BACKOFF shards
+        super().__init__(config, clock=clock, seed=seed, known_keys=known_keys)
         self.open: list[Shard] = []
         self.finished: list[Shard] = []
         self.queued: collections.deque[Clip] = collections.deque()
         self.backoff_clips: list[Clip] = []
         self.replicas: dict[object, _Replica] = {}
         self.clips_in_flight = 0
-        # clip key -> shard id that owns it (committed earlier or listed first in this job)
-        self.keys: dict[str, str] = dict(known_keys or {})
-        self.duplicates: list[dict] = []
-        self.last_progress = self.clock()
-        self._outbox: list = []  # actions produced by events, returned by the next step()
         self._outbox_direct: list = []  # actions produced while waking clips
 
     # -- inputs
