@@ -29,6 +29,7 @@ DECLARED_METRICS: tuple[MetricSpec, ...] = (
     MetricSpec("egomono4d_stage_latency_s", "histogram", "per-clip latency of a pipeline stage", ("stage",)),
 )
 
+_DECLARED = {m.name: m for m in DECLARED_METRICS}
 _METRICS: dict = {}
 
 
@@ -42,11 +43,15 @@ def metric(kind: str, name: str, description: str, tag_keys=()):
     return _METRICS[name]
 
 
+def declared(name: str):
+    """The Ray metric of one of `DECLARED_METRICS` (kind, description and tag keys as declared there)."""
+    spec = _DECLARED[name]
+    return metric(spec.kind, spec.name, spec.description, spec.tag_keys)
+
+
 def record_latency(stage: str, seconds: float) -> None:
     try:
-        metric("histogram", "egomono4d_stage_latency_s", "per-clip latency of a pipeline stage", ("stage",)).observe(
-            seconds, tags={"stage": stage}
-        )
+        declared("egomono4d_stage_latency_s").observe(seconds, tags={"stage": stage})
     except Exception:  # metrics must never break the pipeline
         pass
 
@@ -70,16 +75,16 @@ class DriverMetrics:
         self.ok = True
         self.extra_tags: dict[str, dict[str, str]] = {}
         try:
-            self.clips = metric("counter", "egomono4d_clips_total", "clips finished", ("status",))
-            self.shards = metric("counter", "egomono4d_shards_total", "shards finished", ("status",))
+            self.clips = declared("egomono4d_clips_total")
+            self.shards = declared("egomono4d_shards_total")
             for attr, spec in (names or {}).items():
                 setattr(self, attr, metric(spec.kind, spec.name, spec.description, spec.tag_keys))
                 self.extra_tags[attr] = {k: v for k, v in (tags or {}).items() if k in spec.tag_keys}
-            self.frames = metric("counter", "egomono4d_frames_total", "frames committed")
-            self.retries = metric("counter", "egomono4d_retries_total", "retries", ("unit",))
-            self.fps = metric("gauge", "egomono4d_frames_per_second", "committed frames per second")
-            self.queue = metric("gauge", "egomono4d_queue_depth", "items waiting per stage", ("stage",))
-            self.replicas = metric("gauge", "egomono4d_replicas", "model replicas", ("state",))
+            self.frames = declared("egomono4d_frames_total")
+            self.retries = declared("egomono4d_retries_total")
+            self.fps = declared("egomono4d_frames_per_second")
+            self.queue = declared("egomono4d_queue_depth")
+            self.replicas = declared("egomono4d_replicas")
         except Exception:
             self.ok = False
         self.export_zeros()

@@ -12,7 +12,7 @@ import time
 import ray
 
 from service.runtime.kinds import get_kind
-from service.runtime.metrics import metric, record_latency
+from service.runtime.metrics import declared, record_latency
 
 
 @ray.remote(max_restarts=-1, max_task_retries=0, max_concurrency=2)
@@ -49,9 +49,8 @@ class ModelReplica:
         self.clips += len(clips)
         try:
             record_latency("infer", dt)
-            metric("gauge", "egomono4d_replica_busy_fraction", "fraction of time a replica spends in forward",
-                   ("replica",)).set(self.busy_s / max(1e-9, time.perf_counter() - self.started),
-                                     tags={"replica": str(self.index)})
+            busy = self.busy_s / max(1e-9, time.perf_counter() - self.started)
+            declared("egomono4d_replica_busy_fraction").set(busy, tags={"replica": str(self.index)})
         except Exception:
             pass
         return out[0] if len(out) == 1 else tuple(out)
