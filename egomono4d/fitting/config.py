@@ -39,7 +39,9 @@ class FitConfig:
                          the depth's convergence — AbsRel 0.24 vs 0.18 on the unit test's clip)
     huber_delta_px:      Huber threshold of the induced-flow loss, pixels
     flow_weight, flow3d_weight, track_weight, shape_weight: loss weights; the 3D flow and track terms use
-                         `egomono4d.losses` when installed and need tracks; shape only with a prior
+                         `egomono4d.losses` when installed and need tracks; shape only with a prior. The 3D
+                         track term (previous default 100) is off: on the development clips it changed AbsRel
+                         by < 0.01 and cost 0.4 s CPU per step (~60 % of the fit)
     track2d_weight:      weight of the 2D track reprojection loss (FlowMap-style: every track point lifted
                          with its frame's depth, moved by the chained poses into the other frames it is seen
                          in and compared with its tracked position there, Huber in pixels); needs tracks
@@ -63,7 +65,8 @@ class FitConfig:
     flow_gaps:           candidate frame gaps g > 1 of extra flow pairs (t, t+g) (`egomono4d.fitting.gaps`:
                          DIS flow, forward-backward checked), kept when g × the median adjacent flow
                          (pixels per frame, the measured baseline) is ≤ `gap_max_flow_px`; their induced
-                         flow uses the chained adjacent poses; weight `gap_weight` (same Huber, pixels)
+                         flow uses the chained adjacent poses; weight `gap_weight` (same Huber, pixels), on
+                         the first `gap_points_per_pair` of the sampled pixels (None: all of them)
     irls:                residual-based reweighting (`egomono4d.fitting.robust`): Cauchy weights
                          1 / (1 + (e / (irls_c σ))²), σ the robust scale of each term's residuals, on the
                          flow, gap-flow and 2D track terms and the pose fits, from step `irls_start`
@@ -88,7 +91,7 @@ class FitConfig:
     huber_delta_px: float = 1.0
     flow_weight: float = 1.0
     flow3d_weight: float = 0.0
-    track_weight: float = 100.0
+    track_weight: float = 0.0
     shape_weight: float = 0.0
     track2d_weight: float = 1.0
     track_max_gap: int | None = None
@@ -109,6 +112,7 @@ class FitConfig:
     flow_gaps: tuple[int, ...] = ()
     gap_max_flow_px: float = 24.0
     gap_weight: float = 1.0
+    gap_points_per_pair: int | None = 1024
     irls: bool = False
     irls_c: float = 3.0
     irls_start: int | None = None
@@ -154,5 +158,6 @@ class FitConfig:
         need(all(isinstance(g, int) and g >= 2 for g in self.flow_gaps), "flow_gaps", "must be ints >= 2")
         need(self.gap_max_flow_px > 0, "gap_max_flow_px", "must be > 0")
         need(self.gap_weight >= 0, "gap_weight", "must be >= 0")
+        need(self.gap_points_per_pair is None or self.gap_points_per_pair >= 1, "gap_points_per_pair", "must be >= 1 or None")
         need(self.irls_c > 0, "irls_c", "must be > 0")
         need(self.irls_start is None or self.irls_start >= 0, "irls_start", "must be >= 0 or None")

@@ -65,6 +65,14 @@ class ExplicitDepth(nn.Module):
         _, h, w = self.shape
         return torch.sigmoid(_sample_grid(self.weight_logits, pairs, xy, h, w))
 
+    def log_depth_lattice(self) -> Tensor:
+        """(F, h, w) log-depth at the nodes of the finest grid (each coarser grid bilinearly upsampled onto
+        them; nodes span the pixel centres like every grid) — what the depth prior sees, without sampling."""
+        size = min((g.shape[-2:] for g in self.grids), key=lambda hw: -hw[0] * hw[1])
+        total = sum(F.interpolate(g, size=tuple(size), mode="bilinear", align_corners=True) for g in self.grids)
+        offset = sum(g.mean() for g in self.grids)
+        return (total - offset)[:, 0]
+
 
 class NetworkDepth(nn.Module):
     """The EgoMono4D network as a depth + confidence parametrization of one clip (one window of T frames).

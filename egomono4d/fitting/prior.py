@@ -28,14 +28,16 @@ __all__ = ["EdgeAwareSmoothness"]
 class EdgeAwareSmoothness:
     """Edge-aware smoothness of a depth parametrization's log-depth (see the module docstring).
 
-    videos (F, H, W, 3) float RGB in [0, 1]; stride: lattice spacing in pixels; edge: intensity step
-    (grey levels in [0, 1] per lattice step) at which a neighbour's weight falls to 1/e; order 1 or 2."""
+    videos (F, H, W, 3) float RGB in [0, 1]; stride: lattice spacing in pixels (or `lattice` (h, w):
+    that many block centres, e.g. an explicit parametrization's finest grid); edge: intensity step (grey
+    levels in [0, 1] per lattice step) at which a neighbour's weight falls to 1/e; order 1 or 2."""
 
-    def __init__(self, videos: Tensor, stride: int, edge: float, order: int = 2) -> None:
+    def __init__(self, videos: Tensor, stride: int, edge: float, order: int = 2,
+                 lattice: tuple[int, int] | None = None) -> None:  # fmt: skip
         if order not in (1, 2):
             raise ValueError(f"smoothness order must be 1 or 2, got {order}")
         frames, height, width = videos.shape[:3]
-        h, w = max(3, height // stride), max(3, width // stride)
+        h, w = (max(3, height // stride), max(3, width // stride)) if lattice is None else lattice
         sy, sx = height / h, width / w
         rows, cols = (torch.arange(h) + 0.5) * sy, (torch.arange(w) + 0.5) * sx
         gy, gx = torch.meshgrid(rows, cols, indexing="ij")
@@ -55,7 +57,12 @@ class EdgeAwareSmoothness:
         self.mass = float(self.weight_x.sum() + self.weight_y.sum())
 
     def log_depth(self, param) -> Tensor:
-        """(F, h, w) log-depth of the parametrization on the lattice."""
+        """(F, h, w) log-depth of the parametrization on the lattice (an explicit parametrization's own
+        finest-grid lattice when it has one of this shape: no sampling)."""
+        if hasattr(param, "log_depth_lattice"):
+            lattice = param.log_depth_lattice()
+            if tuple(lattice.shape) == self.shape:
+                return lattice
         return torch.log(param.depth_at(self.frames, self.xy).clamp_min(1e-8)).reshape(self.shape)
 
     def __call__(self, param) -> Tensor:

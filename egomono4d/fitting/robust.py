@@ -17,11 +17,14 @@ from torch import Tensor
 __all__ = ["cauchy_weights", "robust_scale"]
 
 
-def robust_scale(error: Tensor, valid: Tensor, floor: float = 0.05) -> Tensor:
-    """1.4826 · median of `error` where `valid` > 0.5 (a scalar, pixels), at least `floor`."""
+def robust_scale(error: Tensor, valid: Tensor, floor: float = 0.05, max_values: int = 16384) -> Tensor:
+    """1.4826 · median of `error` where `valid` > 0.5 (a scalar, pixels), at least `floor`; over an evenly
+    strided subset of at most `max_values` of them (the median of 16k values is exact enough, and cheap)."""
     values = error.detach()[valid > 0.5]
     if values.numel() == 0:
         return error.new_tensor(1.0)
+    if values.numel() > max_values:
+        values = values[:: values.numel() // max_values]
     return (1.4826 * values.median()).clamp_min(floor)
 
 

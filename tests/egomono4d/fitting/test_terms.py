@@ -145,3 +145,19 @@ def test_new_config_fields_are_checked():
         with pytest.raises(ValueError, match=rf"FitConfig\.{field}"):
             FitConfig(**{field: value})
     assert math.isfinite(FitConfig().smooth_edge)
+
+
+def test_explicit_depth_lattice_is_its_depth_at_the_finest_nodes():
+    from egomono4d.fitting.depth import ExplicitDepth
+
+    torch.manual_seed(0)
+    depth = ExplicitDepth(3, 40, 56, strides=(16, 4))
+    with torch.no_grad():
+        depth.grids[1].normal_(0, 0.3)  # only the finest grid: its nodes are where the lattice is read
+    h, w = depth.grids[1].shape[-2:]
+    xs = 0.5 + torch.arange(w) * (56 - 1) / (w - 1)
+    ys = 0.5 + torch.arange(h) * (40 - 1) / (h - 1)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    xy = torch.stack([gx, gy], -1).reshape(1, -1, 2).expand(3, -1, -1)
+    sampled = torch.log(depth.depth_at(torch.arange(3), xy)).reshape(3, h, w)
+    torch.testing.assert_close(depth.log_depth_lattice().detach(), sampled.detach(), atol=1e-5, rtol=1e-5)
