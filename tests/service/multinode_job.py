@@ -143,9 +143,10 @@ def main(scenario: str, pattern: str, out: str) -> dict:
                 if not joined:  # at the first event (a shard listed): the job's work is still ahead
                     joined.append(cluster.add_node(**NODE, resources={"replica_slot": 1}).node_id)
 
-            # 1.5 s per window (3 per clip, 8 clips): enough work left for the replica that starts on
-            # the joined node (after the driver's next cluster check and the actor's start) to take some
-            spec = stand_in(pattern, f"{out}/joins", 1.5, model_replicas="auto",
+            # 3 s per window (3 per clip, 8 clips: >= 36 s for one replica serving 2 calls at once): enough
+            # work left for the replica that starts on the joined node (after the driver's next cluster
+            # check and the actor's start) to take some; at 1.5 s on a machine at load ~40 it took none
+            spec = stand_in(pattern, f"{out}/joins", 3.0, model_replicas="auto",
                             replica_resources={"replica_slot": 1})
             summary = run_job(load_spec(spec), on_event=join)
             result = {"summary": summary.to_dict(), "joined": joined[0] if joined else None,
