@@ -117,7 +117,7 @@ def test_prior_worker_batches_clips_and_a_bad_clip_fails_alone():
 
 
 def test_pseudolabel_job_on_the_runtime(shards, ray_cluster, monkeypatch):
-    import egomono4d.io as eio
+    from egomono4d.commit import open_sink
     from egomono4d.pseudolabel import LabelStore
     from egomono4d.training.data import SamplingConfig, TrainDataConfig, TrainingData
     from jobs.pseudolabel import load_pseudolabel_spec, pseudolabel_hash
@@ -172,8 +172,8 @@ def test_pseudolabel_job_on_the_runtime(shards, ray_cluster, monkeypatch):
     assert counts[("egomono4d_frames_total", ())] == ok * T
 
     # a second driver on the same output is refused by the lease (its owner named)
-    other = eio.open_sink(str(root), spec_hash=pseudolabel_hash(spec), owner="other-driver", heartbeat=False,
-                          sweep=False)
+    other = open_sink(str(root), spec_hash=pseudolabel_hash(spec), owner="other-driver", heartbeat=False,
+                      sweep=False)
     try:
         with pytest.raises(JobError, match="other-driver"):
             run_pseudolabel_job(spec, progress=False)
