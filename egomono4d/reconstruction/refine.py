@@ -311,7 +311,11 @@ def refine_clip(
     report.cost_after = robust_cost(result.sims, edges, stitch.fixed_scale, config.huber)
     before, after = edge_residuals(chain, edges), edge_residuals(result.sims, edges)
 
-    recon = stitch_windows(outputs, windows, config=stitch, num_frames=total, sims=torch.from_numpy(result.sims))
+    # placed by the solved graph: each frame's pose is S_k · T_k(f) composed in float64; the per-frame
+    # Procrustes re-solve from the float32 points (`resolve_poses`) would only add their rounding (5e-6 on
+    # the 24-frame RGB-D clip, same ATE) at a third of the refinement's cost
+    placed = replace(stitch, resolve_poses=False)
+    recon = stitch_windows(outputs, windows, config=placed, num_frames=total, sims=torch.from_numpy(result.sims))
     if len(windows) > 1:
         poses, disagreement = _keyframe_poses(recon, windows, result.sims)
         if frames is not None and config.frame_poses:
