@@ -68,6 +68,8 @@ MOVED: dict[tuple[str, str], tuple[float, str]] = {
     ("frames", "extrinsics"): (0.01, _ISSUE19),  # metres / rotation entries: 3.4e-3 measured
     ("tracks3d", "xyz_world"): (0.01, _ISSUE19),  # metres: 3.5e-3 measured (the tracks follow the poses)
     ("tracks3d", "xyz_camera0"): (0.01, _ISSUE19),
+    # metres: 3.9e-3 measured (B): the world points are the same depths moved by the moved poses
+    ("frames", "points"): (0.01, _ISSUE19),
 }
 MOVED_JSON_KEYS: dict[tuple[str, str], tuple[tuple[str, ...], str]] = {
     ("clips", "refine_json"): (("frame_posed_frames", "deviation"), _ISSUE19),  # 8 -> 3 frames posed per clip
@@ -109,6 +111,18 @@ def _without_keys(column, keys: tuple[str, ...]):
     return pa.chunked_array([pa.array(values, pa.string())])
 
 
+# binary columns holding float16 maps (docs/formats.md conventions), decoded for a MOVED comparison
+FLOAT16_BYTES = {("frames", "depth"), ("frames", "points")}
+
+
+def _float16_values(column) -> tuple[np.ndarray, np.ndarray]:
+    """(every float16 value of a bytes column as float64, per-row byte lengths + validity)."""
+    rows = column.to_pylist()
+    values = [np.frombuffer(r, np.float16) for r in rows if r is not None]
+    lengths = np.asarray([-1 if r is None else len(r) for r in rows], np.int64)
+    return (np.concatenate(values).astype(np.float64) if values else np.zeros(0)), lengths
+
+
 def _same_column(table: str, name: str, recorded, current) -> None:
     import pyarrow as pa
 
@@ -119,8 +133,11 @@ def _same_column(table: str, name: str, recorded, current) -> None:
     base = recorded.type
     while pa.types.is_list(base) or pa.types.is_fixed_size_list(base) or pa.types.is_large_list(base):
         base = base.value_type
-    assert pa.types.is_floating(base), f"{where}: values differ from the recorded ones"
-    (a, sa), (b, sb) = _values(recorded), _values(current)
+    if (table, name) in FLOAT16_BYTES and (table, name) in MOVED:  # float16 maps stored as bytes: decoded
+        (a, sa), (b, sb) = (_float16_values(c) for c in (recorded, current))
+    else:
+        assert pa.types.is_floating(base), f"{where}: values differ from the recorded ones"
+        (a, sa), (b, sb) = _values(recorded), _values(current)
     assert np.array_equal(sa, sb), f"{where}: list lengths / nulls differ from the recorded ones"
     if (table, name) in TOLERANT:
         np.testing.assert_allclose(b, a, rtol=REL, atol=0, equal_nan=True, err_msg=where)
