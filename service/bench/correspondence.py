@@ -33,7 +33,6 @@ import numpy as np
 import torch
 
 from egomono4d import geometry
-
 from egomono4d.correspondence.consistency import forward_backward_valid
 from egomono4d.correspondence.flow import FlowConfig, get_flow_provider
 from egomono4d.correspondence.lift import lift_tracks_to_3d
