@@ -16,6 +16,9 @@ from egomono4d.metrics import camera_metrics
 from egomono4d.reconstruction import ClipReconstruction
 
 T, H, W = 16, 96, 128
+# bounds of the recovery test (the default FitConfig, K not supplied), with a margin over what it measures here:
+# MEASURED ATE 0.16 % of the extent, AbsRel 0.223 (a constant depth: 0.388), focal 107.7 px vs 91.4 px (17.8 %)
+BOUND_ATE, BOUND_ABSREL, BOUND_FOCAL = 0.02, 0.27, 0.25
 
 
 @pytest.fixture(scope="module")
@@ -39,13 +42,12 @@ def _absrel(pred: np.ndarray, gt: np.ndarray) -> float:
 def fitted(scene):
     clip, flows, tracks = scene
     torch.set_num_threads(2)
-    # flow loss + 2D track reprojection (the 3D track term off: it costs CPU and is not needed for these bounds)
-    config = FitConfig(steps=300, track_weight=0.0, track2d_weight=1.0, patience=300)
-    return fit_clip(clip.frames, flows, config=config, tracks=tracks, intrinsics_pixels=clip.intrinsics)
+    # the default FitConfig, intrinsics NOT supplied: depth, poses and the focal are all fitted
+    return fit_clip(clip.frames, flows, config=FitConfig(), tracks=tracks)
 
 
-@pytest.mark.timeout(1800)  # ~1 CPU minute idle; 14 min wall were measured at load 20-30
-def test_fit_recovers_poses_and_depth_of_a_synthetic_clip(scene, fitted):
+@pytest.mark.timeout(1800)  # well under a CPU minute idle; wall time at load 20-40 is many times that
+def test_fit_recovers_poses_depth_and_focal_of_a_synthetic_clip(scene, fitted):
     clip, _, _ = scene
     rec = fitted.reconstruction
     assert isinstance(rec, ClipReconstruction) and rec.num_frames == T
@@ -53,20 +55,27 @@ def test_fit_recovers_poses_and_depth_of_a_synthetic_clip(scene, fitted):
     ate_fraction = cam.ate_rmse_mm / 1000 / clip.scene_extent
     absrel = _absrel(rec.depths.numpy().astype(np.float64), clip.depth.astype(np.float64))
     constant = _absrel(np.ones_like(clip.depth, dtype=np.float64), clip.depth.astype(np.float64))
-    # the bounds against the renderer's depth and poses (measured: ATE 0.18 % of the extent, AbsRel 0.18;
-    # a constant depth scores 0.39; before the 2D track loss and the fixed pixel sample the fit reached 0.26)
-    assert ate_fraction <= 0.05, ate_fraction
-    assert absrel <= 0.2, (absrel, constant)
+    focal_error = abs(fitted.focal_px - float(clip.intrinsics[0, 0])) / float(clip.intrinsics[0, 0])
+    print(f"recovery: ATE {100 * ate_fraction:.2f} % of the extent, AbsRel {absrel:.3f} (constant {constant:.3f}), "
+          f"focal {fitted.focal_px:.1f} vs {float(clip.intrinsics[0, 0]):.1f} px, {fitted.steps} steps")
+    # bounds against the renderer's depth, poses and focal (its K is never given to the fit), with a margin
+    # over what the default config measures here (MEASURED in the comment above BOUND_*)
+    assert ate_fraction <= BOUND_ATE, ate_fraction
+    assert absrel <= BOUND_ABSREL, (absrel, constant)
+    # the focal from the renderer's truth, not from the search's candidate range (0.5-2 x sqrt(HW) = 55-222 px)
+    assert focal_error <= BOUND_FOCAL, (fitted.focal_px, float(clip.intrinsics[0, 0]))
+    assert fitted.focal_source == "regressed"
     # residuals are reported in pixels, finite, and the fit improved on its constant-depth start
     assert np.isfinite(fitted.residual_px) and fitted.residual_px < fitted.problems[0]["initial_residual_px"]
     assert len(fitted.residual_per_pair) == T - 1
 
 
-def test_supplied_intrinsics_are_held_fixed(scene, fitted):
-    clip, _, _ = scene
-    K = fitted.reconstruction.intrinsics_pixels.numpy()
+def test_supplied_intrinsics_are_held_fixed(scene):
+    clip, flows, tracks = scene
+    result = fit_clip(clip.frames[:6], flows.frames(0, 6), config=FitConfig(steps=5), intrinsics_pixels=clip.intrinsics)
+    K = result.reconstruction.intrinsics_pixels.numpy()
     np.testing.assert_allclose(K, np.broadcast_to(clip.intrinsics, K.shape), rtol=1e-6)
-    assert fitted.focal_source == "supplied"
+    assert result.focal_source == "supplied"
 
 
 def test_focal_search_runs_softmin_then_regresses(scene):
