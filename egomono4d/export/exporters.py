@@ -16,6 +16,7 @@ import numpy as np
 
 from egomono4d.export.clip import ReconstructedClip
 from egomono4d.export.colmap import write_colmap_text
+from egomono4d.export.colors import clip_colors
 from egomono4d.export.depth_png import write_depth_png
 from egomono4d.export.general_flow import GeneralFlowExportConfig, export_general_flow
 from egomono4d.export.ply import write_ply
@@ -123,7 +124,7 @@ def ply_selection(cfg: PlyExportConfig, clip: ReconstructedClip) -> np.ndarray:
 def export_ply(cfg: PlyExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
     if cfg.stride < 1 or cfg.merged_stride < 1:
         raise ValueError(f"ply export: stride and merged_stride must be ≥ 1, got {cfg.stride}, {cfg.merged_stride}")
-    points, keep, colors = clip.world_points(), ply_selection(cfg, clip), _colors(clip)
+    points, keep, colors = clip.world_points(), ply_selection(cfg, clip), clip_colors(clip)
     folder = Path(directory) / _safe(clip.key, Path(directory)) / "ply"
     written: list[Path] = []
     merged_parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -167,7 +168,7 @@ def colmap_points(
     spread = np.where(seen, np.linalg.norm(tracks - mean[None], axis=-1), 0.0).max(0)
     scale = float(np.median(clip.depths[clip.valid_mask()])) if clip.valid_mask().any() else 1.0
     keep = (count >= cfg.min_observations) & (spread <= cfg.static_tolerance * scale)
-    colors = _colors(clip)
+    colors = clip_colors(clip)
     points, cols, observations = [], [], []
     for n in np.flatnonzero(keep):
         frames = np.flatnonzero(seen[:, n])
@@ -229,19 +230,6 @@ def get_exporter(cfg: ExportConfig) -> Exporter:
     """The exporter for `cfg`: a callable `(clip, directory) -> written paths`."""
     function = _REGISTRY[cfg.name][1]
     return lambda clip, directory: function(cfg, clip, Path(directory))
-
-
-def _colors(clip: ReconstructedClip) -> np.ndarray:
-    """(T, H, W, 3) uint8 colours: the frames, else a depth colour map."""
-    if clip.frames is not None:
-        return clip.frames
-    import cv2
-
-    valid = clip.valid_mask()
-    lo, hi = (np.percentile(clip.depths[valid], (2, 98)) if valid.any() else (0.0, 1.0))
-    scaled = np.clip((clip.depths - lo) / max(hi - lo, 1e-9), 0, 1)
-    gray = (scaled * 255).astype(np.uint8).reshape(-1, clip.width)
-    return cv2.applyColorMap(gray, cv2.COLORMAP_TURBO)[..., ::-1].reshape((*clip.depths.shape, 3))
 
 
 INDEX_FILE = "export_index.json"

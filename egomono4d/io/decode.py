@@ -26,7 +26,14 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from egomono4d.io.clip import CLIP_BYTES_PER_PIXEL_FRAME, Clip, ClipLimits, ClipMetadata, GroundTruth, clip_memory_bytes
+from egomono4d.io.clip import (
+    CLIP_BYTES_PER_PIXEL_FRAME,
+    Clip,
+    ClipLimits,
+    ClipMetadata,
+    GroundTruth,
+    clip_memory_bytes,
+)
 from egomono4d.io.failures import ClipValidationError, describe_error
 from egomono4d.io.headers import image_size, npy_header, npz_members
 from egomono4d.io.validate import validate_depth, validate_intrinsics

@@ -80,8 +80,8 @@ def _check_python(text: str, where: str) -> str | None:
         compile(text, where, "exec")
     except SyntaxError as exc:
         return f"syntax error: {exc}"
-    imports = [ln.strip() for ln in text.splitlines() if ln.strip().startswith(("import ", "from ")) and " import " in
-               ln or ln.strip().startswith("import ")]
+    imports = [ln.strip() for ln in text.splitlines() if (ln.strip().startswith(("import ", "from ")) and " import " in
+               ln) or ln.strip().startswith("import ")]
     for line in imports:
         try:
             exec(line, {})

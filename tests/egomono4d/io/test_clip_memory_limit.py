@@ -5,7 +5,6 @@ one that fits exactly decodes; jobs decode with the default bound (16 GiB)."""
 from __future__ import annotations
 
 import cv2
-import numpy as np
 import pytest
 
 from egomono4d.io import Clip, ClipFailure, ClipLimits, read_shard
