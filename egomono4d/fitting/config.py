@@ -91,7 +91,7 @@ class FitConfig:
     huber_delta_px: float = 1.0
     flow_weight: float = 1.0
     flow3d_weight: float = 0.0
-    track_weight: float = 0.0
+    track_weight: float = 100.0  # 0 was tried for issue 23: cheaper, worse on the reporting seeds (docs/fitting.md)
     shape_weight: float = 0.0
     track2d_weight: float = 1.0
     track_max_gap: int | None = None

@@ -11,7 +11,6 @@ whose residual exceeds c σ (w < 1/2).
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 __all__ = ["cauchy_weights", "robust_scale"]

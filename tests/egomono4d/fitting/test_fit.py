@@ -17,7 +17,7 @@ from egomono4d.reconstruction import ClipReconstruction
 
 T, H, W = 16, 96, 128
 # bounds of the recovery test (the default FitConfig, K not supplied), with a margin over what it measures here:
-# MEASURED ATE 0.16 % of the extent, AbsRel 0.223 (a constant depth: 0.388), focal 107.7 px vs 91.4 px (17.8 %)
+# MEASURED (track_weight 100, the default) ATE 0.18 % of the extent, AbsRel 0.222 (a constant depth: 0.388), focal 107.2 px vs 91.4 px (17.3 %); with track_weight 0: 0.16 %, 0.223, 107.7 px
 BOUND_ATE, BOUND_ABSREL, BOUND_FOCAL = 0.02, 0.27, 0.25
 
 
@@ -71,7 +71,7 @@ def test_fit_recovers_poses_depth_and_focal_of_a_synthetic_clip(scene, fitted):
 
 
 def test_supplied_intrinsics_are_held_fixed(scene):
-    clip, flows, tracks = scene
+    clip, flows, _ = scene
     result = fit_clip(clip.frames[:6], flows.frames(0, 6), config=FitConfig(steps=5), intrinsics_pixels=clip.intrinsics)
     K = result.reconstruction.intrinsics_pixels.numpy()
     np.testing.assert_allclose(K, np.broadcast_to(clip.intrinsics, K.shape), rtol=1e-6)
