@@ -63,7 +63,7 @@ def test_fit_spec_errors_name_the_field(tmp_path):
 
     with pytest.raises(SpecError, match=r"depth\.fit: .*FitConfig\.steps=0"):
         load_spec(_spec("/x.tar", str(tmp_path), depth={"source": "fit", "fit": {"steps": 0}}))
-    with pytest.raises(SpecError, match=r"depth\.fit\.bogus: .*Unexpected"):
+    with pytest.raises(SpecError, match=r"depth\.fit\.bogus: .*unknown field"):
         load_spec(_spec("/x.tar", str(tmp_path), depth={"source": "fit", "fit": {"bogus": 1}}))
     with pytest.raises(SpecError, match=r"needs model\.checkpoint"):
         load_spec(_spec("/x.tar", str(tmp_path),
