@@ -44,6 +44,8 @@ SPEC_HASH_CHANGES: list[tuple[str, str]] = [
      "prior, gap flow pairs, coarse-to-fine grids, IRLS); the golden job does not fit, nothing else moved"),
     ("ab237907b8ab5833", "issue 19 (T): RefineConfig gained hashed fields (match_level, match_min_height, "
      "reuse_flows, frame_pose_min_px); the refined poses moved on purpose (MOVED)"),
+    ("a5a35944b603593c", "issue 23 (P, 55060c8; lead, d24cc84): FitConfig gained gap_points_per_pair (hashed with "
+     "its default); track_weight went to 0 and back to 100; the golden job does not fit, nothing else moved"),
 ]
 
 
