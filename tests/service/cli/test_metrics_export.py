@@ -18,6 +18,20 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[3]
 _NAME = re.compile(r"\bray_egomono4d_[a-z0-9_]+")
+_NAME_MATCHER = re.compile(r'__name__=~"([^"]+)"')  # a panel's metric-name regex (PromQL matchers are anchored)
+_UNIT = re.compile(r"_1(?=(?:_total|_bucket|_sum|_count)?$)")
+
+
+def unitless(names: set[str]) -> set[str]:
+    """The names without Ray's unit suffix `_1`: whether the exporter writes it depends on the installed
+    OpenTelemetry / prometheus_client versions (0.67b1 drops it), so names are compared without it and
+    the dashboard matches both forms (`ray_egomono4d_clips(_1)?_total`)."""
+    return {_UNIT.sub("", n) for n in names}
+
+
+def panel_queries(expr: str) -> list[str]:
+    """The metric-name regexes a panel expression selects by (`{__name__=~"..."}`), plus any plain names."""
+    return _NAME_MATCHER.findall(expr) + [n for n in _NAME.findall(_NAME_MATCHER.sub("", expr))]
 
 
 def prometheus_names(name: str, kind: str) -> set[str]:
@@ -49,7 +63,7 @@ def _scrape(url: str) -> tuple[set[str], str]:
 def _status_counts(body: str) -> dict[str, float]:
     """clips{ok} and shards{committed|quarantined} counter totals in a scrape body."""
     return {key: sum(float(v) for v in re.findall(
-            rf'^ray_egomono4d_{metric}_1_total\{{[^}}]*status="{status}"[^}}]*\}} (\S+)$', body, re.M))
+            rf'^ray_egomono4d_{metric}(?:_1)?_total\{{[^}}]*status="{status}"[^}}]*\}} (\S+)$', body, re.M))
             for key, (metric, status) in {"clips_ok": ("clips", "ok"), "committed": ("shards", "committed"),
                                           "quarantined": ("shards", "quarantined")}.items()}  # fmt: skip
 
@@ -132,14 +146,18 @@ def test_declared_metrics_exported_and_dashboard_panels_name_them(live_head, syn
         assert retries and retries[-1] - retries[0] >= 1, f"increase(retries{{unit=shard}}) over the job: {retries}"
 
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not expected <= names:
+        while time.monotonic() < deadline and not unitless(expected) <= unitless(names):
             time.sleep(1)
         stop.set()
         scraper.join(timeout=15)
-        assert expected <= names, f"not exported: {sorted(expected - names)}; egomono4d ones seen: " + str(
+        assert unitless(expected) <= unitless(names), f"not exported: {sorted(unitless(expected) - unitless(names))}; egomono4d ones seen: " + str(
             sorted(n for n in names if "egomono4d" in n))
-        training = set().union(*(prometheus_names(n, k) for n, k in _declared(training_metrics)))
-        undeclared = {n for n in names if n.startswith("ray_egomono4d_")} - expected - training
+        from service.pseudolabel.kind import PseudoLabelKind
+
+        # declared but not exported by this reconstruct job: the training metrics and the pseudo-label kind's
+        other_kinds = _declared(training_metrics) + [(m.name, m.kind) for m in PseudoLabelKind.metric_names.values()]
+        training = set().union(*(prometheus_names(n, k) for n, k in other_kinds))
+        undeclared = unitless({n for n in names if n.startswith("ray_egomono4d_")}) - unitless(expected | training)
         assert not undeclared, f"exported but declared nowhere: {sorted(undeclared)}"
         # values, read from the scrape (independent of the job's own summary): 4 clips ok, 2 + 1 shards;
         # the driver's last increments reach the agent within a report interval or two
@@ -171,12 +189,17 @@ def test_declared_metrics_exported_and_dashboard_panels_name_them(live_head, syn
     dashboard = json.loads((REPO / "deploy" / "grafana" / "egomono4d.json").read_text())
     panels = [p for p in dashboard["panels"] if p["type"] != "row"]
     assert len(panels) >= 10
+    known = names | training
     for panel in panels:
-        queried = {n for t in panel["targets"] for n in _NAME.findall(t["expr"])}
+        queried = {q for t in panel["targets"] for q in panel_queries(t["expr"])}
         assert queried, panel["title"]
-        unknown = queried - names - training
+        unknown = {q for q in queried if not any(re.fullmatch(q, n) for n in known)}
         assert not unknown, f"panel {panel['title']!r} queries {sorted(unknown)}: neither exported nor declared"
-    panel_names = {n for p in panels for t in p["targets"] for n in _NAME.findall(t["expr"])}
-    assert {f"ray_{n}_1" for n in ("egomono4d_frames_per_second", "egomono4d_queue_depth",
-                                   "egomono4d_replica_busy_fraction")} <= panel_names  # fmt: skip
-    assert {"ray_egomono4d_train_loss_1", "ray_egomono4d_train_samples_per_s_1"} <= panel_names
+        # each query matches a name in both exporter forms: with and without the unit suffix `_1`
+        for q in queried:
+            for n in (n for n in expected | training if re.fullmatch(q, n)):
+                assert re.fullmatch(q, _UNIT.sub("", n)), (panel["title"], q, n)
+    queries = [q for p in panels for t in p["targets"] for q in panel_queries(t["expr"])]
+    for n in ("egomono4d_frames_per_second", "egomono4d_queue_depth", "egomono4d_replica_busy_fraction",
+              "egomono4d_train_loss", "egomono4d_train_samples_per_s"):
+        assert any(re.fullmatch(q, f"ray_{n}_1") and re.fullmatch(q, f"ray_{n}") for q in queries), n
