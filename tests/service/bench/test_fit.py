@@ -28,5 +28,5 @@ def test_previous_rows_from_other_seeds_are_refused(tmp_path):
                                    "load_average": [0.0, 0.0]}))  # fmt: skip
     with pytest.raises(SystemExit, match="another run's seeds"):
         # no fit runs (--fits previous comes from the file); only the cheap provided/constant rows, then the check
-        bench.main(["--seeds", "5", "--frames", "3", "--height", "16", "--width", "24", "--steps", "1",
+        bench.main(["--seeds", "5", "--frames", "4", "--height", "16", "--width", "24", "--steps", "1",
                     "--fits", "previous", "--previous-json", str(earlier)])  # fmt: skip
