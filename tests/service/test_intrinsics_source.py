@@ -67,6 +67,9 @@ def runs(shard, tmp_path_factory):
     url, _ = shard
     out = str(tmp_path_factory.mktemp("out"))
     supplied_spec, predicted_spec = model_spec(url, out, "supplied"), model_spec(url, out, "predicted")
+    import torch
+
+    torch.manual_seed(0)  # the random-init weights, whatever ran before in this process (the suite's order)
     predictor = NetworkPredictor(supplied_spec)  # the same random-init weights for both runs
     return run_stages(supplied_spec, url, predictor), run_stages(predicted_spec, url, predictor)
 
