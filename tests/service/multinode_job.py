@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
 
 import ray
 from ray.cluster_utils import Cluster
@@ -118,17 +119,40 @@ def main(scenario: str, pattern: str, out: str) -> dict:
             removed: dict = {}
             witness = Witness()
 
+            lock = threading.Lock()
+
+            def try_remove(at: str) -> None:
+                with lock:
+                    try:
+                        rep = witness.replica_on(doomed.node_id)
+                        inflight = 0 if removed or rep is None else witness.inflight(rep)
+                    except (RuntimeError, KeyError, IndexError, AttributeError):  # the loop is mid-update
+                        return
+                    if inflight > 0:  # the fault must hit running work, not an idle node
+                        removed.update(index=_field(rep, "index"), inflight_calls=inflight, at_event=at)
+                        cluster.remove_node(doomed, allow_graceful=False)
+
             def remove(kind, info):
                 witness.attach(info["driver"])
-                rep = witness.replica_on(doomed.node_id)
-                if removed or rep is None:
-                    return
-                inflight = witness.inflight(rep)
-                if inflight > 0:  # the fault must hit running work, not an idle node
-                    removed.update(index=_field(rep, "index"), inflight_calls=inflight, at_event=kind)
-                    cluster.remove_node(doomed, allow_graceful=False)
+                try_remove(kind)
 
-            faulty = run_job(load_spec(provided(pattern, f"{out}/faulty", **res)), on_event=remove)
+            # events come only when something finishes; on a quiet machine the doomed replica's calls can all
+            # fall between them, so a watcher also polls its in-flight count (the removal needs running work)
+            stop = threading.Event()
+
+            def watch():
+                while not stop.is_set() and not removed:
+                    if witness.driver is not None:
+                        try_remove("poll")
+                    stop.wait(0.005)
+
+            watcher = threading.Thread(target=watch, daemon=True)
+            watcher.start()
+            try:
+                faulty = run_job(load_spec(provided(pattern, f"{out}/faulty", **res)), on_event=remove)
+            finally:
+                stop.set()
+                watcher.join(timeout=10)
             result = {"clean": clean.to_dict(), "faulty": faulty.to_dict(), "removed": removed,
                       "lost": witness.lost}
         elif scenario == "node_joins":

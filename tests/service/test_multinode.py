@@ -29,14 +29,16 @@ def scenario(name: str, pattern: str, out: Path, timeout: float = 840) -> dict:
 def test_node_removed_mid_job_completes_with_a_clean_runs_outputs(synthetic_shards, tmp_path):
     """The node is removed while its replica has calls in flight: those clips are retried (the fault
     hit running work), the replica is marked lost, and the output equals a clean run's."""
-    folder, clips = synthetic_shards(2, 2)
+    # 8 clips: enough work that the second replica (ready a few seconds after the first) is sent some
+    # before the job ends, on a quiet machine too (with 4 the first replica took them all: nothing to hit)
+    folder, clips = synthetic_shards(4, 2)
     r = scenario("node_removed", f"{folder}/*.tar", tmp_path)
     assert r["removed"] and r["removed"]["inflight_calls"] > 0, r["removed"]
     assert r["removed"]["index"] in r["lost"], r  # the removed node's replica counted lost
     assert r["clean"]["clip_retries"] == 0 and not r["clean"]["shards_redone"]
     assert r["faulty"]["clip_retries"] > 0 or r["faulty"]["shard_retries"] > 0, r["faulty"]  # lost work redone
-    assert r["faulty"]["shards_committed"] == 2 and r["faulty"]["shards_quarantined"] == 0
-    assert r["faulty"]["clips_ok"] == r["clean"]["clips_ok"] == 4
+    assert r["faulty"]["shards_committed"] == 4 and r["faulty"]["shards_quarantined"] == 0
+    assert r["faulty"]["clips_ok"] == r["clean"]["clips_ok"] == 8
     assert_exactly_once(tmp_path / "faulty", clips)
     a, b = open_output(str(tmp_path / "clean")), open_output(str(tmp_path / "faulty"))
     assert a.keys() == b.keys() == sorted(clips)
