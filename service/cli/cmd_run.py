@@ -60,13 +60,21 @@ def parse_overrides(items: list[str]) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from jobs.spec import SpecError, load_spec
+    from jobs.spec import load_spec
+
+    return load_and_run(args, load_spec)
+
+
+def load_and_run(args: argparse.Namespace, load) -> int:
+    """`run` / `pseudolabel`: the spec loaded by `load(path, overrides)` with `--set` / `--output`, then
+    `run_or_dry_run`; a spec or flag error is one line and exit 2."""
+    from jobs.spec import SpecError
 
     try:
         overrides = parse_overrides(args.set)
         if args.output:
             overrides["output.url"] = args.output
-        spec = load_spec(args.spec, overrides)
+        spec = load(args.spec, overrides)
         allowance = FailedClipsAllowance.parse(args.allow_failed_clips)
     except (SpecError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -11,7 +11,6 @@ of another spec (one line on stderr); 3 clips failed (`--allow-failed-clips` acc
 from __future__ import annotations
 
 import argparse
-import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,17 +24,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from jobs.pseudolabel import load_pseudolabel_spec
-    from jobs.spec import SpecError
-    from service.cli.cmd_run import parse_overrides, run_or_dry_run
-    from service.cli.exit_codes import FailedClipsAllowance
+    from service.cli.cmd_run import load_and_run
 
-    try:
-        overrides = parse_overrides(args.set)
-        if args.output:
-            overrides["output.url"] = args.output
-        spec = load_pseudolabel_spec(args.spec, overrides)
-        allowance = FailedClipsAllowance.parse(args.allow_failed_clips)
-    except (SpecError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return run_or_dry_run(spec, args, allowance)  # the same preflight, dry run, progress, summary and exit codes
+    return load_and_run(args, load_pseudolabel_spec)  # the same preflight, dry run, progress, summary and exit codes
