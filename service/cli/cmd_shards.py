@@ -30,7 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="JSON pixel K (3x3 or fx/fy/cx/cy) of the native frames, for all inputs")  # fmt: skip
     parser.add_argument("--target-shard-mb", type=float, default=256.0, help="approximate shard size (256)")
     parser.add_argument("--clips-per-shard", type=int, default=None, help="exact clips per shard (overrides size)")
-    parser.add_argument("--frame-format", choices=("jpg", "png", "mp4"), default="jpg")
+    parser.add_argument("--frame-format", choices=("jpg", "png", "mp4"), default="jpg",
+                        help="how frames are stored in the shard: jpg (default; lossy, small), png (lossless), "
+                             "mp4 (one mp4v video per clip; lossy)")
     parser.add_argument("--prefix", default="clips", help="shard name prefix (clips-000000.tar, ...)")
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray cluster")
     parser.add_argument("--no-ray", action="store_true", help="write shards in this process (no Ray)")
