@@ -203,24 +203,29 @@ def load_ground_truth(shard_urls: Iterable[str]) -> tuple[dict[str, GroundTruth]
 
 
 def evaluate_dataset(
-    name: str, outputs_url: str, ground_truth_urls: list[str], config: EvaluationConfig = EvaluationConfig(), log=print
+    name: str, outputs_url: str, ground_truth_urls: list[str], config: EvaluationConfig = EvaluationConfig(), log=print,
+    on_clip=None,
 ) -> tuple[list[ClipEvaluation], list[str]]:
-    """Evaluate every committed clip of `outputs_url` that has ground truth; report the others."""
+    """Evaluate every committed clip of `outputs_url` that has ground truth; report the others.
+    `on_clip(key, done, total)`: after each committed clip (evaluated or not), for a progress bar."""
     from egomono4d.export.loading import from_result
     from egomono4d.io import open_output
 
     gts, problems = load_ground_truth(ground_truth_urls)
     reader = open_output(outputs_url)
     evaluations = []
-    for key in reader.keys():
+    keys = reader.keys()
+    for done, key in enumerate(keys, 1):
         if key not in gts:
             problems.append(f"{name}: clip {key} has no ground truth in {', '.join(ground_truth_urls)}")
-            continue
-        evaluation = evaluate_clip(from_result(reader.clip(key)), gts[key], config, dataset=name)
-        for table, why in evaluation.missing.items():
-            problems.append(f"{name}: clip {key}: {table} not evaluated: {why}")
-        evaluations.append(evaluation)
-        log(f"  {name}/{key}: " + ", ".join(f"{t}" for t in evaluation.values))
+        else:
+            evaluation = evaluate_clip(from_result(reader.clip(key)), gts[key], config, dataset=name)
+            for table, why in evaluation.missing.items():
+                problems.append(f"{name}: clip {key}: {table} not evaluated: {why}")
+            evaluations.append(evaluation)
+            log(f"  {name}/{key}: " + ", ".join(f"{t}" for t in evaluation.values))
+        if on_clip is not None:
+            on_clip(key, done, len(keys))
     done = set(reader.keys())
     for key in sorted(set(gts) - done):
         failed = key in reader.failed_keys()

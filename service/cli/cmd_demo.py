@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
+
+from service.demo import DemoOptions, SyntheticSamples, run_demo
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,10 +21,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
-
-    from service.demo import DemoOptions, SyntheticSamples, run_demo
-
     try:
         height, width = (int(v) for v in args.size.lower().split("x"))
         samples = SyntheticSamples(num_clips=args.clips, num_frames=args.frames, height=height, width=width)

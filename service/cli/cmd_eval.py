@@ -5,14 +5,19 @@ from __future__ import annotations
 import argparse
 import sys
 
+from jobs.errors import SpecError
+from service.runtime.progress import clip_progress
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("spec", help="evaluate spec (YAML/JSON, see docs/job-spec.md and jobs/eval*.yaml)")
     parser.add_argument("--report", default=None, help="override report.url (folder for the tables)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar (also off when not a TTY)")
 
 
 def config_from_spec(spec):
     """`jobs.evaluate.EvaluateJob` → `egomono4d.evaluation.EvaluationConfig`."""
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
     from egomono4d.evaluation import EvaluationConfig
 
     m = spec.metrics
@@ -25,6 +30,7 @@ def config_from_spec(spec):
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
     from egomono4d.evaluation import (
         EvaluationResult,
         evaluate_dataset,
@@ -33,7 +39,6 @@ def run(args: argparse.Namespace) -> int:
         write_report,
     )
     from jobs.evaluate import load_evaluate_spec
-    from jobs.spec import SpecError
 
     try:
         spec = load_evaluate_spec(args.spec)
@@ -47,7 +52,13 @@ def run(args: argparse.Namespace) -> int:
         try:
             ground_truth = dataset.ground_truth_urls()  # globs and brace ranges, like inputs.shards
             print(f"  ground truth: {len(ground_truth)} shard(s)")
-            found, issues = evaluate_dataset(dataset.name, dataset.outputs, ground_truth, config)
+            with clip_progress(None, f"eval {dataset.name}", enabled=not args.no_progress) as bar:
+                def moved(_key, _done, total, bar=bar):
+                    bar.set_total(total)
+                    bar.clip_done()
+
+                found, issues = evaluate_dataset(dataset.name, dataset.outputs, ground_truth, config,
+                                                 log=bar.write, on_clip=moved)
         except FileNotFoundError as error:
             problems.append(f"{dataset.name}: {error}")
             print(f"warning: {dataset.name}: {error}", file=sys.stderr)

@@ -12,12 +12,14 @@ import sys
 import warnings
 from pathlib import Path
 
+from egomono4d.export import FORMATS, get_exporter, load_clip, make_export_config
 from egomono4d.export.exporters import NearEmptyExportWarning
+from egomono4d.export.general_flow import video_splits_of_output
+from service.cli.folders import refuse_out_folder
+from service.runtime.progress import clip_progress
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from egomono4d.export import FORMATS
-
     parser.add_argument("output", help="output root of a reconstruct job (folder or fsspec URL)")
     parser.add_argument("--format", "-f", required=True, choices=FORMATS, metavar="FORMAT",
                         help="one of: " + ", ".join(FORMATS) + " (docs/formats.md)")
@@ -53,8 +55,6 @@ def _options(args: argparse.Namespace) -> dict:
     if args.format == "depth-png":
         return {"mask_flying": args.mask_flying}
     if args.format == "general-flow":
-        from egomono4d.export.general_flow import video_splits_of_output
-
         splits = video_splits_of_output(args.output) if args.split == "auto" else {}
         return {"action": args.action, "object": args.object, "horizon_seconds": args.horizon_seconds,
                 "steps": args.steps, "query_every_seconds": args.query_every_seconds, "queries": args.queries, "split": args.split, "video_splits": splits,
@@ -63,7 +63,7 @@ def _options(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egomono4d.export import get_exporter, load_clip, make_export_config
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
     from egomono4d.io import open_output
 
     try:
@@ -75,12 +75,8 @@ def run(args: argparse.Namespace) -> int:
     if not keys:
         print(f"error: {args.output} has no committed clips to export", file=sys.stderr)
         return 2
-    problem = out_folder_problem(args.out)
-    if problem:
-        print(f"error: --out {args.out!r}: {problem}", file=sys.stderr)
+    if refuse_out_folder("export", "--out", args.out):
         return 2
-    from service.cli.progress import clip_progress
-
     failures = 0
     with clip_progress(len(keys), "export", enabled=not args.no_progress) as bar:
         for key in keys:
@@ -102,14 +98,3 @@ def run(args: argparse.Namespace) -> int:
             bar.clip_done(ok=True, frames=clip.num_frames)
     return 1 if failures else 0
 
-
-def out_folder_problem(out: str) -> str | None:
-    """Why the folder `out` cannot be created or written into (None: it can): it, or a folder above it, is a file."""
-    path = Path(out)
-    for p in (path, *path.parents):
-        if p.exists():
-            if p.is_dir():
-                return None
-            return f"{str(p)!r} is a file, not a folder" if p == path else \
-                f"{str(p)!r} is a file, so nothing can be created under it"
-    return None

@@ -19,6 +19,7 @@ import json
 import sys
 
 from service.cli import exit_codes as ec
+from service.runtime.dry_run import input_kind_hint
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,7 +40,9 @@ def _bytes(n: int) -> str:
 
 def inspect_clip(url: str, ref, limits, spec=None) -> dict:
     """One sample: its members and the outcome of decoding + validating it (`error` None when valid)."""
-    from egomono4d.io import load_sample
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
+    from egomono4d.io import ClipFailure, load_sample, shard_id
+    from service.runtime.kinds import get_kind
 
     row = {"shard": url, "clip": ref.key, "members": [{"suffix": s, "bytes": int(n)} for s, _off, n in ref.members],
            "error": ref.error}
@@ -51,9 +54,6 @@ def inspect_clip(url: str, ref, limits, spec=None) -> dict:
                    fps=float(clip.metadata.fps), intrinsics=clip.metadata.intrinsics is not None,
                    depth=clip.depth is not None, ground_truth=clip.ground_truth is not None)
         if spec is not None:  # the job kind's own prepare: decode at model resolution + its checks, no flow
-            from egomono4d.io import ClipFailure, shard_id
-            from service.runtime.kinds import get_kind
-
             out = get_kind(spec).prepare(spec, shard_id(url), url, ref, False)
             if isinstance(out, ClipFailure):
                 row["error"] = out.reason
@@ -63,16 +63,16 @@ def inspect_clip(url: str, ref, limits, spec=None) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
     from egomono4d.io import ClipLimits, ShardFormatError, list_shard
     from egomono4d.io.shards import list_shards
     from jobs.spec import SpecError, load_spec
+    from service.runtime.kinds import limits_of
 
     spec = None
     limits = ClipLimits()
     try:
         if args.spec:
-            from service.runtime.kinds import limits_of
-
             spec = load_spec(args.spec)
             limits = limits_of(spec)
         urls = list_shards(list(args.shards))
@@ -84,8 +84,6 @@ def run(args: argparse.Namespace) -> int:
         try:
             refs = list_shard(url, limits)
         except ShardFormatError as exc:
-            from service.runtime.dry_run import input_kind_hint
-
             unreadable += 1
             print(f"shard {url}: UNREADABLE: {exc}{input_kind_hint(url)}")
             continue

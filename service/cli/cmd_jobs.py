@@ -15,10 +15,14 @@ or succeeded job, 1 for a failed or stopped one, 2 for an unknown job or an unre
 from __future__ import annotations
 
 import argparse
+import asyncio
 import os
 import shlex
 import sys
 from pathlib import Path
+
+from jobs.errors import SpecError
+from service.cli.cmd_run import parse_overrides
 
 DEFAULT_ADDRESS = "http://127.0.0.1:8265"
 FAILED_STATES = ("FAILED", "STOPPED")
@@ -46,7 +50,7 @@ def _client(address: str):
     token = Path.home() / ".ray" / "auth_token"
     if os.environ.get("RAY_AUTH_TOKEN") or token.exists():
         os.environ.setdefault("RAY_AUTH_MODE", "token")
-    from ray.job_submission import JobSubmissionClient
+    from ray.job_submission import JobSubmissionClient  # seconds, and only once RAY_AUTH_MODE is set
 
     return JobSubmissionClient(address)
 
@@ -65,8 +69,6 @@ def _state(status) -> str:
 
 
 def _follow(client, job_id: str) -> None:
-    import asyncio
-
     async def follow():
         async for lines in client.tail_job_logs(job_id):
             print(lines, end="", flush=True)
@@ -82,8 +84,8 @@ def _unknown_job(exc: Exception) -> bool:
 def _check_spec(args: argparse.Namespace) -> str | None:
     """The local check `submit` makes before it builds a Jobs client: None, or the one-line reason the
     spec (with its `--set` overrides) cannot run (the same refusal `egomono4d run` gives)."""
-    from jobs.spec import SpecError, load_spec
-    from service.cli.cmd_run import parse_overrides
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
+    from jobs.spec import load_spec
 
     try:
         load_spec(args.spec, parse_overrides(args.set))  # fail fast, locally, with field names

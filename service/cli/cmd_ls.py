@@ -15,6 +15,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
+from typing import NamedTuple
+
+import numpy as np
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,12 +27,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="one JSON object per clip (JSON lines)")
 
 
-def clip_rows(output: str) -> tuple[list[dict], list[dict], dict | None]:
-    """(one dict per clip of the committed shards, the quarantine records, summary.json or None)."""
-    import warnings
+class Listing(NamedTuple):
+    """What `ls` and `report` show of an output: one dict per clip of the committed shards (failed first),
+    the quarantine records, summary.json (None before a job finished)."""
 
-    import numpy as np
+    rows: list[dict]
+    quarantined: list[dict]
+    summary: dict | None
 
+
+def read_listing(output: str, command: str) -> Listing | None:
+    """The output's `Listing`, or None after one line on stderr saying why it is not one (the command exits 2)."""
+    try:
+        return clip_rows(output)
+    except (FileNotFoundError, OSError, ValueError) as exc:
+        print(f"error: {command}: {exc}", file=sys.stderr)
+        return None
+
+
+def clip_rows(output: str) -> Listing:
+    """The output's clips rows and quarantine records (`Listing`); raises what `open_output` raises."""
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
     from egomono4d.io import open_output
 
     with warnings.catch_warnings():
@@ -52,7 +71,7 @@ def clip_rows(output: str) -> tuple[list[dict], list[dict], dict | None]:
             "depth_units": r.get("depth_units"),
         })
     rows.sort(key=lambda d: (d["status"] == "ok", d["clip"]))
-    return rows, quarantine_records(reader), reader.summary
+    return Listing(rows, quarantine_records(reader), reader.summary)
 
 
 def quarantine_records(reader) -> list[dict]:
@@ -79,11 +98,10 @@ def _cell(v, width: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        rows, quarantined, summary = clip_rows(args.output)
-    except (FileNotFoundError, OSError, ValueError) as exc:
-        print(f"error: ls: {exc}", file=sys.stderr)
+    listing = read_listing(args.output, "ls")
+    if listing is None:
         return 2
+    rows, quarantined, summary = listing
     if args.failed:
         rows = [r for r in rows if r["status"] != "ok"]
     if args.json:

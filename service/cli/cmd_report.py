@@ -15,6 +15,12 @@ import json
 import sys
 from pathlib import Path
 
+from egomono4d.export import load_clip
+from service.cli.cmd_ls import read_listing
+from service.cli.folders import refuse_out_folder
+from service.demo.report import clip_pictures, write_markdown
+from service.runtime.progress import clip_progress
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("output", help="output root of a reconstruct job (local folder or fsspec URL)")
@@ -28,6 +34,7 @@ def _ground_truth(frames: list[str] | None) -> dict:
     if not frames:
         return {}
     try:
+        # torch / pyarrow (seconds): imported when the command runs, so its --help and usage stay instant
         from egomono4d.evaluation import load_ground_truth
         from egomono4d.io.shards import list_shards
 
@@ -38,26 +45,16 @@ def _ground_truth(frames: list[str] | None) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.cli.cmd_export import out_folder_problem
-    from service.cli.cmd_ls import clip_rows
-
-    try:
-        rows, quarantined, summary = clip_rows(args.output)
-    except (FileNotFoundError, OSError, ValueError) as exc:
-        print(f"error: report: {exc}", file=sys.stderr)
+    listing = read_listing(args.output, "report")
+    if listing is None:
         return 2
+    rows, quarantined, summary = listing
     if args.out is None and "://" in args.output:
         print("error: report: OUTPUT is a URL: give --out DIR for the report", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else Path(args.output) / "report"
-    problem = out_folder_problem(str(out))
-    if problem:
-        print(f"error: report: --out {str(out)!r}: {problem}", file=sys.stderr)
+    if refuse_out_folder("report", "--out", str(out)):
         return 2
-    from egomono4d.export import load_clip
-    from service.cli.progress import clip_progress
-    from service.demo.report import clip_pictures, write_markdown
-
     out.mkdir(parents=True, exist_ok=True)
     sections = [f"# egomono4d report: `{args.output}`"]
     if summary:

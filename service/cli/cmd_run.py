@@ -12,6 +12,9 @@ import argparse
 import json
 import sys
 
+import yaml
+
+from jobs.errors import SpecError
 from service.cli.exit_codes import (
     CANNOT_RUN,
     CLIPS_FAILED,
@@ -24,6 +27,10 @@ from service.cli.exit_codes import (
     top_reasons,
     without_key,
 )
+from service.cli.job_summary import failure_lines, summary_lines
+from service.kuberay import cluster_of_manifest
+from service.runtime import cluster as local_ray  # through the module: tests stand in for init_ray
+from service.runtime.dry_run import dry_run, preflight
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -48,8 +55,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_overrides(items: list[str]) -> dict:
-    import yaml
-
     out = {}
     for item in items:
         if "=" not in item:
@@ -60,6 +65,7 @@ def parse_overrides(items: list[str]) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
     from jobs.spec import load_spec
 
     return load_and_run(args, load_spec)
@@ -68,8 +74,6 @@ def run(args: argparse.Namespace) -> int:
 def load_and_run(args: argparse.Namespace, load) -> int:
     """`run` / `pseudolabel`: the spec loaded by `load(path, overrides)` with `--set` / `--output`, then
     `run_or_dry_run`; a spec or flag error is one line and exit 2."""
-    from jobs.spec import SpecError
-
     try:
         overrides = parse_overrides(args.set)
         if args.output:
@@ -99,9 +103,6 @@ def run_or_dry_run(spec, args: argparse.Namespace, allowance) -> int:
 def preflight_refusal(spec) -> str | None:
     """What the run refuses before starting Ray (the dry run checks the same): inputs that are not clip
     shards (videos, frame folders: the `shards make` command to run), an output of another spec."""
-    from jobs.spec import SpecError
-    from service.runtime.dry_run import preflight
-
     try:
         return preflight(spec)
     except (FileNotFoundError, SpecError, ValueError) as exc:
@@ -119,8 +120,7 @@ def dry_run_command(spec, *, address=None, num_cpus=None, num_gpus=None, manifes
     if refused:
         print(f"error: {refused}", file=sys.stderr)
         return CANNOT_RUN
-    from jobs.spec import SpecError
-    from service.runtime.dry_run import dry_run
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
     from service.runtime.plan import check_feasibility, check_output_writable, cluster_of_ray, local_cluster
 
     try:
@@ -130,11 +130,9 @@ def dry_run_command(spec, *, address=None, num_cpus=None, num_gpus=None, manifes
         return CANNOT_RUN
     print("\n".join(report.lines()))
     if manifest:
-        from service.kuberay import cluster_of_manifest
-
         cluster = cluster_of_manifest(manifest)
     elif address:
-        import ray
+        import ray  # seconds: only to ask a running cluster
 
         ray.init(address=address, log_to_driver=False)
         try:
@@ -176,26 +174,21 @@ def _one_line(exc: BaseException) -> str:
 def run_spec(spec, *, address=None, num_cpus=None, num_gpus=None, progress=True, dashboard=False,
              allowance: FailedClipsAllowance | None = None, as_json: bool = False) -> int:
     """Run the job; print the human summary (or summary.json with `as_json`); the exit code says what
-    happened (`service.cli.exit_codes`)."""
+    happened (`service.cli.exit_codes`); `progress`: the runtime's own per-clip bar (`run_job(progress=...)`)."""
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
     import ray
 
-    from jobs.spec import SpecError
-    from service.cli.progress import JobProgress, clip_progress
     from service.runtime import JobError, run_job
-    from service.runtime.cluster import init_ray
 
-    started_here = init_ray(address, num_cpus, num_gpus, dashboard=dashboard)  # one cluster start for every command
+    started_here = local_ray.init_ray(address, num_cpus, num_gpus, dashboard=dashboard)  # one cluster start for every command
     try:
-        with clip_progress(None, getattr(spec, "kind", "reconstruct"), enabled=progress) as bar:
-            summary = run_job(spec, progress=False, on_event=JobProgress(bar))
+        summary = run_job(spec, progress=progress)
     except (JobError, SpecError, FileNotFoundError) as exc:
         print(f"error: {_one_line(exc)}", file=sys.stderr)
         return 2
     finally:
         if started_here:
             ray.shutdown()
-    from service.cli.job_summary import failure_lines, summary_lines
-
     data = summary.to_dict()
     ok, failed = summary.clips_ok, summary.clips_failed
     if summary.shards_skipped:  # a rerun: the skipped shards' clips count too (the output's state)

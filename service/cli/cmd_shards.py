@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from jobs.errors import SpecError
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("inputs", nargs="*",
@@ -67,6 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _dataset_plan(args: argparse.Namespace):
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
     from egomono4d.datasets.plan import SegmentPlanConfig
     from service.ingest.datasets import Ego4DConfig, EpicKitchensConfig, HOI4DConfig, get_dataset_plan
 
@@ -99,6 +102,7 @@ def _dataset_plan(args: argparse.Namespace):
 
 def _apply_spec(args: argparse.Namespace) -> None:
     """Fill the dataset options of `args` from a `kind: ingest` spec (jobs/ingest.py)."""
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
     from jobs.ingest import load_ingest_spec
 
     spec = load_ingest_spec(args.spec)
@@ -113,8 +117,11 @@ def _apply_spec(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from jobs.errors import SpecError
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
+    import ray
+
     from service.ingest import IngestConfig, Preprocessing, discover, load_intrinsics, make_shards
+    from service.ingest.datasets import dry_run_summary, seconds_per_frame_from_bench
 
     try:
         if args.spec:
@@ -146,8 +153,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     if dataset is not None:
-        from service.ingest.datasets import dry_run_summary, seconds_per_frame_from_bench
-
         for issue in dataset.issues:
             print(f"warning: [{issue.kind}] {issue.message}", file=sys.stderr)
         try:
@@ -171,8 +176,6 @@ def run(args: argparse.Namespace) -> int:
     executor = "local" if args.no_ray else "ray"
     started_ray = False
     if executor == "ray":
-        import ray
-
         if not ray.is_initialized():
             ray.init(address="local", num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False,
                      configure_logging=False)  # fmt: skip
@@ -184,8 +187,6 @@ def run(args: argparse.Namespace) -> int:
         )
     finally:
         if started_ray:
-            import ray
-
             ray.shutdown()
     for problem in report.problems[len(problems):]:
         print(f"warning: {problem}", file=sys.stderr)

@@ -16,6 +16,10 @@ import json
 import sys
 from pathlib import Path
 
+from service.cli.folders import refuse_out_folder
+from service.runtime.progress import clip_progress
+from service.train.synthetic import write_synthetic_shard
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", "-o", required=True, help="folder for the shards (created)")
@@ -40,8 +44,6 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.cli.cmd_export import out_folder_problem
-
     try:
         height, width = parse_size(args.size)
         if args.clips < 1 or args.frames < 2 or args.clips_per_shard < 1:
@@ -49,13 +51,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: shards synth: {exc}", file=sys.stderr)
         return 2
-    problem = out_folder_problem(args.output)
-    if problem:
-        print(f"error: shards synth: --output {args.output!r}: {problem}", file=sys.stderr)
+    if refuse_out_folder("shards synth", "--output", args.output):
         return 2
-    from service.cli.progress import clip_progress
-    from service.train.synthetic import write_synthetic_shard
-
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.seed, args.seed + args.clips))

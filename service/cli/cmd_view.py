@@ -9,6 +9,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from egomono4d.export import load_clip
+from egomono4d.viewer import ViewerExtraMissing, export_rrd, snapshot, write_png
+from service.cli.folders import refuse_out_folder
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("output", help="output root of a reconstruct job (folder or fsspec URL)")
@@ -23,15 +27,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from egomono4d.export import load_clip
+    # torch / pyarrow / ray (seconds): imported when the command runs, so its --help and usage stay instant
     from egomono4d.io import ShardFormatError
-    from egomono4d.viewer import ViewerExtraMissing, export_rrd, snapshot, write_png
-    from service.cli.cmd_export import out_folder_problem
 
     for flag, path in (("--png", args.png), ("--rrd", args.rrd)):
-        problem = out_folder_problem(str(Path(path).parent)) if path else None
-        if problem:
-            print(f"error: view {flag} {path!r}: {problem}", file=sys.stderr)
+        if path and refuse_out_folder("view", flag, path, str(Path(path).parent)):
             return 2
     try:
         clip = load_clip(args.output, args.clip, args.frames)

@@ -13,6 +13,7 @@ A quarantined shard outranks failed clips (1 before 3): the shard's clips were n
 from __future__ import annotations
 
 import collections
+import warnings
 from dataclasses import dataclass
 
 OK = 0
@@ -71,10 +72,8 @@ def top_reasons(reasons: list[str], n: int = 3) -> list[tuple[str, int]]:
 
 def failed_clip_reasons(output: str) -> list[str]:
     """The recorded reason of every failed clip of an output (the `clips` table's `error`); [] if unreadable."""
-    import warnings
-
     try:
-        from egomono4d.io import open_output
+        from egomono4d.io import open_output  # torch / pyarrow (seconds): only once a job has run
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -89,10 +88,8 @@ def failed_clip_reasons(output: str) -> list[str]:
 def output_clip_counts(output: str) -> tuple[int, int] | None:
     """(ok, failed) clips of every committed shard of an output (a rerun skips committed shards but its exit
     code still says whether every clip of the output is ok); None when the output cannot be read."""
-    import warnings
-
     try:
-        from egomono4d.io import open_output
+        from egomono4d.io import open_output  # torch / pyarrow (seconds): only once a job has run
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

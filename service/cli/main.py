@@ -10,7 +10,9 @@ a command's heavy imports (torch, ray) never slow down another's.
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
+import os
 import sys
 
 # command words -> (module, one-line help). Nested commands use a tuple of words.
@@ -37,6 +39,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("bench", "metrics"): ("service.bench.metrics", "time the paper's metrics on a synthetic sequence"),
     ("bench", "model"): ("service.bench.model", "forward_window speed and memory"),
     ("bench", "pipeline"): ("service.bench.pipeline", "pipeline efficiency, scaling, memory, bytes per frame"),
+    ("bench", "tracks"): ("service.bench.tracks", "tracks over their span: tracks3d bytes, memory, track/lift CPU vs clip length"),
     ("bench", "control-plane"): ("service.bench.control_plane", "driver CPU and Ray calls per clip, clips/s one driver feeds"),
     ("bench", "train"): ("service.bench.train", "training on synthetic shards: losses, accuracy before/after, speed"),
     ("bench", "gpu-check"): ("service.bench.gpu_check", "one CUDA GPU: CUDA tests, parity, model, GMFlow, GPU job, training"),
@@ -74,8 +77,6 @@ def build_parser(load_modules: tuple[str, ...] | None = None) -> argparse.Argume
 
 def _unrecognized(command_parser: argparse.ArgumentParser, extra: list[str]) -> str:
     """'unrecognized arguments: --dryrun (did you mean --dry-run?)'."""
-    import difflib
-
     flags = [o for a in command_parser._actions for o in a.option_strings]
     hints = []
     for word in extra:
@@ -88,6 +89,7 @@ def _unrecognized(command_parser: argparse.ArgumentParser, extra: list[str]) -> 
 # (EGOMONO4D_TRACEBACK=1 shows it). OSError: a path under a regular file, an existing file where a folder
 # goes, a missing file; ShardFormatError: a file that is not a clip shard.
 def _user_errors() -> tuple[type[BaseException], ...]:
+    # torch / pyarrow (seconds): only once a command failed, so `egomono4d --help` stays instant
     from egomono4d.io.shard_codec import ShardFormatError
 
     return (OSError, ShardFormatError)
@@ -115,8 +117,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(module.run(args) or 0)
     except _user_errors() as exc:
-        import os
-
         if os.environ.get("EGOMONO4D_TRACEBACK"):
             raise
         detail = str(exc) if isinstance(exc, OSError) and exc.filename is None else \

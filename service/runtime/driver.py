@@ -148,7 +148,7 @@ class Driver:
                 continue
             todo.append((sid, url))
         if self.progress:
-            rep.start_progress(len(urls), sm.shards_skipped, f"egomono4d {ctx.kind.name}")
+            rep.start_progress(ctx.kind.name, len(todo))
         feeders = feeder_count(ctx.spec, target_replicas(ctx.spec) if todo else 1)
         try:
             if feeders > 1:
@@ -168,6 +168,7 @@ class Driver:
             ex.run(todo, known_keys)
         finally:
             self.summary.replicas_started += fleet.started
+            self.summary.replicas = list(fleet.records)
         self.summary.ray_calls = dict(ex.ray_calls)
         self.summary.driver_cpu_s = ex.loop_cpu_s
         self.summary.driver_busy_cpu_s = ex.busy_cpu_s

@@ -199,10 +199,9 @@ class Executor:
                 for action in actions:
                     self._execute(action)
                 self.fleet.recycle()
-                finished = self._poll()
+                self._poll()
                 if actions or self._last_ready:
                     self.busy_cpu_s += time.process_time() - turn
-                self.reporter.shards_done(finished)
                 if not self.sched.done:
                     self.reporter.check_stall(self.sched, self.ctx.cfg.stall_s, self.ctx.spec, self.fleet.replicas)
                 self.reporter.tick(len(self.sched.queued))
@@ -336,6 +335,9 @@ class Executor:
                 self.sched.call_done(rep.index)
                 if error is not None:  # the replica died mid-call: its clips are retried (their acks say so)
                     self.sched.replica_lost(rep.index)
+                    if rep.probe is None:  # one loss per death, however many of its calls failed with it
+                        rep.lost += 1
+                        self.reporter.summary.replicas_lost += 1
                     rep.probe = rep.actor.where.remote()  # ready again once restarted
             case Listing(shard):
                 return self._listed(shard, value, error)

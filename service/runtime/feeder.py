@@ -43,6 +43,7 @@ from service.runtime.reporter import JobSummary, Reporter
 from service.runtime.tasks import list_task
 
 EXCHANGE_WAIT_S = 0.5  # a feeder's `exchange` answers at once when a shard finished, else after this
+FORWARDED = ("clip", "clip_retry", "clip_refused")  # a feeder's events its top driver re-emits (batched per exchange)
 CLUSTER_CHECK_S = 2.0
 
 
@@ -58,7 +59,7 @@ class FeederLoop:
         self.pool = pool
         ctx = JobContext.build(spec, sink, hash_, prov, pool=pool, poll_s=poll_s)
         summary = JobSummary(output=sink.root, spec_hash=hash_)
-        reporter = Reporter(summary, sink=sink, spec_hash=hash_, rates=False,
+        reporter = Reporter(summary, sink=sink, spec_hash=hash_, rates=False, on_event=self._clip_event,
                             metrics=DriverMetrics(ctx.kind.metric_names, ctx.kind.metric_tags(spec)))
         self.fleet = ReplicaFleet(spec, pool, request=False)  # the top driver talks to the autoscaler
         self.executor = Executor(ctx, reporter, self.fleet, feed=self)
@@ -72,6 +73,19 @@ class FeederLoop:
         self.error: str | None = None
         self.shards_done = 0
         self.clips_done = 0
+        self.clip_events: list[dict] = []  # this loop's clip events since the last exchange (FORWARDED)
+        self._frames_seen = 0
+
+    # -- the clip events the top driver re-emits (its progress bar moves per clip, not per shard)
+    def _clip_event(self, kind: str, info: dict) -> None:
+        if kind not in FORWARDED:
+            return
+        event = {k: info[k] for k in ("shard", "key", "ok", "error", "reason") if k in info}
+        if kind == "clip":
+            frames = info["live"]["frames"]
+            event["frames"], self._frames_seen = frames - self._frames_seen, frames
+        with self.cond:
+            self.clip_events.append(dict(event, event=kind))
 
     # -- the executor's ShardFeed
     def intake(self) -> None:
@@ -119,6 +133,7 @@ class FeederLoop:
                 "ray_calls": dict(ex.ray_calls), "shard_retries": c.get("shard_retries", 0),
                 "clip_retries": c.get("clip_retries", 0), "clips_readded": c.get("clips_readded", 0),
                 "replicas_started": fleet.started, "busy_s": fleet.busy_total,
+                "replicas_lost": ex.reporter.summary.replicas_lost, "replica_records": list(fleet.records),
                 "alive_s": fleet.alive_total, "replicas": len(fleet.replicas)}
 
     def run_feeder(self) -> dict:
@@ -165,8 +180,9 @@ class Feeder:
             loop.cond.notify_all()
             loop.cond.wait_for(lambda: loop.outbox or loop.error or loop.finished_loop, timeout=wait_s)
             out, loop.outbox = loop.outbox, []
+            events, loop.clip_events = loop.clip_events, []
             error = loop.error
-        return {"finished": out, "error": error, "stats": loop.stats()}
+        return {"finished": out, "events": events, "error": error, "stats": loop.stats()}
 
 
 class FeederSet:
@@ -276,7 +292,6 @@ class FeederSet:
         sm.clips_failed += rec.get("clips_failed", 0)
         sm.frames += rec.get("frames", 0)
         self.reporter.emit("committed", shard=rec["shard_id"], record=rec)
-        self.reporter.shards_done(1)
 
     def _account(self, rec: dict) -> None:
         s = self.disp.finished(rec["shard_id"], rec)
@@ -287,9 +302,15 @@ class FeederSet:
             sm.shards_quarantined += 1
             sm.quarantined.append(rec.get("url", s.url))
             self.reporter.emit("quarantined", shard=s.id, error=rec.get("error", ""))
-            self.reporter.shards_done(1)
             return
         self._account_counts(rec)
+
+    def _forward(self, f: dict, event: dict) -> None:
+        """A feeder's clip event, re-emitted by the top driver (with `feeder`): what the single loop emits."""
+        kind = event.pop("event")
+        if kind == "clip":
+            self.reporter.clip_done(event.pop("frames", 0))
+        self.reporter.emit(kind, feeder=f["index"], **event)
 
     # -- the loop
     def run(self) -> None:
@@ -334,7 +355,6 @@ class FeederSet:
                              "refs": [r for r in listing if r.key in own]})
         elif isinstance(a, fd.Quarantine):
             self.reporter.quarantine(a.shard, a.error)
-            self.reporter.shards_done(1)
 
     def _exchange(self, f: dict, shards: list[dict], stop: bool = False) -> None:
         f["exchange"] = f["actor"].exchange.remote(shards, stop)
@@ -375,6 +395,8 @@ class FeederSet:
                 self._lost(f, error)
                 return
             f["stats"] = value["stats"]
+            for event in value.get("events", ()):
+                self._forward(f, event)
             if not value["finished"]:
                 self.empty_exchanges += 1
                 self._turn_empty += 1
@@ -426,6 +448,8 @@ class FeederSet:
             sm.clips_readded += st.get("clips_readded", 0)
             sm.shard_retries += st.get("shard_retries", 0)
             sm.replicas_started += st.get("replicas_started", 0)
+            sm.replicas_lost += st.get("replicas_lost", 0)
+            sm.replicas += [dict(r, feeder=f["index"]) for r in st.pop("replica_records", [])]
             busy += st.get("busy_s", 0.0)
             alive += st.get("alive_s", 0.0)
             sm.feeders.append(dict(st, index=f["index"], replicas=f["replicas"]))

@@ -31,6 +31,7 @@ class Replica:
     probe: object = None
     node: str | None = None
     started: bool = False
+    lost: int = 0  # times its actor or node died under a call (the executor counts them)
 
 
 def target_replicas(spec) -> int:
@@ -79,6 +80,7 @@ class ReplicaFleet:
         self.started = 0  # replicas started by this loop (not taken warm)
         self.busy_total = 0.0
         self.alive_total = 0.0
+        self.records: list[dict] = []  # one per retired replica: JobSummary.replicas
         self._requested = not request
         self._next_check = 0.0
 
@@ -105,13 +107,18 @@ class ReplicaFleet:
         return rep
 
     def retire(self, rep: Replica, *, park: bool = False) -> None:
-        """Account its time, then park it in the pool (`park`, healthy, not draining) or kill it."""
+        """Account its time and clips (`records`), then park it in the pool (`park`, healthy, not draining) or
+        kill it. clips_processed: what the actor says it ran in this job (None: it could not answer)."""
+        processed = None
         try:
             st = ray.get(rep.actor.stats.remote(), timeout=10)
             self.busy_total += st["busy_s"] - rep.base["busy_s"]
             self.alive_total += st["alive_s"] - rep.base["alive_s"]
+            processed = st.get("clips", 0) - rep.base.get("clips", 0)
         except Exception:
             park = False  # an unresponsive replica is not handed back
+        self.records.append({"index": rep.index, "node": rep.node, "clips_sent": rep.clips,
+                             "clips_processed": processed, "lost": rep.lost})
         if park and self.pool is not None and not rep.draining:
             self.pool.give(self.spec, rep.actor)
             return

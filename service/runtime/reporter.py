@@ -19,7 +19,8 @@ Hooks (the interface a front end builds on; `run_job(spec, on_event=..., progres
         feeder_started  feeder, replicas             (hierarchical dispatch)
         feeder_lost     feeder, error, recovered, reassigned
         done                                          the summary is final (also <root>/summary.json)
-    progress=True          a tqdm bar over shards (clips, quarantined, fps in its postfix)
+    progress=True          THE per-clip bar (`service.runtime.progress.JobProgress`, driven by these events
+                           before `on_event` sees them; quiet when stderr is not a terminal)
 
 The summary (`JobSummary`) is what `run_job` returns and writes to `<root>/summary.json`.
 """
@@ -32,13 +33,12 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from tqdm import tqdm
-
 from service.runtime import scheduler as sch
 from service.runtime.errors import JobError, UnschedulableError
 from service.runtime.metrics import DriverMetrics
 from service.runtime.plan import _fits, _fmt, cluster_of_ray, stage_demands
 from service.runtime.pool import replica_options
+from service.runtime.progress import ClipProgress, JobProgress, progress_enabled
 
 
 @dataclass
@@ -58,6 +58,8 @@ class JobSummary:
     wall_s: float = 0.0
     replica_busy_fraction: float = 0.0
     replicas_started: int = 0
+    replicas_lost: int = 0  # replicas whose actor or node died under running work (their clips were retried)
+    replicas: list[dict] = field(default_factory=list)  # per replica {index, node, clips_sent, clips_processed, lost}
     quarantined: list[str] = field(default_factory=list)
     duplicate_clips: list[dict] = field(default_factory=list)
     shards_redone: list[dict] = field(default_factory=list)
@@ -95,32 +97,28 @@ class Reporter:
         self.rates = rates  # the top driver's loop sets the job-wide fps / queue gauges; feeders do not
         self.live = {"clips": 0, "frames": 0}
         self.owner: object = None
-        self.bar = None
+        self.progress: JobProgress | None = None
         self.t0 = time.perf_counter()
         self._next_stall_check = 0.0
 
     # -- events and progress
     def emit(self, kind: str, **info) -> None:
-        try:
-            self.on_event(kind, dict(info, summary=self.summary, live=self.live, driver=self.owner))
-        except Exception:
-            traceback.print_exc()
+        event = dict(info, summary=self.summary, live=self.live, driver=self.owner)
+        for hook in (self.progress, self.on_event):
+            if hook is None:
+                continue
+            try:
+                hook(kind, event)
+            except Exception:
+                traceback.print_exc()
 
-    def start_progress(self, total: int, initial: int, label: str) -> None:
-        self.bar = tqdm(total=total, initial=initial, unit="shard", desc=label)
-
-    def shards_done(self, n: int) -> None:
-        """`n` shards finished (committed or quarantined): the bar moves."""
-        if self.bar is not None and n:
-            self.bar.update(n)
-            fps = self.live["frames"] / max(1e-9, time.perf_counter() - self.t0)
-            self.bar.set_postfix(clips=self.live["clips"], quarantined=self.summary.shards_quarantined,
-                                 fps=f"{fps:.1f}")
+    def start_progress(self, label: str, shards_todo: int, *, enabled: bool = True) -> None:
+        """The job's per-clip bar (`JobProgress`; drawn only on a terminal): moved by this reporter's events."""
+        self.progress = JobProgress(ClipProgress(None, label, enabled=progress_enabled(enabled)), shards_todo)
 
     def close_progress(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
+        if self.progress is not None:
+            self.progress.bar.close()
 
     def clip_done(self, frames: int) -> None:
         self.live["clips"] += 1

@@ -20,6 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local cluster (default: all)")
     parser.add_argument("--num-gpus", type=int, default=None, help="GPUs of the local cluster")
     parser.add_argument("--dashboard", action="store_true", help="start the Ray dashboard (127.0.0.1) locally")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no per-step bar with the loss (also off when stderr is not a TTY)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
 
     started = init_ray(args.address, args.num_cpus, args.num_gpus, dashboard=args.dashboard, log_to_driver=True)
     try:
-        result = run_training(spec)
+        result = run_training(spec, progress=not args.no_progress)
     except (SpecChangedError, MissingGroundTruth, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

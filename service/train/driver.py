@@ -23,6 +23,7 @@ from egomono4d.pseudolabel.sidecar import LabelFormatError
 from jobs.train import TrainJob
 from service.runtime.dry_run import DryRunReport
 from service.train import loop
+from service.train.progress import TrainProgress
 
 RESUMABLE_CHANGES = ("scaling", "faults", "validation")
 
@@ -134,7 +135,8 @@ def check_best_by(spec: TrainJob) -> None:
     )
 
 
-def make_trainer(spec: TrainJob):
+def make_trainer(spec: TrainJob, progress=None):
+    """The run's `TorchTrainer`; `progress`: a `service.train.progress.StepChannel` rank 0 reports steps to."""
     from ray.train import (  # Ray Train: ~1 s, only to fit
         CheckpointConfig,
         FailureConfig,
@@ -147,7 +149,7 @@ def make_trainer(spec: TrainJob):
     s = spec.scaling
     return TorchTrainer(
         loop.train_loop_per_worker,
-        train_loop_config={"spec": spec.model_dump(mode="json")},
+        train_loop_config={"spec": spec.model_dump(mode="json"), "progress": progress},
         torch_config=TorchConfig(backend="nccl" if s.use_gpu else "gloo"),
         scaling_config=ScalingConfig(num_workers=s.num_workers, use_gpu=s.use_gpu,
                                      resources_per_worker={"CPU": s.cpus_per_worker}),
@@ -161,11 +163,13 @@ def make_trainer(spec: TrainJob):
     )
 
 
-def run_training(spec: TrainJob) -> dict:
-    """Fit (or resume) on the connected Ray cluster; returns {"metrics", "checkpoint", "final"} of the run."""
+def run_training(spec: TrainJob, *, progress: bool = False) -> dict:
+    """Fit (or resume) on the connected Ray cluster; returns {"metrics", "checkpoint", "final"} of the run.
+    `progress`: a per-step bar with the loss on stderr (a terminal only; `service.train.progress`)."""
     check_best_by(spec)
     _check_run_spec(spec)
-    result = make_trainer(spec).fit()
+    with TrainProgress(spec.optim.steps, enabled=progress) as bar:
+        result = make_trainer(spec, bar.channel).fit()
     if result.error is not None:
         raise result.error
     return {

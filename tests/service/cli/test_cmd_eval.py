@@ -50,3 +50,27 @@ def test_glob_matching_nothing_names_dataset_and_pattern(tmp_path, capsys):
     assert _eval(tmp_path, ["nothing-*.tar"]) == 1
     err = capsys.readouterr().err
     assert "datasets[d].ground_truth: pattern" in err and "nothing-*.tar" in err and "matches no file" in err
+
+
+def test_eval_draws_a_bar_per_clip_on_a_terminal(tmp_path, capsys, monkeypatch):
+    """Issue 20: `eval` had no progress bar. On a terminal it counts the output's clips as they are evaluated
+    (3 of 3 here: the output's clip count), printing each clip's line around it; `--no-progress`: no bar."""
+    import io
+    import sys
+
+    class TTY(io.StringIO):
+        def isatty(self):
+            return True
+
+    _setup(tmp_path)
+    spec = {"datasets": [{"name": "d", "outputs": "out", "ground_truth": ["gt-*.tar"]}], "report": {"url": "report"}}
+    (tmp_path / "eval.yaml").write_text(yaml.safe_dump(spec))
+    stream = TTY()
+    monkeypatch.setattr(sys, "stderr", stream)
+    assert main(["eval", str(tmp_path / "eval.yaml")]) == 0
+    assert "egomono4d eval d" in stream.getvalue() and "3/3" in stream.getvalue()
+    assert capsys.readouterr().out.count("  d/clip-") == 3
+    quiet = TTY()
+    monkeypatch.setattr(sys, "stderr", quiet)
+    assert main(["eval", str(tmp_path / "eval.yaml"), "--no-progress"]) == 0
+    assert "3/3" not in quiet.getvalue()

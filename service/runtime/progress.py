@@ -1,16 +1,22 @@
-"""Progress by clip for every long command (`run`, `pseudolabel`, `export`, `eval`): one tqdm bar on stderr
-with clips done / total, frames, frames/s, failed clips and an ETA, moved as each clip finishes.
+"""THE progress bar of every long command: one tqdm bar on stderr, moved per unit of work as it finishes.
+
+Jobs (`run`, `pseudolabel`: `run_job(spec, progress=True)` — the `Reporter` drives a `JobProgress` from its
+events, under hierarchical dispatch too) show clips done / total, frames, frames/s, failed clips and an ETA;
+`export`, `report`, `shards synth` and `eval` count clips, `train` counts steps with the loss in its postfix.
 
 Quiet (nothing drawn; `write` still prints) with `--no-progress` and when stderr is not a TTY, so logs
-and pipes get the summary only. The total may grow while the job lists its shards (`add_total`);
+and pipes get the summary only. A job's total may grow while it lists its shards (`set_total`);
 `estimate_total` extrapolates it from the shards listed so far so the ETA is meaningful early.
 """
 
 from __future__ import annotations
 
+import shutil
 import sys
 import time
 from contextlib import contextmanager
+
+from tqdm import tqdm
 
 
 def progress_enabled(requested: bool = True, stream=None) -> bool:
@@ -29,10 +35,6 @@ class ClipProgress:
         self.total = total
         self.bar = None
         if enabled:
-            import shutil
-
-            from tqdm import tqdm
-
             # a terminal that reports a 0x0 size (a pty without one: `script`, some CI runners) would get no bar
             # at all from tqdm: $COLUMNS/$LINES, else the terminal's size, else 100x20
             size = shutil.get_terminal_size((100, 20))
@@ -53,6 +55,14 @@ class ClipProgress:
             fps = self.frames / max(1e-9, time.perf_counter() - self.t0)
             self.bar.set_postfix_str(f"frames={self.frames} {fps:.1f} fps failed={self.failed}", refresh=False)
             self.bar.update(1)
+
+    def step_done(self, n: int = 1, *, postfix: str = "") -> None:
+        """`n` units that are not clips (training steps): the bar moves, `postfix` (e.g. the loss) is shown."""
+        self.done += n
+        if self.bar is not None:
+            if postfix:
+                self.bar.set_postfix_str(postfix, refresh=False)
+            self.bar.update(n)
 
     def set_postfix(self, text: str) -> None:
         if self.bar is not None:
@@ -89,9 +99,10 @@ def estimate_total(listed_clips: int, listed_shards: int, shards_todo: int) -> i
 
 
 class JobProgress:
-    """Drives a `ClipProgress` from the runtime's job events (`run_job(..., on_event=...)`): "listed"
-    (a shard's clip count: the total), "clip" (one clip acknowledged: the bar moves; frames from the
-    driver's live counts), "quarantined" (its shard's clips leave the total)."""
+    """Drives a `ClipProgress` from a job's events (the `Reporter` calls it before `on_event`): "listed"
+    (a shard's clip count: the total), "clip" (one clip acknowledged — by the single loop or, re-emitted by
+    the top driver, by a feeder: the bar moves; frames from the driver's live counts), "quarantined" (its
+    shard's clips leave the total)."""
 
     def __init__(self, bar: ClipProgress, shards_todo: int | None = None):
         self.bar = bar
