@@ -8,7 +8,8 @@ position the 4 bilinear neighbours' z-depths are compared; if (max − min) / mi
   that pixel is flying or has no valid depth, then the sample is invalid;
 - edge_policy "invalid": the sample is invalid.
 Invalid samples (and frames where the 2D track is not visible or leaves the image) are not
-visible in 3D and hold NaN.
+visible in 3D and hold NaN. Tracks are held over their span only (`Tracks3D.spans`): the lifting samples
+only the 2D spans' positions, and each 3D span runs from the track's first to its last lifted frame.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 import torch
 
 from .sampling import bilinear_taps
+from .spans import TrackSpans
 from .tracks import Tracks2D
 
 
@@ -33,52 +35,104 @@ def _numpy(array, name: str) -> np.ndarray:
 
 @dataclass
 class Tracks3D:
-    """3D trajectories of N tracks over T frames — the one 3D-track type (library, service, `tracks3d` table).
+    """3D trajectories of N tracks over a T-frame clip, each held over its span only — the one 3D-track type
+    (library, service, `tracks3d` table; docs/formats.md).
 
-    query_points:  (N, 2) float32 pixels where each track was queried (seeded)
-    query_frame:   (N,) int64 frame of each query
-    xyz_world:     (T, N, 3) float32 world frame (metres if the point clouds are metric); NaN where not visible
-    xyz_camera0:   (T, N, 3) float32 the same in the first camera's frame (OpenCV axes); NaN where not visible
-    visible:       (T, N) bool, 2D-visible and lifted from valid depth
-    confidence:    (N,) float32 in [0, 1], the mean of `quality` over the T frames
-    start_frame:   (N,) int64 first frame where the track is visible (its query frame when never visible);
-                   derived from `visible` when not given
-    quality:       (T, N) float32 or None: 1 bilinear sample, 0.5 nearest neighbour at a depth edge, 0 invalid
-    notes:         reasons to distrust the result
+    query_points:    (N, 2) float32 pixels where each track was queried (seeded)
+    query_frame:     (N,) int64 frame of each query
+    spans:           `TrackSpans`: track n covers frames start[n] .. start[n] + length[n] - 1, from its first to
+                     its last 3D-visible frame (length 0 and start = the query frame when never visible)
+    span_xyz_world:  (P, 3) float32 world frame (metres if the point clouds are metric), packed track-major
+                     (P = spans.num_positions); NaN where not visible inside the span
+    span_xyz_camera0: (P, 3) float32 the same in the first camera's frame (OpenCV axes)
+    span_visible:    (P,) bool, 2D-visible and lifted from valid depth
+    confidence:      (N,) float32 in [0, 1], the mean of the quality over the T frames (0 outside the span)
+    span_quality:    (P,) float32 or None: 1 bilinear sample, 0.5 nearest neighbour at a depth edge, 0 invalid
+    notes:           reasons to distrust the result
+
+    Dense (T, N, ...) views — `xyz_world`, `xyz_camera0` (NaN outside the spans), `visible`, `quality` — are made
+    on each access (O(T · N)), for frame-major consumers; `start_frame` is `spans.start`.
     """
 
     query_points: np.ndarray
     query_frame: np.ndarray
-    xyz_world: np.ndarray
-    xyz_camera0: np.ndarray
-    visible: np.ndarray
+    spans: TrackSpans
+    span_xyz_world: np.ndarray
+    span_xyz_camera0: np.ndarray
+    span_visible: np.ndarray
     confidence: np.ndarray
-    start_frame: np.ndarray | None = None
-    quality: np.ndarray | None = None
+    span_quality: np.ndarray | None = None
     notes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
-        t, n = np.shape(self.visible)
-        for name, shape in (("xyz_world", (t, n, 3)), ("xyz_camera0", (t, n, 3)), ("query_points", (n, 2))):
+        n, p = self.spans.num_tracks, self.spans.num_positions
+        self.span_xyz_world = np.asarray(self.span_xyz_world, np.float32)
+        self.span_xyz_camera0 = np.asarray(self.span_xyz_camera0, np.float32)
+        self.span_visible = np.asarray(self.span_visible, bool)
+        for name, shape in (("span_xyz_world", (p, 3)), ("span_xyz_camera0", (p, 3)), ("span_visible", (p,)),
+                            ("query_points", (n, 2)), ("confidence", (n,))):
             if np.shape(getattr(self, name)) != shape:
                 raise ValueError(f"Tracks3D.{name}: shape {np.shape(getattr(self, name))}, expected {shape}")
+        if self.span_quality is not None and np.shape(self.span_quality) != (p,):
+            raise ValueError(f"Tracks3D.span_quality: shape {np.shape(self.span_quality)}, expected {(p,)}")
         self.query_frame = np.broadcast_to(np.asarray(self.query_frame, np.int64), (n,)).copy()
-        if self.start_frame is None:
-            seen = np.asarray(self.visible, bool)
-            self.start_frame = np.where(seen.any(0), seen.argmax(0), self.query_frame).astype(np.int64)
-        self.start_frame = np.asarray(self.start_frame, np.int64).reshape(n)
+
+    @classmethod
+    def from_dense(cls, query_points, query_frame, xyz_world, xyz_camera0, visible, confidence,
+                   quality=None, notes: tuple[str, ...] = ()) -> Tracks3D:
+        """From dense (T, N, 3) trajectories and (T, N) `visible` (the layout of schema ≤ 1.4): each span runs
+        from the track's first to its last visible frame."""
+        visible = np.asarray(visible, bool)
+        t, n = visible.shape
+        for name, value in (("xyz_world", xyz_world), ("xyz_camera0", xyz_camera0)):
+            if np.shape(value) != (t, n, 3):
+                raise ValueError(f"Tracks3D.{name}: shape {np.shape(value)}, expected {(t, n, 3)}")
+        query_frame = np.broadcast_to(np.asarray(query_frame, np.int64), (n,))
+        spans, (frame, track) = TrackSpans.from_mask(visible, query_frame)
+        return cls(
+            query_points=np.asarray(query_points, np.float32), query_frame=query_frame, spans=spans,
+            span_xyz_world=np.asarray(xyz_world, np.float32)[frame, track],
+            span_xyz_camera0=np.asarray(xyz_camera0, np.float32)[frame, track], span_visible=visible[frame, track],
+            confidence=np.asarray(confidence, np.float32).reshape(n),
+            span_quality=None if quality is None else np.asarray(quality, np.float32)[frame, track], notes=tuple(notes),
+        )
 
     @property
     def num_frames(self) -> int:
-        return int(np.shape(self.visible)[0])
+        return self.spans.num_frames
 
     @property
     def num_tracks(self) -> int:
-        return int(np.shape(self.visible)[1])
+        return self.spans.num_tracks
+
+    @property
+    def start_frame(self) -> np.ndarray:
+        """(N,) int64 first frame of each span (the query frame for a never-visible track)."""
+        return self.spans.start
+
+    @property
+    def xyz_world(self) -> np.ndarray:
+        """(T, N, 3) float32 dense view, NaN where not visible; made on each access."""
+        return self.spans.dense(self.span_xyz_world, np.nan)
+
+    @property
+    def xyz_camera0(self) -> np.ndarray:
+        """(T, N, 3) float32 dense view, NaN where not visible; made on each access."""
+        return self.spans.dense(self.span_xyz_camera0, np.nan)
+
+    @property
+    def visible(self) -> np.ndarray:
+        """(T, N) bool dense view; made on each access."""
+        return self.spans.dense(self.span_visible, False)
+
+    @property
+    def quality(self) -> np.ndarray | None:
+        """(T, N) float32 dense view (0 outside the spans) or None; made on each access."""
+        return None if self.span_quality is None else self.spans.dense(self.span_quality, np.float32(0))
 
     def general_flow_layout(self) -> np.ndarray:
         """(N, T, 3) per-track trajectories in the first camera's frame (General Flow's layout)."""
-        return np.ascontiguousarray(np.asarray(self.xyz_camera0).transpose(1, 0, 2))
+        return np.ascontiguousarray(self.xyz_camera0.transpose(1, 0, 2))
 
 
 def lift_tracks_to_3d(
@@ -96,7 +150,8 @@ def lift_tracks_to_3d(
     depth:  (T, H, W) z-depth used for the edge test; default: the z of `world_points` in each camera.
     flying: (T, H, W) bool flying pixels (e.g. `egomono4d.geometry.flying_pixel_mask`), never sampled.
     edge_threshold: relative depth spread of the 4 bilinear neighbours that counts as a depth edge.
-    See the module docstring for the edge rule. numpy or torch in, numpy out.
+    See the module docstring for the edge rule. Only the tracks' span positions are sampled (O(P) work);
+    the 3D spans are the 2D spans cut to the first..last lifted frame. numpy or torch in, numpy out.
     """
     if edge_policy not in ("nearest", "invalid"):
         raise ValueError(f"edge_policy: expected 'nearest' or 'invalid', got {edge_policy!r}")
@@ -124,30 +179,40 @@ def lift_tracks_to_3d(
     if flying is not None:
         good &= ~flying
 
-    out = np.full((t, n, 3), np.nan, np.float32)
-    quality = np.zeros((t, n), np.float32)
+    spans = tracks.spans
+    p = spans.num_positions
+    out = np.full((p, 3), np.nan, np.float32)
+    quality = np.zeros(p, np.float32)
+    frame_of = spans.frames()
+    order = np.argsort(frame_of, kind="stable")
+    bounds = np.searchsorted(frame_of[order], np.arange(t + 1))
     for frame in range(t):
-        taps = bilinear_taps(tracks.positions[frame], h, w)
-        usable = taps.inside & tracks.visible[frame]
+        rows = order[bounds[frame]:bounds[frame + 1]]
+        if rows.size == 0:
+            continue
+        taps = bilinear_taps(tracks.span_xy[rows], h, w)
+        usable = taps.inside & tracks.span_visible[rows]
         corner_depth = taps.corners(np.where(good[frame], depth[frame], np.nan))
         corner_good = taps.corners(good[frame])
         with np.errstate(invalid="ignore", divide="ignore"):
             spread = (corner_depth.max(axis=1) - corner_depth.min(axis=1)) / corner_depth.min(axis=1)
         smooth = usable & corner_good.all(axis=1) & (spread <= edge_threshold)
         if smooth.any():
-            out[frame, smooth] = taps.gather(points[frame])[smooth]
-            quality[frame, smooth] = 1.0
+            out[rows[smooth]] = taps.gather(points[frame])[smooth]
+            quality[rows[smooth]] = 1.0
         if edge_policy == "nearest":
             nearest_ok = usable & ~smooth & taps.nearest(good[frame])
             if nearest_ok.any():
-                out[frame, nearest_ok] = taps.nearest(points[frame])[nearest_ok]
-                quality[frame, nearest_ok] = 0.5
-    visible = quality > 0
-    confidence = quality.mean(axis=0) if t else np.zeros(n, np.float32)
+                out[rows[nearest_ok]] = taps.nearest(points[frame])[nearest_ok]
+                quality[rows[nearest_ok]] = 0.5
+    lifted, rows = spans.trimmed(quality > 0, tracks.query_frames)
+    out, quality = out[rows], quality[rows]
+    total = np.bincount(lifted.tracks(), weights=quality, minlength=n)  # sums of 0 / 0.5 / 1: exact
+    confidence = total.astype(np.float32) / np.float32(t) if t else np.zeros(n, np.float32)
     world_to_first = np.linalg.inv(poses[0]) if t else np.eye(4)
     first = (out.astype(np.float64) @ world_to_first[:3, :3].T + world_to_first[:3, 3]).astype(np.float32)
     return Tracks3D(
-        query_points=np.asarray(tracks.query_points, np.float32), query_frame=tracks.query_frames, xyz_world=out,
-        xyz_camera0=first, visible=visible, confidence=confidence.astype(np.float32), quality=quality,
-        notes=tracks.notes,
+        query_points=np.asarray(tracks.query_points, np.float32), query_frame=tracks.query_frames, spans=lifted,
+        span_xyz_world=out, span_xyz_camera0=first, span_visible=quality > 0, confidence=confidence,
+        span_quality=quality, notes=tracks.notes,
     )

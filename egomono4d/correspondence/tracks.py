@@ -6,8 +6,9 @@ default grid queries) the tracks cover the whole clip: every K frames after the 
 cell of the grid_size × grid_size partition of the image that holds no visible track gets a new
 query at its centre, tracked forward from there (its query frame is its start frame). A track that fails a check
 (forward-backward inconsistency, leaving the image, a failed KLT status) is **lost**: it is
-invisible from then on (lost tracks are never re-found) and its position stays frozen at its
-last estimate, so positions where `visible` is False carry no information.
+invisible from then on (lost tracks are never re-found): each track is visible over one span of frames,
+and only those positions are tracked and held (`Tracks2D.spans`); the dense `positions` view holds a
+lost track's last estimate (frozen), which carries no information.
 
 Providers (`get_track_provider(cfg)`):
 Every provider also applies an appearance check (unless `appearance_threshold` is None): a track
@@ -38,49 +39,82 @@ from .flow import FlowConfig, get_flow_provider
 from .flow_result import FlowResult
 from .frames import as_clip_list, as_frames, uniform_frame_notes
 from .sampling import bilinear_sample
+from .spans import TrackSpans
 
 
 @dataclass
 class Tracks2D:
-    """N tracks over T frames.
+    """N tracks of a T-frame clip, each held over its span only (`TrackSpans`, docs/formats.md).
 
-    positions:     (T, N, 2) float32 pixels (xy); meaningless where not visible
-    visible:       (T, N) bool (tracked and not occluded)
+    spans:         where each track lives: frames spans.start[n] .. spans.start[n] + spans.length[n] - 1
+                   (the tracker's tracks are visible exactly there: a lost track is never re-found)
+    span_xy:       (P, 2) float32 pixels (xy), the positions inside the spans, packed track-major (P = spans.num_positions)
+    span_visible:  (P,) bool (tracked and not occluded); all True for the trackers' tracks
     query_points:  (N, 2) float32 pixels, where each track starts
-    query_frames:  (N,) int64, the frame of each query (positions[query_frames[n], n] = query_points[n])
+    query_frames:  (N,) int64, the frame of each query (the track's position there is its query point)
     notes:         reasons to distrust the result (e.g. uniform frames)
+
+    `positions` (T, N, 2) and `visible` (T, N) are dense views made on each access (O(T · N)) for the
+    frame-major consumers (refinement, fitting, training): outside its span a track holds its nearest span
+    end's position (the frozen estimate of a lost track) and is not visible.
     """
 
-    positions: np.ndarray
-    visible: np.ndarray
+    spans: TrackSpans
+    span_xy: np.ndarray
+    span_visible: np.ndarray
     query_points: np.ndarray
     query_frames: np.ndarray
     notes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
-        t, n = self.visible.shape
-        if self.positions.shape != (t, n, 2):
-            raise ValueError(f"Tracks2D: positions {self.positions.shape} do not match visible {self.visible.shape}")
+        n, p = self.spans.num_tracks, self.spans.num_positions
+        self.span_xy = np.asarray(self.span_xy, np.float32)
+        self.span_visible = np.asarray(self.span_visible, bool)
+        if self.span_xy.shape != (p, 2) or self.span_visible.shape != (p,):
+            raise ValueError(f"Tracks2D: span_xy {self.span_xy.shape} / span_visible {self.span_visible.shape} do not "
+                             f"match the spans' {p} positions")
         if self.query_points.shape != (n, 2) or self.query_frames.shape != (n,):
             raise ValueError(
                 f"Tracks2D: query_points {self.query_points.shape} / query_frames {self.query_frames.shape} "
                 f"do not match {n} tracks"
             )
 
+    @classmethod
+    def from_dense(cls, positions, visible, query_points, query_frames, notes: tuple[str, ...] = ()) -> Tracks2D:
+        """From dense (T, N, 2) `positions` and (T, N) `visible`: each track's span runs from its first to its
+        last visible frame (a never-visible track gets length 0 at its query frame)."""
+        positions, visible = np.asarray(positions, np.float32), np.asarray(visible, bool)
+        t, n = visible.shape
+        if positions.shape != (t, n, 2):
+            raise ValueError(f"Tracks2D: positions {positions.shape} do not match visible {visible.shape}")
+        query_frames = np.asarray(query_frames, np.int64)
+        spans, (frame, track) = TrackSpans.from_mask(visible, np.broadcast_to(query_frames, (n,)) if n else query_frames)
+        return cls(spans, positions[frame, track], visible[frame, track], np.asarray(query_points, np.float32),
+                   query_frames, tuple(notes))
+
     @property
     def num_frames(self) -> int:
-        return int(self.visible.shape[0])
+        return self.spans.num_frames
 
     @property
     def num_tracks(self) -> int:
-        return int(self.visible.shape[1])
+        return self.spans.num_tracks
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(T, N, 2) float32 dense view (see the class docstring); made on each access."""
+        return self.spans.edge_dense(self.span_xy, self.query_points)
+
+    @property
+    def visible(self) -> np.ndarray:
+        """(T, N) bool dense view; made on each access."""
+        return self.spans.dense(self.span_visible, False)
 
     def select(self, index) -> Tracks2D:
         """A subset of the tracks (index: slice, int array or bool mask over N)."""
-        return Tracks2D(
-            self.positions[:, index], self.visible[:, index], self.query_points[index], self.query_frames[index],
-            self.notes,
-        )
+        spans, rows = self.spans.select(index)
+        return Tracks2D(spans, self.span_xy[rows], self.span_visible[rows], self.query_points[index],
+                        self.query_frames[index], self.notes)
 
 
 DEFAULT_TRACK_GRID = 35  # the reference's CoTracker grid (35 × 35 queries): THE default of every track grid
@@ -185,14 +219,6 @@ def _prepare_queries(cfg: TrackConfig, shape: tuple[int, ...], queries, query_fr
     return queries, query_frames
 
 
-def _init_tracks(t: int, queries: np.ndarray, query_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    n = queries.shape[0]
-    positions = np.repeat(queries[None], t, axis=0).astype(np.float32)
-    visible = np.zeros((t, n), bool)
-    visible[query_frames, np.arange(n)] = True
-    return positions, visible
-
-
 class _Stepper(Protocol):
     def __call__(self, source: int, target: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -218,38 +244,75 @@ class AppearanceCheck:
         return ok
 
 
-def _propagate(
-    t: int, queries: np.ndarray, query_frames: np.ndarray, step: _Stepper, appearance: AppearanceCheck | None = None,
-    directions: tuple[int, ...] = (1, -1),
-) -> tuple[np.ndarray, np.ndarray]:
-    """Run `step(source, target, points) -> (new_points, ok)` forward and backward from each query frame."""
-    positions, visible = _init_tracks(t, queries, query_frames)
-    for q in np.unique(query_frames):
-        idx = np.flatnonzero(query_frames == q)
-        for direction in directions:
-            reference = appearance.colours(int(q), queries[idx]) if appearance is not None else None
-            pos = queries[idx].astype(np.float64)
-            alive = np.ones(idx.size, bool)
-            frame = int(q)
-            while 0 <= frame + direction < t and alive.any():
-                nxt = frame + direction
-                live = np.flatnonzero(alive)
-                new, ok = step(frame, nxt, pos[live])
-                if appearance is not None and ok.any():
-                    kept = live[ok]
-                    ref = reference[kept]
-                    ok[ok] &= appearance.check(nxt, new[ok], ref)
-                    reference[kept] = ref
-                pos[live[ok]] = new[ok]
-                alive[live[~ok]] = False
-                positions[nxt, idx] = pos
-                visible[nxt, idx] = alive
-                frame = nxt
-            # frames beyond the point where every track was lost keep the frozen positions
-            while 0 <= frame + direction < t:
-                frame += direction
-                positions[frame, idx] = pos
-    return positions, visible
+def _sweep(
+    t: int, queries: np.ndarray, query_frames: np.ndarray, step: _Stepper, appearance: AppearanceCheck | None,
+    direction: int, seeding: tuple[np.ndarray, int, int, int, int] | None = None,
+) -> tuple[list[tuple[np.ndarray, int, np.ndarray]], np.ndarray, np.ndarray]:
+    """One pass over the frames in `direction` (+1 forward, -1 backward) moving every live track at once:
+    each query joins at its query frame, a track stops at its first failed step (`step(source, target, points)
+    -> (new_points, ok)`, then the appearance check). One `step` call per frame for all live tracks, so the
+    work is O(positions tracked) with a per-frame overhead, never per (seed group, frame).
+    seeding (forward only): (grid (G², 2), grid_size, every K, height, width): at frames q0 + K, q0 + 2K, ...
+    the grid cells holding no live track get a new query, tracked forward from there.
+    Returns ([(track ids, frame, (M, 2) float32 positions) per step], seed points (S, 2), seed frames (S,))."""
+    frames = range(int(query_frames.min()), t) if direction > 0 else range(int(query_frames.max()), -1, -1)
+    joining = {int(q): np.flatnonzero(query_frames == q) for q in np.unique(query_frames)}
+    seed_at = set()
+    if seeding is not None:
+        grid, grid_size, every, h, w = seeding
+        seed_at = set(range(int(query_frames.min()) + every, t, every))
+    ids = np.zeros(0, np.int64)
+    pos = np.zeros((0, 2), np.float64)
+    ref = np.zeros((0, 3), np.float32)
+    records: list[tuple[np.ndarray, int, np.ndarray]] = []
+    seeds, seed_frames = [], []
+    next_id = queries.shape[0]
+    previous = None
+    for frame in frames:
+        if previous is not None and ids.size:
+            new, ok = step(previous, frame, pos)
+            if appearance is not None and ok.any():
+                sel = np.flatnonzero(ok)
+                kept_ref = ref[sel]
+                ok[sel] &= appearance.check(frame, new[sel], kept_ref)
+                ref[sel] = kept_ref
+            ids, pos, ref = ids[ok], np.asarray(new[ok], np.float64), ref[ok]
+            records.append((ids, frame, pos.astype(np.float32)))
+        joiners = []
+        if frame in joining:
+            joiners.append((joining[frame], queries[joining[frame]]))
+        if frame in seed_at:
+            empty = _uncovered_cells(pos, h, w, grid_size)
+            if empty.any():
+                points = grid[empty]
+                joiners.append((np.arange(next_id, next_id + len(points), dtype=np.int64), points))
+                next_id += len(points)
+                seeds.append(points)
+                seed_frames.append(np.full(len(points), frame, np.int64))
+        for idx, points in joiners:
+            ids = np.concatenate([ids, idx])
+            pos = np.concatenate([pos, points.astype(np.float64)])
+            if appearance is not None:
+                ref = np.concatenate([ref, appearance.colours(frame, points)])
+            else:
+                ref = np.concatenate([ref, np.zeros((len(points), 3), np.float32)])
+        previous = frame
+    if not seeds:
+        return records, np.zeros((0, 2), np.float32), np.zeros(0, np.int64)
+    return records, np.concatenate(seeds).astype(np.float32), np.concatenate(seed_frames)
+
+
+def _pack(t: int, queries: np.ndarray, query_frames: np.ndarray,
+          records: list[tuple[np.ndarray, int, np.ndarray]]) -> tuple[TrackSpans, np.ndarray]:
+    """(spans, (P, 2) float32 packed positions) from each query's own position and the sweeps' records."""
+    n = queries.shape[0]
+    ids = np.concatenate([np.arange(n, dtype=np.int64)] + [r[0] for r in records])
+    frames = np.concatenate([query_frames] + [np.full(len(r[0]), r[1], np.int64) for r in records])
+    xys = np.concatenate([queries.astype(np.float32)] + [r[2] for r in records])
+    order = np.lexsort((frames, ids))  # track-major, frame order: each track's frames are contiguous
+    length = np.bincount(ids, minlength=n).astype(np.int64)
+    offsets = np.concatenate([[0], np.cumsum(length)])[:-1].astype(np.int64)
+    return TrackSpans(t, frames[order][offsets] if n else np.zeros(0, np.int64), length), xys[order]
 
 
 def _uncovered_cells(points: np.ndarray, h: int, w: int, grid_size: int) -> np.ndarray:
@@ -264,26 +327,20 @@ def _uncovered_cells(points: np.ndarray, h: int, w: int, grid_size: int) -> np.n
 
 def _track_clip(
     cfg: TrackConfig, shape: tuple[int, ...], queries, query_frames, step: _Stepper, appearance: AppearanceCheck | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(positions, visible, queries, query_frames): the given/grid queries, plus covering seeds (seed_every)."""
+) -> tuple[TrackSpans, np.ndarray, np.ndarray, np.ndarray]:
+    """(spans, packed positions, queries, query_frames): the given/grid queries tracked both ways, plus covering
+    seeds (seed_every, tracked forward from their frame)."""
     t, h, w = shape[:3]
     covering = cfg.seed_every is not None and queries is None
     queries, query_frames = _prepare_queries(cfg, shape, queries, query_frames)
-    positions, visible = _propagate(t, queries, query_frames, step, appearance)
-    if not covering:
-        return positions, visible, queries, query_frames
-    grid = query_grid(h, w, cfg.grid_size)
-    parts = [(positions, visible, queries, query_frames)]
-    for seed_frame in range(int(query_frames.min()) + cfg.seed_every, t, cfg.seed_every):
-        live = np.concatenate([p[seed_frame][v[seed_frame]] for p, v, _, _ in parts])
-        empty = _uncovered_cells(live, h, w, cfg.grid_size)
-        if not empty.any():
-            continue
-        seeds = grid[empty]
-        frames = np.full(seeds.shape[0], seed_frame, np.int64)
-        p, v = _propagate(t, seeds, frames, step, appearance, directions=(1,))
-        parts.append((p, v, seeds, frames))
-    return tuple(np.concatenate([part[i] for part in parts], axis=i_axis) for i, i_axis in ((0, 1), (1, 1), (2, 0), (3, 0)))
+    if queries.shape[0] == 0:
+        return TrackSpans(t, np.zeros(0, np.int64), np.zeros(0, np.int64)), np.zeros((0, 2), np.float32), queries, query_frames
+    seeding = (query_grid(h, w, cfg.grid_size), cfg.grid_size, cfg.seed_every, h, w) if covering else None
+    forward, seeds, seed_frames = _sweep(t, queries, query_frames, step, appearance, 1, seeding)
+    backward, _, _ = _sweep(t, queries, query_frames, step, appearance, -1)
+    queries, query_frames = np.concatenate([queries, seeds]), np.concatenate([query_frames, seed_frames])
+    spans, xy = _pack(t, queries, query_frames, forward + backward)
+    return spans, xy, queries, query_frames
 
 
 def _appearance(cfg: TrackConfig, frames: np.ndarray) -> AppearanceCheck | None:
@@ -334,11 +391,11 @@ class FlowChainTracker:
             bound = alpha * (np.square(f).sum(axis=1) + np.square(b).sum(axis=1)) + beta
             return moved, _inside(moved, h, w) & (error < bound)
 
-        positions, visible, queries, query_frames = _track_clip(
+        spans, xy, queries, query_frames = _track_clip(
             self.cfg, frames.shape, queries, query_frames, step, _appearance(self.cfg, frames) if t > 1 else None
         )
         notes = uniform_frame_notes(frames) + (flow.notes if flow is not None and flows is not None else ())
-        return Tracks2D(positions, visible, queries, query_frames, tuple(dict.fromkeys(notes)))
+        return Tracks2D(spans, xy, np.ones(len(xy), bool), queries, query_frames, tuple(dict.fromkeys(notes)))
 
     def track_batch(self, clips, queries=None, query_frames=None) -> list[Tracks2D]:
         return [self.track(clip, queries, query_frames) for clip in as_clip_list(clips)]
@@ -373,10 +430,10 @@ class KLTTracker:
             consistent = np.linalg.norm(back - points, axis=1) < self.cfg.fb_threshold
             return moved, ok & ok_back & consistent & _inside(moved, h, w)
 
-        positions, visible, queries, query_frames = _track_clip(
+        spans, xy, queries, query_frames = _track_clip(
             self.cfg, frames.shape, queries, query_frames, step, _appearance(self.cfg, frames) if t > 1 else None
         )
-        return Tracks2D(positions, visible, queries, query_frames, uniform_frame_notes(frames))
+        return Tracks2D(spans, xy, np.ones(len(xy), bool), queries, query_frames, uniform_frame_notes(frames))
 
     def track_batch(self, clips, queries=None, query_frames=None) -> list[Tracks2D]:
         return [self.track(clip, queries, query_frames) for clip in as_clip_list(clips)]

@@ -14,10 +14,13 @@ Sample (a dict; numpy arrays become tensors with `as_tensors=True`, the default)
     dynamic:           (L, H, W) bool dynamic-object mask (all False where the output has none;
                        `has_dynamic` says which)
     flying:            (L, H, W) bool flying-pixel mask
-    tracks_world:      (L, N, 3) float32 3D tracks in the clip's world frame
+    tracks_world:      (L, N, 3) float32 3D tracks in the clip's world frame, NaN where not visible; the N
+                       tracks are those with a stored position in the window (cut from their spans, so
+                       a window costs its own frames and tracks, not the clip's T · N)
     tracks_first_camera: (L, N, 3) float32 the same tracks in the camera frame of the window's
                        FIRST frame (= the output's `xyz_camera0` for a whole clip)
     tracks_visible:    (L, N) bool
+    track_index:       (N,) int64 each track's index among the clip's tracks (`tracks3d.track_index`)
     query_points:      (N, 2) float32 pixels at the query frame; query_frame: (N,) int64
     (N = 0 when the output has no tracks.)
     annotation:        {column: value} the clip's dataset annotation from the `clips` table (video_id,
@@ -187,19 +190,24 @@ def _window(result, shard: str, start: int, length: int, frames: np.ndarray | No
     tracks = result.tracks
     if tracks is None:
         world = np.zeros((t, 0, 3), np.float32)
+        first = world.copy()
         visible = np.zeros((t, 0), bool)
+        track_index = np.zeros(0, np.int64)
         query_points, query_frame = np.zeros((0, 2), np.float32), np.zeros(0, np.int64)
-    else:
-        world = np.asarray(tracks.xyz_world[sl], np.float32)
-        visible = np.asarray(tracks.visible[sl], bool)
-        query_points = np.asarray(tracks.query_points, np.float32)
-        query_frame = np.asarray(tracks.query_frame, np.int64)
-    world_to_first = np.linalg.inv(result.extrinsics[start])
-    first = (np.einsum("ij,tnj->tni", world_to_first[:3, :3], world) + world_to_first[:3, 3]).astype(
-        np.float32
-    )
-    if start == 0 and tracks is not None:
-        first = np.asarray(tracks.xyz_camera0[sl], np.float32)  # the stored values, bit for bit
+    else:  # the tracks with a position in the window, cut from their spans: O(window · tracks there)
+        spans, track_index, rows = tracks.spans.window(start, start + t)
+        world_rows = tracks.span_xyz_world[rows]
+        if start == 0:
+            first_rows = tracks.span_xyz_camera0[rows]  # the stored values, bit for bit
+        else:
+            world_to_first = np.linalg.inv(result.extrinsics[start])
+            first_rows = (world_rows.astype(np.float64) @ world_to_first[:3, :3].T + world_to_first[:3, 3]).astype(
+                np.float32)
+        world = spans.dense(world_rows, np.nan)
+        first = spans.dense(first_rows, np.nan)
+        visible = spans.dense(tracks.span_visible[rows], False)
+        query_points = np.asarray(tracks.query_points, np.float32)[track_index]
+        query_frame = np.asarray(tracks.query_frame, np.int64)[track_index]
     sample = {
         "key": result.key,
         "shard": shard,
@@ -216,6 +224,7 @@ def _window(result, shard: str, start: int, length: int, frames: np.ndarray | No
         "tracks_world": world,
         "tracks_first_camera": first,
         "tracks_visible": visible,
+        "track_index": track_index,
         "query_points": query_points,
         "query_frame": query_frame,
     }

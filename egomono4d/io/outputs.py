@@ -25,14 +25,17 @@ import pyarrow as pa
 from jaxtyping import Bool, Float
 
 from egomono4d.correspondence.lift import Tracks3D  # the one 3D-track type (re-exported here)
+from egomono4d.correspondence.spans import TrackSpans
 from egomono4d.io.annotation import ANNOTATION_COLUMNS, Annotation, annotation_row
 
 _ARROW_TYPES = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(), "list<string>": pa.list_(pa.string()),
                 "list<int64>": pa.list_(pa.int64())}
 
 # 1.1: clips.dynamic_source; 1.2: clips.fit_json, clips.refine_json; 1.3: tracks3d.start_frame;
-# 1.4: clips annotation columns (egomono4d.io.annotation.ANNOTATION_COLUMNS: video_id, narration, verb, noun, ...)
-SCHEMA_VERSION = "1.4"
+# 1.4: clips annotation columns (egomono4d.io.annotation.ANNOTATION_COLUMNS: video_id, narration, verb, noun, ...);
+# 1.5: tracks3d rows hold each track's span only (start_frame + length frames; xyz lists of length*3) — older
+# outputs (dense lists of num_frames*3) still read (`decode_tracks`)
+SCHEMA_VERSION = "1.5"
 TABLES = ("frames", "tracks3d", "clips")
 MANIFEST_DIR = "manifests"
 QUARANTINE_DIR = "quarantine"
@@ -46,7 +49,8 @@ CONVENTIONS = {
     "extrinsics": "camera-to-world 4x4 row-major, OpenCV camera (x right, y down, z forward)",
     "masks": "numpy.packbits (big bit order) of the (H, W) bool mask, row-major",
     "points": "float16 bytes (H*W*3) world-frame xyz, row-major; null when not requested",
-    "tracks": "xyz_world / xyz_camera0 float32 lists of length T*3 (frame-major), visible bool list of T",
+    "tracks": "each track over its span only: frames start_frame .. start_frame+length-1; xyz_world / xyz_camera0 "
+              "float32 lists of length*3 (frame-major, NaN where not visible), visible bool list of length",
 }
 
 FRAMES_SCHEMA = pa.schema(
@@ -73,7 +77,8 @@ TRACKS_SCHEMA = pa.schema(
         ("query_y", pa.float32()),
         ("query_frame", pa.int32()),
         ("start_frame", pa.int32()),  # first frame where the track is visible (tracks seeded later start later)
-        ("num_frames", pa.int32()),
+        ("num_frames", pa.int32()),  # frames of the clip (T)
+        ("length", pa.int32()),  # schema >= 1.5: frames of the track's span (the lists hold them only); null before
         ("xyz_world", pa.list_(pa.float32())),
         ("xyz_camera0", pa.list_(pa.float32())),
         ("visible", pa.list_(pa.bool_())),
@@ -196,28 +201,32 @@ def frames_batch(result: ClipResult, *, include_points: bool = False) -> pa.Reco
 
 
 def tracks_batch(result: ClipResult) -> pa.RecordBatch:
-    """The `tracks3d` rows of one clip (empty when it has no tracks)."""
+    """The `tracks3d` rows of one clip (empty when it has no tracks): each track over its span only."""
     tr = result.tracks
-    if tr is None or tr.query_points.shape[0] == 0:
+    if tr is None or tr.num_tracks == 0:
         return pa.RecordBatch.from_pylist([], schema=TRACKS_SCHEMA)
-    T, N = tr.visible.shape
-    world = np.asarray(tr.xyz_world, np.float32).transpose(1, 0, 2).reshape(N, T * 3)
-    cam0 = np.asarray(tr.xyz_camera0, np.float32).transpose(1, 0, 2).reshape(N, T * 3)
-    vis = np.asarray(tr.visible, bool).T
+    N, spans = tr.num_tracks, tr.spans
+    offsets = pa.array(spans.offsets.astype(np.int32))
+    triples = pa.array(spans.offsets.astype(np.int32) * 3)
+
+    def xyz(values: np.ndarray) -> pa.ListArray:
+        return pa.ListArray.from_arrays(triples, pa.array(np.asarray(values, np.float32).reshape(-1)))
+
     cols = {
-        "clip_key": [result.key] * N,
-        "track_index": list(range(N)),
-        "query_x": np.asarray(tr.query_points[:, 0], np.float32),
-        "query_y": np.asarray(tr.query_points[:, 1], np.float32),
-        "query_frame": np.broadcast_to(np.asarray(tr.query_frame, np.int32), (N,)),
-        "start_frame": np.asarray(tr.start_frame, np.int32).reshape(N),
-        "num_frames": [T] * N,
-        "xyz_world": list(world),
-        "xyz_camera0": list(cam0),
-        "visible": list(vis),
-        "confidence": np.asarray(tr.confidence, np.float32).reshape(N),
+        "clip_key": pa.array([result.key] * N, pa.string()),
+        "track_index": pa.array(np.arange(N, dtype=np.int32)),
+        "query_x": pa.array(np.asarray(tr.query_points[:, 0], np.float32)),
+        "query_y": pa.array(np.asarray(tr.query_points[:, 1], np.float32)),
+        "query_frame": pa.array(np.asarray(tr.query_frame, np.int32)),
+        "start_frame": pa.array(spans.start.astype(np.int32)),
+        "num_frames": pa.array(np.full(N, tr.num_frames, np.int32)),
+        "length": pa.array(spans.length.astype(np.int32)),
+        "xyz_world": xyz(tr.span_xyz_world),
+        "xyz_camera0": xyz(tr.span_xyz_camera0),
+        "visible": pa.ListArray.from_arrays(offsets, pa.array(np.asarray(tr.span_visible, bool))),
+        "confidence": pa.array(np.asarray(tr.confidence, np.float32).reshape(N)),
     }
-    return pa.RecordBatch.from_pydict(cols, schema=TRACKS_SCHEMA)
+    return pa.RecordBatch.from_arrays([cols[name] for name in TRACKS_SCHEMA.names], schema=TRACKS_SCHEMA)
 
 
 def clip_row(key: str, shard: str, status: str, *, annotation: Annotation | None = None, **fields) -> dict:
@@ -263,21 +272,33 @@ def decode_frames(table: pa.Table) -> dict[str, np.ndarray]:
     return out
 
 
+def _flat(table: pa.Table, column: str, dtype) -> np.ndarray:
+    """The values of a list column, all rows one after the other."""
+    return np.asarray(table.column(column).combine_chunks().flatten().to_numpy(zero_copy_only=False), dtype)
+
+
 def decode_tracks(table: pa.Table) -> Tracks3D | None:
-    """`tracks3d` rows of ONE clip -> `Tracks3D` (None when there are no rows)."""
+    """`tracks3d` rows of ONE clip -> `Tracks3D` (None when there are no rows). Reads both layouts: spans
+    (schema >= 1.5, a `length` column) and the dense lists of `num_frames` positions per track (<= 1.4)."""
     if table.num_rows == 0:
         return None
-    d = table.sort_by("track_index").to_pydict()
-    N = len(d["track_index"])
-    T = d["num_frames"][0]
-    world = np.asarray(d["xyz_world"], np.float32).reshape(N, T, 3).transpose(1, 0, 2)
-    cam0 = np.asarray(d["xyz_camera0"], np.float32).reshape(N, T, 3).transpose(1, 0, 2)
+    table = table.sort_by("track_index")
+    N = table.num_rows
+    T = int(table.column("num_frames")[0].as_py())
+    query_points = np.stack([table.column("query_x").to_numpy(), table.column("query_y").to_numpy()], -1)
+    query_frame = np.asarray(table.column("query_frame").to_numpy(), np.int64)
+    confidence = np.asarray(table.column("confidence").to_numpy(), np.float32)
+    spans_stored = "length" in table.column_names and table.column("length").null_count == 0
+    if not spans_stored:  # schema <= 1.4: every track holds T positions (NaN where unseen)
+        world = _flat(table, "xyz_world", np.float32).reshape(N, T, 3).transpose(1, 0, 2)
+        cam0 = _flat(table, "xyz_camera0", np.float32).reshape(N, T, 3).transpose(1, 0, 2)
+        visible = _flat(table, "visible", bool).reshape(N, T).T
+        return Tracks3D.from_dense(query_points, query_frame, world, cam0, visible, confidence)
+    spans = TrackSpans(T, np.asarray(table.column("start_frame").to_numpy(), np.int64),
+                       np.asarray(table.column("length").to_numpy(), np.int64))
     return Tracks3D(
-        query_points=np.stack([np.asarray(d["query_x"], np.float32), np.asarray(d["query_y"], np.float32)], -1),
-        query_frame=np.asarray(d["query_frame"], np.int64),
-        start_frame=None if d.get("start_frame") is None or None in d["start_frame"] else np.asarray(d["start_frame"], np.int64),
-        xyz_world=world,
-        xyz_camera0=cam0,
-        visible=np.asarray(d["visible"], bool).reshape(N, T).T,
-        confidence=np.asarray(d["confidence"], np.float32),
+        query_points=query_points.astype(np.float32), query_frame=query_frame, spans=spans,
+        span_xyz_world=_flat(table, "xyz_world", np.float32).reshape(-1, 3),
+        span_xyz_camera0=_flat(table, "xyz_camera0", np.float32).reshape(-1, 3),
+        span_visible=_flat(table, "visible", bool), confidence=confidence,
     )

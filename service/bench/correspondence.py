@@ -234,7 +234,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
     figures["flow3d_ade_m"], figures["flow3d_median_m"] = float(error_3d.mean()), float(np.median(error_3d))
     figures["scene_extent_m"] = scene.scene_extent
     figures["flow3d_ade_fraction_of_extent"] = float(error_3d.mean() / scene.scene_extent)
-    exact = Tracks2D(scene.tracks_2d, scene.tracks_visible, scene.query_points, tracks.query_frames)
+    exact = Tracks2D.from_dense(scene.tracks_2d, scene.tracks_visible, scene.query_points, tracks.query_frames)
     exact_lift = lift_tracks_to_3d(exact, scene.world_points, scene.extrinsics, scene.depth)
     exact_both = exact_lift.visible & scene.tracks_visible
     figures["flow3d_ade_m_exact_2d_tracks"] = float(

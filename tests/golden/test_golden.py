@@ -36,6 +36,8 @@ REL = 1e-6
 ADDED_COLUMNS: dict[tuple[str, str], str] = {
     **{("clips", name): "issue 21: the clip's dataset annotation (schema 1.4), null for the golden job's "
        "unannotated synthetic clips" for name, _ in ANNOTATION_COLUMNS},
+    ("tracks3d", "length"): "issue 19 (S): schema 1.5 stores each track over its span only (start_frame + length); "
+    "the frames in the span (CONVERTED: the lists)",
 }
 # The golden reconstruct spec's hash (`jobs.spec.spec_hash`), recorded at 8ad2807, then changed on purpose by
 # (new hash, reason), newest last: `clips.spec_hash` and every table's `egomono4d.spec_hash` must be the newest.
@@ -55,8 +57,31 @@ def _spec_hash_today(column):
     return pa.chunked_array([pa.array([SPEC_HASH_CHANGES[-1][0]] * len(column), pa.string())])
 
 
+def _span_lists(width: int):
+    """The fixture's dense per-track lists (num_frames entries of `width` values, NaN / False where unseen) cut to
+    each track's span, its first to its last seen frame (schema 1.5; the track's own NaNs / visible flags)."""
+
+    def convert(column):
+        import pyarrow as pa
+
+        rows = []
+        for values in column.to_pylist():
+            dense = np.asarray(values, np.float32 if width == 3 else bool).reshape(-1, width)
+            seen = np.flatnonzero(np.isfinite(dense).all(1) if width == 3 else dense[:, 0])
+            kept = dense[seen[0] : seen[-1] + 1] if seen.size else dense[:0]
+            rows.append(kept.reshape(-1).tolist())
+        return pa.chunked_array([pa.array(rows, column.type)])
+
+    return convert
+
+
+_SPANS = ("issue 19 (S): schema 1.5 stores each 3D track over its span only (first to last visible frame; "
+          "start_frame + length), not num_frames positions with NaN where unseen")
 CONVERTED: dict[tuple[str, str], tuple[object, str]] = {
     ("clips", "spec_hash"): (_spec_hash_today, "the spec hash moves with SPEC_HASH_CHANGES (named there)"),
+    ("tracks3d", "xyz_world"): (_span_lists(3), _SPANS),
+    ("tracks3d", "xyz_camera0"): (_span_lists(3), _SPANS),
+    ("tracks3d", "visible"): (_span_lists(1), _SPANS),
 }
 TOLERANT: dict[tuple[str, str], str] = {}
 # values changed on purpose after the fixture: {(table, column): (largest |change| allowed, reason)} for float
@@ -66,15 +91,24 @@ _ISSUE19 = ("issue 19 (T): the refinement's frame poses reuse the correspondence
             "(RefineConfig.frame_pose_min_px); keyframe poses unchanged; the golden clips' ATE against the renderer "
             "went 4.04e-4 -> 3.86e-4 and 4.38e-4 -> 3.79e-4 of the extent (accuracy: "
             "tests/egomono4d/reconstruction/test_refine_resolution.py)")
+_ISSUE19_COST = ("issue 19 (T): the refinement's cost — overlap edges fitted on a stride grid of <= 4096 pixels per "
+                 "shared frame, keyframe/frame matches on <= 2048 stride-grid pixels (was 4096), chained poses composed "
+                 "in float64 (not via float32 extrinsics): the solved graph moves by < 1 mm; the golden clips' ATE "
+                 "against the renderer 3.86e-4 / 3.79e-4 -> 3.66e-4 / 4.16e-4 of the extent (fixture 4.04e-4 / "
+                 "4.38e-4); the 24-frame bench clips' ATE is unchanged (docs/conventions.md, clip refinement)")
 MOVED: dict[tuple[str, str], tuple[float, str]] = {
     ("frames", "extrinsics"): (0.01, _ISSUE19),  # metres / rotation entries: 3.4e-3 measured
     ("tracks3d", "xyz_world"): (0.01, _ISSUE19),  # metres: 3.5e-3 measured (the tracks follow the poses)
     ("tracks3d", "xyz_camera0"): (0.01, _ISSUE19),
     # metres: 3.9e-3 measured (B): the world points are the same depths moved by the moved poses
     ("frames", "points"): (0.01, _ISSUE19),
+    # metres / matrix entries: 7.2e-4 (sim3), 4.1e-4 (residual) measured (T, 2nd issue-19 change)
+    ("clips", "window_sim3"): (0.01, _ISSUE19_COST),
+    ("clips", "window_residual"): (0.01, _ISSUE19_COST),
 }
 MOVED_JSON_KEYS: dict[tuple[str, str], tuple[tuple[str, ...], str]] = {
-    ("clips", "refine_json"): (("frame_posed_frames", "deviation"), _ISSUE19),  # 8 -> 3 frames posed per clip
+    ("clips", "refine_json"): (("frame_posed_frames", "deviation", "residual_before", "residual_after", "cost_before",
+                                "cost_after"), _ISSUE19 + "; " + _ISSUE19_COST),  # 8 -> 3 frames posed per clip
 }
 TOLERANT_LABELS: dict[str, str] = {}  # "<clip key>/<field>" -> reason
 TOLERANT_WEIGHTS: dict[str, str] = {}  # state-dict name prefix -> reason (compared by sum and projections)
@@ -85,7 +119,9 @@ TOLERANT_TRAIN: dict[str, str] = {  # "losses" / "validation" -> reason
 }
 # schema-metadata keys whose value may change on purpose, with the reason
 CHANGED_METADATA: dict[tuple[str, str], str] = {
-    **{(table, "egomono4d.schema_version"): "issue 21: 1.3 -> 1.4, the clips annotation columns"
+    **{(table, "egomono4d.schema_version"): "issue 21: 1.3 -> 1.4, the clips annotation columns; issue 19 (S): "
+       "1.4 -> 1.5, tracks3d over the tracks' spans" for table in ("frames", "tracks3d", "clips")},
+    **{(table, "egomono4d.conventions"): "issue 19 (S): the tracks convention says the lists hold the span only"
        for table in ("frames", "tracks3d", "clips")},
 }
 

@@ -28,7 +28,7 @@ def _write_output(root: Path) -> None:
         video = own.rsplit("_", 1)[0]
         key = f"{video}-{100 * i:09d}-{own}"
         T = 3
-        tracks = Tracks3D(np.zeros((n, 2)), np.zeros(n, np.int64), np.full((T, n, 3), float(i)),
+        tracks = Tracks3D.from_dense(np.zeros((n, 2)), np.zeros(n, np.int64), np.full((T, n, 3), float(i)),
                           np.full((T, n, 3), float(i)), np.ones((T, n), bool), np.ones(n))  # fmt: skip
         result = ClipResult(key=key, depths=np.ones((T, 4, 4), np.float32), confidence=np.ones((T, 4, 4), np.float32),
                             intrinsics=np.tile(np.eye(3), (T, 1, 1)), extrinsics=np.tile(np.eye(4), (T, 1, 1)),

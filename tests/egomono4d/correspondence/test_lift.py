@@ -17,7 +17,7 @@ def _scene_extent(scene) -> float:
 
 def test_exact_tracks_lift_exactly(planar_scene):
     positions, visible, points = planar_scene.tracks(np.array([[30.5, 20.5], [64.0, 48.0], [100.2, 70.7]]), 0)
-    tracks = Tracks2D(positions, visible, positions[0], np.zeros(3, np.int64))
+    tracks = Tracks2D.from_dense(positions, visible, positions[0], np.zeros(3, np.int64))
     lifted = lift_tracks_to_3d(tracks, planar_scene.world_points, planar_scene.extrinsics)
     assert lifted.xyz_world.shape == (12, 3, 3)
     assert np.array_equal(lifted.visible, visible & (lifted.quality > 0))
@@ -44,7 +44,7 @@ def test_no_sampling_across_depth_edges():
     k = torch.tensor([[8.0, 0, 4], [0, 8.0, 3], [0, 0, 1]], dtype=torch.float64)
     points = geometry.unproject(torch.from_numpy(depth), k, normalized=False).numpy()
     extrinsics = np.eye(4)[None]
-    tracks = Tracks2D(
+    tracks = Tracks2D.from_dense(
         np.array([[[3.9, 2.5], [4.2, 2.5], [1.5, 2.5]]], np.float32), np.ones((1, 3), bool),
         np.zeros((3, 2), np.float32), np.zeros(3, np.int64),
     )
@@ -62,7 +62,7 @@ def test_no_sampling_across_depth_edges():
 
 def test_first_camera_layouts(planar_scene):
     positions, visible, points = planar_scene.tracks(np.array([[40.5, 30.5], [80.5, 60.5]]), 0)
-    tracks = Tracks2D(positions, visible, positions[0], np.zeros(2, np.int64))
+    tracks = Tracks2D.from_dense(positions, visible, positions[0], np.zeros(2, np.int64))
     poses = planar_scene.extrinsics.copy()
     poses[:, 0, 3] += 5.0  # move the whole world: first-camera coordinates must not change
     shifted = points + np.array([5.0, 0, 0], np.float32)
@@ -77,7 +77,7 @@ def test_first_camera_layouts(planar_scene):
 
 
 def test_bad_inputs(planar_scene):
-    tracks = Tracks2D(np.zeros((12, 1, 2), np.float32) + 5, np.ones((12, 1), bool), np.zeros((1, 2), np.float32), np.zeros(1, np.int64))
+    tracks = Tracks2D.from_dense(np.zeros((12, 1, 2), np.float32) + 5, np.ones((12, 1), bool), np.zeros((1, 2), np.float32), np.zeros(1, np.int64))
     with pytest.raises(ValueError, match="world_points"):
         lift_tracks_to_3d(tracks, planar_scene.world_points[:4], planar_scene.extrinsics)
     with pytest.raises(ValueError, match="extrinsics"):

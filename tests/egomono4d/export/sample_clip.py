@@ -60,7 +60,7 @@ def write_output_root(root, clips: list[ReconstructedClip], shard_id: str = "cli
         if clip.tracks_3d is not None:
             n = clip.tracks_3d.shape[1]
             cam0 = np.einsum("ij,tnj->tni", np.linalg.inv(clip.extrinsics[0])[:3, :3], clip.tracks_3d)
-            tracks = Tracks3D(np.zeros((n, 2)), np.zeros(n, np.int64), clip.tracks_3d, cam0, clip.tracks_visible,
+            tracks = Tracks3D.from_dense(np.zeros((n, 2)), np.zeros(n, np.int64), clip.tracks_3d, cam0, clip.tracks_visible,
                               np.ones(n))  # fmt: skip
         confidence = clip.confidence if clip.confidence is not None else np.ones_like(clip.depths)
         result = ClipResult(key=clip.key, depths=clip.depths, confidence=confidence, intrinsics=clip.intrinsics,

@@ -28,7 +28,7 @@ def _commit(root, shard_id, clips, input_url="", commit=True):
         n = clip.tracks_3d.shape[1]
         cam0 = np.einsum("ij,tnj->tni", np.linalg.inv(clip.extrinsics[0])[:3, :3], clip.tracks_3d) + np.linalg.inv(
             clip.extrinsics[0])[:3, 3]  # fmt: skip
-        tracks = Tracks3D(np.full((n, 2), 3.5), np.zeros(n, np.int64), clip.tracks_3d, cam0, clip.tracks_visible,
+        tracks = Tracks3D.from_dense(np.full((n, 2), 3.5), np.zeros(n, np.int64), clip.tracks_3d, cam0, clip.tracks_visible,
                           np.ones(n))  # fmt: skip
         result = ClipResult(key=clip.key, depths=clip.depths, confidence=clip.confidence, intrinsics=clip.intrinsics,
                             extrinsics=clip.extrinsics, flying=clip.flying, dynamic=clip.dynamic, tracks=tracks)  # fmt: skip
@@ -68,6 +68,12 @@ def _all(ds, **loader):
     return list(DataLoader(ds, batch_size=None, **loader))
 
 
+def _spans(visible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first, last) visible frame of each track of a (T, N) mask (-1, -2 when never visible), by hand."""
+    seen = [np.flatnonzero(visible[:, n]) for n in range(visible.shape[1])]
+    return (np.array([s[0] if s.size else -1 for s in seen]), np.array([s[-1] if s.size else -2 for s in seen]))
+
+
 def test_whole_clips_match_the_parquet_files(output):
     root, clips, _ = output
     samples = _all(LabelDataset(root))
@@ -75,19 +81,29 @@ def test_whole_clips_match_the_parquet_files(output):
     tracks = pq.read_table(os.path.join(root, "tracks3d", "in-1.parquet")).to_pydict()  # independent reader
     for sample in samples:
         clip = clips[sample["key"]]
+        first, last = _spans(clip.tracks_visible)
+        kept = np.flatnonzero(last >= first)  # tracks seen at least once
         assert sample["start"] == 0 and sample["depths"].shape == (T, 24, 32)
-        assert sample["tracks_world"].shape == (T, 13, 3) and sample["tracks_visible"].dtype == torch.bool
-        np.testing.assert_allclose(sample["tracks_world"].numpy(), clip.tracks_3d, atol=1e-6)
-        np.testing.assert_array_equal(sample["tracks_visible"].numpy(), clip.tracks_visible)
+        assert sample["tracks_world"].shape == (T, kept.size, 3) and sample["tracks_visible"].dtype == torch.bool
+        np.testing.assert_array_equal(sample["track_index"].numpy(), kept)
+        vis = clip.tracks_visible[:, kept]
+        np.testing.assert_array_equal(sample["tracks_visible"].numpy(), vis)
+        np.testing.assert_allclose(sample["tracks_world"].numpy()[vis], clip.tracks_3d[:, kept][vis], atol=1e-6)
+        frame = np.arange(T)[:, None]
+        outside = (frame < first[kept]) | (frame > last[kept])  # outside the span: not stored
+        assert np.isnan(sample["tracks_world"].numpy()[outside]).all()
         np.testing.assert_allclose(sample["extrinsics"].numpy(), clip.extrinsics, atol=1e-12)
         np.testing.assert_allclose(sample["intrinsics"].numpy(), clip.intrinsics, atol=1e-12)
         np.testing.assert_array_equal(sample["dynamic"].numpy(), clip.dynamic)
         assert sample["has_dynamic"] is True
         np.testing.assert_allclose(sample["depths"].numpy(), clip.depths, rtol=1e-3)  # float16 storage
-        if sample["shard"] == "in-1":
+        if sample["shard"] == "in-1":  # the stored spans, expanded by hand: bit for bit
             rows = [i for i, k in enumerate(tracks["clip_key"]) if k == sample["key"]]
-            stored = np.array([tracks["xyz_camera0"][i] for i in rows], np.float32).reshape(len(rows), T, 3)
-            np.testing.assert_array_equal(sample["tracks_first_camera"].numpy(), stored.transpose(1, 0, 2))
+            stored = np.full((T, len(rows), 3), np.nan, np.float32)
+            for j, i in enumerate(rows):
+                start, length = tracks["start_frame"][i], tracks["length"][i]
+                stored[start : start + length, j] = np.asarray(tracks["xyz_camera0"][i], np.float32).reshape(length, 3)
+            np.testing.assert_array_equal(sample["tracks_first_camera"].numpy(), stored[:, kept])
 
 
 def test_windows_and_the_first_camera_frame(output):
@@ -97,14 +113,20 @@ def test_windows_and_the_first_camera_frame(output):
     assert len(samples) == len(ds) == 6 * 3  # starts 0, 1, 2 of each 5-frame clip
     for sample in samples:
         clip, s = clips[sample["key"]], sample["start"]
-        assert sample["depths"].shape == (3, 24, 32) and sample["tracks_world"].shape == (3, 13, 3)
+        first, last = _spans(clip.tracks_visible)
+        kept = np.flatnonzero((first <= s + 2) & (last >= s))  # spans overlapping the window's frames
+        assert sample["depths"].shape == (3, 24, 32) and sample["tracks_world"].shape == (3, kept.size, 3)
+        np.testing.assert_array_equal(sample["track_index"].numpy(), kept)
         np.testing.assert_allclose(sample["extrinsics"].numpy(), clip.extrinsics[s : s + 3], atol=1e-12)
         # by hand: x_cam = R^T (x_world - c) with the window's first camera-to-world (R, c)
         R, c = clip.extrinsics[s, :3, :3], clip.extrinsics[s, :3, 3]
-        expected = (clip.tracks_3d[s : s + 3] - c) @ R
-        np.testing.assert_allclose(sample["tracks_first_camera"].numpy(), expected, atol=1e-5)
+        expected = (clip.tracks_3d[s : s + 3, kept] - c) @ R
+        vis = clip.tracks_visible[s : s + 3, kept]
+        np.testing.assert_array_equal(sample["tracks_visible"].numpy(), vis)
+        np.testing.assert_allclose(sample["tracks_first_camera"].numpy()[vis], expected[vis], atol=1e-5)
         # a static track seen from its own first camera projects where our pinhole puts it
-        uv = sample["tracks_first_camera"][0, :12].numpy() @ clip.intrinsics[s].T
+        static = (kept < 12) & vis[0]
+        uv = sample["tracks_first_camera"][0, static].numpy() @ clip.intrinsics[s].T
         assert np.all(uv[:, 2] > 0)
     assert _all(LabelDataset(root, window=6)) == []  # longer than every clip: nothing
 
@@ -156,12 +178,14 @@ def test_ray_data_recipe_reads_the_committed_tracks(output, ray_cluster):
     root, clips, _ = output
     out = open_output(root)
     ds = ray.data.read_parquet(out.files("tracks3d")).select_columns(
-        ["clip_key", "xyz_world", "visible", "num_frames"]
+        ["clip_key", "track_index", "xyz_world", "visible", "start_frame", "length"]
     )
     rows = ds.take_all()
     assert sorted({r["clip_key"] for r in rows}) == sorted(clips)
     assert len(rows) == 13 * len(clips)
-    for r in rows:
-        if r["clip_key"] == "kitchen/P00_1":
-            xyz = np.asarray(r["xyz_world"], np.float32).reshape(r["num_frames"], 3)
-            assert any(np.allclose(xyz, clips["kitchen/P00_1"].tracks_3d[:, n], atol=1e-6) for n in range(13))
+    for r in rows:  # each row: the track over its span only (schema 1.5)
+        clip, n, start, length = clips[r["clip_key"]], r["track_index"], r["start_frame"], r["length"]
+        xyz = np.asarray(r["xyz_world"], np.float32).reshape(length, 3)
+        vis = np.asarray(r["visible"], bool)
+        np.testing.assert_array_equal(vis, clip.tracks_visible[start : start + length, n])
+        np.testing.assert_allclose(xyz[vis], clip.tracks_3d[start : start + length, n][vis], atol=1e-6)

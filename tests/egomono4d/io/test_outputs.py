@@ -7,7 +7,7 @@ import pytest
 
 from egomono4d.commit import ShardOutputWriter
 from egomono4d.io import ClipResult, Tracks3D, clip_row, open_output
-from egomono4d.io.outputs import SCHEMA_VERSION
+from egomono4d.io.outputs import SCHEMA_VERSION, TRACKS_SCHEMA
 from tests.tolerances import F64_ATOL
 
 
@@ -16,7 +16,7 @@ def make_result(key: str, T: int = 4, H: int = 12, W: int = 16, N: int = 5) -> C
     ext = np.tile(np.eye(4), (T, 1, 1))
     ext[:, 0, 3] = np.arange(T) * 0.1
     K = np.tile(np.array([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]]), (T, 1, 1))
-    tracks = Tracks3D(
+    tracks = Tracks3D.from_dense(
         query_points=rng.uniform(0, 10, (N, 2)).astype(np.float32),
         query_frame=np.zeros(N, np.int64),
         xyz_world=rng.normal(size=(T, N, 3)).astype(np.float32),
@@ -101,8 +101,15 @@ def test_third_party_readers(tmp_path):
     df = pd.read_parquet(tmp_path / "clips" / "s0.parquet")
     assert sorted(df["clip_key"]) == ["a", "b", "c"]
     assert set(df.loc[df.clip_key == "c", "status"]) == {"failed"}
-    tr = pl.read_parquet(tmp_path / "tracks3d" / "s0.parquet")
-    assert tr.height == 10 and tr["xyz_world"].list.len().to_list() == [12] * 10
+    tr = pl.read_parquet(tmp_path / "tracks3d" / "s0.parquet").sort(["clip_key", "track_index"])
+    # schema 1.5: each track over its span only, from its first to its last visible frame (numpy on the dense mask)
+    ref = make_result("a").tracks.visible  # (T, N) the dense visibility written
+    seen = [np.flatnonzero(ref[:, n]) for n in range(ref.shape[1])]
+    a = tr.filter(pl.col("clip_key") == "a")
+    assert a["start_frame"].to_list() == [int(s[0]) for s in seen]
+    assert a["length"].to_list() == [int(s[-1] - s[0] + 1) for s in seen]
+    assert a["xyz_world"].list.len().to_list() == [3 * int(s[-1] - s[0] + 1) for s in seen]
+    assert tr.height == 10 and set(tr["num_frames"].to_list()) == {4}
 
 
 def test_bytes_per_frame_at_model_resolution(tmp_path):
@@ -118,3 +125,36 @@ def test_bytes_per_frame_at_model_resolution(tmp_path):
     w.add_clip(r, clip_row("a", "s", "ok"))
     m = w.commit()
     assert m["bytes"]["frames"] / T < 0.35e6
+
+
+def test_an_output_written_before_schema_1_5_still_opens(tmp_path):
+    """A committed shard whose tracks3d file is in the dense layout of schema <= 1.4 (written here by hand with
+    pyarrow: num_frames positions per track, NaN where unseen): open_output gives the same tracks back."""
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    results = write_shard(tmp_path, "s0", ["a", "b"])
+    manifest = json.loads((tmp_path / "manifests" / "s0.json").read_text())
+    rows = []
+    for key in ("a", "b"):
+        tr = results[key].tracks
+        T, N = tr.visible.shape
+        world, cam0, visible = tr.xyz_world, tr.xyz_camera0, tr.visible  # dense (T, N) views: the old layout
+        for n in range(N):
+            rows.append({"clip_key": key, "track_index": n, "query_x": float(tr.query_points[n, 0]),
+                         "query_y": float(tr.query_points[n, 1]), "query_frame": 0, "start_frame": int(tr.start_frame[n]),
+                         "num_frames": T, "xyz_world": world[:, n].reshape(-1).tolist(),
+                         "xyz_camera0": cam0[:, n].reshape(-1).tolist(), "visible": visible[:, n].tolist(),
+                         "confidence": float(tr.confidence[n])})  # fmt: skip
+    old = pa.schema([f for f in pa.schema(TRACKS_SCHEMA) if f.name != "length"])
+    pq.write_table(pa.Table.from_pylist(rows, schema=old), tmp_path / manifest["files"]["tracks3d"])
+    out = open_output(str(tmp_path))
+    for key in ("a", "b"):
+        got, ref = out.clip(key).tracks, results[key].tracks
+        np.testing.assert_array_equal(got.xyz_world, ref.xyz_world)
+        np.testing.assert_array_equal(got.xyz_camera0, ref.xyz_camera0)
+        np.testing.assert_array_equal(got.visible, ref.visible)
+        np.testing.assert_array_equal(got.spans.length, ref.spans.length)
+    assert out.table("tracks3d").column("length").null_count == 10  # the raw table: no spans stored
