@@ -98,6 +98,8 @@ def _clip(path: Path, rendered, frames: int) -> None:
 
 def measure(tree: str, clip: Path, grid: int, seed_every: int) -> dict:
     """One measurement in a fresh one-thread process on checkout `tree`."""
+    if not (Path(tree) / "egomono4d" / "correspondence").is_dir():
+        raise ValueError(f"bench tracks: {tree!r} is not a checkout of this project (no egomono4d/correspondence)")
     env = {**os.environ, "PYTHONPATH": tree, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     done = subprocess.run([sys.executable, "-c", _MEASURE, str(clip), str(grid), str(seed_every)], cwd=tree, env=env,
                           capture_output=True, text=True, check=False)
