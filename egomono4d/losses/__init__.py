@@ -17,13 +17,24 @@ from .common import frame_scale
 from .dynamic_area import dynamic_area_loss, dynamic_area_target
 from .flow3d import flow_3d_loss
 from .shape import shape_loss
-from .total import BATCH_FIELDS, LOSS_NAMES, LossConfig, check_batch, losses_on_batch, total_loss
+from .total import (
+    BATCH_FIELDS,
+    LOSS_NAMES,
+    LossConfig,
+    batch_from_fields,
+    batch_tensors,
+    check_batch,
+    losses_on_batch,
+    total_loss,
+)
 from .tracking3d import tracking_3d_loss
 
 __all__ = [
     "BATCH_FIELDS",
     "LOSS_NAMES",
     "LossConfig",
+    "batch_from_fields",
+    "batch_tensors",
     "camera_consistency_loss",
     "check_batch",
     "dynamic_area_loss",

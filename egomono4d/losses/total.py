@@ -5,18 +5,11 @@ no-grad preprocessing (flows, tracks): `model(batch, flows)` (reads `videos` and
 4·shape + 5·flow_3d + 5·tracking_3d + 1·cc + 0.005·dynamic_area (the weights of the reference's
 `config/pretrain.yaml`; the paper's text swaps the last two).
 
-The batch dict (`BATCH_FIELDS`), the field names of `../shared/parity/loss_parity.npz`; B rows, rows 2k and
-2k+1 are two sub-clips of one clip (the camera-consistency pair), F frames at H×W:
-  videos              (B, F, 3, H, W)  float RGB in [0, 1]
-  flows_forward       (B, F-1, H, W, 2) normalized flow (pixels / (W, H)), frame t → t+1
-  flows_backward      (B, F-1, H, W, 2) normalized flow, frame t+1 → t
-  flows_forward_mask  (B, F-1, H, W)   photometric flow confidence in [0, 1] (on frame t's pixels)
-  flows_backward_mask (B, F-1, H, W)   the same for the backward flow (on frame t+1's pixels)
-  prior_points        (B, F, H, W, 3)  the prior's camera-space points (e.g. UniDepth, metres)
-  non_flying          (B, F, H, W)     1 − flying pixel of the prior depth
-  static_masks        (B, F, H, W)     1 on static scene, 0 on hands / moving objects
-  track_xy            (B, F, N, 2)     normalized positions of N tracks (queried at frame 0)
-  track_visibility    (B, F, N)        bool
+The batch is the model's input type, `egomono4d.reconstruction.WindowBatch` (videos in [0, 1], normalized
+flows) with its `targets` (`WindowTargets`: photometric flow masks, prior points, non-flying and static
+masks, normalized tracks and their visibility); B rows, rows 2k and 2k+1 are two sub-clips of one clip (the
+camera-consistency pair), F frames at H×W. `BATCH_FIELDS` are the names of its tensors (the field names of
+`../shared/parity/loss_parity.npz`); `batch_from_fields` builds a batch from arrays under those names.
 Derived as the reference dataset does: `masks` = min(static_masks, non_flying) (flow, tracking and mask
 losses); `non_flying` alone weights the shape loss.
 
@@ -26,12 +19,15 @@ autocast off. The model's mode (train/eval) and which parameters are frozen are 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..reconstruction.windows import WindowBatch, WindowTargets
 from .camera_consistency import camera_consistency_loss
 from .dynamic_area import dynamic_area_loss
 from .flow3d import flow_3d_loss
@@ -50,7 +46,7 @@ BATCH_FIELDS = (
     "track_xy",
     "track_visibility",
 )
-"""Keys `losses_on_batch` reads (extra keys are ignored)."""
+"""The names of a training batch's tensors: the `WindowBatch` inputs, then its `WindowTargets` fields."""
 
 LOSS_NAMES = ("loss_shape", "loss_flow_3d", "loss_tracking_3d", "loss_cc", "loss_dynamic_area")
 
@@ -71,15 +67,43 @@ class LossConfig:
         return float(getattr(self, loss_name.removeprefix("loss_")))
 
 
-def check_batch(batch: dict[str, Tensor]) -> tuple[int, int, int, int, int]:
-    """Validate the batch dict's keys and shapes; returns (B, F, H, W, N). Raises ValueError naming the field."""
-    missing = [k for k in BATCH_FIELDS if k not in batch]
+def batch_from_fields(fields: Mapping[str, Any]) -> WindowBatch:
+    """A training `WindowBatch` from tensors (or numpy arrays) named as `BATCH_FIELDS` (extra names are
+    ignored); raises ValueError naming a missing field. Shapes are checked by `check_batch`."""
+    missing = [k for k in BATCH_FIELDS if k not in fields]
     if missing:
         raise ValueError(f"training batch lacks field(s) {missing}; expected {list(BATCH_FIELDS)}")
+    as_t = {k: torch.from_numpy(np.asarray(fields[k])) if isinstance(fields[k], np.ndarray) else fields[k]
+            for k in BATCH_FIELDS}
+    videos = as_t["videos"]
+    rows = videos.shape[0] if isinstance(videos, Tensor) and videos.ndim == 5 else 0
+    frames = videos.shape[1] if rows else 0
+    return WindowBatch(
+        windows=[(0, frames)] * rows,
+        videos=videos,
+        flows_forward=as_t["flows_forward"],
+        flows_backward=as_t["flows_backward"],
+        targets=WindowTargets(**{k: as_t[k] for k in BATCH_FIELDS[3:]}),
+    )
+
+
+def batch_tensors(batch: WindowBatch) -> dict[str, Tensor]:
+    """The batch's tensors by their `BATCH_FIELDS` names (inputs, then targets)."""
+    if batch.targets is None:
+        raise ValueError("training batch has no targets (WindowBatch.targets is None: an inference batch?)")
+    inputs = {"videos": batch.videos, "flows_forward": batch.flows_forward, "flows_backward": batch.flows_backward}
+    return {**inputs, **{k: getattr(batch.targets, k) for k in BATCH_FIELDS[3:]}}
+
+
+def check_batch(batch: WindowBatch) -> tuple[int, int, int, int, int]:
+    """Validate a training batch's fields and shapes; returns (B, F, H, W, N). Raises ValueError naming the field."""
+    if not isinstance(batch, WindowBatch):
+        raise ValueError(f"a training batch is a WindowBatch with targets, got {type(batch).__name__}")
+    fields = batch_tensors(batch)
     for key in BATCH_FIELDS:
-        if not isinstance(batch[key], Tensor):
-            raise ValueError(f"training batch field {key!r} must be a torch.Tensor, got {type(batch[key]).__name__}")
-    videos = batch["videos"]
+        if not isinstance(fields[key], Tensor):
+            raise ValueError(f"training batch field {key!r} must be a torch.Tensor, got {type(fields[key]).__name__}")
+    videos = fields["videos"]
     if videos.ndim != 5 or videos.shape[2] != 3:
         raise ValueError(f"training batch field 'videos' must be (B, F, 3, H, W), got {tuple(videos.shape)}")
     b, f, _, h, w = videos.shape
@@ -87,7 +111,7 @@ def check_batch(batch: dict[str, Tensor]) -> tuple[int, int, int, int, int]:
         raise ValueError(f"training batch field 'videos' needs at least 2 frames, got F={f}")
     if b % 2 != 0:
         raise ValueError(f"training batch must hold camera-consistency pairs (rows 2k, 2k+1), got B={b} rows")
-    track_xy = batch["track_xy"]
+    track_xy = fields["track_xy"]
     n = track_xy.shape[2] if track_xy.ndim == 4 else -1
     expected = {
         "flows_forward": (b, f - 1, h, w, 2),
@@ -101,10 +125,10 @@ def check_batch(batch: dict[str, Tensor]) -> tuple[int, int, int, int, int]:
         "track_visibility": (b, f, n),
     }
     for key, shape in expected.items():
-        if tuple(batch[key].shape) != shape:
-            raise ValueError(f"training batch field {key!r} must have shape {shape}, got {tuple(batch[key].shape)}")
+        if tuple(fields[key].shape) != shape:
+            raise ValueError(f"training batch field {key!r} must have shape {shape}, got {tuple(fields[key].shape)}")
     for key in ("flows_forward_mask", "flows_backward_mask", "prior_points", "non_flying", "static_masks", "track_xy"):
-        if not bool(torch.isfinite(batch[key]).all()):
+        if not bool(torch.isfinite(fields[key]).all()):
             raise ValueError(f"training batch field {key!r} contains NaN or infinite values")
     return b, f, h, w, n
 
@@ -115,16 +139,18 @@ def total_loss(losses: dict[str, Tensor], config: LossConfig | None = None) -> T
     return sum((config.weight(name) * losses[name] for name in LOSS_NAMES), torch.zeros((), device=losses[LOSS_NAMES[0]].device))
 
 
-def losses_on_batch(model: nn.Module, batch: dict[str, Tensor], config: LossConfig | None = None) -> dict[str, Tensor]:
-    """Run `model.forward_window(videos, flows_forward, flows_backward)` and the losses on `batch`.
+def losses_on_batch(model: nn.Module, batch: WindowBatch, config: LossConfig | None = None) -> dict[str, Tensor]:
+    """Run `model.forward_window(videos, flows_forward, flows_backward)` and the losses on `batch` (a training
+    `WindowBatch`: inputs + `targets`).
 
     Returns scalar, differentiable float32 tensors `loss_shape`, `loss_flow_3d`, `loss_tracking_3d`,
     `loss_cc`, `loss_dynamic_area` (unweighted) and `loss_total` (weighted sum, `config`). Tensors are
     moved to the model's device.
     """
     check_batch(batch)
+    fields = batch_tensors(batch)
     device = next(model.parameters()).device
-    get = lambda key: batch[key].to(device, non_blocking=True)
+    get = lambda key: fields[key].to(device, non_blocking=True)
     out = model.forward_window(get("videos").float(), get("flows_forward").float(), get("flows_backward").float())
     with torch.autocast(device.type, enabled=False):
         surfaces = out.surfaces.float()

@@ -1,25 +1,37 @@
-"""Cutting a clip into model inputs per window, and running a predictor over batches of windows.
+"""The model's input (`WindowBatch`, for inference and training alike), cutting a clip into it, and running a
+predictor over batches of windows.
 
 `make_windows` turns a clip (frames + pixel flows + optional per-frame / per-pair extras) into a
 `WindowBatch` of N windows with the model's input layout; `predict_windows` runs any
 `WindowPredictor` over it, several windows per forward call. The Ray service may concatenate
-`WindowBatch`es of several clips (same F, H, W) and split the outputs back per clip.
+`WindowBatch`es of several clips (same F, H, W) and split the outputs back per clip. A training batch is a
+`WindowBatch` too (built by `egomono4d.training.data.collate`), with `targets` (`WindowTargets`: what the
+losses compare the window output with).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
+from jaxtyping import Bool, Float
 from torch import Tensor
 
 from egomono4d.geometry import all_finite, plan_windows
 from egomono4d.model.output import WindowOutput
 
-__all__ = ["WindowBatch", "WindowPredictor", "as_tensor", "make_windows", "model_videos", "predict_windows"]
+__all__ = [
+    "WindowBatch",
+    "WindowPredictor",
+    "WindowTargets",
+    "as_tensor",
+    "make_windows",
+    "model_videos",
+    "predict_windows",
+]
 
 
 @runtime_checkable
@@ -48,27 +60,69 @@ def as_tensor(name: str, value: Any, dtype: torch.dtype | None = None) -> Tensor
 
 
 @dataclass
-class WindowBatch:
-    """Model inputs of N windows of F frames at H×W.
+class WindowTargets:
+    """What the training losses compare a batch's window output with (`egomono4d.losses.losses_on_batch`);
+    N rows (2k, 2k+1: the two sub-clips of one clip, the camera-consistency pair), F frames at H×W:
 
-    windows:         (start, stop) clip frames per window, length N
+    flows_forward_mask:  (N, F-1, H, W) float photometric flow confidence in [0, 1] (on frame t's pixels)
+    flows_backward_mask: (N, F-1, H, W) the same for the backward flow (on frame t+1's pixels)
+    prior_points:        (N, F, H, W, 3) float the prior's camera-space points (e.g. UniDepth, metres)
+    non_flying:          (N, F, H, W) float 1 − flying pixel of the prior depth
+    static_masks:        (N, F, H, W) float 1 on static scene, 0 on hands / moving objects
+    track_xy:            (N, F, T, 2) float **normalized** positions of T tracks (queried at frame 0)
+    track_visibility:    (N, F, T) bool
+    """
+
+    flows_forward_mask: Float[Tensor, "n pair h w"]
+    flows_backward_mask: Float[Tensor, "n pair h w"]
+    prior_points: Float[Tensor, "n frame h w 3"]
+    non_flying: Float[Tensor, "n frame h w"]
+    static_masks: Float[Tensor, "n frame h w"]
+    track_xy: Float[Tensor, "n frame track 2"]
+    track_visibility: Bool[Tensor, "n frame track"]
+
+    def to(self, device: torch.device | str) -> WindowTargets:
+        """Every tensor on `device`."""
+        return WindowTargets(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+
+@dataclass
+class WindowBatch:
+    """Model inputs of N windows of F frames at H×W — what the network sees, at inference and in training.
+
+    windows:         (start, stop) clip frames per window, length N (a training batch: (0, F) per row, each
+                     row a whole sub-clip)
     videos:          (N, F, 3, H, W) uint8 RGB 0–255 (from uint8 frames; possibly a channel-last view) or
                      float32 RGB in [0, 1]; `predict_windows` hands the model contiguous float32 in [0, 1]
                      (`model_videos`)
     flows_forward:   (N, F-1, H, W, 2) float32 normalized, frame t → t+1
     flows_backward:  (N, F-1, H, W, 2) float32 normalized, frame t+1 → t
     extras:          name → (N, F, ...) per-frame or (N, F-1, ...) per-pair tensors, passed to the
-                     predictor as keyword arguments
+                     predictor as keyword arguments (a clip's supplied camera: `intrinsics_pixels`
+                     (N, F, 3, 3) **pixel** K, the one name and convention every predictor reads)
+    targets:         a training batch's supervision (`WindowTargets`); None at inference
     """
 
     windows: list[tuple[int, int]]
     videos: Tensor
-    flows_forward: Tensor
-    flows_backward: Tensor
+    flows_forward: Float[Tensor, "n pair h w 2"]
+    flows_backward: Float[Tensor, "n pair h w 2"]
     extras: dict[str, Tensor] = field(default_factory=dict)
+    targets: WindowTargets | None = None
 
     def __len__(self) -> int:
         return len(self.windows)
+
+    def to(self, device: torch.device | str) -> WindowBatch:
+        """Every tensor (inputs, extras, targets) on `device`."""
+        return WindowBatch(
+            list(self.windows),
+            self.videos.to(device),
+            self.flows_forward.to(device),
+            self.flows_backward.to(device),
+            {name: value.to(device) for name, value in self.extras.items()},
+            None if self.targets is None else self.targets.to(device),
+        )
 
     @staticmethod
     def concatenate(batches: Sequence[WindowBatch]) -> WindowBatch:
@@ -79,6 +133,8 @@ class WindowBatch:
         """
         if not batches:
             raise ValueError("WindowBatch.concatenate needs at least one batch")
+        if any(b.targets is not None for b in batches):
+            raise ValueError("WindowBatch.concatenate joins inference windows; training batches come from collate")
         names = set(batches[0].extras)
         for i, b in enumerate(batches):
             if set(b.extras) != names:
@@ -97,13 +153,17 @@ class WindowBatch:
         )
 
     def select(self, index: slice) -> WindowBatch:
-        """The windows `index` (a slice) of the batch."""
+        """The windows `index` (a slice) of the batch (inputs, extras and targets)."""
+        targets = self.targets
+        if targets is not None:
+            targets = WindowTargets(**{f.name: getattr(targets, f.name)[index] for f in fields(targets)})
         return WindowBatch(
             self.windows[index],
             self.videos[index],
             self.flows_forward[index],
             self.flows_backward[index],
             {name: value[index] for name, value in self.extras.items()},
+            targets,
         )
 
 

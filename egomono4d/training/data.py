@@ -1,4 +1,4 @@
-"""Training data: clips + their pseudo-labels → the `batch` dict `egomono4d.losses.losses_on_batch` takes.
+"""Training data: clips + their pseudo-labels → the training `WindowBatch` `egomono4d.losses.losses_on_batch` takes.
 
 Pipeline per sample (`TrainingData.sample`), all randomness from `sampling.plan_sample` (a pure function
 of seed, epoch and the sample's epoch-global index):
@@ -10,8 +10,9 @@ of seed, epoch and the sample's epoch-global index):
    definition of `loss_parity.npz`'s `flows_*_mask` — and 35×35 tracks queried at frame 0 (the project's
    flow-chain tracker on those flows; grid at pixel positions linspace(0, W−1, 35) × linspace(0, H−1, 35),
    as the reference's CoTracker grid and the fixture);
-4. rows 2k, 2k+1 of the batch = the two sub-clips of sample k; prior points = unproject(prior depth,
-   prior K normalized) at the pixel centres.
+4. rows 2k, 2k+1 of the batch = the two sub-clips of sample k, stacked straight into the model's input type
+   (`collate` → `egomono4d.reconstruction.WindowBatch` with its `WindowTargets`); prior points =
+   unproject(prior depth, prior K normalized) at the pixel centres.
 
 Sources: `InMemorySource` (clips and labels as arrays: tests, notebooks) and `ShardSource` (webdataset clip
 shards at any fsspec URL + the side-car labels of a `kind: pseudolabel` job, `egomono4d.pseudolabel.LabelStore`).
@@ -48,6 +49,7 @@ from ..correspondence import (
 from ..correspondence.tracks import DEFAULT_TRACK_GRID
 from ..geometry import unproject
 from ..io.clip import GroundTruth
+from ..reconstruction.windows import WindowBatch, WindowTargets
 from .augment import SubClip, augment_pair
 from .sampling import (
     SamplePlan,
@@ -274,42 +276,49 @@ class Correspondences:
         )
 
 
-def subclip_rows(clip: SubClip) -> dict[str, np.ndarray]:
-    """One batch row (no batch axis) in the `losses_on_batch` contract from a sub-clip with flows and tracks."""
-    if clip.flows is None or clip.tracks is None:
-        raise ValueError("subclip_rows: the sub-clip has no flows/tracks (run Correspondences first)")
-    _, h, w = clip.shape
-    size = np.array([w, h], dtype=np.float32)
+def _prior_points(clip: SubClip) -> np.ndarray:
+    """(F, H, W, 3) float32 camera-space points of the prior: unproject(prior depth, normalized prior K)."""
     depth = torch.from_numpy(np.ascontiguousarray(clip.prior_depth, dtype=np.float32))
     K = torch.from_numpy(np.ascontiguousarray(clip.prior_intrinsics, dtype=np.float32))
-    points = unproject(depth, K, normalized=True).numpy()
-    positions, visible = clip.tracks
-    return {
-        "videos": np.ascontiguousarray(clip.frames.transpose(0, 3, 1, 2), dtype=np.float32) / np.float32(255.0),
-        "flows_forward": (clip.flows["forward"] / size).astype(np.float32),
-        "flows_backward": (clip.flows["backward"] / size).astype(np.float32),
-        "flows_forward_mask": clip.flows["forward_mask"].astype(np.float32),
-        "flows_backward_mask": clip.flows["backward_mask"].astype(np.float32),
-        "prior_points": points.astype(np.float32),
-        "non_flying": clip.non_flying.astype(np.float32),
-        "static_masks": clip.static.astype(np.float32),
-        "track_xy": (positions / size).astype(np.float32),
-        "track_visibility": visible.astype(bool),
-    }
+    return unproject(depth, K, normalized=True).numpy().astype(np.float32)
 
 
-def collate(samples: list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]) -> dict[str, torch.Tensor]:
-    """Samples (pairs of rows) → the batch dict; sample k fills rows 2k and 2k+1 (camera-consistency pairs)."""
+def collate(samples: list[tuple[SubClip, SubClip]]) -> WindowBatch:
+    """Samples (pairs of sub-clips with flows and tracks) → the training `WindowBatch` (the model's input type,
+    with `targets`); sample k fills rows 2k and 2k+1 (camera-consistency pairs). float32 CPU tensors (videos in
+    [0, 1], flows and tracks normalized by (W, H)), `track_visibility` bool."""
     if not samples:
         raise ValueError("collate: no samples")
-    rows = [row for pair in samples for row in pair]
-    shapes = {tuple(r["videos"].shape) for r in rows}
+    clips = [clip for pair in samples for clip in pair]
+    if any(c.flows is None or c.tracks is None for c in clips):
+        raise ValueError("collate: a sub-clip has no flows/tracks (run Correspondences first)")
+    shapes = {c.shape for c in clips}
     if len(shapes) != 1:
         raise ValueError(f"collate: sub-clips differ in shape {sorted(shapes)}; batch clips of one resolution")
-    n_tracks = {r["track_xy"].shape[1] for r in rows}
+    n_tracks = {c.tracks[0].shape[1] for c in clips}
     if len(n_tracks) != 1:
         raise ValueError(f"collate: sub-clips have different track counts {sorted(n_tracks)}")
-    return {key: torch.from_numpy(np.stack([r[key] for r in rows])) for key in rows[0]}
+    frames, h, w = clips[0].shape
+    size = np.array([w, h], dtype=np.float32)
+
+    def stack(per_clip) -> torch.Tensor:
+        return torch.from_numpy(np.stack([per_clip(c) for c in clips]))
+
+    return WindowBatch(
+        windows=[(0, frames)] * len(clips),
+        videos=stack(lambda c: np.ascontiguousarray(c.frames.transpose(0, 3, 1, 2), dtype=np.float32) / np.float32(255.0)),
+        flows_forward=stack(lambda c: (c.flows["forward"] / size).astype(np.float32)),
+        flows_backward=stack(lambda c: (c.flows["backward"] / size).astype(np.float32)),
+        targets=WindowTargets(
+            flows_forward_mask=stack(lambda c: c.flows["forward_mask"].astype(np.float32)),
+            flows_backward_mask=stack(lambda c: c.flows["backward_mask"].astype(np.float32)),
+            prior_points=stack(_prior_points),
+            non_flying=stack(lambda c: c.non_flying.astype(np.float32)),
+            static_masks=stack(lambda c: c.static.astype(np.float32)),
+            track_xy=stack(lambda c: (c.tracks[0] / size).astype(np.float32)),
+            track_visibility=stack(lambda c: c.tracks[1].astype(bool)),
+        ),
+    )
 
 
 # ------------------------------------------------------------------------------------------------ dataset
@@ -319,8 +328,8 @@ class TrainingData:
     """The training set: `batch(seed, epoch, rank, world_size, step, batch_size) -> (batch, skipped)`.
 
     `TrainingData(cfg, shards=[...], labels_url=...)` over shards, or `TrainingData(cfg, source=...)`.
-    `batch` is the `losses_on_batch` dict with 2·batch_size rows (float32 CPU tensors, `track_visibility`
-    bool); `skipped` lists the (key, reason) of clips that failed while filling it. Deterministic: the same
+    `batch` is the training `WindowBatch` (`collate`) with 2·batch_size rows; `skipped` lists the (key, reason)
+    of clips that failed while filling it. Deterministic: the same
     arguments give the same batch (and the same skips) in any process.
     """
 
@@ -379,16 +388,16 @@ class TrainingData:
         except Exception:  # a clip that fails to load is skipped by `sample` with its reason
             return None
 
-    def build(self, clip: PseudoLabelledClip, plan: SamplePlan) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        """The two rows of one planned sample (augmentation, flows, tracks)."""
+    def build(self, clip: PseudoLabelledClip, plan: SamplePlan) -> tuple[SubClip, SubClip]:
+        """The two sub-clips of one planned sample (augmented, with flows and tracks): rows 2k, 2k+1 of a batch."""
         subs = tuple(cut_subclip(clip, idx) for idx in plan.frame_indices)
         subs = augment_pair(subs, plan.jitter, plan.reverse, plan.flip)
-        return subclip_rows(self._correspondences(subs[0])), subclip_rows(self._correspondences(subs[1]))
+        return self._correspondences(subs[0]), self._correspondences(subs[1])
 
     def sample(
         self, seed: int, epoch: int, global_index: int
-    ) -> tuple[tuple[dict[str, np.ndarray], dict[str, np.ndarray]], SamplePlan, list[tuple[str, str]]]:
-        """Rows of the epoch-global sample `global_index`, its plan, and the clips skipped on the way."""
+    ) -> tuple[tuple[SubClip, SubClip], SamplePlan, list[tuple[str, str]]]:
+        """The sub-clip pair of the epoch-global sample `global_index`, its plan, and the clips skipped on the way."""
         n = self.num_clips
         if n == 0:
             raise ValueError("training data: no clips with pseudo-labels")
@@ -413,12 +422,12 @@ class TrainingData:
 
     def batch(
         self, seed: int, epoch: int, rank: int, world_size: int, step: int, batch_size: int
-    ) -> tuple[dict[str, torch.Tensor], list[tuple[str, str]]]:
+    ) -> tuple[WindowBatch, list[tuple[str, str]]]:
         """The batch of (rank, step): batch_size samples → 2·batch_size rows; and the skipped clips."""
         samples, skipped = [], []
         for g in global_indices(rank, world_size, step, batch_size):
-            rows, _, skips = self.sample(seed, epoch, g)
-            samples.append(rows)
+            pair, _, skips = self.sample(seed, epoch, g)
+            samples.append(pair)
             skipped.extend(skips)
         return collate(samples), skipped
 
@@ -463,7 +472,7 @@ class Prefetcher:
             self._futures[step] = self._pool.submit(self.data.batch, *self.args, step, self.batch_size)
             self._next += 1
 
-    def __iter__(self) -> Iterator[tuple[int, dict[str, torch.Tensor], list[tuple[str, str]]]]:
+    def __iter__(self) -> Iterator[tuple[int, WindowBatch, list[tuple[str, str]]]]:
         if self.data.cfg.prefetch == 0:  # no read-ahead: the consumer waits for every batch in full
             for step in range(self.start, self.stop):
                 began = time.perf_counter()

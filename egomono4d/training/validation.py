@@ -31,6 +31,7 @@ from torch import Tensor, nn
 from ..geometry import transform_points, unproject
 from ..io.clip import GroundTruth
 from ..metrics import camera_metrics, pointcloud_metrics, video_depth_metrics
+from ..reconstruction.windows import WindowBatch
 from .data import TrainingData, collate
 
 METRIC_NAMES = (
@@ -105,7 +106,7 @@ class _Capture:
 def validate(
     model: nn.Module,
     data: TrainingData,
-    losses_fn: Callable[[object, dict[str, Tensor]], dict[str, Tensor]],
+    losses_fn: Callable[[object, WindowBatch], dict[str, Tensor]],
     *,
     seed: int,
     max_clips: int,
@@ -122,10 +123,9 @@ def validate(
     try:
         with torch.no_grad():
             for i in range(min(max_clips, data.num_clips)):
-                rows, plan, _ = data.sample(seed, 0, i)
-                batch = collate([rows])
+                pair, plan, _ = data.sample(seed, 0, i)
                 capture = _Capture(model)
-                out = losses_fn(capture, {k: v.to(device) for k, v in batch.items()})
+                out = losses_fn(capture, collate([pair]).to(device))
                 for k, v in out.items():
                     totals[k] = totals.get(k, 0.0) + float(v)
                 count += 1

@@ -230,7 +230,7 @@ def section_job(args) -> dict:
 def section_train(args) -> dict:
     import torch
 
-    from egomono4d.losses import losses_on_batch
+    from egomono4d.losses import batch_from_fields, losses_on_batch
     from egomono4d.model import build_model
 
     torch.manual_seed(0)
@@ -244,13 +244,13 @@ def section_train(args) -> dict:
     flow = 0.01 * torch.randn(b, f - 1, h, w, 2, generator=g)
     depth = 2 + 0.1 * torch.rand(b, f, h, w, 1, generator=g)
     xy = torch.stack(torch.meshgrid((torch.arange(h) + 0.5) / h, (torch.arange(w) + 0.5) / w, indexing="ij")[::-1], -1)
-    batch = {
+    batch = batch_from_fields({
         "videos": torch.rand(b, f, 3, h, w, generator=g), "flows_forward": flow, "flows_backward": -flow,
         "flows_forward_mask": torch.ones(b, f - 1, h, w), "flows_backward_mask": torch.ones(b, f - 1, h, w),
         "prior_points": torch.cat([(xy - 0.5) * depth, depth], -1), "non_flying": torch.ones(b, f, h, w),
         "static_masks": torch.ones(b, f, h, w), "track_xy": torch.rand(b, f, n, 2, generator=g),
         "track_visibility": torch.ones(b, f, n, dtype=torch.bool),
-    }
+    })
     torch.cuda.reset_peak_memory_stats()
 
     def step():

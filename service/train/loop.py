@@ -32,6 +32,7 @@ from egomono4d.training.step import NonFiniteGuard, train_step
 from egomono4d.training.validation import is_better, validate
 from jobs.train import TrainJob
 from service.train.metrics import TrainMetricsSink
+from service.train.progress import report_step
 
 
 class _DDPForward:
@@ -134,6 +135,7 @@ def train_loop_per_worker(config: dict) -> None:
     import ray.train  # Ray Train (about a second to import) only inside a training worker
 
     spec = TrainJob.model_validate(config["spec"])
+    progress = config.get("progress")  # the driver's StepChannel (service.train.progress) or None: quiet
     ctx = ray.train.get_context()
     rank, world = ctx.get_world_rank(), ctx.get_world_size()
     torch.set_num_threads(max(1, int(spec.scaling.cpus_per_worker)))
@@ -198,7 +200,7 @@ def train_loop_per_worker(config: dict) -> None:
                 fs.pipe_file(marker, b"killed\n")
                 os._exit(1)  # a worker dies mid-run (test hook)
         skipped_log += [{"key": k, "reason": r, "step": step} for k, r in skipped]
-        batch = {k: v.to(device) for k, v in batch.items()}
+        batch = batch.to(device)
         outcome = train_step(lambda b=batch: losses_on_batch(model_for_loss, b), optimizer, params,
                              spec.optim.grad_clip, autocast, device.type)  # fmt: skip
         state["step"] = step + 1
@@ -218,6 +220,8 @@ def train_loop_per_worker(config: dict) -> None:
             "focal": model_for_loss.last_focal,
         }
         sink.log_step(step + 1, outcome.losses, scalars)
+        if rank == 0:
+            report_step(progress, step + 1, outcome.losses, scalars)  # the driver's bar; never waits
         report = {"step": step + 1, **outcome.losses, **scalars, "applied": outcome.applied}
         if rank == 0:
             history.append(dict(report))

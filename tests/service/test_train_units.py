@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from egomono4d.losses import batch_from_fields
 from egomono4d.model.network import build_model
 from egomono4d.training.checkpoint import load_train_checkpoint, save_train_checkpoint
 from egomono4d.training.optim import FROZEN_PREFIXES, clip_gradients, freeze_for_training, make_optimizer
@@ -86,7 +87,7 @@ def tiny_batch():
     depth = 1.0 + 0.3 * xs + 0.1 * torch.rand(b, f, h, w)
     K = torch.tensor([[0.9, 0, 0.5], [0, 1.2, 0.5], [0, 0, 1.0]])
     rays = torch.stack([(xs - 0.5) / 0.9, (ys - 0.5) / 1.2, torch.ones_like(xs)], -1)
-    return {
+    return batch_from_fields({
         "videos": torch.rand(b, f, 3, h, w),
         "flows_forward": 0.01 * torch.randn(b, f - 1, h, w, 2),
         "flows_backward": 0.01 * torch.randn(b, f - 1, h, w, 2),
@@ -97,7 +98,7 @@ def tiny_batch():
         "static_masks": (torch.rand(b, f, h, w) > 0.1).float(),
         "track_xy": torch.rand(b, f, n, 2) * 0.8 + 0.1,
         "track_visibility": torch.ones(b, f, n, dtype=torch.bool),
-    }, K
+    }), K
 
 
 def test_every_trainable_parameter_gets_a_gradient_and_the_encoder_none(tiny_batch):

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from egomono4d.losses import BATCH_FIELDS, LOSS_NAMES, losses_on_batch
+from egomono4d.losses import BATCH_FIELDS, LOSS_NAMES, batch_from_fields, losses_on_batch
 from egomono4d.model import build_model, load_official_state_dict
 
 pytestmark = pytest.mark.parity
@@ -38,7 +38,7 @@ def step(fixture, parity_dir, deterministic_weights):
     model.train()  # BatchNorm on batch statistics, as the reference's training step
     for parameter in model.backbone.unidepth.pixel_encoder.parameters():
         parameter.requires_grad_(False)  # the reference freezes the DINOv2 encoder
-    batch = {key: torch.from_numpy(fixture[key]) for key in BATCH_FIELDS}
+    batch = batch_from_fields({key: torch.from_numpy(fixture[key]) for key in BATCH_FIELDS})
     losses = losses_on_batch(model, batch)
     losses["loss_total"].backward()
     values = {k: float(v.detach()) for k, v in losses.items()}

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from egomono4d.geometry import unproject
-from egomono4d.losses import BATCH_FIELDS, LOSS_NAMES, LossConfig, losses_on_batch
+from egomono4d.losses import BATCH_FIELDS, LOSS_NAMES, LossConfig, batch_from_fields, losses_on_batch
 from egomono4d.model import WindowOutput, build_model
 
 
@@ -44,7 +44,7 @@ def _batch(b=2, f=3, h=32, w=48, n=25, seed=0):
 def _step(model, batch, chunk):
     model.decoder_checkpoint_frames = chunk
     model.zero_grad(set_to_none=True)
-    losses = losses_on_batch(model, batch)
+    losses = losses_on_batch(model, batch_from_fields(batch))
     losses["loss_total"].backward()
     return losses, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
 
@@ -103,12 +103,12 @@ class _Stub(torch.nn.Module):
 def test_other_sizes_frames_resolutions_and_autocast(b, f, h, w, n):
     stub = _Stub()
     batch = _batch(b=b, f=f, h=h, w=w, n=n, seed=b)
-    plain = losses_on_batch(stub, batch)
+    plain = losses_on_batch(stub, batch_from_fields(batch))
     assert all(v.shape == () and torch.isfinite(v) for v in plain.values())
     plain["loss_total"].backward()
     assert torch.isfinite(stub.pixel.weight.grad).all() and float(stub.pixel.weight.grad.abs().sum()) > 0
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        mixed = losses_on_batch(stub, batch)
+        mixed = losses_on_batch(stub, batch_from_fields(batch))
     assert all(v.dtype == torch.float32 and torch.isfinite(v) for v in mixed.values())
     assert float(mixed["loss_cc"].detach()) == pytest.approx(float(plain["loss_cc"].detach()), rel=1e-5)  # K is not autocast
 
@@ -116,16 +116,16 @@ def test_other_sizes_frames_resolutions_and_autocast(b, f, h, w, n):
 def test_bad_batches_name_the_field(tiny):
     batch = _batch()
     with pytest.raises(ValueError, match="pairs"):
-        losses_on_batch(tiny, {k: v[:1] for k, v in batch.items()})
+        losses_on_batch(tiny, batch_from_fields({k: v[:1] for k, v in batch.items()}))
     missing = {k: v for k, v in batch.items() if k != "static_masks"}
     with pytest.raises(ValueError, match="static_masks"):
-        losses_on_batch(tiny, missing)
+        losses_on_batch(tiny, batch_from_fields(missing))
     wrong = dict(batch, flows_backward_mask=batch["flows_backward_mask"][:, :1])
     with pytest.raises(ValueError, match="flows_backward_mask"):
-        losses_on_batch(tiny, wrong)
+        losses_on_batch(tiny, batch_from_fields(wrong))
     nan = dict(batch, prior_points=batch["prior_points"].clone())
     nan["prior_points"][0, 0, 0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="prior_points"):
-        losses_on_batch(tiny, nan)
+        losses_on_batch(tiny, batch_from_fields(nan))
     assert set(BATCH_FIELDS) == set(batch)
 

@@ -11,13 +11,14 @@ import torch
 
 from egomono4d.correspondence import query_grid
 from egomono4d.geometry import unproject
-from egomono4d.losses import check_batch
+from egomono4d.losses import batch_tensors, check_batch
 from egomono4d.training.data import (
     InMemorySource,
     Prefetcher,
     PseudoLabelledClip,
     TrainDataConfig,
     TrainingData,
+    collate,
 )
 from egomono4d.training.sampling import (
     SamplingConfig,
@@ -85,13 +86,13 @@ def test_batches_follow_the_loss_contract_and_are_deterministic():
     batch, skipped = data.batch(seed=7, epoch=0, rank=1, world_size=2, step=0, batch_size=2)
     assert skipped == []
     assert check_batch(batch) == (4, 4, H, W, 35 * 35)
-    assert batch["videos"].dtype == torch.float32 and batch["track_visibility"].dtype == torch.bool
-    assert float(batch["videos"].min()) >= 0 and float(batch["videos"].max()) <= 1
+    assert batch.videos.dtype == torch.float32 and batch.targets.track_visibility.dtype == torch.bool
+    assert float(batch.videos.min()) >= 0 and float(batch.videos.max()) <= 1
     again, _ = _data().batch(seed=7, epoch=0, rank=1, world_size=2, step=0, batch_size=2)  # a fresh process' view
-    for key in batch:
-        assert torch.equal(batch[key], again[key]), key
+    for key, value in batch_tensors(batch).items():
+        assert torch.equal(value, batch_tensors(again)[key]), key
     other, _ = data.batch(seed=7, epoch=0, rank=0, world_size=2, step=0, batch_size=2)
-    assert not torch.equal(batch["videos"], other["videos"])
+    assert not torch.equal(batch.videos, other.videos)
 
 
 def test_resumed_iteration_sees_the_same_batches():
@@ -104,14 +105,21 @@ def test_resumed_iteration_sees_the_same_batches():
                                                             batch_size=2, start_step=2)}  # fmt: skip
     assert sorted(resumed) == [2, 3]
     for step in (2, 3):
-        for key in full[step]:
-            assert torch.equal(full[step][key], resumed[step][key])
+        for key, value in batch_tensors(full[step]).items():
+            assert torch.equal(value, batch_tensors(resumed[step])[key])
+
+
+def _rows(pair):
+    """The two batch rows of one sample (its sub-clips through `collate`), each field as numpy."""
+    fields = batch_tensors(collate([pair]))
+    return [{k: v[r].numpy() for k, v in fields.items()} for r in (0, 1)]
 
 
 def test_sub_clips_are_independent_and_augmented_together():
     data = _data(n=1, p_flip=1.0, p_reverse=0.0, jitter=0.0)
     clip = data.source.load("clip0")
-    (row_a, row_b), plan, _ = data.sample(seed=0, epoch=0, global_index=0)
+    pair, plan, _ = data.sample(seed=0, epoch=0, global_index=0)
+    row_a, row_b = _rows(pair)
     assert plan.flip
     for row, idx in zip((row_a, row_b), plan.frame_indices):
         expected = clip.frames[list(idx)][:, :, ::-1].transpose(0, 3, 1, 2) / np.float32(255)
@@ -129,7 +137,7 @@ def test_bad_clips_are_skipped_with_their_reason():
     clips[2] = replace(clips[2], frames=clips[2].frames[:, :8, :8])  # too small for DIS (and mismatched)
     data = TrainingData(TrainDataConfig(), source=InMemorySource(clips))
     batch, skipped = data.batch(seed=0, epoch=0, rank=0, world_size=1, step=0, batch_size=4)
-    assert batch["videos"].shape[0] == 8  # every slot refilled
+    assert batch.videos.shape[0] == 8  # every slot refilled
     reasons = dict(skipped)
     assert {"clip1", "clip2"} <= set(reasons)
     assert "static" in reasons["clip1"]
@@ -148,7 +156,8 @@ def test_online_flows_and_masks_reproduce_the_parity_fixture(parity_dir):
     clip = PseudoLabelledClip("fixture", frames, depth, K, fixture["non_flying"][0], fixture["static_masks"][0])
     cfg = TrainDataConfig(sampling=SamplingConfig(span=None, p_flip=0, p_reverse=0, jitter=0))
     data = TrainingData(cfg, source=InMemorySource([clip]))
-    (row, _), plan, _ = data.sample(seed=0, epoch=0, global_index=0)
+    pair, plan, _ = data.sample(seed=0, epoch=0, global_index=0)
+    row, _ = _rows(pair)
     assert plan.frame_indices[0] == (0, 1, 2, 3)
     np.testing.assert_array_equal(row["videos"], videos)
     # DIS medium on the grey uint8 frames, normalized by (W, H): the fixture's flows exactly
