@@ -42,7 +42,7 @@ class Tracks3D:
     query_frame:     (N,) int64 frame of each query
     spans:           `TrackSpans`: track n covers frames start[n] .. start[n] + length[n] - 1, from its first to
                      its last 3D-visible frame (length 0 and start = the query frame when never visible)
-    span_xyz_world:  (P, 3) float32 world frame (metres if the point clouds are metric), packed track-major
+    span_xyz_world:  (P, 3) float32 (float64 if built so by hand) world frame (metres if the point clouds are metric), packed track-major
                      (P = spans.num_positions); NaN where not visible inside the span
     span_xyz_camera0: (P, 3) float32 the same in the first camera's frame (OpenCV axes)
     span_visible:    (P,) bool, 2D-visible and lifted from valid depth
@@ -66,8 +66,8 @@ class Tracks3D:
 
     def __post_init__(self) -> None:
         n, p = self.spans.num_tracks, self.spans.num_positions
-        self.span_xyz_world = np.asarray(self.span_xyz_world, np.float32)
-        self.span_xyz_camera0 = np.asarray(self.span_xyz_camera0, np.float32)
+        self.span_xyz_world = np.asarray(self.span_xyz_world)  # float32 from the lifting and the reader; a
+        self.span_xyz_camera0 = np.asarray(self.span_xyz_camera0)  # hand-built float64 one stays float64
         self.span_visible = np.asarray(self.span_visible, bool)
         for name, shape in (("span_xyz_world", (p, 3)), ("span_xyz_camera0", (p, 3)), ("span_visible", (p,)),
                             ("query_points", (n, 2)), ("confidence", (n,))):
@@ -91,8 +91,8 @@ class Tracks3D:
         spans, (frame, track) = TrackSpans.from_mask(visible, query_frame)
         return cls(
             query_points=np.asarray(query_points, np.float32), query_frame=query_frame, spans=spans,
-            span_xyz_world=np.asarray(xyz_world, np.float32)[frame, track],
-            span_xyz_camera0=np.asarray(xyz_camera0, np.float32)[frame, track], span_visible=visible[frame, track],
+            span_xyz_world=np.asarray(xyz_world)[frame, track],
+            span_xyz_camera0=np.asarray(xyz_camera0)[frame, track], span_visible=visible[frame, track],
             confidence=np.asarray(confidence, np.float32).reshape(n),
             span_quality=None if quality is None else np.asarray(quality, np.float32)[frame, track], notes=tuple(notes),
         )

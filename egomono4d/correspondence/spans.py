@@ -88,6 +88,13 @@ class TrackSpans:
         sub = TrackSpans(self.num_frames, self.start[tracks], self.length[tracks])
         return np.repeat(offsets[:-1][tracks] - sub.offsets[:-1], sub.length) + np.arange(sub.num_positions)
 
+    def rows_at(self, frames) -> np.ndarray:
+        """(S, N) int64 packed row of every track at each of `frames` (S,), -1 where outside its span."""
+        frames = np.asarray(frames, np.int64).reshape(-1, 1)
+        k = frames - self.start[None]
+        inside = (k >= 0) & (k < self.length[None])
+        return np.where(inside, self.offsets[:-1][None] + k, -1)
+
     def select(self, index) -> tuple[TrackSpans, np.ndarray]:
         """(spans of the tracks `index` (slice, int array or bool mask over N), their packed rows)."""
         tracks = np.arange(self.num_tracks, dtype=np.int64)[index]

@@ -6,15 +6,19 @@ which checks every shape once so that the writers never meet a malformed array.
 
 Conventions (docs/conventions.md): depth is z-depth (metres, or up to scale when the output
 says so), intrinsics are **pixel** intrinsics with pixel centres at `i + 0.5`, poses are
-**camera-to-world** 4×4, tracks are world-frame `(T, N, 3)` with visibility `(T, N)`.
+**camera-to-world** 4×4, tracks are a world-frame `Tracks3D` held over each track's span
+(`tracks_3d` (T, N, 3) / `tracks_visible` (T, N) are dense views, made once on first use).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
+
+from egomono4d.correspondence.lift import Tracks3D
 
 
 @dataclass
@@ -29,8 +33,9 @@ class ReconstructedClip:
     dynamic:        (T, H, W) bool dynamic-object mask or None
     frames:         (T, H, W, 3) uint8 RGB or None (colours for point clouds)
     points:         (T, H, W, 3) world points or None (computed from depth when absent)
-    tracks_3d:      (T, N, 3) world-frame 3D trajectories or None
-    tracks_visible: (T, N) bool or None
+    tracks:         `Tracks3D` (world frame, each track over its span; `Tracks3D.from_dense` builds one from
+                    (T, N, 3) trajectories) or None; `tracks_3d` (T, N, 3) float64 (NaN outside a span) and
+                    `tracks_visible` (T, N) are its dense views, made once on first use
     tracks_2d:      (T, N, 2) pixel positions (continuous coords) or None (projected when absent)
     timestamps:     (T,) seconds or None (frame index / fps when absent)
     """
@@ -44,8 +49,7 @@ class ReconstructedClip:
     dynamic: np.ndarray | None = None
     frames: np.ndarray | None = None
     points: np.ndarray | None = None
-    tracks_3d: np.ndarray | None = None
-    tracks_visible: np.ndarray | None = None
+    tracks: Tracks3D | None = None
     tracks_2d: np.ndarray | None = None
     timestamps: np.ndarray | None = None
     fps: float = 30.0
@@ -76,20 +80,26 @@ class ReconstructedClip:
                 value = np.asarray(value).astype(dtype, copy=False)
                 _expect(self.key, name, value, shape)
                 setattr(self, name, value)
-        if self.tracks_3d is not None:
-            self.tracks_3d = np.asarray(self.tracks_3d, dtype=np.float64)
-            if self.tracks_3d.ndim != 3 or self.tracks_3d.shape[0] != t or self.tracks_3d.shape[2] != 3:
-                raise ValueError(f"clip {self.key!r}: tracks_3d must be ({t}, N, 3), got {self.tracks_3d.shape}")
-            n = self.tracks_3d.shape[1]
-            if self.tracks_visible is None:
-                self.tracks_visible = np.ones((t, n), dtype=bool)
-            self.tracks_visible = np.asarray(self.tracks_visible).astype(bool)
-            _expect(self.key, "tracks_visible", self.tracks_visible, (t, n))
+        if self.tracks is not None:
+            if not isinstance(self.tracks, Tracks3D):
+                raise ValueError(f"clip {self.key!r}: tracks must be a Tracks3D, got {type(self.tracks).__name__}")
+            if self.tracks.num_frames != t:
+                raise ValueError(f"clip {self.key!r}: tracks cover {self.tracks.num_frames} frames, the clip has {t}")
             if self.tracks_2d is not None:
                 self.tracks_2d = np.asarray(self.tracks_2d, dtype=np.float64)
-                _expect(self.key, "tracks_2d", self.tracks_2d, (t, n, 2))
+                _expect(self.key, "tracks_2d", self.tracks_2d, (t, self.tracks.num_tracks, 2))
         if not np.all(np.isfinite(self.extrinsics)):
             raise ValueError(f"clip {self.key!r}: extrinsics contain non-finite values")
+
+    @cached_property
+    def tracks_3d(self) -> np.ndarray | None:
+        """(T, N, 3) float64 world-frame trajectories, NaN outside a track's span (dense view, made once)."""
+        return None if self.tracks is None else self.tracks.xyz_world.astype(np.float64)
+
+    @cached_property
+    def tracks_visible(self) -> np.ndarray | None:
+        """(T, N) bool (dense view, made once)."""
+        return None if self.tracks is None else self.tracks.visible
 
     @property
     def num_frames(self) -> int:
@@ -121,6 +131,31 @@ class ReconstructedClip:
         if self.flying is not None:
             valid &= ~self.flying
         return valid
+
+    def tracks_at(self, frames) -> tuple[np.ndarray, np.ndarray]:
+        """((S, N, 3) float64 world positions, NaN outside a span; (S, N) bool visible) of the tracks at `frames`
+        (S,), gathered from the spans (O(S · N), never the clip's T · N)."""
+        rows = self.tracks.spans.rows_at(frames)
+        inside = rows >= 0
+        world = np.full((*rows.shape, 3), np.nan)
+        world[inside] = self.tracks.span_xyz_world[rows[inside]]
+        visible = np.zeros(rows.shape, bool)
+        visible[inside] = self.tracks.span_visible[rows[inside]]
+        return world, visible
+
+    def span_pixels(self) -> tuple[np.ndarray, np.ndarray]:
+        """((P, 2) float64 pixel positions, (P,) z-depth) of every span position of the tracks in its frame's
+        camera (the stored 2D tracks' positions when given)."""
+        spans = self.tracks.spans
+        frame = spans.frames()
+        world_to_cam = np.linalg.inv(self.extrinsics)[frame]  # (P, 4, 4)
+        cam = np.einsum("pij,pj->pi", world_to_cam[:, :3, :3], self.tracks.span_xyz_world.astype(np.float64))
+        cam += world_to_cam[:, :3, 3]
+        if self.tracks_2d is not None:
+            return self.tracks_2d[frame, spans.tracks()], cam[:, 2]
+        z = np.where(np.abs(cam[:, 2]) < 1e-12, 1e-12, cam[:, 2])
+        uvw = np.einsum("pij,pj->pi", self.intrinsics[frame], cam / z[:, None])
+        return uvw[:, :2], cam[:, 2]
 
     def projected_tracks_2d(self) -> np.ndarray | None:
         """(T, N, 2) pixel positions of the 3D tracks in each frame (stored 2D tracks if any)."""

@@ -154,27 +154,31 @@ def export_ply(cfg: PlyExportConfig, clip: ReconstructedClip, directory: Path) -
 def colmap_points(
     cfg: ColmapExportConfig, clip: ReconstructedClip
 ) -> tuple[np.ndarray, np.ndarray, list[list[tuple[int, np.ndarray]]]]:
-    """Static tracks → ((P, 3) world points, (P, 3) colours, per point [(frame, xy pixels)])."""
-    if clip.tracks_3d is None:
+    """Static tracks → ((P, 3) world points, (P, 3) colours, per point [(frame, xy pixels)]), from the tracks'
+    span positions only."""
+    if clip.tracks is None:
         return np.zeros((0, 3)), np.zeros((0, 3), np.uint8), []
-    xy = clip.projected_tracks_2d()
-    tracks = clip.tracks_3d
-    world_to_cam = np.linalg.inv(clip.extrinsics)
-    z = np.einsum("tj,tnj->tn", world_to_cam[:, 2, :3], tracks) + world_to_cam[:, None, 2, 3]
-    inside = (xy[..., 0] >= 0) & (xy[..., 0] < clip.width) & (xy[..., 1] >= 0) & (xy[..., 1] < clip.height)
-    seen = clip.tracks_visible & inside & (z > 0) & np.isfinite(tracks).all(-1)
-    count = seen.sum(0)
-    mean = np.einsum("tn,tnc->nc", seen, np.nan_to_num(tracks)) / np.maximum(count, 1)[:, None]
-    spread = np.where(seen, np.linalg.norm(tracks - mean[None], axis=-1), 0.0).max(0)
+    spans, n_tracks = clip.tracks.spans, clip.tracks.num_tracks
+    frame, track = spans.frames(), spans.tracks()
+    world = clip.tracks.span_xyz_world.astype(np.float64)
+    xy, z = clip.span_pixels()
+    inside = (xy[:, 0] >= 0) & (xy[:, 0] < clip.width) & (xy[:, 1] >= 0) & (xy[:, 1] < clip.height)
+    seen = clip.tracks.span_visible & inside & (z > 0) & np.isfinite(world).all(-1)
+    count = np.bincount(track[seen], minlength=n_tracks)
+    total = np.stack([np.bincount(track[seen], weights=world[seen, c], minlength=n_tracks) for c in range(3)], -1)
+    mean = total / np.maximum(count, 1)[:, None]
+    spread = np.zeros(n_tracks)
+    np.maximum.at(spread, track[seen], np.linalg.norm(world[seen] - mean[track[seen]], axis=-1))
     scale = float(np.median(clip.depths[clip.valid_mask()])) if clip.valid_mask().any() else 1.0
     keep = (count >= cfg.min_observations) & (spread <= cfg.static_tolerance * scale)
     colors = clip_colors(clip)
+    offsets = spans.offsets
     points, cols, observations = [], [], []
     for n in np.flatnonzero(keep):
-        frames = np.flatnonzero(seen[:, n])
-        observations.append([(int(f), xy[f, n]) for f in frames])
-        f0 = frames[0]
-        col, row = (int(v) for v in np.clip(np.floor(xy[f0, n]), 0, [clip.width - 1, clip.height - 1]))
+        rows = offsets[n] + np.flatnonzero(seen[offsets[n] : offsets[n + 1]])  # in frame order
+        observations.append([(int(frame[r]), xy[r]) for r in rows])
+        f0 = int(frame[rows[0]])
+        col, row = (int(v) for v in np.clip(np.floor(xy[rows[0]]), 0, [clip.width - 1, clip.height - 1]))
         cols.append(colors[f0, row, col])
         points.append(mean[n])
     return np.asarray(points).reshape(-1, 3), np.asarray(cols, np.uint8).reshape(-1, 3), observations
@@ -186,7 +190,7 @@ def export_colmap(cfg: ColmapExportConfig, clip: ReconstructedClip, directory: P
     folder = Path(directory) / _safe(clip.key, Path(directory)) / "colmap"
     names = [f"{index:05d}.png" for index in range(clip.num_frames)]
     points, colors, observations = colmap_points(cfg, clip)
-    tracks = 0 if clip.tracks_3d is None else int(clip.tracks_3d.shape[1])
+    tracks = 0 if clip.tracks is None else clip.tracks.num_tracks
     if len(points) < max(NEAR_EMPTY_POINTS, NEAR_EMPTY_FRACTION * tracks):
         warnings.warn(NearEmptyExportWarning(
             f"clip {clip.key!r}: the COLMAP model has {len(points)} 3D point(s) from {tracks} track(s) "

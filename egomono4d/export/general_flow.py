@@ -92,10 +92,12 @@ class GeneralFlowExportConfig:
     allow_up_to_scale: bool = False
 
 
-def camera_frame_tracks(clip: ReconstructedClip, frame: int) -> np.ndarray:
-    """(T, N, 3) the clip's world-frame tracks in the camera frame of `frame` (x_cam = R^T (x - c))."""
+def camera_frame_tracks(clip: ReconstructedClip, frame: int, frames) -> tuple[np.ndarray, np.ndarray]:
+    """((S, N, 3) the clip's world-frame tracks at `frames` (S,) in the camera frame of `frame`
+    (x_cam = R^T (x - c)), NaN outside a track's span; (S, N) bool visible), gathered from the spans."""
     c2w = clip.extrinsics[frame]
-    return (clip.tracks_3d - c2w[:3, 3]) @ c2w[:3, :3]
+    world, visible = clip.tracks_at(frames)
+    return (world - c2w[:3, 3]) @ c2w[:3, :3], visible
 
 
 def hash_split(video_id: str, fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)) -> str:
@@ -170,7 +172,7 @@ def export_general_flow(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, d
     q = cfg.query_frame
     if not 0 <= q < clip.num_frames - 1:
         raise ValueError(f"clip {clip.key!r}: query_frame {q} must leave frames after it (clip has {clip.num_frames})")
-    if clip.tracks_3d is None:
+    if clip.tracks is None:
         raise ValueError(f"clip {clip.key!r}: general-flow export needs 3D tracks, which the output lacks")
     if not clip.metric and not cfg.allow_up_to_scale:
         raise ValueError(f"clip {clip.key!r}: its depth is up to scale, General Flow's crop and voxels are in metres; "
@@ -251,9 +253,14 @@ def _sample(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, q: int, span:
     labels = np.where(hand, HAND, np.where(dynamic, DYNAMIC, STATIC)).astype(np.float32)
 
     # the queries: tracks visible at q, finite along the trajectory, on the hand / object
-    tracks = camera_frame_tracks(clip, q)[frames]  # (S, N, 3)
-    queries = clip.tracks_visible[q] & np.isfinite(tracks).all(axis=(0, 2))
-    xy = clip.projected_tracks_2d()[q]
+    tracks, steps_visible = camera_frame_tracks(clip, q, frames)  # (S, N, 3), (S, N); frames[0] == q
+    queries = steps_visible[0] & np.isfinite(tracks).all(axis=(0, 2))
+    if clip.tracks_2d is not None:
+        xy = clip.tracks_2d[q]
+    else:  # the tracks at q in q's camera, projected (pixel centres at i + 0.5)
+        cam = tracks[0]
+        z = np.where(np.abs(cam[:, 2]) < 1e-12, 1e-12, cam[:, 2])
+        xy = (cam / z[:, None] @ clip.intrinsics[q].T)[:, :2]
     col = np.clip(np.floor(np.nan_to_num(xy[:, 0])).astype(int), 0, W - 1)
     row = np.clip(np.floor(np.nan_to_num(xy[:, 1])).astype(int), 0, H - 1)
     under = labels[row, col]
@@ -264,7 +271,7 @@ def _sample(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, q: int, span:
                          f"visible at query frame {q}; General Flow needs at least one query")  # fmt: skip
     traj = tracks[:, queries].transpose(1, 0, 2).astype(np.float32)  # (Q, S, 3)
     part = under[queries].astype(np.float32)[:, None]
-    visible = clip.tracks_visible[frames][:, queries].T
+    visible = steps_visible[:, queries].T
 
     # the observation: the query frame's point cloud in its camera, voxel-downsampled
     import torch

@@ -10,6 +10,7 @@ import pytest
 import torch
 import yaml
 
+from egomono4d.correspondence import Tracks3D
 from egomono4d.evaluation import (
     EvaluationConfig,
     evaluate_clip,
@@ -34,13 +35,18 @@ def _gt(scene) -> GroundTruth:
     return GroundTruth(scene.extrinsics.astype(np.float64), scene.depth, scene.intrinsics.astype(np.float64))
 
 
+def _tracks(xyz: np.ndarray, visible: np.ndarray) -> Tracks3D:
+    """(T, N, 3) world trajectories + (T, N) visibility as the clip's `Tracks3D` (spans: first..last visible)."""
+    return Tracks3D.from_dense(np.zeros((xyz.shape[1], 2)), 0, xyz, xyz, visible, np.ones(xyz.shape[1]))
+
+
 def _exact_prediction(scene) -> ReconstructedClip:
     """The ground truth as a prediction; 3D tracks = the GT point maps sampled at the GT 2D tracks."""
     maps = world_points_from_depth(scene.depth, np.broadcast_to(scene.intrinsics, (T, 3, 3)), scene.extrinsics)
     tracks, _ = sample_tracks(maps, torch.as_tensor(scene.tracks_2d, dtype=torch.float64))
     return ReconstructedClip(key="c", depths=scene.depth, intrinsics=scene.intrinsics, extrinsics=scene.extrinsics,
-                             flying=np.zeros((T, H, W), bool), tracks_3d=tracks.numpy(),
-                             tracks_visible=scene.tracks_visible, tracks_2d=scene.tracks_2d)  # fmt: skip
+                             flying=np.zeros((T, H, W), bool), tracks=_tracks(tracks.numpy(), scene.tracks_visible),
+                             tracks_2d=scene.tracks_2d)  # fmt: skip
 
 
 def test_exact_prediction_scores_perfectly(scene):
@@ -77,8 +83,8 @@ def test_scaled_and_moved_prediction_is_aligned_away(scene):
     poses[:, :3, :3] = R @ scene.extrinsics[:, :3, :3]
     poses[:, :3, 3] = s * scene.extrinsics[:, :3, 3] @ R.T + t
     moved = ReconstructedClip(key="c", depths=s * scene.depth, intrinsics=scene.intrinsics, extrinsics=poses,
-                              flying=exact.flying, tracks_3d=s * exact.tracks_3d @ R.T + t,
-                              tracks_visible=exact.tracks_visible, tracks_2d=scene.tracks_2d)  # fmt: skip
+                              flying=exact.flying, tracks_2d=scene.tracks_2d,
+                              tracks=_tracks(s * exact.tracks_3d @ R.T + t, exact.tracks_visible))  # fmt: skip
     values = evaluate_clip(moved, _gt(scene)).values
     assert values["pointcloud"]["CD_mm"] < 1e-3
     assert values["flow3d"]["ADE_mm"] < 1e-3

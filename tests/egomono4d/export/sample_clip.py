@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from egomono4d.correspondence import Tracks3D
 from egomono4d.export import ReconstructedClip
 
 
@@ -43,8 +44,7 @@ def make_clip(num_frames: int = 5, height: int = 24, width: int = 32, seed: int 
         flying=flying,
         dynamic=dynamic,
         frames=frames,
-        tracks_3d=tracks,
-        tracks_visible=visible,
+        tracks=Tracks3D.from_dense(np.zeros((tracks.shape[1], 2)), 0, tracks, tracks, visible, np.ones(tracks.shape[1])),
         fps=10.0,
     )
 

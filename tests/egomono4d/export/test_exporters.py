@@ -148,7 +148,7 @@ def test_colmap_round_trip(clip, tmp_path):
 
 
 def test_colmap_without_tracks_writes_cameras_only(clip, tmp_path):
-    clip.tracks_3d = None
+    clip.tracks = None
     written = get_exporter(make_export_config("colmap", write_images=False))(clip, tmp_path)
     model = read_colmap_text(written[0].parent)
     assert len(model.points) == 0 and len(model.camera_to_world) == clip.num_frames

@@ -80,7 +80,7 @@ def test_general_flow_refuses_what_it_cannot_write(tmp_path):
     exporter(clip, tmp_path)
     with pytest.raises(ValueError, match="already in"):
         exporter(clip, tmp_path)
-    clip.tracks_3d = None
+    clip.tracks = None
     clip.key = "other"
     with pytest.raises(ValueError, match="needs 3D tracks"):
         exporter(clip, tmp_path)

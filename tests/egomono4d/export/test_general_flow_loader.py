@@ -11,6 +11,7 @@ import json
 import numpy as np
 import pytest
 
+from egomono4d.correspondence import Tracks3D
 from egomono4d.export import ReconstructedClip, get_exporter, make_export_config
 from egomono4d.export.general_flow import assign_video_splits, voxel_downsample
 from egomono4d.io.annotation import Annotation
@@ -44,7 +45,8 @@ def _scene_clip(video: str, verb: str, noun: str, seed: int) -> ReconstructedCli
                             narration=f"{verb} the {noun}")  # fmt: skip
     return ReconstructedClip(key=f"{video}-000000100-{video}_3", depths=depths, intrinsics=K,
                              extrinsics=np.tile(np.eye(4), (T, 1, 1)), dynamic=dynamic, frames=frames,
-                             tracks_3d=tracks, fps=FPS, extra={"annotation": annotation, "hand_mask": hand})  # fmt: skip
+                             tracks=Tracks3D.from_dense(np.zeros((len(z), 2)), 0, tracks, tracks, np.ones((T, len(z)), bool), np.ones(len(z))),
+                             fps=FPS, extra={"annotation": annotation, "hand_mask": hand})  # fmt: skip
 
 
 def _general_flow_load(root, split):
