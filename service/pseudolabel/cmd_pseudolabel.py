@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import argparse
 
+from jobs.pseudolabel import load_pseudolabel_spec
+from service.cli.cmd_run import add_arguments as run_arguments
+from service.cli.cmd_run import load_and_run
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from service.cli.cmd_run import add_arguments as run_arguments
-
     run_arguments(parser)
     for action in parser._actions:
         if action.dest == "spec":
@@ -23,7 +25,4 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from jobs.pseudolabel import load_pseudolabel_spec
-    from service.cli.cmd_run import load_and_run
-
     return load_and_run(args, load_pseudolabel_spec)  # the same preflight, dry run, progress, summary and exit codes

@@ -12,10 +12,10 @@ from egomono4d.io.preprocess import Preprocessing
 from egomono4d.io.shard_codec import load_sample
 from egomono4d.pseudolabel import LabelShardWriter, make_labels
 from jobs.pseudolabel import PseudoLabelJob, pseudolabel_hash, pseudolabel_provenance
-from service.reconstruct.stages import flow_provider
 from service.runtime.errors import describe_exception
 from service.runtime.kinds import JobKind, limits_of
 from service.runtime.metrics import MetricSpec
+from service.runtime.providers import flow_provider
 from service.runtime.records import PreparedClip
 
 
@@ -48,7 +48,7 @@ class PseudoLabelKind(JobKind):
 
     @staticmethod
     def flow(spec):
-        """The shared flow builder (`service.reconstruct.stages.flow_provider`): GMFlow from `flow.weights`, else
+        """The shared flow builder (`service.runtime.providers.flow_provider`): GMFlow from `flow.weights`, else
         from `model.checkpoint` (a released checkpoint), exactly as a reconstruct job builds it."""
         return flow_provider(spec.flow, spec.model.checkpoint)
 

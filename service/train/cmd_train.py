@@ -10,6 +10,11 @@ import argparse
 import json
 import sys
 
+from egomono4d.commit import SpecChangedError
+from jobs.spec import SpecError
+from jobs.train import load_train_spec
+from service.cli.cmd_run import parse_overrides
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("spec", help="train spec (YAML or JSON, `kind: train`; see docs/training.md)")
@@ -25,17 +30,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from jobs.spec import SpecError
-    from jobs.train import load_train_spec
-    from service.cli.cmd_run import parse_overrides
-
     try:
         spec = load_train_spec(args.spec, parse_overrides(args.set))
     except (SpecError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from egomono4d.commit import SpecChangedError
-    from service.train.driver import MissingGroundTruth, dry_run, run_training
+    from service.train.driver import (  # start-up cost: Ray and torch, not for --help or a bad spec
+        MissingGroundTruth,
+        dry_run,
+        run_training,
+    )
 
     if args.dry_run:
         try:
@@ -47,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         return 0 if not report.problems else 2
     import ray
 
-    from service.runtime.cluster import init_ray
+    from service.runtime.cluster import init_ray  # with `import ray` above: not for a dry run
 
     started = init_ray(args.address, args.num_cpus, args.num_gpus, dashboard=args.dashboard, log_to_driver=True)
     try:

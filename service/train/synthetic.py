@@ -14,15 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
+from egomono4d.io import Clip, ClipMetadata, ClipShardWriter, GroundTruth
+from egomono4d.pseudolabel import degrade_depth
+from egomono4d.synthetic import SceneConfig, draw_scene_config, render_clip
+
 
 def write_synthetic_shard(path: str | Path, seeds: list[int], *, num_frames: int = 12, height: int = 96,
                           width: int = 128, degrade: bool = True, prefix: str = "syn", split: str | None = None,
                           frame_scale_aligned: bool = False) -> list[str]:
     """Render one clip per seed into a shard at `path`; returns the keys. Degradation seed = clip seed."""
-    from egomono4d.io import Clip, ClipMetadata, ClipShardWriter, GroundTruth
-    from egomono4d.pseudolabel import degrade_depth
-    from egomono4d.synthetic import SceneConfig, draw_scene_config, render_clip
-
     keys = []
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with ClipShardWriter(str(path), frame_format="png") as writer:
