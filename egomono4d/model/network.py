@@ -81,36 +81,40 @@ class EgoMono4D(nn.Module):
         return b, f, h, w
 
     @staticmethod
-    def _supplied_intrinsics(intrinsics: Tensor, b: int, f: int) -> Tensor:
-        if intrinsics.shape[-2:] != (3, 3) or intrinsics.ndim not in (3, 4):
+    def _supplied_intrinsics(intrinsics_pixels: Tensor, b: int, f: int, height: int, width: int) -> Tensor:
+        """The supplied pixel K (B, 3, 3) or (B, F, 3, 3) at H×W → normalized K (B, F, 3, 3) float32
+        (`egomono4d.geometry.normalize_intrinsics`, in the input's precision)."""
+        if intrinsics_pixels.shape[-2:] != (3, 3) or intrinsics_pixels.ndim not in (3, 4):
             raise ValueError(
-                f"intrinsics must be normalized K (B, 3, 3) or (B, F, 3, 3), got {tuple(intrinsics.shape)}"
+                f"intrinsics_pixels must be pixel K (B, 3, 3) or (B, F, 3, 3), got {tuple(intrinsics_pixels.shape)}"
             )
-        if intrinsics.ndim == 3:
-            intrinsics = intrinsics[:, None].expand(-1, f, -1, -1)
-        if tuple(intrinsics.shape[:2]) != (b, f):
+        if intrinsics_pixels.ndim == 3:
+            intrinsics_pixels = intrinsics_pixels[:, None].expand(-1, f, -1, -1)
+        if tuple(intrinsics_pixels.shape[:2]) != (b, f):
             raise ValueError(
-                f"intrinsics batch/frames {tuple(intrinsics.shape[:2])} do not match the videos' {(b, f)}"
+                f"intrinsics_pixels batch/frames {tuple(intrinsics_pixels.shape[:2])} do not match the videos' {(b, f)}"
             )
         if (
-            not torch.isfinite(intrinsics).all()
-            or (intrinsics[..., 0, 0] <= 0).any()
-            or (intrinsics[..., 1, 1] <= 0).any()
+            not torch.isfinite(intrinsics_pixels).all()
+            or (intrinsics_pixels[..., 0, 0] <= 0).any()
+            or (intrinsics_pixels[..., 1, 1] <= 0).any()
         ):
-            raise ValueError("intrinsics must be finite with positive focal lengths")
-        return intrinsics
+            raise ValueError("intrinsics_pixels must be finite with positive focal lengths")
+        return normalize_intrinsics(intrinsics_pixels, height, width).to(torch.float32)
 
     def forward_window(
         self,
         videos: Tensor,
         flows_forward: Tensor,
         flows_backward: Tensor,
-        intrinsics: Tensor | None = None,
+        intrinsics_pixels: Tensor | None = None,
     ) -> WindowOutput:
         """videos (B, F, 3, H, W) RGB in [0, 1]; flows (B, F-1, H, W, 2) **normalized** (pixels / (W, H)).
 
-        intrinsics: optional normalized K (B, 3, 3) or (B, F, 3, 3) used instead of the predicted
-        window-averaged K for the surfaces and the poses (recorded as `intrinsics_source`).
+        intrinsics_pixels: optional **pixel** K (B, 3, 3) or (B, F, 3, 3) at the videos' H×W — the clip's
+        supplied camera, the extra every `WindowPredictor` reads under this one name — used instead of the
+        predicted window-averaged K for the surfaces and the poses (recorded as `intrinsics_source`). The
+        output's intrinsics are normalized, as always.
         """
         b, f, height, width = self._check_inputs(videos, flows_forward, flows_backward)
         videos, flows_backward = videos.float(), flows_backward.float()
@@ -124,7 +128,7 @@ class EgoMono4D(nn.Module):
         outs = self._decode(adapted.features, adapted.camera_tokens, adapted.global_tokens, tuple(x.shape[-2:]))
         # Per-pixel heads in float32 even under autocast (grid sampling, antialiased resizes, SVD).
         with torch.autocast(videos.device.type, enabled=False):
-            return self._heads(videos, flows_backward, intrinsics, ratio, adapted.features, outs)
+            return self._heads(videos, flows_backward, intrinsics_pixels, ratio, adapted.features, outs)
 
     def _decode(
         self, features: list[Tensor], camera_tokens: list[Tensor], global_tokens: list[Tensor], shape: tuple
@@ -144,7 +148,7 @@ class EgoMono4D(nn.Module):
         self,
         videos: Tensor,
         flows_backward: Tensor,
-        intrinsics: Tensor | None,
+        intrinsics_pixels: Tensor | None,
         ratio: float,
         adapted_features: list[Tensor],
         outs: dict[str, Tensor],
@@ -159,14 +163,15 @@ class EgoMono4D(nn.Module):
         confidence = F.interpolate(outs["confidence"], size=(height, width), mode="bilinear", antialias=True)
         depths = depth.reshape(b, f, height, width)
 
-        # Window-averaged intrinsics: pixel K at H×W (predicted at the network size / ratio), normalized.
-        # The decoder's K is pinhole ([0, 0, 1] last row), so only its first two rows scale by 1 / ratio.
+        # Window-averaged intrinsics: pixel K at H×W (predicted at the network input size, which is H×W scaled
+        # by `ratio`: the decoder's K is pinhole ([0, 0, 1] last row), so only its first two rows scale back by
+        # 1 / ratio), then normalized by the one conversion (`normalize_intrinsics`).
         K_network = outs["K"].reshape(b, f, 3, 3).mean(dim=1)
         K_pixels = torch.cat([K_network[:, :2] / ratio, K_network[:, 2:]], dim=1)
         K_norm = normalize_intrinsics(K_pixels, height, width)[:, None].expand(-1, f, -1, -1)
         source = "predicted"
-        if intrinsics is not None:
-            K_norm = self._supplied_intrinsics(intrinsics.to(videos.device, torch.float32), b, f)
+        if intrinsics_pixels is not None:
+            K_norm = self._supplied_intrinsics(intrinsics_pixels.to(videos.device), b, f, height, width)
             source = "supplied"
 
         h, w = features[0].shape[1:3]

@@ -1,19 +1,24 @@
 """Window predictors the replica actors host: the network, the RGB-D (provided depth) path, a stand-in.
 
 Every predictor has the model's `forward_window(videos (B,F,3,H,W) in [0,1], flows_forward,
-flows_backward (B,F-1,H,W,2) normalized, **extras) -> WindowOutput` (docs/conventions.md: depths (B,F,H,W), intrinsics **normalized**, extrinsics camera-to-world
-with each window's frame 0 = identity, weights (B,F-1,H,W) in (0,1).
+flows_backward (B,F-1,H,W,2) normalized, **extras) -> WindowOutput` (docs/conventions.md: depths (B,F,H,W),
+intrinsics **normalized**, extrinsics camera-to-world with each window's frame 0 = identity, weights
+(B,F-1,H,W) in (0,1)). A clip's supplied camera reaches every predictor under one name and convention:
+the extra `intrinsics_pixels`, **pixel** K (B,F,3,3) at the window's H×W (`window_extras`); a predictor
+that needs it normalized converts with `egomono4d.geometry.normalize_intrinsics`.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
 import torch
 
-from egomono4d.geometry import normalize_intrinsics, unproject
+from egomono4d.geometry import normalize_intrinsics, plan_windows, unproject
 from egomono4d.model.output import WindowOutput
+from egomono4d.reconstruction import ProvidedDepthPredictor
 from jobs.spec import ReconstructJob
 from service.reconstruct.fit_predictor import FitClipPredictor
 from service.reconstruct.records import ClipStageError, checkpoint_hash
@@ -69,8 +74,6 @@ class SerializedPredictor:
     a time (one accelerator), while their host-side preparation overlaps."""
 
     def __init__(self, inner):
-        import threading
-
         self.inner = inner
         self.name = inner.name
         self.checkpoint_hash = inner.checkpoint_hash
@@ -103,7 +106,7 @@ class NetworkPredictor:
     """The EgoMono4D network (`egomono4d.model.build_model(preset)`), weights loaded once."""
 
     def __init__(self, spec: ReconstructJob):
-        from egomono4d import model as model_lib
+        from egomono4d import model as model_lib  # start-up cost: the network, in replicas only
 
         self.device = _resolve_device(spec.model.device)
         self.dtype = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}[spec.model.dtype]
@@ -120,25 +123,25 @@ class NetworkPredictor:
 
     @staticmethod
     def window_extras(prepared) -> dict | None:
-        """`intrinsics` = the clip's normalized K (T, 3, 3) when `prepared.intrinsics_source == "supplied"`
-        (used for unprojection and poses); else none."""
+        """`intrinsics_pixels` = the clip's pixel K (T, 3, 3, float64) when `prepared.intrinsics_source ==
+        "supplied"` (the network normalizes it and uses it for unprojection and poses); else none."""
         if prepared.intrinsics_source != "supplied":
             return None
         if prepared.K_pixels is None:
             raise ClipStageError(f"{prepared.key}: intrinsics.source='supplied' but the clip has no intrinsics")
-        T, H, W = prepared.frames.shape[:3]
-        K = normalize_intrinsics(torch.as_tensor(np.asarray(prepared.K_pixels, np.float64)), H, W)
-        return {"intrinsics": K.to(torch.float32).expand(T, 3, 3).contiguous()}
+        T = prepared.num_frames
+        K = torch.as_tensor(np.asarray(prepared.K_pixels, np.float64))
+        return {"intrinsics_pixels": K.expand(T, 3, 3).contiguous()}
 
     @torch.inference_mode()
-    def forward_window(self, videos, flows_forward, flows_backward, intrinsics=None, **_extras) -> WindowOutput:
-        """`intrinsics`: optional normalized K (B, F, 3, 3) or (B, 3, 3) — the clip's supplied camera,
+    def forward_window(self, videos, flows_forward, flows_backward, intrinsics_pixels=None, **_extras) -> WindowOutput:
+        """`intrinsics_pixels`: optional pixel K (B, F, 3, 3) or (B, 3, 3) — the clip's supplied camera,
         used instead of the predicted one for unprojection and poses (`intrinsics_source="supplied"`)."""
         autocast = torch.autocast(
             device_type=self.device.split(":")[0], dtype=self.dtype, enabled=self.dtype != torch.float32
         )
         with autocast:
-            out = self.net.forward_window(videos, flows_forward, flows_backward, intrinsics=intrinsics)
+            out = self.net.forward_window(videos, flows_forward, flows_backward, intrinsics_pixels=intrinsics_pixels)
         return out.to(device="cpu", dtype=torch.float32)
 
 
@@ -152,15 +155,11 @@ class ProvidedDepthWindowPredictor:
     device = "cpu"
 
     def __init__(self, spec: ReconstructJob):
-        from egomono4d.reconstruction import ProvidedDepthPredictor
-
         self.impl = ProvidedDepthPredictor()
 
     @staticmethod
     def window_extras(prepared) -> dict:
         """The clip's metric depths, pixel K and flow weights (`ProvidedDepthPredictor.clip_extras`)."""
-        from egomono4d.reconstruction import ProvidedDepthPredictor
-
         f = prepared.flows
         weights = None if f is None else f.backward_valid.astype(np.float32)
         return ProvidedDepthPredictor.clip_extras(prepared.depth, prepared.K_pixels, weights)
@@ -186,8 +185,6 @@ def plan_windows_for(spec: ReconstructJob, num_frames: int) -> list[tuple[int, i
     cls = predictor_type(spec)
     if hasattr(cls, "plan_windows"):
         return cls.plan_windows(spec, num_frames)
-    from egomono4d.geometry import plan_windows
-
     return plan_windows(num_frames, spec.windows.size, spec.windows.overlap)
 
 

@@ -1,5 +1,5 @@
 """Supplied intrinsics reach the network: with `intrinsics.source: supplied` the clip's pixel K is
-given to `EgoMono4D.forward_window(intrinsics=...)`, so depths' scale, poses and points follow it,
+given to `EgoMono4D.forward_window(intrinsics_pixels=...)`, so depths' scale, poses and points follow it,
 and the `clips` row records the source the network used. Stages are run directly (no Ray)."""
 
 from __future__ import annotations
@@ -112,13 +112,19 @@ def test_window_batch_refuses_supplied_source_without_a_camera():
         stages.window_batch(prepared, NetworkPredictor)
 
 
-def test_window_batch_gives_the_network_normalized_intrinsics():
+def test_window_batch_gives_the_network_the_clips_intrinsics():
+    """The supplied camera travels as the one predictor extra, `intrinsics_pixels` (pixel K); what the network
+    makes of it (`EgoMono4D._supplied_intrinsics`, the one conversion) is the hand-normalized K."""
+    from egomono4d.model.network import EgoMono4D
+
     frames = np.zeros((7, 16, 24, 3), np.uint8)
     K = np.array([[20.0, 0, 12], [0, 10.0, 8], [0, 0, 1]])
     prepared = stages.PreparedClip("s", "k", frames, ClipMetadata(), [(0, 4), (3, 7)], K_pixels=K,
                                    intrinsics_source="supplied")  # fmt: skip
     batch = stages.window_batch(prepared, NetworkPredictor)
-    assert tuple(batch.extras["intrinsics"].shape) == (2, 4, 3, 3)
-    np.testing.assert_allclose(batch.extras["intrinsics"][1, 2].numpy(), [[20 / 24, 0, 0.5], [0, 10 / 16, 0.5], [0, 0, 1]])
+    assert set(batch.extras) == {"intrinsics_pixels"} and tuple(batch.extras["intrinsics_pixels"].shape) == (2, 4, 3, 3)
+    np.testing.assert_array_equal(batch.extras["intrinsics_pixels"][1, 2].numpy(), K)
+    normalized = EgoMono4D._supplied_intrinsics(batch.extras["intrinsics_pixels"], 2, 4, 16, 24)
+    np.testing.assert_allclose(normalized[1, 2].numpy(), [[20 / 24, 0, 0.5], [0, 10 / 16, 0.5], [0, 0, 1]], rtol=1e-6)
     predicted = stages.PreparedClip("s", "k", frames, ClipMetadata(), [(0, 4), (3, 7)], K_pixels=K)
     assert stages.window_batch(predicted, NetworkPredictor).extras == {}

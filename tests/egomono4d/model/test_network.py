@@ -64,8 +64,9 @@ def test_two_frame_window_float64_inputs(tiny):
 def test_supplied_intrinsics_drive_surfaces_and_are_recorded(tiny, batch_output):
     (videos, fwd, bwd), predicted = batch_output
     K = torch.tensor([[0.9, 0.0, 0.45], [0.0, 1.2, 0.55], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
+    K_pixels = torch.tensor([[0.9 * 128, 0.0, 0.45 * 128], [0.0, 1.2 * 96, 0.55 * 96], [0.0, 0.0, 1.0]]).expand(2, 3, 3)
     with torch.no_grad():
-        out = tiny.forward_window(videos, fwd, bwd, intrinsics=K)
+        out = tiny.forward_window(videos, fwd, bwd, intrinsics_pixels=K_pixels)  # pixel K in, normalized out
     assert out.intrinsics_source == "supplied"
     torch.testing.assert_close(out.intrinsics, K[:, None].expand(2, 3, 3, 3))
     torch.testing.assert_close(out.depths, predicted.depths)
@@ -91,9 +92,9 @@ def test_bad_inputs_are_named(tiny, change, message):
 
 def test_bad_supplied_intrinsics(tiny):
     with pytest.raises(ValueError, match="intrinsics"):
-        tiny.forward_window(*_window(1, 2), intrinsics=torch.eye(3)[None].repeat(3, 1, 1))
+        tiny.forward_window(*_window(1, 2), intrinsics_pixels=torch.eye(3)[None].repeat(3, 1, 1))
     with pytest.raises(ValueError, match="positive focal"):
-        tiny.forward_window(*_window(1, 2), intrinsics=torch.zeros(1, 3, 3))
+        tiny.forward_window(*_window(1, 2), intrinsics_pixels=torch.zeros(1, 3, 3))
 
 
 def test_presets_and_config_errors():
