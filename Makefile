@@ -25,11 +25,12 @@ test: setup
 	$(PY) -m pytest -q
 
 # the inner loop (<= 3 min on 2 cores): pure units, no Ray (ray.init fails under EGOMONO4D_TEST_FAST=1),
-# nothing marked slow; CI and `make test` still run everything
+# nothing marked slow, no full-network reference run (`parity`: the ViT-S/14 loss step alone is ~70 s);
+# CI and `make test` still run everything
 FAST_TESTS := tests/egomono4d tests/jobs tests/test_skip_guard.py tests/service/test_scheduler.py \
               tests/service/test_train_units.py
 test-fast: setup
-	EGOMONO4D_TEST_FAST=1 $(PY) -m pytest -q -m "not slow and not ray" $(FAST_TESTS)
+	EGOMONO4D_TEST_FAST=1 $(PY) -m pytest -q -m "not slow and not ray and not parity" $(FAST_TESTS)
 
 lint: setup
 	$(VENV)/bin/ruff check .

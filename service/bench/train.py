@@ -263,7 +263,11 @@ def run_bench(args: argparse.Namespace, log=print) -> dict:
 
 
 def print_figures(fig: dict, log=print) -> None:
-    log(f"\n== seeds: {fig['seeds']} ==")
+    c = fig["config"]
+    log(f"\n== configuration: {c['train_clips']} training clips, {c['val_clips']} validation + {c['val_clips']} "
+        f"evaluation clips, {c['frames']} frames at {c['width']}x{c['height']}; {c['steps']} steps x "
+        f"{c['workers']} worker(s), lr {c['lr']:g}, tiny preset ==")
+    log(f"== seeds: {fig['seeds']} ==")
     log(f"== losses (mean over training runs of the first / last {fig['losses']['window_steps']} steps) ==")
     for n in LOSSES:
         s, e = fig["losses"]["start"][n], fig["losses"]["end"][n]

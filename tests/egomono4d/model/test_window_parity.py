@@ -41,6 +41,7 @@ def output(vits14, window):
         )
 
 
+@pytest.mark.parity  # a full ViT-S/14 window forward (~12 s): make test runs it, make test-fast does not
 @pytest.mark.parametrize(("ours", "theirs"), OUTPUTS)
 def test_window_matches_reference(output, window, ours, theirs):
     got, want = getattr(output, ours).numpy(), window[theirs]
