@@ -76,6 +76,38 @@ def _doc(model) -> str:
     return " ".join((model.__doc__ or "").split())
 
 
+# The examples part (its blocks are executed by tests/docs in a folder holding the quickstart's `shards/`,
+# `out/quickstart` and the repository's `jobs/`).
+EXAMPLES = [
+    "",
+    "## Examples",
+    "",
+    "A spec in a file, then the ways to run it and to change it without editing it. The test suite runs these",
+    "blocks as written (`tests/docs/`: a `# file:` line names the file the spec is saved as) in a folder holding",
+    "the quickstart's `shards/` and `out/quickstart` (docs/quickstart.md) and the repository's `jobs/`.",
+    "",
+    "```yaml",
+    "# file: minimal.yaml",
+    "kind: reconstruct",
+    "name: minimal",
+    "inputs: {shards: [\"shards/*.tar\"]}      # relative to this file's folder",
+    "output: {url: out/minimal}",
+    "model: {name: stand_in}                 # no network: the clips' own depth",
+    "depth: {source: provided}",
+    "intrinsics: {source: supplied}",
+    "resolution: {height: 96, width: 128, resize: none}",
+    "```",
+    "",
+    "```bash",
+    "egomono4d run minimal.yaml --dry-run                     # validated, shards listed, a sample decoded at model size",
+    "egomono4d run minimal.yaml --dry-run --set windows.size=6 --set flow.dis_preset=medium   # any field: dotted path, YAML value",
+    "egomono4d run minimal.yaml --dry-run --output out/elsewhere   # a path on the command line: against the current directory",
+    "egomono4d run jobs/quickstart.yaml --dry-run             # paths inside a spec: against its folder (jobs/../shards)",
+    "egomono4d pseudolabel jobs/quickstart-labels.yaml --dry-run   # kind: pseudolabel (kind: evaluate: the README's eval line)",
+    "```",
+]
+
+
 def render() -> str:
     from jobs.evaluate import EvaluateJob
     from jobs.spec import PATH_FIELDS, ReconstructJob
@@ -100,6 +132,7 @@ def render() -> str:
         "",
         *[f"- `{kind}`: " + ", ".join(f"`{f}`" for f in fields) for kind, fields in PATH_FIELDS.items()],
         "- `evaluate`: `datasets[].outputs`, `datasets[].ground_truth`, `report.url`",
+        *EXAMPLES,
     ]
     from jobs.pseudolabel import PseudoLabelJob
     from jobs.train import TrainJob

@@ -13,7 +13,7 @@ import warnings
 from pathlib import Path
 
 from egomono4d.export import FORMATS, get_exporter, load_clip, make_export_config
-from egomono4d.export.exporters import NearEmptyExportWarning
+from egomono4d.export.exporters import INDEX_FILE, NearEmptyExportWarning
 from egomono4d.export.general_flow import video_splits_of_output
 from service.cli.folders import refuse_out_folder
 from service.runtime.progress import clip_progress
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if refuse_out_folder("export", "--out", args.out):
         return 2
-    failures = 0
+    failures, first = 0, None
     with clip_progress(len(keys), "export", enabled=not args.no_progress) as bar:
         for key in keys:
             try:
@@ -96,5 +96,16 @@ def run(args: argparse.Namespace) -> int:
             where = os.path.commonpath([str(Path(p).parent) for p in written]) if written else args.out
             bar.write(f"{key}: {len(written)} files ({args.format}) in {where}/")
             bar.clip_done(ok=True, frames=clip.num_frames)
+            first = first or where
+    print(f"export: {len(keys) - failures} of {len(keys)} clip(s) exported as {args.format} to {args.out}/ "
+          f"(folders by key: {Path(args.out) / INDEX_FILE})")
+    if first is not None:
+        print(f"  next        {NEXT.get(args.format, 'ls {where}').format(where=first)}")
     return 1 if failures else 0
+
+
+# What a user runs next on an export (`{where}`: the first clip's folder)
+NEXT = {"colmap": "colmap model_analyzer --path {where}/sparse/0   # or: colmap gui, File > Import model",
+        "ply": "open {where}/*.ply in MeshLab or Open3D (o3d.io.read_point_cloud)",
+        "tum": "evo_traj tum {where}/*.tum.txt --plot   # camera-to-world, TUM's t x y z qx qy qz qw"}
 

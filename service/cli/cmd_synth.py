@@ -5,8 +5,9 @@ exact depth, poses and intrinsics in each clip's `gt.npz` — the tiny data the 
     -> shards/synthetic-000000.tar (clips synthetic-0000, synthetic-0001), shards/index.json
 
 `--degraded-depth` stores a monocular-prior-like depth (`egomono4d.pseudolabel.degrade_depth`) as the clip's
-depth instead of the exact one (the training data of `egomono4d bench train`). Exit codes: 0 written;
-2 bad arguments or an unwritable folder (one line).
+depth instead of the exact one (the training data of `egomono4d bench train`). A rerun with the same settings
+skips the shards already there (index.json records the settings; like `shards make`), so a job that read them
+keeps them committed. Exit codes: 0 written; 2 bad arguments or an unwritable folder (one line).
 """
 
 from __future__ import annotations
@@ -43,6 +44,17 @@ def parse_size(text: str) -> tuple[int, int]:
     return height, width
 
 
+def _written(index_path: Path, settings: dict) -> dict[str, list[str]]:
+    """{shard name: keys} of a previous run with the same settings (its index.json), else {}."""
+    try:
+        index = json.loads(index_path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if any(index.get(k) != v for k, v in settings.items()):
+        return {}
+    return {s["shard"]: s["clips"] for s in index.get("shards", [])}
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         height, width = parse_size(args.size)
@@ -56,20 +68,26 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.seed, args.seed + args.clips))
-    shards = []
+    settings = {"size": [height, width], "frames_per_clip": args.frames, "clips_per_shard": args.clips_per_shard,
+                "depth": "degraded" if args.degraded_depth else "exact", "prefix": args.prefix}
+    done = _written(out / "index.json", settings)
+    shards, skipped = [], 0
     with clip_progress(len(seeds), "shards synth") as bar:
         for index in range(0, len(seeds), args.clips_per_shard):
             path = out / f"{args.prefix}-{index // args.clips_per_shard:06d}.tar"
             chunk = seeds[index: index + args.clips_per_shard]
-            keys = write_synthetic_shard(path, chunk, num_frames=args.frames, height=height, width=width,
-                                         degrade=args.degraded_depth, prefix=args.prefix)
+            keys = [f"{args.prefix}-{seed:04d}" for seed in chunk]
+            if done.get(path.name) == keys and path.is_file():
+                skipped += 1
+            else:
+                keys = write_synthetic_shard(path, chunk, num_frames=args.frames, height=height, width=width,
+                                             degrade=args.degraded_depth, prefix=args.prefix)
             for _ in keys:
                 bar.clip_done(frames=args.frames)
             shards.append({"shard": path.name, "clips": keys})
-    index = {"kind": "synthetic", "size": [height, width], "frames_per_clip": args.frames,
-             "depth": "degraded" if args.degraded_depth else "exact", "shards": shards,
-             "num_clips": len(seeds), "num_frames": len(seeds) * args.frames}
+    index = {"kind": "synthetic", **settings, "shards": shards, "num_clips": len(seeds),
+             "num_frames": len(seeds) * args.frames}
     (out / "index.json").write_text(json.dumps(index, indent=1))
-    print(f"{len(shards)} shard(s), {len(seeds)} clip(s) of {args.frames} frames {width}x{height} -> {out}/ "
-          f"(next: inputs.shards: [{out}/*.tar] in a job spec)")
+    print(f"{len(shards)} shard(s) ({len(shards) - skipped} written, {skipped} already there), {len(seeds)} clip(s) "
+          f"of {args.frames} frames {width}x{height} -> {out}/ (next: inputs.shards: [{out}/*.tar] in a job spec)")
     return 0

@@ -37,6 +37,21 @@ def test_shards_synth_writes_rgbd_shards_with_ground_truth(synth):
     assert index["num_clips"] == 3 and index["num_frames"] == 12
 
 
+def test_shards_synth_rerun_keeps_the_shards_a_job_read(synth, capsys):
+    """A rerun with the same settings leaves the shards as they are (a job's committed shards stay committed:
+    their fingerprint is size + mtime); other settings rewrite them."""
+    args = ["shards", "synth", "-o", str(synth), "--clips", "3", "--frames", "4", "--size", "32x48",
+            "--clips-per-shard", "2"]
+    before = {p.name: p.stat().st_mtime_ns for p in synth.glob("*.tar")}
+    assert main(args) == 0
+    assert "(0 written, 2 already there)" in capsys.readouterr().out
+    assert {p.name: p.stat().st_mtime_ns for p in synth.glob("*.tar")} == before
+    other = synth.parent / "synth-other"
+    assert main(["shards", "synth", "-o", str(other), "--clips", "1", "--frames", "4", "--size", "32x48"]) == 0
+    assert main(["shards", "synth", "-o", str(other), "--clips", "1", "--frames", "5", "--size", "32x48"]) == 0
+    assert "(1 written, 0 already there)" in capsys.readouterr().out.splitlines()[-1]
+
+
 def test_inspect_lists_members_with_sizes_and_validates(synth, capsys):
     shard = synth / "synthetic-000000.tar"
     assert main(["inspect", str(shard), "--json"]) == 0
