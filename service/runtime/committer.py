@@ -9,6 +9,7 @@ import ray
 from egomono4d.commit import ShardOutputWriter
 from service.runtime.errors import describe_exception
 from service.runtime.kinds import kind_named
+from service.runtime.records import ClipAck, ClipRetry
 
 # Declared to Ray per committer: the writer's own bound (`ShardOutputWriter.memory_bytes()`: its buffers,
 # one encoded row group, object-store upload buffers; 192 MB at the default 64 MB row groups) plus a margin
@@ -24,7 +25,7 @@ class ShardCommitter:
     Reused for the next shard after a commit (`begin`), so shards cost no process start-up.
 
     `add([finished_ref])` takes the finish task's result *by reference* and resolves it here: an
-    upstream failure (a lost replica or worker) comes back as `{"retry": reason}` for that clip
+    upstream failure (a lost replica or worker) comes back as `ClipRetry(reason)` for that clip
     alone, so only an error of this actor itself fails the shard attempt."""
 
     def __init__(self):
@@ -56,22 +57,23 @@ class ShardCommitter:
             raise RuntimeError(self.begin_error or "committer used before begin()")
         return self.writer
 
-    def add(self, finished) -> dict:
+    def add(self, finished) -> ClipAck | ClipRetry:
+        """One clip: a finish result (result, row), a failure row (dict), or [ObjectRef] of a finish task."""
         if isinstance(finished, list):  # [ObjectRef] of a finish task: resolve here, isolate its failure
             try:
                 finished = ray.get(finished[0])
             except Exception as exc:
-                return {"retry": describe_exception(exc)["error"]}
+                return ClipRetry(describe_exception(exc)["error"])
         if isinstance(finished, dict):  # a failure row
             self._writer().add_failure(finished)
-            return {"ok": False, "frames": 0}
+            return ClipAck(ok=False)
         result, row = finished
         refused = self._writer().add_clip(result, row)
         if refused is not None:  # values the table cannot store (e.g. beyond float16): stored as failed
-            return {"ok": False, "frames": 0, "reason": refused.reason}
-        return {"ok": True, "frames": self.kind.num_frames(result)}
+            return ClipAck(ok=False, refused=refused.reason)
+        return ClipAck(ok=True, frames=self.kind.num_frames(result))
 
-    def add_many(self, finished: list) -> list[dict]:
+    def add_many(self, finished: list) -> list[ClipAck | ClipRetry]:
         """`add([ref])` for each finish-task ref of one replica call's clips of this shard, in order:
         one Ray call and one ack list instead of one per clip; each clip's failure stays its own."""
         return [self.add([ref]) for ref in finished]

@@ -27,6 +27,7 @@ from service.runtime.context import JobContext
 from service.runtime.errors import JobError, describe_exception, root_cause
 from service.runtime.fleet import Replica, ReplicaFleet
 from service.runtime.pool import new_committer
+from service.runtime.records import ClipAck, ClipRetry, Prepared
 from service.runtime.reporter import Reporter
 from service.runtime.tasks import finish_task, list_task, prepare_task
 
@@ -55,11 +56,13 @@ class Preparing:
 @dataclass(frozen=True, slots=True)
 class Acks:
     clips: tuple[sch.Clip, ...]  # one committer `add_many` for clips of one shard
+    attempt: int  # the shard attempt whose committer answers
 
 
 @dataclass(frozen=True, slots=True)
 class Ack:
     clip: sch.Clip  # one committer `add` (a failure row, a re-added result)
+    attempt: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,12 +74,14 @@ Pending = Probe | Call | Listing | Preparing | Acks | Ack | Committing
 
 
 def attempt_of(p: Pending) -> sch.Shard | None:
-    """The shard attempt a pending record belongs to (dropped with it); None: the replica's, or a whole
-    `add_many` (its acks arrive and are ignored by the scheduler's state checks)."""
+    """The shard whose current attempt a pending record belongs to (dropped with that attempt: a committer's
+    acks in flight go with it, so the next attempt never takes them for its own); None: the replica's."""
     if isinstance(p, (Listing, Committing)):
         return p.shard
     if isinstance(p, (Preparing, Ack)):
         return p.clip.shard
+    if isinstance(p, Acks):
+        return p.clips[0].shard  # one add_many holds clips of one shard
     return None
 
 
@@ -232,10 +237,10 @@ class Executor:
         match a:
             case sch.Prepare(clip):
                 ref = clip.shard.data["refs"][clip.key]
-                status, prepared = prepare_task.options(**ctx.prepare_opts).remote(
+                answer, prepared = prepare_task.options(**ctx.prepare_opts).remote(
                     ctx.spec_ref, clip.shard.id, clip.shard.url, ref, ctx.correspond_in_task)
                 clip.data["prepared"] = prepared
-                self._submit(status, Preparing(clip), "prepare")
+                self._submit(answer, Preparing(clip), "prepare")
             case sch.Infer(index, clips):
                 self._infer(self.fleet.by_index[index], clips)
             case sch.ListShard(shard):
@@ -244,9 +249,10 @@ class Executor:
                 failed = ClipFailure(clip.key, reason, shard_id=clip.shard.id)
                 ref = clip.shard.data["committer"].add.remote(ctx.kind.failure_row(ctx.hash, failed, ctx.spec))
                 clip.data.pop("prepared", None)
-                self._submit(ref, Ack(clip), "add")
+                self._submit(ref, Ack(clip, clip.shard.attempt), "add")
             case sch.Readd(clip):
-                self._submit(clip.shard.data["committer"].add.remote([clip.data["finished"]]), Ack(clip), "add")
+                self._submit(clip.shard.data["committer"].add.remote([clip.data["finished"]]),
+                             Ack(clip, clip.shard.attempt), "add")
             case sch.Commit(shard):
                 extra = {"attempt_number": shard.attempt, "wall_s": time.perf_counter() - shard.data["started"],
                          "provenance": ctx.provenance}
@@ -292,7 +298,7 @@ class Executor:
             by_shard.setdefault(id(c.shard), []).append(c)
         for group in by_shard.values():  # one committer call (and one ack list) per shard of the call
             acks = group[0].shard.data["committer"].add_many.remote([c.data["finished"] for c in group])
-            self._submit(acks, Acks(tuple(group)), "add")
+            self._submit(acks, Acks(tuple(group), group[0].shard.attempt), "add")
 
     def _drop_attempt(self, s: sch.Shard) -> None:
         """Forget a failed attempt's machinery: its in-flight refs and its committer (staging is
@@ -344,19 +350,19 @@ class Executor:
             case Preparing(clip):
                 if error is not None:
                     self._clip_error(clip, f"prepare: {describe_exception(error)['error']}")
-                elif value["ok"]:
-                    self.sched.prepared(clip, value["windows"])
-                else:
+                elif isinstance(value, Prepared):
+                    self.sched.prepared(clip, value.windows)
+                else:  # PrepareFailed: the library refused the clip
                     clip.data.pop("prepared", None)
-                    self.sched.clip_invalid(clip, value["reason"])
-            case Acks(clips):
+                    self.sched.clip_invalid(clip, value.reason)
+            case Acks(clips, attempt):
                 if error is not None:
                     return self._attempt_failed(clips[0].shard, error)
-                return sum(self._acked(clip, v) for clip, v in zip(clips, value))
-            case Ack(clip):
+                return sum(self._acked(clip, v, attempt) for clip, v in zip(clips, value))
+            case Ack(clip, attempt):
                 if error is not None:  # the committer itself failed: the shard attempt fails
                     return self._attempt_failed(clip.shard, error)
-                return self._acked(clip, value)
+                return self._acked(clip, value, attempt)
             case Committing(shard):
                 return self._committed(shard, value, error)
         return 0
@@ -390,24 +396,28 @@ class Executor:
         self.reporter.emit("listed", shard=s.id, clips=len(keys))
         return 0
 
-    def _clip_error(self, clip: sch.Clip, reason: str) -> None:
+    def _clip_error(self, clip: sch.Clip, reason: str, *, attempt: int | None = None) -> None:
         """A transient clip failure: the scheduler retries it (or fails it after `clip_attempts`); counted in
         `summary.clip_retries` and on the dashboard as `retries{unit="clip"}` (the same count)."""
-        self.sched.clip_error(clip, reason)
+        self.sched.clip_error(clip, reason, attempt=attempt)
         self.reporter.metrics.inc("retries", unit="clip")
 
-    def _acked(self, clip: sch.Clip, value: dict) -> int:
-        if "retry" in value:
-            clip.data.pop("finished", None)
-            self._clip_error(clip, value["retry"])
-            self.reporter.emit("clip_retry", shard=clip.shard.id, key=clip.key, error=value["retry"])
+    def _acked(self, clip: sch.Clip, value: ClipAck | ClipRetry, attempt: int) -> int:
+        """A committer's answer for one clip of shard attempt `attempt`; one of an earlier attempt (its
+        committer dropped with it) is ignored here and by the scheduler."""
+        if attempt != clip.shard.attempt:
             return 0
-        self.sched.acked(clip, value["ok"], keep="finished" in clip.data)
-        if value.get("reason"):
-            self.reporter.emit("clip_refused", shard=clip.shard.id, key=clip.key, reason=value["reason"])
+        if isinstance(value, ClipRetry):
+            clip.data.pop("finished", None)
+            self._clip_error(clip, value.error, attempt=attempt)
+            self.reporter.emit("clip_retry", shard=clip.shard.id, key=clip.key, error=value.error)
+            return 0
+        self.sched.acked(clip, value.ok, keep="finished" in clip.data, attempt=attempt)
+        if value.refused:
+            self.reporter.emit("clip_refused", shard=clip.shard.id, key=clip.key, reason=value.refused)
         clip.data.pop("prepared", None)
-        self.reporter.clip_done(value["frames"])
-        self.reporter.emit("clip", shard=clip.shard.id, key=clip.key, ok=value["ok"])
+        self.reporter.clip_done(value.frames)
+        self.reporter.emit("clip", shard=clip.shard.id, key=clip.key, ok=value.ok)
         return 0
 
     def _committed(self, s: sch.Shard, manifest, error: BaseException | None) -> int:

@@ -1,6 +1,8 @@
-"""The record every job kind's prepare stage hands its replica: `PreparedClip` (decode / correspond -> replica).
-Kind-specific records stay with their kind (`service.reconstruct.records.CompactWindows`,
-`service.pseudolabel.records.PriorOutput`)."""
+"""The records every job kind's stages hand on: `PreparedClip` (decode / correspond -> replica), `Prepared` /
+`PrepareFailed` (the prepare task -> the scheduler: what it batches, or why the clip fails) and `ClipAck` /
+`ClipRetry` (a committer -> the scheduler: the clip's row is held, or its finish result was lost). Typed, so
+no stage speaks in status dicts. Kind-specific records stay with their kind
+(`service.reconstruct.records.CompactWindows`, `service.pseudolabel.records.PriorOutput`)."""
 
 from __future__ import annotations
 
@@ -57,3 +59,40 @@ class PreparedClip:
     @property
     def num_frames(self) -> int:
         return int(self.frames.shape[0])
+
+
+@dataclass(frozen=True, slots=True)
+class Prepared:
+    """The prepare task's answer to the scheduler for a clip it prepared (the `PreparedClip` itself stays in
+    the object store): windows = the units the scheduler batches (`JobKind.units`), frames = T."""
+
+    key: str
+    windows: int
+    frames: int
+
+
+@dataclass(frozen=True, slots=True)
+class PrepareFailed:
+    """The prepare task's answer for a clip the library refused (bad input, `ClipFailure`): it fails alone
+    with `reason`, no retry."""
+
+    key: str
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class ClipAck:
+    """A committer holds the clip's row: ok (its result; `frames` stored) or failed (a failure row, or a
+    result whose values the table cannot store: `refused` says why)."""
+
+    ok: bool
+    frames: int = 0
+    refused: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ClipRetry:
+    """A committer could not resolve the clip's finish result (a lost replica or worker): the clip alone is
+    retried; `error` is the one-line reason."""
+
+    error: str

@@ -279,9 +279,12 @@ class Scheduler(ShardMachine):
         clip.state = ClipState.FAILING
         self._outbox.append(AddFailure(clip, reason))
 
-    def clip_error(self, clip: Clip, error: str) -> None:
+    def clip_error(self, clip: Clip, error: str, *, attempt: int | None = None) -> None:
         """A transient failure of this clip's work (a lost replica or worker, a lost object):
-        retry the clip after a backoff; after `clip_attempts` it fails with the reason."""
+        retry the clip after a backoff; after `clip_attempts` it fails with the reason. `attempt`: as in
+        `acked` (a committer's answer from an earlier, dropped attempt is ignored)."""
+        if attempt is not None and attempt != clip.shard.attempt:
+            return
         if clip.state not in (ClipState.PREPARING, ClipState.INFERRING):
             return
         self._progress()
@@ -297,8 +300,11 @@ class Scheduler(ShardMachine):
                                                         self.cfg.jitter, self.rng)
         self.backoff_clips.append(clip)
 
-    def acked(self, clip: Clip, ok: bool, *, keep: bool = True) -> None:
-        """The committer holds the clip's row (ok or failed)."""
+    def acked(self, clip: Clip, ok: bool, *, keep: bool = True, attempt: int | None = None) -> None:
+        """The committer holds the clip's row (ok or failed). `attempt`: the shard attempt whose committer
+        answered; an ack of an earlier attempt (dropped with it: its committer is gone) is ignored."""
+        if attempt is not None and attempt != clip.shard.attempt:
+            return
         if clip.state not in (ClipState.INFERRING, ClipState.FAILING):
             return
         self._progress()

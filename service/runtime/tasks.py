@@ -13,6 +13,7 @@ from egomono4d.io import ClipFailure
 from egomono4d.io.shard_codec import SampleRef, list_shard
 from service.runtime.kinds import get_kind
 from service.runtime.metrics import record_latency
+from service.runtime.records import Prepared, PrepareFailed
 
 
 @ray.remote(max_retries=2)
@@ -23,14 +24,15 @@ def list_task(url: str) -> list[SampleRef]:
 @ray.remote(num_returns=2, max_retries=3)
 def prepare_task(spec, shard: str, url: str, ref: SampleRef, correspond: bool):
     """The kind's prepare (reconstruct: decode + correspond on CPU, or with a declared GPU fraction;
-    pseudolabel: decode + flow) -> (status, prepared); status["windows"] = the units the scheduler batches."""
+    pseudolabel: decode + flow) -> (`Prepared` | `PrepareFailed`, the prepared clip | None); `Prepared.windows`
+    = the units the scheduler batches."""
     t0 = time.perf_counter()
     kind = get_kind(spec)
     out = kind.prepare(spec, shard, url, ref, correspond)
     record_latency("prepare", time.perf_counter() - t0)
     if isinstance(out, ClipFailure):
-        return {"ok": False, "key": out.key, "reason": out.reason}, None
-    return {"ok": True, "key": out.key, "windows": kind.units(out), "frames": out.num_frames}, out
+        return PrepareFailed(out.key, out.reason), None
+    return Prepared(out.key, kind.units(out), out.num_frames), out
 
 
 @ray.remote(max_retries=3)

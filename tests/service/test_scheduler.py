@@ -172,6 +172,51 @@ def test_shard_retry_keeps_finished_clips_and_quarantine_after_attempts():
     assert q.error == "throttled" and h2["s0"].attempt == 2 and h2["s0"].state == sch.ShardState.QUARANTINED
 
 
+def test_acks_of_a_dropped_attempt_are_ignored():
+    """A committer's acks still in flight when its shard attempt fails belong to that attempt: arriving while
+    the next attempt has the same clips in flight, they must not mark them done (the new committer never got
+    those rows, so committing then would lose them) nor count a retry."""
+    listing = {"s0": ["a", "b"]}
+    s, clock, h = make(listing)
+    shard, held = h["s0"], []  # (clip, attempt) of the acks in flight
+
+    def execute(actions):
+        for a in actions:
+            if isinstance(a, sch.ListShard):
+                s.listed(a.shard, listing[a.shard.id])
+            elif isinstance(a, sch.Prepare):
+                s.prepared(a.clip, windows=1)
+            elif isinstance(a, sch.Infer):
+                s.call_done(a.replica)
+                held.extend((c, c.shard.attempt) for c in a.clips)
+            elif isinstance(a, sch.Commit):
+                s.committed(a.shard)
+
+    for _ in range(50):  # attempt 1: both clips sent to the replica, their acks not back yet
+        execute(s.step())
+        if len(held) == 2:
+            break
+    first, held[:] = list(held), []
+    assert [at for _, at in first] == [1, 1]
+    s.shard_failed(shard, "committer died")
+    assert any(isinstance(a, sch.DropAttempt) for a in s.step())
+    for _ in range(200):  # attempt 2, after the backoff: the same clips in flight again
+        clock.t += 0.5
+        execute(s.step())
+        if len(held) == 2:
+            break
+    assert shard.attempt == 2 and [at for _, at in held] == [2, 2]
+
+    for clip, attempt in first:  # the first attempt's answers arrive late
+        s.acked(clip, ok=True, attempt=attempt)
+        s.clip_error(clip, "lost object", attempt=attempt)
+    assert all(c.state == sch.ClipState.INFERRING for c, _ in held) and s.counters["clip_retries"] == 0
+    assert not any(isinstance(a, sch.Commit) for a in s.step())
+    for clip, attempt in held:  # the current attempt's acks: now the shard commits
+        s.acked(clip, ok=True, attempt=attempt)
+    assert [a.shard for a in s.step() if isinstance(a, sch.Commit)] == [shard]
+
+
 def test_permanent_shard_error_quarantines_at_once_and_others_go_on():
     listing = {"bad": [], "good": ["x"]}
     s, clock, h = make(listing, max_attempts=5)
