@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 
@@ -41,10 +42,12 @@ def as_clip_list(clips, *, name: str = "clips") -> list[np.ndarray]:
 
 
 def uniform_frame_notes(frames: np.ndarray, *, min_std: float = 1.0) -> tuple[str, ...]:
-    """Notes for frames with (almost) no texture, where flow and tracks are meaningless."""
+    """Notes for frames with (almost) no texture, where flow and tracks are meaningless: a frame whose
+    largest per-channel intensity standard deviation (population, over its pixels) is below `min_std`.
+    frames: (T, H, W, 3) uint8 (`cv2.meanStdDev`, one pass in C; numpy's std converts to float64 first)."""
     notes = []
     for t, frame in enumerate(frames):
-        std = float(frame.reshape(-1, 3).std(axis=0).max())
+        std = float(cv2.meanStdDev(np.ascontiguousarray(frame))[1].max())
         if std < min_std:
             notes.append(f"frame {t} is uniform (intensity std {std:.2f} < {min_std}): its flow is undetermined")
     return tuple(notes)

@@ -149,13 +149,9 @@ def epipolar_dynamic_masks(
 _RIGID_CHUNK_POINTS = 1 << 20  # pixels per pass of rigid_flow (a few frames at a time, bounded temporaries)
 
 
-def rigid_flow(depth, intrinsics, extrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The flow the camera motion alone would cause, from z-depth and poses.
-
-    depth (T, H, W) metres; intrinsics (3, 3) or (T, 3, 3) **pixels**; extrinsics (T, 4, 4)
-    camera-to-world. Returns (forward, backward) (T-1, H, W, 2) pixels and their validity
-    (T-1, H, W) bool (finite depth > 0, in front of the other camera). numpy in, numpy out.
-    """
+def _rigid_chunks(depth, intrinsics, extrinsics):
+    """The rigid flow of `rigid_flow` a few pairs at a time: yields (direction "forward" | "backward", pairs
+    (slice of the T-1 pairs), flow (n, H·W, 2) float32 torch pixels, good (n, H·W) bool torch)."""
     # Per pair one 3×3 map A = K_dst R K_src⁻¹ and offset b = K_dst t (formed in float64 so long camera
     # paths do not lose precision): the target's homogeneous pixel is z · A [u, v, 1] + b, one (HW × 3)
     # matmul and one multiply-add per pixel in float32 (pixel error ~1e-4 px at these sizes), a few frames
@@ -175,28 +171,35 @@ def rigid_flow(depth, intrinsics, extrinsics) -> tuple[np.ndarray, np.ndarray, n
     homogeneous = torch.cat([grid[0], torch.ones(h * w, 1)], dim=-1)  # (HW, 3)
     k_inv = torch.linalg.inv(k)
     step = max(1, _RIGID_CHUNK_POINTS // (h * w))
-
-    def move(src: slice, dst: slice) -> tuple[np.ndarray, np.ndarray]:
+    for direction, src, dst in (("forward", slice(0, t - 1), slice(1, t)), ("backward", slice(1, t), slice(0, t - 1))):
         relative = geometry.relative_pose(poses[dst], poses[src])  # camera src -> camera dst, float64
         linear = (k[dst] @ relative[:, :3, :3] @ k_inv[src]).float().transpose(-1, -2)  # (N, 3, 3) Aᵀ
         offset = (k[dst] @ relative[:, :3, 3:]).float().transpose(-1, -2)  # (N, 1, 3) bᵀ
         z_src = depth_t[src].reshape(-1, h * w, 1)
-        flow = np.empty((z_src.shape[0], h, w, 2), np.float32)
-        ok = np.empty((z_src.shape[0], h, w), bool)
         for first in range(0, z_src.shape[0], step):
-            c = slice(first, first + step)
+            c = slice(first, min(first + step, z_src.shape[0]))
             image = torch.addcmul(offset[c], homogeneous @ linear[c], z_src[c])  # (n, HW, 3)
             z = image[..., 2]
             safe = torch.where(z.abs() < 1e-8, torch.full_like(z, 1e-8), z)
             xy = image[..., :2] / safe[..., None]
             good = (z > 1e-6) & torch.isfinite(xy).all(-1) & (z_src[c, :, 0] > 0)
-            flow[c] = (xy - grid).reshape(-1, h, w, 2).numpy()
-            ok[c] = good.reshape(-1, h, w).numpy()
-        return flow, ok
+            yield direction, c, xy - grid, good
 
-    forward, forward_ok = move(slice(0, t - 1), slice(1, t))
-    backward, backward_ok = move(slice(1, t), slice(0, t - 1))
-    return forward, backward, forward_ok, backward_ok
+
+def rigid_flow(depth, intrinsics, extrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The flow the camera motion alone would cause, from z-depth and poses.
+
+    depth (T, H, W) metres; intrinsics (3, 3) or (T, 3, 3) **pixels**; extrinsics (T, 4, 4)
+    camera-to-world. Returns (forward, backward) (T-1, H, W, 2) pixels and their validity
+    (T-1, H, W) bool (finite depth > 0, in front of the other camera). numpy in, numpy out.
+    """
+    t, h, w = np.shape(depth)
+    flows = {d: np.empty((max(t - 1, 0), h, w, 2), np.float32) for d in ("forward", "backward")}
+    oks = {d: np.empty((max(t - 1, 0), h, w), bool) for d in ("forward", "backward")}
+    for direction, pairs, flow, good in _rigid_chunks(depth, intrinsics, extrinsics):
+        flows[direction][pairs] = flow.reshape(-1, h, w, 2).numpy()
+        oks[direction][pairs] = good.reshape(-1, h, w).numpy()
+    return flows["forward"], flows["backward"], oks["forward"], oks["backward"]
 
 
 def flow_residual_dynamic_masks(
@@ -215,6 +218,7 @@ def flow_residual_dynamic_masks(
     flow (to t-1 via backward[t-1], to t+1 via forward[t]), |measured − rigid| > threshold_px +
     relative · |rigid|; then a 3×3-cross opening removes specks. depth (T, H, W) z-depth metres,
     intrinsics pixels, extrinsics (T, 4, 4) camera-to-world (ground truth or reconstructed).
+    The rigid flow is compared chunk by chunk as it is made (`_rigid_chunks`), never stored.
     """
     t, h, w = flows.num_frames, flows.height, flows.width
     if np.shape(depth) != (t, h, w):
@@ -223,16 +227,19 @@ def flow_residual_dynamic_masks(
     determined = np.zeros(t, bool)
     if t < 2:
         return DynamicMasks(dynamic, determined, "flow_residual", (f"clip has {t} frame(s): no flow to compare",))
-    rigid_fwd, rigid_bwd, ok_fwd, ok_bwd = rigid_flow(depth, intrinsics, extrinsics)
-
-    def exceeds(measured, rigid, ok) -> np.ndarray:
-        residual = np.hypot(measured[..., 0] - rigid[..., 0], measured[..., 1] - rigid[..., 1])
-        return ok & (residual > threshold_px + relative * np.hypot(rigid[..., 0], rigid[..., 1]))
-
-    fwd = exceeds(flows.forward, rigid_fwd, ok_fwd & flows.forward_valid)  # on frames 0..T-2
-    bwd = exceeds(flows.backward, rigid_bwd, ok_bwd & flows.backward_valid)  # on frames 1..T-1
-    dynamic[:-1] |= fwd
-    dynamic[1:] |= bwd
+    measured = {"forward": (flows.forward, flows.forward_valid), "backward": (flows.backward, flows.backward_valid)}
+    for direction, pairs, rigid, good in _rigid_chunks(depth, intrinsics, extrinsics):
+        flow, valid = measured[direction]
+        observed = torch.from_numpy(np.ascontiguousarray(flow[pairs], np.float32)).reshape(rigid.shape)
+        difference = observed - rigid
+        residual = torch.hypot(difference[..., 0], difference[..., 1])
+        bound = threshold_px + relative * torch.hypot(rigid[..., 0], rigid[..., 1])
+        ok = good & torch.from_numpy(np.ascontiguousarray(valid[pairs], bool)).reshape(good.shape)
+        exceeds = (ok & (residual > bound)).reshape(-1, h, w).numpy()
+        if direction == "forward":  # on frames 0..T-2
+            dynamic[pairs] |= exceeds
+        else:  # on frames 1..T-1
+            dynamic[pairs.start + 1 : pairs.stop + 1] |= exceeds
     if opening:
         dynamic = np.stack([_open(m) for m in dynamic])
     determined[:] = True

@@ -34,7 +34,8 @@ at the windows' resolution by pyramidal Lucas-Kanade started from that flow, bot
 forward-backward check of step 2 on the refined points). Dense full-resolution DIS (level 0) costs
 4^level times the pixels; the sparse refinement keeps the full-resolution accuracy (docs/conventions.md,
 clip refinement). Frame poses reuse the clip's own consecutive flows (the correspondence stage's
-`FlowResult`) for a frame next to its keyframe instead of a new pair.
+`FlowResult`) for a frame next to its keyframe instead of a new pair; at `level` > 0 their matched points are
+refined by the same sparse Lucas-Kanade (started from the clip's flow) as the other pairs.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ import torch
 from torch import Tensor
 
 from egomono4d.correspondence.consistency import forward_backward_valid
+from egomono4d.correspondence.sampling import bilinear_taps
 from egomono4d.geometry import (
     denormalize_intrinsics,
     pixel_grid,
@@ -67,7 +69,7 @@ __all__ = ["KeyframeStats", "frame_poses", "keyframe_edges", "keyframe_images", 
 _GUIDE_MIN_OVERLAP = 0.2  # below this predicted in-image share the flow starts from zero
 _BLOCK_SPREAD = 0.05  # a pyramid block whose depths spread by more than this (relative) straddles an edge
 _THUMB = (32, 24)  # thumbnail width, height for the appearance candidates
-_MAX_POINTS = 4096  # matches fitted per pair: keyframe j's pixels on a regular stride grid
+_MAX_POINTS = 2048  # matches fitted per pair: keyframe j's pixels on a regular stride grid
 
 
 @dataclass
@@ -230,17 +232,16 @@ def _sparse_matches(flow_ji: np.ndarray, level: int, image_i: np.ndarray, image_
     return torch.from_numpy(fwd + 0.5), torch.from_numpy(consistent)
 
 
-def _measure(i: int, j: int, kind: str, xy: Tensor, consistent: Tensor, surface_i: Tensor,
-             surface_j: Tensor, fly_i: Tensor, fly_j: Tensor, fixed_scale: bool,
-             min_inliers: float, inlier_tolerance: float) -> PoseGraphEdge | None:
+def _measure(i: int, j: int, kind: str, xy: Tensor, consistent: Tensor, view_i: _View, view_j: _View,
+             fixed_scale: bool, min_inliers: float, inlier_tolerance: float) -> PoseGraphEdge | None:
     """The edge x_i ≈ M x_j from matches xy (N, 2) px in image i of keyframe j's stride-grid pixels
     (`_dense_matches` / `_sparse_matches`) and their consistency (N,) bool; steps 3, 4 of the module docstring."""
-    h, w = surface_j.shape[:2]
-    stride = _stride(h, w)
-    maps = torch.cat([surface_i, fly_i.to(surface_i.dtype)[..., None]], dim=-1)
-    sampled, inside = sample_bilinear(maps, xy.to(surface_i.dtype))
-    dst, src = sampled[:, :3], surface_j[::stride, ::stride].reshape(-1, 3)
-    usable = inside & consistent & (sampled[:, 3] == 0) & ~fly_j[::stride, ::stride].reshape(-1)
+    taps = bilinear_taps(xy.numpy(), *view_i.surface.shape[:2])
+    sampled = torch.from_numpy(taps.gather(view_i.sample_maps()).astype(np.float64, copy=False))
+    inside = torch.from_numpy(taps.inside)
+    dst = sampled[:, :3]
+    src, fly_src = view_j.stride_points()
+    usable = inside & consistent & (sampled[:, 3] == 0) & ~fly_src
     usable &= torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1) & (src[:, 2] > 0) & (dst[:, 2] > 0)
     if int(usable.sum()) < 16:
         return None
@@ -265,44 +266,70 @@ def _measure(i: int, j: int, kind: str, xy: Tensor, consistent: Tensor, surface_
     return _edge(i, j, kind, src, dst, inlier.to(src.dtype), fixed_scale)
 
 
+class _View:
+    """One image's inputs to the matching — key, surface (H, W, 3) camera-space points (the windows' dtype),
+    flying (H, W) bool, normalized K (3, 3), grey image (H, W) uint8, all at the windows' resolution — and what
+    is derived from them, computed once however many pairs the image is in: its maps at the pyramid level
+    (`level_maps`, area-resized image), its stride-grid points and its bilinear sampling maps. Full-resolution
+    maps stay in the windows' dtype; what is fitted (the sampled and stride-grid points, the coarse maps) is
+    float64."""
+
+    def __init__(self, key: int, surface: Tensor, flying: Tensor, k_normalized: Tensor, image: np.ndarray):
+        self.key, self.surface, self.flying, self.k_normalized, self.image = key, surface, flying, k_normalized, image
+        self._level: tuple | None = None
+        self._points: tuple[Tensor, Tensor] | None = None
+        self._maps: np.ndarray | None = None
+
+    def at_level(self, pyramid: _Pyramid) -> tuple[Tensor, np.ndarray]:
+        """(surface (h, w, 3) float64, grey image (h, w)) at the pyramid's level (level 0: the inputs)."""
+        if self._level is None:
+            if pyramid.level == 0:
+                self._level = (self.surface.to(torch.float64), self.image)
+            else:
+                image = cv2.resize(self.image, (pyramid.width, pyramid.height), interpolation=cv2.INTER_AREA)
+                self._level = (level_maps(self.surface, self.flying, pyramid.level)[0].to(torch.float64), image)
+        return self._level
+
+    def stride_points(self) -> tuple[Tensor, Tensor]:
+        """(points (N, 3) float64, flying (N,)) of the surface's stride-grid pixels (`_stride`), row-major."""
+        if self._points is None:
+            h, w = self.flying.shape
+            stride = _stride(h, w)
+            self._points = (self.surface[::stride, ::stride].reshape(-1, 3).to(torch.float64),
+                            self.flying[::stride, ::stride].reshape(-1))
+        return self._points
+
+    def sample_maps(self) -> np.ndarray:
+        """(H, W, 4) numpy in the surface's dtype: the surface and the flying flag (0/1), for bilinear sampling."""
+        if self._maps is None:
+            surface = self.surface.numpy()
+            self._maps = np.concatenate([surface, self.flying.numpy()[..., None].astype(surface.dtype)], axis=-1)
+        return self._maps
+
+
 class _Pyramid:
-    """Per-pair inputs at the matching level, built once per image / window: grey images (area-resized),
-    surfaces and flying (`level_maps`), pixel K, and the pixel grid; level 0 passes the inputs through."""
+    """The matching level's size, pixel grid and intrinsics rule (level 0: the windows' resolution)."""
 
     def __init__(self, level: int, height: int, width: int):
         self.level = level
         self.height, self.width = height // 2**level, width // 2**level
         self.grid = pixel_grid(self.height, self.width, normalized=False, dtype=torch.float64)
-        self._images: dict[int, np.ndarray] = {}
-
-    def image(self, key: int, full: np.ndarray) -> np.ndarray:
-        if self.level == 0:
-            return full
-        if key not in self._images:
-            self._images[key] = cv2.resize(full, (self.width, self.height), interpolation=cv2.INTER_AREA)
-        return self._images[key]
-
-    def surface(self, surface: Tensor, flying: Tensor) -> Tensor:
-        return level_maps(surface, flying, self.level)[0]
 
     def intrinsics(self, k_normalized: Tensor) -> Tensor:
         return denormalize_intrinsics(k_normalized.to(torch.float64), self.height, self.width)
 
 
-def _match(dis, pyramid: _Pyramid, m_ij: Tensor, a: tuple, b: tuple, grid: Tensor) -> tuple[Tensor, Tensor]:
+def _match(dis, pyramid: _Pyramid, m_ij: Tensor, a: _View, b: _View, grid: Tensor) -> tuple[Tensor, Tensor]:
     """(xy, consistent) of b's stride-grid pixels in a (`_measure`'s input) from guided DIS, dense at level 0,
-    else coarse at the pyramid level + sparse full-resolution refinement. a, b: (key, surface (H, W, 3),
-    flying (H, W), normalized K (3, 3), grey image (H, W)) at the windows' resolution; m_ij: a's frame from b's."""
-    ka, sa, fa, kna, ia = a
-    kb, sb, fb, knb, ib = b
+    else coarse at the pyramid level + sparse full-resolution refinement; m_ij: a's frame from b's."""
+    (surface_a, image_a), (surface_b, image_b) = a.at_level(pyramid), b.at_level(pyramid)
     if pyramid.level == 0:
-        flow_ba, flow_ab = _guided_dis(dis, m_ij, sa, pyramid.intrinsics(kna), ia, sb, pyramid.intrinsics(knb), ib,
-                                       grid)
+        flow_ba, flow_ab = _guided_dis(dis, m_ij, surface_a, pyramid.intrinsics(a.k_normalized), image_a, surface_b,
+                                       pyramid.intrinsics(b.k_normalized), image_b, grid)
         return _dense_matches(flow_ba, flow_ab, grid)
-    flow_ba, _ = _guided_dis(dis, m_ij, pyramid.surface(sa, fa), pyramid.intrinsics(kna), pyramid.image(ka, ia),
-                             pyramid.surface(sb, fb), pyramid.intrinsics(knb), pyramid.image(kb, ib), pyramid.grid,
-                             both=False)
-    return _sparse_matches(flow_ba, pyramid.level, ia, ib, grid)
+    flow_ba, _ = _guided_dis(dis, m_ij, surface_a, pyramid.intrinsics(a.k_normalized), image_a, surface_b,
+                             pyramid.intrinsics(b.k_normalized), image_b, pyramid.grid, both=False)
+    return _sparse_matches(flow_ba, pyramid.level, a.image, b.image, grid)
 
 
 def keyframe_edges(
@@ -344,15 +371,14 @@ def keyframe_edges(
     else:
         todo = list(pairs)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    keys = {k: (k, outputs[k].surfaces[0, 0].to(torch.float64), flying[k][0], outputs[k].intrinsics[0, 0], images[k])
+    keys = {k: _View(k, outputs[k].surfaces[0, 0], flying[k][0], outputs[k].intrinsics[0, 0], images[k])
             for k in sorted({w for pair in todo for w in pair})}
     edges = []
     for i, j in todo:
         kind = "keyframe" if j - i <= max_gap else "loop"
         m_ij = torch.from_numpy(np.linalg.solve(estimate[i], estimate[j]))
         xy, consistent = _match(dis, pyramid, m_ij, keys[i], keys[j], grid)
-        edge = _measure(i, j, kind, xy, consistent, keys[i][1], keys[j][1], keys[i][2], keys[j][2],
-                        fixed_scale, min_inliers, inlier_tolerance)
+        edge = _measure(i, j, kind, xy, consistent, keys[i], keys[j], fixed_scale, min_inliers, inlier_tolerance)
         if kind == "keyframe":
             stats.keyframe_tried += 1
             stats.keyframe_kept += edge is not None
@@ -406,9 +432,13 @@ def frame_poses(
     starts = [s for s, _ in windows]
     todo = range(len(windows)) if only_windows is None else sorted(set(only_windows))
 
-    def key(m: int) -> tuple:
-        s = starts[m]
-        return (s, outputs[m].surfaces[0, 0].to(torch.float64), flying[m][0], outputs[m].intrinsics[0, 0], images[s])
+    views: dict[int, _View] = {}
+
+    def key(m: int) -> _View:
+        if m not in views:
+            s = starts[m]
+            views[m] = _View(s, outputs[m].surfaces[0, 0], flying[m][0], outputs[m].intrinsics[0, 0], images[s])
+        return views[m]
 
     moved = 0
     for k in todo:
@@ -416,8 +446,8 @@ def frame_poses(
         last = starts[k + 1] if k + 1 < len(windows) else stop
         for f in range(start + 1, last):
             local = f - start
-            frame = (f, outputs[k].surfaces[0, local].to(torch.float64), flying[k][local],
-                     outputs[k].intrinsics[0, local], images[f])
+            frame = _View(f, outputs[k].surfaces[0, local], flying[k][local], outputs[k].intrinsics[0, local],
+                          images[f])
             to_clip = np.diag([scales[k]] * 3 + [1.0])
             rotations, centres, weights = [], [], []
             for m in (k, k + 1):
@@ -428,13 +458,17 @@ def frame_poses(
                     t = min(f, starts[m])
                     forward, backward = flows.forward[t], flows.backward[t]
                     flow_fm, flow_mf = (backward, forward) if f > starts[m] else (forward, backward)
-                    xy, consistent = _dense_matches(np.asarray(flow_fm, np.float32), np.asarray(flow_mf, np.float32),
-                                                    grid)
+                    if pyramid.level == 0:
+                        xy, consistent = _dense_matches(np.asarray(flow_fm, np.float32),
+                                                        np.asarray(flow_mf, np.float32), grid)
+                    else:  # refined like the coarse pairs: sparse LK both ways, started from the clip's flow
+                        xy, consistent = _sparse_matches(np.asarray(flow_fm, np.float32), 0, keyframe.image,
+                                                         frame.image, grid)
                 else:
                     guide = np.linalg.solve(sims[m], prior[f] @ to_clip)  # x_m ≈ guide · x_f (window units)
                     xy, consistent = _match(dis, pyramid, torch.from_numpy(guide), keyframe, frame, grid)
-                edge = _measure(m, k, "frame", xy, consistent, keyframe[1], frame[1], keyframe[2], frame[2],
-                                fixed_scale or m == k, min_inliers, inlier_tolerance)
+                edge = _measure(m, k, "frame", xy, consistent, keyframe, frame, fixed_scale or m == k, min_inliers,
+                                inlier_tolerance)
                 if edge is None:
                     continue
                 world = sims[m] @ edge.measurement @ np.diag([1 / scales[k]] * 3 + [1.0])

@@ -45,6 +45,7 @@ __all__ = [
 ]
 
 _KEEP_POINTS = 400  # correspondences kept per edge to measure residuals before/after
+_OVERLAP_POINTS = 4096  # pixels per shared frame an overlap edge is fitted on (a regular stride grid)
 
 
 @dataclass
@@ -146,19 +147,26 @@ def overlap_edges(
 ) -> list[PoseGraphEdge | None]:
     """One edge per neighbouring pair (k-1, k) from all its shared frames (None where degenerate).
 
-    outputs: one WindowOutput (batch 1) per window; flying: (F, H, W) bool per window."""
+    outputs: one WindowOutput (batch 1) per window; flying: (F, H, W) bool per window. The shared frames'
+    pixels are taken on a regular stride grid of at most `_OVERLAP_POINTS` pixels per frame (every pixel
+    below that): the fit is over the same surfaces, its cost no longer grows with the resolution."""
     edges: list[PoseGraphEdge | None] = []
+    height, width = outputs[0].depths.shape[-2:]
+    step = max(1, int(np.ceil(np.sqrt(height * width / _OVERLAP_POINTS))))
+    grid = (slice(None, None, step), slice(None, None, step))
     for k in range(1, len(windows)):
         (s0, e0), (s1, _) = windows[k - 1], windows[k]
         a, b = outputs[k - 1], outputs[k]
         prev_local = slice(s1 - s0, e0 - s0)
         this_local = slice(0, e0 - s1)
-        dst = transform_points(a.extrinsics[0, prev_local], a.surfaces[0, prev_local]).reshape(-1, 3)
-        src = transform_points(b.extrinsics[0, this_local], b.surfaces[0, this_local]).reshape(-1, 3)
-        conf_a = torch.cat([torch.ones_like(a.depths[0, :1]), a.weights[0]])[prev_local]
-        conf_b = torch.cat([torch.ones_like(b.depths[0, :1]), b.weights[0]])[this_local]
-        weight = conf_a * conf_b * ~(flying[k - 1][prev_local] | flying[k][this_local])
-        weight = weight.reshape(-1).to(dst.dtype)
+        dst = transform_points(a.extrinsics[0, prev_local].to(torch.float64),
+                               a.surfaces[0, prev_local][:, grid[0], grid[1]].to(torch.float64)).reshape(-1, 3)
+        src = transform_points(b.extrinsics[0, this_local].to(torch.float64),
+                               b.surfaces[0, this_local][:, grid[0], grid[1]].to(torch.float64)).reshape(-1, 3)
+        conf_a = torch.cat([torch.ones_like(a.depths[0, :1]), a.weights[0]])[prev_local][:, grid[0], grid[1]]
+        conf_b = torch.cat([torch.ones_like(b.depths[0, :1]), b.weights[0]])[this_local][:, grid[0], grid[1]]
+        fly = flying[k - 1][prev_local][:, grid[0], grid[1]] | flying[k][this_local][:, grid[0], grid[1]]
+        weight = (conf_a * conf_b * ~fly).reshape(-1).to(dst.dtype)
         finite = torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1) & torch.isfinite(weight)
         weight = torch.where(finite, weight, torch.zeros_like(weight))
         src = torch.where(finite[:, None], src, torch.zeros_like(src))

@@ -36,7 +36,6 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from egomono4d.geometry import flying_pixel_mask, transform_points, unproject
 from egomono4d.model.output import WindowOutput
 
 from .clip_camera import clip_intrinsics, with_intrinsics
@@ -50,7 +49,15 @@ from .pose_graph import (
     solve_pose_graph,
     track_edges,
 )
-from .stitching import StitchConfig, _split, stitch_windows, validate_windows
+from .stitching import (
+    StitchConfig,
+    _split,
+    composed_pose,
+    frame_owners,
+    stitch_windows,
+    validate_windows,
+    window_flying,
+)
 from .types import ClipReconstruction, RefineReport
 
 __all__ = ["RefineConfig", "refine_clip"]
@@ -81,7 +88,10 @@ class RefineConfig(BaseModel):
     flow of the keyframe, loop and frame-pose matching, whose matched points are then refined sparsely at
     the windows' resolution (`keyframes`, resolution); "auto" = the coarsest level whose height is still at
     least `match_min_height` pixels (RGB-D ATE on 24-frame clips: 288×384 2.7e-5 of the extent dense at
-    level 0, 1.4e-5 at levels 1 and 2; 144×192 1.2e-4 dense, 5.7e-5 at levels 1 and 2). `reuse_flows`: a frame next to its keyframe is matched with the clip's own
+    level 0, 1.4e-5 at levels 1 and 2; 144×192 1.2e-4 dense, 5.7e-5 at levels 1 and 2; with the minimum at 32
+    rows, 96×128 matches at level 1 instead of densely: 24-frame seeds 0-3 2.2e-4 / 4.2e-4 / 1.7e-4 / 1.7e-4
+    -> 8.6e-5 / 2.1e-4 / 9.3e-5 / 8.3e-5, the 400-frame clip 4.3e-4 -> 1.0e-4; 144×192 and 288×384 (levels
+    2 and 3) unchanged within 1 %). `reuse_flows`: a frame next to its keyframe is matched with the clip's own
     consecutive flows (the correspondence stage's) instead of a new DIS pair. `frame_pose_min_px`: the
     frames of a window are measured only when its chained poses disagree with the graph at the next
     keyframe by at least this many pixels of image motion (rotation angle × focal length plus the centre
@@ -110,7 +120,7 @@ class RefineConfig(BaseModel):
     loop_min_similarity: float = Field(default=0.8, ge=-1.0, le=1.0)
     max_deviation: float = Field(default=0.05, gt=0.0)
     match_level: int | Literal["auto"] = "auto"
-    match_min_height: int = Field(default=64, ge=16)
+    match_min_height: int = Field(default=32, ge=16)
     reuse_flows: bool = True
     frame_pose_min_px: float = Field(default=0.5, ge=0.0)
 
@@ -128,7 +138,7 @@ class RefineConfig(BaseModel):
 
 
 def _flying(outputs: Sequence[WindowOutput], stitch: StitchConfig) -> list[torch.Tensor]:
-    return [flying_pixel_mask(o.depths[0], stitch.fly_threshold, relative=stitch.fly_relative) for o in outputs]
+    return window_flying(outputs, stitch)
 
 
 def _frame_positions(outputs: Sequence[WindowOutput], windows: Sequence[tuple[int, int]], sims: np.ndarray,
@@ -151,8 +161,24 @@ def _rigid(sim: np.ndarray) -> np.ndarray:
     return out
 
 
-def _keyframe_poses(recon: ClipReconstruction, windows: Sequence[tuple[int, int]], sims: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def _composed_poses(outputs: Sequence[WindowOutput], windows: Sequence[tuple[int, int]], sims: np.ndarray
+                    ) -> np.ndarray:
+    """(T, 4, 4) float64 camera-to-world poses of the windows placed by `sims` (each frame by the first window
+    that has it: S_k · T_k(f), rigid part), as `stitch_windows(..., sims=sims)` composes them."""
+    owners = frame_owners(windows)
+    poses = np.empty((len(owners), 4, 4))
+    first = 0
+    for k, (start, stop) in enumerate(windows):
+        if first >= stop:
+            continue
+        local = slice(first - start, stop - start)
+        poses[first:stop] = composed_pose(torch.from_numpy(sims[k]), outputs[k].extrinsics[0, local]).numpy()
+        first = stop
+    return poses
+
+
+def _keyframe_poses(outputs: Sequence[WindowOutput], windows: Sequence[tuple[int, int]], sims: np.ndarray,
+                    flying: Sequence[torch.Tensor]) -> tuple[np.ndarray, np.ndarray]:
     """(T, 4, 4) float64 frame poses that meet the graph at every keyframe, and per window k < K-1 how far
     its chained poses disagree with the graph at the next keyframe, in pixels of image motion (rotation
     angle × focal length + centre offset × focal length / median depth; the last window: inf).
@@ -161,14 +187,14 @@ def _keyframe_poses(recon: ClipReconstruction, windows: Sequence[tuple[int, int]
     ends at P = S_k · T_k(s'), where the graph puts the pose G = rigid(S_{k+1}). The correction
     Δ = G · P⁻¹ is spread over window k's frames s ≤ f ≤ s' as a fraction α = (f − s) / (s' − s) of its
     rotation (rotation vector times α, about the camera centre) and of its centre offset, so frame s'
-    gets G exactly and no frame jumps (all frames of a window in one batched product)."""
+    gets G exactly and no frame jumps (all frames of a window in one batched product). The median depth
+    is the stitched (scaled) depth of s' over its pixels that no window seeing s' marks flying."""
     from scipy.spatial.transform import Rotation
 
-    poses = recon.extrinsics.to(torch.float64).clone().numpy()
-    width = recon.depths.shape[-1]
-    focal = recon.intrinsics_normalized[:, 0, 0].to(torch.float64).numpy() * width
-    depth = recon.depths[[s for s, _ in windows]].to(torch.float64)
-    usable = torch.isfinite(depth) & (depth > 0) & ~recon.flying[[s for s, _ in windows]]
+    poses = _composed_poses(outputs, windows, sims)
+    width = outputs[0].depths.shape[-1]
+    owners = frame_owners(windows)
+    scales = np.cbrt(np.linalg.det(sims[:, :3, :3]))
     disagreement = np.full(len(windows), np.inf)
     for k in range(len(windows) - 1):
         start, nxt = windows[k][0], windows[k + 1][0]
@@ -181,24 +207,17 @@ def _keyframe_poses(recon: ClipReconstruction, windows: Sequence[tuple[int, int]
         poses[start + 1 : nxt + 1, :3, :3] = step @ poses[start + 1 : nxt + 1, :3, :3]
         poses[start + 1 : nxt + 1, :3, 3] += alpha[:, None] * offset
         poses[nxt] = target
-        d = depth[k + 1][usable[k + 1]]
+        owner, local = owners[nxt]
+        depth = outputs[owner].depths[0, local].to(torch.float64) * float(scales[owner])
+        fly = torch.zeros_like(flying[owner][local])
+        for m, (s, e) in enumerate(windows):
+            if s <= nxt < e:
+                fly |= flying[m][nxt - s]
+        d = depth[torch.isfinite(depth) & (depth > 0) & ~fly]
         z = float(d.median()) if d.numel() else 1.0
-        disagreement[k] = float(focal[nxt]) * (float(np.linalg.norm(rotvec)) + float(np.linalg.norm(offset)) / z)
+        focal = float(outputs[owner].intrinsics[0, local, 0, 0]) * width
+        disagreement[k] = focal * (float(np.linalg.norm(rotvec)) + float(np.linalg.norm(offset)) / z)
     return poses, disagreement
-
-
-def _with_poses(recon: ClipReconstruction, poses: torch.Tensor) -> ClipReconstruction:
-    """recon with camera-to-world poses (T, 4, 4) float64; world points recomputed from the depths (float64,
-    stored in the world points' dtype), a few frames at a time."""
-    dtype = recon.world_points.dtype
-    world = torch.empty_like(recon.world_points)
-    step = 8
-    for first in range(0, recon.num_frames, step):
-        chunk = slice(first, first + step)
-        cam = unproject(recon.depths[chunk].to(torch.float64), recon.intrinsics_normalized[chunk].to(torch.float64),
-                        normalized=True)
-        world[chunk] = transform_points(poses[chunk].to(torch.float64), cam).to(dtype)
-    return replace(recon, extrinsics=poses.to(recon.extrinsics.dtype), world_points=world)
 
 
 def refine_clip(
@@ -253,7 +272,8 @@ def refine_clip(
         outputs = with_intrinsics(outputs, k_clip)
         report.one_camera = True
 
-    work = [o.to(dtype=torch.float64) for o in outputs]
+    # the windows stay in their own precision: every fit converts what it samples to float64
+    work = outputs
     flying = _flying(work, stitch)
     edges = [e for e in overlap_edges(work, windows, flying, fixed_scale=stitch.fixed_scale) if e is not None]
     report.num_overlap_edges = len(edges)
@@ -311,13 +331,13 @@ def refine_clip(
     report.cost_after = robust_cost(result.sims, edges, stitch.fixed_scale, config.huber)
     before, after = edge_residuals(chain, edges), edge_residuals(result.sims, edges)
 
-    # placed by the solved graph: each frame's pose is S_k · T_k(f) composed in float64; the per-frame
-    # Procrustes re-solve from the float32 points (`resolve_poses`) would only add their rounding (5e-6 on
-    # the 24-frame RGB-D clip, same ATE) at a third of the refinement's cost
+    # placed by the solved graph: each frame's pose is S_k · T_k(f) composed in float64, corrected towards the
+    # graph at the keyframes and measured between them; the world points are made once, from those poses (the
+    # per-frame Procrustes re-solve from the float32 points, `resolve_poses`, would only add their rounding)
     placed = replace(stitch, resolve_poses=False)
-    recon = stitch_windows(outputs, windows, config=placed, num_frames=total, sims=torch.from_numpy(result.sims))
+    poses = None
     if len(windows) > 1:
-        poses, disagreement = _keyframe_poses(recon, windows, result.sims)
+        poses, disagreement = _keyframe_poses(work, windows, result.sims, flying)
         if frames is not None and config.frame_poses:
             todo = [k for k in range(len(windows))
                     if k + 1 >= len(windows) or disagreement[k] >= config.frame_pose_min_px]
@@ -331,7 +351,9 @@ def refine_clip(
                 inlier_tolerance=config.keyframe_inlier_tolerance, fixed_scale=stitch.fixed_scale, level=level,
                 flows=flows if config.reuse_flows else None, only_windows=todo,
             )
-        recon = _with_poses(recon, torch.from_numpy(poses))
+        poses = torch.from_numpy(poses)
+    recon = stitch_windows(outputs, windows, config=placed, num_frames=total, sims=torch.from_numpy(result.sims),
+                           flying=flying, poses=poses)
     if tracks is not None and config.track_poses and len(windows) > 1:
         from .track_poses import track_anchored_poses
 
@@ -360,7 +382,7 @@ def refine_clip(
             f"the refined cameras move {report.deviation:.3g} of the extent from the unrefined ones "
             f"(bound refine.max_deviation = {config.max_deviation})")
     if report.rejected:
-        recon = stitch_windows(outputs, windows, config=stitch, num_frames=total)
+        recon = stitch_windows(outputs, windows, config=stitch, num_frames=total, flying=flying)
     report.seconds = time.perf_counter() - t0
     recon.refinement = report
     return recon

@@ -72,7 +72,8 @@ from egomono4d.model.output import WindowOutput
 
 from .types import ClipReconstruction, WindowAlignment
 
-__all__ = ["StitchConfig", "scene_extent", "stitch_windows", "validate_windows"]
+__all__ = ["StitchConfig", "composed_pose", "frame_owners", "scene_extent", "stitch_windows", "validate_windows",
+           "window_flying"]
 
 _MAX_QUANTILE_POINTS = 200_000
 _RESOLVE_CHUNK_POINTS = 1 << 18  # points per batch of the final per-frame pose fits (cache-sized)
@@ -221,6 +222,27 @@ def _drift_flags(relative: list[float], fit_valid: list[bool], config: StitchCon
     return flags
 
 
+def window_flying(outputs: Sequence[WindowOutput], config: StitchConfig) -> list[Tensor]:
+    """Per window (F, H, W) bool flying masks of its raw depths by `config`'s rule (module docstring), in the
+    outputs' dtype; what `stitch_windows` computes when it is not given them."""
+    return [flying_pixel_mask(o.depths[0], config.fly_threshold, relative=config.fly_relative) for o in outputs]
+
+
+def frame_owners(windows: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:
+    """(window, frame within it) of each clip frame's stitched values: the first window that has the frame."""
+    owners: list[tuple[int, int]] = []
+    for k, (start, stop) in enumerate(windows):
+        owners.extend((k, f - start) for f in range(len(owners), stop))
+    return owners
+
+
+def composed_pose(sim: Tensor, extrinsics: Tensor) -> Tensor:
+    """Camera-to-world rigid poses (..., 4, 4) float64 of a window's frames placed by its Sim(3) `sim` (4, 4):
+    `sim · T_window(f)` (extrinsics (..., 4, 4)) decomposed into scale · rigid pose (the scale goes to the depths)."""
+    _, rotation, translation = decompose_sim3(sim.to(torch.float64) @ extrinsics.to(torch.float64))
+    return make_transform(rotation, translation)
+
+
 def stitch_windows(
     window_outputs: WindowOutput | Sequence[WindowOutput],
     windows: Sequence[tuple[int, int]],
@@ -228,13 +250,19 @@ def stitch_windows(
     config: StitchConfig | None = None,
     num_frames: int | None = None,
     sims: Tensor | Sequence[Tensor] | None = None,
+    flying: Sequence[Tensor] | None = None,
+    poses: Tensor | None = None,
 ) -> ClipReconstruction:
     """Stitch per-window outputs (in `windows` order) into one `ClipReconstruction` (see module docstring).
 
     window_outputs: a WindowOutput batched over the windows (B = len(windows)) or a sequence of
     WindowOutputs whose batches, concatenated, are the windows. windows: (start, stop) per window.
     sims: optional (N, 4, 4) world-from-window Sim(3)s [[s R, t], [0, 1]] (window 0 = identity) that
-    place the windows instead of the greedy overlap fits.
+    place the windows instead of the greedy overlap fits. flying: optional per-window (F, H, W) bool
+    masks (`window_flying(outputs, config)`, when the caller has them already). poses: optional (T, 4, 4)
+    camera-to-world poses (with `sims` only; e.g. the refinement's frame poses) that replace the composed
+    ones: each frame's world points are its scaled surface mapped by that pose (the overlap residuals
+    still measure the windows' placement by `sims`), and no per-frame re-solve is made.
     """
     config = config or StitchConfig()
     windows = [(int(s), int(e)) for s, e in windows]
@@ -246,6 +274,13 @@ def stitch_windows(
         sims = torch.stack([torch.as_tensor(m, dtype=torch.float64) for m in sims])
         if tuple(sims.shape) != (len(windows), 4, 4) or not all_finite(sims):
             raise ValueError(f"sims must be {len(windows)} finite 4x4 Sim(3) matrices, got shape {tuple(sims.shape)}")
+    if poses is not None:
+        poses = torch.as_tensor(poses, dtype=torch.float64)
+        if sims is None or tuple(poses.shape) != (total, 4, 4) or not all_finite(poses):
+            raise ValueError(f"poses must be {total} finite 4x4 camera-to-world poses given with sims, "
+                             f"got shape {tuple(poses.shape)}{'' if sims is not None else ' without sims'}")
+    if flying is not None and len(flying) != len(windows):
+        raise ValueError(f"got {len(flying)} flying masks for {len(windows)} windows")
     out_dtype = outputs[0].depths.dtype
     # per-pixel work in the outputs' precision (float64 stays float64), small matrices in float64
     dtype = out_dtype if out_dtype in (torch.float32, torch.float64) else torch.float32
@@ -261,14 +296,23 @@ def stitch_windows(
     fly_t = torch.empty(total, height, width, dtype=torch.bool, device=device)
     world_t = torch.empty(total, height, width, 3, dtype=dtype, device=device)
     records: list[dict] = []
+    # with `poses`, world_t follows them; the overlap fit / residual needs the frames' points as placed by
+    # the windows' Sim(3)s: kept for the frames a later window shares (the overlap frames only)
+    shared_later = {f for k in range(1, len(windows)) for f in range(windows[k][0], windows[k - 1][1])}
+    placed: dict[int, Tensor] = {}
 
     for k, ((start, stop), out) in enumerate(zip(windows, outputs)):
         frames = stop - start
         _check_output(k, out, frames, hw)
         o = out.to(device=device, dtype=dtype)
         depth = o.depths[0]
-        local_points = transform_points(o.extrinsics[0], o.surfaces[0])  # (F, H, W, 3) window frame-0 coords
-        fly = flying_pixel_mask(depth, config.fly_threshold, relative=config.fly_relative)
+        if flying is None:
+            fly = flying_pixel_mask(depth, config.fly_threshold, relative=config.fly_relative)
+        else:
+            fly = torch.as_tensor(flying[k], device=device)
+            if tuple(fly.shape) != (frames, height, width) or fly.dtype != torch.bool:
+                raise ValueError(f"flying[{k}]: expected a ({frames}, {height}, {width}) bool mask, "
+                                 f"got {tuple(fly.shape)} {fly.dtype}")
         local_conf = torch.cat([torch.ones_like(depth[:1]), o.weights[0]], dim=0)  # local frame 0: no pair
 
         if k == 0:
@@ -278,8 +322,10 @@ def stitch_windows(
         else:
             overlap = windows[k - 1][1] - start
             shared = slice(start, start + overlap)
-            src = local_points[:overlap].reshape(-1, 3)
-            dst = world_t[shared].reshape(-1, 3)
+            # window frame-0 coordinates of the overlap frames: T_window(f) · surfaces(f)
+            src = transform_points(o.extrinsics[0, :overlap], o.surfaces[0, :overlap]).reshape(-1, 3)
+            dst = (world_t[shared] if poses is None else torch.stack([placed[f] for f in range(start, start + overlap)])
+                   ).reshape(-1, 3)
             weight = (conf_t[shared] * ~(fly_t[shared] | fly[:overlap])).reshape(-1)
             finite = None  # None: every point is finite (the common case, one reduction per tensor)
             if not all_finite(src, dst):
@@ -306,11 +352,20 @@ def stitch_windows(
         new = slice(start + overlap, stop)
         depth_t[new] = depth[overlap:] * scale.to(dtype)
         k_norm[new] = o.intrinsics[0, overlap:].to(f64)
-        _, pose_rot, pose_trans = decompose_sim3(sim @ o.extrinsics[0, overlap:].to(f64))
-        pose_t[new] = make_transform(pose_rot, pose_trans)
+        pose_t[new] = composed_pose(sim, o.extrinsics[0, overlap:])
         conf_t[new] = local_conf[overlap:]
         fly_t[new] = fly[overlap:]
-        world_t[new] = transform_points(sim.to(dtype), local_points[overlap:])
+        # world points in one pass per frame: the surfaces mapped by the composed matrix (sim · T_window(f))
+        placement = sim @ o.extrinsics[0, overlap:].to(f64)
+        if poses is None:
+            world_t[new] = transform_points(placement.to(dtype), o.surfaces[0, overlap:])
+        else:
+            scaled = poses[new].clone()
+            scaled[:, :3, :3] *= scale.to(f64)
+            world_t[new] = transform_points(scaled.to(dtype), o.surfaces[0, overlap:])
+            for f in range(start + overlap, stop):
+                if f in shared_later:
+                    placed[f] = transform_points(placement[f - start - overlap].to(dtype), o.surfaces[0, f - start])
         records.append(
             {
                 "start": start,
@@ -324,7 +379,9 @@ def stitch_windows(
             }
         )
 
-    if config.resolve_poses:
+    if poses is not None:
+        pose_t = poses.to(device)
+    elif config.resolve_poses:
         # per-frame fits, a few frames at a time so each fit's passes over the points stay in cache
         step = max(1, _RESOLVE_CHUNK_POINTS // (height * width))
         resolved, valid = [], []

@@ -141,3 +141,16 @@ def test_gmflow_provider_from_weights_file(tmp_path):
     assert result.forward.shape == (1, 32, 48, 2)
     assert np.allclose(result.forward, expected.numpy(), atol=1e-4)
     assert result.forward_valid.dtype == bool
+
+
+def test_uniform_frame_notes_take_the_largest_channel_spread():
+    from egomono4d.correspondence.frames import uniform_frame_notes
+
+    rng = np.random.default_rng(0)
+    frames = np.full((3, 16, 16, 3), 100, np.uint8)
+    frames[0, ..., 0] = rng.integers(0, 255, (16, 16))  # one textured channel: not uniform
+    frames[1, ::2, :, 2] = 101  # std 0.5 in one channel: uniform below min_std=1
+    notes = uniform_frame_notes(frames)
+    expected = [t for t in range(3) if frames[t].reshape(-1, 3).astype(np.float64).std(axis=0).max() < 1.0]
+    assert expected == [1, 2]
+    assert [int(n.split()[1]) for n in notes] == expected

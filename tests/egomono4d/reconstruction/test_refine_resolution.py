@@ -29,6 +29,8 @@ def test_match_level_is_the_coarsest_level_above_the_minimum_height():
     assert match_level(288, 384, "auto", 64) == 2  # 72 rows
     assert match_level(144, 192, "auto", 64) == 1  # 72 rows; level 2 would be 36
     assert match_level(96, 128, "auto", 64) == 0  # 48 rows is below 64
+    assert match_level(96, 128, "auto", 32) == 1  # the default minimum (32 rows): 48 rows, level 2 would be 24
+    assert match_level(288, 384, "auto", 32) == 3  # 36 rows
     assert match_level(100, 128, 2, 16) == 2  # an explicit level
     assert match_level(98, 128, 2, 16) == 1  # 98 is not a multiple of 4: the level is reduced
 
