@@ -31,10 +31,11 @@ def forward_backward_valid(
 def photometric_mask(source: np.ndarray, target: np.ndarray, flow: np.ndarray, *, power: float = 8.0) -> np.ndarray:
     """The reference's flow mask on `source`'s pixels: (1 - max_c |source - target(p + flow)|)^power.
 
-    source, target: (H, W, 3) uint8 RGB (compared in [0, 1]); flow (H, W, 2) pixels source -> target.
-    Samples outside `target` read zero (the reference's grid_sample zero padding). -> (H, W) float32.
+    source, target: (H, W, 3) RGB, uint8 or the same values as float32 (a clip converted once; compared in
+    [0, 1]); flow (H, W, 2) pixels source -> target. Samples outside `target` read zero (the reference's
+    grid_sample zero padding). -> (H, W) float32.
     """
     warped, _ = warp_by_flow(target, flow, border="zeros")
-    delta = cv2.absdiff(source.astype(np.float32), warped)
+    delta = cv2.absdiff(np.asarray(source, np.float32), warped)
     largest = np.maximum(np.maximum(delta[..., 0], delta[..., 1]), delta[..., 2]) * np.float32(1 / 255)
     return np.power(np.clip(1.0 - largest, 0.0, 1.0), np.float32(power)).astype(np.float32)

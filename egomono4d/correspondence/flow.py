@@ -108,14 +108,18 @@ def finish_flow_result(frames: np.ndarray, forward: np.ndarray, backward: np.nda
     bwd_valid = np.empty(forward.shape[:3], bool)
     fwd_photo = np.empty(forward.shape[:3], np.float32)
     bwd_photo = np.empty(forward.shape[:3], np.float32)
+    forward = forward.astype(np.float32, copy=False)
+    backward = backward.astype(np.float32, copy=False)
+    images = [frames[0].astype(np.float32)]  # each frame converted once (a pair's masks read two frames twice)
     for i in range(n):
+        images = [images[-1], frames[i + 1].astype(np.float32)]
         fwd_valid[i] = forward_backward_valid(forward[i], backward[i], alpha=cfg.fb_alpha, beta=cfg.fb_beta)
         bwd_valid[i] = forward_backward_valid(backward[i], forward[i], alpha=cfg.fb_alpha, beta=cfg.fb_beta)
-        fwd_photo[i] = photometric_mask(frames[i], frames[i + 1], forward[i], power=cfg.photometric_power)
-        bwd_photo[i] = photometric_mask(frames[i + 1], frames[i], backward[i], power=cfg.photometric_power)
+        fwd_photo[i] = photometric_mask(images[0], images[1], forward[i], power=cfg.photometric_power)
+        bwd_photo[i] = photometric_mask(images[1], images[0], backward[i], power=cfg.photometric_power)
     return FlowResult(
-        forward.astype(np.float32, copy=False),
-        backward.astype(np.float32, copy=False),
+        forward,
+        backward,
         fwd_valid,
         bwd_valid,
         fwd_photo,

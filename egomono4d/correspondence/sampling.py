@@ -94,9 +94,10 @@ def warp_by_flow(image: np.ndarray, flow: np.ndarray, *, border: str = "zeros") 
     h, w = flow.shape[:2]
     gx = np.arange(w, dtype=np.float32)[None, :]
     gy = np.arange(h, dtype=np.float32)[:, None]
-    map_x = (flow[..., 0] + gx).astype(np.float32)
-    map_y = (flow[..., 1] + gy).astype(np.float32)
+    map_x = (flow[..., 0] + gx).astype(np.float32, copy=False)
+    map_y = (flow[..., 1] + gy).astype(np.float32, copy=False)
     mode = cv2.BORDER_CONSTANT if border == "zeros" else cv2.BORDER_REPLICATE
-    warped = cv2.remap(image.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR, borderMode=mode, borderValue=0)
+    source = np.asarray(image, np.float32)  # no copy when the caller has float32 already
+    warped = cv2.remap(source, map_x, map_y, cv2.INTER_LINEAR, borderMode=mode, borderValue=0)
     inside = (map_x >= -0.5) & (map_x < w - 0.5) & (map_y >= -0.5) & (map_y < h - 0.5)
     return warped, inside
