@@ -65,9 +65,9 @@ __all__ = [
 
 
 def __getattr__(name: str):
-    """`LabelDataset` (egomono4d.io.labels, a torch IterableDataset) is imported on first use."""
-    if name == "LabelDataset":
-        from egomono4d.io.labels import LabelDataset  # torch: only for a caller that reads labels
+    """`FlowLabelDataset` (egomono4d.io.flow_labels, a torch IterableDataset) is imported on first use."""
+    if name == "FlowLabelDataset":
+        from egomono4d.io.flow_labels import FlowLabelDataset  # torch: only for a caller that reads labels
 
-        return LabelDataset
+        return FlowLabelDataset
     raise AttributeError(f"module 'egomono4d.io' has no attribute {name!r}")

@@ -2,7 +2,7 @@
 
 It travels with a clip from the dataset readers (`egomono4d.datasets`) through the clip's
 `{key}.json` (`ClipMetadata.annotation`), the `clips` output table (typed columns, see
-`ANNOTATION_COLUMNS`), `open_output` / `LabelDataset` samples and the General Flow export's
+`ANNOTATION_COLUMNS`), `open_output` / `FlowLabelDataset` samples and the General Flow export's
 instruction text.
 
 Frame numbers are in the dataset's own numbering (`frame_base`: 1 for EPIC-KITCHENS, whose

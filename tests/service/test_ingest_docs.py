@@ -1,6 +1,6 @@
 """docs/datasets.md: its DuckDB query ("every `open` of a `drawer`") runs against an output whose clips
 carry annotations and selects exactly those tracks (its command lines are parsed by tests/docs); the same
-output's LabelDataset samples batch with their annotation."""
+output's FlowLabelDataset samples batch with their annotation."""
 
 from __future__ import annotations
 
@@ -54,11 +54,11 @@ def test_the_drawer_query_selects_every_open_of_a_drawer(tmp_path):
 def test_label_dataset_samples_collate_with_their_annotation(tmp_path):
     from torch.utils.data import DataLoader, default_collate
 
-    from egomono4d.io import LabelDataset
+    from egomono4d.io import FlowLabelDataset
 
     _write_output(tmp_path / "out")
     # the clips' track counts differ, so only the annotation is batched here (by torch's default collate)
-    loader = DataLoader(LabelDataset(str(tmp_path / "out")), batch_size=4,
+    loader = DataLoader(FlowLabelDataset(str(tmp_path / "out")), batch_size=4,
                         collate_fn=lambda samples: default_collate([s["annotation"] for s in samples]))  # fmt: skip
     (batch,) = list(loader)
     assert batch["verb"] == ["open", "open", "close", "open"]

@@ -1,7 +1,7 @@
 """An HOI4D-layout RGB-D fixture (ZY*/H*/C*/N*/S*/s*/T*/align_rgb + align_depth 16-bit mm, camera_params/
 <camera>/intrin.npy), rendered by egomono4d.synthetic, through `shards make --dataset hoi4d` and a
 `depth.source: provided` job: its 3D tracks match the renderer's ground truth, and each clip's annotation
-reaches the `clips` table (read with pyarrow.parquet and DuckDB, not the project's reader), LabelDataset
+reaches the `clips` table (read with pyarrow.parquet and DuckDB, not the project's reader), FlowLabelDataset
 samples and the General Flow export's instruction."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from egomono4d.io import LabelDataset
+from egomono4d.io import FlowLabelDataset
 from jobs.spec import load_spec
 from service.cli.main import main
 from service.runtime import run_job
@@ -85,7 +85,7 @@ def test_hoi4d_rgbd_through_provided_depth(ray_cluster, tmp_path, capsys):
         assert both.mean() > 0.5 and np.median(err) < 0.01 * syn.scene_extent, np.median(err)
         np.testing.assert_allclose(r.depths, syn.depth, atol=2e-3)  # millimetre PNGs, float16 storage
 
-    samples = list(LabelDataset(str(out_dir), as_tensors=False))
+    samples = list(FlowLabelDataset(str(out_dir), as_tensors=False))
     assert sorted(s["annotation"]["noun"] for s in samples) == ["Bottle", "Mug"]
 
     gf = tmp_path / "gf"

@@ -1,4 +1,4 @@
-"""`LabelDataset` over a committed output: values against the Parquet files read by pyarrow, the
+"""`FlowLabelDataset` over a committed output: values against the Parquet files read by pyarrow, the
 world → first-camera change by hand, exactly-once placement over 2 DataLoader workers × 2 ranks,
 committed shards only, RGB from the input shards; and the Ray Data recipe of docs/formats.md."""
 
@@ -14,7 +14,7 @@ from torch.utils.data import DataLoader
 
 from egomono4d.commit import ShardOutputWriter
 from egomono4d.io import Clip, ClipMetadata, ClipResult, ClipShardWriter, Tracks3D, clip_row
-from egomono4d.io.labels import LabelDataset
+from egomono4d.io.flow_labels import FlowLabelDataset
 from tests.egomono4d.export.sample_clip import make_clip
 
 T = 5
@@ -76,7 +76,7 @@ def _spans(visible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def test_whole_clips_match_the_parquet_files(output):
     root, clips, _ = output
-    samples = _all(LabelDataset(root))
+    samples = _all(FlowLabelDataset(root))
     assert sorted(s["key"] for s in samples) == sorted(clips)  # committed shards only: no ghost
     tracks = pq.read_table(os.path.join(root, "tracks3d", "in-1.parquet")).to_pydict()  # independent reader
     for sample in samples:
@@ -108,7 +108,7 @@ def test_whole_clips_match_the_parquet_files(output):
 
 def test_windows_and_the_first_camera_frame(output):
     root, clips, _ = output
-    ds = LabelDataset(root, window=3, stride=1)
+    ds = FlowLabelDataset(root, window=3, stride=1)
     samples = _all(ds)
     assert len(samples) == len(ds) == 6 * 3  # starts 0, 1, 2 of each 5-frame clip
     for sample in samples:
@@ -128,7 +128,7 @@ def test_windows_and_the_first_camera_frame(output):
         static = (kept < 12) & vis[0]
         uv = sample["tracks_first_camera"][0, static].numpy() @ clip.intrinsics[s].T
         assert np.all(uv[:, 2] > 0)
-    assert _all(LabelDataset(root, window=6)) == []  # longer than every clip: nothing
+    assert _all(FlowLabelDataset(root, window=6)) == []  # longer than every clip: nothing
 
 
 def test_two_workers_times_two_ranks_yield_every_window_once(output):
@@ -136,7 +136,7 @@ def test_two_workers_times_two_ranks_yield_every_window_once(output):
     seen = []
     per_consumer = []
     for rank in range(2):
-        ds = LabelDataset(root, window=2, stride=1, rank=rank, world_size=2)
+        ds = FlowLabelDataset(root, window=2, stride=1, rank=rank, world_size=2)
         got = [(s["key"], s["start"]) for s in _all(ds, num_workers=2)]
         per_consumer.append(got)
         seen += got
@@ -149,8 +149,8 @@ def test_two_workers_times_two_ranks_yield_every_window_once(output):
 def test_rgb_from_the_input_shards(output):
     root, clips, base = output
     with pytest.raises(KeyError, match="no RGB for clip 'kitchen/P01_0'"):
-        _all(LabelDataset(root, rgb=True))  # shard in-1's manifest names no input
-    ds = LabelDataset(root, rgb=True, shards=[str(base / "in-1.tar")], window=4, stride=1)
+        _all(FlowLabelDataset(root, rgb=True))  # shard in-1's manifest names no input
+    ds = FlowLabelDataset(root, rgb=True, shards=[str(base / "in-1.tar")], window=4, stride=1)
     for sample in _all(ds):
         clip, s = clips[sample["key"]], sample["start"]
         np.testing.assert_array_equal(sample["frames"].numpy(), clip.frames[s : s + 4])
@@ -159,13 +159,13 @@ def test_rgb_from_the_input_shards(output):
 def test_bad_arguments_name_the_problem(output):
     root, _, _ = output
     with pytest.raises(KeyError, match="not committed: ghost/uncommitted"):
-        LabelDataset(root, keys=["ghost/uncommitted"])
+        FlowLabelDataset(root, keys=["ghost/uncommitted"])
     with pytest.raises(ValueError, match="window must be"):
-        LabelDataset(root, window=0)
+        FlowLabelDataset(root, window=0)
     with pytest.raises(ValueError, match="rank 2 outside world_size 2"):
-        next(iter(LabelDataset(root, rank=2, world_size=2)))
+        next(iter(FlowLabelDataset(root, rank=2, world_size=2)))
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        LabelDataset(root + "-missing")
+        FlowLabelDataset(root + "-missing")
 
 
 @pytest.mark.ray

@@ -1,4 +1,4 @@
-"""`LabelDataset`: a PyTorch `IterableDataset` of 3D flow labels over a committed output.
+"""`FlowLabelDataset`: a PyTorch `IterableDataset` of 3D flow labels over a committed output.
 
 For training policies on the labels (General Flow, ATM, Track2Act-style): one sample per clip,
 or per fixed-length window of `window` frames every `stride` frames. Reads only committed
@@ -49,7 +49,7 @@ from egomono4d.io.preprocess import Preprocessing
 from egomono4d.io.shard_codec import list_shard, load_sample
 
 
-class LabelDataset(IterableDataset):
+class FlowLabelDataset(IterableDataset):
     """3D flow labels of a committed output root (local path or fsspec URL).
 
     output:     the reconstruct job's output root
@@ -77,9 +77,9 @@ class LabelDataset(IterableDataset):
     ) -> None:
         super().__init__()
         if window is not None and window < 1:
-            raise ValueError(f"LabelDataset: window must be ≥ 1 frames, got {window}")
+            raise ValueError(f"FlowLabelDataset: window must be ≥ 1 frames, got {window}")
         if stride is not None and stride < 1:
-            raise ValueError(f"LabelDataset: stride must be ≥ 1 frames, got {stride}")
+            raise ValueError(f"FlowLabelDataset: stride must be ≥ 1 frames, got {stride}")
         self.output, self.window, self.stride = output, window, stride or window
         self.rgb, self.shards, self.as_tensors = rgb, list(shards or []), as_tensors
         self._rank, self._world_size = rank, world_size
@@ -128,7 +128,7 @@ class LabelDataset(IterableDataset):
             else:
                 rank, world = rank or 0, world or 1
         if not 0 <= rank < world:
-            raise ValueError(f"LabelDataset: rank {rank} outside world_size {world}")
+            raise ValueError(f"FlowLabelDataset: rank {rank} outside world_size {world}")
         info = get_worker_info()
         worker, workers = (0, 1) if info is None else (info.id, info.num_workers)
         return rank * workers + worker, world * workers
@@ -167,7 +167,7 @@ class LabelDataset(IterableDataset):
 
                 return load_sample(url, ref, resize=resize).frames
         raise KeyError(
-            f"LabelDataset: no RGB for clip {key!r} (output shard {shard}): its manifest names no input_url "
+            f"FlowLabelDataset: no RGB for clip {key!r} (output shard {shard}): its manifest names no input_url "
             f"holding it and it is not in shards={self.shards[:3]}{' ...' if len(self.shards) > 3 else ''}"
         )
 
