@@ -35,6 +35,22 @@ import time
 import numpy as np
 import torch
 
+from egomono4d.correspondence import DISFlowProvider, FlowConfig, TrackConfig, get_track_provider
+from egomono4d.geometry import plan_windows
+from egomono4d.metrics import camera_metrics
+from egomono4d.model import build_model
+from egomono4d.reconstruction import (
+    ProvidedDepthPredictor,
+    RefineConfig,
+    StitchConfig,
+    make_windows,
+    predict_windows,
+    refine_clip,
+    stitch_windows,
+)
+from egomono4d.reconstruction.simulate import simulated_windows
+from egomono4d.synthetic import SceneConfig, render_clip
+
 __all__ = ["DEVELOPMENT_SEEDS", "REPORTING_SEEDS", "add_arguments", "run", "run_bench"]
 
 DEVELOPMENT_SEEDS: tuple[int, ...] = (0,)  # the refinement's defaults were chosen on seed 0 (docs/conventions.md)
@@ -71,8 +87,6 @@ def _coverage(tracks, clip, radius: float = 8.0) -> float:
 
 
 def _metrics(clip, extrinsics, true_last_scale: float | None, recon) -> dict[str, float]:
-    from egomono4d.metrics import camera_metrics
-
     gt = torch.from_numpy(clip.extrinsics).double()
     m = camera_metrics(gt[:1] @ torch.as_tensor(extrinsics).double(), gt)
     align_scale = float(np.cbrt(np.linalg.det(np.asarray(m.alignment, np.float64)[:3, :3])))
@@ -85,7 +99,6 @@ def _metrics(clip, extrinsics, true_last_scale: float | None, recon) -> dict[str
 
 def _model_forward_seconds(preset: str, height: int, width: int) -> tuple[float, float]:
     """(wall, process CPU) seconds of one forward_window of a 4-frame window (random weights)."""
-    from egomono4d.model import build_model
 
     model = build_model(preset)
     videos = torch.rand(1, 4, 3, height, width)
@@ -98,17 +111,6 @@ def _model_forward_seconds(preset: str, height: int, width: int) -> tuple[float,
 
 def _refine_cost(num_frames: int, seed: int) -> tuple[float, float, int]:
     """(wall, process CPU) seconds of refine_clip per window on a provided-depth clip at 288×384, windows."""
-    from egomono4d.correspondence import DISFlowProvider, FlowConfig
-    from egomono4d.geometry import plan_windows
-    from egomono4d.reconstruction import (
-        ProvidedDepthPredictor,
-        RefineConfig,
-        StitchConfig,
-        make_windows,
-        predict_windows,
-        refine_clip,
-    )
-    from egomono4d.synthetic import SceneConfig, render_clip
 
     clip = render_clip(SceneConfig(num_frames=num_frames, height=288, width=384), seed=seed)
     flows = DISFlowProvider(FlowConfig(name="dis")).compute(clip.frames)
@@ -122,20 +124,6 @@ def _refine_cost(num_frames: int, seed: int) -> tuple[float, float, int]:
 
 
 def run_bench(args: argparse.Namespace) -> dict[str, object]:
-    from egomono4d.correspondence import DISFlowProvider, FlowConfig, TrackConfig, get_track_provider
-    from egomono4d.geometry import plan_windows
-    from egomono4d.reconstruction import (
-        ProvidedDepthPredictor,
-        RefineConfig,
-        StitchConfig,
-        make_windows,
-        predict_windows,
-        refine_clip,
-        stitch_windows,
-    )
-    from egomono4d.reconstruction.simulate import simulated_windows
-    from egomono4d.synthetic import SceneConfig, render_clip
-
     torch.set_num_threads(args.threads)
     seeds = list(args.seeds) if args.seeds else list(DEVELOPMENT_SEEDS if args.development else REPORTING_SEEDS)
     print(f"seeds: development {list(DEVELOPMENT_SEEDS)}, reporting {list(REPORTING_SEEDS)}; this run: {seeds} "

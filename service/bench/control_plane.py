@@ -36,6 +36,12 @@ import os
 import time
 from pathlib import Path
 
+from jobs.spec import load_spec
+from service.bench.pipeline import make_shards
+from service.runtime import WarmPool, run_job
+from service.runtime import scheduler as sch
+from service.runtime.pool import new_replica, replica_key
+
 GOAL = 1000 * 100 / 40
 
 
@@ -65,7 +71,6 @@ def _load() -> str:
 
 def simulate(replicas: int, shards: int, clips_per_shard: int, windows: int, batch_windows: int) -> dict:
     """(1): the scheduler's decisions over a zero-latency cluster (every action completes at once)."""
-    from service.runtime import scheduler as sch
 
     cfg = sch.SchedulerConfig(max_shards_in_flight=max(2, replicas // 4), max_clips_in_flight=max(8, 4 * replicas),
                               batch_windows=batch_windows, calls_per_replica=2)
@@ -119,8 +124,6 @@ def ray_call_price(calls: int) -> dict:
 
 
 def _spec(shards: str, out: str, replicas: int, replicas_per_feeder: int):
-    from jobs.spec import load_spec
-
     return load_spec({
         "inputs": {"shards": [shards]},
         "output": {"url": out},
@@ -137,9 +140,6 @@ def _spec(shards: str, out: str, replicas: int, replicas_per_feeder: int):
 
 def real_job(replicas: int, feeders: int, args, workdir: str) -> dict:
     """(3) feeders == 1 / (4) feeders > 1: the real driver on the local cluster, zero-latency stand-in."""
-    from service.bench.pipeline import make_shards
-    from service.runtime import WarmPool, run_job
-    from service.runtime.pool import new_replica, replica_key
 
     shards = make_shards(Path(workdir) / f"cp-shards-{args.real_frames}", args.real_shards, args.real_clips_per_shard,
                          args.real_frames, 16, 24)

@@ -23,6 +23,9 @@ from pathlib import Path
 
 import torch
 
+from egomono4d.model.loading import load_official_state_dict
+from egomono4d.model.network import build_model
+
 REFERENCE_SECONDS_PER_WINDOW = 23.0
 MANIFESTS = {"vits14": "state_dict_manifest.json", "vitl14": "state_dict_manifest_vitl14.json"}
 OUTPUT_NAMES = ("depths", "surfaces", "intrinsics", "extrinsics", "weights")
@@ -105,9 +108,6 @@ def _time(model, inputs, device, repeats: int, warmup: int, dtype: torch.dtype |
 
 
 def run(args: argparse.Namespace) -> int:
-    from egomono4d.model.loading import load_official_state_dict
-    from egomono4d.model.network import build_model
-
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)

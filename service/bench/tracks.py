@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from egomono4d.synthetic import SceneConfig, render_clip
+
 __all__ = ["add_arguments", "run"]
 
 # Runs inside a fresh interpreter with PYTHONPATH=<tree>: only APIs both layouts share (tracker, lifting, writer).
@@ -82,8 +84,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _render(frames: int, height: int, width: int, seed: int):
-    from egomono4d.synthetic import SceneConfig, render_clip
-
     return render_clip(SceneConfig(num_frames=frames, height=height, width=width, camera_path="loop"), seed=seed)
 
 
