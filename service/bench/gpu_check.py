@@ -90,7 +90,7 @@ def section_parity(args) -> dict:
     import numpy as np
     import torch
 
-    from egomono4d.model import build_model, load_official_state_dict
+    from egomono4d.model import build_model, load_official_state_dict  # lazy: a missing torch is reported
 
     window = dict(np.load(args.parity_dir / "window_parity.npz"))
     model = build_model("vits14", device="meta")
@@ -129,7 +129,7 @@ def _time_forward(model, inputs, dtype, repeats: int = 3) -> float:
 def section_model(args) -> dict:
     import torch
 
-    from egomono4d.model import build_model
+    from egomono4d.model import build_model  # lazy: a missing torch is reported
 
     out = {}
     for preset in ("vits14", "vitl14"):
@@ -161,12 +161,12 @@ def section_gmflow(args) -> dict:
     import numpy as np
     import torch
 
-    from egomono4d.correspondence.flow import FlowConfig, GMFlowProvider
+    from egomono4d.correspondence.flow import FlowConfig, GMFlowProvider  # lazy: a missing torch is reported
 
     folder = Path(tempfile.mkdtemp(prefix="gpu-check-"))
     weights = _gmflow_file(args.parity_dir, folder)
     ref = dict(np.load(args.parity_dir / "gmflow_parity.npz"))
-    from egomono4d.model.gmflow import GMFlow
+    from egomono4d.model.gmflow import GMFlow  # lazy: a missing torch is reported
 
     model = GMFlow.from_state_dict(weights).to("cuda").eval()
     with torch.inference_mode():
@@ -189,9 +189,9 @@ def section_job(args) -> dict:
     import ray
     import torch
 
-    from jobs.spec import load_spec
-    from service.bench.pipeline import make_synthetic_rgbd_shard
-    from service.runtime import run_job
+    from jobs.spec import load_spec  # lazy: a missing torch is reported
+    from service.bench.pipeline import make_synthetic_rgbd_shard  # lazy: a missing torch is reported
+    from service.runtime import run_job  # lazy: a missing torch is reported
 
     folder = Path(tempfile.mkdtemp(prefix="gpu-check-job-"))
     weights = _gmflow_file(args.parity_dir, folder)
@@ -230,8 +230,8 @@ def section_job(args) -> dict:
 def section_train(args) -> dict:
     import torch
 
-    from egomono4d.losses import batch_from_fields, losses_on_batch
-    from egomono4d.model import build_model
+    from egomono4d.losses import batch_from_fields, losses_on_batch  # lazy: a missing torch is reported
+    from egomono4d.model import build_model  # lazy: a missing torch is reported
 
     torch.manual_seed(0)
     model = build_model("vits14").to("cuda").train()
