@@ -260,3 +260,46 @@ def test_all_non_finite_overlap_leaves_identity_and_flags():
     rec = stitch_windows(outs, plan)
     assert rec.drift_flags == [False, True] and rec.windows[1].scale == 1.0
     assert torch.isfinite(rec.extrinsics).all() and torch.isfinite(rec.world_points[4:]).all()
+
+
+def test_given_flying_masks_and_final_poses_place_the_world_points():
+    """stitch_windows(flying=window_flying(...)) is stitch_windows(); with sims + poses the poses are stored as
+    given, the world points are each frame's scaled depth unprojected and mapped by its given pose, and the
+    overlap residuals still measure the placement by the sims (as without poses)."""
+    from egomono4d.reconstruction.stitching import window_flying
+
+    num_frames = 11
+    poses, depths = _trajectory(num_frames, seed=4), _depths(num_frames, seed=4)
+    plan = plan_windows(num_frames, 4, 1)
+    scales = [1.0, 1.5, 0.7, 1.2]
+    outs = _windows_from_truth(poses, depths, plan, scales)
+    cfg = StitchConfig()
+    plain = stitch_windows(outs, plan, config=cfg)
+    given = stitch_windows(outs, plan, config=cfg, flying=window_flying(outs, cfg))
+    for name in ("depths", "extrinsics", "world_points", "flying", "confidence"):
+        assert torch.equal(getattr(plain, name), getattr(given, name)), name
+    sims = torch.stack([torch.as_tensor(w.matrix()) for w in plain.windows])
+    placed = stitch_windows(outs, plan, config=cfg, sims=sims)
+    g = torch.Generator().manual_seed(5)
+    moved = poses.clone()
+    moved[:, :3, 3] += 0.01 * torch.randn(num_frames, 3, generator=g, dtype=torch.float64)  # any final poses
+    final = stitch_windows(outs, plan, config=cfg, sims=sims, poses=moved)
+    assert torch.equal(final.extrinsics, moved)
+    assert torch.equal(final.depths, placed.depths)
+    world = transform_points(moved, unproject(placed.depths, K_PIX, normalized=False))
+    assert (final.world_points - world).abs().max() < 1e-9
+    assert [w.residual for w in final.windows] == pytest.approx([w.residual for w in placed.windows], abs=1e-12)
+
+
+def test_given_poses_and_flying_masks_are_checked():
+    plan = plan_windows(7, 4, 1)
+    outs = _windows_from_truth(_trajectory(7), _depths(7), plan, [1.0, 1.0])
+    with pytest.raises(ValueError, match=r"poses .* with sims"):
+        stitch_windows(outs, plan, poses=torch.eye(4, dtype=torch.float64).expand(7, 4, 4))
+    sims = torch.eye(4, dtype=torch.float64).expand(2, 4, 4)
+    with pytest.raises(ValueError, match="poses must be 7"):
+        stitch_windows(outs, plan, sims=sims, poses=torch.eye(4, dtype=torch.float64).expand(6, 4, 4))
+    with pytest.raises(ValueError, match="flying masks for 2 windows"):
+        stitch_windows(outs, plan, flying=[torch.zeros(4, H, W, dtype=torch.bool)])
+    with pytest.raises(ValueError, match=r"flying\[1\]"):
+        stitch_windows(outs, plan, flying=[torch.zeros(4, H, W, dtype=torch.bool), torch.zeros(3, H, W)])
