@@ -222,8 +222,9 @@ def _sparse_matches(flow_ji: np.ndarray, level: int, image_i: np.ndarray, image_
     start = points.numpy().astype(np.float32) - 0.5  # OpenCV: pixel centres at integers
     guess = (start + init.numpy().astype(np.float32) * 2**level).reshape(-1, 1, 2)
     src = start.reshape(-1, 1, 2)
-    fwd, ok_f, _ = cv2.calcOpticalFlowPyrLK(image_j, image_i, src, guess.copy(), **_LK)
-    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(image_i, image_j, fwd, src.copy(), **_LK)
+    lk = _LK if level > 0 else {**_LK, "maxLevel": 0}  # a full-resolution start needs no coarser LK level
+    fwd, ok_f, _ = cv2.calcOpticalFlowPyrLK(image_j, image_i, src, guess.copy(), **lk)
+    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(image_i, image_j, fwd, src.copy(), **lk)
     fwd, back = fwd.reshape(-1, 2).astype(np.float64), back.reshape(-1, 2).astype(np.float64)
     f, b = fwd - start, back - fwd
     error = ((f + b) ** 2).sum(-1)
