@@ -54,6 +54,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -155,17 +156,23 @@ def scene_extent(points: Tensor, mask: Tensor | None = None) -> float:
         return 0.0
     step = -(-count // _MAX_QUANTILE_POINTS) if count > _MAX_QUANTILE_POINTS else 1
     flat = flat[::step] if index is None else flat[index[::step]]
-    flat = flat.to(torch.float64)
-    return float(torch.linalg.norm(_quantile(flat, 0.99) - _quantile(flat, 0.01)))
+    high, low = _quantiles(flat.to(torch.float64), (0.99, 0.01))
+    return float(torch.linalg.norm(high - low))
 
 
-def _quantile(values: Tensor, level: float) -> Tensor:
-    """torch.quantile(values, level, dim=0) ('linear' interpolation) by selection instead of a full sort."""
-    position = level * (values.shape[0] - 1)
-    low, high = int(position // 1), -int(-position // 1)
-    v_low = torch.kthvalue(values, low + 1, dim=0).values
-    v_high = v_low if high == low else torch.kthvalue(values, high + 1, dim=0).values
-    return torch.lerp(v_low, v_high, position - low)
+def _quantiles(values: Tensor, levels: Sequence[float]) -> list[Tensor]:
+    """torch.quantile(values, level, dim=0) ('linear' interpolation) of (N, C) values for each level, by one
+    selection (`np.partition` at every order statistic needed, per column) instead of a full sort."""
+    n = values.shape[0]
+    positions = [level * (n - 1) for level in levels]
+    ranks = sorted({int(p // 1) for p in positions} | {-int(-p // 1) for p in positions})
+    part = np.partition(np.ascontiguousarray(values.detach().cpu().numpy().T), ranks, axis=1)  # (C, N)
+    out = []
+    for p in positions:
+        low, high = int(p // 1), -int(-p // 1)
+        v_low, v_high = torch.from_numpy(part[:, low].copy()), torch.from_numpy(part[:, high].copy())
+        out.append(torch.lerp(v_low, v_high, p - low).to(values.device))
+    return out
 
 
 def _split(window_outputs: WindowOutput | Sequence[WindowOutput]) -> list[WindowOutput]:

@@ -189,8 +189,6 @@ def test_float32_outputs_keep_dtype():
 
 
 def test_to_numpy_is_readable_by_exporters():
-    from egomono4d.export import from_result
-
     poses, depths = _trajectory(7), _depths(7)
     plan = plan_windows(7)
     recon = stitch_windows(_windows_from_truth(poses, depths, plan, [1.0, 2.0]), plan)
@@ -199,8 +197,8 @@ def test_to_numpy_is_readable_by_exporters():
     assert stored.flying.dtype == bool and len(recon.windows) == 2
     assert set(recon.windows[1].to_dict()) >= {"scale", "rotation", "translation", "residual", "drift"}
     np.testing.assert_array_equal(stored.depths, recon.depths.numpy().astype(np.float32))  # nothing recomputed
-    clip = from_result(stored)
-    assert clip.depths.shape == (7, H, W) and np.allclose(clip.intrinsics[0], K_PIX.numpy())
+    assert stored.depths.shape == (7, H, W) and np.allclose(stored.intrinsics[0], K_PIX.numpy())
+    assert stored.world_point_cloud() is stored.world_points  # the stored points, not unprojected again
 
 
 def test_bad_plans_and_outputs_raise():
@@ -303,3 +301,17 @@ def test_given_poses_and_flying_masks_are_checked():
         stitch_windows(outs, plan, flying=[torch.zeros(4, H, W, dtype=torch.bool)])
     with pytest.raises(ValueError, match=r"flying\[1\]"):
         stitch_windows(outs, plan, flying=[torch.zeros(4, H, W, dtype=torch.bool), torch.zeros(3, H, W)])
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 1000])
+def test_scene_extent_is_the_quantile_box_diagonal(n):
+    from egomono4d.reconstruction import scene_extent
+
+    g = torch.Generator().manual_seed(n)
+    points = torch.randn(n, 3, generator=g, dtype=torch.float64) * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    expected = torch.linalg.norm(torch.quantile(points, 0.99, dim=0) - torch.quantile(points, 0.01, dim=0))
+    assert scene_extent(points) == pytest.approx(float(expected), rel=1e-12, abs=1e-12)
+    mask = torch.arange(n) % 2 == 0
+    kept = points[mask]
+    expected = torch.linalg.norm(torch.quantile(kept, 0.99, dim=0) - torch.quantile(kept, 0.01, dim=0))
+    assert scene_extent(points, mask) == pytest.approx(float(expected), rel=1e-12, abs=1e-12)
