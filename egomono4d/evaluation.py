@@ -99,7 +99,7 @@ def fit_ground_truth(gt: GroundTruth, height: int, width: int) -> GroundTruth:
 
 
 def evaluate_clip(pred, gt: GroundTruth, config: EvaluationConfig = EvaluationConfig(), dataset: str = "") -> ClipEvaluation:
-    """All tables for one clip. `pred`: a `ReconstructedClip` (depths, intrinsics, extrinsics, flying, tracks)."""
+    """All tables for one clip. `pred`: the stored clip, an `egomono4d.io.ClipResult` (depths, intrinsics, extrinsics, flying, tracks)."""
     from egomono4d.metrics import (
         camera_metrics,
         flow3d_metrics,
@@ -208,7 +208,6 @@ def evaluate_dataset(
 ) -> tuple[list[ClipEvaluation], list[str]]:
     """Evaluate every committed clip of `outputs_url` that has ground truth; report the others.
     `on_clip(key, done, total)`: after each committed clip (evaluated or not), for a progress bar."""
-    from egomono4d.export.loading import from_result
     from egomono4d.io import open_output
 
     gts, problems = load_ground_truth(ground_truth_urls)
@@ -219,7 +218,7 @@ def evaluate_dataset(
         if key not in gts:
             problems.append(f"{name}: clip {key} has no ground truth in {', '.join(ground_truth_urls)}")
         else:
-            evaluation = evaluate_clip(from_result(reader.clip(key)), gts[key], config, dataset=name)
+            evaluation = evaluate_clip(reader.clip(key), gts[key], config, dataset=name)
             for table, why in evaluation.missing.items():
                 problems.append(f"{name}: clip {key}: {table} not evaluated: {why}")
             evaluations.append(evaluation)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from egomono4d.export.clip import ReconstructedClip
+from egomono4d.io.clip_result import ClipResult
 
 
-def clip_colors(clip: ReconstructedClip) -> np.ndarray:
+def clip_colors(clip: ClipResult) -> np.ndarray:
     """(T, H, W, 3) uint8 colours: the frames, else a depth colour map (TURBO, 2nd-98th percentile of valid depth)."""
     if clip.frames is not None:
         return clip.frames

@@ -1,6 +1,6 @@
 """Clip-level exporters: one typed config per format, a registry and `get_exporter(cfg)`.
 
-Each exporter writes one `ReconstructedClip` under `directory` and returns the paths written.
+Each exporter writes one `ClipResult` under `directory` and returns the paths written.
 """
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ from typing import Literal
 
 import numpy as np
 
-from egomono4d.export.clip import ReconstructedClip
 from egomono4d.export.colmap import write_colmap_text
 from egomono4d.export.colors import clip_colors
 from egomono4d.export.depth_png import write_depth_png
 from egomono4d.export.general_flow import GeneralFlowExportConfig, export_general_flow
 from egomono4d.export.ply import write_ply
 from egomono4d.export.tum import write_tum
+from egomono4d.io.clip_result import ClipResult
 
 
 class NearEmptyExportWarning(UserWarning):
@@ -86,15 +86,15 @@ class DepthPngExportConfig:
 ExportConfig = (
     ColmapExportConfig | PlyExportConfig | TumExportConfig | DepthPngExportConfig | GeneralFlowExportConfig
 )
-Exporter = Callable[[ReconstructedClip, Path], list[Path]]
+Exporter = Callable[[ClipResult, Path], list[Path]]
 
 
-def export_tum(cfg: TumExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
+def export_tum(cfg: TumExportConfig, clip: ClipResult, directory: Path) -> list[Path]:
     name = _safe(clip.key, Path(directory))
     return [write_tum(Path(directory) / f"{name}.tum.txt", clip.times(), clip.extrinsics)]
 
 
-def export_depth_png(cfg: DepthPngExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
+def export_depth_png(cfg: DepthPngExportConfig, clip: ClipResult, directory: Path) -> list[Path]:
     folder = Path(directory) / _safe(clip.key, Path(directory)) / "depth"
     written = []
     for index, depth in enumerate(clip.depths):
@@ -109,7 +109,7 @@ def export_depth_png(cfg: DepthPngExportConfig, clip: ReconstructedClip, directo
     return [*written, meta]
 
 
-def ply_selection(cfg: PlyExportConfig, clip: ReconstructedClip) -> np.ndarray:
+def ply_selection(cfg: PlyExportConfig, clip: ClipResult) -> np.ndarray:
     """(T, H, W) bool: the pixels a PLY export keeps."""
     keep = clip.valid_mask()
     if cfg.points != "all":
@@ -121,10 +121,10 @@ def ply_selection(cfg: PlyExportConfig, clip: ReconstructedClip) -> np.ndarray:
     return keep
 
 
-def export_ply(cfg: PlyExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
+def export_ply(cfg: PlyExportConfig, clip: ClipResult, directory: Path) -> list[Path]:
     if cfg.stride < 1 or cfg.merged_stride < 1:
         raise ValueError(f"ply export: stride and merged_stride must be ≥ 1, got {cfg.stride}, {cfg.merged_stride}")
-    points, keep, colors = clip.world_points(), ply_selection(cfg, clip), clip_colors(clip)
+    points, keep, colors = clip.world_point_cloud(), ply_selection(cfg, clip), clip_colors(clip)
     folder = Path(directory) / _safe(clip.key, Path(directory)) / "ply"
     written: list[Path] = []
     merged_parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -152,7 +152,7 @@ def export_ply(cfg: PlyExportConfig, clip: ReconstructedClip, directory: Path) -
 
 
 def colmap_points(
-    cfg: ColmapExportConfig, clip: ReconstructedClip
+    cfg: ColmapExportConfig, clip: ClipResult
 ) -> tuple[np.ndarray, np.ndarray, list[list[tuple[int, np.ndarray]]]]:
     """Static tracks → ((P, 3) world points, (P, 3) colours, per point [(frame, xy pixels)]), from the tracks'
     span positions only."""
@@ -184,7 +184,7 @@ def colmap_points(
     return np.asarray(points).reshape(-1, 3), np.asarray(cols, np.uint8).reshape(-1, 3), observations
 
 
-def export_colmap(cfg: ColmapExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
+def export_colmap(cfg: ColmapExportConfig, clip: ClipResult, directory: Path) -> list[Path]:
     import cv2
 
     folder = Path(directory) / _safe(clip.key, Path(directory)) / "colmap"

@@ -50,8 +50,8 @@ from typing import Literal
 
 import numpy as np
 
-from egomono4d.export.clip import ReconstructedClip
 from egomono4d.export.colors import clip_colors
+from egomono4d.io.clip_result import ClipResult
 
 METADATA_FILE = "metadata.json"
 SPLITS = ("train", "val", "test")
@@ -92,7 +92,7 @@ class GeneralFlowExportConfig:
     allow_up_to_scale: bool = False
 
 
-def camera_frame_tracks(clip: ReconstructedClip, frame: int, frames) -> tuple[np.ndarray, np.ndarray]:
+def camera_frame_tracks(clip: ClipResult, frame: int, frames) -> tuple[np.ndarray, np.ndarray]:
     """((S, N, 3) the clip's world-frame tracks at `frames` (S,) in the camera frame of `frame`
     (x_cam = R^T (x - c)), NaN outside a track's span; (S, N) bool visible), gathered from the spans."""
     c2w = clip.extrinsics[frame]
@@ -133,16 +133,16 @@ def video_splits_of_output(output_url: str, fractions: tuple[float, float, float
     return assign_video_splits(videos, fractions)
 
 
-def clip_video_id(clip: ReconstructedClip) -> str:
+def clip_video_id(clip: ClipResult) -> str:
     """The source video of a clip: the annotation's video_id, else the `clips` row's source_video, else the key."""
-    info = clip.extra.get("info") or {}
+    info = clip.info
     annotation = clip.extra.get("annotation")
     return (getattr(annotation, "video_id", "") or info.get("video_id") or info.get("source_video") or clip.key)
 
 
-def clip_text(clip: ReconstructedClip, cfg: GeneralFlowExportConfig) -> tuple[str, str, str]:
+def clip_text(clip: ClipResult, cfg: GeneralFlowExportConfig) -> tuple[str, str, str]:
     """(action, object, narration) for the clip: the config's overrides, else its annotation's verb / noun."""
-    info = clip.extra.get("info") or {}
+    info = clip.info
     annotation = clip.extra.get("annotation")
     verb = getattr(annotation, "verb", "") or info.get("verb") or ""
     noun = getattr(annotation, "noun", "") or info.get("noun") or ""
@@ -161,7 +161,7 @@ def voxel_downsample(points: np.ndarray, size: float) -> np.ndarray:
     return np.sort(order[first])
 
 
-def export_general_flow(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, directory: Path) -> list[Path]:
+def export_general_flow(cfg: GeneralFlowExportConfig, clip: ClipResult, directory: Path) -> list[Path]:
     if cfg.steps < 2 or cfg.stride < 1:
         raise ValueError(f"general-flow export: steps must be ≥ 2 and stride ≥ 1, got {cfg.steps}, {cfg.stride}")
     if cfg.horizon_seconds is not None and cfg.horizon_seconds <= 0:
@@ -237,7 +237,7 @@ def export_general_flow(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, d
     return [*written, meta_path]
 
 
-def _sample(cfg: GeneralFlowExportConfig, clip: ReconstructedClip, q: int, span: int) -> tuple[dict, np.ndarray]:
+def _sample(cfg: GeneralFlowExportConfig, clip: ClipResult, q: int, span: int) -> tuple[dict, np.ndarray]:
     """({file name: array}, trajectory frames) of the sample observed at frame `q` (ValueError when it has
     no query or its steps repeat frames)."""
     frames = np.unique(np.round(np.linspace(q, q + span, cfg.steps)).astype(int))

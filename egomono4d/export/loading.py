@@ -1,4 +1,4 @@
-"""Loading one output clip as a `ReconstructedClip`, optionally with its RGB frames from the input shards.
+"""Loading one output clip (the stored `egomono4d.io.ClipResult`), optionally with its RGB frames from the input shards.
 
 The outputs hold geometry, not colours; `frames_from` (input shard URLs) adds the frames,
 brought to the output resolution (scale to cover, centre crop — the service's `crop` resize;
@@ -7,32 +7,17 @@ unchanged when the sizes already match).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterable
 
 import numpy as np
 
-from egomono4d.export.clip import ReconstructedClip
+from egomono4d.io.clip_result import ClipResult
 
 
-def from_result(result, frames: np.ndarray | None = None) -> ReconstructedClip:
-    """An `egomono4d.io.ClipResult` (what `open_output(url).clip(key)` returns) → `ReconstructedClip`."""
-    tracks = result.tracks
-    info = result.info or {}
-    return ReconstructedClip(
-        key=result.key,
-        depths=result.depths,
-        intrinsics=result.intrinsics,
-        extrinsics=result.extrinsics,
-        confidence=result.confidence,
-        flying=result.flying,
-        dynamic=result.dynamic,
-        points=result.world_points,
-        frames=frames,
-        tracks=tracks,
-        fps=float(info.get("fps") or 30.0),
-        metric=info.get("depth_units", "metric") == "metric",
-        extra={"info": info, "query_points": None if tracks is None else tracks.query_points},
-    )
+def with_frames(result: ClipResult, frames: np.ndarray | None) -> ClipResult:
+    """The same stored clip with its (T, H, W, 3) uint8 RGB frames attached (shape-checked; None leaves it)."""
+    return result if frames is None else dataclasses.replace(result, frames=frames)
 
 
 def fit_frames(frames: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -57,7 +42,7 @@ def find_input_frames(shard_urls: Iterable[str], key: str) -> np.ndarray | None:
     return None
 
 
-def load_clip(output_url: str, key: str | None = None, frames_from: list[str] | None = None) -> ReconstructedClip:
+def load_clip(output_url: str, key: str | None = None, frames_from: list[str] | None = None) -> ClipResult:
     """Clip `key` (the first committed clip when None) of an output root, with frames if `frames_from` has them."""
     from egomono4d.io import open_output
 
@@ -74,4 +59,4 @@ def load_clip(output_url: str, key: str | None = None, frames_from: list[str] | 
     frames = find_input_frames(frames_from, key) if frames_from else None
     if frames is not None:
         frames = fit_frames(frames, result.depths.shape[1], result.depths.shape[2])
-    return from_result(result, frames)
+    return with_frames(result, frames)

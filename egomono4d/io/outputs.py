@@ -18,15 +18,14 @@ camera = identity unless ground-truth-placed). Arrays are row-major little-endia
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
 
 import numpy as np
 import pyarrow as pa
-from jaxtyping import Bool, Float
 
 from egomono4d.correspondence.lift import Tracks3D  # the one 3D-track type (re-exported here)
 from egomono4d.correspondence.spans import TrackSpans
 from egomono4d.io.annotation import ANNOTATION_COLUMNS, Annotation, annotation_row
+from egomono4d.io.clip_result import ClipResult  # the stored clip (re-exported here)
 
 _ARROW_TYPES = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(), "list<string>": pa.list_(pa.string()),
                 "list<int64>": pa.list_(pa.int64())}
@@ -137,29 +136,6 @@ def file_metadata(table: str, *, spec_hash: str, depth_units: str, extra: dict |
     return {k.encode(): str(v).encode() for k, v in meta.items()}
 
 
-@dataclass
-class ClipResult:
-    """THE stored form of a reconstructed clip (output resolution H×W): what `ClipReconstruction.to_numpy(key)`
-    makes (plus the finish stage's tracks and dynamic masks), what the writer takes and what
-    `open_output(url).clip(key)` reads back.
-
-    depths (T,H,W) z-depth; confidence (T,H,W) in [0,1]; intrinsics (T,3,3) pixels;
-    extrinsics (T,4,4) camera-to-world; flying (T,H,W) bool; dynamic (T,H,W) bool | None;
-    world_points (T,H,W,3) | None; tracks `Tracks3D` | None; info: the `clips` row fields.
-    """
-
-    key: str
-    depths: Float[np.ndarray, "frame height width"]
-    confidence: Float[np.ndarray, "frame height width"]
-    intrinsics: Float[np.ndarray, "frame 3 3"]
-    extrinsics: Float[np.ndarray, "frame 4 4"]
-    flying: Bool[np.ndarray, "frame height width"]
-    dynamic: Bool[np.ndarray, "frame height width"] | None = None
-    world_points: Float[np.ndarray, "frame height width 3"] | None = None
-    tracks: Tracks3D | None = None
-    info: dict = field(default_factory=dict)
-
-
 def _pack_mask(mask: np.ndarray) -> bytes:
     return np.packbits(np.asarray(mask, dtype=bool).reshape(-1)).tobytes()
 
@@ -174,6 +150,9 @@ def frames_batch(result: ClipResult, *, include_points: bool = False) -> pa.Reco
     point value lies beyond float16 range (storing it would silently give inf)."""
     from egomono4d.io.validate import check_float16_range
 
+    missing = [name for name in ("confidence", "flying") if getattr(result, name) is None]
+    if missing:
+        raise ValueError(f"clip {result.key!r}: the frames table needs {' and '.join(missing)}, the clip has none")
     T, H, W = result.depths.shape
     depth32 = np.asarray(result.depths, dtype=np.float32)
     check_float16_range("depth", result.key, depth32)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from egomono4d.export.clip import ReconstructedClip
+from egomono4d.io.clip_result import ClipResult
 
 EXTRA_HINT = "pip install 'egomono4d[viewer]'  (or: pip install rerun-sdk)"
 
@@ -45,14 +45,14 @@ def _set_time(stream, frame: int, seconds: float) -> None:
         stream.set_time_seconds("time", seconds)
 
 
-def export_rrd(clip: ReconstructedClip, path: str | Path, *, stride: int = 2) -> Path:
+def export_rrd(clip: ClipResult, path: str | Path, *, stride: int = 2) -> Path:
     """Write the clip as a Rerun recording at `path` (.rrd); returns the path."""
     rr = import_rerun()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     stream = rr.RecordingStream(application_id="egomono4d", recording_id=clip.key)
     stream.save(str(path))
-    points, valid, times = clip.world_points(), clip.valid_mask(), clip.times()
+    points, valid, times = clip.world_point_cloud(), clip.valid_mask(), clip.times()
     stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Y_DOWN, static=True)
     for t in range(clip.num_frames):
         _set_time(stream, t, float(times[t]))

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from egomono4d.export.clip import ReconstructedClip
+from egomono4d.io.clip_result import ClipResult
 from egomono4d.viewer.draw import (
     FLYING_COLOR,
     PALETTE,
@@ -47,7 +47,7 @@ class VirtualCamera:
         return uv * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]], z
 
 
-def overview_camera(clip: ReconstructedClip, points: np.ndarray, height: int, width: int) -> VirtualCamera:
+def overview_camera(clip: ClipResult, points: np.ndarray, height: int, width: int) -> VirtualCamera:
     """A camera behind and above the recorded path, looking at the points' centre, all in view."""
     centres = clip.extrinsics[:, :3, 3]
     forward = clip.extrinsics[:, :3, 2].mean(0)
@@ -99,7 +99,7 @@ def draw_polyline(image: np.ndarray, camera: VirtualCamera, points: np.ndarray, 
             cv2.line(image, p0, p1, color, thickness, cv2.LINE_AA)
 
 
-def frustum_lines(clip: ReconstructedClip, frame: int, depth: float) -> list[np.ndarray]:
+def frustum_lines(clip: ClipResult, frame: int, depth: float) -> list[np.ndarray]:
     """World-space line strips of a camera frustum at distance `depth` (for drawing)."""
     K_inv = np.linalg.inv(clip.intrinsics[frame])
     corners_px = np.array([[0, 0, 1], [clip.width, 0, 1], [clip.width, clip.height, 1], [0, clip.height, 1]], float)
@@ -110,13 +110,13 @@ def frustum_lines(clip: ReconstructedClip, frame: int, depth: float) -> list[np.
     return [np.stack([centre, c]) for c in world] + [np.concatenate([world, world[:1]])]
 
 
-def default_frame(clip: ReconstructedClip) -> int:
+def default_frame(clip: ClipResult) -> int:
     """The frame the 2D panels show by default: 1 when frame 0 has no confidence (no previous frame to pair
     with), so every panel shows the same frame; else 0."""
     return 1 if clip.confidence is not None and clip.num_frames > 1 else 0
 
 
-def depth_panel(clip: ReconstructedClip, frame: int, panel_hw: tuple[int, int], unit: str) -> np.ndarray:
+def depth_panel(clip: ClipResult, frame: int, panel_hw: tuple[int, int], unit: str) -> np.ndarray:
     """The depth of `frame` (turbo, near blue → far red) with flying pixels in magenta, a colour bar in
     `unit` and the flying-pixel legend below it."""
     depth, valid = clip.depths[frame], clip.valid_mask()[frame]
@@ -134,7 +134,7 @@ def depth_panel(clip: ReconstructedClip, frame: int, panel_hw: tuple[int, int], 
     return np.concatenate([image, bar, legend], axis=0)
 
 
-def confidence_panel(clip: ReconstructedClip, frame: int, panel_hw: tuple[int, int]) -> np.ndarray:
+def confidence_panel(clip: ClipResult, frame: int, panel_hw: tuple[int, int]) -> np.ndarray:
     """The confidence of `frame` on [0, 1]; frame 0 has none (its pair (t-1, t) does not exist): a grey panel
     that says so, never another frame's confidence under this frame's label."""
     if frame == 0 and clip.num_frames > 1:
@@ -146,13 +146,13 @@ def confidence_panel(clip: ReconstructedClip, frame: int, panel_hw: tuple[int, i
                            color_bar(panel_hw[1], 0.0, 1.0, "", colormap=cv2.COLORMAP_VIRIDIS)], axis=0)
 
 
-def snapshot(clip: ReconstructedClip, *, width: int = 640, max_points: int = 150_000,
+def snapshot(clip: ClipResult, *, width: int = 640, max_points: int = 150_000,
              frame: int | None = None) -> np.ndarray:
     """The clip's 4D snapshot as one (H, W, 3) uint8 RGB image; the 2D panels (frame + tracks, depth with its
     colour bar and flying-pixel legend, confidence) all show `frame` (default `default_frame`)."""
     frame = default_frame(clip) if frame is None else frame
     height = int(width * 0.75)
-    points, valid = clip.world_points(), clip.valid_mask()
+    points, valid = clip.world_point_cloud(), clip.valid_mask()
     colors = clip.frames if clip.frames is not None else np.stack([depth_preview(d, v) for d, v in zip(clip.depths, valid)])
     flat_points, flat_colors = points[valid], colors[valid]
     if len(flat_points) > max_points:

@@ -59,7 +59,8 @@ def held(obj):
             total += held(value)
     return total
 one = np.ones((t, 1, 1), np.float32)
-result = ClipResult("bench", one, one, np.tile(K, (t, 1, 1)), c2w, np.zeros((t, 1, 1), bool), tracks=lifted)
+result = ClipResult(key="bench", depths=one, confidence=one, intrinsics=np.tile(K, (t, 1, 1)), extrinsics=c2w,
+                    flying=np.zeros((t, 1, 1), bool), tracks=lifted)
 buf = io.BytesIO(); pq.write_table(pa.Table.from_batches([tracks_batch(result)]), buf); c3 = time.process_time()
 vis3 = np.asarray(lifted.visible)
 print(json.dumps({"frames": t, "tracks": int(vis3.shape[1]), "visible_3d": int(vis3.sum()),

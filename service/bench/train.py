@@ -114,7 +114,6 @@ def _static_camera(outputs: Path, gt_shards: list[str]) -> dict[str, float]:
     from dataclasses import replace
 
     from egomono4d.evaluation import EvaluationConfig, evaluate_clip, load_ground_truth
-    from egomono4d.export.loading import from_result
     from egomono4d.io import open_output
 
     gts, _ = load_ground_truth(gt_shards)
@@ -122,7 +121,7 @@ def _static_camera(outputs: Path, gt_shards: list[str]) -> dict[str, float]:
     ates = []
     config = EvaluationConfig(pointcloud=False, flow3d=False, depth=False)
     for key in reader.keys():
-        pred = from_result(reader.clip(key))
+        pred = reader.clip(key)
         still = replace(pred, extrinsics=np.broadcast_to(np.eye(4), pred.extrinsics.shape).copy())
         ates.append(evaluate_clip(still, gts[key], config, dataset="bench").values["camera"]["ATE_mm"])
     return {"F@2.5cm": float("nan"), "ATE": float(np.mean(ates)), "AbsRel": float("nan"), "clips": float(len(ates))}

@@ -26,7 +26,7 @@ class ClipPictures:
 
 
 def clip_pictures(clip, gt_extrinsics: np.ndarray | None, directory: Path) -> ClipPictures:
-    """Write the PNGs of one reconstructed clip (a `ReconstructedClip` with frames if available)."""
+    """Write the PNGs of one reconstructed clip (the stored `ClipResult`, with frames if available)."""
     from egomono4d.geometry import transform_points
 
     directory.mkdir(parents=True, exist_ok=True)

@@ -127,7 +127,7 @@ def _run(spec_path: Path, shards: list[str], output: Path, overrides: dict, log)
 def _write_report(report_dir, options, shard, synthetic_info, synthetic, real, real_ingest, checkpoint, result,
                   started, real_fit=None) -> Path:  # fmt: skip
     from egomono4d.evaluation import TITLES, table_markdown
-    from egomono4d.export.loading import find_input_frames, from_result
+    from egomono4d.export.loading import find_input_frames, with_frames
     from egomono4d.io import open_output
 
     pictures_dir = report_dir / "images"
@@ -186,7 +186,7 @@ def _write_report(report_dir, options, shard, synthetic_info, synthetic, real, r
     gt_poses = _gt_poses(shard)
     clip_lines = ["## Clips"]
     for key in reader.keys():
-        clip = from_result(reader.clip(key), find_input_frames([str(shard)], key))
+        clip = with_frames(reader.clip(key), find_input_frames([str(shard)], key))
         pics = clip_pictures(clip, gt_poses.get(key), pictures_dir)
         info = synthetic_info.get(key, {})
         clip_lines += ["", f"### {key}",
@@ -236,7 +236,7 @@ def _write_report(report_dir, options, shard, synthetic_info, synthetic, real, r
 def _fit_section(real_fit, real_ingest, pictures_dir: Path) -> str:
     """The report's section on the per-clip fits of the real frames: residuals, focal, pictures."""
     from egomono4d.correspondence import FlowConfig, get_flow_provider
-    from egomono4d.export.loading import find_input_frames, fit_frames, from_result
+    from egomono4d.export.loading import find_input_frames, fit_frames, with_frames
     from egomono4d.fitting.residuals import flow_residual_px
     from egomono4d.io import open_output
 
@@ -257,7 +257,7 @@ def _fit_section(real_fit, real_ingest, pictures_dir: Path) -> str:
         frames = find_input_frames(shards, key)
         if frames is not None:  # the shards hold native frames; the fit ran at the spec's resolution
             frames = fit_frames(frames, result.depths.shape[1], result.depths.shape[2])
-        clip = from_result(result, frames)
+        clip = with_frames(result, frames)
         residual = flat = float("nan")
         if frames is not None:
             flows = flow.compute(frames)

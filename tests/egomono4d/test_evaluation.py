@@ -17,8 +17,7 @@ from egomono4d.evaluation import (
     fit_ground_truth,
     world_points_from_depth,
 )
-from egomono4d.export import ReconstructedClip
-from egomono4d.io import GroundTruth
+from egomono4d.io import ClipResult, GroundTruth
 from egomono4d.metrics import sample_tracks
 from egomono4d.synthetic import SceneConfig, render_clip
 from tests.tolerances import F64_RTOL
@@ -40,11 +39,11 @@ def _tracks(xyz: np.ndarray, visible: np.ndarray) -> Tracks3D:
     return Tracks3D.from_dense(np.zeros((xyz.shape[1], 2)), 0, xyz, xyz, visible, np.ones(xyz.shape[1]))
 
 
-def _exact_prediction(scene) -> ReconstructedClip:
+def _exact_prediction(scene) -> ClipResult:
     """The ground truth as a prediction; 3D tracks = the GT point maps sampled at the GT 2D tracks."""
     maps = world_points_from_depth(scene.depth, np.broadcast_to(scene.intrinsics, (T, 3, 3)), scene.extrinsics)
     tracks, _ = sample_tracks(maps, torch.as_tensor(scene.tracks_2d, dtype=torch.float64))
-    return ReconstructedClip(key="c", depths=scene.depth, intrinsics=scene.intrinsics, extrinsics=scene.extrinsics,
+    return ClipResult(key="c", depths=scene.depth, intrinsics=scene.intrinsics, extrinsics=scene.extrinsics,
                              flying=np.zeros((T, H, W), bool), tracks=_tracks(tracks.numpy(), scene.tracks_visible),
                              tracks_2d=scene.tracks_2d)  # fmt: skip
 
@@ -82,7 +81,7 @@ def test_scaled_and_moved_prediction_is_aligned_away(scene):
     poses = np.tile(np.eye(4), (T, 1, 1))
     poses[:, :3, :3] = R @ scene.extrinsics[:, :3, :3]
     poses[:, :3, 3] = s * scene.extrinsics[:, :3, 3] @ R.T + t
-    moved = ReconstructedClip(key="c", depths=s * scene.depth, intrinsics=scene.intrinsics, extrinsics=poses,
+    moved = ClipResult(key="c", depths=s * scene.depth, intrinsics=scene.intrinsics, extrinsics=poses,
                               flying=exact.flying, tracks_2d=scene.tracks_2d,
                               tracks=_tracks(s * exact.tracks_3d @ R.T + t, exact.tracks_visible))  # fmt: skip
     values = evaluate_clip(moved, _gt(scene)).values

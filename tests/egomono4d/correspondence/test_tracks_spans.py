@@ -89,8 +89,9 @@ def test_stored_spans_read_by_pyarrow_and_duckdb_equal_the_dense_tracks(planar_s
     t, n = lifted.num_frames, lifted.num_tracks
     world, visible = lifted.xyz_world, lifted.visible  # dense (T, N) views
     path = tmp_path / "tracks3d.parquet"
-    result = ClipResult("c", np.ones((t, 2, 2)), np.ones((t, 2, 2)), np.tile(np.eye(3), (t, 1, 1)),
-                        np.tile(np.eye(4), (t, 1, 1)), np.zeros((t, 2, 2), bool), tracks=lifted)  # fmt: skip
+    result = ClipResult(key="c", depths=np.ones((t, 2, 2)), confidence=np.ones((t, 2, 2)),
+                        intrinsics=np.tile(np.eye(3), (t, 1, 1)), extrinsics=np.tile(np.eye(4), (t, 1, 1)),
+                        flying=np.zeros((t, 2, 2), bool), tracks=lifted)  # fmt: skip
     pq.write_table(pa.Table.from_batches([tracks_batch(result)]), path)
     rows = pq.read_table(path).to_pylist()  # pyarrow's own reader
     assert len(rows) == n

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from egomono4d.export import ReconstructedClip
+from egomono4d.io import ClipResult
 from tests.egomono4d.export.sample_clip import make_clip
 
 
 @pytest.fixture
-def clip() -> ReconstructedClip:
+def clip() -> ClipResult:
     return make_clip()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from egomono4d.correspondence import Tracks3D
-from egomono4d.export import ReconstructedClip
+from egomono4d.io import ClipResult
 
 
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -14,7 +14,7 @@ def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
-def make_clip(num_frames: int = 5, height: int = 24, width: int = 32, seed: int = 0) -> ReconstructedClip:
+def make_clip(num_frames: int = 5, height: int = 24, width: int = 32, seed: int = 0) -> ClipResult:
     """A camera moving and turning in front of static points and one moving track."""
     rng = np.random.default_rng(seed)
     K = np.array([[30.0, 0, width / 2], [0, 31.0, height / 2], [0, 0, 1]])
@@ -35,7 +35,7 @@ def make_clip(num_frames: int = 5, height: int = 24, width: int = 32, seed: int 
     visible = np.ones(tracks.shape[:2], bool)
     visible[0, 0] = False
     frames = rng.integers(0, 256, (num_frames, height, width, 3), dtype=np.uint8)
-    return ReconstructedClip(
+    return ClipResult(
         key="P01-P01_01-0000000",
         depths=depths,
         intrinsics=K,
@@ -45,14 +45,14 @@ def make_clip(num_frames: int = 5, height: int = 24, width: int = 32, seed: int 
         dynamic=dynamic,
         frames=frames,
         tracks=Tracks3D.from_dense(np.zeros((tracks.shape[1], 2)), 0, tracks, tracks, visible, np.ones(tracks.shape[1])),
-        fps=10.0,
+        info={"fps": 10.0},
     )
 
 
-def write_output_root(root, clips: list[ReconstructedClip], shard_id: str = "clips-000000") -> str:
+def write_output_root(root, clips: list[ClipResult], shard_id: str = "clips-000000") -> str:
     """Commit `clips` as one shard of an output root with the io writer (what a job leaves behind)."""
     from egomono4d.commit import ShardOutputWriter
-    from egomono4d.io import ClipResult, Tracks3D, clip_row
+    from egomono4d.io import Tracks3D, clip_row
 
     writer = ShardOutputWriter(str(root), shard_id, spec_hash="test", depth_units="metric")
     for clip in clips:

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from egomono4d.export import (
-    ReconstructedClip,
     get_exporter,
     make_export_config,
     quaternion_to_rotation,
@@ -17,6 +16,7 @@ from egomono4d.export import (
     rotation_to_quaternion,
 )
 from egomono4d.export.exporters import ply_selection
+from egomono4d.io import ClipResult
 from tests.tolerances import F64_ATOL, F64_SHORT
 
 
@@ -82,7 +82,7 @@ def test_read_depth_png_rejects_8bit(tmp_path):
 
 @pytest.mark.parametrize("which", ["all", "static", "dynamic"])
 def test_ply_per_frame_and_merged(clip, tmp_path, which):
-    points = clip.world_points()
+    points = clip.world_point_cloud()
     cfg = make_export_config("ply", points=which, merged_stride=1)
     written = get_exporter(cfg)(clip, tmp_path)
     assert len(written) == clip.num_frames + 1
@@ -103,7 +103,7 @@ def test_ply_per_frame_and_merged(clip, tmp_path, which):
 
 def test_ply_points_match_depth_geometry(clip, tmp_path):
     """World points from depth: moving them back into the camera gives z = depth at pixel centres."""
-    points = clip.world_points()
+    points = clip.world_point_cloud()
     w2c = np.linalg.inv(clip.extrinsics[2])
     cam = points[2] @ w2c[:3, :3].T + w2c[:3, 3]
     np.testing.assert_allclose(cam[..., 2], clip.depths[2], rtol=1e-5)
@@ -168,9 +168,9 @@ def test_unknown_format_and_option():
 
 def test_clip_shape_errors_name_the_array():
     with pytest.raises(ValueError, match="extrinsics must have shape"):
-        ReconstructedClip(key="c", depths=np.ones((3, 4, 5)), intrinsics=np.eye(3), extrinsics=np.eye(4)[None])
+        ClipResult(key="c", depths=np.ones((3, 4, 5)), intrinsics=np.eye(3), extrinsics=np.eye(4)[None])
     with pytest.raises(ValueError, match="intrinsics must have shape"):
-        ReconstructedClip(key="c", depths=np.ones((3, 4, 5)), intrinsics=np.eye(4), extrinsics=np.eye(4)[None])
+        ClipResult(key="c", depths=np.ones((3, 4, 5)), intrinsics=np.eye(4), extrinsics=np.eye(4)[None])
 
 
 def test_fit_frames_scales_to_cover_and_centre_crops():

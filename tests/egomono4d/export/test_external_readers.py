@@ -122,7 +122,7 @@ def test_ply_read_by_plyfile(tmp_path):
     plyfile = pytest.importorskip("plyfile", reason="plyfile is in the `test` extra")
     clip = make_clip()
     written = get_exporter(make_export_config("ply", merged_stride=1))(clip, tmp_path)
-    points, keep = clip.world_points(), clip.valid_mask()
+    points, keep = clip.world_point_cloud(), clip.valid_mask()
     for frame in (0, 3):
         vertex = plyfile.PlyData.read(str(written[frame]))["vertex"]
         xyz = np.stack([vertex["x"], vertex["y"], vertex["z"]], -1)

@@ -12,15 +12,16 @@ import numpy as np
 import pytest
 
 from egomono4d.correspondence import Tracks3D
-from egomono4d.export import ReconstructedClip, get_exporter, make_export_config
+from egomono4d.export import get_exporter, make_export_config
 from egomono4d.export.general_flow import assign_video_splits, voxel_downsample
+from egomono4d.io import ClipResult
 from egomono4d.io.annotation import Annotation
 
 UNIT_R, VOXEL, VOXEL_MAX, N_QUERY = 0.4, 0.02, 2048, 64
 H, W, FPS, T = 60, 80, 10.0, 20
 
 
-def _scene_clip(video: str, verb: str, noun: str, seed: int) -> ReconstructedClip:
+def _scene_clip(video: str, verb: str, noun: str, seed: int) -> ClipResult:
     """A static camera over a back wall at 2.5 m; a hand (labelled by a hand mask) holds an object at
     0.6 m that moves 1 cm per frame to the right; tracks on the wall, the object and the hand."""
     rng = np.random.default_rng(seed)
@@ -43,10 +44,10 @@ def _scene_clip(video: str, verb: str, noun: str, seed: int) -> ReconstructedCli
     frames = rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8)
     annotation = Annotation("epic-kitchens-100", f"{video}_3", video, 101, 120, verb=verb, noun=noun,
                             narration=f"{verb} the {noun}")  # fmt: skip
-    return ReconstructedClip(key=f"{video}-000000100-{video}_3", depths=depths, intrinsics=K,
+    return ClipResult(key=f"{video}-000000100-{video}_3", depths=depths, intrinsics=K,
                              extrinsics=np.tile(np.eye(4), (T, 1, 1)), dynamic=dynamic, frames=frames,
                              tracks=Tracks3D.from_dense(np.zeros((len(z), 2)), 0, tracks, tracks, np.ones((T, len(z)), bool), np.ones(len(z))),
-                             fps=FPS, extra={"annotation": annotation, "hand_mask": hand})  # fmt: skip
+                             info={"fps": FPS}, extra={"annotation": annotation, "hand_mask": hand})  # fmt: skip
 
 
 def _general_flow_load(root, split):
@@ -127,10 +128,10 @@ def test_voxel_downsampling_keeps_one_point_per_2cm():
 def test_refusals_name_the_clip(tmp_path):
     clip = _scene_clip("P09_01", "open", "drawer", 0)
     export = lambda c, **o: get_exporter(make_export_config("general-flow", **o))(c, tmp_path / "x")
-    clip.metric = False
+    clip.info["depth_units"] = "up_to_scale"
     with pytest.raises(ValueError, match=r"up to scale.*allow_up_to_scale"):
         export(clip)
-    clip.metric, frames, clip.frames = True, clip.frames, None
+    clip.info["depth_units"], frames, clip.frames = "metric", clip.frames, None
     with pytest.raises(ValueError, match="no RGB frames"):
         export(clip)
     clip.frames = frames

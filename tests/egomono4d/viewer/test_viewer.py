@@ -35,7 +35,7 @@ def test_render_points_projects_and_keeps_the_nearest():
 
 def test_overview_camera_sees_the_path():
     clip = make_clip()
-    camera = overview_camera(clip, clip.world_points()[clip.valid_mask()], 240, 320)
+    camera = overview_camera(clip, clip.world_point_cloud()[clip.valid_mask()], 240, 320)
     uv, z = camera.project(clip.extrinsics[:, :3, 3])
     assert (z > 0).all()
     assert ((uv >= 0) & (uv < [320, 240])).all()
