@@ -158,3 +158,16 @@ def test_an_output_written_before_schema_1_5_still_opens(tmp_path):
         np.testing.assert_array_equal(got.visible, ref.visible)
         np.testing.assert_array_equal(got.spans.length, ref.spans.length)
     assert out.table("tracks3d").column("length").null_count == 10  # the raw table: no spans stored
+
+
+def test_the_writer_refuses_a_clip_without_confidence_or_flying_by_name(tmp_path):
+    """The stored clip type lets an exporter's hand-made clip omit confidence and flying; the frames table
+    cannot: the writer names the clip and the missing arrays instead of writing zeros."""
+    from egomono4d.io.outputs import frames_batch
+
+    clip = ClipResult(key="no-conf", depths=np.ones((2, 3, 4)), intrinsics=np.eye(3), extrinsics=np.tile(np.eye(4), (2, 1, 1)))
+    assert clip.intrinsics.shape == (2, 3, 3)  # one K repeated over the frames
+    with pytest.raises(ValueError, match=r"'no-conf'.*confidence and flying"):
+        frames_batch(clip)
+    with pytest.raises(TypeError):  # keyword-only: a positional call cannot mix up confidence and intrinsics
+        ClipResult("c", np.ones((2, 3, 4)), np.eye(3), np.tile(np.eye(4), (2, 1, 1)))
