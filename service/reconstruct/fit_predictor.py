@@ -4,7 +4,8 @@ Clip by clip (`per_clip = True`): each of the clip's windows (the spec's `window
 window is one fit problem, e.g. 24 frames overlapping by 4) is fitted to the clip's own flow and 2D
 tracks by `egomono4d.fitting.FitPredictor`; the finish stage stitches the windows as for the network.
 The fit's figures (residual in pixels, steps, focal) go into the `clips` row (`row_extra["fit_json"]`)
-and to the dashboard (`egomono4d_fit_*` metrics). A clip that cannot be fitted raises `FitError`
+and to the dashboard (`egomono4d_fit_*` metrics); with `irls` the fit's dynamic masks go with the windows
+(`CompactWindows.dynamic`; stored by the finish stage when the clip supplies none, `dynamic_source` "fit_irls"). A clip that cannot be fitted raises `FitError`
 (the replica turns it into that clip's failure with the reason).
 """
 
@@ -137,6 +138,9 @@ class FitClipPredictor:
             infer_s=time.perf_counter() - started,
             intrinsics_source=out.intrinsics_source,
             row_extra={"fit_json": json.dumps(summary)},
+            # the reweighting's dynamic masks (FitConfig.irls): the finish stage stores them as the clip's
+            # dynamic mask when the clip supplies none (clips.dynamic_source "fit_irls")
+            dynamic=None if any(f.dynamic is None for f in fits) else np.stack([f.dynamic.numpy() for f in fits]).astype(bool),
         )
         return compact
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from jaxtyping import Float
+from jaxtyping import Bool, Float
 
 from egomono4d.correspondence import FlowResult, Tracks2D
 from egomono4d.io import file_sha256
@@ -24,7 +24,9 @@ class CompactWindows:
 
     depths (n, F, H, W) float32; intrinsics (n, F, 3, 3) normalized; extrinsics (n, F, 4, 4) c2w;
     weights (n, F-1, H, W) float16. Surfaces are recomputed as unproject(depths, K).
-    intrinsics_source: the windows' `WindowOutput.intrinsics_source` ("predicted" | "supplied")."""
+    intrinsics_source: the windows' `WindowOutput.intrinsics_source` ("predicted" | "supplied").
+    dynamic (n, F, H, W) bool | None: a predictor's own dynamic masks (the per-clip fit's reweighting,
+    `egomono4d.fitting.FittedWindow.dynamic`); the finish stage stores them when the clip supplies none."""
 
     depths: Float[np.ndarray, "window frame height width"]
     intrinsics: Float[np.ndarray, "window frame 3 3"]
@@ -37,6 +39,7 @@ class CompactWindows:
     flows: FlowResult | None = None  # set when correspondence ran on the replica (flow.device: cuda)
     tracks2d: Tracks2D | None = None
     row_extra: dict = field(default_factory=dict)  # extra `clips` columns from the predictor (e.g. fit_json)
+    dynamic: Bool[np.ndarray, "window frame height width"] | None = None
 
     def __post_init__(self) -> None:
         """The shapes above, checked where the replica's answer enters the record (ValueError naming the field)."""
@@ -44,7 +47,10 @@ class CompactWindows:
         if len(shape) != 4:
             raise ValueError(f"window depths must be (windows, frames, H, W), got {shape}")
         n, f, h, w = shape
-        for name, want in (("intrinsics", (n, f, 3, 3)), ("extrinsics", (n, f, 4, 4)), ("weights", (n, f - 1, h, w))):
+        for name, want in (("intrinsics", (n, f, 3, 3)), ("extrinsics", (n, f, 4, 4)), ("weights", (n, f - 1, h, w)),
+                           ("dynamic", (n, f, h, w))):  # fmt: skip
+            if name == "dynamic" and self.dynamic is None:
+                continue
             if tuple(np.shape(getattr(self, name))) != want:
                 raise ValueError(f"window {name} must have shape {want} for depths {shape}, got "
                                  f"{tuple(np.shape(getattr(self, name)))}")  # fmt: skip

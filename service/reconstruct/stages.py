@@ -15,14 +15,20 @@ import time
 import numpy as np
 import torch
 
+from egomono4d.correspondence import flow_residual_dynamic_masks, lift_tracks_to_3d, merge_segmenter_masks
+from egomono4d.geometry import unproject
 from egomono4d.io import ClipFailure, ClipResult, ClipValidationError, Tracks3D, clip_row
 from egomono4d.io.clip import ClipMetadata
+from egomono4d.io.preprocess import Preprocessing
 from egomono4d.io.shard_codec import SampleRef, load_sample
+from egomono4d.model.output import WindowOutput
+from egomono4d.reconstruction import StitchConfig, WindowBatch, make_windows, predict_windows, refine_clip
 from jobs.spec import ReconstructJob
 from service.reconstruct.predictors import plan_windows_for
 from service.reconstruct.records import ClipStageError, CompactWindows
 from service.runtime.errors import describe_exception
 from service.runtime.kinds import limits_of
+from service.runtime.providers import flow_provider, track_provider
 from service.runtime.records import PreparedClip
 
 
@@ -44,7 +50,6 @@ ClipFailed = ClipFailure  # the old name (one type now)
 
 def _preprocessing(spec: ReconstructJob, native_hw: tuple[int, int]):
     """`egomono4d.io.preprocess.Preprocessing` for the spec's `resolution` (one implementation)."""
-    from egomono4d.io.preprocess import Preprocessing
 
     try:
         return Preprocessing.to_resolution(
@@ -89,38 +94,12 @@ def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) 
 # ----------------------------------------------------------------------------- correspond
 
 
-_PROVIDERS: dict = {}
-
-
-def flow_provider(flow, checkpoint: str | None):
-    """The one flow builder of every job kind (cached per process): `flow` is a `jobs.spec.FlowSpec`;
-    GMFlow from `flow.weights`, else the GMFlow inside `checkpoint` (a released EgoMono4D checkpoint)."""
-    from egomono4d.correspondence.flow import get_flow_provider
-
-    key = ("flow", flow.model_dump_json(), checkpoint)
-    if key not in _PROVIDERS:
-        cfg = flow.config(num_threads=1)
-        if cfg.name == "gmflow":  # flow.weights, else the released checkpoint's GMFlow (logged: which one)
-            from egomono4d.correspondence.flow import GMFlowProvider
-            from egomono4d.model.loading import load_gmflow
-
-            _PROVIDERS[key] = GMFlowProvider(cfg, model=load_gmflow(flow.weights, checkpoint)[0])
-        else:
-            _PROVIDERS[key] = get_flow_provider(cfg)
-    return _PROVIDERS[key]
-
-
 def _flow_provider(spec: ReconstructJob):
     return flow_provider(spec.flow, spec.model.checkpoint)
 
 
 def _track_provider(spec: ReconstructJob):
-    from egomono4d.correspondence.tracks import get_track_provider
-
-    key = ("tracks", spec.tracks.model_dump_json())
-    if key not in _PROVIDERS:
-        _PROVIDERS[key] = get_track_provider(spec.tracks.config())
-    return _PROVIDERS[key]
+    return track_provider(spec.tracks.config())
 
 
 def correspond_stage(spec: ReconstructJob, prepared: PreparedClip | ClipFailure) -> PreparedClip | ClipFailure:
@@ -148,7 +127,6 @@ def correspond_stage(spec: ReconstructJob, prepared: PreparedClip | ClipFailure)
 def window_batch(prepared: PreparedClip, predictor):
     """The clip's `WindowBatch` (egomono4d.reconstruction.make_windows) with the extras the predictor
     asks for (`predictor.window_extras(prepared)`: each predictor builds its own)."""
-    from egomono4d.reconstruction import make_windows
 
     T, H, W = prepared.frames.shape[:3]
     f = prepared.flows
@@ -172,7 +150,6 @@ def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> lis
     clips (`egomono4d.reconstruction.predict_windows`). Clips with different window lengths
     (clips shorter than a window) or different extras go in separate forwards. Raises on any
     failure (see `infer_isolated` for the per-clip version)."""
-    from egomono4d.reconstruction import WindowBatch, predict_windows
 
     t0 = time.perf_counter()
     device = getattr(predictor, "device", None)
@@ -232,9 +209,6 @@ def _one(fn, clip: PreparedClip):
 
 
 def _window_outputs(windows: CompactWindows) -> list:
-    from egomono4d.geometry import unproject
-    from egomono4d.model.output import WindowOutput
-
     outs = []
     for i in range(windows.depths.shape[0]):
         d = torch.from_numpy(windows.depths[i : i + 1])
@@ -256,7 +230,6 @@ def finish_stage(
     spec: ReconstructJob, spec_hash: str, prepared: PreparedClip, windows: CompactWindows
 ) -> tuple[ClipResult, dict]:
     """Stitch the windows of one clip, lift its tracks to 3D; returns (`ClipResult`, `clips` row)."""
-    from egomono4d.reconstruction import StitchConfig, refine_clip
 
     t0 = time.perf_counter()
     if windows.flows is not None and prepared.flows is None:  # correspondence ran on the replica
@@ -275,7 +248,8 @@ def finish_stage(
     result = recon.to_numpy(prepared.key)  # the stored form; tracks and dynamic masks are added from it
     if prepared.tracks2d is not None:
         result.tracks = lift_tracks(prepared, result.world_points, result.extrinsics, result.depths, result.flying)
-    result.dynamic, dynamic_source = dynamic_masks(prepared, result.depths, result.intrinsics, result.extrinsics)
+    result.dynamic, dynamic_source = dynamic_masks(prepared, result.depths, result.intrinsics, result.extrinsics,
+                                                   fitted=windows_dynamic(windows, prepared.windows, prepared.num_frames))  # fmt: skip
     timings = dict(prepared.timings, infer_s=windows.infer_s, finish_s=time.perf_counter() - t0)
     win = recon.windows
     row = clip_row(
@@ -308,10 +282,26 @@ def finish_stage(
     return result, row
 
 
+def windows_dynamic(windows: CompactWindows, plan: list[tuple[int, int]], num_frames: int) -> np.ndarray | None:
+    """(T, H, W) bool: the predictor's per-window dynamic masks (`CompactWindows.dynamic`) placed at their
+    frames, OR where windows overlap; None when the predictor made none."""
+    if windows.dynamic is None:
+        return None
+    masks = np.asarray(windows.dynamic, bool)
+    out = np.zeros((num_frames, *masks.shape[2:]), bool)
+    for mask, (start, stop) in zip(masks, plan):
+        out[start:stop] |= mask[: stop - start]
+    return out
+
+
 def dynamic_masks(
-    prepared: PreparedClip, depths: np.ndarray, K_pixels: np.ndarray, c2w: np.ndarray
-) -> tuple[np.ndarray | None, str]:
+    prepared: PreparedClip, depths: np.ndarray, K_pixels: np.ndarray, c2w: np.ndarray,
+    fitted: np.ndarray | None = None,
+) -> tuple[np.ndarray | None, str]:  # fmt: skip
     """(T, H, W) bool dynamic masks of a stitched clip and how they were made (`clips.dynamic_source`).
+
+    Without supplied masks, a predictor's own masks (`fitted` (T, H, W): the per-clip fit's reweighting,
+    `windows_dynamic`) are stored as they are: "fit_irls".
 
     Estimate: the measured flow's residual against the ego-motion flow implied by the stitched
     z-depth (T, H, W), pixel K (T, 3, 3) and camera-to-world poses (T, 4, 4)
@@ -320,9 +310,10 @@ def dynamic_masks(
     (`merge_segmenter_masks`, rule "prefer_segmenter"): "supplied>flow_residual". Without flow
     the supplied masks alone ("supplied"), else no mask (None, "none").
     """
-    from egomono4d.correspondence import flow_residual_dynamic_masks, merge_segmenter_masks
 
     supplied = prepared.dynamic
+    if supplied is None and fitted is not None:
+        return np.asarray(fitted, bool), "fit_irls"
     if prepared.flows is None:
         return (None, "none") if supplied is None else (np.asarray(supplied, bool), "supplied")
     estimated = flow_residual_dynamic_masks(prepared.flows, depths, K_pixels, c2w)
@@ -336,7 +327,6 @@ def lift_tracks(prepared: PreparedClip, world: np.ndarray, c2w: np.ndarray, dept
                 flying: np.ndarray) -> Tracks3D:
     """2D tracks -> 3D tracks in the world and in the first camera's frame
     (`egomono4d.correspondence.lift_tracks_to_3d`, visibility-aware, never across depth edges)."""
-    from egomono4d.correspondence import lift_tracks_to_3d
 
     return lift_tracks_to_3d(prepared.tracks2d, world, c2w, depth=depths, flying=flying)
 
