@@ -134,9 +134,11 @@ def _signal(pids: list[int], sig: int) -> None:
             pass
 
 
-def stop_head(head: LiveHead, grace_s: float = 20.0) -> None:
+def stop_head(head: LiveHead, grace_s: float = 2.0) -> None:
     """SIGTERM this head's processes (by id: its process group and every process carrying its token),
-    SIGKILL what is left after `grace_s`, then remove the temp dir."""
+    SIGKILL what is left after `grace_s`, then remove the temp dir. (Measured with Ray 2.60: `ray start
+    --block`, gcs_server, raylet and the autoscaler are all still up 30 s after SIGTERM, so a long grace only
+    waited — 20 s per head — before the SIGKILL that stops them.)"""
     group = head.process.pid if head.process is not None else None
     if group is not None:
         try:
