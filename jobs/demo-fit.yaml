@@ -22,7 +22,7 @@ flow:
   name: dis
 tracks:
   enabled: true
-  grid: 16
+  grid_size: 16
 windows:
   size: 16
   overlap: 4

@@ -21,7 +21,7 @@ flow:
   name: dis
 tracks:
   enabled: true
-  grid: 20
+  grid_size: 20
 resolution:
   height: 288
   width: 384

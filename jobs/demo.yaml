@@ -20,7 +20,7 @@ flow:
   dis_preset: medium
 tracks:
   enabled: true
-  grid: 20
+  grid_size: 20
   query_frame: 0
 windows:
   size: 4

@@ -12,6 +12,7 @@ import typing
 from pathlib import Path
 
 from pydantic import BaseModel
+from pydantic.dataclasses import is_pydantic_dataclass
 from pydantic.fields import FieldInfo
 from pydantic_core import PydanticUndefined
 
@@ -29,9 +30,19 @@ def _type_name(annotation) -> str:
         return f"list of {_type_name(args[0])}" if args else "list"
     if annotation is type(None):
         return "null"
-    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+    if _is_section(annotation):
         return f"[{annotation.__name__}](#{annotation.__name__.lower()})"
     return getattr(annotation, "__name__", str(annotation))
+
+
+def _is_section(tp) -> bool:
+    """A documented section: a pydantic model, or a pydantic dataclass (a library config used as a section,
+    e.g. `jobs.spec.TracksSpec`, the library's `TrackConfig`)."""
+    return isinstance(tp, type) and (issubclass(tp, BaseModel) or is_pydantic_dataclass(tp))
+
+
+def _fields(model) -> dict[str, FieldInfo]:
+    return model.model_fields if issubclass(model, BaseModel) else model.__pydantic_fields__
 
 
 def _constraints(info: FieldInfo) -> str:
@@ -50,7 +61,7 @@ def _default(info: FieldInfo) -> str:
     value = info.default
     if value is PydanticUndefined and info.default_factory is not None:
         value = info.default_factory()
-    if isinstance(value, BaseModel):
+    if isinstance(value, BaseModel) or _is_section(type(value)):
         return "(section defaults)"
     return f"`{value!r}`".replace("'", '"').replace("None", "null").replace("True", "true").replace("False", "false")
 
@@ -63,9 +74,9 @@ def _models(root: type[BaseModel]) -> list[type[BaseModel]]:
         if model in seen:
             return
         seen.append(model)
-        for info in model.model_fields.values():
+        for info in _fields(model).values():
             for candidate in (info.annotation, *typing.get_args(info.annotation)):
-                if isinstance(candidate, type) and issubclass(candidate, BaseModel):
+                if _is_section(candidate):
                     visit(candidate)
 
     visit(root)
@@ -149,7 +160,7 @@ def render() -> str:
             documented.add(model)
             out += [f"### {model.__name__}", "", _doc(model), "", "| field | type | default | constraints |",
                     "|---|---|---|---|"]  # fmt: skip
-            for name, info in model.model_fields.items():
+            for name, info in _fields(model).items():
                 out.append(f"| `{name}` | {_type_name(info.annotation)} | {_default(info)} | {_constraints(info)} |")
             out.append("")
     return "\n".join(out).rstrip() + "\n"

@@ -16,7 +16,7 @@ model:
 depth: {source: model}
 intrinsics: {source: predicted}
 flow: {name: dis, dis_preset: medium}
-tracks: {enabled: true, grid: 35}
+tracks: {enabled: true, grid_size: 35}
 resolution: {height: 288, width: 384, resize: crop}
 resources:
   model_replicas: 4

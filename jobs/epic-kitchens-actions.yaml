@@ -26,7 +26,7 @@ flow:
   name: gmflow
   weights: /models/gmflow/gmflow-scale1-mixdata-train320x576-4c3a6e9a.pth
   device: cuda
-tracks: {enabled: true, grid: 35}
+tracks: {enabled: true, grid_size: 35}
 windows: {size: 4, overlap: 1}
 resolution: {height: 288, width: 384, resize: crop}
 products: {points: false, tracks3d: true}

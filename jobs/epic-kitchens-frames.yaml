@@ -24,7 +24,7 @@ flow:
   device: cuda
 tracks:
   enabled: true
-  grid: 35
+  grid_size: 35
 windows: {size: 4, overlap: 1}
 resolution: {height: 288, width: 384, resize: crop}
 products: {points: false, tracks3d: true}

@@ -12,7 +12,7 @@ model: {name: stand_in}    # unused with depth.source = provided
 depth: {source: provided}
 intrinsics: {source: supplied}
 flow: {name: dis, dis_preset: medium}
-tracks: {enabled: true, grid: 35, query_frame: 0}
+tracks: {enabled: true, grid_size: 35, query_frame: 0}
 resolution: {height: 288, width: 384, resize: crop}
 products: {points: false, tracks3d: true}
 resources:

@@ -13,7 +13,7 @@ model: {name: stand_in}    # unused with depth.source = provided
 depth: {source: provided}
 intrinsics: {source: supplied}
 flow: {name: dis, dis_preset: fast}
-tracks: {enabled: true, grid: 12, query_frame: 0}
+tracks: {enabled: true, grid_size: 12, query_frame: 0}
 windows: {size: 4, overlap: 1}
 resolution: {height: 96, width: 128, resize: none}
 products: {points: false, tracks3d: true}

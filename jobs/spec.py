@@ -8,6 +8,7 @@ resources or retries, so a rerun with more replicas or more shards continues the
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -15,8 +16,10 @@ from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic.dataclasses import dataclass as pydantic_dataclass
 
-from egomono4d.correspondence.tracks import DEFAULT_TRACK_GRID
+from egomono4d.correspondence.flow import FlowConfig
+from egomono4d.correspondence.tracks import TrackConfig
 from egomono4d.fitting.config import FitConfig
 from egomono4d.reconstruction.refine import RefineConfig
 from jobs.errors import SpecError
@@ -113,26 +116,47 @@ def check_flow(flow: FlowSpec, checkpoint: str | None) -> None:
         )
 
 
-class TracksSpec(_Section):
-    """3D flow labels: 2D tracks on a `grid × grid` lattice queried at `query_frame`, lifted to 3D.
+# The keys of the spec's old tracks section (before it became the library's TrackConfig): a job file that still
+# uses one is refused naming the new key.
+RENAMED_TRACK_FIELDS = {"method": "name", "grid": "grid_size"}
 
-    method: `flow_chain` (chained dense flow) or `klt` (pyramidal Lucas–Kanade), the
-    `egomono4d.correspondence.TrackConfig` trackers. seed_every: every K frames, new queries in the
-    grid cells no visible track covers (tracks that cover the whole clip); null: one query frame only.
+
+@pydantic_dataclass(config=ConfigDict(extra="forbid"))
+class TracksSpec(TrackConfig):
+    """3D flow labels: the library's `egomono4d.correspondence.TrackConfig` IS this section (its fields, names and
+    checks), plus `enabled`. 2D tracks on a `grid_size × grid_size` lattice queried at `query_frame`, lifted to 3D.
+
+    name: `flow_chain` (chains the job's dense flow, the `flow` section) or `klt` (pyramidal Lucas–Kanade;
+    `klt_window`, `klt_levels`). seed_every: every K frames, new queries in the grid cells no visible track
+    covers (tracks that cover the whole clip); null: one query frame only. fb_threshold, appearance_threshold,
+    appearance_reference: when a track is lost (`TrackConfig`). The job's trackers use the job's flow, so
+    `tracks.flow` stays unset; CoTracker is not part of this build.
     """
 
-    enabled: bool = True
-    method: Literal["flow_chain", "klt"] = "flow_chain"
-    grid: int = Field(default=DEFAULT_TRACK_GRID, ge=1, le=256)
-    query_frame: int = Field(default=0, ge=0)
+    name: Literal["flow_chain", "klt"] = "flow_chain"
     seed_every: int | None = Field(default=8, ge=1)
+    enabled: bool = True
 
-    def config(self):
-        """The library's `TrackConfig` of this section (the one conversion)."""
-        from egomono4d.correspondence.tracks import TrackConfig
+    @model_validator(mode="before")
+    @classmethod
+    def _renamed(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            for old, new in RENAMED_TRACK_FIELDS.items():
+                if old in data:
+                    raise ValueError(f'tracks.{old} is now tracks.{new} (the library TrackConfig\'s name): did you mean "{new}"?')
+        return data
 
-        return TrackConfig(name=self.method, grid_size=self.grid, query_frame=self.query_frame,
-                           seed_every=self.seed_every)
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.flow != FlowConfig():
+            raise ValueError("tracks.flow: the job's trackers chain the job's own flow (the `flow` section); "
+                             "leave tracks.flow unset")
+        if self.weights is not None:
+            raise ValueError("tracks.weights: only a CoTracker needs weights, and CoTracker is not part of this build")
+
+    def config(self) -> TrackConfig:
+        """This section as the plain library `TrackConfig` (without `enabled`): what `get_track_provider` takes."""
+        return TrackConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(TrackConfig)})
 
 
 class WindowSpec(_Section):
@@ -230,7 +254,9 @@ class RetriesSpec(_Section):
 class LimitsSpec(_Section):
     """Per-clip sanity limits (`egomono4d.io.ClipLimits`, same names and defaults): frames, sides, bytes
     per member, decoded bytes of a clip (checked from headers before decoding), decompressed `.npz`
-    bytes, members per shard, fps range, focal length / max(H, W) range."""
+    bytes, members per shard, fps range, focal length / max(H, W) range, and the memory a clip's stages
+    may hold (`egomono4d.io.clip.clip_memory_bytes(T, H, W)` at the model's resolution, also checked
+    before decoding)."""
 
     min_frames: int = Field(default=2, ge=1)
     max_frames: int = Field(default=4096, ge=2)
@@ -244,6 +270,7 @@ class LimitsSpec(_Section):
     max_fps: float = Field(default=10000.0, gt=0.0)
     min_focal_ratio: float = Field(default=0.05, gt=0.0)
     max_focal_ratio: float = Field(default=100.0, gt=0.0)
+    max_clip_memory_bytes: int = Field(default=16 * 1024**3, ge=1024)
 
 
 class ReconstructJob(_Section):
@@ -258,7 +285,7 @@ class ReconstructJob(_Section):
     depth: DepthSpec = DepthSpec()
     intrinsics: IntrinsicsSpec = IntrinsicsSpec()
     flow: FlowSpec = FlowSpec()
-    tracks: TracksSpec = TracksSpec()
+    tracks: TracksSpec = Field(default_factory=TracksSpec)
     refine: RefineConfig = RefineConfig()
     windows: WindowSpec = WindowSpec()
     resolution: ResolutionSpec = ResolutionSpec()

@@ -105,7 +105,7 @@ def _spec(inputs: str, output: str, latency: float, replicas: int, H: int, W: in
             "output": {"url": output},
             "model": {"name": "stand_in", "stand_in_latency_s": latency, "batch_windows": 4},
             "flow": {"name": "dis", "dis_preset": "ultrafast"} if flow else {"name": "none"},
-            "tracks": {"enabled": flow, "grid": 20},
+            "tracks": {"enabled": flow, "grid_size": 20},
             "resolution": {"height": H, "width": W, "resize": "none"},
             "resources": {"model_replicas": replicas, "cpus_per_replica": 0, "max_clips_in_flight": clips_in_flight,
                           "max_shards_in_flight": 2},
@@ -137,7 +137,7 @@ def _rgbd_spec(inputs: str, output: str, H: int, W: int):
             "depth": {"source": "provided"},
             "intrinsics": {"source": "supplied"},
             "flow": {"dis_preset": "fast"},
-            "tracks": {"grid": 35},
+            "tracks": {"grid_size": 35},
             "resolution": {"height": H, "width": W, "resize": "none"},
             "resources": {"cpus_per_replica": 0},
         }

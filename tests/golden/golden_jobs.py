@@ -102,7 +102,7 @@ def reconstruct_job(work: Path) -> dict:
         "inputs": {"shards": [str(shard)]}, "output": {"url": str(out)},
         "depth": {"source": "provided"}, "intrinsics": {"source": "supplied"},
         "flow": {"name": "dis", "dis_preset": "ultrafast"},
-        "tracks": {"enabled": True, "grid": 6, "seed_every": 4, "method": "flow_chain"},
+        "tracks": {"enabled": True, "grid_size": 6, "seed_every": 4, "name": "flow_chain"},
         "refine": {"enabled": True},
         "resolution": {"height": H, "width": W, "resize": "none"},
         "products": {"points": True, "tracks3d": True},

@@ -48,11 +48,12 @@ SPEC_HASH_CHANGES: list[tuple[str, str]] = [
      "reuse_flows, frame_pose_min_px); the refined poses moved on purpose (MOVED)"),
     ("a5a35944b603593c", "issue 23 (P, 55060c8; lead, d24cc84): FitConfig gained gap_points_per_pair (hashed with "
      "its default); track_weight went to 0 and back to 100; the golden job does not fit, nothing else moved"),
-    ("36b827bc1e9a015c", "issue 18 (V): the spec's tracks section is the library TrackConfig (method -> name, grid "
-     "-> grid_size; TrackConfig's other fields hashed with their defaults); same tracker, nothing else moved"),
     ("820ab21112aaad65", "issue 19 (T): RefineConfig.match_min_height default 64 -> 32 (96x128 clips match at "
      "pyramid level 1); the golden clips (48x64) still match at level 0: nothing moved by it (the refinement's "
      "cost changes are named in MOVED)"),
+    ("42c387b826f7f9c0", "issue 18 (V): the spec's tracks section is the library TrackConfig (method -> name, grid "
+     "-> grid_size; TrackConfig's other fields hashed with their defaults: the same tracker); with issue 19's (T) "
+     "limits.max_clip_memory_bytes (hashed with its default); nothing else moved"),
 ]
 
 

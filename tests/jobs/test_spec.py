@@ -121,3 +121,24 @@ def test_model_replicas_auto_and_retry_backoff_fields():
     assert spec.retries.backoff_s == 0.5 and spec.retries.clip_attempts == 4
     with pytest.raises(SpecError, match=r"resources\.model_replicas"):
         load_spec(with_(resources={"model_replicas": "many"}))
+
+
+def test_tracks_section_is_the_library_track_config():
+    """One config for the tracker (issue 18): the spec's `tracks` section is `egomono4d.correspondence.TrackConfig`
+    (its names, defaults and checks; the spec's own default seed_every 8) plus `enabled`; the old keys are
+    refused naming the new ones; what the job cannot use (its own flow, CoTracker weights) is refused."""
+    from egomono4d.correspondence.tracks import TrackConfig, get_track_provider
+
+    spec = load_spec(with_(tracks={"name": "klt", "grid_size": 7, "klt_window": 15, "fb_threshold": 2.0}))
+    assert isinstance(spec.tracks, TrackConfig) and spec.tracks.enabled
+    assert spec.tracks.config() == TrackConfig(name="klt", grid_size=7, klt_window=15, fb_threshold=2.0, seed_every=8)
+    assert type(get_track_provider(spec.tracks.config())).__name__ == "KLTTracker"
+    assert spec_hash(spec) != spec_hash(load_spec(with_(tracks={"name": "klt", "grid_size": 7, "klt_window": 21})))
+    for old, new in (("grid", "grid_size"), ("method", "name")):
+        with pytest.raises(SpecError, match=f'tracks.{old} is now tracks.{new}.*did you mean "{new}"'):
+            load_spec(with_(tracks={old: 7}))
+    for tracks, needle in (({"grid_size": 0}, "grid_size"), ({"name": "cotracker"}, "tracks.name"),
+                           ({"flow": {"name": "dis", "dis_preset": "fast"}}, "tracks.flow"),
+                           ({"weights": "/w.pt"}, "tracks.weights"), ({"grid_sise": 7}, 'did you mean "grid_size"')):
+        with pytest.raises(SpecError, match=needle):
+            load_spec(with_(tracks=tracks))

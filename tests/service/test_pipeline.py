@@ -21,7 +21,7 @@ def provided_spec(inputs: str, output: str, **over) -> dict:
         "depth": {"source": "provided"},
         "intrinsics": {"source": "supplied"},
         "resolution": {"height": 96, "width": 128, "resize": "none"},
-        "tracks": {"grid": 6},
+        "tracks": {"grid_size": 6},
         "resources": {"cpus_per_replica": 0, "max_clips_in_flight": 4},
     }
     for k, v in over.items():
@@ -102,7 +102,7 @@ def test_model_mode_end_to_end(ray_cluster, synthetic_shards, tmp_path):
             "output": {"url": str(out_dir)},
             "model": model,
             "resolution": {"height": 64, "width": 96, "resize": "crop"},
-            "tracks": {"grid": 4},
+            "tracks": {"grid_size": 4},
             "flow": {"dis_preset": "ultrafast"},
             "resources": {"cpus_per_replica": 1},
         }

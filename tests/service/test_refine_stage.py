@@ -1,5 +1,5 @@
 """The service's finish stage runs the refinement (spec `refine:`), records it in `clips.refine_json`, and
-keeps metric scale 1 with provided depth; `tracks.method: klt` and later-seeded tracks reach `tracks3d`."""
+keeps metric scale 1 with provided depth; `tracks.name: klt` and later-seeded tracks reach `tracks3d`."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ def _spec(url: str, out: str, **over) -> object:
         "depth": {"source": "provided"},
         "intrinsics": {"source": "supplied"},
         "resolution": {"height": 96, "width": 128, "resize": "none"},
-        "tracks": {"grid": 10, "seed_every": 4},
+        "tracks": {"grid_size": 10, "seed_every": 4},
     }
     spec.update(over)
     return load_spec(spec)
@@ -55,7 +55,7 @@ def test_finish_stage_refines_and_records(shard, tmp_path, method):
     from egomono4d.metrics.camera import camera_metrics
 
     url, syn = shard
-    spec = _spec(url, str(tmp_path), tracks={"grid": 10, "seed_every": 4, "method": method})
+    spec = _spec(url, str(tmp_path), tracks={"grid_size": 10, "seed_every": 4, "name": method})
     (result, row), = _run(spec, url)
     report = json.loads(row["refine_json"])
     assert report["solver"] == "gtsam" and report["fixed_scale"] and report["num_edges"] >= 4

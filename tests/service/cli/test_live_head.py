@@ -13,7 +13,7 @@ def _spec(tmp_path, shards: list[str], **extra) -> str:
         "inputs": {"shards": shards}, "output": {"url": str(tmp_path / "out")},
         "model": {"name": "stand_in", "stand_in_latency_s": 0.01},
         "resolution": {"height": 96, "width": 128, "resize": "none"},
-        "flow": {"dis_preset": "ultrafast"}, "tracks": {"grid": 4},
+        "flow": {"dis_preset": "ultrafast"}, "tracks": {"grid_size": 4},
         "resources": {"cpus_per_replica": 0},
     }  # fmt: skip
     spec.update(extra)

@@ -95,7 +95,7 @@ def test_declared_metrics_exported_and_dashboard_panels_name_them(live_head, syn
         "inputs": {"shards": [f"{shards}/*.tar"]}, "output": {"url": str(tmp_path / "out")},
         "model": {"name": "stand_in", "stand_in_latency_s": 0.5, "batch_windows": 2},
         "resolution": {"height": 96, "width": 128, "resize": "none"},
-        "flow": {"dis_preset": "ultrafast"}, "tracks": {"grid": 4},
+        "flow": {"dis_preset": "ultrafast"}, "tracks": {"grid_size": 4},
         "resources": {"cpus_per_replica": 0, "max_clips_in_flight": 2},
         "retries": {"max_attempts": 3},
     }  # fmt: skip
