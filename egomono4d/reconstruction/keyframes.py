@@ -233,38 +233,51 @@ def _sparse_matches(flow_ji: np.ndarray, level: int, image_i: np.ndarray, image_
     return torch.from_numpy(fwd + 0.5), torch.from_numpy(consistent)
 
 
-def _measure(i: int, j: int, kind: str, xy: Tensor, consistent: Tensor, view_i: _View, view_j: _View,
-             fixed_scale: bool, min_inliers: float, inlier_tolerance: float) -> PoseGraphEdge | None:
-    """The edge x_i ≈ M x_j from matches xy (N, 2) px in image i of keyframe j's stride-grid pixels
-    (`_dense_matches` / `_sparse_matches`) and their consistency (N,) bool; steps 3, 4 of the module docstring."""
-    taps = bilinear_taps(xy.numpy(), *view_i.surface.shape[:2])
-    sampled = torch.from_numpy(taps.gather(view_i.sample_maps()).astype(np.float64, copy=False))
-    inside = torch.from_numpy(taps.inside)
-    dst = sampled[:, :3]
-    src, fly_src = view_j.stride_points()
-    usable = inside & consistent & (sampled[:, 3] == 0) & ~fly_src
-    usable &= torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1) & (src[:, 2] > 0) & (dst[:, 2] > 0)
-    if int(usable.sum()) < 16:
-        return None
-    src = torch.where(usable[:, None], src, torch.zeros_like(src))
-    dst = torch.where(usable[:, None], dst, torch.ones_like(dst))
-    weight = usable.to(src.dtype)
-    fitter = weighted_procrustes if fixed_scale else weighted_umeyama
-    fit = fitter(src, dst, weight)
-    for _ in range(2):
-        if not bool(fit.valid):
-            return None
-        err = torch.linalg.norm(transform_points(fit.matrix, src) - dst, dim=-1)
-        bound = 3.0 * err[weight > 0].median().clamp_min(1e-12)
-        weight = torch.where(err <= bound, weight, torch.zeros_like(weight))
+def _measure_all(pending: Sequence[tuple], min_inliers: float, inlier_tolerance: float
+                 ) -> list[PoseGraphEdge | None]:
+    """The edges x_i ≈ M x_j of many pairs at once, steps 3, 4 of the module docstring; one entry per pair
+    (None where it is not kept). pending: (i, j, kind, xy, consistent, view_i, view_j, fixed_scale) per pair,
+    xy (N, 2) px in image i of view j's stride-grid pixels (`_dense_matches` / `_sparse_matches`) and their
+    consistency (N,) bool. The fit and its two trimmed refits run batched over the pairs of one fitter (they
+    are independent: each pair's own weights, medians and validity, exactly as one at a time); each kept
+    pair's edge is then fitted on its inliers (`pose_graph._edge`)."""
+    out: list[PoseGraphEdge | None] = [None] * len(pending)
+    groups: dict[tuple, list[tuple]] = {}
+    for index, (_, _, _, xy, consistent, view_i, view_j, fixed_scale) in enumerate(pending):
+        taps = bilinear_taps(xy.numpy(), *view_i.surface.shape[:2])
+        sampled = torch.from_numpy(taps.gather(view_i.sample_maps()).astype(np.float64, copy=False))
+        inside = torch.from_numpy(taps.inside)
+        dst = sampled[:, :3]
+        src, fly_src = view_j.stride_points()
+        usable = inside & consistent & (sampled[:, 3] == 0) & ~fly_src
+        usable &= torch.isfinite(src).all(-1) & torch.isfinite(dst).all(-1) & (src[:, 2] > 0) & (dst[:, 2] > 0)
+        if int(usable.sum()) < 16:
+            continue
+        src = torch.where(usable[:, None], src, torch.zeros_like(src))
+        dst = torch.where(usable[:, None], dst, torch.ones_like(dst))
+        groups.setdefault((bool(fixed_scale), src.shape[0]), []).append((index, src, dst, usable.to(src.dtype)))
+    for (fixed_scale, _), members in groups.items():
+        fitter = weighted_procrustes if fixed_scale else weighted_umeyama
+        index = [m[0] for m in members]
+        src, dst, weight = (torch.stack([m[k] for m in members]) for k in (1, 2, 3))  # (B, N, 3), (B, N)
+        alive = torch.ones(len(members), dtype=torch.bool)
         fit = fitter(src, dst, weight)
-    if not bool(fit.valid):
-        return None
-    err = torch.linalg.norm(transform_points(fit.matrix, src) - dst, dim=-1)
-    inlier = (weight > 0) & (err < inlier_tolerance * dst[:, 2])
-    if float(inlier.sum()) < min_inliers * src.shape[0]:
-        return None
-    return _edge(i, j, kind, src, dst, inlier.to(src.dtype), fixed_scale)
+        for _ in range(2):
+            alive &= fit.valid
+            err = torch.linalg.norm(transform_points(fit.matrix, src) - dst, dim=-1)
+            median = torch.where(weight > 0, err, torch.full_like(err, float("nan"))).nanmedian(dim=-1).values
+            bound = 3.0 * median.clamp_min(1e-12)
+            weight = torch.where(err <= bound[:, None], weight, torch.zeros_like(weight))
+            fit = fitter(src, dst, weight)
+        alive &= fit.valid
+        err = torch.linalg.norm(transform_points(fit.matrix, src) - dst, dim=-1)
+        inlier = (weight > 0) & (err < inlier_tolerance * dst[..., 2])
+        for b, k in enumerate(index):
+            if not bool(alive[b]) or float(inlier[b].sum()) < min_inliers * src.shape[1]:
+                continue
+            i, j, kind = pending[k][:3]
+            out[k] = _edge(i, j, kind, src[b], dst[b], inlier[b].to(src.dtype), fixed_scale)
+    return out
 
 
 class _View:
@@ -374,12 +387,14 @@ def keyframe_edges(
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     keys = {k: _View(k, outputs[k].surfaces[0, 0], flying[k][0], outputs[k].intrinsics[0, 0], images[k])
             for k in sorted({w for pair in todo for w in pair})}
-    edges = []
+    pending = []
     for i, j in todo:
         kind = "keyframe" if j - i <= max_gap else "loop"
         m_ij = torch.from_numpy(np.linalg.solve(estimate[i], estimate[j]))
         xy, consistent = _match(dis, pyramid, m_ij, keys[i], keys[j], grid)
-        edge = _measure(i, j, kind, xy, consistent, keys[i], keys[j], fixed_scale, min_inliers, inlier_tolerance)
+        pending.append((i, j, kind, xy, consistent, keys[i], keys[j], fixed_scale))
+    edges = []
+    for (_, _, kind, *_), edge in zip(pending, _measure_all(pending, min_inliers, inlier_tolerance)):
         if kind == "keyframe":
             stats.keyframe_tried += 1
             stats.keyframe_kept += edge is not None
@@ -441,7 +456,7 @@ def frame_poses(
             views[m] = _View(s, outputs[m].surfaces[0, 0], flying[m][0], outputs[m].intrinsics[0, 0], images[s])
         return views[m]
 
-    moved = 0
+    pending, owner = [], []  # every (frame, keyframe) match first, then all measured at once
     for k in todo:
         start, stop = windows[k]
         last = starts[k + 1] if k + 1 < len(windows) else stop
@@ -450,7 +465,6 @@ def frame_poses(
             frame = _View(f, outputs[k].surfaces[0, local], flying[k][local], outputs[k].intrinsics[0, local],
                           images[f])
             to_clip = np.diag([scales[k]] * 3 + [1.0])
-            rotations, centres, weights = [], [], []
             for m in (k, k + 1):
                 if m >= len(windows):
                     continue
@@ -468,20 +482,24 @@ def frame_poses(
                 else:
                     guide = np.linalg.solve(sims[m], prior[f] @ to_clip)  # x_m ≈ guide · x_f (window units)
                     xy, consistent = _match(dis, pyramid, torch.from_numpy(guide), keyframe, frame, grid)
-                edge = _measure(m, k, "frame", xy, consistent, keyframe, frame, fixed_scale or m == k, min_inliers,
-                                inlier_tolerance)
-                if edge is None:
-                    continue
-                world = sims[m] @ edge.measurement @ np.diag([1 / scales[k]] * 3 + [1.0])
-                s = float(np.cbrt(np.linalg.det(world[:3, :3])))
-                u, _, vt = np.linalg.svd(world[:3, :3] / s)
-                rotations.append(u @ vt)
-                centres.append(world[:3, 3])
-                weights.append(1.0 / max(float(edge.sigma[3]) * scales[m], 1e-12) ** 2)
-            if not rotations:
-                continue
-            w = np.asarray(weights) / np.sum(weights)
-            poses[f, :3, :3] = Rotation.from_matrix(np.stack(rotations)).mean(weights=w).as_matrix()
-            poses[f, :3, 3] = (w[:, None] * np.stack(centres)).sum(0)
-            moved += 1
+                pending.append((m, k, "frame", xy, consistent, keyframe, frame, fixed_scale or m == k))
+                owner.append(f)
+    measured: dict[int, list] = {}
+    for f, (m, k, *_), edge in zip(owner, pending, _measure_all(pending, min_inliers, inlier_tolerance)):
+        measured.setdefault(f, [])
+        if edge is None:
+            continue
+        world = sims[m] @ edge.measurement @ np.diag([1 / scales[k]] * 3 + [1.0])
+        s = float(np.cbrt(np.linalg.det(world[:3, :3])))
+        u, _, vt = np.linalg.svd(world[:3, :3] / s)
+        measured[f].append((u @ vt, world[:3, 3], 1.0 / max(float(edge.sigma[3]) * scales[m], 1e-12) ** 2))
+    moved = 0
+    for f, estimates in measured.items():
+        if not estimates:
+            continue
+        rotations, centres, weights = zip(*estimates)
+        w = np.asarray(weights) / np.sum(weights)
+        poses[f, :3, :3] = Rotation.from_matrix(np.stack(rotations)).mean(weights=w).as_matrix()
+        poses[f, :3, 3] = (w[:, None] * np.stack(centres)).sum(0)
+        moved += 1
     return poses, moved
