@@ -61,3 +61,22 @@ def test_jobs_decode_with_the_default_bound():
 
     spec = load_spec({"inputs": {"shards": ["x-*.tar"]}, "output": {"url": "/tmp/o"}, "model": {"name": "stand_in"}})
     assert limits_of(spec).max_clip_memory_bytes == 16 * 1024**3
+
+
+def test_a_job_sets_the_bound_in_its_limits_section(shard, imdecode_calls):
+    from egomono4d.io.shard_codec import list_shard
+    from jobs.spec import load_spec
+    from service.reconstruct.stages import decode_stage
+
+    need = T * H * W * 240
+    base = {"inputs": {"shards": [shard]}, "output": {"url": "/tmp/o"}, "model": {"name": "stand_in"},
+            "resolution": {"height": H, "width": W, "resize": "none"}}
+    spec = load_spec({**base, "limits": {"max_clip_memory_bytes": need - 1}})
+    (ref,) = list_shard(shard)
+    fail = decode_stage(spec, "s", shard, ref)
+    assert isinstance(fail, ClipFailure) and imdecode_calls == []
+    assert f"max_clip_memory_bytes={need - 1}" in fail.reason
+    ok = decode_stage(load_spec({**base, "limits": {"max_clip_memory_bytes": need}}), "s", shard, ref)
+    assert not isinstance(ok, ClipFailure) and ok.frames.shape == (T, H, W, 3)
+    with pytest.raises(Exception, match="max_clip_memory_bytes"):
+        load_spec({**base, "limits": {"max_clip_memory_bytes": 10}})  # below the field's minimum (1024)
