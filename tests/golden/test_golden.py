@@ -101,7 +101,7 @@ _ISSUE19_COST = ("issue 19 (T): the refinement's cost — overlap edges fitted o
                  "shared frame, keyframe/frame matches on <= 2048 stride-grid pixels (was 4096), chained poses composed "
                  "in float64 (not via float32 extrinsics): the solved graph moves by < 1 mm; the golden clips' ATE "
                  "against the renderer 3.86e-4 / 3.79e-4 -> 3.66e-4 / 4.16e-4 of the extent (fixture 4.04e-4 / "
-                 "4.38e-4); the 24-frame bench clips' ATE is unchanged (docs/conventions.md, clip refinement)")
+                 "4.38e-4); the 24-frame bench clips' ATE held or improved (docs/conventions.md, clip refinement)")
 MOVED: dict[tuple[str, str], tuple[float, str]] = {
     ("frames", "extrinsics"): (0.01, _ISSUE19),  # metres / rotation entries: 3.4e-3 measured
     ("tracks3d", "xyz_world"): (0.01, _ISSUE19),  # metres: 3.5e-3 measured (the tracks follow the poses)
