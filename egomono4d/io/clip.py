@@ -53,7 +53,9 @@ class ClipLimits:
 # frames, 1.6 GB at 400 → (1.6 − 0.74) GB / 300 frames / 12,288 pixels ≈ 233 bytes, rounded up. By
 # parts: frames 3, flows and their masks 26, the windows' outputs ~27, the refinement's float64 copy of
 # them ~53, the stitched depth / confidence / points / masks 22, 2D and 3D tracks (the rest, growing with
-# the clip's length while tracks store every frame).
+# the clip's length while tracks store every frame). Measured before the refinement stopped copying the
+# windows to float64 (8a3ac9d) and tracks were held over their spans (6e8187c): an upper bound today, not
+# re-measured.
 CLIP_BYTES_PER_PIXEL_FRAME = 240
 
 
