@@ -40,11 +40,14 @@ class FitConfig:
     huber_delta_px:      Huber threshold of the induced-flow loss, pixels
     flow_weight, flow3d_weight, track_weight, shape_weight: loss weights; the 3D flow and track terms use
                          `egomono4d.losses` when installed and need tracks; shape only with a prior. The 3D
-                         track term (previous default 100) is off: on the development clips it changed AbsRel
-                         by < 0.01 and cost 0.4 s CPU per step (~60 % of the fit)
+                         track term costs 0.4 s CPU per step (~60 % of the fit); without it, with the 2D track
+                         term at 3 and 150 steps (`bench fit`'s "fit (tried)") a fit costs 2.5x less and is
+                         worse on the reporting clips (docs/fitting.md, issue 23)
     track2d_weight:      weight of the 2D track reprojection loss (FlowMap-style: every track point lifted
                          with its frame's depth, moved by the chained poses into the other frames it is seen
-                         in and compared with its tracked position there, Huber in pixels); needs tracks
+                         in and compared with its tracked position there, Huber in pixels); needs tracks.
+                         Around the true depth it is ~10x sharper than the adjacent flow term along the depth
+                         compression a fit ends in (docs/fitting.md, *Why the depth is wrong*)
     track_max_gap:       largest frame gap of that loss (None: all pairs of frames)
     patience, min_improvement: early stopping when the flow residual has not improved by
                          `min_improvement` (relative) for `patience` steps
@@ -72,6 +75,14 @@ class FitConfig:
                          flow, gap-flow and 2D track terms and the pose fits, from step `irls_start`
                          (None: when the focal search ends); pixels above irls_c σ at the end are the
                          window's dynamic mask
+    triangulate_at:      restart the explicit depth from the closed-form triangulation of the adjacent flows
+                         chained over ≤ `triangulate_gap` frames with the fit's current K and poses
+                         (`egomono4d.fitting.triangulate`) at this step (None: never; not during the focal
+                         search), again every `triangulate_every` steps (0: once); the triangulated inverse
+                         depth is averaged with the current one, which counts `triangulate_prior` × the median
+                         information, and smoothed (`triangulate_sigma_px`); afterwards Adam restarts at
+                         `refine_learning_rate`, the focal moving only with `triangulate_focal`. Off: with the
+                         fit's camera it lowered the flow residual, not the depth error (docs/fitting.md)
     seed:                seed of the random initialisation
     """
 
@@ -91,7 +102,7 @@ class FitConfig:
     huber_delta_px: float = 1.0
     flow_weight: float = 1.0
     flow3d_weight: float = 0.0
-    track_weight: float = 100.0  # 0 was tried for issue 23: cheaper, worse on the reporting seeds (docs/fitting.md)
+    track_weight: float = 100.0  # 0 with track2d_weight 3 and 150 steps: 2.5x cheaper, worse (docs/fitting.md)
     shape_weight: float = 0.0
     track2d_weight: float = 1.0
     track_max_gap: int | None = None
@@ -116,6 +127,13 @@ class FitConfig:
     irls: bool = False
     irls_c: float = 3.0
     irls_start: int | None = None
+    triangulate_at: int | None = None
+    triangulate_gap: int = 8
+    triangulate_every: int = 0
+    triangulate_focal: bool = False
+    triangulate_prior: float = 1.0
+    triangulate_sigma_px: float = 2.0
+    refine_learning_rate: float = 1e-3
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -161,3 +179,9 @@ class FitConfig:
         need(self.gap_points_per_pair is None or self.gap_points_per_pair >= 1, "gap_points_per_pair", "must be >= 1 or None")
         need(self.irls_c > 0, "irls_c", "must be > 0")
         need(self.irls_start is None or self.irls_start >= 0, "irls_start", "must be >= 0 or None")
+        need(self.triangulate_at is None or self.triangulate_at >= 0, "triangulate_at", "must be >= 0 or None")
+        need(self.triangulate_gap >= 1, "triangulate_gap", "must be >= 1")
+        need(self.triangulate_every >= 0, "triangulate_every", "must be >= 0")
+        need(self.triangulate_prior >= 0, "triangulate_prior", "must be >= 0")
+        need(self.triangulate_sigma_px > 0, "triangulate_sigma_px", "must be > 0")
+        need(self.refine_learning_rate > 0, "refine_learning_rate", "must be > 0")

@@ -65,6 +65,16 @@ class ExplicitDepth(nn.Module):
         _, h, w = self.shape
         return torch.sigmoid(_sample_grid(self.weight_logits, pairs, xy, h, w))
 
+    @torch.no_grad()
+    def set_depth(self, depth: Tensor) -> None:
+        """Restart from a depth map (F, H, W) > 0 (any scale): the finest grid takes its log-depth sampled at
+        its nodes (bilinear), the coarser grids are zeroed — the mean log-depth is held at 0 as before."""
+        finest = min(range(len(self.grids)), key=lambda i: -self.grids[i].shape[-1] * self.grids[i].shape[-2])
+        log_depth = torch.log(depth.to(torch.float32).clamp_min(1e-6))[:, None]
+        nodes = F.interpolate(log_depth, size=tuple(self.grids[finest].shape[-2:]), mode="bilinear", align_corners=True)
+        for i, grid in enumerate(self.grids):
+            grid.copy_(nodes - nodes.mean() if i == finest else torch.zeros_like(grid))
+
     def log_depth_lattice(self) -> Tensor:
         """(F, h, w) log-depth at the nodes of the finest grid (each coarser grid bilinearly upsampled onto
         them; nodes span the pixel centres like every grid) — what the depth prior sees, without sampling."""

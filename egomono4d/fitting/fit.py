@@ -35,6 +35,7 @@ from .gaps import GapFlows, choose_gaps, gap_flows
 from .poses import lift, move_project, pair_poses, sample_pixels
 from .prior import EdgeAwareSmoothness
 from .robust import cauchy_weights, robust_scale
+from .triangulate import smooth_inverse_depth, triangulate_depth
 
 __all__ = ["FitResult", "FittedWindow", "check_fittable", "fit_window"]
 
@@ -67,6 +68,7 @@ class FittedWindow:
     dynamic: Tensor | None = None
     gaps: list[int] = field(default_factory=list)
     levels: int = 0
+    triangulated_at: int | None = None
 
 
 @dataclass
@@ -282,7 +284,18 @@ def fit_window(
     grids = list(param.grids) if isinstance(param, ExplicitDepth) else []
     levels = 1 if (config.coarse_to_fine and grids) else len(grids)
     level_best, level_since = math.inf, 0
+    triangulated_at = None
     for step in range(config.steps):
+        due = triangulated_at is None or (config.triangulate_every > 0 and step - triangulated_at >= config.triangulate_every
+                                          and step + config.triangulate_every <= config.steps)  # fmt: skip
+        if (config.triangulate_at is not None and due and step >= config.triangulate_at
+                and isinstance(param, ExplicitDepth) and not focal.searching):  # fmt: skip
+            with torch.no_grad():
+                _restart_from_triangulation(param, evaluate(step, sample_pixels(height, width, None), final=True),
+                                            forward, backward, fvalid, bvalid, config)  # fmt: skip
+            moving = [p for p in parameters if config.triangulate_focal or p is not focal.log_focal]
+            optimizer = torch.optim.Adam(moving, lr=config.refine_learning_rate)
+            triangulated_at, best, since_best = step, math.inf, 0
         optimizer.zero_grad(set_to_none=True)
         points = fixed_points if fixed_points is not None else sample_pixels(height, width, config.points_per_pair, generator)
         terms = evaluate(step, points)
@@ -364,7 +377,34 @@ def fit_window(
         dynamic=dynamic,
         gaps=chosen if gaps is not None else [],
         levels=levels,
+        triangulated_at=triangulated_at,
     )
+
+
+def _restart_from_triangulation(param: ExplicitDepth, current: dict[str, Tensor], forward: Tensor, backward: Tensor,
+                                fvalid: Tensor, bvalid: Tensor, config: FitConfig) -> None:  # fmt: skip
+    """Re-initialise the explicit depth from the closed-form triangulation (`egomono4d.fitting.triangulate`) of
+    the adjacent flows chained over ≤ `triangulate_gap` frames with the fit's current K and poses (`current`:
+    `evaluate(..., final=True)` on every pixel): per pixel, the triangulated inverse depth and the current one
+    are averaged by their information (the current one counts `triangulate_prior` × the median information;
+    triangulations more than 4× off the current inverse depth, or with a large equation error, count less or
+    not at all), then smoothed by normalized convolution (`triangulate_sigma_px`)."""
+    frames, height, width = forward.shape[0] + 1, forward.shape[1], forward.shape[2]
+    everything = sample_pixels(height, width, None)
+    depth = param.depth_at(torch.arange(frames), everything.expand(frames, -1, -1)).reshape(frames, height, width)
+    extrinsics = chain_relative_poses(current["relative"].to(torch.float64))
+    tri = triangulate_depth(forward, backward, fvalid, bvalid, current["K"], extrinsics,
+                            max_gap=config.triangulate_gap, robust_px=config.huber_delta_px)  # fmt: skip
+    fitted = 1.0 / depth
+    plausible = (tri.inverse_depth > fitted / 4) & (tri.inverse_depth < fitted * 4)
+    information = tri.information * plausible / (1 + (tri.rms_px / config.huber_delta_px) ** 2)
+    observed = information[information > 0]
+    if observed.numel() == 0:
+        return
+    prior = config.triangulate_prior * float(observed.median())
+    inverse = (information * tri.inverse_depth + prior * fitted) / (information + prior)
+    smoothed, _ = smooth_inverse_depth(inverse, information + prior, config.triangulate_sigma_px)
+    param.set_depth(1.0 / smoothed.clamp_min(1e-6))
 
 
 def _gap_loss(gaps: GapFlows, param: Any, K: Tensor, poses: Tensor, xy: Tensor, ix: Tensor, iy: Tensor,

@@ -13,8 +13,9 @@ service's defaults (`jobs.spec.TracksSpec`: grid 35, new queries every 8 frames 
 then, in the same run and on the same flow and tracks, four reconstructions of the same clip:
   * `fit`:          `egomono4d.fitting.fit_clip` with today's `FitConfig()` (RGB + flow + tracks only,
                     intrinsics not supplied: FlowMap's focal search);
-  * `fit (previous)`: the same with the previous defaults (`PREVIOUS_DEFAULTS`: before the depth prior,
-                    the gap flows, coarse-to-fine and IRLS; with the 3D track loss);
+  * `fit (previous)`: the same with the previous defaults (`PREVIOUS_DEFAULTS`; only when they differ);
+  * `fit (tried)`:  the variant measured beside the defaults (`TRIED`: 150 steps, the 3D track loss off, the
+                    2D track loss at 3);
   * `provided`:     the RGB-D path (`ProvidedDepthPredictor` with the clip's GT depth and K) — the upper bound;
   * `constant`:     the RGB-D path on a constant depth (GT K) — the floor (poses of planes, no depth).
 Figures per method (mean over seeds, worst in brackets): ATE RMSE after a Sim(3) fit on camera
@@ -41,15 +42,13 @@ DEVELOPMENT_SEEDS = (0, 1, 2)
 #: clips the table is reported on: disjoint from DEVELOPMENT_SEEDS, never used while developing
 REPORTING_SEEDS = (7301, 7302, 7303)
 REPORTING_FOV_DEG = (60.0, 80.0)
-#: FitConfig fields whose defaults changed with issue 23, at their previous values
-PREVIOUS_DEFAULTS = {
-    "track_weight": 100.0,
-    "smooth_weight": 0.0,
-    "coarse_to_fine": False,
-    "flow_gaps": (),
-    "irls": False,
-}
-METHODS = ("fit", "fit (previous)", "provided", "constant")
+#: FitConfig fields whose defaults changed with issue 23, at their previous values (none: the variant below was
+#: measured against the defaults and not adopted) — "fit (previous)" runs only when this differs from FitConfig()
+PREVIOUS_DEFAULTS: dict = {}
+#: the variant issue 23 measured beside the defaults: 150 steps, the 3D track loss off, the 2D track loss at 3
+#: (on development seed 0 better than the same cost at weight 1; 2.5x cheaper than the defaults)
+TRIED = {"steps": 150, "track_weight": 0.0, "track2d_weight": 3.0}
+METHODS = ("fit", "fit (previous)", "fit (tried)", "provided", "constant")
 
 assert not set(DEVELOPMENT_SEEDS) & set(REPORTING_SEEDS), "development and reporting seeds must be disjoint"
 
@@ -63,8 +62,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=192)
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate of the rendered clip (motion per frame)")
     parser.add_argument("--steps", type=int, default=None, help="fit steps of both fits (default: FitConfig's)")
-    parser.add_argument("--fits", nargs="+", choices=("fit", "previous"), default=["fit", "previous"],
-                        help="which fits to run: today's defaults and/or the previous defaults")
+    parser.add_argument("--fits", nargs="+", choices=("fit", "previous", "tried"), default=["fit", "previous", "tried"],
+                        help="which fits to run: today's defaults, the previous defaults (when they differ), the "
+                             "tried variant (TRIED)")  # fmt: skip
     parser.add_argument("--previous-json", type=str, default=None,
                         help="take the previous defaults' rows from this earlier --json of the same seeds and sizes "
                              "(printed with that run's load) instead of fitting them again")  # fmt: skip
@@ -86,11 +86,17 @@ def scene_for(seed: int, frames: int, height: int, width: int, fps: float):
 
 
 def fit_configs(steps: int | None = None):
-    """{"fit": today's FitConfig, "fit (previous)": the previous defaults} (steps overridden when given)."""
+    """{"fit": today's FitConfig, "fit (previous)": the previous defaults (only when they differ from today's),
+    "fit (tried)": `TRIED`} (steps overridden when given)."""
     from egomono4d.fitting import FitConfig
 
     extra = {} if steps is None else {"steps": steps}
-    return {"fit": FitConfig(**extra), "fit (previous)": FitConfig(**PREVIOUS_DEFAULTS, **extra)}
+    configs = {"fit": FitConfig(**extra)}
+    previous = FitConfig(**{**PREVIOUS_DEFAULTS, **extra})
+    if previous != configs["fit"]:
+        configs["fit (previous)"] = previous
+    configs["fit (tried)"] = FitConfig(**{**TRIED, **extra})
+    return configs
 
 
 def _metrics(clip, depths, extrinsics, focal_px) -> dict:
@@ -149,7 +155,9 @@ def _bench_seed(job: tuple[argparse.Namespace, int]) -> list[dict]:
     if "fit" not in args.fits:
         configs.pop("fit")
     if "previous" not in args.fits or args.previous_json:
-        configs.pop("fit (previous)")
+        configs.pop("fit (previous)", None)
+    if "tried" not in args.fits:
+        configs.pop("fit (tried)")
     for method, config in configs.items():
         t0, c0 = time.perf_counter(), time.process_time()
         fit = fit_clip(clip.frames, flows, config=config, tracks=tracks, key=f"seed{seed}")
@@ -222,7 +230,9 @@ def run(args: argparse.Namespace) -> int:
           f"reporting seeds {list(REPORTING_SEEDS)}), {args.frames} frames at {args.height}x{args.width}, {args.fps:g} fps, "
           f"torch threads {args.threads}, processes {args.processes}; load average {load_start[0]:.1f}")  # fmt: skip
     print(f"  fit: {configs['fit']}")
-    print(f"  fit (previous): the same with {PREVIOUS_DEFAULTS}")
+    print(f"  fit (previous): the same with {PREVIOUS_DEFAULTS}" if "fit (previous)" in configs
+          else "  fit (previous): not run (the previous defaults are today's)")
+    print(f"  fit (tried): the same with {TRIED}")
     rows: list[dict] = []
     if args.processes > 1:
         import multiprocessing

@@ -54,6 +54,9 @@ SPEC_HASH_CHANGES: list[tuple[str, str]] = [
     ("42c387b826f7f9c0", "issue 18 (V): the spec's tracks section is the library TrackConfig (method -> name, grid "
      "-> grid_size; TrackConfig's other fields hashed with their defaults: the same tracker); with issue 19's (T) "
      "limits.max_clip_memory_bytes (hashed with its default); nothing else moved"),
+    ("6327c08cce4d8e32", "issue 23 (P): FitConfig gained the triangulation-restart fields (triangulate_at/_gap/"
+     "_every/_focal/_prior/_sigma_px, refine_learning_rate; off, hashed with their defaults); the golden job does "
+     "not fit, nothing else moved"),
 ]
 
 

@@ -30,3 +30,16 @@ def test_previous_rows_from_other_seeds_are_refused(tmp_path):
         # no fit runs (--fits previous comes from the file); only the cheap provided/constant rows, then the check
         bench.main(["--seeds", "5", "--frames", "4", "--height", "16", "--width", "24", "--steps", "1",
                     "--fits", "previous", "--previous-json", str(earlier)])  # fmt: skip
+
+
+def test_the_fit_rows_run_different_settings():
+    """The table's fit rows compare different settings: today's defaults, the tried variant (its fields as
+    TRIED says), and the previous defaults only when they are not today's (else two identical rows)."""
+    from egomono4d.fitting import FitConfig
+
+    configs = bench.fit_configs()
+    assert configs["fit"] == FitConfig()
+    tried = configs["fit (tried)"]
+    assert tried != configs["fit"] and all(getattr(tried, k) == v for k, v in bench.TRIED.items())
+    assert ("fit (previous)" in configs) == (FitConfig(**bench.PREVIOUS_DEFAULTS) != FitConfig())
+    assert bench.fit_configs(steps=7)["fit (tried)"].steps == 7  # --steps overrides every fit
