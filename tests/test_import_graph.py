@@ -77,8 +77,8 @@ def test_formats_never_import_the_commit_protocol():
 # Where every function-level import of a project module states its reason (an optional dependency or a real
 # start-up cost) in a comment on its line; elsewhere this is not yet enforced (docs/architecture.md, "Layers").
 REASONED = ("egomono4d.commit", "egomono4d.io.__init__", "egomono4d.io.manifests", "egomono4d.io.shards",
-            "egomono4d.io.output_reader", "service.runtime", "service.reconstruct.kind", "service.reconstruct.worker",
-            "service.reconstruct.records", "service.reconstruct.predictors", "service.pseudolabel", "service.train")
+            "egomono4d.io.output_reader", "service.runtime", "service.reconstruct", "service.pseudolabel",
+            "service.train")
 NOT_YET = ("service.runtime.dry_run", "service.runtime.plan")  # the front door's (issue 20), in flight
 
 

@@ -40,6 +40,16 @@ from pathlib import Path
 
 import numpy as np
 
+from egomono4d.commit import ShardOutputWriter
+from egomono4d.geometry import plan_windows
+from egomono4d.io import Clip, ClipMetadata, ClipShardWriter, open_output
+from egomono4d.io.shard_codec import list_shard
+from egomono4d.synthetic import SceneConfig, render_clip
+from jobs.spec import load_spec
+from service.reconstruct import stages
+from service.reconstruct.predictors import SerializedPredictor, get_predictor
+from service.runtime import WarmPool, run_job
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shards", type=int, default=4, help="shards per efficiency run")
@@ -80,8 +90,6 @@ def _frames(T: int, H: int, W: int, seed: int) -> np.ndarray:
 
 
 def make_shards(folder: Path, num_shards: int, clips_per_shard: int, T: int, H: int, W: int) -> str:
-    from egomono4d.io import Clip, ClipMetadata, ClipShardWriter
-
     folder.mkdir(parents=True, exist_ok=True)
     frames = _frames(T, H, W, 0)
     K = np.array([[0.8 * W, 0, W / 2], [0, 0.8 * W, H / 2], [0, 0, 1.0]])
@@ -97,7 +105,6 @@ def make_shards(folder: Path, num_shards: int, clips_per_shard: int, T: int, H: 
 
 def _spec(inputs: str, output: str, latency: float, replicas: int, H: int, W: int, clips_in_flight: int = 6,
           flow: bool = True):
-    from jobs.spec import load_spec
 
     return load_spec(
         {
@@ -114,9 +121,6 @@ def _spec(inputs: str, output: str, latency: float, replicas: int, H: int, W: in
 
 
 def make_synthetic_rgbd_shard(folder: Path, T: int, H: int, W: int, clips: int = 2) -> str:
-    from egomono4d.io import Clip, ClipMetadata, ClipShardWriter
-    from egomono4d.synthetic import SceneConfig, render_clip
-
     path = folder / "rgbd-000000.tar"
     if not path.exists():
         with ClipShardWriter(str(path), frame_format="jpg") as w:
@@ -128,8 +132,6 @@ def make_synthetic_rgbd_shard(folder: Path, T: int, H: int, W: int, clips: int =
 
 
 def _rgbd_spec(inputs: str, output: str, H: int, W: int):
-    from jobs.spec import load_spec
-
     return load_spec(
         {
             "inputs": {"shards": [inputs]},
@@ -149,10 +151,6 @@ def stage_throughput(spec, inputs: str, clips: int = 3) -> dict[str, float]:
     decode, correspond, finish (stand-in windows), encode+commit (a local writer)."""
     import glob
 
-    from egomono4d.commit import ShardOutputWriter
-    from egomono4d.io.shard_codec import list_shard
-    from service.reconstruct import stages
-    from service.reconstruct.predictors import SerializedPredictor, get_predictor
 
     url = sorted(glob.glob(inputs))[0]
     refs = list_shard(url)[:clips]
@@ -300,8 +298,6 @@ class PeakRSS:
 def run(args: argparse.Namespace) -> int:
     import ray
 
-    from egomono4d.geometry import plan_windows
-    from service.runtime import WarmPool, run_job
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="egomono4d-bench-"))
     H, W, T = args.height, args.width, args.frames
@@ -407,8 +403,6 @@ def run(args: argparse.Namespace) -> int:
             rgbd = make_synthetic_rgbd_shard(work / "rgbd", T=12, H=H, W=W)
             out = str(work / "out-bytes")
             run_job(_rgbd_spec(rgbd, out, H, W))
-            from egomono4d.io import open_output
-
             manifests = open_output(out).manifests.values()
             frames = sum(m["num_frames"] for m in manifests)
             per_table = {t: sum(m["bytes"][t] for m in manifests) / frames for t in ("frames", "tracks3d", "clips")}

@@ -17,6 +17,9 @@ import time
 import numpy as np
 import torch
 
+from egomono4d.fitting import FitError, FitPredictor
+from egomono4d.geometry import plan_windows
+from egomono4d.reconstruction import make_windows, predict_windows
 from jobs.spec import ReconstructJob
 from service.reconstruct.records import ClipStageError, CompactWindows, checkpoint_hash
 from service.runtime.metrics import MetricSpec, metric
@@ -54,7 +57,7 @@ class FitClipPredictor:
         self.network = None
         self.checkpoint_hash = "none"
         if self.config.parametrization == "network":
-            from egomono4d import model as model_lib
+            from egomono4d import model as model_lib  # start-up cost: the network, network fits only
 
             self.network = model_lib.build_model(self.config.network_preset)
             if self.config.init == "checkpoint":
@@ -67,7 +70,6 @@ class FitClipPredictor:
     @classmethod
     def plan_windows(cls, spec: ReconstructJob, num_frames: int) -> list[tuple[int, int]]:
         """The fit problems of a clip: the spec's sliding windows (`windows.size`, `windows.overlap`)."""
-        from egomono4d.geometry import plan_windows
 
         return plan_windows(num_frames, spec.windows.size, spec.windows.overlap)
 
@@ -92,8 +94,6 @@ class FitClipPredictor:
 
     def predict_clip(self, prepared):
         """Fit every window of `prepared` → `CompactWindows` (one entry per window) with `row_extra`."""
-        from egomono4d.fitting import FitError, FitPredictor
-        from egomono4d.reconstruction import make_windows, predict_windows
 
         started = time.perf_counter()
         if prepared.flows is None:
@@ -146,6 +146,5 @@ class FitClipPredictor:
 
     def forward_window(self, videos: torch.Tensor, flows_forward, flows_backward, **extras):
         """Window signature too (library callers): fits each window (`egomono4d.fitting.FitPredictor`)."""
-        from egomono4d.fitting import FitPredictor
 
         return FitPredictor(self.config, network=self.network).forward_window(videos, flows_forward, flows_backward, **extras)
