@@ -36,6 +36,21 @@ from pathlib import Path
 
 import numpy as np
 
+from egomono4d.evaluation import (
+    EvaluationConfig,
+    evaluate_clip,
+    evaluate_dataset,
+    load_ground_truth,
+    summarize,
+)
+from egomono4d.io import open_output
+from egomono4d.model.loading import save_checkpoint
+from egomono4d.training.optim import init_model
+from service.cli.main import main
+from service.runtime.cluster import init_ray
+from service.train.loop import read_history
+from service.train.synthetic import write_synthetic_shard
+
 TRAINING_SEEDS: tuple[int, ...] = (0, 1, 2)
 DEVELOPMENT_HELDOUT_BASE = 10_000  # held-out scene seeds 10000… : looked at while developing (validation shard)
 REPORTING_HELDOUT_BASE = 20_000  # held-out scene seeds 20000… : the evaluation shard of a reporting run
@@ -71,7 +86,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _run(cmd: list[str], log) -> None:
     """One `egomono4d ...` command, in this process (they share the bench's Ray cluster)."""
-    from service.cli.main import main
 
     log("  $ egomono4d " + " ".join(cmd))
     t0 = time.perf_counter()
@@ -89,8 +103,6 @@ def _write_yaml(path: Path, data: dict) -> Path:
 
 
 def _evaluate(outputs: Path, gt_shards: list[str]) -> dict[str, float]:
-    from egomono4d.evaluation import EvaluationConfig, evaluate_dataset, summarize
-
     evals, _problems = evaluate_dataset("bench", str(outputs), gt_shards,
                                         EvaluationConfig(flow3d=False), log=lambda *a: None)  # fmt: skip
     tables = summarize(evals)
@@ -113,8 +125,6 @@ def _static_camera(outputs: Path, gt_shards: list[str]) -> dict[str, float]:
     evaluation's own camera table (the same alignment as every method)."""
     from dataclasses import replace
 
-    from egomono4d.evaluation import EvaluationConfig, evaluate_clip, load_ground_truth
-    from egomono4d.io import open_output
 
     gts, _ = load_ground_truth(gt_shards)
     reader = open_output(str(outputs))
@@ -128,11 +138,6 @@ def _static_camera(outputs: Path, gt_shards: list[str]) -> dict[str, float]:
 
 
 def run_bench(args: argparse.Namespace, log=print) -> dict:
-    from egomono4d.model.loading import save_checkpoint
-    from egomono4d.training.optim import init_model
-    from service.train.loop import read_history
-    from service.train.synthetic import write_synthetic_shard
-
     work = Path(args.workdir).resolve()
     work.mkdir(parents=True, exist_ok=True)
     h, w, T = args.height, args.width, args.frames
@@ -298,8 +303,6 @@ def print_figures(fig: dict, log=print) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.runtime.cluster import init_ray
-
     started = init_ray(args.address, 2, attempts=10)  # one cluster for every job of the bench
     try:
         fig = run_bench(args)
