@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from egomono4d.io import Clip, ClipMetadata, ClipShardWriter, open_output
 from jobs.spec import SpecError, load_spec
@@ -33,7 +34,7 @@ def _spec(url: str, out: str, **over) -> dict:
         "depth": {"source": "fit", "fit": {"steps": 15, "focal_search_steps": 5}},
         "windows": {"size": 8, "overlap": 2},
         "resolution": {"height": H, "width": W, "resize": "none"},
-        "tracks": {"grid": 6},
+        "tracks": {"grid_size": 6},
         "resources": {"model_replicas": 1},
     }
     spec.update(over)
@@ -92,3 +93,37 @@ def test_fit_stages_without_ray(tmp_path):
     assert row["status"] == "ok" and row["depth_source"] == "fit" and row["model"] == "fit"
     assert json.loads(row["fit_json"]) == fit  # the fit's figures reach the clips row
     assert np.isfinite(result.depths).all() and (result.depths > 0).all()
+
+
+def test_fit_dynamic_mask_is_the_clips_when_none_supplied(tmp_path):
+    """With `irls` the fit's own dynamic masks travel with the windows and become the stored mask
+    (dynamic_source "fit_irls"), placed at the windows' frames — not the flow-residual estimate."""
+    from egomono4d.io.shard_codec import list_shard
+    from service.reconstruct import stages
+    from service.reconstruct.predictors import get_predictor
+    from service.reconstruct.records import CompactWindows
+
+    url, _ = _shard(tmp_path)
+    spec = load_spec(_spec(url, str(tmp_path / "out"),
+                           depth={"source": "fit", "fit": {"steps": 12, "focal_search_steps": 4, "irls": True}}))  # fmt: skip
+    ref = next(r for r in list_shard(url) if r.key == "textured")
+    prepared = stages.correspond_stage(spec, stages.decode_stage(spec, "s0", url, ref))
+    windows = get_predictor(spec).predict_clip(prepared)
+    assert windows.dynamic is not None and windows.dynamic.shape == (1, T, H, W) and windows.dynamic.dtype == bool
+    result, row = stages.finish_stage(spec, "hash", prepared, windows)
+    assert row["dynamic_source"] == "fit_irls"
+    np.testing.assert_array_equal(result.dynamic, windows.dynamic[0])
+    # two overlapping windows: each frame's mask is the OR of the windows that hold it
+    a = np.zeros((2, 3, 2, 2), bool)
+    a[0, 2, 0, 0] = True  # frame 2 from window 0
+    a[1, 0, 1, 1] = True  # frame 2 from window 1 (starts at 2)
+    placed = stages.windows_dynamic(CompactWindows(depths=np.ones((2, 3, 2, 2), np.float32),
+                                                   intrinsics=np.zeros((2, 3, 3, 3), np.float32),
+                                                   extrinsics=np.zeros((2, 3, 4, 4), np.float32),
+                                                   weights=np.zeros((2, 2, 2, 2), np.float16), model="fit",
+                                                   checkpoint_hash="none", dynamic=a), [(0, 3), (2, 5)], 5)  # fmt: skip
+    assert placed.shape == (5, 2, 2) and placed[2, 0, 0] and placed[2, 1, 1] and placed.sum() == 2
+    with pytest.raises(ValueError, match="dynamic"):
+        CompactWindows(depths=np.ones((1, 3, 2, 2), np.float32), intrinsics=np.zeros((1, 3, 3, 3), np.float32),
+                       extrinsics=np.zeros((1, 3, 4, 4), np.float32), weights=np.zeros((1, 2, 2, 2), np.float16),
+                       model="fit", checkpoint_hash="none", dynamic=np.zeros((1, 2, 2, 2), bool))  # fmt: skip
