@@ -25,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local cluster (default: all)")
     parser.add_argument("--num-gpus", type=int, default=None, help="GPUs of the local cluster")
     parser.add_argument("--dashboard", action="store_true", help="start the Ray dashboard (127.0.0.1) locally")
+    parser.add_argument("--json", action="store_true",
+                        help="print the run's result as JSON (metrics, checkpoint, final weights) instead of the summary")
     parser.add_argument("--no-progress", action="store_true",
                         help="no per-step bar with the loss (also off when stderr is not a TTY)")
 
@@ -65,5 +67,24 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if started:
             ray.shutdown()
-    print(json.dumps({k: v for k, v in result.items()}, indent=2, default=str))
+    if args.json:
+        print(json.dumps(result, indent=2, default=str))
+    else:
+        print("\n".join(train_summary_lines(spec.name, result, args.spec)))
     return 0
+
+
+def train_summary_lines(name: str, result: dict, spec_path: str) -> list[str]:
+    """The human summary of a finished training run (`result`: what `run_training` returns): the last
+    reported step and losses, where the weights are, and the command that uses them."""
+    metrics = result.get("metrics") or {}
+    step = metrics.get("step")
+    losses = {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and ("loss" in k or k.startswith("val"))}
+    shown = ", ".join(f"{k} {float(v):.4g}" for k, v in sorted(losses.items())[:6]) or "no losses reported"
+    out = [f"egomono4d train {name}: OK — " + (f"{int(step)} steps" if isinstance(step, (int, float)) else "done")]
+    out.append(f"  last step   {shown}")
+    out.append(f"  checkpoint  {result.get('checkpoint') or '-'}")
+    out.append(f"  weights     {result.get('final')}")
+    out.append(f"  next        egomono4d run SPEC --set model.checkpoint={result.get('final')}")
+    out.append(f"              egomono4d train {spec_path}   # the same command resumes or extends the run")
+    return out

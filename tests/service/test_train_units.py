@@ -223,3 +223,14 @@ def test_pseudolabel_spec_errors_name_the_field():
         load_pseudolabel_spec({"inputs": {"shards": ["/a.tar"]}, "output": {"url": "/o"}, "prior": {"source": "unidepth"}})
     with pytest.raises(SpecError, match=r"static\.quantile"):
         load_pseudolabel_spec({"inputs": {"shards": ["/a.tar"]}, "output": {"url": "/o"}, "static": {"quantile": 1.5}})
+
+
+def test_train_summary_names_the_steps_losses_weights_and_the_next_command():
+    from service.train.cmd_train import train_summary_lines
+
+    result = {"metrics": {"step": 8, "loss_total": 2.654, "loss_flow": 1.25, "applied": True, "lr": 1e-4},
+              "checkpoint": "/runs/x/checkpoint_000001", "final": "/runs/x/final/model.safetensors"}
+    text = "\n".join(train_summary_lines("x", result, "train.yaml"))
+    assert text.startswith("egomono4d train x: OK — 8 steps")  # report's step is 1-based already
+    assert "loss_flow 1.25" in text and "loss_total 2.654" in text and "lr" not in text
+    assert "model.checkpoint=/runs/x/final/model.safetensors" in text and "egomono4d train train.yaml" in text
