@@ -272,11 +272,14 @@ def _measure_all(pending: Sequence[tuple], min_inliers: float, inlier_tolerance:
         alive &= fit.valid
         err = torch.linalg.norm(transform_points(fit.matrix, src) - dst, dim=-1)
         inlier = (weight > 0) & (err < inlier_tolerance * dst[..., 2])
-        for b, k in enumerate(index):
-            if not bool(alive[b]) or float(inlier[b].sum()) < min_inliers * src.shape[1]:
-                continue
-            i, j, kind = pending[k][:3]
-            out[k] = _edge(i, j, kind, src[b], dst[b], inlier[b].to(src.dtype), fixed_scale)
+        kept = [b for b in range(len(members)) if bool(alive[b]) and float(inlier[b].sum()) >= min_inliers * src.shape[1]]
+        if not kept:
+            continue
+        on_inliers = fitter(src[kept], dst[kept], inlier[kept].to(src.dtype))  # the edges' own fits, batched
+        for n, b in enumerate(kept):
+            i, j, kind = pending[index[b]][:3]
+            one = type(on_inliers)(*(field[n] for field in on_inliers))
+            out[index[b]] = _edge(i, j, kind, src[b], dst[b], inlier[b].to(src.dtype), fixed_scale, fit=one)
     return out
 
 

@@ -105,10 +105,11 @@ def _fit(src: Tensor, dst: Tensor, weight: Tensor, fixed_scale: bool):
 
 
 def _edge(i: int, j: int, kind: str, src: Tensor, dst: Tensor, weight: Tensor, fixed_scale: bool,
-          trim_rounds: int = 0) -> PoseGraphEdge | None:
-    """Fit x_i (dst) ≈ M x_j (src) and wrap it as an edge (None when the fit stays degenerate)."""
+          trim_rounds: int = 0, fit=None) -> PoseGraphEdge | None:
+    """Fit x_i (dst) ≈ M x_j (src) and wrap it as an edge (None when the fit stays degenerate). fit: the
+    fitter's result on exactly these float64 inputs when the caller has it already (e.g. batched), else None."""
     src, dst, weight = src.to(torch.float64), dst.to(torch.float64), weight.to(torch.float64)
-    fit = _fit(src, dst, weight, fixed_scale)
+    fit = _fit(src, dst, weight, fixed_scale) if fit is None or not bool(fit.valid) else fit
     for _ in range(trim_rounds):
         err = torch.linalg.norm(transform_points(fit.matrix, src) - dst, dim=-1)
         used = weight > 0
