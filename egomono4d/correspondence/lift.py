@@ -157,7 +157,9 @@ def lift_tracks_to_3d(
         raise ValueError(f"edge_policy: expected 'nearest' or 'invalid', got {edge_policy!r}")
     if not edge_threshold > 0:
         raise ValueError(f"edge_threshold must be > 0, got {edge_threshold}")
-    points = _numpy(world_points, "world_points").astype(np.float64)
+    # Only the four bilinear neighbours of each span position are read (O(P) work, no full-frame copies):
+    # float32 inputs are gathered as they are and promoted to float64 by the interpolation weights.
+    points = _numpy(world_points, "world_points")
     poses = _numpy(extrinsics, "extrinsics").astype(np.float64)
     t, n = tracks.num_frames, tracks.num_tracks
     if points.ndim != 4 or points.shape[0] != t or points.shape[-1] != 3:
@@ -165,19 +167,17 @@ def lift_tracks_to_3d(
     h, w = points.shape[1:3]
     if poses.shape != (t, 4, 4):
         raise ValueError(f"extrinsics: expected shape ({t}, 4, 4), got {poses.shape}")
-    if depth is None:
+    world_to_cam = None
+    if depth is None:  # the z of the world points in each camera, at the neighbours only
         world_to_cam = np.linalg.inv(poses)
-        depth = np.einsum("tj,thwj->thw", world_to_cam[:, 2, :3], points) + world_to_cam[:, 2, 3][:, None, None]
-    depth = _numpy(depth, "depth").astype(np.float64)
-    if depth.shape != (t, h, w):
-        raise ValueError(f"depth: expected shape {(t, h, w)}, got {depth.shape}")
+    else:
+        depth = _numpy(depth, "depth")
+        if depth.shape != (t, h, w):
+            raise ValueError(f"depth: expected shape {(t, h, w)}, got {depth.shape}")
     if flying is not None:
         flying = _numpy(flying, "flying")
         if flying.shape != (t, h, w) or flying.dtype != bool:
             raise ValueError(f"flying: expected a bool array of shape {(t, h, w)}, got {flying.dtype} {flying.shape}")
-    good = np.isfinite(depth) & (depth > 0) & np.isfinite(points).all(axis=-1)
-    if flying is not None:
-        good &= ~flying
 
     spans = tracks.spans
     p = spans.num_positions
@@ -192,8 +192,15 @@ def lift_tracks_to_3d(
             continue
         taps = bilinear_taps(tracks.span_xy[rows], h, w)
         usable = taps.inside & tracks.span_visible[rows]
-        corner_depth = taps.corners(np.where(good[frame], depth[frame], np.nan))
-        corner_good = taps.corners(good[frame])
+        corner_points = np.stack([taps.corners(points[frame][..., c]) for c in range(3)], axis=-1).astype(np.float64)
+        if world_to_cam is None:
+            corner_d = taps.corners(depth[frame]).astype(np.float64)
+        else:
+            corner_d = np.einsum("j,mkj->mk", world_to_cam[frame, 2, :3], corner_points) + world_to_cam[frame, 2, 3]
+        corner_good = np.isfinite(corner_d) & (corner_d > 0) & np.isfinite(corner_points).all(axis=-1)
+        if flying is not None:
+            corner_good &= ~taps.corners(flying[frame])
+        corner_depth = np.where(corner_good, corner_d, np.nan)
         with np.errstate(invalid="ignore", divide="ignore"):
             spread = (corner_depth.max(axis=1) - corner_depth.min(axis=1)) / corner_depth.min(axis=1)
         smooth = usable & corner_good.all(axis=1) & (spread <= edge_threshold)
@@ -201,7 +208,8 @@ def lift_tracks_to_3d(
             out[rows[smooth]] = taps.gather(points[frame])[smooth]
             quality[rows[smooth]] = 1.0
         if edge_policy == "nearest":
-            nearest_ok = usable & ~smooth & taps.nearest(good[frame])
+            nearest = (taps.wx >= 0.5).astype(np.int64) + 2 * (taps.wy >= 0.5)  # corners' order 00, 10, 01, 11
+            nearest_ok = usable & ~smooth & corner_good[np.arange(rows.size), nearest]
             if nearest_ok.any():
                 out[rows[nearest_ok]] = taps.nearest(points[frame])[nearest_ok]
                 quality[rows[nearest_ok]] = 0.5
