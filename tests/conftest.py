@@ -9,6 +9,7 @@ without the extras run the rest (the skips are still listed).
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -133,9 +134,11 @@ def ray_cluster():
     import ray  # a core dependency: never a skip
     if ray.is_initialized():
         ray.shutdown()
-    # A loaded machine can miss Ray's default raylet start window: wait longer, and try once more.
+    # A loaded machine can miss Ray's default raylet start window (or the GCS its node-info deadline): wait
+    # longer, and try again from scratch (at load ~40 two tries were not always enough).
     os.environ.setdefault("RAY_raylet_start_wait_time_s", "120")
-    for attempt in range(2):
+    tries = 4
+    for attempt in range(tries):
         try:
             ray.init(
                 address="local",
@@ -148,7 +151,8 @@ def ray_cluster():
             break
         except Exception:
             ray.shutdown()
-            if attempt == 1:
+            if attempt == tries - 1:
                 raise
+            time.sleep(5)
     yield ray
     ray.shutdown()

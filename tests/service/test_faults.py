@@ -121,12 +121,13 @@ def test_killed_driver_then_rerun(ray_cluster, synthetic_shards, tmp_path):
     spec_dict = stand_in_spec(f"{folder}/*.tar", str(out_dir), latency=0.4)
     spec_path = tmp_path / "job.yaml"
     spec_path.write_text(yaml.safe_dump(spec_dict))
+    address = ray_cluster.get_runtime_context().gcs_address  # the driver joins the session's cluster (no start)
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli.main", "run", str(spec_path), "--num-cpus", "1", "--no-progress"],
+        [sys.executable, "-m", "service.cli.main", "run", str(spec_path), "--address", address, "--no-progress"],
         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     try:
-        deadline = time.time() + 120
+        deadline = time.time() + 420  # a loaded machine can take minutes to the first commit (at load ~45: > 120 s)
         while time.time() < deadline and proc.poll() is None:
             manifests = list((out_dir / "manifests").glob("*.json")) if (out_dir / "manifests").exists() else []
             if manifests:
