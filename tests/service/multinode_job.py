@@ -1,10 +1,18 @@
-"""Runs one multi-node scenario on a `ray.cluster_utils.Cluster` and prints a JSON result (started as a
+"""Runs the multi-node scenarios on ONE `ray.cluster_utils.Cluster` and prints a JSON result (started as a
 subprocess by tests/service/test_multinode.py, so the session's local cluster is not disturbed).
 
-    python -m tests.service.multinode_job SCENARIO SHARDS_GLOB OUT_DIR
-scenarios: node_removed (a worker node is removed while its replica has calls in flight; also a clean
-run), node_joins (a node with the replica resource joins mid-job: `model_replicas: auto` starts one more),
-fake_gpu (one fake GPU, `gpus_per_replica: 1`, `flow.device: cuda`: the job must finish).
+    python -m tests.service.multinode_job OUT_DIR SHARDS_4x2_GLOB SHARDS_1x2_GLOB
+
+The scenarios run in this order on one cluster (one head start, one Ray import; each scenario adds the
+nodes it needs), each scenario's result (or its traceback) under its name in the one RESULT line:
+  node_joins   head + node A (`replica_slot`); a node B with the replica resource joins mid-job:
+               `model_replicas: auto` starts one more, and the replica on B processes clips.
+  fake_gpu     + node C with one fake GPU, `gpus_per_replica: 1`, `flow.device: cuda`: the job must finish.
+  node_removed A and B serve 2 replicas; B is removed while its replica has calls in flight (also a
+               clean run first): the lost work is retried and the replica counted lost.
+What is asserted on the replicas comes from the job's own `JobSummary` (`replicas_lost`, `replicas`: per
+replica node, clips sent / processed, lost); only the fault trigger looks at the running loop (which replica
+is on the doomed node and how many calls it has in flight).
 """
 
 from __future__ import annotations
@@ -12,6 +20,8 @@ from __future__ import annotations
 import json
 import sys
 import threading
+import time
+import traceback
 
 import ray
 from ray.cluster_utils import Cluster
@@ -22,59 +32,24 @@ from service.runtime import run_job
 NODE = {"num_cpus": 1, "object_store_memory": 150 * 1024 * 1024}
 
 
-def _field(rep, name: str):
-    """A replica record's field (a dict in the old single-loop driver, a `Replica` dataclass in the fleet)."""
-    return rep[name] if isinstance(rep, dict) else getattr(rep, name)
-
-
-class Witness:
-    """What the job loop did, seen from its `on_event` hook (the loop object rides on every event as
-    info["driver"]): which replicas the scheduler marked lost (`Scheduler.replica_lost`), and how many clips
-    each replica's actor itself says it processed (`ModelReplica.stats()["clips"]`, asked just before the
-    loop retires it). Records only; the runtime decides everything."""
+class Trigger:
+    """The fault trigger's view of the running loop (the loop object rides on every event as info["driver"]):
+    which replica runs on a node, and how many calls the scheduler has in flight on it. Reads only."""
 
     def __init__(self):
         self.driver = None
-        self.lost: list[int] = []
-        self.processed: dict[int, dict] = {}
-
-    def _owner_of_replicas(self):
-        fleet = getattr(self.driver, "fleet", None)  # the ReplicaFleet, or (older layout) the driver itself
-        return fleet if fleet is not None else self.driver
 
     def attach(self, driver) -> None:
-        if self.driver is driver or getattr(driver, "sched", None) is None:
-            return
-        self.driver = driver
-        sched = driver.sched
-        lost = sched.replica_lost
-
-        def replica_lost(handle):
-            self.lost.append(handle)
-            return lost(handle)
-
-        sched.replica_lost = replica_lost
-        owner = self._owner_of_replicas()
-        name = "retire" if hasattr(owner, "retire") else "_retire"
-        retire = getattr(owner, name)
-
-        def retire_and_count(rep, **kw):
-            try:
-                clips = ray.get(_field(rep, "actor").stats.remote(), timeout=10)["clips"]
-            except Exception:
-                clips = None  # a dead replica cannot answer
-            self.processed[_field(rep, "index")] = {"node": _field(rep, "node"), "clips": clips}
-            return retire(rep, **kw)
-
-        setattr(owner, name, retire_and_count)
+        if getattr(driver, "sched", None) is not None:
+            self.driver = driver
 
     def replica_on(self, node_id: str):
         if self.driver is None:
             return None
-        return next((r for r in self._owner_of_replicas().replicas if _field(r, "node") == node_id), None)
+        return next((r for r in self.driver.fleet.replicas if r.node == node_id), None)
 
     def inflight(self, rep) -> int:
-        return self.driver.sched.replicas[_field(rep, "index")].inflight
+        return self.driver.sched.replicas[rep.index].inflight
 
 
 def provided(pattern: str, out: str, **resources) -> dict:
@@ -85,7 +60,7 @@ def provided(pattern: str, out: str, **resources) -> dict:
         "intrinsics": {"source": "supplied"},
         "flow": {"dis_preset": "ultrafast"},
         "resolution": {"height": 96, "width": 128, "resize": "none"},
-        "tracks": {"grid": 6},
+        "tracks": {"grid_size": 6},
         "refine": {"enabled": False},  # runtime behaviour under test, not the refinement (cheaper finish)
         "resources": {"cpus_per_replica": 0, "max_clips_in_flight": 3, **resources},
         "retries": {"backoff_s": 0.1, "clip_attempts": 4, "max_attempts": 4},
@@ -105,85 +80,131 @@ def stand_in(pattern: str, out: str, latency: float, **resources) -> dict:
     }
 
 
-def main(scenario: str, pattern: str, out: str) -> dict:
-    cluster = Cluster(initialize_head=True, head_node_args={**NODE, "include_dashboard": False})
-    try:
-        result: dict = {}
-        if scenario == "node_removed":
-            cluster.add_node(**NODE, resources={"replica_slot": 1})
-            doomed = cluster.add_node(**NODE, resources={"replica_slot": 1})
-            ray.init(address=cluster.address, log_to_driver=False)
-            cluster.wait_for_nodes()
-            res = {"model_replicas": 2, "replica_resources": {"replica_slot": 1}}
-            clean = run_job(load_spec(provided(pattern, f"{out}/clean", **res)))
-            removed: dict = {}
-            witness = Witness()
+def node_joins(cluster: Cluster, pattern: str, out: str) -> tuple[dict, object]:
+    joined: list = []
 
-            lock = threading.Lock()
+    def join(kind, info):
+        if not joined:  # at the first event (a shard listed): the job's work is still ahead
+            joined.append(cluster.add_node(**NODE, resources={"replica_slot": 1}))
 
-            def try_remove(at: str) -> None:
-                with lock:
-                    try:
-                        rep = witness.replica_on(doomed.node_id)
-                        inflight = 0 if removed or rep is None else witness.inflight(rep)
-                    except (RuntimeError, KeyError, IndexError, AttributeError):  # the loop is mid-update
-                        return
-                    if inflight > 0:  # the fault must hit running work, not an idle node
-                        removed.update(index=_field(rep, "index"), inflight_calls=inflight, at_event=at)
-                        cluster.remove_node(doomed, allow_graceful=False)
+    # 3 s per window (3 per clip, 8 clips: >= 36 s for one replica serving 2 calls at once): enough
+    # work left for the replica that starts on the joined node (after the driver's next cluster
+    # check and the actor's start) to take some; at 1.5 s on a machine at load ~40 it took none
+    spec = stand_in(pattern, f"{out}/joins", 3.0, model_replicas="auto", replica_resources={"replica_slot": 1})
+    summary = run_job(load_spec(spec), on_event=join)
+    node = joined[0] if joined else None
+    return {"summary": summary.to_dict(), "joined": node.node_id if node else None}, node
 
-            def remove(kind, info):
-                witness.attach(info["driver"])
-                try_remove(kind)
 
-            # events come only when something finishes; on a quiet machine the doomed replica's calls can all
-            # fall between them, so a watcher also polls its in-flight count (the removal needs running work)
-            stop = threading.Event()
+def _gpu_nodes() -> int:
+    return sum(1 for n in ray.nodes() if n["Alive"] and n["Resources"].get("GPU", 0) > 0)
 
-            def watch():
-                while not stop.is_set() and not removed:
-                    if witness.driver is not None:
-                        try_remove("poll")
-                    stop.wait(0.005)
 
-            watcher = threading.Thread(target=watch, daemon=True)
-            watcher.start()
-            try:
-                faulty = run_job(load_spec(provided(pattern, f"{out}/faulty", **res)), on_event=remove)
-            finally:
-                stop.set()
-                watcher.join(timeout=10)
-            result = {"clean": clean.to_dict(), "faulty": faulty.to_dict(), "removed": removed,
-                      "lost": witness.lost}
-        elif scenario == "node_joins":
-            cluster.add_node(**NODE, resources={"replica_slot": 1})
-            ray.init(address=cluster.address, log_to_driver=False)
-            cluster.wait_for_nodes()
-            joined: list = []
-            witness = Witness()
-
-            def join(kind, info):
-                witness.attach(info["driver"])
-                if not joined:  # at the first event (a shard listed): the job's work is still ahead
-                    joined.append(cluster.add_node(**NODE, resources={"replica_slot": 1}).node_id)
-
-            # 3 s per window (3 per clip, 8 clips: >= 36 s for one replica serving 2 calls at once): enough
-            # work left for the replica that starts on the joined node (after the driver's next cluster
-            # check and the actor's start) to take some; at 1.5 s on a machine at load ~40 it took none
-            spec = stand_in(pattern, f"{out}/joins", 3.0, model_replicas="auto",
-                            replica_resources={"replica_slot": 1})
-            summary = run_job(load_spec(spec), on_event=join)
-            result = {"summary": summary.to_dict(), "joined": joined[0] if joined else None,
-                      "processed": list(witness.processed.values())}
-        elif scenario == "fake_gpu":
+def fake_gpu(cluster: Cluster, pattern: str, out: str) -> dict:
+    for attempt in range(3):  # an overloaded machine can miss the node's start deadline: retry
+        try:
             cluster.add_node(num_cpus=1, num_gpus=1, object_store_memory=150 * 1024 * 1024)
-            ray.init(address=cluster.address, log_to_driver=False)
+            break
+        except Exception:
+            for _ in range(60):  # the timed-out node may still register: then it is the one GPU node
+                if _gpu_nodes():
+                    break
+                time.sleep(1)
+            if _gpu_nodes() or attempt == 2:
+                break
+    cluster.wait_for_nodes()
+    assert _gpu_nodes() == 1, f"the scenario needs exactly one GPU node, the cluster has {_gpu_nodes()}"
+    spec = provided(pattern, f"{out}/gpu", gpus_per_replica=1)
+    spec["flow"] = {"name": "dis", "dis_preset": "ultrafast", "device": "cuda"}
+    spec["model"] = {"device": "cpu"}
+    return {"summary": run_job(load_spec(spec)).to_dict()}
+
+
+def node_removed(cluster: Cluster, doomed, pattern: str, out: str) -> dict:
+    """`doomed` (a `replica_slot` node) is removed while its replica has calls in flight."""
+    res = {"model_replicas": 2, "replica_resources": {"replica_slot": 1}}
+    clean = run_job(load_spec(provided(pattern, f"{out}/clean", **res)))
+    removed: dict = {}
+    trigger = Trigger()
+    lock = threading.Lock()
+
+    def try_remove(at: str) -> None:
+        with lock:
+            try:
+                rep = trigger.replica_on(doomed.node_id)
+                inflight = 0 if removed or rep is None else trigger.inflight(rep)
+            except (RuntimeError, KeyError, IndexError, AttributeError):  # the loop is mid-update
+                return
+            if inflight > 0:  # the fault must hit running work, not an idle node
+                removed.update(index=rep.index, inflight_calls=inflight, at_event=at)
+                cluster.remove_node(doomed, allow_graceful=False)
+
+    def remove(kind, info):
+        trigger.attach(info["driver"])
+        try_remove(kind)
+
+    # events come only when something finishes; on a quiet machine the doomed replica's calls can all
+    # fall between them, so a watcher also polls its in-flight count (the removal needs running work)
+    stop = threading.Event()
+
+    def watch():
+        while not stop.is_set() and not removed:
+            if trigger.driver is not None:
+                try_remove("poll")
+            stop.wait(0.005)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        faulty = run_job(load_spec(provided(pattern, f"{out}/faulty", **res)), on_event=remove)
+    finally:
+        stop.set()
+        watcher.join(timeout=10)
+    return {"clean": clean.to_dict(), "faulty": faulty.to_dict(), "removed": removed, "doomed": doomed.node_id}
+
+
+def _guarded(result: dict, name: str, fn, *args):
+    try:
+        value = fn(*args)
+    except Exception:
+        result[name] = {"error": traceback.format_exc()}
+        return None
+    if isinstance(value, tuple):
+        result[name], extra = value
+        return extra
+    result[name] = value
+    return None
+
+
+def start_cluster(tries: int = 3) -> Cluster:
+    """The head node; a start that times out (an overloaded machine: the GCS misses Ray's node-info
+    deadline) is retried from scratch."""
+    for attempt in range(tries):
+        cluster = Cluster()
+        try:
+            cluster.add_node(**NODE, include_dashboard=False)
+            return cluster
+        except Exception:
+            cluster.shutdown()
+            if attempt == tries - 1:
+                raise
+            time.sleep(5)
+    raise AssertionError("unreachable")
+
+
+def main(out: str, pattern_4x2: str, pattern_1x2: str) -> dict:
+    cluster = start_cluster()
+    try:
+        cluster.add_node(**NODE, resources={"replica_slot": 1})
+        ray.init(address=cluster.address, log_to_driver=False)
+        cluster.wait_for_nodes()
+        result: dict = {}
+        joined = _guarded(result, "node_joins", node_joins, cluster, pattern_4x2, out)
+        _guarded(result, "fake_gpu", fake_gpu, cluster, pattern_1x2, out)
+        if joined is None:  # the join failed: a second replica node for the removal scenario
+            joined = cluster.add_node(**NODE, resources={"replica_slot": 1})
             cluster.wait_for_nodes()
-            spec = provided(pattern, f"{out}/gpu", gpus_per_replica=1)
-            spec["flow"] = {"name": "dis", "dis_preset": "ultrafast", "device": "cuda"}
-            spec["model"] = {"device": "cpu"}
-            summary = run_job(load_spec(spec))
-            result = {"summary": summary.to_dict()}
+        _guarded(result, "node_removed", node_removed, cluster, joined, pattern_4x2, out)
         return result
     finally:
         ray.shutdown()
