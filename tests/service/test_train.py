@@ -187,10 +187,13 @@ def test_killed_worker_restarts_from_the_last_checkpoint_with_identical_weights(
     assert _same(_weights(run), _weights(uninterrupted[0]))
 
 
-def test_killed_driver_resumes_with_the_same_command(data, uninterrupted, tmp_path):
+def test_killed_driver_resumes_with_the_same_command(data, uninterrupted, tmp_path, ray_cluster):
     path = tmp_path / "driver.yaml"
     path.write_text(yaml.safe_dump(_spec(data, "killed-driver")))
-    cmd = [sys.executable, "-m", "service.cli.main", "train", str(path), "--num-cpus", "2"]
+    # both drivers join this module's running cluster (no cluster start per run; the token is the machine's
+    # ~/.ray/auth_token): killing the driver kills its process group only, the cluster stays, as in production
+    address = ray_cluster.get_runtime_context().gcs_address
+    cmd = [sys.executable, "-m", "service.cli.main", "train", str(path), "--address", address]
     run = data / "runs/killed-driver"
     env = {**os.environ, "EGOMONO4D_RAY_INIT_ATTEMPTS": "10"}
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -203,7 +206,7 @@ def test_killed_driver_resumes_with_the_same_command(data, uninterrupted, tmp_pa
             time.sleep(0.5)
         assert any(run.glob("checkpoint*/state.json")), "no checkpoint within 400 s"
     finally:
-        os.killpg(proc.pid, signal.SIGKILL)  # the driver and the local cluster it started
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver (the cluster stays: its Ray Train workers die with their job)
         proc.wait()
     assert not (run / "final").exists()
     again = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=1200, env=env)
