@@ -120,10 +120,22 @@ def fake_gpu(cluster: Cluster, pattern: str, out: str) -> dict:
     return {"summary": run_job(load_spec(spec)).to_dict()}
 
 
+def removal_spec(pattern: str, out: str, **resources) -> dict:
+    """The stand-in at 0.5 s per window with DIS flow and tracks on: every call stays in flight long enough
+    for the fault to hit it, and the clean and faulty outputs (planes, lifted tracks) are deterministic.
+    (With provided depth a call lasts milliseconds: on a quiet machine the first replica finished all 8
+    clips before the doomed node's replica was sent one, and the fault never hit.)"""
+    spec = stand_in(pattern, out, 0.5, **resources)
+    spec.update(flow={"dis_preset": "ultrafast"}, tracks={"grid_size": 6}, refine={"enabled": False},
+                retries={"backoff_s": 0.1, "clip_attempts": 4, "max_attempts": 4})
+    spec["resources"]["max_clips_in_flight"] = 3
+    return spec
+
+
 def node_removed(cluster: Cluster, doomed, pattern: str, out: str) -> dict:
     """`doomed` (a `replica_slot` node) is removed while its replica has calls in flight."""
     res = {"model_replicas": 2, "replica_resources": {"replica_slot": 1}}
-    clean = run_job(load_spec(provided(pattern, f"{out}/clean", **res)))
+    clean = run_job(load_spec(removal_spec(pattern, f"{out}/clean", **res)))
     removed: dict = {}
     trigger = Trigger()
     lock = threading.Lock()
@@ -156,7 +168,7 @@ def node_removed(cluster: Cluster, doomed, pattern: str, out: str) -> dict:
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
     try:
-        faulty = run_job(load_spec(provided(pattern, f"{out}/faulty", **res)), on_event=remove)
+        faulty = run_job(load_spec(removal_spec(pattern, f"{out}/faulty", **res)), on_event=remove)
     finally:
         stop.set()
         watcher.join(timeout=10)
