@@ -8,7 +8,7 @@ clip, a global pose graph over the windows (GTSAM or scipy) and optional bundle 
 """
 
 from .clip import reconstruct_clip, resolve_flows
-from .provided_depth import ProvidedDepthConfig, ProvidedDepthPredictor
+from .provided_depth import ProvidedDepthConfig, ProvidedDepthPredictor, rgbd_window_outputs
 from .refine import RefineConfig, refine_clip
 from .stitching import StitchConfig, scene_extent, stitch_windows, validate_windows
 from .types import ClipReconstruction, RefineReport, WindowAlignment
@@ -30,6 +30,7 @@ __all__ = [
     "reconstruct_clip",
     "refine_clip",
     "resolve_flows",
+    "rgbd_window_outputs",
     "scene_extent",
     "stitch_windows",
     "validate_windows",

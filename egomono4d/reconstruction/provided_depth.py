@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -33,7 +34,7 @@ from egomono4d.geometry import (
 )
 from egomono4d.model.output import WindowOutput
 
-from .windows import as_tensor
+from .windows import as_tensor, make_windows, predict_windows
 
 __all__ = ["ProvidedDepthConfig", "ProvidedDepthPredictor"]
 
@@ -152,3 +153,14 @@ class ProvidedDepthPredictor:
             weights=weights.to(out_dtype),
             intrinsics_source="supplied",
         )
+
+
+def rgbd_window_outputs(frames: Any, depth: Any, intrinsics_pixels: Any, flows: Any, *, window: int = 4,
+                        overlap: int = 1) -> WindowOutput:
+    """The window outputs of an RGB-D clip: `ProvidedDepthPredictor` over `make_windows` of its frames (T, H, W, 3)
+    and `flows` (a `FlowResult`), with the provided depth (T, H, W) and pixel K ((3, 3) or (T, 3, 3)), the backward
+    flow's validity as the Procrustes weights. Windows of `window` frames overlapping by `overlap`."""
+    weights = np.asarray(flows.backward_valid).astype(np.float32)
+    extras = ProvidedDepthPredictor.clip_extras(depth, intrinsics_pixels, weights)
+    batch = make_windows(frames, flows.forward, flows.backward, window=window, overlap=overlap, extras=extras)
+    return predict_windows(ProvidedDepthPredictor(), batch)

@@ -40,12 +40,10 @@ from egomono4d.geometry import plan_windows
 from egomono4d.metrics import camera_metrics
 from egomono4d.model import build_model
 from egomono4d.reconstruction import (
-    ProvidedDepthPredictor,
     RefineConfig,
     StitchConfig,
-    make_windows,
-    predict_windows,
     refine_clip,
+    rgbd_window_outputs,
     stitch_windows,
 )
 from egomono4d.reconstruction.simulate import simulated_windows
@@ -115,9 +113,7 @@ def _refine_cost(num_frames: int, seed: int) -> tuple[float, float, int]:
     clip = render_clip(SceneConfig(num_frames=num_frames, height=288, width=384), seed=seed)
     flows = DISFlowProvider(FlowConfig(name="dis")).compute(clip.frames)
     plan = plan_windows(num_frames, 4, 1)
-    extras = ProvidedDepthPredictor.clip_extras(clip.depth, clip.intrinsics, flows.backward_valid.astype(np.float32))
-    batch = make_windows(clip.frames, flows.forward, flows.backward, window=4, overlap=1, extras=extras)
-    outs = predict_windows(ProvidedDepthPredictor(), batch)
+    outs = rgbd_window_outputs(clip.frames, clip.depth, clip.intrinsics, flows)
     t0, c0 = time.perf_counter(), time.process_time()
     refine_clip(outs, plan, frames=clip.frames, config=RefineConfig(), stitch=StitchConfig(fixed_scale=True))
     return (time.perf_counter() - t0) / len(plan), (time.process_time() - c0) / len(plan), len(plan)
@@ -141,9 +137,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, object]:
         row: dict[str, object] = {"seed": seed, "frames": num_frames, "windows": len(plan),
                                   "coverage_single": _coverage(single, clip), "coverage_seeded": _coverage(tracks, clip)}
         # provided depth (RGB-D)
-        extras = ProvidedDepthPredictor.clip_extras(clip.depth, clip.intrinsics, flows.backward_valid.astype(np.float32))
-        batch = make_windows(clip.frames, flows.forward, flows.backward, window=4, overlap=1, extras=extras)
-        outs = predict_windows(ProvidedDepthPredictor(), batch)
+        outs = rgbd_window_outputs(clip.frames, clip.depth, clip.intrinsics, flows)
         before = stitch_windows(outs, plan, config=StitchConfig(fixed_scale=False))
         t1, c1 = time.perf_counter(), time.process_time()
         after = refine_clip(outs, plan, tracks=tracks, frames=clip.frames, config=RefineConfig(),

@@ -14,12 +14,10 @@ import torch
 from egomono4d.correspondence import DISFlowProvider, FlowConfig
 from egomono4d.geometry import plan_windows
 from egomono4d.reconstruction import (
-    ProvidedDepthPredictor,
     RefineConfig,
     StitchConfig,
-    make_windows,
-    predict_windows,
     refine_clip,
+    rgbd_window_outputs,
     stitch_windows,
 )
 from egomono4d.reconstruction import pose_graph as pg
@@ -42,9 +40,7 @@ def loop_clip():
                                    camera_path="loop"), seed=SEED)
     frames, depth, c2w = clip.frames, clip.depth, clip.extrinsics
     flows = DISFlowProvider(FlowConfig()).compute(frames)
-    extras = ProvidedDepthPredictor.clip_extras(depth, clip.intrinsics, flows.backward_valid.astype(np.float32))
-    batch = make_windows(frames, flows.forward, flows.backward, window=4, overlap=1, extras=extras)
-    outs = _split(predict_windows(ProvidedDepthPredictor(), batch))
+    outs = _split(rgbd_window_outputs(frames, depth, clip.intrinsics, flows))
     plan = plan_windows(FRAMES, 4, 1)
     return {"frames": frames, "c2w": c2w, "outs": outs, "plan": plan, "extent": clip.scene_extent}
 

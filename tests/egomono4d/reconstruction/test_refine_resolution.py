@@ -12,12 +12,10 @@ import torch
 from egomono4d.correspondence import DISFlowProvider, FlowConfig
 from egomono4d.geometry import plan_windows, unproject
 from egomono4d.reconstruction import (
-    ProvidedDepthPredictor,
     RefineConfig,
     StitchConfig,
-    make_windows,
-    predict_windows,
     refine_clip,
+    rgbd_window_outputs,
 )
 from egomono4d.reconstruction.keyframes import level_maps, match_level
 
@@ -59,9 +57,7 @@ def rgbd():
 
     clip = render_clip(SceneConfig(num_frames=16, height=96, width=128), seed=3)
     flows = DISFlowProvider(FlowConfig()).compute(clip.frames)
-    extras = ProvidedDepthPredictor.clip_extras(clip.depth, clip.intrinsics, flows.backward_valid.astype(np.float32))
-    batch = make_windows(clip.frames, flows.forward, flows.backward, window=4, overlap=1, extras=extras)
-    return clip, flows, predict_windows(ProvidedDepthPredictor(), batch), plan_windows(16, 4, 1)
+    return clip, flows, rgbd_window_outputs(clip.frames, clip.depth, clip.intrinsics, flows), plan_windows(16, 4, 1)
 
 
 def _ate(clip, extrinsics) -> float:
