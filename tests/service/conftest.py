@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import shutil
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,21 @@ def render(seed: int, T: int = T, H: int = H, W: int = W):
 
     cfg = SceneConfig(num_frames=T, height=H, width=W, num_moving_bodies=0, track_grid=6)
     return render_clip(cfg, seed=seed)
+
+
+def replica_killer(ray_cluster):
+    """(on_event, killed): an `on_event` for `run_job` that SIGKILLs the first replica's process at the first clip
+    event, once; `killed` holds the pid it killed (empty if no clip event came)."""
+    killed: list[int] = []
+
+    def kill_replica(kind, info):
+        if kind == "clip" and not killed:
+            replica = info["driver"].fleet.replicas[0].actor
+            pid = ray_cluster.get(replica.pid.remote())
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    return kill_replica, killed
 
 
 def as_clip(key: str, syn) -> Clip:

@@ -4,7 +4,6 @@ replica is replaced with identical outputs; a killed driver + rerun loses and du
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -19,7 +18,7 @@ from egomono4d.io import open_output
 from egomono4d.io.shard_codec import add_tar_member, clip_members
 from jobs.spec import load_spec
 from service.runtime import run_job
-from tests.service.conftest import as_clip, render
+from tests.service.conftest import as_clip, render, replica_killer
 from tests.service.test_pipeline import assert_exactly_once, provided_spec
 
 pytestmark = [pytest.mark.ray]
@@ -88,14 +87,7 @@ def test_killed_replica_gives_identical_outputs(ray_cluster, synthetic_shards, t
     clean = run_job(load_spec(provided_spec(pattern, str(tmp_path / "clean"))))
     assert clean.clips_ok == 4
 
-    killed = []
-
-    def kill_replica(kind, info):
-        if kind == "clip" and not killed:
-            replica = info["driver"].fleet.replicas[0].actor
-            pid = ray_cluster.get(replica.pid.remote())
-            os.kill(pid, signal.SIGKILL)
-            killed.append(pid)
+    kill_replica, killed = replica_killer(ray_cluster)
 
     spec = load_spec(provided_spec(pattern, str(tmp_path / "faulty"), resources={"cpus_per_replica": 0,
                                                                                    "max_clips_in_flight": 1}))

@@ -4,8 +4,7 @@ A replica killed mid-job: every clip retry is counted as retries{unit="clip"}, a
 
 from __future__ import annotations
 
-import os
-import signal
+from tests.service.conftest import replica_killer
 
 
 def test_clip_retries_move_the_retries_metric(ray_cluster, synthetic_shards, tmp_path, monkeypatch):
@@ -21,14 +20,7 @@ def test_clip_retries_move_the_retries_metric(ray_cluster, synthetic_shards, tmp
         return original(self, name, value, **tags)
 
     monkeypatch.setattr(DriverMetrics, "inc", recording_inc)
-    killed: list[int] = []
-
-    def kill_replica(kind, info):
-        if kind == "clip" and not killed:
-            replica = info["driver"].fleet.replicas[0].actor
-            pid = ray_cluster.get(replica.pid.remote())
-            os.kill(pid, signal.SIGKILL)
-            killed.append(pid)
+    kill_replica, killed = replica_killer(ray_cluster)
 
     folder, _ = synthetic_shards(2, 2)
     spec = load_spec({"inputs": {"shards": [f"{folder}/*.tar"]}, "output": {"url": str(tmp_path / "out")},
