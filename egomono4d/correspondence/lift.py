@@ -204,14 +204,19 @@ def lift_tracks_to_3d(
         with np.errstate(invalid="ignore", divide="ignore"):
             spread = (corner_depth.max(axis=1) - corner_depth.min(axis=1)) / corner_depth.min(axis=1)
         smooth = usable & corner_good.all(axis=1) & (spread <= edge_threshold)
-        if smooth.any():
-            out[rows[smooth]] = taps.gather(points[frame])[smooth]
+        if smooth.any():  # bilinear from the gathered corners (`BilinearTaps.gather`'s arithmetic)
+            wx, wy = taps.wx[smooth, None], taps.wy[smooth, None]
+            c = corner_points[smooth]
+            top = c[:, 0] * (1 - wx) + c[:, 1] * wx
+            bottom = c[:, 2] * (1 - wx) + c[:, 3] * wx
+            out[rows[smooth]] = top * (1 - wy) + bottom * wy
             quality[rows[smooth]] = 1.0
         if edge_policy == "nearest":
             nearest = (taps.wx >= 0.5).astype(np.int64) + 2 * (taps.wy >= 0.5)  # corners' order 00, 10, 01, 11
-            nearest_ok = usable & ~smooth & corner_good[np.arange(rows.size), nearest]
+            picked = np.arange(rows.size)
+            nearest_ok = usable & ~smooth & corner_good[picked, nearest]
             if nearest_ok.any():
-                out[rows[nearest_ok]] = taps.nearest(points[frame])[nearest_ok]
+                out[rows[nearest_ok]] = corner_points[picked, nearest][nearest_ok]
                 quality[rows[nearest_ok]] = 0.5
     lifted, rows = spans.trimmed(quality > 0, tracks.query_frames)
     out, quality = out[rows], quality[rows]
