@@ -212,7 +212,7 @@ def lift_tracks_to_3d(
             out[rows[smooth]] = top * (1 - wy) + bottom * wy
             quality[rows[smooth]] = 1.0
         if edge_policy == "nearest":
-            nearest = (taps.wx >= 0.5).astype(np.int64) + 2 * (taps.wy >= 0.5)  # corners' order 00, 10, 01, 11
+            nearest = taps.nearest_corner()
             picked = np.arange(rows.size)
             nearest_ok = usable & ~smooth & corner_good[picked, nearest]
             if nearest_ok.any():

@@ -49,11 +49,10 @@ class BilinearTaps:
             axis=-1,
         )
 
-    def nearest(self, image: np.ndarray) -> np.ndarray:
-        """Value of the nearest pixel (the one whose centre is closest) -> (N,) or (N, C)."""
-        x = np.where(self.wx >= 0.5, self.x1, self.x0)
-        y = np.where(self.wy >= 0.5, self.y1, self.y0)
-        return image[y, x]
+    def nearest_corner(self) -> np.ndarray:
+        """(N,) int: which of the four `corners` (order 00, 10, 01, 11) is the nearest pixel, the one whose
+        centre is closest."""
+        return (self.wx >= 0.5).astype(np.int64) + 2 * (self.wy >= 0.5)
 
 
 def bilinear_taps(points: np.ndarray, height: int, width: int) -> BilinearTaps:
