@@ -169,5 +169,8 @@ def test_the_writer_refuses_a_clip_without_confidence_or_flying_by_name(tmp_path
     assert clip.intrinsics.shape == (2, 3, 3)  # one K repeated over the frames
     with pytest.raises(ValueError, match=r"'no-conf'.*confidence and flying"):
         frames_batch(clip)
+    with pytest.raises(ValueError, match=r"'no-conf'.*tracks_2d given without 3D tracks"):
+        ClipResult(key="no-conf", depths=np.ones((2, 3, 4)), intrinsics=np.eye(3),
+                   extrinsics=np.tile(np.eye(4), (2, 1, 1)), tracks_2d=np.zeros((2, 5, 2)))
     with pytest.raises(TypeError):  # keyword-only: a positional call cannot mix up confidence and intrinsics
         ClipResult("c", np.ones((2, 3, 4)), np.eye(3), np.tile(np.eye(4), (2, 1, 1)))
