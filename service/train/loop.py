@@ -32,7 +32,7 @@ from egomono4d.training.step import NonFiniteGuard, train_step
 from egomono4d.training.validation import is_better, validate
 from jobs.train import TrainJob
 from service.train.metrics import TrainMetricsSink
-from service.train.progress import report_step
+from service.train.progress import flush_steps, report_step
 
 
 class _DDPForward:
@@ -189,6 +189,7 @@ def train_loop_per_worker(config: dict) -> None:
     samples_per_step = spec.optim.batch_size * world
     bare.train()
     t_window, data_window, steps_window = time.perf_counter(), 0.0, 0
+    last_put = None  # rank 0: the last step record sent to the driver's bar
     batches = iterate_batches(data, spec.seed, rank, world, spec.optim.batch_size, state["step"], spec.optim.steps)
     for step, batch, skipped, wait_s in batches:
         f = spec.faults
@@ -221,7 +222,7 @@ def train_loop_per_worker(config: dict) -> None:
         }
         sink.log_step(step + 1, outcome.losses, scalars)
         if rank == 0:
-            report_step(progress, step + 1, outcome.losses, scalars)  # the driver's bar; never waits
+            last_put = report_step(progress, step + 1, outcome.losses, scalars)  # the driver's bar; never waits
         report = {"step": step + 1, **outcome.losses, **scalars, "applied": outcome.applied}
         if rank == 0:
             history.append(dict(report))
@@ -270,4 +271,5 @@ def train_loop_per_worker(config: dict) -> None:
             else:
                 ray.train.report(report)
             t_window, data_window, steps_window = time.perf_counter(), 0.0, 0
+    flush_steps(last_put)  # the driver's last drain sees the last step
     sink.close()

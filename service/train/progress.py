@@ -35,13 +35,29 @@ class StepChannel:
         return out
 
 
-def report_step(channel, step: int, losses: dict, scalars: dict) -> None:
-    """Rank 0, after each step: the record to the driver's bar (no-op without a channel; never waits)."""
+def report_step(channel, step: int, losses: dict, scalars: dict):
+    """Rank 0, after each step: the record to the driver's bar (no-op without a channel; never waits).
+
+    Returns the call's reference (None without a channel), for `flush_steps` at the end of the run."""
     if channel is None:
-        return
+        return None
     loss = losses.get("loss_total")
-    channel.put.remote({"step": int(step), "loss": None if loss is None else float(loss),
-                        "samples_per_s": float(scalars.get("samples_per_s", 0.0))})
+    return channel.put.remote({"step": int(step), "loss": None if loss is None else float(loss),
+                               "samples_per_s": float(scalars.get("samples_per_s", 0.0))})
+
+
+def flush_steps(last_put, timeout_s: float = 5.0) -> None:
+    """Rank 0, once, when the loop ends: wait (at most `timeout_s`) until the channel holds the last record.
+
+    `report_step` never waits, so without this the last steps can still be in flight when the driver drains
+    the channel for the last time, and its bar stops short. A channel's calls from one caller run in order, so
+    the last put done means every put done. A slow or gone channel costs the bar, never the run."""
+    if last_put is None:
+        return
+    try:
+        ray.wait([last_put], timeout=timeout_s)
+    except Exception:
+        pass
 
 
 class TrainProgress:

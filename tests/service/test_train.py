@@ -5,6 +5,7 @@ weights of the uninterrupted run, and the trained checkpoint reconstructing a cl
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
@@ -127,7 +128,16 @@ def uninterrupted(data, ray_cluster):
     from jobs.train import load_train_spec
     from service.train.driver import run_training
 
-    result = run_training(load_train_spec(_spec(data, "plain")))
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    stderr, sys.stderr = sys.stderr, Terminal()  # the per-step bar draws only on a terminal
+    try:
+        result = run_training(load_train_spec(_spec(data, "plain")), progress=True)
+        result["drawn"] = sys.stderr.getvalue()
+    finally:
+        sys.stderr = stderr
     return data / "runs/plain", result
 
 
@@ -141,6 +151,7 @@ def test_two_worker_run_writes_checkpoints_metrics_and_the_skip_log(uninterrupte
     steps = sorted(json.loads((c / "state.json").read_text())["step"] for c in checkpoints)
     assert steps == [STEPS - EVERY, STEPS]
     assert result["metrics"]["step"] == STEPS
+    assert f"{STEPS}/{STEPS}" in result["drawn"]  # the driver's bar heard rank 0's last step (flush_steps)
     history = read_history(str(run))
     assert [r["step"] for r in history] == list(range(1, STEPS + 1))
     for r in history:

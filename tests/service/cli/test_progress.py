@@ -112,14 +112,16 @@ def test_train_steps_reach_the_drivers_bar_from_another_process(ray_cluster, mon
     import ray
 
     from service.train.driver import make_trainer
-    from service.train.progress import TrainProgress, report_step
+    from service.train.progress import TrainProgress, flush_steps, report_step
 
     monkeypatch.setattr(sys, "stderr", TTY())
 
     @ray.remote(num_cpus=0)
     def rank0(channel, steps):
+        last = None
         for step in steps:
-            report_step(channel, step, {"loss_total": 1.0 / step}, {"samples_per_s": 2.0})
+            last = report_step(channel, step, {"loss_total": 1.0 / step}, {"samples_per_s": 2.0})
+        flush_steps(last)  # as the loop does when it ends: the last records are in the channel, not in flight
         return True
 
     with TrainProgress(6, enabled=True) as progress:
