@@ -39,3 +39,19 @@ def photometric_mask(source: np.ndarray, target: np.ndarray, flow: np.ndarray, *
     delta = cv2.absdiff(np.asarray(source, np.float32), warped)
     largest = np.maximum(np.maximum(delta[..., 0], delta[..., 1]), delta[..., 2]) * np.float32(1 / 255)
     return np.power(np.clip(1.0 - largest, 0.0, 1.0), np.float32(power)).astype(np.float32)
+
+
+def photometric_masks(frames: np.ndarray, forward: np.ndarray, backward: np.ndarray, power: float = 8.0
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """(forward, backward) (T-1, H, W) float32 `photometric_mask`s of a clip: frames (T, H, W, 3) RGB, pixel
+    flows forward / backward (T-1, H, W, 2) (forward[t]: t -> t+1 on frame t's pixels, backward[t]: t+1 -> t
+    on frame t+1's). Each frame is converted to float32 once."""
+    n = forward.shape[0]
+    fwd = np.empty(forward.shape[:3], np.float32)
+    bwd = np.empty(forward.shape[:3], np.float32)
+    images = [np.asarray(frames[0], np.float32)] if n else []
+    for i in range(n):
+        images = [images[-1], np.asarray(frames[i + 1], np.float32)]
+        fwd[i] = photometric_mask(images[0], images[1], forward[i], power=power)
+        bwd[i] = photometric_mask(images[1], images[0], backward[i], power=power)
+    return fwd, bwd

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import torch
 
-from .consistency import forward_backward_valid, photometric_mask
+from .consistency import forward_backward_valid
 from .flow_result import FlowResult
 from .frames import as_clip_list, as_frames, uniform_frame_notes
 
@@ -102,30 +102,18 @@ class _PairwiseFlowProvider:
 
 
 def finish_flow_result(frames: np.ndarray, forward: np.ndarray, backward: np.ndarray, cfg: FlowConfig) -> FlowResult:
-    """Add forward-backward validity and photometric masks to raw pixel flows (T-1, H, W, 2)."""
+    """Add forward-backward validity to raw pixel flows (T-1, H, W, 2); the photometric masks are made from
+    `frames` when first read (`FlowResult`)."""
     n = forward.shape[0]
     fwd_valid = np.empty(forward.shape[:3], bool)
     bwd_valid = np.empty(forward.shape[:3], bool)
-    fwd_photo = np.empty(forward.shape[:3], np.float32)
-    bwd_photo = np.empty(forward.shape[:3], np.float32)
     forward = forward.astype(np.float32, copy=False)
     backward = backward.astype(np.float32, copy=False)
-    images = [frames[0].astype(np.float32)]  # each frame converted once (a pair's masks read two frames twice)
     for i in range(n):
-        images = [images[-1], frames[i + 1].astype(np.float32)]
         fwd_valid[i] = forward_backward_valid(forward[i], backward[i], alpha=cfg.fb_alpha, beta=cfg.fb_beta)
         bwd_valid[i] = forward_backward_valid(backward[i], forward[i], alpha=cfg.fb_alpha, beta=cfg.fb_beta)
-        fwd_photo[i] = photometric_mask(images[0], images[1], forward[i], power=cfg.photometric_power)
-        bwd_photo[i] = photometric_mask(images[1], images[0], backward[i], power=cfg.photometric_power)
-    return FlowResult(
-        forward,
-        backward,
-        fwd_valid,
-        bwd_valid,
-        fwd_photo,
-        bwd_photo,
-        notes=uniform_frame_notes(frames),
-    )
+    return FlowResult(forward, backward, fwd_valid, bwd_valid, notes=uniform_frame_notes(frames), frames=frames,
+                      photometric_power=cfg.photometric_power)
 
 
 class DISFlowProvider(_PairwiseFlowProvider):

@@ -8,10 +8,10 @@ divided by (W, H)); `to_model_inputs` converts.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 import torch
+
+from .consistency import photometric_masks
 
 
 def flow_to_normalized(flow, height: int, width: int):
@@ -30,7 +30,6 @@ def flow_to_pixels(flow_normalized, height: int, width: int):
     return (np.asarray(flow_normalized) * np.asarray(scale, dtype=np.float32)).astype(np.float32)
 
 
-@dataclass
 class FlowResult:
     """Bidirectional flow of a clip of T frames at H×W (numpy arrays).
 
@@ -41,15 +40,49 @@ class FlowResult:
     forward_photometric:   (T-1, H, W) float32 in [0, 1], (1 - max_c |I_t - warp(I_t+1)|)^8 (reference mask)
     backward_photometric:  (T-1, H, W) float32 in [0, 1], (1 - max_c |I_t+1 - warp(I_t)|)^8
     notes:                 reasons a consumer should distrust parts of the result (e.g. uniform frames)
+
+    The photometric masks are given, or made on first read from `frames` (the clip's (T, H, W, 3) RGB, held
+    by reference: not to be modified while the masks are unread) with exponent `photometric_power` (`consistency.photometric_masks`): only training's loss
+    weights read them, so a reconstruction never pays for them.
     """
 
-    forward: np.ndarray
-    backward: np.ndarray
-    forward_valid: np.ndarray
-    backward_valid: np.ndarray
-    forward_photometric: np.ndarray
-    backward_photometric: np.ndarray
-    notes: tuple[str, ...] = field(default=())
+    def __init__(self, forward: np.ndarray, backward: np.ndarray, forward_valid: np.ndarray,
+                 backward_valid: np.ndarray, forward_photometric: np.ndarray | None = None,
+                 backward_photometric: np.ndarray | None = None, notes: tuple[str, ...] = (), *,
+                 frames: np.ndarray | None = None, photometric_power: float = 8.0) -> None:
+        if (forward_photometric is None) != (backward_photometric is None):
+            raise ValueError("FlowResult: give both photometric masks or neither")
+        if forward_photometric is None and frames is None:
+            raise ValueError("FlowResult: give the photometric masks or the frames they are made from")
+        self.forward, self.backward = forward, backward
+        self.forward_valid, self.backward_valid = forward_valid, backward_valid
+        self.notes = tuple(notes)
+        self.photometric_power = float(photometric_power)
+        self._photometric = None if forward_photometric is None else (forward_photometric, backward_photometric)
+        self._frames = None if forward_photometric is not None else frames
+
+    def __repr__(self) -> str:
+        made = "made" if self._photometric is not None else "lazy"
+        return f"FlowResult({self.num_frames} frames, {self.height}x{self.width}, photometric {made}, notes={self.notes})"
+
+    def _masks(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._photometric is None:
+            self._photometric = photometric_masks(self._frames, self.forward, self.backward, self.photometric_power)
+            self._frames = None
+        return self._photometric
+
+    @property
+    def photometric_made(self) -> bool:
+        """Whether the photometric masks exist yet (given, or made by a read)."""
+        return self._photometric is not None
+
+    @property
+    def forward_photometric(self) -> np.ndarray:
+        return self._masks()[0]
+
+    @property
+    def backward_photometric(self) -> np.ndarray:
+        return self._masks()[1]
 
     @property
     def num_pairs(self) -> int:
@@ -80,6 +113,10 @@ class FlowResult:
         if not 0 <= start < stop <= self.num_frames:
             raise ValueError(f"frames({start}, {stop}): range outside the clip's {self.num_frames} frames")
         pairs = slice(start, stop - 1)
+        if self._photometric is None:  # still lazy: the window's masks are made from its own frames when read
+            return FlowResult(self.forward[pairs], self.backward[pairs], self.forward_valid[pairs],
+                              self.backward_valid[pairs], notes=self.notes, frames=self._frames[start:stop],
+                              photometric_power=self.photometric_power)
         return FlowResult(
             self.forward[pairs],
             self.backward[pairs],

@@ -68,6 +68,26 @@ def test_photometric_mask_is_the_reference_formula():
     assert np.allclose(outside, (1 - 100 / 255) ** 8, atol=1e-4)
 
 
+def test_photometric_masks_are_made_only_when_read_and_equal_the_reference_formula(dis):
+    frames = translated_clip((2, -1), frames=4)
+    result = dis.compute(frames)
+    assert not result.photometric_made  # a reconstruction that never reads them never pays for them
+    window = result.frames(1, 4)  # sliced while still lazy: made from the window's own frames
+    # by hand, pair by pair, with the one-pair reference formula on the uint8 frames
+    forward = [photometric_mask(frames[t], frames[t + 1], result.forward[t]) for t in range(3)]
+    backward = [photometric_mask(frames[t + 1], frames[t], result.backward[t]) for t in range(3)]
+    assert np.array_equal(result.forward_photometric, np.stack(forward))
+    assert np.array_equal(result.backward_photometric, np.stack(backward))
+    assert result.photometric_made and result.forward_photometric.dtype == np.float32
+    assert np.array_equal(window.forward_photometric, result.forward_photometric[1:])
+    assert np.array_equal(window.backward_photometric, result.backward_photometric[1:])
+    with pytest.raises(ValueError, match="photometric masks or the frames"):
+        FlowResult(result.forward, result.backward, result.forward_valid, result.backward_valid)
+    with pytest.raises(ValueError, match="both photometric masks or neither"):
+        FlowResult(result.forward, result.backward, result.forward_valid, result.backward_valid,
+                   result.forward_photometric)
+
+
 def test_normalized_conversions_and_model_inputs(dis):
     flow = np.array([[[[38.4, 28.8]]]], np.float32)
     assert np.allclose(flow_to_normalized(flow, 288, 384), [0.1, 0.1])
