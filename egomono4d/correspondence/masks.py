@@ -151,11 +151,11 @@ _RIGID_CHUNK_POINTS = 1 << 20  # pixels per pass of rigid_flow (a few frames at 
 
 def _rigid_chunks(depth, intrinsics, extrinsics):
     """The rigid flow of `rigid_flow` a few pairs at a time: yields (direction "forward" | "backward", pairs
-    (slice of the T-1 pairs), flow (n, H·W, 2) float32 torch pixels, good (n, H·W) bool torch)."""
+    (slice of the T-1 pairs), flow (n, 2, H·W) float32 torch pixels (x row, y row), good (n, H·W) bool torch)."""
     # Per pair one 3×3 map A = K_dst R K_src⁻¹ and offset b = K_dst t (formed in float64 so long camera
-    # paths do not lose precision): the target's homogeneous pixel is z · A [u, v, 1] + b, one (HW × 3)
+    # paths do not lose precision): the target's homogeneous pixel is z · A [u, v, 1] + b, one (3 × 3)·(3 × HW)
     # matmul and one multiply-add per pixel in float32 (pixel error ~1e-4 px at these sizes), a few frames
-    # at a time.
+    # at a time. The pixels are planar (x, y, z rows of H·W): every later pass reads contiguous rows.
     depth_t = torch.as_tensor(np.asarray(depth), dtype=torch.float32)
     k = torch.as_tensor(np.asarray(intrinsics), dtype=torch.float64)
     poses = torch.as_tensor(np.asarray(extrinsics), dtype=torch.float64)
@@ -167,22 +167,23 @@ def _rigid_chunks(depth, intrinsics, extrinsics):
             f"rigid_flow: depth {tuple(depth_t.shape)} needs extrinsics (T, 4, 4) and intrinsics (3, 3) or (T, 3, 3), "
             f"got {tuple(poses.shape)} and {tuple(k.shape)}"
         )
-    grid = geometry.pixel_grid(h, w, normalized=False, dtype=torch.float32).reshape(1, h * w, 2)
-    homogeneous = torch.cat([grid[0], torch.ones(h * w, 1)], dim=-1)  # (HW, 3)
+    grid = geometry.pixel_grid(h, w, normalized=False, dtype=torch.float32).reshape(h * w, 2).T.contiguous()  # (2, HW)
+    homogeneous = torch.cat([grid, torch.ones(1, h * w)], dim=0)  # (3, HW)
     k_inv = torch.linalg.inv(k)
     step = max(1, _RIGID_CHUNK_POINTS // (h * w))
     for direction, src, dst in (("forward", slice(0, t - 1), slice(1, t)), ("backward", slice(1, t), slice(0, t - 1))):
         relative = geometry.relative_pose(poses[dst], poses[src])  # camera src -> camera dst, float64
-        linear = (k[dst] @ relative[:, :3, :3] @ k_inv[src]).float().transpose(-1, -2)  # (N, 3, 3) Aᵀ
-        offset = (k[dst] @ relative[:, :3, 3:]).float().transpose(-1, -2)  # (N, 1, 3) bᵀ
-        z_src = depth_t[src].reshape(-1, h * w, 1)
+        linear = (k[dst] @ relative[:, :3, :3] @ k_inv[src]).float()  # (N, 3, 3) A
+        offset = (k[dst] @ relative[:, :3, 3:]).float()  # (N, 3, 1) b
+        z_src = depth_t[src].reshape(-1, 1, h * w)
         for first in range(0, z_src.shape[0], step):
             c = slice(first, min(first + step, z_src.shape[0]))
-            image = torch.addcmul(offset[c], homogeneous @ linear[c], z_src[c])  # (n, HW, 3)
-            z = image[..., 2]
+            image = torch.addcmul(offset[c], linear[c] @ homogeneous, z_src[c])  # (n, 3, HW)
+            z = image[:, 2]
             safe = torch.where(z.abs() < 1e-8, torch.full_like(z, 1e-8), z)
-            xy = image[..., :2] / safe[..., None]
-            good = (z > 1e-6) & torch.isfinite(xy).all(-1) & (z_src[c, :, 0] > 0)
+            xy = image[:, :2] / safe[:, None]
+            # finite x and y <=> finite x + y (|x|, |y| stay far below float32's overflow: |z| >= 1e-8)
+            good = (z > 1e-6) & torch.isfinite(xy[:, 0] + xy[:, 1]) & (z_src[c, 0] > 0)
             yield direction, c, xy - grid, good
 
 
@@ -197,7 +198,7 @@ def rigid_flow(depth, intrinsics, extrinsics) -> tuple[np.ndarray, np.ndarray, n
     flows = {d: np.empty((max(t - 1, 0), h, w, 2), np.float32) for d in ("forward", "backward")}
     oks = {d: np.empty((max(t - 1, 0), h, w), bool) for d in ("forward", "backward")}
     for direction, pairs, flow, good in _rigid_chunks(depth, intrinsics, extrinsics):
-        flows[direction][pairs] = flow.reshape(-1, h, w, 2).numpy()
+        flows[direction][pairs] = flow.transpose(1, 2).reshape(-1, h, w, 2).numpy()
         oks[direction][pairs] = good.reshape(-1, h, w).numpy()
     return flows["forward"], flows["backward"], oks["forward"], oks["backward"]
 
@@ -230,10 +231,10 @@ def flow_residual_dynamic_masks(
     measured = {"forward": (flows.forward, flows.forward_valid), "backward": (flows.backward, flows.backward_valid)}
     for direction, pairs, rigid, good in _rigid_chunks(depth, intrinsics, extrinsics):
         flow, valid = measured[direction]
-        observed = torch.from_numpy(np.ascontiguousarray(flow[pairs], np.float32)).reshape(rigid.shape)
-        difference = observed - rigid
-        residual = torch.hypot(difference[..., 0], difference[..., 1])
-        bound = threshold_px + relative * torch.hypot(rigid[..., 0], rigid[..., 1])
+        observed = torch.from_numpy(np.ascontiguousarray(flow[pairs], np.float32)).reshape(-1, h * w, 2)
+        difference = observed.transpose(1, 2) - rigid  # (n, 2, HW), planar as the rigid flow
+        residual = torch.hypot(difference[:, 0], difference[:, 1])
+        bound = threshold_px + relative * torch.hypot(rigid[:, 0], rigid[:, 1])
         ok = good & torch.from_numpy(np.ascontiguousarray(valid[pairs], bool)).reshape(good.shape)
         exceeds = (ok & (residual > bound)).reshape(-1, h, w).numpy()
         if direction == "forward":  # on frames 0..T-2

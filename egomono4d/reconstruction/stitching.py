@@ -64,7 +64,6 @@ from egomono4d.geometry import (
     denormalize_intrinsics,
     flying_pixel_mask,
     make_transform,
-    transform_points,
     unproject,
     weighted_procrustes,
     weighted_umeyama,
@@ -173,6 +172,17 @@ def _quantiles(values: Tensor, levels: Sequence[float]) -> list[Tensor]:
         v_low, v_high = torch.from_numpy(part[:, low].copy()), torch.from_numpy(part[:, high].copy())
         out.append(torch.lerp(v_low, v_high, p - low).to(values.device))
     return out
+
+
+def _place(T: Tensor, points: Tensor) -> Tensor:
+    """`transform_points(T, points)` for T (F, 4, 4) and points (F, ..., 3), or T (4, 4) and points (..., 3): per
+    matrix one (3 × 3)·(3 × N) product on the points' transposed view (a few times faster on CPU than the
+    per-point einsum for whole frames; the same products, equal to it within float rounding)."""
+    dtype = torch.promote_types(T.dtype, points.dtype)
+    T, points = T.to(dtype), points.to(dtype)
+    flat = points.reshape(-1, 3) if T.ndim == 2 else points.reshape(T.shape[0], -1, 3)
+    out = (T[..., :3, :3] @ flat.transpose(-1, -2) + T[..., :3, 3:]).transpose(-1, -2)
+    return out.reshape(points.shape)
 
 
 def _split(window_outputs: WindowOutput | Sequence[WindowOutput]) -> list[WindowOutput]:
@@ -330,7 +340,7 @@ def stitch_windows(
             overlap = windows[k - 1][1] - start
             shared = slice(start, start + overlap)
             # window frame-0 coordinates of the overlap frames: T_window(f) · surfaces(f)
-            src = transform_points(o.extrinsics[0, :overlap], o.surfaces[0, :overlap]).reshape(-1, 3)
+            src = _place(o.extrinsics[0, :overlap], o.surfaces[0, :overlap]).reshape(-1, 3)
             dst = (world_t[shared] if poses is None else torch.stack([placed[f] for f in range(start, start + overlap)])
                    ).reshape(-1, 3)
             weight = (conf_t[shared] * ~(fly_t[shared] | fly[:overlap])).reshape(-1)
@@ -350,7 +360,7 @@ def stitch_windows(
                     weight = torch.ones_like(weight) if finite is None else finite.to(dtype)
                     fit = fitter(src, dst, weight)
                 sim = fit.matrix.to(f64)
-            err = ((transform_points(sim.to(dtype), src) - dst) ** 2).sum(-1)
+            err = ((_place(sim.to(dtype), src) - dst) ** 2).sum(-1)
             err = torch.where(weight > 0, err, torch.zeros_like(err))
             residual = float(torch.sqrt((weight * err).sum().double() / weight.sum().double().clamp_min(1e-300)))
             fly_t[shared] |= fly[:overlap]
@@ -365,14 +375,14 @@ def stitch_windows(
         # world points in one pass per frame: the surfaces mapped by the composed matrix (sim · T_window(f))
         placement = sim @ o.extrinsics[0, overlap:].to(f64)
         if poses is None:
-            world_t[new] = transform_points(placement.to(dtype), o.surfaces[0, overlap:])
+            world_t[new] = _place(placement.to(dtype), o.surfaces[0, overlap:])
         else:
             scaled = poses[new].clone()
             scaled[:, :3, :3] *= scale.to(f64)
-            world_t[new] = transform_points(scaled.to(dtype), o.surfaces[0, overlap:])
+            world_t[new] = _place(scaled.to(dtype), o.surfaces[0, overlap:])
             for f in range(start + overlap, stop):
                 if f in shared_later:
-                    placed[f] = transform_points(placement[f - start - overlap].to(dtype), o.surfaces[0, f - start])
+                    placed[f] = _place(placement[f - start - overlap].to(dtype), o.surfaces[0, f - start])
         records.append(
             {
                 "start": start,

@@ -14,7 +14,8 @@ from egomono4d.geometry import (
 )
 from egomono4d.model.output import WindowOutput
 from egomono4d.reconstruction import StitchConfig, stitch_windows, validate_windows
-from tests.tolerances import F64_ATOL
+from egomono4d.reconstruction.stitching import _place
+from tests.tolerances import F32_ATOL, F64_ATOL
 
 H, W = 12, 16
 
@@ -315,3 +316,13 @@ def test_scene_extent_is_the_quantile_box_diagonal(n):
     kept = points[mask]
     expected = torch.linalg.norm(torch.quantile(kept, 0.99, dim=0) - torch.quantile(kept, 0.01, dim=0))
     assert scene_extent(points, mask) == pytest.approx(float(expected), rel=1e-12, abs=1e-12)
+
+
+def test_the_planar_frame_transform_is_transform_points():
+    g = torch.Generator().manual_seed(3)
+    frames, single = torch.randn(3, 4, 4, generator=g), torch.randn(4, 4, generator=g, dtype=torch.float64)
+    points = torch.randn(3, 5, 7, 3, generator=g)
+    assert torch.allclose(_place(frames, points), transform_points(frames, points), atol=F32_ATOL)
+    flat = points.reshape(-1, 3)
+    assert _place(single, flat).dtype == torch.float64 and _place(single, flat).shape == flat.shape
+    assert torch.allclose(_place(single, flat), transform_points(single, flat), atol=1e-12)
