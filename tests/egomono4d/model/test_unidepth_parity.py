@@ -24,6 +24,7 @@ def test_token_budget_gives_30x40_patches():
     assert network_shape(288, 384, 14, (900, 1200)) == ((420, 560), 30 / 288 * 14)
 
 
+@pytest.mark.parity  # a full ViT-S/14 UniDepth forward (~3.5 s): make test runs it, make test-fast does not
 def test_unidepth_infer_matches_reference(unidepth, parity_dir):
     ref = np.load(parity_dir / "unidepth_parity.npz")
     out = unidepth.infer(torch.from_numpy(ref["rgb"]))
