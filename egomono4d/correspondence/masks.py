@@ -182,8 +182,7 @@ def _rigid_chunks(depth, intrinsics, extrinsics):
             z = image[:, 2]
             safe = torch.where(z.abs() < 1e-8, torch.full_like(z, 1e-8), z)
             xy = image[:, :2] / safe[:, None]
-            # finite x and y <=> finite x + y (|x|, |y| stay far below float32's overflow: |z| >= 1e-8)
-            good = (z > 1e-6) & torch.isfinite(xy[:, 0] + xy[:, 1]) & (z_src[c, 0] > 0)
+            good = (z > 1e-6) & torch.isfinite(xy[:, 0]) & torch.isfinite(xy[:, 1]) & (z_src[c, 0] > 0)
             yield direction, c, xy - grid, good
 
 

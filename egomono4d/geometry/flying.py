@@ -28,12 +28,22 @@ def _gradient(depth: Tensor, dim: int) -> Tensor:
     size = depth.shape[dim]
     if size < 2:
         return torch.zeros_like(depth)
-    first = depth.narrow(dim, 1, 1) - depth.narrow(dim, 0, 1)
-    last = depth.narrow(dim, size - 1, 1) - depth.narrow(dim, size - 2, 1)
-    if size == 2:
-        return torch.cat([first, last], dim=dim)
-    inner = (depth.narrow(dim, 2, size - 2) - depth.narrow(dim, 0, size - 2)) / 2
-    return torch.cat([first, inner, last], dim=dim)
+    if depth.requires_grad and torch.is_grad_enabled():  # differentiable: built by concatenation
+        first = depth.narrow(dim, 1, 1) - depth.narrow(dim, 0, 1)
+        last = depth.narrow(dim, size - 1, 1) - depth.narrow(dim, size - 2, 1)
+        if size == 2:
+            return torch.cat([first, last], dim=dim)
+        inner = (depth.narrow(dim, 2, size - 2) - depth.narrow(dim, 0, size - 2)) / 2
+        return torch.cat([first, inner, last], dim=dim)
+    # the same differences written into one output (no concatenation copies)
+    out = torch.empty_like(depth)
+    torch.sub(depth.narrow(dim, 1, 1), depth.narrow(dim, 0, 1), out=out.narrow(dim, 0, 1))
+    torch.sub(depth.narrow(dim, size - 1, 1), depth.narrow(dim, size - 2, 1), out=out.narrow(dim, size - 1, 1))
+    if size > 2:
+        inner = out.narrow(dim, 1, size - 2)
+        torch.sub(depth.narrow(dim, 2, size - 2), depth.narrow(dim, 0, size - 2), out=inner)
+        inner.div_(2)
+    return out
 
 
 def depth_gradient_magnitude(depth: Tensor) -> Tensor:
@@ -54,8 +64,11 @@ def flying_pixel_mask(depth: Tensor, threshold: float, *, relative: bool = False
     the depth or its gradient is not finite (or, relative, depth ≤ 0)."""
     if not threshold >= 0:
         raise ValueError(f"threshold must be a non-negative number, got {threshold}")
-    gradient = depth_gradient_magnitude(depth)
-    if relative:
-        positive = depth > 0
-        gradient = torch.where(positive, gradient / torch.where(positive, depth, torch.ones_like(depth)), torch.inf)
-    return ~(gradient <= threshold) | ~torch.isfinite(depth)
+    if depth.ndim < 2:
+        raise ValueError(f"depth must have shape (..., H, W), got {tuple(depth.shape)}")
+    with torch.no_grad():  # a mask: the magnitude's values only (those of `depth_gradient_magnitude`)
+        grad_y, grad_x = _gradient(depth, depth.ndim - 2), _gradient(depth, depth.ndim - 1)
+        gradient = torch.sqrt(grad_y * grad_y + grad_x * grad_x)
+        if relative:  # depth <= 0 (or NaN) is flying whatever the ratio
+            return ~(gradient / depth <= threshold) | ~(depth > 0) | ~torch.isfinite(depth)
+        return ~(gradient <= threshold) | ~torch.isfinite(depth)

@@ -51,6 +51,7 @@ from torch import Tensor
 from egomono4d.correspondence.consistency import forward_backward_valid
 from egomono4d.correspondence.sampling import bilinear_taps
 from egomono4d.geometry import (
+    all_finite,
     denormalize_intrinsics,
     pixel_grid,
     project,
@@ -103,13 +104,16 @@ def level_maps(surface: Tensor, flying: Tensor, level: int) -> tuple[Tensor, Ten
     if level == 0:
         return surface, flying
     f = 2**level
-    finite = torch.isfinite(surface).all(-1)
-    points = torch.where(finite[..., None], surface, torch.zeros_like(surface)).permute(2, 0, 1)[None]
+    if all_finite(surface):  # the common case: no per-pixel finiteness mask, no masked copy
+        points, bad = surface.permute(2, 0, 1)[None], flying.to(surface.dtype)[None, None]
+    else:
+        finite = torch.isfinite(surface).all(-1)
+        points = torch.where(finite[..., None], surface, torch.zeros_like(surface)).permute(2, 0, 1)[None]
+        bad = (flying | ~finite).to(surface.dtype)[None, None]
     coarse = torch.nn.functional.avg_pool2d(points, f)[0].permute(1, 2, 0)
     z = points[:, 2:3]
     zmax = torch.nn.functional.max_pool2d(z, f)[0, 0]
     zmin = -torch.nn.functional.max_pool2d(-z, f)[0, 0]
-    bad = (flying | ~finite).to(surface.dtype)[None, None]
     fly = (torch.nn.functional.max_pool2d(bad, f)[0, 0] > 0) | (zmax > zmin * (1 + _BLOCK_SPREAD))
     return coarse.contiguous(), fly
 

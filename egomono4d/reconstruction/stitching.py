@@ -197,7 +197,8 @@ def _split(window_outputs: WindowOutput | Sequence[WindowOutput]) -> list[Window
             raise ValueError(
                 f"window_outputs[{len(singles)}]: depths must have shape (B, F, H, W), got {tuple(out.depths.shape)}"
             )
-        singles.extend(out.select(b) for b in range(out.depths.shape[0]))
+        # a batch of one is kept as it is (its lazily made tensors, e.g. derived surfaces, are made once)
+        singles.extend([out] if out.depths.shape[0] == 1 else (out.select(b) for b in range(out.depths.shape[0])))
     return singles
 
 
@@ -321,7 +322,9 @@ def stitch_windows(
     for k, ((start, stop), out) in enumerate(zip(windows, outputs)):
         frames = stop - start
         _check_output(k, out, frames, hw)
-        o = out.to(device=device, dtype=dtype)
+        tensors = (out.depths, out.surfaces, out.intrinsics, out.extrinsics, out.weights)
+        same = all(t.dtype == dtype and t.device == device for t in tensors)
+        o = out if same else out.to(device=device, dtype=dtype)  # as it is: its derived surfaces are not made again
         depth = o.depths[0]
         if flying is None:
             fly = flying_pixel_mask(depth, config.fly_threshold, relative=config.fly_relative)

@@ -36,6 +36,35 @@ def test_flying_pixels_at_a_depth_step():
     assert not flying_pixel_mask(ramp, 0.03).any() and flying_pixel_mask(ramp, 0.01).all()
 
 
+def test_flying_masks_follow_numpy_gradient_on_holes_zeros_and_negative_depth():
+    """The mask (computed without autograd) against numpy.gradient, the reference's own gradient: absolute rule
+    |grad d| > t, relative rule |grad d| / d > t with d <= 0 flying, non-finite depth flying."""
+    rng = np.random.default_rng(5)
+    for shape in [(3, 17, 23), (2, 2, 9), (1, 6, 2)]:
+        depth = rng.uniform(0.5, 3.0, shape)
+        holes = rng.random(shape) < 0.05
+        depth[holes] = rng.choice([np.nan, 0.0, -1.0, np.inf], holes.sum())
+        for i in range(shape[0]):
+            with np.errstate(invalid="ignore", divide="ignore"):
+                dy, dx = np.gradient(depth[i])
+                magnitude = np.sqrt(dy**2 + dx**2)
+                ratio = np.where(depth[i] > 0, magnitude / depth[i], np.inf)
+            for threshold in (0.0, 0.05, 0.5):
+                expected_abs = ~(magnitude <= threshold) | ~np.isfinite(depth[i])
+                expected_rel = ~(ratio <= threshold) | ~np.isfinite(depth[i])
+                for dtype in (torch.float32, torch.float64):
+                    d = torch.from_numpy(depth[i]).to(dtype)
+                    if dtype == torch.float32:  # float32 rounding may move a pixel at the threshold: compare off it
+                        away = np.abs(magnitude - threshold) > 1e-4 * (1 + magnitude)
+                        away &= np.abs(ratio - threshold) > 1e-4 * (1 + np.nan_to_num(ratio, posinf=1.0))
+                    else:
+                        away = np.ones_like(magnitude, bool)
+                    got_abs = flying_pixel_mask(d, threshold).numpy()
+                    got_rel = flying_pixel_mask(d, threshold, relative=True).numpy()
+                    assert np.array_equal(got_abs[away], expected_abs[away]), (shape, threshold, dtype)
+                    assert np.array_equal(got_rel[away], expected_rel[away]), (shape, threshold, dtype)
+
+
 def test_flying_non_finite_and_thin_images():
     depth = torch.ones(5, 5)
     depth[2, 2] = float("nan")
