@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import sys
 import types
 
@@ -69,9 +70,8 @@ def test_rerun_missing_extra_is_a_clear_error(tmp_path, monkeypatch):
         export_rrd(make_clip(), tmp_path / "x.rrd")
 
 
-def test_rerun_export_logs_the_entities(tmp_path, monkeypatch):
-    """With a stand-in `rerun` module: the recording is saved and holds points, camera, image, depth, tracks."""
-    logged: list[tuple[str, str, dict]] = []
+def _fake_rerun(monkeypatch, logged: list):
+    """A stand-in `rerun` module recording (entity, archetype name, kwargs, args) of every log call."""
 
     class Archetype:
         def __init__(self, *args, **kwargs):
@@ -86,10 +86,11 @@ def test_rerun_export_logs_the_entities(tmp_path, monkeypatch):
             open(path, "wb").close()
 
         def set_time(self, timeline, **kwargs):
-            logged.append(("time", timeline, kwargs))
+            logged.append(("time", timeline, kwargs, ()))
 
         def log(self, entity, archetype, static=False):
-            logged.append((entity, type(archetype).__name__, getattr(archetype, "kwargs", {})))
+            logged.append((entity, type(archetype).__name__, getattr(archetype, "kwargs", {}),
+                           getattr(archetype, "args", ())))
 
         def flush(self):
             pass
@@ -100,15 +101,63 @@ def test_rerun_export_logs_the_entities(tmp_path, monkeypatch):
     for name in ("Points3D", "Transform3D", "Pinhole", "Image", "DepthImage", "LineStrips3D"):
         setattr(fake, name, type(name, (Archetype,), {}))
     monkeypatch.setitem(sys.modules, "rerun", fake)
+
+
+def test_rerun_export_logs_the_entities(tmp_path, monkeypatch):
+    """With a stand-in `rerun` module: the recording is saved and holds points, camera, image, depth, tracks."""
+    logged: list = []
+    _fake_rerun(monkeypatch, logged)
     clip = make_clip(num_frames=3)
     path = export_rrd(clip, tmp_path / "clip.rrd")
     assert path.exists()
-    entities = {(e, kind) for e, kind, _ in logged}
+    entities = {(e, kind) for e, kind, *_ in logged}
     for expected in [("world/points", "Points3D"), ("world/camera", "Transform3D"), ("world/camera", "Pinhole"),
                      ("world/camera/image", "Image"), ("world/camera/depth", "DepthImage"),
-                     ("world/tracks", "LineStrips3D"), ("world/camera_path", "LineStrips3D")]:  # fmt: skip
+                     ("world/tracks/f000001", "LineStrips3D"), ("world/camera_path/f000002", "LineStrips3D")]:  # fmt: skip
         assert expected in entities
-    frames = [kw["sequence"] for e, timeline, kw in logged if e == "time" and timeline == "frame"]
+    frames = [kw["sequence"] for e, timeline, kw, *_ in logged if e == "time" and timeline == "frame"]
     assert frames == [0, 1, 2]
-    transforms = [kw for e, kind, kw in logged if kind == "Transform3D"]
+    transforms = [kw for e, kind, kw, *_ in logged if kind == "Transform3D"]
     np.testing.assert_allclose(transforms[2]["translation"], clip.extrinsics[2, :3, 3])
+
+
+def test_rerun_export_logs_each_segment_once_and_shows_the_same_strips(tmp_path, monkeypatch):
+    """The track and path strips grow as the visible positions (T), not as re-logged prefixes (T²): every
+    segment is logged once, at its frame; the segments logged up to frame t are exactly the consecutive visible
+    positions of the strips so far (the dense view, read independently)."""
+    from egomono4d.io import Tracks3D
+
+    rng = np.random.default_rng(2)
+    num_frames, num_tracks = 40, 25
+    clip = make_clip(num_frames=num_frames, height=12, width=16)
+    xyz = rng.normal(size=(num_frames, num_tracks, 3))
+    visible = rng.random((num_frames, num_tracks)) < 0.7  # gaps: a strip joins the visible positions around one
+    visible[:, 0] = False  # a track never seen
+    clip.tracks = Tracks3D.from_dense(np.zeros((num_tracks, 2)), 0, xyz, xyz, visible, np.ones(num_tracks))
+    logged: list = []
+    _fake_rerun(monkeypatch, logged)
+    export_rrd(clip, tmp_path / "clip.rrd")
+    frame, by_frame = 0, {"tracks": {}, "path": {}}
+    for entity, kind, kw, args in logged:
+        if entity == "time" and kind == "frame":
+            frame = kw["sequence"]
+        for name in ("tracks", "path"):
+            if entity.startswith(f"world/{'camera_path' if name == 'path' else name}/"):
+                assert entity.endswith(f"f{frame:06d}") and kind == "LineStrips3D"
+                assert frame not in by_frame[name]  # once per frame
+                by_frame[name][frame] = [np.asarray(s) for s in args[0]]
+    positions = sum(len(s) for strips in by_frame["tracks"].values() for s in strips)
+    seen = visible.sum(0)
+    assert positions == 2 * int((seen - 1)[seen > 0].sum())  # two ends per segment, one segment per later position
+    assert sum(len(s) for strips in by_frame["path"].values() for s in strips) == 2 * (num_frames - 1)
+    dense_xyz, dense_visible = clip.tracks_3d, clip.tracks_visible
+    for t in (1, 17, num_frames - 1):
+        expected = set()
+        for n in range(num_tracks):
+            strip = dense_xyz[: t + 1, n][dense_visible[: t + 1, n]]
+            expected |= {(tuple(a), tuple(b)) for a, b in itertools.pairwise(strip)}
+        got = {(tuple(s[0]), tuple(s[1])) for f, strips in by_frame["tracks"].items() if f <= t for s in strips}
+        assert got == expected, t
+        path = {(tuple(s[0]), tuple(s[1])) for f, strips in by_frame["path"].items() if f <= t for s in strips}
+        centres = clip.extrinsics[: t + 1, :3, 3]
+        assert path == {(tuple(a), tuple(b)) for a, b in itertools.pairwise(centres)}
