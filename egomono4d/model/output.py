@@ -1,58 +1,114 @@
 """`WindowOutput`: what one forward pass over a window of F frames returns.
 
-Shared by the network (`EgoMono4D.forward_window`), the provided-depth path (RGB-D clips)
-and the stitching of windows into clips, so that all three speak one type.
+Shared by the network (`EgoMono4D.forward_window`), the provided-depth path (RGB-D clips), the per-clip fit,
+the replica's answer to the finish stage and the stitching of windows into clips, so that all of them speak
+one type. Its compact form (`WindowOutput.compact`) is what a replica ships: surfaces derived rather than
+stored, confidences in float16.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
-
 import torch
+from jaxtyping import Float
 from torch import Tensor
+
+from egomono4d.geometry import unproject
 
 INTRINSICS_SOURCES = ("predicted", "supplied")
 
+_STORED = ("depths", "intrinsics", "extrinsics", "weights")  # the tensors every output stores
 
-@dataclass
+
 class WindowOutput:
     """Per-window predictions, batched over B windows of F frames at H×W.
 
     depths:      (B, F, H, W)     z-depth, in the window's own (arbitrary) scale
-    surfaces:    (B, F, H, W, 3)  camera-space points of each frame (unproject(depths, K))
+    surfaces:    (B, F, H, W, 3)  camera-space points of each frame. Stored as given (the network's own, what
+                 the losses read); given as None they are *derived*: `unproject(depths, intrinsics,
+                 normalized=True)`, computed on first read and kept (`surfaces_derived` is then True).
     intrinsics:  (B, F, 3, 3)     **normalized** intrinsics (fx/W, fy/H, cx/W, cy/H)
     extrinsics:  (B, F, 4, 4)     camera-to-world, frame 0 of the window = identity
     weights:     (B, F-1, H, W)   confidence in (0, 1) of pair (t, t+1), on frame t+1's pixels
     intrinsics_source: "predicted" (the network's window-averaged K) or "supplied" (given by the caller)
+
+    Pickling an output with derived surfaces leaves them out (they are recomputed where they are read), so a
+    shipped output carries only what it stores.
     """
 
-    depths: Tensor
-    surfaces: Tensor
-    intrinsics: Tensor
-    extrinsics: Tensor
-    weights: Tensor
-    intrinsics_source: str = "predicted"
+    def __init__(
+        self,
+        depths: Float[Tensor, "batch frame height width"],
+        surfaces: Float[Tensor, "batch frame height width 3"] | None,
+        intrinsics: Float[Tensor, "batch frame 3 3"],
+        extrinsics: Float[Tensor, "batch frame 4 4"],
+        weights: Float[Tensor, "batch pair height width"],
+        intrinsics_source: str = "predicted",
+    ) -> None:
+        self.depths = depths
+        self.intrinsics = intrinsics
+        self.extrinsics = extrinsics
+        self.weights = weights
+        self.intrinsics_source = intrinsics_source
+        self.surfaces_derived = surfaces is None
+        self._surfaces = surfaces
 
-    def _tensors(self) -> dict[str, Tensor]:
-        return {
-            f.name: getattr(self, f.name) for f in fields(self) if isinstance(getattr(self, f.name), Tensor)
-        }
+    @property
+    def surfaces(self) -> Float[Tensor, "batch frame height width 3"]:
+        """(B, F, H, W, 3) camera-space points: the stored ones, else `unproject(depths, K)` (made once)."""
+        if self._surfaces is None:
+            self._surfaces = unproject(self.depths, self.intrinsics, normalized=True)
+        return self._surfaces
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        if self.surfaces_derived:
+            state["_surfaces"] = None  # derived: recomputed on the other side, never shipped
+        return state
+
+    def __repr__(self) -> str:
+        shapes = ", ".join(f"{n}={tuple(getattr(self, n).shape)}" for n in _STORED)
+        return (f"WindowOutput({shapes}, surfaces={'derived' if self.surfaces_derived else 'stored'}, "
+                f"intrinsics_source={self.intrinsics_source!r})")  # fmt: skip
+
+    def _map(self, fn) -> WindowOutput:
+        """`fn` applied to every stored tensor (surfaces too when stored). Derived surfaces stay derived; ones
+        already made are carried (`fn` of them) when `fn` keeps the dtypes of depths and K — a slice or a move,
+        whose result is what deriving again would give, so `select` / `to` never pay the unprojection twice."""
+        tensors = {n: fn(getattr(self, n)) for n in _STORED}
+        out = WindowOutput(**tensors, surfaces=None if self.surfaces_derived else fn(self._surfaces),
+                           intrinsics_source=self.intrinsics_source)  # fmt: skip
+        same_inputs = tensors["depths"].dtype == self.depths.dtype and tensors["intrinsics"].dtype == self.intrinsics.dtype
+        if self.surfaces_derived and self._surfaces is not None and same_inputs:
+            out._surfaces = fn(self._surfaces)
+        return out
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> WindowOutput:
-        moved = {k: v.to(device=device, dtype=dtype) for k, v in self._tensors().items()}
-        return WindowOutput(**moved, intrinsics_source=self.intrinsics_source)
+        return self._map(lambda v: v.to(device=device, dtype=dtype))
 
     def select(self, index: int | slice) -> WindowOutput:
         """Windows `index` of the batch (keeps the batch dimension for a slice)."""
         if isinstance(index, int):
             index = slice(index, index + 1)
+        return self._map(lambda v: v[index])
+
+    def compact(self) -> WindowOutput:
+        """The form a replica ships to the finish stage: depths, K and poses float32, weights float16
+        (confidences in (0, 1): float16 keeps about 3 significant digits), surfaces derived (not stored) —
+        6 bytes per pixel per frame instead of 20. Every tensor gets its own storage (a view of a larger
+        batch would pickle the whole batch). `.to(dtype=torch.float32)` gives float32 weights back (exact)."""
         return WindowOutput(
-            **{k: v[index] for k, v in self._tensors().items()}, intrinsics_source=self.intrinsics_source
+            depths=self.depths.to(torch.float32, copy=True),
+            surfaces=None,
+            intrinsics=self.intrinsics.to(torch.float32, copy=True),
+            extrinsics=self.extrinsics.to(torch.float32, copy=True),
+            weights=self.weights.to(torch.float16, copy=True),
+            intrinsics_source=self.intrinsics_source,
         )
 
     @staticmethod
     def concatenate(outputs: list[WindowOutput]) -> WindowOutput:
-        """Concatenate along the batch dimension (all parts must share one intrinsics source)."""
+        """Concatenate along the batch dimension (all parts must share one intrinsics source); the surfaces stay
+        derived when every part's are."""
         if not outputs:
             raise ValueError("WindowOutput.concatenate needs at least one output")
         sources = {o.intrinsics_source for o in outputs}
@@ -60,7 +116,9 @@ class WindowOutput:
             raise ValueError(
                 f"cannot concatenate windows with different intrinsics sources {sorted(sources)}"
             )
-        names = outputs[0]._tensors().keys()
+        derived = all(o.surfaces_derived for o in outputs)
         return WindowOutput(
-            **{n: torch.cat([getattr(o, n) for o in outputs]) for n in names}, intrinsics_source=sources.pop()
+            **{n: torch.cat([getattr(o, n) for o in outputs]) for n in _STORED},
+            surfaces=None if derived else torch.cat([o.surfaces for o in outputs]),
+            intrinsics_source=sources.pop(),
         )

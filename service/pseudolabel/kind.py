@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import ClassVar, Literal
 
@@ -71,11 +72,11 @@ class PseudoLabelKind(JobKind):
                 problem = f"{key}: prior.source='provided' but {key}.json has no intrinsics"
             if problem:
                 return ClipFailure(key, f"labels: {problem}", shard_id=shard_id, metadata=clip.metadata, stage="decode")
-        prepared = PreparedClip(
-            shard_id=shard_id, key=key, frames=clip.frames, native_hw=tuple(clip.native_hw or clip.frames.shape[1:3]),
-            depth=clip.depth if spec.prior.source == "provided" else None, K_pixels=clip.intrinsics,
-            dynamic=clip.dynamic, metadata=clip.metadata, timings={"decode_s": time.perf_counter() - t0},
-        )  # fmt: skip
+        # the clip travels as decoded, less what the job does not read: the ground truth, and the depth unless
+        # the prior is the clip's own (`provided`)
+        depth = clip.depth if spec.prior.source == "provided" else None
+        prepared = PreparedClip(shard_id=shard_id, clip=dataclasses.replace(clip, depth=depth, ground_truth=None),
+                                timings={"decode_s": time.perf_counter() - t0})  # fmt: skip
         if correspond:
             return self.correspond(spec, prepared)
         return prepared
@@ -85,10 +86,10 @@ class PseudoLabelKind(JobKind):
             return prepared
         t0 = time.perf_counter()
         try:
-            prepared.flows = self.flow(spec).compute(prepared.frames)
+            prepared.flows = self.flow(spec).compute(prepared.clip.frames)
         except ValueError as exc:
             return ClipFailure.from_exception(prepared.key, exc, stage="correspond", shard_id=prepared.shard_id,
-                                              metadata=prepared.metadata)
+                                              metadata=prepared.clip.metadata)
         prepared.timings["flow_s"] = time.perf_counter() - t0
         return prepared
 
@@ -106,15 +107,16 @@ class PseudoLabelKind(JobKind):
             return self.failure_row(hash_, out, spec, shard_id=prepared.shard_id)
         t0 = time.perf_counter()
         flows = prepared.flows if prepared.flows is not None else out.flows
+        clip = prepared.clip
         try:
-            labels = make_labels(prepared.frames, out.depth, out.intrinsics, flows, prepared.dynamic,
+            labels = make_labels(clip.frames, out.depth, out.intrinsics, flows, clip.dynamic,
                                  key=prepared.key, config=spec.static)
         except Exception as exc:
             reason = f"labels: {describe_exception(exc)['error']}"
             return _pseudolabel_row(prepared.key, "failed", ClipFailure(prepared.key, reason).reason)
         labels.info.update(
-            resize=spec.resolution.resize, native_height=int(prepared.native_hw[0]),
-            native_width=int(prepared.native_hw[1]), prior=out.prior, supplied_dynamic=prepared.dynamic is not None,
+            resize=spec.resolution.resize, native_height=int(clip.native_hw[0]),
+            native_width=int(clip.native_hw[1]), prior=out.prior, supplied_dynamic=clip.dynamic is not None,
             timings={**prepared.timings, "prior_s": out.prior_s, "masks_s": time.perf_counter() - t0},
         )  # fmt: skip
         return labels, _pseudolabel_row(prepared.key, "ok")

@@ -34,9 +34,9 @@ class PriorWorker:
         """One prior pass over the frames of `clips` (same resolution) -> one PriorOutput per clip."""
         t0 = time.perf_counter()
         if self.prior.name == "provided" or len(clips) == 1:
-            outs = [self.prior.predict(c.frames, c.depth, c.K_pixels, key=c.key) for c in clips]
+            outs = [self.prior.predict(c.clip.frames, c.clip.depth, c.clip.intrinsics, key=c.key) for c in clips]
         else:
-            depth, K = self.prior.predict(np.concatenate([c.frames for c in clips]), key="+".join(c.key for c in clips))
+            depth, K = self.prior.predict(np.concatenate([c.clip.frames for c in clips]), key="+".join(c.key for c in clips))
             bounds = np.cumsum([0] + [c.num_frames for c in clips])
             outs = [(depth[a:b], K[a:b]) for a, b in itertools.pairwise(bounds)]
         dt = (time.perf_counter() - t0) / max(1, len(clips))
@@ -61,7 +61,7 @@ class PriorWorker:
                         results.extend(self._predict([c]))
                     except Exception as exc:
                         results.append(ClipFailure(c.key, f"prior: {describe_exception(exc)['error']}",
-                                                   shard_id=c.shard_id, metadata=c.metadata))
+                                                   shard_id=c.shard_id, metadata=c.clip.metadata))
             self.busy_s += time.perf_counter() - t0
         it = iter(results)
         out = []

@@ -5,7 +5,7 @@ window is one fit problem, e.g. 24 frames overlapping by 4) is fitted to the cli
 tracks by `egomono4d.fitting.FitPredictor`; the finish stage stitches the windows as for the network.
 The fit's figures (residual in pixels, steps, focal) go into the `clips` row (`row_extra["fit_json"]`)
 and to the dashboard (`egomono4d_fit_*` metrics); with `irls` the fit's dynamic masks go with the windows
-(`CompactWindows.dynamic`; stored by the finish stage when the clip supplies none, `dynamic_source` "fit_irls"). A clip that cannot be fitted raises `FitError`
+(`ClipWindows.dynamic`; stored by the finish stage when the clip supplies none, `dynamic_source` "fit_irls"). A clip that cannot be fitted raises `FitError`
 (the replica turns it into that clip's failure with the reason).
 """
 
@@ -21,7 +21,7 @@ from egomono4d.fitting import FitError, FitPredictor
 from egomono4d.geometry import plan_windows
 from egomono4d.reconstruction import make_windows, predict_windows
 from jobs.spec import ReconstructJob
-from service.reconstruct.records import ClipStageError, CompactWindows, checkpoint_hash
+from service.reconstruct.records import ClipStageError, ClipWindows, checkpoint_hash
 from service.runtime.metrics import MetricSpec, metric
 
 __all__ = ["FitClipPredictor"]
@@ -86,14 +86,15 @@ class FitClipPredictor:
             extras["track_xy"] = np.asarray(tracks.positions, np.float32)
             extras["track_visible"] = np.asarray(tracks.visible, np.float32)
         if prepared.intrinsics_source == "supplied":
-            if prepared.K_pixels is None:
+            K = prepared.clip.intrinsics
+            if K is None:
                 raise ClipStageError(f"{prepared.key}: intrinsics.source='supplied' but the clip has no intrinsics")
-            T = prepared.frames.shape[0]
-            extras["intrinsics_pixels"] = np.broadcast_to(np.asarray(prepared.K_pixels, np.float32), (T, 3, 3)).copy()
+            extras["intrinsics_pixels"] = np.broadcast_to(np.asarray(K, np.float32), (prepared.num_frames, 3, 3)).copy()
         return extras
 
     def predict_clip(self, prepared):
-        """Fit every window of `prepared` → `CompactWindows` (one entry per window) with `row_extra`."""
+        """Fit every window of `prepared` → `ClipWindows` (its `WindowOutput`, compact, one entry per window) with
+        `row_extra`."""
 
         started = time.perf_counter()
         if prepared.flows is None:
@@ -106,7 +107,7 @@ class FitClipPredictor:
 
         fitter = FitPredictor(self.config, network=self.network, progress=progress, key=prepared.key)
         batch = make_windows(
-            prepared.frames, prepared.flows.forward, prepared.flows.backward,
+            prepared.clip.frames, prepared.flows.forward, prepared.flows.backward,
             windows=prepared.windows, extras=self.window_extras(prepared),
         )  # fmt: skip
         try:
@@ -128,21 +129,16 @@ class FitClipPredictor:
             "seconds": round(time.perf_counter() - started, 3),
             "chunks": len(fits),
         }
-        compact = CompactWindows(
-            depths=out.depths.float().numpy(),
-            intrinsics=out.intrinsics.float().numpy(),
-            extrinsics=out.extrinsics.float().numpy(),
-            weights=out.weights.numpy().astype(np.float16),
+        return ClipWindows(
+            output=out.compact(),
             model=self.name,
             checkpoint_hash=self.checkpoint_hash,
             infer_s=time.perf_counter() - started,
-            intrinsics_source=out.intrinsics_source,
             row_extra={"fit_json": json.dumps(summary)},
             # the reweighting's dynamic masks (FitConfig.irls): the finish stage stores them as the clip's
             # dynamic mask when the clip supplies none (clips.dynamic_source "fit_irls")
             dynamic=None if any(f.dynamic is None for f in fits) else np.stack([f.dynamic.numpy() for f in fits]).astype(bool),
         )
-        return compact
 
     def forward_window(self, videos: torch.Tensor, flows_forward, flows_backward, **extras):
         """Window signature too (library callers): fits each window (`egomono4d.fitting.FitPredictor`)."""

@@ -39,10 +39,10 @@ class StandInPredictor:
     @staticmethod
     def window_extras(prepared) -> dict | None:
         """The clip's pixel K (T, 3, 3) as `intrinsics_pixels` when it has one."""
-        if prepared.K_pixels is None:
+        K = prepared.clip.intrinsics
+        if K is None:
             return None
-        T = prepared.num_frames
-        return {"intrinsics_pixels": np.broadcast_to(prepared.K_pixels, (T, 3, 3)).astype(np.float32)}
+        return {"intrinsics_pixels": np.broadcast_to(K, (prepared.num_frames, 3, 3)).astype(np.float32)}
 
     def forward_window(self, videos: torch.Tensor, flows_forward, flows_backward, **extras) -> WindowOutput:
         start = time.perf_counter()
@@ -127,11 +127,10 @@ class NetworkPredictor:
         "supplied"` (the network normalizes it and uses it for unprojection and poses); else none."""
         if prepared.intrinsics_source != "supplied":
             return None
-        if prepared.K_pixels is None:
+        if prepared.clip.intrinsics is None:
             raise ClipStageError(f"{prepared.key}: intrinsics.source='supplied' but the clip has no intrinsics")
-        T = prepared.num_frames
-        K = torch.as_tensor(np.asarray(prepared.K_pixels, np.float64))
-        return {"intrinsics_pixels": K.expand(T, 3, 3).contiguous()}
+        K = torch.as_tensor(np.asarray(prepared.clip.intrinsics, np.float64))
+        return {"intrinsics_pixels": K.expand(prepared.num_frames, 3, 3).contiguous()}
 
     @torch.inference_mode()
     def forward_window(self, videos, flows_forward, flows_backward, intrinsics_pixels=None, **_extras) -> WindowOutput:
@@ -162,7 +161,7 @@ class ProvidedDepthWindowPredictor:
         """The clip's metric depths, pixel K and flow weights (`ProvidedDepthPredictor.clip_extras`)."""
         f = prepared.flows
         weights = None if f is None else f.backward_valid.astype(np.float32)
-        return ProvidedDepthPredictor.clip_extras(prepared.depth, prepared.K_pixels, weights)
+        return ProvidedDepthPredictor.clip_extras(prepared.clip.depth, prepared.clip.intrinsics, weights)
 
     def forward_window(self, videos, flows_forward, flows_backward, **extras) -> WindowOutput:
         return self.impl.forward_window(videos, flows_forward, flows_backward, **extras)
@@ -190,7 +189,7 @@ def plan_windows_for(spec: ReconstructJob, num_frames: int) -> list[tuple[int, i
 
 def get_predictor(spec: ReconstructJob):
     """The predictor a replica hosts for this spec: `forward_window` (or `per_clip = True` and
-    `predict_clip(prepared) -> CompactWindows`), `window_extras(prepared)`, `name`, `checkpoint_hash`."""
+    `predict_clip(prepared) -> ClipWindows`), `window_extras(prepared)`, `name`, `checkpoint_hash`."""
     cls = predictor_type(spec)
     if cls is StandInPredictor:
         return StandInPredictor(spec.model.stand_in_latency_s)

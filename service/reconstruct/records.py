@@ -1,17 +1,18 @@
 """The records that cross the reconstruct stages' boundaries: `PreparedClip` (decode/correspond -> replica; the
-one type every kind shares, `service.runtime.records`), `CompactWindows` (replica -> finish), `ClipStageError` (a clip-level, deterministic failure) and the
+one type every kind shares, `service.runtime.records`), `ClipWindows` (replica -> finish: the clip's
+`WindowOutput` itself, in its compact form), `ClipStageError` (a clip-level, deterministic failure) and the
 `checkpoint_hash` a window output carries."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
-from jaxtyping import Bool, Float
+from jaxtyping import Bool
 
 from egomono4d.correspondence import FlowResult, Tracks2D
 from egomono4d.io import file_sha256
+from egomono4d.model.output import WindowOutput
 
 
 class ClipStageError(RuntimeError):
@@ -19,41 +20,47 @@ class ClipStageError(RuntimeError):
 
 
 @dataclass
-class CompactWindows:
-    """A clip's window outputs as numpy (shipped from a replica to the finish stage).
+class ClipWindows:
+    """A replica's answer for one clip: its n windows' `WindowOutput` and where it came from.
 
-    depths (n, F, H, W) float32; intrinsics (n, F, 3, 3) normalized; extrinsics (n, F, 4, 4) c2w;
-    weights (n, F-1, H, W) float16. Surfaces are recomputed as unproject(depths, K).
-    intrinsics_source: the windows' `WindowOutput.intrinsics_source` ("predicted" | "supplied").
-    dynamic (n, F, H, W) bool | None: a predictor's own dynamic masks (the per-clip fit's reweighting,
-    `egomono4d.fitting.FittedWindow.dynamic`); the finish stage stores them when the clip supplies none."""
+    output: the windows' `WindowOutput` (n windows) in its compact form (`WindowOutput.compact`: surfaces
+    derived from depths and normalized K, weights float16 — 6 bytes per pixel per frame shipped instead of
+    20); the finish stage hands it to `refine_clip` as it is (`.to(dtype=torch.float32)` for the weights).
+    model / checkpoint_hash: the predictor's name and weights (`clips` columns); infer_s: the clip's share of
+    the replica call; flows / tracks2d: set when correspondence ran on the replica (flow.device: cuda);
+    row_extra: extra `clips` columns from the predictor (e.g. fit_json); dynamic (n, F, H, W) bool | None: a
+    predictor's own dynamic masks (the per-clip fit's reweighting, `egomono4d.fitting.FittedWindow.dynamic`),
+    stored by the finish stage when the clip supplies none."""
 
-    depths: Float[np.ndarray, "window frame height width"]
-    intrinsics: Float[np.ndarray, "window frame 3 3"]
-    extrinsics: Float[np.ndarray, "window frame 4 4"]
-    weights: Float[np.ndarray, "window pair height width"]
+    output: WindowOutput
     model: str
     checkpoint_hash: str
     infer_s: float = 0.0
-    intrinsics_source: Literal["predicted", "supplied"] = "predicted"
-    flows: FlowResult | None = None  # set when correspondence ran on the replica (flow.device: cuda)
+    flows: FlowResult | None = None
     tracks2d: Tracks2D | None = None
-    row_extra: dict = field(default_factory=dict)  # extra `clips` columns from the predictor (e.g. fit_json)
+    row_extra: dict = field(default_factory=dict)
     dynamic: Bool[np.ndarray, "window frame height width"] | None = None
 
     def __post_init__(self) -> None:
-        """The shapes above, checked where the replica's answer enters the record (ValueError naming the field)."""
-        shape = tuple(np.shape(self.depths))
+        """The output's shapes, checked where the replica's answer enters the record (ValueError naming the
+        field)."""
+        if not isinstance(self.output, WindowOutput):
+            raise ValueError(f"ClipWindows.output must be a WindowOutput, got {type(self.output).__name__}")
+        shape = tuple(self.output.depths.shape)
         if len(shape) != 4:
             raise ValueError(f"window depths must be (windows, frames, H, W), got {shape}")
         n, f, h, w = shape
-        for name, want in (("intrinsics", (n, f, 3, 3)), ("extrinsics", (n, f, 4, 4)), ("weights", (n, f - 1, h, w)),
-                           ("dynamic", (n, f, h, w))):  # fmt: skip
-            if name == "dynamic" and self.dynamic is None:
-                continue
-            if tuple(np.shape(getattr(self, name))) != want:
-                raise ValueError(f"window {name} must have shape {want} for depths {shape}, got "
-                                 f"{tuple(np.shape(getattr(self, name)))}")  # fmt: skip
+        checks = [(name, tuple(getattr(self.output, name).shape), want) for name, want in
+                  (("intrinsics", (n, f, 3, 3)), ("extrinsics", (n, f, 4, 4)), ("weights", (n, f - 1, h, w)))]  # fmt: skip
+        if self.dynamic is not None:
+            checks.append(("dynamic", tuple(np.shape(self.dynamic)), (n, f, h, w)))
+        for name, got, want in checks:
+            if got != want:
+                raise ValueError(f"window {name} must have shape {want} for depths {shape}, got {got}")
+
+    @property
+    def num_windows(self) -> int:
+        return int(self.output.depths.shape[0])
 
 
 def checkpoint_hash(path: str) -> str:

@@ -2,13 +2,14 @@
 
 decode:     shard bytes of one sample -> validated `Clip` -> frames/depth/K at model resolution
 correspond: frames -> bidirectional flow (+ 2D tracks)               (egomono4d.correspondence)
-infer:      windows of several clips -> compact window outputs        (service.reconstruct.predictors, in a replica)
+infer:      windows of several clips -> each clip's `WindowOutput`, compact (service.reconstruct.predictors, in a replica)
 finish:     window outputs -> stitched clip, 3D tracks -> `ClipResult` (egomono4d.reconstruction)
 Stages are thin adapters: no geometry or model code lives here.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 
@@ -16,16 +17,14 @@ import numpy as np
 import torch
 
 from egomono4d.correspondence import flow_residual_dynamic_masks, lift_tracks_to_3d, merge_segmenter_masks
-from egomono4d.geometry import unproject
 from egomono4d.io import ClipFailure, ClipResult, ClipValidationError, Tracks3D, clip_row
 from egomono4d.io.clip import ClipMetadata
 from egomono4d.io.preprocess import Preprocessing
 from egomono4d.io.shard_codec import SampleRef, load_sample
-from egomono4d.model.output import WindowOutput
 from egomono4d.reconstruction import StitchConfig, WindowBatch, make_windows, predict_windows, refine_clip
 from jobs.spec import ReconstructJob
 from service.reconstruct.predictors import plan_windows_for
-from service.reconstruct.records import ClipStageError, CompactWindows
+from service.reconstruct.records import ClipStageError, ClipWindows
 from service.runtime.errors import describe_exception
 from service.runtime.kinds import limits_of
 from service.runtime.providers import flow_provider, track_provider
@@ -71,22 +70,20 @@ def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) 
     except (ClipValidationError, ClipStageError) as exc:
         return ClipFailure.from_exception(ref.key, exc, stage="decode", shard_id=shard_id)
     try:
-        K = clip.intrinsics  # pixel K at model resolution (None: the clip's JSON has none)
-        if K is None and spec.intrinsics.source == "supplied":
+        # clip.intrinsics: pixel K at model resolution (None: the clip's JSON has none)
+        if clip.intrinsics is None and spec.intrinsics.source == "supplied":
             raise ClipStageError(f"intrinsics.source='supplied' but {clip.key}.json has no intrinsics")
         windows = plan_windows_for(spec, clip.num_frames)
     except (ClipStageError, ValueError) as exc:
         return clip_failure(shard_id, ref.key, str(exc), clip.metadata)
+    # the clip travels as decoded, less what the job does not read: the ground truth, and the depth of an
+    # RGB-D clip whose depth the job predicts
+    depth = clip.depth if spec.depth.source == "provided" else None
     return PreparedClip(
         shard_id=shard_id,
-        key=clip.key,
-        frames=clip.frames,
-        metadata=clip.metadata,
+        clip=dataclasses.replace(clip, depth=depth, ground_truth=None),
         windows=windows,
-        depth=clip.depth if spec.depth.source == "provided" else None,
-        K_pixels=K,
         intrinsics_source=spec.intrinsics.source,
-        dynamic=clip.dynamic,
         timings={"decode_s": time.perf_counter() - t0},
     )
 
@@ -108,15 +105,15 @@ def correspond_stage(spec: ReconstructJob, prepared: PreparedClip | ClipFailure)
         return prepared
     t0 = time.perf_counter()
     try:
-        prepared.flows = _flow_provider(spec).compute(prepared.frames)
+        prepared.flows = _flow_provider(spec).compute(prepared.clip.frames)
         if spec.tracks.enabled and spec.products.tracks3d:
             if spec.tracks.query_frame >= prepared.num_frames:
                 raise ClipStageError(
                     f"tracks.query_frame={spec.tracks.query_frame} but the clip has {prepared.num_frames} frames"
                 )
-            prepared.tracks2d = _track_provider(spec).track(prepared.frames, flows=prepared.flows)
+            prepared.tracks2d = _track_provider(spec).track(prepared.clip.frames, flows=prepared.flows)
     except (ClipStageError, ValueError) as exc:
-        return clip_failure(prepared.shard_id, prepared.key, f"correspondence: {exc}", prepared.metadata)
+        return clip_failure(prepared.shard_id, prepared.key, f"correspondence: {exc}", prepared.clip.metadata)
     prepared.timings["correspond_s"] = time.perf_counter() - t0
     return prepared
 
@@ -128,7 +125,7 @@ def window_batch(prepared: PreparedClip, predictor):
     """The clip's `WindowBatch` (egomono4d.reconstruction.make_windows) with the extras the predictor
     asks for (`predictor.window_extras(prepared)`: each predictor builds its own)."""
 
-    T, H, W = prepared.frames.shape[:3]
+    T, H, W = prepared.clip.frames.shape[:3]
     f = prepared.flows
     if f is None:
         zeros = np.zeros((T - 1, H, W, 2), np.float32)
@@ -136,7 +133,7 @@ def window_batch(prepared: PreparedClip, predictor):
     else:
         fwd, bwd = f.forward, f.backward
     extras = predictor.window_extras(prepared)
-    return make_windows(prepared.frames, fwd, bwd, windows=prepared.windows, extras=extras)
+    return make_windows(prepared.clip.frames, fwd, bwd, windows=prepared.windows, extras=extras)
 
 
 def _group_key(clip: PreparedClip, predictor) -> tuple:
@@ -145,7 +142,7 @@ def _group_key(clip: PreparedClip, predictor) -> tuple:
     return (clip.windows[0][1] - clip.windows[0][0], tuple(sorted(extras)) if extras else ())
 
 
-def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> list[CompactWindows]:
+def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> list[ClipWindows]:
     """Run all windows of `clips` through `predictor`, `batch_windows` windows per forward, mixing
     clips (`egomono4d.reconstruction.predict_windows`). Clips with different window lengths
     (clips shorter than a window) or different extras go in separate forwards. Raises on any
@@ -166,28 +163,21 @@ def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> lis
             first += len(b)
     elapsed = time.perf_counter() - t0
     total = max(1, sum(len(c.windows) for c in clips))
-    compact = []
-    for i, c in enumerate(clips):
-        o = per_clip[i]
-        compact.append(
-            CompactWindows(
-                depths=o.depths.float().numpy(),
-                intrinsics=o.intrinsics.float().numpy(),
-                extrinsics=o.extrinsics.float().numpy(),
-                weights=o.weights.numpy().astype(np.float16),
-                model=predictor.name,
-                checkpoint_hash=predictor.checkpoint_hash,
-                infer_s=elapsed * len(c.windows) / total,
-                intrinsics_source=o.intrinsics_source,
-            )
+    return [
+        ClipWindows(
+            output=per_clip[i].compact(),  # what ships to the finish stage (`WindowOutput.compact`)
+            model=predictor.name,
+            checkpoint_hash=predictor.checkpoint_hash,
+            infer_s=elapsed * len(c.windows) / total,
         )
-    return compact
+        for i, c in enumerate(clips)
+    ]
 
 
-def infer_isolated(predictor, clips: list[PreparedClip], batch_windows: int) -> list[CompactWindows | ClipFailure]:
+def infer_isolated(predictor, clips: list[PreparedClip], batch_windows: int) -> list[ClipWindows | ClipFailure]:
     """`infer_clips` with clip-level isolation: when the batched call fails, each clip is run alone,
     so a bad clip fails alone (a `ClipFailure` with its reason) and the rest of the batch succeeds.
-    A predictor with `per_clip = True` (`predict_clip(prepared) -> CompactWindows`) is called clip by clip."""
+    A predictor with `per_clip = True` (`predict_clip(prepared) -> ClipWindows`) is called clip by clip."""
     if getattr(predictor, "per_clip", False):
         return [_one(lambda c=c: predictor.predict_clip(c), c) for c in clips]
     try:
@@ -198,53 +188,38 @@ def infer_isolated(predictor, clips: list[PreparedClip], batch_windows: int) -> 
     return [_one(lambda c=c: infer_clips(predictor, [c], batch_windows)[0], c) for c in clips]
 
 
-def _one(fn, clip: PreparedClip):
+def _one(fn, prepared: PreparedClip):
     try:
         return fn()
     except Exception as exc:
-        return clip_failure(clip.shard_id, clip.key, f"inference: {describe_exception(exc)['error']}", clip.metadata)
+        return clip_failure(prepared.shard_id, prepared.key, f"inference: {describe_exception(exc)['error']}",
+                            prepared.clip.metadata)
 
 
 # ----------------------------------------------------------------------------- finish
 
 
-def _window_outputs(windows: CompactWindows) -> list:
-    outs = []
-    for i in range(windows.depths.shape[0]):
-        d = torch.from_numpy(windows.depths[i : i + 1])
-        K = torch.from_numpy(windows.intrinsics[i : i + 1])
-        outs.append(
-            WindowOutput(
-                depths=d,
-                surfaces=unproject(d, K, normalized=True),
-                intrinsics=K,
-                extrinsics=torch.from_numpy(windows.extrinsics[i : i + 1]),
-                weights=torch.from_numpy(windows.weights[i : i + 1].astype(np.float32)),
-                intrinsics_source=windows.intrinsics_source,
-            )
-        )
-    return outs
-
-
 def finish_stage(
-    spec: ReconstructJob, spec_hash: str, prepared: PreparedClip, windows: CompactWindows
+    spec: ReconstructJob, spec_hash: str, prepared: PreparedClip, windows: ClipWindows
 ) -> tuple[ClipResult, dict]:
-    """Stitch the windows of one clip, lift its tracks to 3D; returns (`ClipResult`, `clips` row)."""
+    """Stitch the windows of one clip (the replica's `WindowOutput`, handed to `refine_clip` as it came), lift
+    its tracks to 3D; returns (`ClipResult`, `clips` row)."""
 
     t0 = time.perf_counter()
+    clip = prepared.clip
     if windows.flows is not None and prepared.flows is None:  # correspondence ran on the replica
         prepared.flows, prepared.tracks2d = windows.flows, windows.tracks2d
     recon = refine_clip(  # one camera, global pose graph (+ bundle adjustment); spec.refine.enabled=False: stitching
-        _window_outputs(windows),
+        windows.output.to(dtype=torch.float32),  # the shipped float16 weights back to float32 (exact)
         prepared.windows,
         tracks=prepared.tracks2d,
-        frames=prepared.frames,  # keyframe / loop / frame-pose edges (direct DIS flow between frames)
+        frames=clip.frames,  # keyframe / loop / frame-pose edges (direct DIS flow between frames)
         config=spec.refine,
         stitch=StitchConfig(fly_threshold=spec.products.flying_threshold, fixed_scale=spec.depth.source == "provided"),
         num_frames=prepared.num_frames,
         flows=prepared.flows,  # frame poses next to a keyframe reuse the correspondence stage's flows
     )
-    H, W = prepared.frames.shape[1:3]
+    H, W = clip.height, clip.width
     result = recon.to_numpy(prepared.key)  # the stored form; tracks and dynamic masks are added from it
     if prepared.tracks2d is not None:
         result.tracks = lift_tracks(prepared, result.world_points, result.extrinsics, result.depths, result.flying)
@@ -259,13 +234,13 @@ def finish_stage(
         num_frames=prepared.num_frames,
         height=H,
         width=W,
-        fps=prepared.metadata.fps,
-        source_video=prepared.metadata.source_video,
-        start_frame=prepared.metadata.start_frame,
-        annotation=prepared.metadata.annotation,
+        fps=clip.metadata.fps,
+        source_video=clip.metadata.source_video,
+        start_frame=clip.metadata.start_frame,
+        annotation=clip.metadata.annotation,
         depth_source=spec.depth.source,
         depth_units=spec.depth_units,
-        intrinsics_source=windows.intrinsics_source,
+        intrinsics_source=windows.output.intrinsics_source,
         dynamic_source=dynamic_source,
         window_start=[int(s) for s, _ in prepared.windows],
         window_stop=[int(e) for _, e in prepared.windows],
@@ -277,13 +252,13 @@ def finish_stage(
         spec_hash=spec_hash,
         timings_json=json.dumps({k: round(v, 4) for k, v in timings.items()}),
         refine_json=None if recon.refinement is None else json.dumps(recon.refinement.to_dict()),
-        **(getattr(windows, "row_extra", None) or {}),
+        **windows.row_extra,
     )
     return result, row
 
 
-def windows_dynamic(windows: CompactWindows, plan: list[tuple[int, int]], num_frames: int) -> np.ndarray | None:
-    """(T, H, W) bool: the predictor's per-window dynamic masks (`CompactWindows.dynamic`) placed at their
+def windows_dynamic(windows: ClipWindows, plan: list[tuple[int, int]], num_frames: int) -> np.ndarray | None:
+    """(T, H, W) bool: the predictor's per-window dynamic masks (`ClipWindows.dynamic`) placed at their
     frames, OR where windows overlap; None when the predictor made none."""
     if windows.dynamic is None:
         return None
@@ -311,7 +286,7 @@ def dynamic_masks(
     the supplied masks alone ("supplied"), else no mask (None, "none").
     """
 
-    supplied = prepared.dynamic
+    supplied = prepared.clip.dynamic
     if supplied is None and fitted is not None:
         return np.asarray(fitted, bool), "fit_irls"
     if prepared.flows is None:

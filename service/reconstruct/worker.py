@@ -10,6 +10,7 @@ from egomono4d.io import ClipFailure
 from egomono4d.reconstruction import predict_windows  # noqa: F401  (imports paid at replica start-up, not in a job)
 from service.reconstruct import stages
 from service.reconstruct.predictors import SerializedPredictor, get_predictor
+from service.reconstruct.records import ClipWindows
 from service.runtime.kinds import correspond_on_replica
 
 
@@ -112,7 +113,7 @@ class ReconstructWorker:
         out = []
         for i, c in enumerate(clips):
             r = failed[i] if i in failed else next(it)
-            if self.correspond and isinstance(r, stages.CompactWindows):
+            if self.correspond and isinstance(r, ClipWindows):
                 r.flows, r.tracks2d = c.flows, c.tracks2d
             out.append(r)
         return out

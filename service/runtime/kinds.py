@@ -9,7 +9,7 @@ says only
     prepare          one sample -> a prepared clip (decode [+ flow on CPU]) or its `ClipFailure`, in a CPU task;
                      `units(prepared)` is what the scheduler batches (windows | frames), up to `scheduler_batch`
     worker           built once per replica (`build_worker(spec)`): `process(list[prepared]) -> list[out | ClipFailure]`
-                     (reconstruct: windows -> `CompactWindows`; pseudolabel: prior [+ flow on GPU] -> `PriorOutput`)
+                     (reconstruct: windows -> `ClipWindows`; pseudolabel: prior [+ flow on GPU] -> `PriorOutput`)
     finish           (prepared, out) -> (result, row) or a failure row, in a CPU task
                      (reconstruct: `ClipResult` + `clips` row; pseudolabel: `PseudoLabels` + {"key", "status"})
     writer           `open_writer(sink, shard_id, ...)` with add_clip / add_failure / commit / abort

@@ -2,7 +2,7 @@
 `PrepareFailed` (the prepare task -> the scheduler: what it batches, or why the clip fails) and `ClipAck` /
 `ClipRetry` (a committer -> the scheduler: the clip's row is held, or its finish result was lost). Typed, so
 no stage speaks in status dicts. Kind-specific records stay with their kind
-(`service.reconstruct.records.CompactWindows`, `service.pseudolabel.records.PriorOutput`)."""
+(`service.reconstruct.records.ClipWindows`, `service.pseudolabel.records.PriorOutput`)."""
 
 from __future__ import annotations
 
@@ -10,55 +10,55 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from jaxtyping import Bool, Float, UInt8
 
 from egomono4d.correspondence import FlowResult, Tracks2D
-from egomono4d.io.clip import ClipMetadata
+from egomono4d.io.clip import Clip
 
 
 @dataclass
 class PreparedClip:
-    """THE prepared clip of every job kind: one clip at the model (reconstruct) or label (pseudo-label)
-    resolution H×W, ready for the replica.
+    """THE prepared clip of every job kind: one decoded clip at the model (reconstruct) or label (pseudo-label)
+    resolution H×W, ready for the replica — the `egomono4d.io.Clip` it was decoded into, plus what the stages
+    add.
 
-    frames (T, H, W, 3) uint8 RGB; metadata: the clip's `ClipMetadata`; windows: [(start, stop)] of
-    `plan_windows` (reconstruct; [] for pseudo-label); depth (T, H, W) float32 metres | None (RGB-D input,
-    the `provided` depth / prior); K_pixels (3, 3) **pixel** intrinsics at H×W | None (from the clip's JSON);
-    intrinsics_source: "supplied" when K_pixels goes to the predictor (spec `intrinsics.source`), else
-    "predicted"; dynamic (T, H, W) bool | None: the clip's supplied `{key}.dynamic.npy` hand-object masks
-    (True = dynamic); flows: `FlowResult` (pixels) | None; tracks2d: `Tracks2D` | None; native_hw: the stored
-    frames' size before any resize (None: not recorded); timings: seconds per stage so far.
+    clip: the decoded `Clip` (frames (T, H, W, 3) uint8 RGB, metadata, depth (T, H, W) float32 metres, pixel
+    K `clip.intrinsics` at H×W, supplied dynamic masks, `native_hw`), as the kind's decode stage hands it on:
+    it drops what the job does not use before the clip travels (the ground truth; the depth unless the job
+    reads it: reconstruct `depth.source: provided`, pseudo-label `prior.source: provided`).
+    windows: [(start, stop)] of `plan_windows` (reconstruct; [] for pseudo-label); intrinsics_source:
+    "supplied" when the clip's K goes to the predictor (spec `intrinsics.source`), else "predicted"; flows:
+    `FlowResult` (pixels) | None; tracks2d: `Tracks2D` | None; timings: seconds per stage so far.
     """
 
     shard_id: str
-    key: str
-    frames: UInt8[np.ndarray, "frame height width 3"]
-    metadata: ClipMetadata
+    clip: Clip
     windows: list[tuple[int, int]] = field(default_factory=list)
-    depth: Float[np.ndarray, "frame height width"] | None = None
-    K_pixels: Float[np.ndarray, "3 3"] | None = None
     intrinsics_source: Literal["predicted", "supplied"] = "predicted"
-    dynamic: Bool[np.ndarray, "frame height width"] | None = None
     flows: FlowResult | None = None
     tracks2d: Tracks2D | None = None
-    native_hw: tuple[int, int] | None = None
     timings: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        """The shapes above, checked where the data enters the record (ValueError naming the clip and field)."""
-        frames = self.frames
+        """The clip's shapes, checked where it enters the record (ValueError naming the clip and field)."""
+        if not isinstance(self.clip, Clip):
+            raise ValueError(f"a prepared clip carries an egomono4d.io.Clip, got {type(self.clip).__name__}")
+        frames = self.clip.frames
         if not isinstance(frames, np.ndarray) or frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
             got = (getattr(frames, "shape", None), getattr(frames, "dtype", type(frames).__name__))
             raise ValueError(f"{self.key}: prepared frames must be (T, H, W, 3) uint8, got {got}")
         thw = frames.shape[:3]
-        for name, shape in (("depth", thw), ("dynamic", thw), ("K_pixels", (3, 3))):
-            value = getattr(self, name)
+        for name, shape in (("depth", thw), ("dynamic", thw), ("intrinsics", (3, 3))):
+            value = getattr(self.clip, name)
             if value is not None and tuple(np.shape(value)) != tuple(shape):
                 raise ValueError(f"{self.key}: prepared {name} must have shape {tuple(shape)}, got {np.shape(value)}")
 
     @property
+    def key(self) -> str:
+        return self.clip.key
+
+    @property
     def num_frames(self) -> int:
-        return int(self.frames.shape[0])
+        return self.clip.num_frames
 
 
 @dataclass(frozen=True, slots=True)

@@ -21,7 +21,7 @@ class ModelReplica:
     (`service.runtime.kinds.get_kind(spec).build_worker(spec)`: the network's predictor, or the
     pseudo-label prior), then serves `infer(*prepared_clips)` calls.
 
-    Returns one output per clip: the kind's output (`CompactWindows`, `PriorOutput`), or a `ClipFailure`
+    Returns one output per clip: the kind's output (`ClipWindows`, `PriorOutput`), or a `ClipFailure`
     for a clip that failed alone (a failed batched call is retried clip by clip). Two calls run at once
     (threads). `max_task_retries=0`: a call to a replica that died fails at once (its clips are retried
     elsewhere by the scheduler) instead of waiting for a restart that may never come."""

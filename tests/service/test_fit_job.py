@@ -98,10 +98,13 @@ def test_fit_stages_without_ray(tmp_path):
 def test_fit_dynamic_mask_is_the_clips_when_none_supplied(tmp_path):
     """With `irls` the fit's own dynamic masks travel with the windows and become the stored mask
     (dynamic_source "fit_irls"), placed at the windows' frames — not the flow-residual estimate."""
+    import torch
+
     from egomono4d.io.shard_codec import list_shard
+    from egomono4d.model.output import WindowOutput
     from service.reconstruct import stages
     from service.reconstruct.predictors import get_predictor
-    from service.reconstruct.records import CompactWindows
+    from service.reconstruct.records import ClipWindows
 
     url, _ = _shard(tmp_path)
     spec = load_spec(_spec(url, str(tmp_path / "out"),
@@ -117,13 +120,12 @@ def test_fit_dynamic_mask_is_the_clips_when_none_supplied(tmp_path):
     a = np.zeros((2, 3, 2, 2), bool)
     a[0, 2, 0, 0] = True  # frame 2 from window 0
     a[1, 0, 1, 1] = True  # frame 2 from window 1 (starts at 2)
-    placed = stages.windows_dynamic(CompactWindows(depths=np.ones((2, 3, 2, 2), np.float32),
-                                                   intrinsics=np.zeros((2, 3, 3, 3), np.float32),
-                                                   extrinsics=np.zeros((2, 3, 4, 4), np.float32),
-                                                   weights=np.zeros((2, 2, 2, 2), np.float16), model="fit",
-                                                   checkpoint_hash="none", dynamic=a), [(0, 3), (2, 5)], 5)  # fmt: skip
+    def output(n):
+        return WindowOutput(torch.ones(n, 3, 2, 2), None, torch.zeros(n, 3, 3, 3), torch.zeros(n, 3, 4, 4),
+                            torch.zeros(n, 2, 2, 2, dtype=torch.float16))
+
+    placed = stages.windows_dynamic(ClipWindows(output(2), model="fit", checkpoint_hash="none", dynamic=a),
+                                    [(0, 3), (2, 5)], 5)  # fmt: skip
     assert placed.shape == (5, 2, 2) and placed[2, 0, 0] and placed[2, 1, 1] and placed.sum() == 2
     with pytest.raises(ValueError, match="dynamic"):
-        CompactWindows(depths=np.ones((1, 3, 2, 2), np.float32), intrinsics=np.zeros((1, 3, 3, 3), np.float32),
-                       extrinsics=np.zeros((1, 3, 4, 4), np.float32), weights=np.zeros((1, 2, 2, 2), np.float16),
-                       model="fit", checkpoint_hash="none", dynamic=np.zeros((1, 2, 2, 2), bool))  # fmt: skip
+        ClipWindows(output(1), model="fit", checkpoint_hash="none", dynamic=np.zeros((1, 2, 2, 2), bool))

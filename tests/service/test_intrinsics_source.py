@@ -107,7 +107,7 @@ def test_clip_without_intrinsics_fails_under_supplied(runs):
 
 def test_window_batch_refuses_supplied_source_without_a_camera():
     frames = np.zeros((4, 16, 24, 3), np.uint8)
-    prepared = stages.PreparedClip("s", "k", frames, ClipMetadata(), [(0, 4)], intrinsics_source="supplied")
+    prepared = stages.PreparedClip("s", Clip("k", frames, ClipMetadata()), [(0, 4)], intrinsics_source="supplied")
     with pytest.raises(stages.ClipStageError, match=r"k: intrinsics\.source='supplied' but the clip has no intrinsics"):
         stages.window_batch(prepared, NetworkPredictor)
 
@@ -119,12 +119,12 @@ def test_window_batch_gives_the_network_the_clips_intrinsics():
 
     frames = np.zeros((7, 16, 24, 3), np.uint8)
     K = np.array([[20.0, 0, 12], [0, 10.0, 8], [0, 0, 1]])
-    prepared = stages.PreparedClip("s", "k", frames, ClipMetadata(), [(0, 4), (3, 7)], K_pixels=K,
+    prepared = stages.PreparedClip("s", Clip("k", frames, ClipMetadata(), intrinsics=K), [(0, 4), (3, 7)],
                                    intrinsics_source="supplied")  # fmt: skip
     batch = stages.window_batch(prepared, NetworkPredictor)
     assert set(batch.extras) == {"intrinsics_pixels"} and tuple(batch.extras["intrinsics_pixels"].shape) == (2, 4, 3, 3)
     np.testing.assert_array_equal(batch.extras["intrinsics_pixels"][1, 2].numpy(), K)
     normalized = EgoMono4D._supplied_intrinsics(batch.extras["intrinsics_pixels"], 2, 4, 16, 24)
     np.testing.assert_allclose(normalized[1, 2].numpy(), [[20 / 24, 0, 0.5], [0, 10 / 16, 0.5], [0, 0, 1]], rtol=1e-6)
-    predicted = stages.PreparedClip("s", "k", frames, ClipMetadata(), [(0, 4), (3, 7)], K_pixels=K)
+    predicted = stages.PreparedClip("s", Clip("k", frames, ClipMetadata(), intrinsics=K), [(0, 4), (3, 7)])
     assert stages.window_batch(predicted, NetworkPredictor).extras == {}

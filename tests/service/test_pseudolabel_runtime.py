@@ -107,7 +107,7 @@ def test_prior_worker_batches_clips_and_a_bad_clip_fails_alone():
     import threading
 
     worker.lock = threading.Lock()
-    clips = [PreparedClip("s", k, np.full((n, H, W, 3), v, np.uint8), ClipMetadata(), native_hw=(H, W))
+    clips = [PreparedClip("s", Clip(k, np.full((n, H, W, 3), v, np.uint8), ClipMetadata()))
              for k, n, v in (("a", 3, 1), ("bad", 2, 255), ("c", 4, 7))]  # fmt: skip
     out = worker.process(clips)
     assert Prior.calls == [9, 3, 2, 4]  # one pass over all 9 frames, then clip by clip

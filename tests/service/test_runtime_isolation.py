@@ -50,12 +50,12 @@ def test_a_failed_batch_is_retried_clip_by_clip():
             return super().forward_window(videos, flows_forward, flows_backward, **extras)
 
     clips = [prepared("a", 7, [(0, 4), (3, 7)]), prepared("bad", 7, [(0, 4), (3, 7)]), prepared("c", 7, [(0, 4)])]
-    clips[1].frames[:] = 255
+    clips[1].clip.frames[:] = 255
     pred = Poisoned()
     out = infer_isolated(pred, clips, batch_windows=8)
-    assert [type(o).__name__ for o in out] == ["CompactWindows", "ClipFailure", "CompactWindows"]
+    assert [type(o).__name__ for o in out] == ["ClipWindows", "ClipFailure", "ClipWindows"]
     assert out[1].key == "bad" and "illegal memory access" in out[1].reason and out[1].reason.startswith("inference:")
-    assert out[0].depths.shape == (2, 4, 16, 24) and out[2].depths.shape == (1, 4, 16, 24)
+    assert out[0].output.depths.shape == (2, 4, 16, 24) and out[2].output.depths.shape == (1, 4, 16, 24)
 
 
 def test_feasibility_names_the_numbers_and_the_gpu_plan_no_longer_deadlocks():

@@ -77,6 +77,6 @@ def test_a_job_sets_the_bound_in_its_limits_section(shard, imdecode_calls):
     assert isinstance(fail, ClipFailure) and imdecode_calls == []
     assert f"max_clip_memory_bytes={need - 1}" in fail.reason
     ok = decode_stage(load_spec({**base, "limits": {"max_clip_memory_bytes": need}}), "s", shard, ref)
-    assert not isinstance(ok, ClipFailure) and ok.frames.shape == (T, H, W, 3)
+    assert not isinstance(ok, ClipFailure) and ok.clip.frames.shape == (T, H, W, 3)
     with pytest.raises(Exception, match="max_clip_memory_bytes"):
         load_spec({**base, "limits": {"max_clip_memory_bytes": 10}})  # below the field's minimum (1024)
