@@ -149,7 +149,12 @@ def scene_extent(points: Tensor, mask: Tensor | None = None) -> float:
     if not all_finite(flat):
         finite = torch.isfinite(flat).all(-1)
         keep = finite if keep is None else keep & finite
-    index = keep.nonzero().squeeze(-1) if keep is not None else None
+    if keep is None:
+        index = None
+    elif keep.device.type == "cpu":  # numpy's flatnonzero: the same indices, several times faster than torch's
+        index = torch.from_numpy(np.flatnonzero(keep.numpy()))
+    else:
+        index = keep.nonzero().squeeze(-1)
     count = flat.shape[0] if index is None else index.shape[0]
     if count == 0:
         return 0.0
