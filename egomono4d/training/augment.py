@@ -27,6 +27,8 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from ..correspondence import FlowResult, Tracks2D
+
 
 @dataclass
 class SubClip:
@@ -37,9 +39,10 @@ class SubClip:
     prior_intrinsics: (F, 3, 3) float32 **normalized** K of the prior
     non_flying:       (F, H, W) float32 in {0, 1}
     static:           (F, H, W) float32 in {0, 1} (1 = static)
-    flows:            optional dict forward / backward (F-1, H, W, 2) **pixels**, forward_mask / backward_mask
-                      (F-1, H, W) photometric masks in [0, 1]
-    tracks:           optional (positions (F, N, 2) pixels, visible (F, N) bool), queried at frame 0
+    flows:            optional `FlowResult` of the F frames: forward / backward (F-1, H, W, 2) **pixels**, their
+                      validity and photometric masks (F-1, H, W) (the masks in [0, 1] weigh the flow losses)
+    tracks:           optional `Tracks2D` (pixels; dense `positions` (F, N, 2), `visible` (F, N)), queried at
+                      frame 0
     indices:          (F,) the frames' indices in the source clip (after any reversal)
     """
 
@@ -48,8 +51,8 @@ class SubClip:
     prior_intrinsics: np.ndarray
     non_flying: np.ndarray
     static: np.ndarray
-    flows: dict[str, np.ndarray] | None = None
-    tracks: tuple[np.ndarray, np.ndarray] | None = None
+    flows: FlowResult | None = None
+    tracks: Tracks2D | None = None
     indices: np.ndarray | None = None
 
     @property
@@ -130,18 +133,17 @@ def flip_horizontal(clip: SubClip) -> SubClip:
     _, _, w = clip.shape
     flows = None
     if clip.flows is not None:
-        flows = {}
-        for name, value in clip.flows.items():
-            mirrored = np.ascontiguousarray(value[:, :, ::-1])
-            if value.ndim == 4:  # (F-1, H, W, 2) pixel flow: x displacement changes sign
-                mirrored = mirrored * np.array([-1.0, 1.0], dtype=mirrored.dtype)
-            flows[name] = mirrored
+        f = clip.flows
+        field = lambda a: np.ascontiguousarray(a[:, :, ::-1])  # (F-1, H, W[, 2]) mirrored along W
+        vector = lambda a: field(a) * np.array([-1.0, 1.0], dtype=a.dtype)  # pixel flow: x displacement flips
+        flows = FlowResult(vector(f.forward), vector(f.backward), field(f.forward_valid), field(f.backward_valid),
+                           field(f.forward_photometric), field(f.backward_photometric), f.notes)  # fmt: skip
     tracks = None
     if clip.tracks is not None:
-        positions, visible = clip.tracks
-        positions = np.array(positions, copy=True)
-        positions[..., 0] = w - positions[..., 0]
-        tracks = (positions, visible.copy())
+        t = clip.tracks
+        mirror_x = lambda xy: np.column_stack([w - xy[:, 0], xy[:, 1]]).astype(np.float32)
+        tracks = replace(t, span_xy=mirror_x(t.span_xy), span_visible=t.span_visible.copy(),
+                         query_points=mirror_x(t.query_points))  # fmt: skip
     return replace(
         clip,
         frames=np.ascontiguousarray(clip.frames[:, :, ::-1]),
@@ -162,12 +164,9 @@ def reverse_time(clip: SubClip) -> SubClip:
     flows = None
     if clip.flows is not None:
         f = clip.flows
-        flows = {
-            "forward": np.ascontiguousarray(f["backward"][::-1]),
-            "backward": np.ascontiguousarray(f["forward"][::-1]),
-            "forward_mask": np.ascontiguousarray(f["backward_mask"][::-1]),
-            "backward_mask": np.ascontiguousarray(f["forward_mask"][::-1]),
-        }
+        back = lambda a: np.ascontiguousarray(a[::-1])
+        flows = FlowResult(back(f.backward), back(f.forward), back(f.backward_valid), back(f.forward_valid),
+                           back(f.backward_photometric), back(f.forward_photometric), f.notes)  # fmt: skip
     return replace(
         clip,
         frames=np.ascontiguousarray(clip.frames[::-1]),

@@ -67,8 +67,9 @@ class TrainDataConfig:
 
     sampling:      sub-clips, intervals and augmentation (`SamplingConfig`)
     flow:          online flow (`FlowConfig`: "dis" on CPU, or "gmflow" with weights and a device)
-    track_grid:    tracks on a track_grid × track_grid grid queried at frame 0 (35, the reference)
-    tracker:       the 2D tracker (`TrackConfig`; "flow_chain" chains the flows computed above)
+    tracker:       the 2D tracker (`TrackConfig`; "flow_chain" chains the flows computed above): its
+                   `grid_size` × `grid_size` tracks (35, the reference) are queried at frame 0 on the
+                   `linspace` layout of `egomono4d.correspondence.query_grid` (the one track-grid rule)
     prefetch:      batches prepared ahead of the consumer (0 = none, `batch()` runs in the caller)
     workers:       threads preparing batches
     max_attempts:  clips tried for one sample slot before the batch fails (a failed clip is skipped and
@@ -79,7 +80,6 @@ class TrainDataConfig:
     name: Literal["clips"] = "clips"
     sampling: SamplingConfig = field(default_factory=SamplingConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
-    track_grid: int = DEFAULT_TRACK_GRID
     tracker: TrackConfig = field(default_factory=lambda: TrackConfig(name="flow_chain", grid_size=DEFAULT_TRACK_GRID))
     prefetch: int = 2
     workers: int = 1
@@ -87,8 +87,8 @@ class TrainDataConfig:
     clip_cache: int = 4
 
     def __post_init__(self) -> None:
-        if self.track_grid < 1:
-            raise ValueError(f"data.track_grid must be >= 1, got {self.track_grid}")
+        if self.tracker.grid_size < 1:
+            raise ValueError(f"data.tracker.grid_size must be >= 1, got {self.tracker.grid_size}")
         if self.prefetch < 0 or self.workers < 1 or self.max_attempts < 1 or self.clip_cache < 0:
             raise ValueError(
                 "data: prefetch >= 0, workers >= 1, max_attempts >= 1 and clip_cache >= 0 required, got "
@@ -254,7 +254,7 @@ class Correspondences:
     def __init__(self, cfg: TrainDataConfig) -> None:
         self.cfg = cfg
         self._flow = get_flow_provider(cfg.flow)
-        self._tracker = get_track_provider(replace(cfg.tracker, grid_size=cfg.track_grid, flow=cfg.flow))
+        self._tracker = get_track_provider(replace(cfg.tracker, flow=cfg.flow))
         self._lock = threading.Lock()  # DIS objects and GMFlow are not shared across threads safely
 
     def __call__(self, clip: SubClip) -> SubClip:
@@ -262,18 +262,10 @@ class Correspondences:
         with self._lock:
             flows: FlowResult = self._flow.compute(clip.frames)
         tracks = self._tracker.track(
-            clip.frames, queries=query_grid(h, w, self.cfg.track_grid, layout="linspace"), query_frames=0, flows=flows
+            clip.frames, queries=query_grid(h, w, self.cfg.tracker.grid_size, layout="linspace"), query_frames=0,
+            flows=flows,
         )
-        return replace(
-            clip,
-            flows={
-                "forward": flows.forward,
-                "backward": flows.backward,
-                "forward_mask": flows.forward_photometric,
-                "backward_mask": flows.backward_photometric,
-            },
-            tracks=(tracks.positions, tracks.visible),
-        )
+        return replace(clip, flows=flows, tracks=tracks)
 
 
 def _prior_points(clip: SubClip) -> np.ndarray:
@@ -295,7 +287,7 @@ def collate(samples: list[tuple[SubClip, SubClip]]) -> WindowBatch:
     shapes = {c.shape for c in clips}
     if len(shapes) != 1:
         raise ValueError(f"collate: sub-clips differ in shape {sorted(shapes)}; batch clips of one resolution")
-    n_tracks = {c.tracks[0].shape[1] for c in clips}
+    n_tracks = {c.tracks.spans.num_tracks for c in clips}
     if len(n_tracks) != 1:
         raise ValueError(f"collate: sub-clips have different track counts {sorted(n_tracks)}")
     frames, h, w = clips[0].shape
@@ -307,16 +299,16 @@ def collate(samples: list[tuple[SubClip, SubClip]]) -> WindowBatch:
     return WindowBatch(
         windows=[(0, frames)] * len(clips),
         videos=stack(lambda c: np.ascontiguousarray(c.frames.transpose(0, 3, 1, 2), dtype=np.float32) / np.float32(255.0)),
-        flows_forward=stack(lambda c: (c.flows["forward"] / size).astype(np.float32)),
-        flows_backward=stack(lambda c: (c.flows["backward"] / size).astype(np.float32)),
+        flows_forward=stack(lambda c: (c.flows.forward / size).astype(np.float32)),
+        flows_backward=stack(lambda c: (c.flows.backward / size).astype(np.float32)),
         targets=WindowTargets(
-            flows_forward_mask=stack(lambda c: c.flows["forward_mask"].astype(np.float32)),
-            flows_backward_mask=stack(lambda c: c.flows["backward_mask"].astype(np.float32)),
+            flows_forward_mask=stack(lambda c: c.flows.forward_photometric.astype(np.float32)),
+            flows_backward_mask=stack(lambda c: c.flows.backward_photometric.astype(np.float32)),
             prior_points=stack(_prior_points),
             non_flying=stack(lambda c: c.non_flying.astype(np.float32)),
             static_masks=stack(lambda c: c.static.astype(np.float32)),
-            track_xy=stack(lambda c: (c.tracks[0] / size).astype(np.float32)),
-            track_visibility=stack(lambda c: c.tracks[1].astype(bool)),
+            track_xy=stack(lambda c: (c.tracks.positions / size).astype(np.float32)),
+            track_visibility=stack(lambda c: c.tracks.visible.astype(bool)),
         ),
     )
 

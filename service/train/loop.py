@@ -60,7 +60,6 @@ def make_training_data(d, shards: list[str], labels_url: str, augment: bool | No
     cfg = TrainDataConfig(
         sampling=SamplingConfig(frames=d.frames, max_interval=d.max_interval, **off),
         flow=d.flow.config(num_threads=1),
-        track_grid=d.track_grid,
         tracker=TrackConfig(name="flow_chain", grid_size=d.track_grid, query_frame=0),
     )  # fmt: skip
     return TrainingData(cfg, list_shards(list(shards)), labels_url)

@@ -56,12 +56,8 @@ def _with_flows(clip):
     tracks = get_track_provider(TrackConfig(grid_size=35)).track(
         clip.frames, queries=query_grid(H, W, layout="linspace"), query_frames=0, flows=flows
     )
-    return SubClip(
-        clip.frames, clip.prior_depth, clip.prior_intrinsics, clip.non_flying, clip.static,
-        {"forward": flows.forward, "backward": flows.backward,
-         "forward_mask": flows.forward_photometric, "backward_mask": flows.backward_photometric},
-        (tracks.positions, tracks.visible), clip.indices,
-    )  # fmt: skip
+    return SubClip(clip.frames, clip.prior_depth, clip.prior_intrinsics, clip.non_flying, clip.static, flows, tracks,
+                   clip.indices)  # fmt: skip
 
 
 def _points(depth, K):
@@ -91,20 +87,26 @@ def test_flip_flows_and_masks_match_recomputing_from_mirrored_frames():
     again = _with_flows(SubClip(flipped.frames, flipped.prior_depth, flipped.prior_intrinsics,
                                 flipped.non_flying, flipped.static))  # fmt: skip
     for name in ("forward", "backward"):
-        epe = np.linalg.norm(flipped.flows[name] - again.flows[name], axis=-1)
-        wrong_sign = np.linalg.norm(clip.flows[name][:, :, ::-1] - again.flows[name], axis=-1)
+        epe = np.linalg.norm(getattr(flipped.flows, name) - getattr(again.flows, name), axis=-1)
+        wrong_sign = np.linalg.norm(getattr(clip.flows, name)[:, :, ::-1] - getattr(again.flows, name), axis=-1)
         assert np.median(epe) < 0.2 < np.median(wrong_sign)  # DIS is not exactly mirror-symmetric
         # the photometric mask of the mirrored flow on the mirrored frames is the mirrored mask
         for t in range(clip.frames.shape[0] - 1):
             src, dst = (t, t + 1) if name == "forward" else (t + 1, t)
-            mask = photometric_mask(flipped.frames[src], flipped.frames[dst], flipped.flows[name][t])
-            np.testing.assert_allclose(flipped.flows[f"{name}_mask"][t], mask, atol=2e-3)
+            mask = photometric_mask(flipped.frames[src], flipped.frames[dst], getattr(flipped.flows, name)[t])
+            np.testing.assert_allclose(getattr(flipped.flows, f"{name}_photometric")[t], mask, atol=2e-3)
+        # the validity masks are the mirrored ones
+        np.testing.assert_array_equal(getattr(flipped.flows, f"{name}_valid"),
+                                      getattr(clip.flows, f"{name}_valid")[:, :, ::-1])  # fmt: skip
 
 
 def test_flip_tracks_match_tracking_the_mirrored_frames():
     clip = _with_flows(_clip())
     flipped = flip_horizontal(clip)
-    positions, visible = flipped.tracks
+    positions, visible = flipped.tracks.positions, flipped.tracks.visible
+    np.testing.assert_array_equal(positions[..., 0], W - clip.tracks.positions[..., 0])  # dense x -> W - x, y kept
+    np.testing.assert_array_equal(positions[..., 1], clip.tracks.positions[..., 1])
+    np.testing.assert_array_equal(visible, clip.tracks.visible)
     # the mirrored query grid is the grid (linspace is symmetric): match tracks by their start
     tracker = get_track_provider(TrackConfig(grid_size=35))
     flows = get_flow_provider(FlowConfig()).compute(flipped.frames)
@@ -121,8 +123,9 @@ def test_time_reversal_flows_equal_flows_of_the_reversed_frames_exactly():
     reversed_ = reverse_time(clip)
     again = _with_flows(SubClip(reversed_.frames, reversed_.prior_depth, reversed_.prior_intrinsics,
                                 reversed_.non_flying, reversed_.static))  # fmt: skip
-    for name in ("forward", "backward", "forward_mask", "backward_mask"):
-        np.testing.assert_array_equal(reversed_.flows[name], again.flows[name])
+    for name in ("forward", "backward", "forward_photometric", "backward_photometric", "forward_valid",
+                 "backward_valid"):
+        np.testing.assert_array_equal(getattr(reversed_.flows, name), getattr(again.flows, name))
     assert reversed_.tracks is None  # frame-0 tracks must be recomputed
     np.testing.assert_array_equal(reversed_.indices, clip.indices[::-1])
     np.testing.assert_array_equal(reversed_.prior_intrinsics, clip.prior_intrinsics[::-1])

@@ -12,6 +12,7 @@ import pytest
 import torch
 from torch import nn
 
+from egomono4d.correspondence import TrackConfig
 from egomono4d.geometry import unproject
 from egomono4d.io import GroundTruth
 from egomono4d.losses import losses_on_batch
@@ -150,7 +151,7 @@ def _clip(key: str, gt: GroundTruth | None) -> PseudoLabelledClip:
 
 def _held_out(with_gt: bool, clips: int = 3) -> TrainingData:
     cfg = TrainDataConfig(sampling=SamplingConfig(frames=4, max_interval=2, p_reverse=0.0, p_flip=0.0, jitter=0.0),
-                          track_grid=4, prefetch=0)  # fmt: skip
+                          tracker=TrackConfig(name="flow_chain", grid_size=4), prefetch=0)  # fmt: skip
     gt = _ground_truth() if with_gt else None
     return TrainingData(cfg, source=InMemorySource([_clip(f"held-{i}", gt) for i in range(clips)]))
 
