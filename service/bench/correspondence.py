@@ -39,6 +39,7 @@ from egomono4d.correspondence.lift import lift_tracks_to_3d
 from egomono4d.correspondence.masks import epipolar_dynamic_masks, flow_residual_dynamic_masks
 from egomono4d.correspondence.planar_scene import PlanarSceneConfig, render_planar_scene
 from egomono4d.correspondence.tracks import TrackConfig, Tracks2D, get_track_provider, query_grid
+from egomono4d.synthetic import SceneConfig, render_clip
 
 GOALS = {
     "pair_ms_dis_fb_unloaded_bound": ("≤", 40.0),
@@ -78,12 +79,6 @@ def world_points_from_depth(depth: np.ndarray, intrinsics: np.ndarray, extrinsic
 
 
 def make_scene(kind: str, frames: int, height: int, width: int, grid: int, seed: int) -> BenchScene:
-    if kind == "synthetic":
-        try:
-            from egomono4d.synthetic import SceneConfig, render_clip
-        except ImportError as error:
-            print(f"egomono4d.synthetic unavailable ({error}); using the planar scene")
-            kind = "planar"
     if kind == "synthetic":
         clip = render_clip(SceneConfig(num_frames=frames, height=height, width=width, track_grid=grid), seed)
         return BenchScene(
