@@ -92,16 +92,16 @@ class WindowOutput:
         return self._map(lambda v: v[index])
 
     def compact(self) -> WindowOutput:
-        """The form a replica ships to the finish stage: depths, K and poses float32, weights float16
+        """The form a replica ships to the finish stage, on the CPU: depths, K and poses float32, weights float16
         (confidences in (0, 1): float16 keeps about 3 significant digits), surfaces derived (not stored) —
         6 bytes per pixel per frame instead of 20. Every tensor gets its own storage (a view of a larger
         batch would pickle the whole batch). `.to(dtype=torch.float32)` gives float32 weights back (exact)."""
         return WindowOutput(
-            depths=self.depths.to(torch.float32, copy=True),
+            depths=self.depths.to("cpu", torch.float32, copy=True),
             surfaces=None,
-            intrinsics=self.intrinsics.to(torch.float32, copy=True),
-            extrinsics=self.extrinsics.to(torch.float32, copy=True),
-            weights=self.weights.to(torch.float16, copy=True),
+            intrinsics=self.intrinsics.to("cpu", torch.float32, copy=True),
+            extrinsics=self.extrinsics.to("cpu", torch.float32, copy=True),
+            weights=self.weights.to("cpu", torch.float16, copy=True),
             intrinsics_source=self.intrinsics_source,
         )
 

@@ -80,7 +80,8 @@ def test_the_compact_form_ships_six_bytes_per_pixel_and_reads_back_the_same():
     full = WindowOutput(full.depths, full.surfaces.clone(), full.intrinsics, full.extrinsics, full.weights)
     one = full.select(slice(0, 1)).compact()
     pixels = f * h * w
-    assert one.weights.dtype == torch.float16 and one.surfaces_derived
+    assert one.weights.dtype == torch.float16 and one.surfaces_derived and one.depths.device.type == "cpu"
+    assert one.depths.untyped_storage().nbytes() == 4 * pixels  # its own storage, not the 4-window batch's
     assert one.surfaces.shape == (1, f, h, w, 3)  # read: the shipped pickle still leaves them out
     shipped = len(pickle.dumps(one, protocol=5))
     assert 4 * pixels + 2 * (f - 1) * h * w <= shipped < 6 * pixels + 4096  # vs 20 B/pixel stored in full
