@@ -94,3 +94,33 @@ def test_rejected_refinement_is_recorded_and_keeps_the_stitching(shard, tmp_path
     (plain, plain_row), = _run(_spec(url, str(tmp_path / "off"), refine={"enabled": False}), url)
     np.testing.assert_allclose(np.asarray(row["window_sim3"]), np.asarray(plain_row["window_sim3"]), atol=1e-12)  # exact: rejected = the unrefined stitching, same code path and inputs
     np.testing.assert_allclose(result.extrinsics, plain.extrinsics, atol=1e-9)  # the same stitching path on the same inputs
+
+
+def test_the_replica_ships_the_window_output_itself_and_it_finishes_the_same(shard, tmp_path):
+    """What crosses replica -> finish is the clip's `WindowOutput`, compact: pickled as Ray ships it, it holds
+    depths and float16 weights only (under 6 B per pixel per frame: no surfaces, 12 B more), and the shipped
+    record finishes to the same clip, bit for bit, as the one that never left the process."""
+    import pickle
+
+    from egomono4d.model.output import WindowOutput
+
+    url, _ = shard
+    spec = _spec(url, str(tmp_path))
+    (prepared,) = [stages.correspond_stage(spec, stages.decode_stage(spec, "s0", url, ref)) for ref in list_shard(url)]
+    (windows,) = stages.infer_clips(get_predictor(spec), [prepared], spec.model.batch_windows)
+    assert isinstance(windows.output, WindowOutput) and windows.output.surfaces_derived
+    assert windows.output.weights.dtype.itemsize == 2
+    wire = pickle.dumps(windows, protocol=5)
+    n, f, h, w = windows.output.depths.shape
+    assert len(wire) < 6 * n * f * h * w
+    here, row_here = stages.finish_stage(spec, "hash", prepared, windows)
+    shipped, row_shipped = stages.finish_stage(spec, "hash", prepared, pickle.loads(wire))
+    for name in ("depths", "extrinsics", "intrinsics", "confidence", "flying", "world_points", "dynamic"):
+        np.testing.assert_array_equal(getattr(shipped, name), getattr(here, name), err_msg=name)
+    np.testing.assert_array_equal(shipped.tracks.span_xyz_world, here.tracks.span_xyz_world)
+
+    def timeless(row):  # the clock's readings are the only run-dependent values
+        refine = {k: v for k, v in json.loads(row["refine_json"]).items() if k != "seconds"}
+        return {**{k: v for k, v in row.items() if k not in ("timings_json", "refine_json")}, "refine": refine}
+
+    assert timeless(row_shipped) == timeless(row_here)
