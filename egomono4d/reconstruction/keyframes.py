@@ -369,6 +369,7 @@ def keyframe_edges(
     fixed_scale: bool = False,
     pairs: Sequence[tuple[int, int]] | None = None,
     level: int = 0,
+    views: dict | None = None,
 ) -> tuple[list[PoseGraphEdge], KeyframeStats]:
     """Keyframe and loop edges (module docstring) and what was tried.
 
@@ -376,7 +377,9 @@ def keyframe_edges(
     grey keyframe images (`keyframe_images`, the windows' resolution); estimate (K, 4, 4) world-from-window
     Sim(3)s (the greedy chain or a solved graph) that guides the flow. pairs: only these (i, j) pairs, all
     "loop" beyond max(gaps) (default: the gaps and the appearance candidates). level: the pyramid level of
-    the dense flow (module docstring, resolution).
+    the dense flow (module docstring, resolution). views: a cache of the keyframes' matching inputs (their maps
+    at the level, stride-grid points, sampling maps), keyed by (window, level), shared by calls on the same
+    outputs, flying masks and images (`refine_clip` passes one to its keyframe, loop and frame-pose steps).
     """
     num = len(windows)
     height, width = outputs[0].depths.shape[-2:]
@@ -392,8 +395,12 @@ def keyframe_edges(
     else:
         todo = list(pairs)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    keys = {k: _View(k, outputs[k].surfaces[0, 0], flying[k][0], outputs[k].intrinsics[0, 0], images[k])
-            for k in sorted({w for pair in todo for w in pair})}
+    views = {} if views is None else views
+    keys = {}
+    for k in sorted({w for pair in todo for w in pair}):
+        if (k, level) not in views:
+            views[(k, level)] = _View(k, outputs[k].surfaces[0, 0], flying[k][0], outputs[k].intrinsics[0, 0], images[k])
+        keys[k] = views[(k, level)]
     pending = []
     for i, j in todo:
         kind = "keyframe" if j - i <= max_gap else "loop"
@@ -427,6 +434,7 @@ def frame_poses(
     level: int = 0,
     flows=None,
     only_windows: Sequence[int] | None = None,
+    views: dict | None = None,
 ) -> tuple[np.ndarray, int]:
     """(T, 4, 4) camera-to-world poses of the frames between keyframes, measured against the keyframes
     around them; the number of frames re-posed.
@@ -442,7 +450,8 @@ def frame_poses(
     world-from-window; prior (T, 4, 4). level: the pyramid level of the dense flow (module docstring).
     flows: the clip's consecutive `FlowResult` at the windows' resolution, or None: a frame next to its
     keyframe takes that pair's flows instead of a new match. only_windows: the windows whose frames are
-    measured (default all).
+    measured (default all). views: the keyframe-view cache of `keyframe_edges` (the same outputs, flying masks,
+    keyframe images and level).
     """
     from scipy.spatial.transform import Rotation
 
@@ -455,13 +464,14 @@ def frame_poses(
     starts = [s for s, _ in windows]
     todo = range(len(windows)) if only_windows is None else sorted(set(only_windows))
 
-    views: dict[int, _View] = {}
+    views = {} if views is None else views
 
     def key(m: int) -> _View:
-        if m not in views:
+        if (m, level) not in views:
             s = starts[m]
-            views[m] = _View(s, outputs[m].surfaces[0, 0], flying[m][0], outputs[m].intrinsics[0, 0], images[s])
-        return views[m]
+            views[(m, level)] = _View(m, outputs[m].surfaces[0, 0], flying[m][0], outputs[m].intrinsics[0, 0],
+                                      images[s])
+        return views[(m, level)]
 
     pending, owner = [], []  # every (frame, keyframe) match first, then all measured at once
     for k in todo:

@@ -282,12 +282,13 @@ def refine_clip(
     images = None
     height, width = work[0].depths.shape[-2:]
     level = match_level(height, width, config.match_level, config.match_min_height)
+    views: dict = {}  # the keyframes' matching inputs, made once for the keyframe, loop and frame-pose steps
     if frames is not None and config.keyframe_edges and len(windows) > 1:
         images = keyframe_images(np.asarray(frames), [s for s, _ in windows], height, width)
         found, stats = keyframe_edges(work, windows, flying, images, chain, gaps=config.keyframe_gaps,
                                       loop_closure=False, min_inliers=config.keyframe_min_inliers,
                                       inlier_tolerance=config.keyframe_inlier_tolerance,
-                                      fixed_scale=stitch.fixed_scale, level=level)
+                                      fixed_scale=stitch.fixed_scale, level=level, views=views)
         report.num_keyframe_edges, report.keyframe_pairs_tried = len(found), stats.keyframe_tried
         more += found
     if tracks is not None and config.track_edges and len(windows) > 1:
@@ -320,7 +321,7 @@ def refine_clip(
         loops, stats = keyframe_edges(work, windows, flying, images, result.sims, gaps=config.keyframe_gaps,
                                       min_inliers=config.keyframe_min_inliers,
                                       inlier_tolerance=config.keyframe_inlier_tolerance,
-                                      fixed_scale=stitch.fixed_scale, pairs=pairs, level=level)
+                                      fixed_scale=stitch.fixed_scale, pairs=pairs, level=level, views=views)
         report.num_loop_edges, report.loop_pairs_tried = len(loops), stats.loop_tried
         if loops:
             edges += loops
@@ -349,7 +350,7 @@ def refine_clip(
                 work, windows, flying, [grey.get(f) for f in range(total)],
                 result.sims, poses, min_inliers=config.keyframe_min_inliers,
                 inlier_tolerance=config.keyframe_inlier_tolerance, fixed_scale=stitch.fixed_scale, level=level,
-                flows=flows if config.reuse_flows else None, only_windows=todo,
+                flows=flows if config.reuse_flows else None, only_windows=todo, views=views,
             )
         poses = torch.from_numpy(poses)
     recon = stitch_windows(outputs, windows, config=placed, num_frames=total, sims=torch.from_numpy(result.sims),

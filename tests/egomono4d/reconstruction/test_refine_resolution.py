@@ -115,3 +115,27 @@ def test_flows_of_the_wrong_shape_are_refused(rgbd):
                                                        flows.backward_photometric)))
     with pytest.raises(ValueError, match="flows must be"):
         refine_clip(outs, plan, frames=clip.frames, stitch=STITCH, flows=short)
+
+
+def test_keyframe_views_made_once_are_shared_by_the_steps_without_changing_an_edge(rgbd):
+    """The keyframe/loop/frame-pose steps share one cache of keyframe views (maps at the level, stride points,
+    sampling maps): a second call finds every view made, and the edges are those of calls without the cache."""
+    from egomono4d.reconstruction.keyframes import keyframe_edges, keyframe_images
+    from egomono4d.reconstruction.stitching import _split, window_flying
+
+    clip, _, outs, plan = rgbd
+    outs = _split(outs)
+    flying = window_flying(outs, STITCH)
+    images = keyframe_images(clip.frames, [s for s, _ in plan], 96, 128)
+    chain = np.stack([np.linalg.inv(clip.extrinsics[0]) @ clip.extrinsics[s] for s, _ in plan]).astype(np.float64)
+    views: dict = {}
+    first, _ = keyframe_edges(outs, plan, flying, images, chain, level=1, fixed_scale=True, views=views)
+    made = dict(views)
+    assert set(made) == {(k, 1) for k in range(len(plan))}
+    again, _ = keyframe_edges(outs, plan, flying, images, chain, level=1, fixed_scale=True, views=views)
+    assert all(views[k] is made[k] for k in made) and len(views) == len(made)  # nothing made twice
+    alone, _ = keyframe_edges(outs, plan, flying, images, chain, level=1, fixed_scale=True)
+    assert len(first) == len(again) == len(alone) > 0
+    for a, b, c in zip(first, again, alone):
+        assert (a.i, a.j) == (b.i, b.j) == (c.i, c.j)
+        assert np.array_equal(a.measurement, c.measurement) and np.array_equal(b.measurement, c.measurement)
