@@ -135,6 +135,53 @@ class Tracks3D:
         return np.ascontiguousarray(self.xyz_camera0.transpose(1, 0, 2))
 
 
+_LIFT_CHUNK = 1 << 18  # span positions lifted per pass (bounded temporaries, ~100 B per position)
+
+
+def _lift_rows(rows, frames, tracks, points, depth, world_to_cam, flying, edge_threshold, edge_policy, out, quality):
+    """Lift the span positions `rows` (their frames `frames`, in frame order) into `out` / `quality` (the rule of
+    the module docstring); every value is computed per position, as one frame at a time would."""
+    h, w = points.shape[1:3]
+    taps = bilinear_taps(tracks.span_xy[rows], h, w)
+    usable = taps.inside & tracks.span_visible[rows]
+
+    def corners(array):  # (T, H, W[, C]) -> (M, 4[, C]): the four neighbours in each position's own frame
+        return np.stack([array[frames, taps.y0, taps.x0], array[frames, taps.y0, taps.x1],
+                         array[frames, taps.y1, taps.x0], array[frames, taps.y1, taps.x1]], axis=1)
+
+    corner_points = corners(points).astype(np.float64)
+    if world_to_cam is not None:  # no depth given: the z of the world points in each camera, frame by frame
+        corner_d = np.empty(corner_points.shape[:2])
+        cut = np.flatnonzero(np.diff(frames)) + 1
+        for part in np.split(np.arange(rows.size), cut):
+            frame = int(frames[part[0]])
+            corner_d[part] = np.einsum("j,mkj->mk", world_to_cam[frame, 2, :3], corner_points[part]) + \
+                world_to_cam[frame, 2, 3]
+    else:
+        corner_d = corners(depth).astype(np.float64)
+    corner_good = np.isfinite(corner_d) & (corner_d > 0) & np.isfinite(corner_points).all(axis=-1)
+    if flying is not None:
+        corner_good &= ~corners(flying)
+    corner_depth = np.where(corner_good, corner_d, np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        spread = (corner_depth.max(axis=1) - corner_depth.min(axis=1)) / corner_depth.min(axis=1)
+    smooth = usable & corner_good.all(axis=1) & (spread <= edge_threshold)
+    if smooth.any():  # bilinear from the gathered corners (`BilinearTaps.gather`'s arithmetic)
+        wx, wy = taps.wx[smooth, None], taps.wy[smooth, None]
+        c = corner_points[smooth]
+        top = c[:, 0] * (1 - wx) + c[:, 1] * wx
+        bottom = c[:, 2] * (1 - wx) + c[:, 3] * wx
+        out[rows[smooth]] = top * (1 - wy) + bottom * wy
+        quality[rows[smooth]] = 1.0
+    if edge_policy == "nearest":
+        nearest = taps.nearest_corner()
+        picked = np.arange(rows.size)
+        nearest_ok = usable & ~smooth & corner_good[picked, nearest]
+        if nearest_ok.any():
+            out[rows[nearest_ok]] = corner_points[picked, nearest][nearest_ok]
+            quality[rows[nearest_ok]] = 0.5
+
+
 def lift_tracks_to_3d(
     tracks: Tracks2D,
     world_points,
@@ -186,38 +233,16 @@ def lift_tracks_to_3d(
     frame_of = spans.frames()
     order = np.argsort(frame_of, kind="stable")
     bounds = np.searchsorted(frame_of[order], np.arange(t + 1))
-    for frame in range(t):
-        rows = order[bounds[frame]:bounds[frame + 1]]
-        if rows.size == 0:
-            continue
-        taps = bilinear_taps(tracks.span_xy[rows], h, w)
-        usable = taps.inside & tracks.span_visible[rows]
-        corner_points = np.stack([taps.corners(points[frame][..., c]) for c in range(3)], axis=-1).astype(np.float64)
-        if world_to_cam is None:
-            corner_d = taps.corners(depth[frame]).astype(np.float64)
-        else:
-            corner_d = np.einsum("j,mkj->mk", world_to_cam[frame, 2, :3], corner_points) + world_to_cam[frame, 2, 3]
-        corner_good = np.isfinite(corner_d) & (corner_d > 0) & np.isfinite(corner_points).all(axis=-1)
-        if flying is not None:
-            corner_good &= ~taps.corners(flying[frame])
-        corner_depth = np.where(corner_good, corner_d, np.nan)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            spread = (corner_depth.max(axis=1) - corner_depth.min(axis=1)) / corner_depth.min(axis=1)
-        smooth = usable & corner_good.all(axis=1) & (spread <= edge_threshold)
-        if smooth.any():  # bilinear from the gathered corners (`BilinearTaps.gather`'s arithmetic)
-            wx, wy = taps.wx[smooth, None], taps.wy[smooth, None]
-            c = corner_points[smooth]
-            top = c[:, 0] * (1 - wx) + c[:, 1] * wx
-            bottom = c[:, 2] * (1 - wx) + c[:, 3] * wx
-            out[rows[smooth]] = top * (1 - wy) + bottom * wy
-            quality[rows[smooth]] = 1.0
-        if edge_policy == "nearest":
-            nearest = taps.nearest_corner()
-            picked = np.arange(rows.size)
-            nearest_ok = usable & ~smooth & corner_good[picked, nearest]
-            if nearest_ok.any():
-                out[rows[nearest_ok]] = corner_points[picked, nearest][nearest_ok]
-                quality[rows[nearest_ok]] = 0.5
+    # positions of several frames at once (each read from its own frame), at most _LIFT_CHUNK per pass
+    first = 0
+    while first < t:
+        stop = max(first + 1, int(np.searchsorted(bounds, bounds[first] + _LIFT_CHUNK, side="right")) - 1)
+        stop = min(stop, t)
+        rows = order[bounds[first]:bounds[stop]]
+        if rows.size:
+            _lift_rows(rows, frame_of[rows], tracks, points, depth, world_to_cam, flying, edge_threshold,
+                       edge_policy, out, quality)
+        first = stop
     lifted, rows = spans.trimmed(quality > 0, tracks.query_frames)
     out, quality = out[rows], quality[rows]
     total = np.bincount(lifted.tracks(), weights=quality, minlength=n)  # sums of 0 / 0.5 / 1: exact

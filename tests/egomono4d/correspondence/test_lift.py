@@ -92,3 +92,30 @@ def test_bad_inputs(planar_scene):
     bad_depth[:, :10, :10] = np.nan
     lifted = lift_tracks_to_3d(tracks, planar_scene.world_points, planar_scene.extrinsics, bad_depth)
     assert not lifted.visible.any() and lifted.confidence[0] == 0
+
+
+@pytest.mark.parametrize("given_depth", [True, False])
+@pytest.mark.parametrize("policy", ["nearest", "invalid"])
+def test_lifting_in_passes_of_a_few_positions_equals_one_pass(moving_scene, monkeypatch, given_depth, policy):
+    """Positions of several frames are lifted per pass, each from its own frame: one pass over all frames gives
+    bitwise the Tracks3D of passes of one frame each (a bound of 37 positions, below a frame's; frames are never
+    split), on holes, flying and negative depth."""
+    import egomono4d.correspondence.lift as lift
+
+    scene = moving_scene
+    tracks = get_track_provider(TrackConfig(grid_size=12)).track(scene.frames)
+    depth = np.array(scene.depth, np.float32)
+    depth[:, 10:14, 20:30] = np.nan
+    depth[:, 30:33, 40:44] = -1.0
+    k = torch.tensor(scene.intrinsics, dtype=torch.float64)
+    points = geometry.unproject(torch.from_numpy(depth).double(), k, normalized=False)
+    world = geometry.transform_points(torch.from_numpy(scene.extrinsics).double(), points).float().numpy()
+    flying = flying_pixel_masks(depth, 0.05)
+    kwargs = dict(depth=depth if given_depth else None, flying=flying, edge_policy=policy)
+    whole = lift_tracks_to_3d(tracks, world, scene.extrinsics, **kwargs)
+    monkeypatch.setattr(lift, "_LIFT_CHUNK", 37)
+    parts = lift_tracks_to_3d(tracks, world, scene.extrinsics, **kwargs)
+    assert np.array_equal(whole.spans.start, parts.spans.start) and np.array_equal(whole.spans.length, parts.spans.length)
+    for name in ("span_xyz_world", "span_xyz_camera0", "span_visible", "span_quality", "confidence"):
+        assert np.array_equal(getattr(whole, name), getattr(parts, name), equal_nan=name.startswith("span_xyz")), name
+    assert (whole.span_quality == 1.0).any() and (whole.span_quality == 0.5).any() == (policy == "nearest")
