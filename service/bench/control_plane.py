@@ -22,9 +22,16 @@ from measured per-level costs (2 cores cannot host 64 real feeders, nor 1,000 re
     feeders (actors): each feeder's loop CPU-ms (busy / all, as in (3)) and Ray calls per clip, and the
     TOP driver's loop CPU-ms and Ray calls per shard (it lists, hands out, collects records; no per-clip
     call; its busy turns include every feeder's `exchange` answer, idle ones too).
+(4b) the top driver at rest (measured): the same F feeders and replicas, up and nearly idle (F one-clip shards
+    whose stand-in takes `--idle-latency-s` per window): the top process's CPU-ms per second of wall (its
+    wait turns, the feeders' `exchange` long-polls, Ray's threads). The top's whole process CPU in (4) is
+    this rate x wall + a cost per shard: the per-shard cost is (4)'s CPU minus rate x (4)'s wall. On this
+    machine (4)'s wall is long (the workers decode and finish on 2 cores), so charging (4)'s whole CPU per
+    shard — what the previous version of this bench did — prices the top's waiting as if it were work.
 (5) the curve (composed): total clips/s = min(F x 1000 / feeder CPU-ms per clip,
-    1000 / top CPU-ms per shard x clips per shard), for F feeders at the measured per-level costs,
-    with the top's extra exchange long-polls of F feeders (2/s each at most) priced at (2).
+    (1000 - F x the rest rate per feeder) / top CPU-ms per shard x clips per shard), for F feeders at the
+    measured per-level costs (the rest rate measured with (4)'s feeders, scaled per feeder). Printed beside
+    it: the previous, pessimistic composition (the whole process CPU of (4) per shard).
 Goal: 1,000 replicas x 100 frames/s / 40 frames = 2,500 clips/s.
 """
 
@@ -60,6 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="(4): feeders of the hierarchical run (default: one per core of this machine)")
     parser.add_argument("--replica-processes", type=int, default=8, help="(3)/(4): processes serving R replicas")
     parser.add_argument("--curve-feeders", type=int, nargs="*", default=[1, 2, 8, 16, 32, 64])
+    parser.add_argument("--idle-latency-s", type=float, default=20.0,
+                        help="(4b): the stand-in's seconds per window while the top driver is measured at rest")
     parser.add_argument("--num-cpus", type=int, default=2)
     parser.add_argument("--skip-real", action="store_true")
     parser.add_argument("--json", default=None)
@@ -123,11 +132,11 @@ def ray_call_price(calls: int) -> dict:
             "per_call_us": 1e6 * (submit + collect) / calls}
 
 
-def _spec(shards: str, out: str, replicas: int, replicas_per_feeder: int):
+def _spec(shards: str, out: str, replicas: int, replicas_per_feeder: int, latency_s: float = 0.0):
     return load_spec({
         "inputs": {"shards": [shards]},
         "output": {"url": out},
-        "model": {"name": "stand_in", "stand_in_latency_s": 0.0, "batch_windows": 16},
+        "model": {"name": "stand_in", "stand_in_latency_s": latency_s, "batch_windows": 16},
         "flow": {"name": "none"}, "tracks": {"enabled": False},
         "windows": {"size": 4, "overlap": 1},
         "resolution": {"height": 16, "width": 24, "resize": "none"},
@@ -190,6 +199,29 @@ def real_job(replicas: int, feeders: int, args, workdir: str) -> dict:
     return out
 
 
+def top_at_rest(replicas: int, feeders: int, args, workdir: str) -> dict:
+    """(4b): the top driver's process CPU per wall second while `feeders` feeders (and their replicas) are up
+    and almost idle: one 4-frame clip (one window) per feeder, `args.idle_latency_s` per window. Job start and
+    teardown (feeders, listing) are inside the figure: it is an upper bound of the rate at rest."""
+
+    shards = make_shards(Path(workdir) / "cp-rest-shards", feeders, 1, 4, 16, 24)
+    spec = _spec(shards, os.path.join(workdir, f"cp-rest-{time.time_ns()}"), replicas,
+                 max(1, -(-replicas // feeders)), latency_s=args.idle_latency_s)
+    pool = WarmPool()
+    procs = [new_replica(spec, i + 1) for i in range(min(replicas, args.replica_processes))]
+    pool._idle[replica_key(spec)] = [procs[i % len(procs)] for i in range(replicas)]
+    try:
+        pool.warm(spec, count=replicas)
+        t0, c0 = time.perf_counter(), time.process_time()
+        summary = run_job(spec, warm_pool=pool)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    finally:
+        pool.shutdown()
+    return {"feeders": len(summary.feeders), "wall_s": wall, "cpu_ms_per_s": 1000 * cpu / wall,
+            "waits_per_s": summary.ray_calls.get("wait", 0) / wall,
+            "exchanges_per_s": summary.ray_calls.get("exchange", 0) / wall, "load": os.getloadavg()[0]}
+
+
 def run(args: argparse.Namespace) -> int:
     import tempfile
 
@@ -242,6 +274,21 @@ def run(args: argparse.Namespace) -> int:
                           f"{h['top_us_per_empty_exchange']:.0f} CPU-us); wall here "
                           f"{h['clips_per_s_wall']:.1f} clips/s (load {h['load']:.1f}); feeder calls "
                           f"{h['feeder_calls']}, top calls {h['top_calls']}", flush=True)
+                if figures["hier"]:
+                    h = figures["hier"][-1]
+                    rest = top_at_rest(h["replicas"], h["feeders"], args, tmp)
+                    figures["rest"] = rest
+                    for h in figures["hier"]:
+                        h["top_net_cpu_ms_per_shard"] = max(
+                            h["top_cpu_ms_per_shard"],  # never below the busy loop turns themselves
+                            h["process_cpu_ms_per_shard"] - rest["cpu_ms_per_s"] * h["wall_s"] / max(1, h["shards"]))
+                    print(f"(4b) the top driver at rest (MEASURED), {rest['feeders']} feeders up, nearly idle: "
+                          f"{rest['cpu_ms_per_s']:.1f} CPU-ms per second of wall (all threads; "
+                          f"{rest['waits_per_s']:.1f} waits/s, {rest['exchanges_per_s']:.1f} exchanges/s; "
+                          f"load {rest['load']:.1f}) -> (4)'s top process per shard net of its waiting: "
+                          + ", ".join(f"{h['replicas']} replicas {h['top_net_cpu_ms_per_shard']:.1f} CPU-ms/shard "
+                                      f"(of {h['process_cpu_ms_per_shard']:.1f} whole, over {h['wall_s']:.0f} s wall)"
+                                      for h in figures["hier"]), flush=True)
     finally:
         if own:
             ray.shutdown()
@@ -261,22 +308,31 @@ def _curve(args, figures: dict) -> None:
         f"{s['replicas']} replicas -> {1000 / s['process_cpu_ms_per_clip']:.0f} clips/s (driver process, all threads; "
         f"{1000 / s['loop_cpu_ms_per_clip']:.0f} by busy loop turns alone)" for s in figures["single"]))
     feeder_ms = max(h["feeder_loop_cpu_ms_per_clip"] for h in figures["hier"])  # worst measured (busy)
-    top_ms = max(h["process_cpu_ms_per_shard"] for h in figures["hier"])  # the top's whole process, all threads
+    whole_ms = max(h["process_cpu_ms_per_shard"] for h in figures["hier"])  # the top's whole process, all threads
     poll_ms = max(max(h["top_us_per_empty_exchange"] for h in figures["hier"]) / 1000, per_call_ms)
-    print(f"    per level (worst measured): feeder loop {feeder_ms:.3f} CPU-ms/clip (busy turns; the feeders' "
-          f"own processes are not measured whole), top driver process {top_ms:.2f} CPU-ms/shard (all threads) "
-          f"+ at most 2 empty exchange long-polls/s per feeder at {poll_ms * 1000:.0f} us each")
+    rest = figures.get("rest")
+    if rest:
+        top_ms = max(h["top_net_cpu_ms_per_shard"] for h in figures["hier"])
+        rest_per_feeder = rest["cpu_ms_per_s"] / max(1, rest["feeders"])  # the whole rate charged to the feeders
+        print(f"    per level (worst measured): feeder loop {feeder_ms:.3f} CPU-ms/clip (busy turns; the feeders' "
+              f"own processes are not measured whole), top driver process {top_ms:.2f} CPU-ms/shard net of its "
+              f"waiting (4b) + {rest_per_feeder:.1f} CPU-ms per second per feeder at rest")
+    else:
+        top_ms, rest_per_feeder = whole_ms, 2 * poll_ms
     curve = []
     for F in args.curve_feeders:
         feeders_cap = F * 1000 / feeder_ms
-        top_cpu_left = max(1e-9, 1000 - F * 2 * poll_ms)  # top CPU-ms per s left after the feeders' long-polls
+        top_cpu_left = max(1e-9, 1000 - F * rest_per_feeder)  # top CPU-ms per s left after F feeders at rest
         top_cap = top_cpu_left / top_ms * args.clips_per_shard
         total = min(feeders_cap, top_cap)
-        curve.append({"feeders": F, "feeders_cap": feeders_cap, "top_cap": top_cap, "total": total})
+        old_cap = max(1e-9, 1000 - F * 2 * poll_ms) / whole_ms * args.clips_per_shard
+        curve.append({"feeders": F, "feeders_cap": feeders_cap, "top_cap": top_cap, "total": total,
+                      "top_cap_whole_process_per_shard": old_cap})
         measured = [h for h in figures["hier"] if h["feeders"] == F]
         seen = f"; MEASURED here with {F} feeders: {measured[0]['clips_per_s_wall']:.1f} clips/s wall" if measured else ""
         print(f"    F={F:3d} feeders (COMPOSED): feeders {feeders_cap:8.0f} clips/s, top driver {top_cap:9.0f} clips/s "
-              f"-> {total:8.0f} clips/s ({'meets' if total >= GOAL else 'below'} the goal){seen}")
+              f"-> {total:8.0f} clips/s ({'meets' if total >= GOAL else 'below'} the goal); pessimistic (the top's "
+              f"whole process CPU per shard): {min(feeders_cap, old_cap):.0f} clips/s{seen}")
     need = -(-GOAL // (1000 / feeder_ms))
     print(f"    feeders needed for {GOAL:.0f} clips/s at the measured feeder cost: {need:.0f} "
           f"(replicas_per_feeder <= {1000 // max(1, need):.0f} for 1,000 replicas)")

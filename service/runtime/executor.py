@@ -86,13 +86,25 @@ def attempt_of(p: Pending) -> sch.Shard | None:
 
 
 # ----------------------------------------------------------------------------- shared helpers
-def wait_ready(watch: dict, poll_s: float, ray_calls) -> list[tuple[object, object, BaseException | None]]:
+def wait_ready(watch: dict, poll_s: float, ray_calls, *, first: bool = False,
+               ) -> list[tuple[object, object, BaseException | None]]:
     """One `ray.wait` over the watched refs, then ONE `ray.get` for all that are ready (one by one only when
     one of them failed): [(ref, value, error)]; [] when nothing became ready within poll_s seconds.
-    `ray_calls` (a Counter) counts the calls made."""
+    `ray_calls` (a Counter) counts the calls made.
+
+    first=False: the wait lasts poll_s unless every ref is ready (a loop that batches what a turn collects);
+    first=True: it ends at the first ready ref, and a second, zero-timeout wait sweeps up the others (a loop
+    that should sleep until something happens: the top driver, whose feeders' `run` calls never end early)."""
     refs = list(watch)
-    ready, _ = ray.wait(refs, num_returns=len(refs), timeout=poll_s, fetch_local=False)
-    ray_calls["wait"] += 1
+    if first:
+        ready, _ = ray.wait(refs, num_returns=1, timeout=poll_s, fetch_local=False)
+        ray_calls["wait"] += 1
+        if ready and len(refs) > 1:
+            ready, _ = ray.wait(refs, num_returns=len(refs), timeout=0, fetch_local=False)
+            ray_calls["wait"] += 1
+    else:
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=poll_s, fetch_local=False)
+        ray_calls["wait"] += 1
     if not ready:
         return []
     try:

@@ -43,6 +43,8 @@ from service.runtime.reporter import JobSummary, Reporter
 from service.runtime.tasks import list_task
 
 EXCHANGE_WAIT_S = 0.5  # a feeder's `exchange` answers at once when a shard finished, else after this
+TOP_WAIT_S = 0.5  # the top loop sleeps until a list / exchange / run call answers, or this long (the retry
+# backoffs and the cluster check are 1-2 s; every feeder's long-poll answers within EXCHANGE_WAIT_S anyway)
 FORWARDED = ("clip", "clip_retry", "clip_refused")  # a feeder's events its top driver re-emits (batched per exchange)
 CLUSTER_CHECK_S = 2.0
 
@@ -365,7 +367,9 @@ class FeederSet:
         if not self.watch:
             time.sleep(self.ctx.poll_s)
             return 0
-        results = wait_ready(self.watch, self.ctx.poll_s, self.ray_calls)
+        # Not the executor's fixed poll_s turns: the feeders' `run` calls are always watched, so a wait for all
+        # refs would last poll_s every turn (20 idle turns a second at 0.05 s); the top wakes on what answers.
+        results = wait_ready(self.watch, TOP_WAIT_S, self.ray_calls, first=True)
         for ref, value, error in results:
             entry = self.watch.pop(ref, None)
             if entry is not None:
