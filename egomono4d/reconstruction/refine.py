@@ -213,8 +213,8 @@ def _keyframe_poses(outputs: Sequence[WindowOutput], windows: Sequence[tuple[int
         for m, (s, e) in enumerate(windows):
             if s <= nxt < e:
                 fly |= flying[m][nxt - s]
-        d = depth[torch.isfinite(depth) & (depth > 0) & ~fly]
-        z = float(d.median()) if d.numel() else 1.0
+        d = depth[torch.isfinite(depth) & (depth > 0) & ~fly].cpu().numpy()
+        z = float(np.partition(d, (d.size - 1) // 2)[(d.size - 1) // 2]) if d.size else 1.0  # torch's lower median
         focal = float(outputs[owner].intrinsics[0, local, 0, 0]) * width
         disagreement[k] = focal * (float(np.linalg.norm(rotvec)) + float(np.linalg.norm(offset)) / z)
     return poses, disagreement
