@@ -33,3 +33,7 @@ resolution:
 resources:
   model_replicas: 1
   max_shards_in_flight: 1
+# a clip's fit is its only progress event, and on a loaded 2-core machine one clip can take minutes of wall
+# time (the 300 s default stopped the demo at load 35 with all 5 clips still fitting)
+retries:
+  stall_s: 1800

@@ -35,6 +35,7 @@ def fit_clip(
     intrinsics_pixels: Any = None,
     network: torch.nn.Module | None = None,
     tracks: Any = None,
+    initial_depth: Any = None,
     progress: Progress | None = None,
     stitch: Any = None,
     key: str = "clip",
@@ -44,7 +45,8 @@ def fit_clip(
     frames (T, H, W, 3) uint8 or float in [0, 1]; flows: a `FlowResult` (pixels, with validity) or
     (forward, backward[, forward_valid, backward_valid]); intrinsics_pixels: (3, 3) pixel K held
     fixed (None: FlowMap's focal search); network: the EgoMono4D network of a network fit; tracks: a
-    `Tracks2D` (positions (T, N, 2) pixels, visible (T, N)) for the track loss;
+    `Tracks2D` (positions (T, N, 2) pixels, visible (T, N)) for the track loss; initial_depth (T, H, W) > 0:
+    the explicit depth's start (any scale; e.g. `egomono4d.fitting.bootstrap.prior_depth`), else a constant;
     stitch: `StitchConfig` of the chunked path and the single-window assembly.
     """
     config = config or FitConfig()
@@ -67,6 +69,8 @@ def fit_clip(
     if tracks is not None:
         extras["track_xy"] = as_tensor("tracks.positions", tracks.positions).to(torch.float32)
         extras["track_visible"] = as_tensor("tracks.visible", tracks.visible).to(torch.float32)
+    if initial_depth is not None:
+        extras["initial_depth"] = as_tensor("initial_depth", initial_depth).to(torch.float32)
     predictor = FitPredictor(config, network=network, progress=progress, key=key)
     if num_frames <= config.max_frames:
         plan = [(0, num_frames)]

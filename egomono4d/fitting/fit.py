@@ -146,6 +146,7 @@ def fit_window(
     network: torch.nn.Module | None = None,
     track_xy: Tensor | None = None,
     track_visible: Tensor | None = None,
+    initial_depth: Tensor | None = None,
     progress: Progress | None = None,
     what: str = "clip",
 ) -> FittedWindow:
@@ -156,7 +157,9 @@ def fit_window(
     (3, 3) pixels held fixed (None: focal search); network: an `EgoMono4D` to optimise when
     `config.parametrization == "network"` (built from `config.network_preset` at random when None).
     track_xy (F, N, 2) pixels / track_visible (F, N): 2D tracks for `egomono4d.losses.tracking_3d_loss`
-    (used when `config.track_weight > 0`). progress(step, residual_px) is called every 10 steps.
+    (used when `config.track_weight > 0`). initial_depth (F, H, W) > 0, any scale: the explicit depth starts
+    there instead of at a constant (e.g. a bootstrapped prior's, `egomono4d.fitting.bootstrap.prior_depth`).
+    progress(step, residual_px) is called every 10 steps.
     Each step samples `config.points_per_pair` random pixels (the same for all pairs).
     """
     started = time.perf_counter()
@@ -178,8 +181,18 @@ def fit_window(
 
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
+    if initial_depth is not None:
+        if config.parametrization != "explicit":
+            raise ValueError("initial_depth starts the explicit depth; parametrization='network' starts from its weights")
+        initial_depth = torch.as_tensor(initial_depth, dtype=torch.float32)
+        if tuple(initial_depth.shape) != (num_frames, height, width):
+            raise ValueError(f"initial_depth must have shape {(num_frames, height, width)}, got {tuple(initial_depth.shape)}")
+        if not (torch.isfinite(initial_depth).all() and (initial_depth > 0).all()):
+            raise ValueError(f"{what}: initial_depth must be finite and > 0 everywhere")
     if config.parametrization == "explicit":
         param: torch.nn.Module = ExplicitDepth(num_frames, height, width, config.depth_strides)
+        if initial_depth is not None:
+            param.set_depth(initial_depth)
     else:
         if network is None:
             from egomono4d.model import build_model

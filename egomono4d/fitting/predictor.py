@@ -3,8 +3,9 @@
 Each window of the batch is fitted as its own problem (`fit_window`) — so `reconstruct_clip` /
 `stitch_windows` (and the service's replicas) turn a clip's overlapping windows into chunks of one
 Sim(3)-stitched fit. Extras it takes (per window): `forward_valid` / `backward_valid` (F-1, H, W)
-flow weights, `track_xy` (F, N, 2) pixels / `track_visible` (F, N) 2D tracks, and the clip's supplied camera as `intrinsics_pixels` (F, 3, 3) pixels or `intrinsics`
-(F, 3, 3) normalized (held fixed). The `FittedWindow` of every window is appended to `fits`.
+flow weights, `track_xy` (F, N, 2) pixels / `track_visible` (F, N) 2D tracks, `initial_depth` (F, H, W) the
+explicit depth's start (a prior's depth), and the clip's supplied camera as `intrinsics_pixels` (F, 3, 3) pixels
+(held fixed). The `FittedWindow` of every window is appended to `fits`.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from egomono4d.geometry import denormalize_intrinsics
 from egomono4d.model.output import WindowOutput
 
 from .config import FitConfig
@@ -50,9 +50,9 @@ class FitPredictor:
         forward_valid: Tensor | None = None,
         backward_valid: Tensor | None = None,
         intrinsics_pixels: Tensor | None = None,
-        intrinsics: Tensor | None = None,
         track_xy: Tensor | None = None,
         track_visible: Tensor | None = None,
+        initial_depth: Tensor | None = None,
         **_ignored: Tensor,
     ) -> WindowOutput:
         """videos (B, F, 3, H, W) in [0, 1]; flows (B, F-1, H, W, 2) normalized → fitted `WindowOutput` (B)."""
@@ -60,11 +60,7 @@ class FitPredictor:
         scale = torch.tensor([float(w), float(h)], device=videos.device)
         outputs = []
         for i in range(b):
-            K = None
-            if intrinsics_pixels is not None:
-                K = intrinsics_pixels[i, 0]
-            elif intrinsics is not None:
-                K = denormalize_intrinsics(intrinsics[i].reshape(-1, 3, 3)[0].to(torch.float64), h, w)
+            K = None if intrinsics_pixels is None else intrinsics_pixels[i, 0]
             network = None
             if self.config.parametrization == "network" and self.network is not None:
                 import copy
@@ -82,6 +78,7 @@ class FitPredictor:
                     network=network,
                     track_xy=None if track_xy is None else track_xy[i],
                     track_visible=None if track_visible is None else track_visible[i],
+                    initial_depth=None if initial_depth is None else initial_depth[i],
                     progress=self.progress,
                     what=self.key if b == 1 else f"{self.key} window {len(self.fits)}",
                 )

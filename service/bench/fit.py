@@ -16,6 +16,9 @@ then, in the same run and on the same flow and tracks, four reconstructions of t
   * `fit (previous)`: the same with the previous defaults (`PREVIOUS_DEFAULTS`; only when they differ);
   * `fit (tried)`:  the variant measured beside the defaults (`TRIED`: 150 steps, the 3D track loss off, the
                     2D track loss at 3);
+  * `fit (tried, from prior)`: with `--prior CHECKPOINT` — `TRIED` started from the depth of a bootstrapped
+                    prior network (`egomono4d.fitting.bootstrap.prior_depth`, one forward pass over the clip,
+                    counted in its CPU seconds) instead of a constant;
   * `provided`:     the RGB-D path (`ProvidedDepthPredictor` with the clip's GT depth and K) — the upper bound;
   * `constant`:     the RGB-D path on a constant depth (GT K) — the floor (poses of planes, no depth).
 Figures per method (mean over seeds, worst in brackets): ATE RMSE after a Sim(3) fit on camera
@@ -25,16 +28,34 @@ tracks, Sim(3) on frame 0; `egomono4d.metrics.flow3d_metrics`) as a fraction of 
 seconds per clip (`time.process_time`, all threads; the figure to compare on a shared machine — wall
 seconds are printed beside, with the load average at the start and the end). Goals of issue 23 beside.
 Prints; asserts nothing.
+
+`--train-prior OUT` builds such a prior instead (issue 23's bootstrapped prior): the `BOOTSTRAP_SEEDS` clips
+(development side, disjoint from the reporting seeds) are fitted with `TRIED`, and the `tiny` network is trained
+on those fits with the project's training losses (`egomono4d.fitting.bootstrap.train_prior`, `--prior-steps`);
+saved with `egomono4d.model.save_checkpoint` at OUT (`.safetensors` + `.json`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
+import torch
+
+from egomono4d.correspondence import FlowConfig, get_flow_provider, get_track_provider
+from egomono4d.fitting import FitConfig, fit_clip
+from egomono4d.fitting.bootstrap import BootstrapConfig, fit_labels, prior_depth, train_prior
+from egomono4d.geometry import unproject
+from egomono4d.metrics import camera_metrics, flow3d_metrics, sample_tracks
+from egomono4d.model import load_checkpoint, save_checkpoint
+from egomono4d.reconstruction import ProvidedDepthPredictor, reconstruct_clip
+from egomono4d.synthetic import SceneConfig, render_clip
+from jobs.spec import TracksSpec
 
 GOALS = {"ate_frac": 0.01, "absrel": 0.10, "focal_err": 0.05, "ade_frac": 0.03, "cpu_seconds": 60.0}
 #: clips every default of FitConfig was developed on (this and earlier sessions)
@@ -48,9 +69,13 @@ PREVIOUS_DEFAULTS: dict = {}
 #: the variant issue 23 measured beside the defaults: 150 steps, the 3D track loss off, the 2D track loss at 3
 #: (on development seed 0 better than the same cost at weight 1; 2.5x cheaper than the defaults)
 TRIED = {"steps": 150, "track_weight": 0.0, "track2d_weight": 3.0}
-METHODS = ("fit", "fit (previous)", "fit (tried)", "provided", "constant")
+#: the bootstrapped prior's training clips (`--train-prior`): development side, never reporting seeds
+BOOTSTRAP_SEEDS = (0, 1, 2, 3)
+PRIOR_METHOD = "fit (tried, from prior)"
+METHODS = ("fit", "fit (previous)", "fit (tried)", PRIOR_METHOD, "provided", "constant")
 
 assert not set(DEVELOPMENT_SEEDS) & set(REPORTING_SEEDS), "development and reporting seeds must be disjoint"
+assert not set(BOOTSTRAP_SEEDS) & set(REPORTING_SEEDS), "the prior never trains on a reporting seed"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,12 +87,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=192)
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate of the rendered clip (motion per frame)")
     parser.add_argument("--steps", type=int, default=None, help="fit steps of both fits (default: FitConfig's)")
-    parser.add_argument("--fits", nargs="+", choices=("fit", "previous", "tried"), default=["fit", "previous", "tried"],
+    parser.add_argument("--fits", nargs="*", choices=("fit", "previous", "tried"), default=["fit", "previous", "tried"],
                         help="which fits to run: today's defaults, the previous defaults (when they differ), the "
-                             "tried variant (TRIED)")  # fmt: skip
+                             "tried variant (TRIED); none with --prior: only the prior's row")  # fmt: skip
     parser.add_argument("--previous-json", type=str, default=None,
-                        help="take the previous defaults' rows from this earlier --json of the same seeds and sizes "
-                             "(printed with that run's load) instead of fitting them again")  # fmt: skip
+                        help="take the rows of the fits this run does not run (e.g. the previous defaults) from this "
+                             "earlier --json of the same seeds and sizes (printed with that run's load)")  # fmt: skip
+    parser.add_argument("--prior", type=str, default=None,
+                        help=f"a bootstrapped prior checkpoint (from --train-prior): adds the {PRIOR_METHOD!r} row")  # fmt: skip
+    parser.add_argument("--train-prior", type=str, default=None, metavar="OUT",
+                        help=f"fit the BOOTSTRAP_SEEDS {list(BOOTSTRAP_SEEDS)} clips with TRIED, train the tiny network "
+                             "on the fits, save it at OUT; no table")  # fmt: skip
+    parser.add_argument("--prior-steps", type=int, default=200, help="training steps of --train-prior (200)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per clip")
     parser.add_argument("--json", type=str, default=None, help="also write the per-clip rows to this JSON file")
     parser.add_argument("--processes", type=int, default=1,
@@ -77,8 +108,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def scene_for(seed: int, frames: int, height: int, width: int, fps: float):
     """The `SceneConfig` of a benchmark clip: reporting seeds draw their field of view (see the module docstring)."""
-    from egomono4d.synthetic import SceneConfig
-
     fov = 70.0
     if seed not in DEVELOPMENT_SEEDS:
         fov = float(np.random.default_rng([seed, 23]).uniform(*REPORTING_FOV_DEG))
@@ -88,8 +117,6 @@ def scene_for(seed: int, frames: int, height: int, width: int, fps: float):
 def fit_configs(steps: int | None = None):
     """{"fit": today's FitConfig, "fit (previous)": the previous defaults (only when they differ from today's),
     "fit (tried)": `TRIED`} (steps overridden when given)."""
-    from egomono4d.fitting import FitConfig
-
     extra = {} if steps is None else {"steps": steps}
     configs = {"fit": FitConfig(**extra)}
     previous = FitConfig(**{**PREVIOUS_DEFAULTS, **extra})
@@ -100,10 +127,7 @@ def fit_configs(steps: int | None = None):
 
 
 def _metrics(clip, depths, extrinsics, focal_px) -> dict:
-    import torch
 
-    from egomono4d.geometry import unproject
-    from egomono4d.metrics import camera_metrics, flow3d_metrics, sample_tracks
 
     extent = float(clip.scene_extent)
     cam = camera_metrics(np.asarray(extrinsics, np.float64), clip.extrinsics.astype(np.float64))
@@ -132,23 +156,64 @@ def _metrics(clip, depths, extrinsics, focal_px) -> dict:
     }
 
 
+def _correspondences(clip):
+    """DIS flow and flow-chain tracks of a rendered clip, with the service's defaults."""
+    flows = get_flow_provider(FlowConfig()).compute(clip.frames)
+    return flows, get_track_provider(TracksSpec().config()).track(clip.frames, flows=flows)
+
+
+def _fit_training_seed(job: tuple[argparse.Namespace, int]):
+    """A `BOOTSTRAP_SEEDS` clip fitted with `TRIED`, as the prior's training labels, and its figures."""
+    args, seed = job
+    torch.set_num_threads(args.threads)
+    clip = render_clip(scene_for(seed, args.frames, args.height, args.width, args.fps), seed=seed)
+    c0 = time.process_time()
+    flows, tracks = _correspondences(clip)
+    fit = fit_clip(clip.frames, flows, config=FitConfig(**TRIED), tracks=tracks, key=f"seed{seed}")
+    rec = fit.reconstruction
+    figures = {"seed": seed, "cpu_seconds": time.process_time() - c0, "residual_px": fit.residual_px,
+               **_metrics(clip, rec.depths.numpy(), rec.extrinsics.numpy(), fit.focal_px)}  # fmt: skip
+    return fit_labels(f"seed{seed}", clip.frames, fit), figures
+
+
+def train_prior_run(args: argparse.Namespace) -> int:
+    """`--train-prior OUT`: fit the BOOTSTRAP_SEEDS clips, train the prior on the fits, save it."""
+    load_start = os.getloadavg()
+    print(f"bench fit --train-prior: fitting {list(BOOTSTRAP_SEEDS)} (TRIED {TRIED}), {args.frames} frames at "
+          f"{args.height}x{args.width}; load average {load_start[0]:.1f}", flush=True)  # fmt: skip
+    jobs = [(args, seed) for seed in BOOTSTRAP_SEEDS]
+    if args.processes > 1:
+        with ProcessPoolExecutor(args.processes, mp_context=multiprocessing.get_context("spawn")) as pool:
+            fitted = list(pool.map(_fit_training_seed, jobs))
+    else:
+        fitted = [_fit_training_seed(job) for job in jobs]
+    for _labels, figures in fitted:
+        print(f"  seed {figures['seed']}: AbsRel {figures['absrel']:.3f}, ATE {100 * figures['ate_frac']:.2f} %, "
+              f"focal {100 * figures['focal_err']:.1f} %, {figures['cpu_seconds']:.0f} CPU s", flush=True)  # fmt: skip
+    torch.set_num_threads(args.threads)
+    config = BootstrapConfig(steps=args.prior_steps)
+    c0 = time.process_time()
+
+    def progress(step: int, record: dict) -> None:
+        if step % 10 == 0 or step == config.steps - 1:
+            print(f"  train step {step}: total {record['loss_total']:.4f} shape {record['loss_shape']:.4f} flow3d "
+                  f"{record['loss_flow_3d']:.4f} tracks {record['loss_tracking_3d']:.4f}", flush=True)  # fmt: skip
+
+    network, _history = train_prior([labels for labels, _ in fitted], config, progress)
+    weights, _ = save_checkpoint(network, args.train_prior)
+    print(f"prior trained: {config.steps} steps in {time.process_time() - c0:.0f} CPU s -> {weights}; load average "
+          f"{load_start[0]:.1f} -> {os.getloadavg()[0]:.1f}")  # fmt: skip
+    return 0
+
+
 def _bench_seed(job: tuple[argparse.Namespace, int]) -> list[dict]:
     """The rows (one per method) of one seed's clip (wall and CPU seconds include flow + tracks)."""
-    import torch
-
-    from egomono4d.correspondence import FlowConfig, get_flow_provider, get_track_provider
-    from egomono4d.fitting import fit_clip
-    from egomono4d.reconstruction import ProvidedDepthPredictor, reconstruct_clip
-    from egomono4d.synthetic import render_clip
-    from jobs.spec import TracksSpec
-
     args, seed = job
     torch.set_num_threads(args.threads)
     rows = []
     clip = render_clip(scene_for(seed, args.frames, args.height, args.width, args.fps), seed=seed)
     t0, c0 = time.perf_counter(), time.process_time()
-    flows = get_flow_provider(FlowConfig()).compute(clip.frames)
-    tracks = get_track_provider(TracksSpec().config()).track(clip.frames, flows=flows)
+    flows, tracks = _correspondences(clip)
     correspond_s, correspond_cpu = time.perf_counter() - t0, time.process_time() - c0
 
     configs = fit_configs(args.steps)
@@ -158,9 +223,16 @@ def _bench_seed(job: tuple[argparse.Namespace, int]) -> list[dict]:
         configs.pop("fit (previous)", None)
     if "tried" not in args.fits:
         configs.pop("fit (tried)")
+    network = None
+    if args.prior:
+        network = load_checkpoint(args.prior)
+        configs[PRIOR_METHOD] = FitConfig(**{**TRIED, **({} if args.steps is None else {"steps": args.steps})})
     for method, config in configs.items():
         t0, c0 = time.perf_counter(), time.process_time()
-        fit = fit_clip(clip.frames, flows, config=config, tracks=tracks, key=f"seed{seed}")
+        start = None
+        if method == PRIOR_METHOD:
+            start = prior_depth(network, clip.frames, flows)
+        fit = fit_clip(clip.frames, flows, config=config, tracks=tracks, initial_depth=start, key=f"seed{seed}")
         fit_s, fit_cpu = time.perf_counter() - t0, time.process_time() - c0
         rec = fit.reconstruction
         row = {"seed": seed, "method": method, "seconds": fit_s + correspond_s, "cpu_seconds": fit_cpu + correspond_cpu,
@@ -171,6 +243,8 @@ def _bench_seed(job: tuple[argparse.Namespace, int]) -> list[dict]:
         if fit.dynamic is not None:
             gt, est = clip.dynamic_mask.astype(bool), fit.dynamic.numpy()
             row["dynamic_iou"] = float((gt & est).sum() / max(1, (gt | est).sum()))
+        if start is not None:
+            row["start_absrel"] = _metrics(clip, start.numpy(), rec.extrinsics.numpy(), fit.focal_px)["absrel"]
         rows.append(row)
         print(f"  seed {seed} {method}: ATE {100 * row['ate_frac']:.2f} % AbsRel {row['absrel']:.3f} focal "
               f"{fit.focal_px:.1f} vs {clip.intrinsics[0, 0]:.1f} px ADE {100 * row['ade_frac']:.2f} %; "
@@ -216,6 +290,10 @@ def table(rows: list[dict]) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    # the CLI's namespace carries its handler and parser; the clips' processes get the plain options only
+    args = argparse.Namespace(**{k: v for k, v in vars(args).items() if isinstance(v, (str, int, float, list, type(None)))})
+    if args.train_prior:
+        return train_prior_run(args)
     if args.seeds is not None:
         seeds, split = list(args.seeds), "custom"
         if set(seeds) & set(DEVELOPMENT_SEEDS):
@@ -233,11 +311,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"  fit (previous): the same with {PREVIOUS_DEFAULTS}" if "fit (previous)" in configs
           else "  fit (previous): not run (the previous defaults are today's)")
     print(f"  fit (tried): the same with {TRIED}")
+    if args.prior:
+        print(f"  {PRIOR_METHOD}: the same, started from the depth of the prior {args.prior}")
     rows: list[dict] = []
     if args.processes > 1:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         with ProcessPoolExecutor(args.processes, mp_context=multiprocessing.get_context("spawn")) as pool:
             for seed_rows in pool.map(_bench_seed, [(args, seed) for seed in seeds]):
                 rows.extend(seed_rows)
@@ -254,8 +331,11 @@ def run(args: argparse.Namespace) -> int:
         if not same:
             raise SystemExit(f"--previous-json {args.previous_json}: another run's seeds or sizes ({earlier['seeds']}, "
                              f"{earlier.get('size')}, steps {earlier.get('steps')}), not {seeds}")  # fmt: skip
-        rows.extend(r for r in earlier["rows"] if r["method"] == "fit (previous)")
-        note = (f"; the fit (previous) rows are from an earlier run of this bench ({args.previous_json}, load average "
+        ran = {r["method"] for r in rows}
+        taken = [{**r, "from": r.get("from", args.previous_json)} for r in earlier["rows"] if r["method"] not in ran]
+        rows.extend(taken)
+        names = ", ".join(sorted({r["method"] for r in taken})) or "none"
+        note = (f"; the rows of {names} are from an earlier run of this bench ({args.previous_json}, load average "
                 f"{earlier['load_average'][0]:.1f} -> {earlier['load_average'][1]:.1f})")  # fmt: skip
     print()
     print("\n".join(table(rows)))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from service.bench import fit as bench
@@ -43,3 +44,34 @@ def test_the_fit_rows_run_different_settings():
     assert tried != configs["fit"] and all(getattr(tried, k) == v for k, v in bench.TRIED.items())
     assert ("fit (previous)" in configs) == (FitConfig(**bench.PREVIOUS_DEFAULTS) != FitConfig())
     assert bench.fit_configs(steps=7)["fit (tried)"].steps == 7  # --steps overrides every fit
+
+
+def test_the_prior_trains_on_development_side_clips_only():
+    assert bench.BOOTSTRAP_SEEDS and not set(bench.BOOTSTRAP_SEEDS) & set(bench.REPORTING_SEEDS)
+
+
+def test_the_prior_row_runs_from_the_checkpoint_and_an_earlier_runs_rows_fill_the_rest(tmp_path):
+    """With --prior and no other fit, this run fits only `PRIOR_METHOD` (its start is the network's depth, scored
+    against the clip's true depth as `start_absrel`); the earlier JSON's rows of the methods not run are added."""
+    import torch
+
+    from egomono4d.model import build_model, save_checkpoint
+
+    torch.manual_seed(0)
+    checkpoint = tmp_path / "prior"
+    save_checkpoint(build_model("tiny"), checkpoint)
+    size = ["--frames", "4", "--height", "32", "--width", "48", "--steps", "1"]
+    earlier_row = {"seed": 5, "method": "fit (tried)", "ate_frac": 0.5, "absrel": 0.5, "focal_err": 0.5, "ade_frac": 0.5,
+                   "cpu_seconds": 1.0, "seconds": 1.0, "steps": 1}  # fmt: skip
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text(json.dumps({"seeds": [5], "size": [4, 32, 48, 10.0], "steps": 1, "rows": [earlier_row],
+                                   "load_average": [0.0, 0.0]}))  # fmt: skip
+    out = tmp_path / "rows.json"
+    assert bench.main(["--seeds", "5", *size, "--fits", "--prior", str(checkpoint), "--previous-json", str(earlier),
+                       "--json", str(out)]) == 0  # fmt: skip
+    rows = json.loads(out.read_text())["rows"]
+    by_method = {r["method"]: r for r in rows}
+    assert set(by_method) == {bench.PRIOR_METHOD, "fit (tried)", "provided", "constant"}
+    assert by_method["fit (tried)"]["from"] == str(earlier) and "from" not in by_method[bench.PRIOR_METHOD]
+    prior = by_method[bench.PRIOR_METHOD]
+    assert prior["start_absrel"] > 0 and np.isfinite(prior["start_absrel"]) and prior["steps"] == 1
