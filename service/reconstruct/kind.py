@@ -46,7 +46,8 @@ class ReconstructKind(JobKind):
             return stages.finish_stage(spec, hash_, prepared, out)
         except Exception as exc:
             failed = stages.clip_failure(prepared.shard_id, prepared.key,
-                                         f"reconstruction: {describe_exception(exc)['error']}", prepared.clip.metadata)
+                                         f"reconstruction: {describe_exception(exc)['error']}", prepared.clip.metadata,
+                                         stage="finish")
             return stages.failure_row(hash_, failed, spec)
 
     def failure_row(self, hash_, failed, spec, shard_id=None) -> dict:

@@ -31,17 +31,11 @@ from service.runtime.providers import flow_provider, track_provider
 from service.runtime.records import PreparedClip
 
 
-def clip_failure(shard_id: str, key: str, reason: str, metadata: ClipMetadata | None = None) -> ClipFailure:
-    """The one clip-failure type (`egomono4d.io.ClipFailure`) with the shard and metadata a failure row needs."""
-    try:
-        return ClipFailure(key, reason, shard_id=shard_id, metadata=metadata)
-    except TypeError:  # an io.ClipFailure without those fields yet
-        failure = ClipFailure(key, reason)
-        failure.shard_id, failure.metadata = shard_id, metadata
-        return failure
-
-
-ClipFailed = ClipFailure  # the old name (one type now)
+def clip_failure(shard_id: str, key: str, reason: str, metadata: ClipMetadata | None = None, *,
+                 stage: str = "decode") -> ClipFailure:  # fmt: skip
+    """The one clip-failure type (`egomono4d.io.ClipFailure`) with the shard, metadata and stage a failure row
+    needs."""
+    return ClipFailure(key, reason, shard_id=shard_id, metadata=metadata, stage=stage)
 
 
 # ----------------------------------------------------------------------------- decode
@@ -113,7 +107,8 @@ def correspond_stage(spec: ReconstructJob, prepared: PreparedClip | ClipFailure)
                 )
             prepared.tracks2d = _track_provider(spec).track(prepared.clip.frames, flows=prepared.flows)
     except (ClipStageError, ValueError) as exc:
-        return clip_failure(prepared.shard_id, prepared.key, f"correspondence: {exc}", prepared.clip.metadata)
+        return clip_failure(prepared.shard_id, prepared.key, f"correspondence: {exc}", prepared.clip.metadata,
+                            stage="correspond")
     prepared.timings["correspond_s"] = time.perf_counter() - t0
     return prepared
 
@@ -193,7 +188,7 @@ def _one(fn, prepared: PreparedClip):
         return fn()
     except Exception as exc:
         return clip_failure(prepared.shard_id, prepared.key, f"inference: {describe_exception(exc)['error']}",
-                            prepared.clip.metadata)
+                            prepared.clip.metadata, stage="infer")
 
 
 # ----------------------------------------------------------------------------- finish

@@ -95,7 +95,7 @@ def test_supplied_mask_takes_precedence_frame_by_frame(outputs):
 
 def test_misshaped_mask_member_fails_the_clip(outputs):
     failed = outputs[1]["misshaped"]
-    assert isinstance(failed, stages.ClipFailed)
+    assert isinstance(failed, stages.ClipFailure)
     assert "misshaped.dynamic.npy: shape (8, 48, 128) does not match frames (T,H,W)=(8, 96, 128)" in failed.reason
 
 

@@ -20,12 +20,12 @@ T_CLIP = 7  # two windows (0, 4), (3, 7): the stitching between them depends on 
 
 def run_stages(spec, url: str, predictor=None):
     """decode → correspond → infer → finish for every sample of one shard: {key: (result, row)} or
-    {key: ClipFailed}."""
+    {key: ClipFailure}."""
     out = {}
     ok = []
     for ref in list_shard(url):
         prepared = stages.correspond_stage(spec, stages.decode_stage(spec, "s0", url, ref))
-        if isinstance(prepared, stages.ClipFailed):
+        if isinstance(prepared, stages.ClipFailure):
             out[prepared.key] = prepared
         else:
             ok.append(prepared)
@@ -97,7 +97,7 @@ def test_supplied_intrinsics_are_used_by_the_network(shard, runs):
 
 def test_clip_without_intrinsics_fails_under_supplied(runs):
     failed = runs[0]["no_k"]
-    assert isinstance(failed, stages.ClipFailed)
+    assert isinstance(failed, stages.ClipFailure)
     assert "intrinsics.source='supplied'" in failed.reason and "no_k.json has no intrinsics" in failed.reason
     row = stages.failure_row("hash", failed, model_spec("x.tar", "out", "supplied"))
     assert row["status"] == "failed" and "no intrinsics" in row["error"]
