@@ -78,10 +78,7 @@ def test_formats_never_import_the_commit_protocol():
 # start-up cost) in a comment on its line; elsewhere this is not yet enforced (docs/architecture.md, "Layers").
 REASONED = ("egomono4d.commit", "egomono4d.io.__init__", "egomono4d.io.manifests", "egomono4d.io.shards",
             "egomono4d.io.output_reader", "service.runtime", "service.reconstruct", "service.pseudolabel",
-            "service.train", "service.bench.consistency", "service.bench.control_plane", "service.bench.correspondence",
-            "service.bench.fit", "service.bench.gpu_check",
-            "service.bench.metrics", "service.bench.model", "service.bench.pipeline", "service.bench.tracks",
-            "service.bench.train")
+            "service.train", "service.bench")
 NOT_YET = ("service.runtime.dry_run", "service.runtime.plan")  # the front door's (issue 20), in flight
 
 
