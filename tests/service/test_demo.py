@@ -7,12 +7,30 @@ import json
 import pytest
 
 from service.demo import DemoOptions, SyntheticSamples, run_demo
+from service.demo.samples import shared_data_dir
+
+REAL_FRAMES = 16  # one real clip (the demo's real_clip_length): the per-clip fit is the demo's cost (~45 s for all 5)
+
+
+def one_real_clip(tmp_path, monkeypatch) -> None:
+    """Point the demo at a copy of ../shared/data holding only the first 16 Epic-Kitchens frames (links), so the
+    demo ingests and fits ONE real clip instead of the five of all 68 frames: the same path, a fifth of its time."""
+    data = shared_data_dir()
+    if data is None:
+        return
+    frames = sorted((data / "epic_kitchens_example").glob("*.jpg"))[:REAL_FRAMES]
+    folder = tmp_path / "shared" / "data" / "epic_kitchens_example"
+    folder.mkdir(parents=True)
+    for frame in frames:
+        (folder / frame.name).symlink_to(frame)
+    monkeypatch.setenv("EGOMONO4D_SHARED", str(tmp_path / "shared"))
 
 
 @pytest.mark.slow
 @pytest.mark.ray
 def test_demo_end_to_end(tmp_path, ray_cluster, monkeypatch):
     monkeypatch.delenv("EGOMONO4D_CHECKPOINT", raising=False)
+    one_real_clip(tmp_path, monkeypatch)
     samples = SyntheticSamples(num_clips=1, num_frames=8, height=96, width=128, track_grid=10)
     result = run_demo(DemoOptions(workdir=tmp_path / "demo", synthetic=samples), log=lambda *_: None)
     text = result.report.read_text()
@@ -33,7 +51,8 @@ def test_demo_end_to_end(tmp_path, ray_cluster, monkeypatch):
         # ... but fitted clip by clip (depth.source fit), labelled as such, with residuals in pixels
         assert "## Real frames — per-clip fit (experimental)" in text and "residual px" in text
         assert result.real_fit_summary is not None and result.real_fit_summary["clips_ok"] >= 1
-        assert json.loads((tmp_path / "demo" / "shards" / "real" / "index.json").read_text())["num_clips"] > 0
+        assert json.loads((tmp_path / "demo" / "shards" / "real" / "index.json").read_text())["num_clips"] == 1
+        assert result.real_fit_summary["clips_ok"] == 1 and result.real_fit_summary["frames"] == REAL_FRAMES
 
 
 def test_demo_cli_rejects_bad_size(capsys):
