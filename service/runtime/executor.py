@@ -138,6 +138,20 @@ def listed_twice(url: str, keys: list[str]) -> str | None:
     return f"{url}: clip keys listed twice in the shard: {dup[:5]}" if dup else None
 
 
+def release_committers(pool, idle: list, open_shards) -> None:
+    """A loop's end: the committers of still-open shard attempts killed (mid-attempt, their writer state
+    belongs to this job), the idle ones back to the warm `pool` (killed when there is none)."""
+    for s in open_shards:
+        c = s.data.get("committer")
+        if c is not None:
+            ray.kill(c, no_restart=True)
+    if pool is not None:
+        pool.committers.extend(idle)
+    else:
+        for committer in idle:
+            ray.kill(committer, no_restart=True)
+
+
 class ShardFeed(Protocol):
     """Where a loop's shards come from besides its start (a feeder's inbox)."""
 
@@ -191,10 +205,7 @@ class Executor:
             self.loop()
         finally:
             self.teardown()
-        c, sm = self.sched.counters, self.reporter.summary
-        sm.shard_retries, sm.clip_retries, sm.clips_readded = c["shard_retries"], c["clip_retries"], c["clips_readded"]
-        sm.duplicate_clips = list(self.sched.duplicates)
-        sm.replica_busy_fraction = self.fleet.busy_fraction
+        self.reporter.loop_ended(self.sched, self.fleet.busy_fraction)
 
     def start(self, sched: sch.Scheduler) -> None:
         self.sched = sched
@@ -228,15 +239,7 @@ class Executor:
     def teardown(self) -> None:
         """Replicas parked or killed; committers of open attempts killed, idle ones back to the pool."""
         self.fleet.teardown()
-        for s in self.sched.open:
-            c = s.data.get("committer")
-            if c is not None:
-                ray.kill(c, no_restart=True)  # mid-attempt: its writer state belongs to this job
-        if self.ctx.pool is not None:
-            self.ctx.pool.committers.extend(self.idle_committers)
-        else:
-            for committer in self.idle_committers:
-                ray.kill(committer, no_restart=True)
+        release_committers(self.ctx.pool, self.idle_committers, self.sched.open)
         self.idle_committers = []
 
     # -- actions -> Ray calls

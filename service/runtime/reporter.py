@@ -133,6 +133,14 @@ class Reporter:
         if queued is not None:
             self.metrics.set("queue", queued, stage="infer")
 
+    def loop_ended(self, sched, replica_busy_fraction: float) -> None:
+        """The single loop's figures into the summary: retries (`sched.counters`), duplicate clips, and the
+        replicas' busy fraction."""
+        c, sm = sched.counters, self.summary
+        sm.shard_retries, sm.clip_retries, sm.clips_readded = c["shard_retries"], c["clip_retries"], c["clips_readded"]
+        sm.duplicate_clips = list(sched.duplicates)
+        sm.replica_busy_fraction = replica_busy_fraction
+
     # -- shard outcomes
     def committed(self, shard: str, manifest: dict) -> None:
         """A shard committed here (its manifest): summary, metrics, its old quarantine record removed."""

@@ -48,3 +48,16 @@ def test_the_package_exports_public_names_that_resolve():
         assert "_ForwardOrder" in str(exc)
     else:
         raise AssertionError("service.runtime exports a private name")
+
+
+def test_the_drivers_successor_classes_stay_readable():
+    """Issue 18: `Driver` (611 lines, 42 attributes) was split into an executor, a replica fleet, a reporter and
+    the feeders' classes; each stays under 300 lines (counted by `ast`, docstrings included)."""
+    import ast
+
+    sizes = {}
+    for name in ("driver", "executor", "fleet", "reporter", "feeder"):
+        tree = ast.parse((ROOT / "service" / "runtime" / f"{name}.py").read_text())
+        sizes.update({f"{name}.{c.name}": c.end_lineno - c.lineno + 1 for c in tree.body if isinstance(c, ast.ClassDef)})
+    assert {"driver.Driver", "executor.Executor", "fleet.ReplicaFleet", "reporter.Reporter", "feeder.FeederSet"} <= set(sizes)
+    assert {k: n for k, n in sizes.items() if n > 300} == {}
