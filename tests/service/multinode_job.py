@@ -8,8 +8,10 @@ nodes it needs), each scenario's result (or its traceback) under its name in the
   node_joins   head + node A (`replica_slot`); a node B with the replica resource joins mid-job:
                `model_replicas: auto` starts one more, and the replica on B processes clips.
   fake_gpu     + node C with one fake GPU, `gpus_per_replica: 1`, `flow.device: cuda`: the job must finish.
-  node_removed A and B serve 2 replicas; B is removed while its replica has calls in flight (also a
-               clean run first): the lost work is retried and the replica counted lost.
+  node_removed A and B serve 2 replicas; B is removed while its replica has calls in flight: the lost
+               work is retried and the replica counted lost. Its clean reference is node_joins' run (same
+               shards and settings but the stand-in's latency, which changes no output; a clean run of
+               its own only when node_joins failed).
 What is asserted on the replicas comes from the job's own `JobSummary` (`replicas_lost`, `replicas`: per
 replica node, clips sent / processed, lost); only the fault trigger looks at the running loop (which replica
 is on the doomed node and how many calls it has in flight).
@@ -89,8 +91,10 @@ def node_joins(cluster: Cluster, pattern: str, out: str) -> tuple[dict, object]:
 
     # 3 s per window (3 per clip, 8 clips: >= 36 s for one replica serving 2 calls at once): enough
     # work left for the replica that starts on the joined node (after the driver's next cluster
-    # check and the actor's start) to take some; at 1.5 s on a machine at load ~40 it took none
-    spec = stand_in(pattern, f"{out}/joins", 3.0, model_replicas="auto", replica_resources={"replica_slot": 1})
+    # check and the actor's start) to take some; at 1.5 s on a machine at load ~40 it took none.
+    # The removal scenario's settings otherwise (DIS flow, tracks): this run is also its clean reference.
+    spec = removal_spec(pattern, f"{out}/joins", latency=3.0, model_replicas="auto",
+                        replica_resources={"replica_slot": 1})
     summary = run_job(load_spec(spec), on_event=join)
     node = joined[0] if joined else None
     return {"summary": summary.to_dict(), "joined": node.node_id if node else None}, node
@@ -120,22 +124,28 @@ def fake_gpu(cluster: Cluster, pattern: str, out: str) -> dict:
     return {"summary": run_job(load_spec(spec)).to_dict()}
 
 
-def removal_spec(pattern: str, out: str, **resources) -> dict:
+def removal_spec(pattern: str, out: str, latency: float = 0.5, **resources) -> dict:
     """The stand-in at 0.5 s per window with DIS flow and tracks on: every call stays in flight long enough
-    for the fault to hit it, and the clean and faulty outputs (planes, lifted tracks) are deterministic.
-    (With provided depth a call lasts milliseconds: on a quiet machine the first replica finished all 8
-    clips before the doomed node's replica was sent one, and the fault never hit.)"""
-    spec = stand_in(pattern, out, 0.5, **resources)
+    for the fault to hit it, and the clean and faulty outputs (planes, lifted tracks) are deterministic
+    (the latency does not change them). (With provided depth a call lasts milliseconds: on a quiet machine
+    the first replica finished all 8 clips before the doomed node's replica was sent one, and the fault
+    never hit.)"""
+    spec = stand_in(pattern, out, latency, **resources)
     spec.update(flow={"dis_preset": "ultrafast"}, tracks={"grid_size": 6}, refine={"enabled": False},
                 retries={"backoff_s": 0.1, "clip_attempts": 4, "max_attempts": 4})
     spec["resources"]["max_clips_in_flight"] = 3
     return spec
 
 
-def node_removed(cluster: Cluster, doomed, pattern: str, out: str) -> dict:
-    """`doomed` (a `replica_slot` node) is removed while its replica has calls in flight."""
+def node_removed(cluster: Cluster, doomed, pattern: str, out: str, clean: dict | None = None) -> dict:
+    """`doomed` (a `replica_slot` node) is removed while its replica has calls in flight. `clean`: the
+    summary of a fault-free run of the same shards and settings whose output is `{out}/joins` (the join
+    scenario's); without one, a clean run first (to `{out}/clean`)."""
     res = {"model_replicas": 2, "replica_resources": {"replica_slot": 1}}
-    clean = run_job(load_spec(removal_spec(pattern, f"{out}/clean", **res)))
+    clean_dir = "joins"
+    if clean is None:
+        clean_dir = "clean"
+        clean = run_job(load_spec(removal_spec(pattern, f"{out}/clean", **res))).to_dict()
     removed: dict = {}
     trigger = Trigger()
     lock = threading.Lock()
@@ -172,7 +182,8 @@ def node_removed(cluster: Cluster, doomed, pattern: str, out: str) -> dict:
     finally:
         stop.set()
         watcher.join(timeout=10)
-    return {"clean": clean.to_dict(), "faulty": faulty.to_dict(), "removed": removed, "doomed": doomed.node_id}
+    return {"clean": clean, "clean_dir": clean_dir, "faulty": faulty.to_dict(), "removed": removed,
+            "doomed": doomed.node_id}
 
 
 def _guarded(result: dict, name: str, fn, *args):
@@ -213,10 +224,11 @@ def main(out: str, pattern_4x2: str, pattern_1x2: str) -> dict:
         result: dict = {}
         joined = _guarded(result, "node_joins", node_joins, cluster, pattern_4x2, out)
         _guarded(result, "fake_gpu", fake_gpu, cluster, pattern_1x2, out)
+        clean = None if "error" in result["node_joins"] else result["node_joins"]["summary"]
         if joined is None:  # the join failed: a second replica node for the removal scenario
             joined = cluster.add_node(**NODE, resources={"replica_slot": 1})
             cluster.wait_for_nodes()
-        _guarded(result, "node_removed", node_removed, cluster, joined, pattern_4x2, out)
+        _guarded(result, "node_removed", node_removed, cluster, joined, pattern_4x2, out, clean)
         return result
     finally:
         ray.shutdown()

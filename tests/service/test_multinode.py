@@ -55,7 +55,7 @@ def test_node_removed_mid_job_completes_with_a_clean_runs_outputs(scenarios):
     assert faulty["shards_committed"] == 4 and faulty["shards_quarantined"] == 0
     assert faulty["clips_ok"] == clean["clips_ok"] == 8
     assert_exactly_once(out / "faulty", clips)
-    a, b = open_output(str(out / "clean")), open_output(str(out / "faulty"))
+    a, b = open_output(str(out / r["clean_dir"])), open_output(str(out / "faulty"))  # node_joins' run, fault-free
     assert a.keys() == b.keys() == sorted(clips)
     for key in a.keys():
         ca, cb = a.clip(key), b.clip(key)
