@@ -147,6 +147,21 @@ def _spec(shards: str, out: str, replicas: int, replicas_per_feeder: int, latenc
     })
 
 
+def _timed_job(spec, replicas: int, processes: int):
+    """`run_job(spec)` over a warm pool of R replica entries served by at most `processes` replica processes:
+    (JobSummary, wall s, the driver process's CPU s over the job, every thread)."""
+    pool = WarmPool()
+    procs = [new_replica(spec, i + 1) for i in range(min(replicas, processes))]
+    pool._idle[replica_key(spec)] = [procs[i % len(procs)] for i in range(replicas)]  # R entries, few processes
+    try:
+        pool.warm(spec, count=replicas)
+        t0, c0 = time.perf_counter(), time.process_time()
+        summary = run_job(spec, warm_pool=pool)
+        return summary, time.perf_counter() - t0, time.process_time() - c0
+    finally:
+        pool.shutdown()
+
+
 def real_job(replicas: int, feeders: int, args, workdir: str) -> dict:
     """(3) feeders == 1 / (4) feeders > 1: the real driver on the local cluster, zero-latency stand-in."""
 
@@ -155,16 +170,7 @@ def real_job(replicas: int, feeders: int, args, workdir: str) -> dict:
     per_feeder = replicas if feeders <= 1 else -(-replicas // feeders)
     spec = _spec(shards, os.path.join(workdir, f"cp-out-{replicas}-{feeders}-{time.time_ns()}"), replicas,
                  max(per_feeder, 1) if feeders > 1 else 4096)
-    pool = WarmPool()
-    procs = [new_replica(spec, i + 1) for i in range(min(replicas, args.replica_processes))]
-    pool._idle[replica_key(spec)] = [procs[i % len(procs)] for i in range(replicas)]  # R entries, few processes
-    try:
-        pool.warm(spec, count=replicas)
-        t0, c0 = time.perf_counter(), time.process_time()
-        summary = run_job(spec, warm_pool=pool)
-        wall, process_cpu = time.perf_counter() - t0, time.process_time() - c0
-    finally:
-        pool.shutdown()
+    summary, wall, process_cpu = _timed_job(spec, replicas, args.replica_processes)
     n = max(1, summary.clips_ok + summary.clips_failed)
     out = {"replicas": replicas, "feeders": len(summary.feeders) or 1, "dispatch": summary.dispatch, "clips": n,
            "shards": summary.shards_committed, "wall_s": wall, "clips_per_s_wall": n / wall,
@@ -207,16 +213,7 @@ def top_at_rest(replicas: int, feeders: int, args, workdir: str) -> dict:
     shards = make_shards(Path(workdir) / "cp-rest-shards", feeders, 1, 4, 16, 24)
     spec = _spec(shards, os.path.join(workdir, f"cp-rest-{time.time_ns()}"), replicas,
                  max(1, -(-replicas // feeders)), latency_s=args.idle_latency_s)
-    pool = WarmPool()
-    procs = [new_replica(spec, i + 1) for i in range(min(replicas, args.replica_processes))]
-    pool._idle[replica_key(spec)] = [procs[i % len(procs)] for i in range(replicas)]
-    try:
-        pool.warm(spec, count=replicas)
-        t0, c0 = time.perf_counter(), time.process_time()
-        summary = run_job(spec, warm_pool=pool)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    finally:
-        pool.shutdown()
+    summary, wall, cpu = _timed_job(spec, replicas, args.replica_processes)
     return {"feeders": len(summary.feeders), "wall_s": wall, "cpu_ms_per_s": 1000 * cpu / wall,
             "waits_per_s": summary.ray_calls.get("wait", 0) / wall,
             "exchanges_per_s": summary.ray_calls.get("exchange", 0) / wall, "load": os.getloadavg()[0]}
