@@ -169,7 +169,8 @@ def _fit_training_seed(job: tuple[argparse.Namespace, int]):
     clip = render_clip(scene_for(seed, args.frames, args.height, args.width, args.fps), seed=seed)
     c0 = time.process_time()
     flows, tracks = _correspondences(clip)
-    fit = fit_clip(clip.frames, flows, config=FitConfig(**TRIED), tracks=tracks, key=f"seed{seed}")
+    config = FitConfig(**{**TRIED, **({} if args.steps is None else {"steps": args.steps})})
+    fit = fit_clip(clip.frames, flows, config=config, tracks=tracks, key=f"seed{seed}")
     rec = fit.reconstruction
     figures = {"seed": seed, "cpu_seconds": time.process_time() - c0, "residual_px": fit.residual_px,
                **_metrics(clip, rec.depths.numpy(), rec.extrinsics.numpy(), fit.focal_px)}  # fmt: skip

@@ -75,3 +75,14 @@ def test_the_prior_row_runs_from_the_checkpoint_and_an_earlier_runs_rows_fill_th
     assert by_method["fit (tried)"]["from"] == str(earlier) and "from" not in by_method[bench.PRIOR_METHOD]
     prior = by_method[bench.PRIOR_METHOD]
     assert prior["start_absrel"] > 0 and np.isfinite(prior["start_absrel"]) and prior["steps"] == 1
+
+
+def test_train_prior_fits_the_bootstrap_seeds_and_saves_a_network_the_prior_row_loads(tmp_path, capsys):
+    from egomono4d.model import load_checkpoint
+
+    out = tmp_path / "prior"
+    assert bench.main(["--train-prior", str(out), "--frames", "4", "--height", "32", "--width", "48", "--steps", "1",
+                       "--prior-steps", "1"]) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    assert all(f"seed {seed}:" in printed for seed in bench.BOOTSTRAP_SEEDS) and "prior trained: 1 steps" in printed
+    assert load_checkpoint(out).cfg.preset == "tiny"
