@@ -22,7 +22,9 @@ Degenerate input — defined results, never NaN, `valid=False`:
   * collinear points (rank C ≤ 1, i.e. S₁ ≤ tol · S₀): the rotation about the line is ambiguous;
     a proper rotation aligning the lines is returned (scale and translation as usual), and no
     gradient flows through that rotation (it would be undefined);
-  * Umeyama with a (numerically) zero fitted scale: treated like coincident points.
+  * Umeyama with a (numerically) zero fitted scale — s R src spreads less than 100 · eps of dst's magnitude
+    sqrt(Σŵ|q|²), i.e. dst is one point up to rounding; relative to dst's coordinates, so that a fit between
+    different units (s = 1e-4) stays valid: treated like coincident points.
 `tol` is 1000 · machine epsilon of the dtype. Planar (rank-2) configurations are well posed.
 
 Inputs in float16/bfloat16 are fitted in float32 (torch.linalg has no low-precision SVD) and the
@@ -70,6 +72,7 @@ class _Core(NamedTuple):
     src_centroid: Tensor
     dst_centroid: Tensor
     src_variance: Tensor  # Σ ŵ |src − p̄|²
+    dst_variance: Tensor  # Σ ŵ |dst − q̄|²
     underdetermined: Tensor
     coincident: Tensor
     collinear: Tensor
@@ -155,7 +158,8 @@ def _fit_core(src: Tensor, dst: Tensor, weights: Tensor) -> _Core:
     rotation = torch.where((underdetermined | coincident)[..., None, None], eye, rotation)
     singular = torch.where((underdetermined | coincident)[..., None], torch.zeros_like(singular), singular)
     return _Core(
-        rotation, singular, sign, src_centroid, dst_centroid, src_variance, underdetermined, coincident, collinear
+        rotation, singular, sign, src_centroid, dst_centroid, src_variance, dst_variance.detach().clamp_min(0),
+        underdetermined, coincident, collinear,
     )
 
 
@@ -187,7 +191,13 @@ def weighted_umeyama(src: Tensor, dst: Tensor, weights: Tensor | None = None) ->
     degenerate = core.underdetermined | core.coincident
     safe_variance = torch.where(degenerate | ~(core.src_variance > 0), torch.ones_like(numerator), core.src_variance)
     scale = numerator / safe_variance
-    zero_scale = ~degenerate & ~(scale > 1e3 * eps)
+    # Numerically zero relative to dst's own coordinates, never in absolute units: the fitted s R src spreads less
+    # than 100 ulps of dst's magnitude (dst is one point up to rounding). s = 1e-4 is a real fit when src is in
+    # other units than dst: an absolute s <= 1e3·eps (1.2e-4 in float32) flagged a network's depth 8,000x the
+    # prior's as degenerate, and the shape loss read 0 while the network trained.
+    with torch.no_grad():
+        dst_magnitude = torch.sqrt(core.dst_variance + (core.dst_centroid * core.dst_centroid).sum(-1))
+        zero_scale = ~degenerate & ~(scale * torch.sqrt(core.src_variance) > 100 * eps * dst_magnitude)
     degenerate = degenerate | zero_scale
     scale = torch.where(degenerate, torch.ones_like(scale), scale)
     rotation = torch.where(zero_scale[..., None, None], torch.eye(3, dtype=src.dtype, device=src.device), core.rotation)

@@ -227,3 +227,19 @@ def test_fit_ignores_far_zero_weight_points_in_float32():
     src[0], dst[0], w[0] = 1e6, -1e6, 0.0
     fit = weighted_procrustes(src.float(), dst.float(), w.float())
     assert fit.valid and (fit.rotation.double() - R).abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("units", [1e-4, 1.0, 8e3, 1e5])
+def test_umeyama_scale_is_judged_relative_to_the_point_sets(units):
+    """A fit between point sets in different units is a real fit: src in units 8,000x dst's (a network's depth
+    8,000x the prior's: s = 1.25e-4) was flagged degenerate by an absolute zero-scale test, s <= 1e3 * eps
+    (1.2e-4 in float32). Recovered s = 1 / units, R and valid in float32 over nine orders of magnitude; a dst
+    that is one point (up to float32 rounding of its centroid) is still degenerate (scale 1, rotation I)."""
+    src, dst, w, R, _ = _problem(n=60, seed=21)
+    fit = weighted_umeyama(units * src.float(), dst.float(), w.float())
+    assert bool(fit.valid)
+    assert abs(float(fit.scale) * units - 1) < 1e-4
+    assert (fit.rotation.double() - R).abs().max() < 1e-4
+    collapsed = weighted_umeyama(units * src.float(), torch.full_like(dst.float(), 2.0), w.float())
+    assert not bool(collapsed.valid) and float(collapsed.scale) == 1.0
+    assert torch.equal(collapsed.rotation, torch.eye(3))

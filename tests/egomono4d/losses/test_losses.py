@@ -287,6 +287,11 @@ def test_shape_loss_matches_numpy_umeyama():
             num += (w * ((s * src @ R.T + tr - dst) ** 2).sum(-1)).sum()
     expected = num / weights.sum()
     assert float(shape_loss(_t(pred), _t(prior), _t(weights))) == pytest.approx(expected, rel=F64_RTOL)
+    # the fit takes any scale of the prediction: the same loss in float32 with the prediction 8,000x larger (a
+    # free-scale network drifting while it trains; an absolute zero-scale guard once made this read 0)
+    for k in (1.0, 8000.0):
+        f32 = float(shape_loss(_t(pred * k).float(), _t(prior).float(), _t(weights).float()))
+        assert f32 == pytest.approx(expected, rel=1e-3)
     # an exact similarity is fitted to zero, and pixels with weight 0 do not count
     exact = pred.copy()
     for i in range(b):
