@@ -145,11 +145,7 @@ def _lift_rows(rows, frames, tracks, points, depth, world_to_cam, flying, edge_t
     taps = bilinear_taps(tracks.span_xy[rows], h, w)
     usable = taps.inside & tracks.span_visible[rows]
 
-    def corners(array):  # (T, H, W[, C]) -> (M, 4[, C]): the four neighbours in each position's own frame
-        return np.stack([array[frames, taps.y0, taps.x0], array[frames, taps.y0, taps.x1],
-                         array[frames, taps.y1, taps.x0], array[frames, taps.y1, taps.x1]], axis=1)
-
-    corner_points = corners(points).astype(np.float64)
+    corner_points = taps.corners(points, frames).astype(np.float64)  # each position's own frame
     if world_to_cam is not None:  # no depth given: the z of the world points in each camera, frame by frame
         corner_d = np.empty(corner_points.shape[:2])
         cut = np.flatnonzero(np.diff(frames)) + 1
@@ -158,20 +154,16 @@ def _lift_rows(rows, frames, tracks, points, depth, world_to_cam, flying, edge_t
             corner_d[part] = np.einsum("j,mkj->mk", world_to_cam[frame, 2, :3], corner_points[part]) + \
                 world_to_cam[frame, 2, 3]
     else:
-        corner_d = corners(depth).astype(np.float64)
+        corner_d = taps.corners(depth, frames).astype(np.float64)
     corner_good = np.isfinite(corner_d) & (corner_d > 0) & np.isfinite(corner_points).all(axis=-1)
     if flying is not None:
-        corner_good &= ~corners(flying)
+        corner_good &= ~taps.corners(flying, frames)
     corner_depth = np.where(corner_good, corner_d, np.nan)
     with np.errstate(invalid="ignore", divide="ignore"):
         spread = (corner_depth.max(axis=1) - corner_depth.min(axis=1)) / corner_depth.min(axis=1)
     smooth = usable & corner_good.all(axis=1) & (spread <= edge_threshold)
-    if smooth.any():  # bilinear from the gathered corners (`BilinearTaps.gather`'s arithmetic)
-        wx, wy = taps.wx[smooth, None], taps.wy[smooth, None]
-        c = corner_points[smooth]
-        top = c[:, 0] * (1 - wx) + c[:, 1] * wx
-        bottom = c[:, 2] * (1 - wx) + c[:, 3] * wx
-        out[rows[smooth]] = top * (1 - wy) + bottom * wy
+    if smooth.any():  # bilinear from the corners already read
+        out[rows[smooth]] = taps.interpolate(corner_points[smooth], smooth)
         quality[rows[smooth]] = 1.0
     if edge_policy == "nearest":
         nearest = taps.nearest_corner()

@@ -35,24 +35,36 @@ class BilinearTaps:
 
     def gather(self, image: np.ndarray) -> np.ndarray:
         """Bilinear interpolation of `image` (H, W) or (H, W, C) -> (N,) or (N, C)."""
-        wx, wy = self.wx, self.wy
-        if image.ndim == 3:
-            wx, wy = wx[:, None], wy[:, None]
-        top = image[self.y0, self.x0] * (1 - wx) + image[self.y0, self.x1] * wx
-        bottom = image[self.y1, self.x0] * (1 - wx) + image[self.y1, self.x1] * wx
-        return top * (1 - wy) + bottom * wy
+        y0, y1, x0, x1 = self.y0, self.y1, self.x0, self.x1
+        return _blend(image[y0, x0], image[y0, x1], image[y1, x0], image[y1, x1], self.wx, self.wy)
 
-    def corners(self, image: np.ndarray) -> np.ndarray:
-        """The four neighbours' values of a (H, W) image -> (N, 4) in order 00, 10, 01, 11 (x, y)."""
-        return np.stack(
-            [image[self.y0, self.x0], image[self.y0, self.x1], image[self.y1, self.x0], image[self.y1, self.x1]],
-            axis=-1,
-        )
+    def corners(self, image: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
+        """The four neighbours' values in order 00, 10, 01, 11 (x, y): of an (H, W[, C]) image, or with
+        `frames` (N,) int of a (T, H, W[, C]) stack, each position read from its own frame -> (N, 4[, C])."""
+        if frames is None:
+            return np.stack([image[self.y0, self.x0], image[self.y0, self.x1], image[self.y1, self.x0],
+                             image[self.y1, self.x1]], axis=1)  # fmt: skip
+        return np.stack([image[frames, self.y0, self.x0], image[frames, self.y0, self.x1],
+                         image[frames, self.y1, self.x0], image[frames, self.y1, self.x1]], axis=1)  # fmt: skip
+
+    def interpolate(self, corners: np.ndarray, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
+        """Bilinear interpolation from values already read by `corners` ((M, 4[, C]) of the positions `rows`):
+        `gather`'s arithmetic, without reading the image again -> (M[, C])."""
+        return _blend(corners[:, 0], corners[:, 1], corners[:, 2], corners[:, 3], self.wx[rows], self.wy[rows])
 
     def nearest_corner(self) -> np.ndarray:
         """(N,) int: which of the four `corners` (order 00, 10, 01, 11) is the nearest pixel, the one whose
         centre is closest."""
         return (self.wx >= 0.5).astype(np.int64) + 2 * (self.wy >= 0.5)
+
+
+def _blend(c00, c10, c01, c11, wx: np.ndarray, wy: np.ndarray) -> np.ndarray:
+    """The bilinear blend of four neighbours (N[, C]) with the x1 / y1 weights `wx`, `wy` (N,)."""
+    if c00.ndim == 2:
+        wx, wy = wx[:, None], wy[:, None]
+    top = c00 * (1 - wx) + c10 * wx
+    bottom = c01 * (1 - wx) + c11 * wx
+    return top * (1 - wy) + bottom * wy
 
 
 def bilinear_taps(points: np.ndarray, height: int, width: int) -> BilinearTaps:
