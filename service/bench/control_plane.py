@@ -272,8 +272,8 @@ def run(args: argparse.Namespace) -> int:
                           f"{h['clips_per_s_wall']:.1f} clips/s (load {h['load']:.1f}); feeder calls "
                           f"{h['feeder_calls']}, top calls {h['top_calls']}", flush=True)
                 if figures["hier"]:
-                    h = figures["hier"][-1]
-                    rest = top_at_rest(h["replicas"], h["feeders"], args, tmp)
+                    last = figures["hier"][-1]
+                    rest = top_at_rest(last["replicas"], last["feeders"], args, tmp)
                     figures["rest"] = rest
                     for h in figures["hier"]:
                         h["top_net_cpu_ms_per_shard"] = max(
