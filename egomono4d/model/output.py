@@ -83,6 +83,12 @@ class WindowOutput:
         return out
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> WindowOutput:
+        """The output on `device` in `dtype`; itself when every stored tensor is already there (as `Tensor.to`),
+        so its derived surfaces, made or not, are never made again."""
+        stored = [getattr(self, n) for n in _STORED] + ([] if self.surfaces_derived else [self._surfaces])
+        target = None if device is None else torch.device(device)
+        if all((dtype is None or t.dtype == dtype) and (target is None or t.device == target) for t in stored):
+            return self
         return self._map(lambda v: v.to(device=device, dtype=dtype))
 
     def select(self, index: int | slice) -> WindowOutput:

@@ -327,9 +327,7 @@ def stitch_windows(
     for k, ((start, stop), out) in enumerate(zip(windows, outputs)):
         frames = stop - start
         _check_output(k, out, frames, hw)
-        tensors = (out.depths, out.surfaces, out.intrinsics, out.extrinsics, out.weights)
-        same = all(t.dtype == dtype and t.device == device for t in tensors)
-        o = out if same else out.to(device=device, dtype=dtype)  # as it is: its derived surfaces are not made again
+        o = out.to(device=device, dtype=dtype)  # itself when already there: derived surfaces are not made again
         depth = o.depths[0]
         if flying is None:
             fly = flying_pixel_mask(depth, config.fly_threshold, relative=config.fly_relative)

@@ -56,6 +56,7 @@ def test_derived_surfaces_are_the_pinhole_points_of_depths_and_normalized_K():
     # made surfaces are carried by a slice or a same-dtype move (not derived again), not by a cast
     assert out.select(1)._surfaces is not None and out.to(dtype=torch.float32)._surfaces is not None
     assert out.to(dtype=torch.float64)._surfaces is None and _camera_output().select(0)._surfaces is None
+    assert out.to(device="cpu", dtype=out.depths.dtype) is out  # already there: itself, as Tensor.to
     torch.testing.assert_close(out.to(dtype=torch.float64).surfaces, out.surfaces.double(), rtol=1e-6, atol=1e-6)
 
 
