@@ -124,24 +124,17 @@ def train_prior(clips: list, config: BootstrapConfig | None = None,
 @torch.no_grad()
 def prior_depth(network: torch.nn.Module, frames: Any, flows: Any) -> Float[Tensor, "T H W"]:
     """The network's z-depth (T, H, W) (its own scale) of a clip of frames (T, H, W, 3) uint8 or float in [0, 1],
-    run as one window on its flows (a `FlowResult` or (forward, backward) pixel flows (T-1, H, W, 2))."""
-    from egomono4d.reconstruction.windows import as_tensor
+    run as one window on its flows (a `FlowResult` or (forward, backward) pixel flows (T-1, H, W, 2)), through
+    the inference path (`make_windows` + `predict_windows`)."""
+    from egomono4d.reconstruction.windows import make_windows, predict_windows
 
-    frames_t = as_tensor("frames", frames)
-    if frames_t.ndim != 4 or frames_t.shape[-1] != 3:
-        raise ValueError(f"frames must have shape (T, H, W, 3), got {tuple(frames_t.shape)}")
-    videos = frames_t.to(torch.float32)
-    if frames_t.dtype == torch.uint8:
-        videos = videos / 255.0
-    _, h, w = videos.shape[:3]
     forward, backward = (flows.forward, flows.backward) if hasattr(flows, "forward") else tuple(flows)[:2]
-    scale = torch.tensor([float(w), float(h)])
-    fwd = as_tensor("forward", forward, torch.float32) / scale
-    bwd = as_tensor("backward", backward, torch.float32) / scale
+    num_frames = int(np.shape(frames)[0]) if np.ndim(frames) else 0
+    batch = make_windows(frames, forward, backward, windows=[(0, num_frames)])
     was_training = network.training
     network.eval()
     try:
-        out = network.forward_window(videos.permute(0, 3, 1, 2)[None].contiguous(), fwd[None], bwd[None])
+        out = predict_windows(network, batch, windows_per_batch=1)
     finally:
         network.train(was_training)
     depth = out.depths[0].to(torch.float32)
