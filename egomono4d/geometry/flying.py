@@ -47,15 +47,21 @@ def _gradient(depth: Tensor, dim: int) -> Tensor:
 
 
 def depth_gradient_magnitude(depth: Tensor) -> Tensor:
-    """|∇depth| (..., H, W) with numpy.gradient's differences (unit pixel spacing); differentiable (0 grad at 0)."""
+    """|∇depth| (..., H, W) with numpy.gradient's differences (unit pixel spacing); differentiable (0 grad at 0).
+
+    NaN where a difference reads a NaN depth (as numpy's sqrt(∂y² + ∂x²)): such a pixel's gradient is
+    unknown, not 1 — callers compare it with `~(g <= threshold)` so an unknown gradient counts as an edge.
+    """
     if depth.ndim < 2:
         raise ValueError(f"depth must have shape (..., H, W), got {tuple(depth.shape)}")
     grad_y = _gradient(depth, depth.ndim - 2)
     grad_x = _gradient(depth, depth.ndim - 1)
     squared = grad_y * grad_y + grad_x * grad_x
-    positive = squared > 0  # sqrt has an infinite derivative at 0: keep gradients finite (0 there)
-    root = torch.sqrt(torch.where(positive, squared, torch.ones_like(squared)))
-    return torch.where(positive | torch.isnan(squared), root, torch.zeros_like(squared))
+    # sqrt has an infinite derivative at 0: keep gradients finite (0 there); NaN passes through as NaN
+    # (where(positive, ...) alone would have put sqrt(1) = 1 in its place)
+    keep = (squared > 0) | torch.isnan(squared)
+    root = torch.sqrt(torch.where(keep, squared, torch.ones_like(squared)))
+    return torch.where(keep, root, torch.zeros_like(squared))
 
 
 def flying_pixel_mask(depth: Tensor, threshold: float, *, relative: bool = False) -> Tensor:

@@ -73,3 +73,30 @@ def test_stitched_windows_recover_the_trajectory(clip):
     assert np.allclose(rec.depths.numpy(), clip.depth, atol=1e-3 * clip.scene_extent)
     gt_rel = invert_transform(torch.from_numpy(clip.extrinsics[:1]).double()) @ torch.from_numpy(clip.extrinsics).double()
     assert (rec.extrinsics.double() - gt_rel)[:, :3, :3].abs().max() < 1e-3
+
+
+def test_provided_depth_rejects_the_pixels_beside_a_hole_in_any_depth_unit():
+    """A pixel whose depth gradient reads a NaN neighbour has an unknown gradient: an edge, rejected from frame
+    t's samples, whether the depth is in metres or millimetres (the relative rule must not depend on the unit;
+    an unknown gradient once read 1.0, and 1 / 1500 mm passed the 0.05 threshold as a smooth pixel)."""
+    h, w = 8, 10
+    k = torch.tensor([[20.0, 0.0, w / 2], [0.0, 20.0, h / 2], [0.0, 0.0, 1.0]]).expand(1, 2, 3, 3)
+    zero_flow = torch.zeros(1, 1, h, w, 2)
+    videos = torch.zeros(1, 2, 3, h, w)
+    # hand-derived: the hole and its 4 neighbours (central differences) are rejected; pixels 2 or more away
+    # (Chebyshev) keep their weight. Between the two, a bilinear sample at a pixel centre may take a
+    # rounding-sized share of an edge neighbour: not asserted.
+    rejected = [(3, 4), (2, 4), (4, 4), (3, 3), (3, 5)]
+    far = np.maximum(*np.abs(np.mgrid[0:h, 0:w] - np.array([3, 4])[:, None, None])) >= 2
+    kept = []
+    for scale in (1.5, 1500.0):  # metres, millimetres
+        depths = torch.full((1, 2, h, w), scale)
+        depths[0, 0, 3, 4] = float("nan")
+        out = ProvidedDepthPredictor().forward_window(
+            videos, zero_flow, zero_flow, depths=depths, intrinsics_pixels=k
+        )
+        weights = out.weights[0, 0].numpy()
+        assert all(weights[y, x] == 0 for y, x in rejected), (scale, weights)
+        assert (weights[far] == 1).all(), (scale, weights)
+        kept.append(weights > 0)
+    assert np.array_equal(kept[0], kept[1])

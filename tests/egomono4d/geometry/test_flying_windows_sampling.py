@@ -25,6 +25,24 @@ def test_gradient_matches_numpy_gradient():
     assert np.allclose(depth_gradient_magnitude(two).numpy(), np.sqrt(dy**2 + dx**2))
 
 
+def test_gradient_is_nan_where_numpy_gradient_reads_a_nan_depth():
+    """Next to a NaN depth numpy's sqrt(dy² + dx²) is NaN: the magnitude must be NaN there (it once read 1.0,
+    which `g / d <= threshold` then took for a smooth pixel at large depths), and match numpy elsewhere."""
+    rng = np.random.default_rng(11)
+    depth = rng.uniform(500.0, 3000.0, (2, 9, 11))  # millimetres: 1 / depth is far below any edge threshold
+    depth[0, 4, 5] = depth[1, 0, 0] = depth[1, 8, 3] = np.nan
+    for grad_enabled in (False, True):  # the differentiable (concatenated) and the in-place differences
+        d = torch.from_numpy(depth).requires_grad_(grad_enabled)
+        ours = depth_gradient_magnitude(d).detach().numpy()
+        for i in range(2):
+            with np.errstate(invalid="ignore"):
+                dy, dx = np.gradient(depth[i])
+                expected = np.sqrt(dy**2 + dx**2)
+            assert np.isnan(expected).sum() > 1
+            np.testing.assert_allclose(ours[i], expected, rtol=1e-12, equal_nan=True)
+    assert np.isnan(ours[0, 3, 5]) and np.isnan(ours[0, 4, 4]) and not np.isnan(ours[0, 2, 5])
+
+
 def test_flying_pixels_at_a_depth_step():
     depth = torch.ones(1, 6, 8)
     depth[:, :, 4:] = 2.0  # step between columns 3 and 4
