@@ -80,7 +80,6 @@ def _load() -> str:
 
 def simulate(replicas: int, shards: int, clips_per_shard: int, windows: int, batch_windows: int) -> dict:
     """(1): the scheduler's decisions over a zero-latency cluster (every action completes at once)."""
-
     cfg = sch.SchedulerConfig(max_shards_in_flight=max(2, replicas // 4), max_clips_in_flight=max(8, 4 * replicas),
                               batch_windows=batch_windows, calls_per_replica=2)
     s = sch.Scheduler(cfg)
@@ -164,7 +163,6 @@ def _timed_job(spec, replicas: int, processes: int):
 
 def real_job(replicas: int, feeders: int, args, workdir: str) -> dict:
     """(3) feeders == 1 / (4) feeders > 1: the real driver on the local cluster, zero-latency stand-in."""
-
     shards = make_shards(Path(workdir) / f"cp-shards-{args.real_frames}", args.real_shards, args.real_clips_per_shard,
                          args.real_frames, 16, 24)
     per_feeder = replicas if feeders <= 1 else -(-replicas // feeders)
@@ -209,7 +207,6 @@ def top_at_rest(replicas: int, feeders: int, args, workdir: str) -> dict:
     """(4b): the top driver's process CPU per wall second while `feeders` feeders (and their replicas) are up
     and almost idle: one 4-frame clip (one window) per feeder, `args.idle_latency_s` per window. Job start and
     teardown (feeders, listing) are inside the figure: it is an upper bound of the rate at rest."""
-
     shards = make_shards(Path(workdir) / "cp-rest-shards", feeders, 1, 4, 16, 24)
     spec = _spec(shards, os.path.join(workdir, f"cp-rest-{time.time_ns()}"), replicas,
                  max(1, -(-replicas // feeders)), latency_s=args.idle_latency_s)

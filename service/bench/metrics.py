@@ -34,7 +34,6 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """Render the clip, time every metric, print figures (asserts nothing)."""
-
     start, cpu = time.perf_counter(), time.process_time()
     clip = render_clip(
         SceneConfig(num_frames=args.frames, height=args.height, width=args.width), seed=args.seed

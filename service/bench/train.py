@@ -86,7 +86,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _run(cmd: list[str], log) -> None:
     """One `egomono4d ...` command, in this process (they share the bench's Ray cluster)."""
-
     log("  $ egomono4d " + " ".join(cmd))
     t0 = time.perf_counter()
     rc = main(list(cmd))

@@ -70,7 +70,6 @@ class FitClipPredictor:
     @classmethod
     def plan_windows(cls, spec: ReconstructJob, num_frames: int) -> list[tuple[int, int]]:
         """The fit problems of a clip: the spec's sliding windows (`windows.size`, `windows.overlap`)."""
-
         return plan_windows(num_frames, spec.windows.size, spec.windows.overlap)
 
     @staticmethod
@@ -95,7 +94,6 @@ class FitClipPredictor:
     def predict_clip(self, prepared):
         """Fit every window of `prepared` → `ClipWindows` (its `WindowOutput`, compact, one entry per window) with
         `row_extra`."""
-
         started = time.perf_counter()
         if prepared.flows is None:
             raise FitError(f"{prepared.key}: depth.source='fit' needs optical flow (flow.name must not be 'none')")
@@ -142,5 +140,4 @@ class FitClipPredictor:
 
     def forward_window(self, videos: torch.Tensor, flows_forward, flows_backward, **extras):
         """Window signature too (library callers): fits each window (`egomono4d.fitting.FitPredictor`)."""
-
         return FitPredictor(self.config, network=self.network).forward_window(videos, flows_forward, flows_backward, **extras)
