@@ -70,7 +70,7 @@ __all__ = ["KeyframeStats", "frame_poses", "keyframe_edges", "keyframe_images", 
 _GUIDE_MIN_OVERLAP = 0.2  # below this predicted in-image share the flow starts from zero
 _BLOCK_SPREAD = 0.05  # a pyramid block whose depths spread by more than this (relative) straddles an edge
 _THUMB = (32, 24)  # thumbnail width, height for the appearance candidates
-_MAX_POINTS = 2048  # matches fitted per pair: keyframe j's pixels on a regular stride grid
+_MAX_POINTS = 512  # matches fitted per pair: keyframe j's pixels on a regular stride grid (docs/conventions.md)
 
 
 @dataclass
@@ -440,12 +440,13 @@ def frame_poses(
     around them; the number of frames re-posed.
 
     Frame f of window k (start s_k < f, and f before the next window's start) is matched, like a keyframe
-    edge (guided DIS both ways, forward-backward check, trimmed fit, inlier test), to keyframe k and, when
-    f < stop_k and a next window exists, to keyframe k+1: its surface (window k's, in window k's units)
-    against the keyframe's. Each kept match m gives a world pose S_m · M · diag(1/s_k) (the clip depth of
-    f is window k's depth times s_k, the scale of S_k) whose rigid part is an estimate; the estimates are
-    averaged with weights 1 / σ_t² (rotations by the weighted quaternion mean). Frames without a kept
-    match, and the keyframes, keep `prior` (the poses interpolated between keyframes). images: grey
+    edge (guided DIS, forward-backward check, trimmed fit, inlier test), to the nearer of keyframe k and
+    keyframe k+1 (ties and the last window: keyframe k): its surface (window k's, in window k's units)
+    against the keyframe's. A kept match m gives the world pose S_m · M · diag(1/s_k) (the clip depth of
+    f is window k's depth times s_k, the scale of S_k), whose rigid part is the frame's pose (one match per
+    frame, not one per keyframe around it: the same RGB-D ATE at half the matches, and with windows of 4
+    frames every frame is next to its nearer keyframe, so its pair is the clip's own flow; docs/conventions.md).
+    Frames without a kept match, and the keyframes, keep `prior` (the poses interpolated between keyframes). images: grey
     (H, W) images of all T frames at the windows' resolution (None for frames not measured); sims (K, 4, 4)
     world-from-window; prior (T, 4, 4). level: the pyramid level of the dense flow (module docstring).
     flows: the clip's consecutive `FlowResult` at the windows' resolution, or None: a frame next to its
@@ -453,8 +454,6 @@ def frame_poses(
     measured (default all). views: the keyframe-view cache of `keyframe_edges` (the same outputs, flying masks,
     keyframe images and level).
     """
-    from scipy.spatial.transform import Rotation
-
     height, width = outputs[0].depths.shape[-2:]
     grid = pixel_grid(height, width, normalized=False, dtype=torch.float64)
     pyramid = _Pyramid(level, height, width)
@@ -482,41 +481,31 @@ def frame_poses(
             frame = _View(f, outputs[k].surfaces[0, local], flying[k][local], outputs[k].intrinsics[0, local],
                           images[f])
             to_clip = np.diag([scales[k]] * 3 + [1.0])
-            for m in (k, k + 1):
-                if m >= len(windows):
-                    continue
-                keyframe = key(m)
-                if flows is not None and abs(f - starts[m]) == 1:  # neighbours: the clip's own flows
-                    t = min(f, starts[m])
-                    forward, backward = flows.forward[t], flows.backward[t]
-                    flow_fm, flow_mf = (backward, forward) if f > starts[m] else (forward, backward)
-                    if pyramid.level == 0:
-                        xy, consistent = _dense_matches(np.asarray(flow_fm, np.float32),
-                                                        np.asarray(flow_mf, np.float32), grid)
-                    else:  # refined like the coarse pairs: sparse LK both ways, started from the clip's flow
-                        xy, consistent = _sparse_matches(np.asarray(flow_fm, np.float32), 0, keyframe.image,
-                                                         frame.image, grid)
-                else:
-                    guide = np.linalg.solve(sims[m], prior[f] @ to_clip)  # x_m ≈ guide · x_f (window units)
-                    xy, consistent = _match(dis, pyramid, torch.from_numpy(guide), keyframe, frame, grid)
-                pending.append((m, k, "frame", xy, consistent, keyframe, frame, fixed_scale or m == k))
-                owner.append(f)
-    measured: dict[int, list] = {}
+            # the nearer keyframe (ties: window k's own): next to a keyframe, the clip's own flow is the pair
+            m = k + 1 if k + 1 < len(windows) and starts[k + 1] - f < f - start else k
+            keyframe = key(m)
+            if flows is not None and abs(f - starts[m]) == 1:  # neighbours: the clip's own flows
+                t = min(f, starts[m])
+                forward, backward = flows.forward[t], flows.backward[t]
+                flow_fm, flow_mf = (backward, forward) if f > starts[m] else (forward, backward)
+                if pyramid.level == 0:
+                    xy, consistent = _dense_matches(np.asarray(flow_fm, np.float32),
+                                                    np.asarray(flow_mf, np.float32), grid)
+                else:  # refined like the coarse pairs: sparse LK both ways, started from the clip's flow
+                    xy, consistent = _sparse_matches(np.asarray(flow_fm, np.float32), 0, keyframe.image,
+                                                     frame.image, grid)
+            else:
+                guide = np.linalg.solve(sims[m], prior[f] @ to_clip)  # x_m ≈ guide · x_f (window units)
+                xy, consistent = _match(dis, pyramid, torch.from_numpy(guide), keyframe, frame, grid)
+            pending.append((m, k, "frame", xy, consistent, keyframe, frame, fixed_scale or m == k))
+            owner.append(f)
+    moved = 0
     for f, (m, k, *_), edge in zip(owner, pending, _measure_all(pending, min_inliers, inlier_tolerance)):
-        measured.setdefault(f, [])
         if edge is None:
             continue
         world = sims[m] @ edge.measurement @ np.diag([1 / scales[k]] * 3 + [1.0])
         s = float(np.cbrt(np.linalg.det(world[:3, :3])))
         u, _, vt = np.linalg.svd(world[:3, :3] / s)
-        measured[f].append((u @ vt, world[:3, 3], 1.0 / max(float(edge.sigma[3]) * scales[m], 1e-12) ** 2))
-    moved = 0
-    for f, estimates in measured.items():
-        if not estimates:
-            continue
-        rotations, centres, weights = zip(*estimates)
-        w = np.asarray(weights) / np.sum(weights)
-        poses[f, :3, :3] = Rotation.from_matrix(np.stack(rotations)).mean(weights=w).as_matrix()
-        poses[f, :3, 3] = (w[:, None] * np.stack(centres)).sum(0)
+        poses[f, :3, :3], poses[f, :3, 3] = u @ vt, world[:3, 3]
         moved += 1
     return poses, moved

@@ -45,7 +45,7 @@ __all__ = [
 ]
 
 _KEEP_POINTS = 400  # correspondences kept per edge to measure residuals before/after
-_OVERLAP_POINTS = 4096  # pixels per shared frame an overlap edge is fitted on (a regular stride grid)
+_OVERLAP_POINTS = 1024  # pixels per shared frame an overlap edge is fitted on (a regular stride grid)
 
 
 @dataclass

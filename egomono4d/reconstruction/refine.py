@@ -14,7 +14,7 @@
      the solved graph), verified the same way, added as "loop" edges, and the graph is solved again;
   3. the windows are placed by the solved transforms (`stitch_windows(..., sims=...)`); each later
      window's first frame takes the graph's pose and the chained poses in between are corrected smoothly
-     towards it; then each frame between keyframes is measured against the keyframes around it
+     towards it; then each frame between keyframes is measured against the nearer keyframe
      (`keyframes.frame_poses`, `frame_poses`);
   4. bundle adjustment over long static tracks (`bundle_adjustment`), when `bundle_adjustment` is
      "on", or "auto" and the clip has at least `ba_min_frames` frames (off by default);
@@ -71,8 +71,8 @@ class RefineConfig(BaseModel):
     frames of windows `keyframe_gaps` apart, kept when at least `keyframe_min_inliers` of the pixels match
     within `keyframe_inlier_tolerance` × depth. `loop_closure`: per window, up to `loop_candidates` earlier
     non-neighbouring keyframes whose thumbnails correlate by at least `loop_min_similarity` are matched the
-    same way (revisits). `frame_poses`: each frame between keyframes is measured against the keyframes
-    around it. `track_edges`: edges from static 2D tracks between windows up to `max_edge_gap` apart sharing
+    same way (revisits). `frame_poses`: each frame between keyframes is measured against the nearer
+    keyframe. `track_edges`: edges from static 2D tracks between windows up to `max_edge_gap` apart sharing
     at least `min_track_points` tracks (off: flow-chained tracks drift with their age and bias them).
     Where keyframe or track edges tie two neighbours, that pair's overlap edge (which carries the earlier
     window's chained poses) gets its rotation and translation sigmas times `overlap_sigma_factor`.

@@ -105,19 +105,25 @@ _ISSUE19_COST = ("issue 19 (T): the refinement's cost — overlap edges fitted o
                  "in float64 (not via float32 extrinsics): the solved graph moves by < 1 mm; the golden clips' ATE "
                  "against the renderer 3.86e-4 / 3.79e-4 -> 3.66e-4 / 4.16e-4 of the extent (fixture 4.04e-4 / "
                  "4.38e-4); the 24-frame bench clips' ATE held or improved (docs/conventions.md, clip refinement)")
+_ISSUE19_MATCH = ("issue 19 (T, 3rd change): keyframe/frame matches on <= 512 stride-grid pixels (was 2048), overlap "
+                  "edges on <= 1024 per shared frame (was 4096), each frame between keyframes matched to the nearer "
+                  "keyframe only (was both around it); the 24/400-frame bench clips' ATE stays within the issue's "
+                  "bounds (docs/conventions.md, clip refinement)")
 MOVED: dict[tuple[str, str], tuple[float, str]] = {
-    ("frames", "extrinsics"): (0.01, _ISSUE19),  # metres / rotation entries: 3.4e-3 measured
-    ("tracks3d", "xyz_world"): (0.01, _ISSUE19),  # metres: 3.5e-3 measured (the tracks follow the poses)
-    ("tracks3d", "xyz_camera0"): (0.01, _ISSUE19),
+    # against the fixture after the 3rd change: extrinsics 3.1e-3, points 5.9e-3, tracks 4.2e-3, sim3 1.1e-3,
+    # residual 1.8e-4 measured (T)
+    ("frames", "extrinsics"): (0.01, _ISSUE19 + "; " + _ISSUE19_MATCH),  # metres / rotation entries: 3.4e-3 measured
+    ("tracks3d", "xyz_world"): (0.01, _ISSUE19 + "; " + _ISSUE19_MATCH),  # metres: 3.5e-3 measured (the tracks follow the poses)
+    ("tracks3d", "xyz_camera0"): (0.01, _ISSUE19 + "; " + _ISSUE19_MATCH),
     # metres: 3.9e-3 measured (B): the world points are the same depths moved by the moved poses
-    ("frames", "points"): (0.01, _ISSUE19),
+    ("frames", "points"): (0.01, _ISSUE19 + "; " + _ISSUE19_MATCH),
     # metres / matrix entries: 7.2e-4 (sim3), 4.1e-4 (residual) measured (T, 2nd issue-19 change)
-    ("clips", "window_sim3"): (0.01, _ISSUE19_COST),
-    ("clips", "window_residual"): (0.01, _ISSUE19_COST),
+    ("clips", "window_sim3"): (0.01, _ISSUE19_COST + "; " + _ISSUE19_MATCH),
+    ("clips", "window_residual"): (0.01, _ISSUE19_COST + "; " + _ISSUE19_MATCH),
 }
 MOVED_JSON_KEYS: dict[tuple[str, str], tuple[tuple[str, ...], str]] = {
     ("clips", "refine_json"): (("frame_posed_frames", "deviation", "residual_before", "residual_after", "cost_before",
-                                "cost_after"), _ISSUE19 + "; " + _ISSUE19_COST),  # 8 -> 3 frames posed per clip
+                                "cost_after"), _ISSUE19 + "; " + _ISSUE19_COST + "; " + _ISSUE19_MATCH),  # 8 -> 3 frames posed per clip
 }
 TOLERANT_LABELS: dict[str, str] = {}  # "<clip key>/<field>" -> reason
 TOLERANT_WEIGHTS: dict[str, str] = {}  # state-dict name prefix -> reason (compared by sum and projections)

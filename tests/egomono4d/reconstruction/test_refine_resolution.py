@@ -139,3 +139,27 @@ def test_keyframe_views_made_once_are_shared_by_the_steps_without_changing_an_ed
     for a, b, c in zip(first, again, alone):
         assert (a.i, a.j) == (b.i, b.j) == (c.i, c.j)
         assert np.array_equal(a.measurement, c.measurement) and np.array_equal(b.measurement, c.measurement)
+
+
+def test_each_frame_between_keyframes_is_matched_once_to_its_nearer_keyframe(rgbd, monkeypatch):
+    from egomono4d.reconstruction import keyframes
+
+    clip, flows, outs, plan = rgbd
+    seen: list[tuple[int, int]] = []
+    measure = keyframes._measure_all
+
+    def recording(pending, *args):
+        seen.extend((p[6].key, p[0]) for p in pending if p[2] == "frame")  # (frame, keyframe's window)
+        return measure(pending, *args)
+
+    monkeypatch.setattr(keyframes, "_measure_all", recording)
+    recon = refine_clip(outs, plan, frames=clip.frames, config=RefineConfig(frame_pose_min_px=0.0), stitch=STITCH,
+                        flows=flows)
+    starts = [s for s, _ in plan]
+    between = [f for f in range(16) if f not in starts]
+    assert sorted(f for f, _ in seen) == between  # once each
+    for f, m in seen:  # by hand: 16 frames, windows of 4 overlapping by 1 start at 0, 3, ..., 12
+        k = max(i for i, s in enumerate(starts) if s < f)
+        nearer = k + 1 if k + 1 < len(starts) and starts[k + 1] - f < f - starts[k] else k
+        assert m == nearer, (f, m)
+    assert recon.refinement.frame_posed_frames > 0
