@@ -180,10 +180,10 @@ def _rigid_chunks(depth, intrinsics, extrinsics):
             c = slice(first, min(first + step, z_src.shape[0]))
             image = torch.addcmul(offset[c], linear[c] @ homogeneous, z_src[c])  # (n, 3, HW)
             z = image[:, 2]
-            safe = torch.where(z.abs() < 1e-8, torch.full_like(z, 1e-8), z)
-            xy = image[:, :2] / safe[:, None]
-            good = (z > 1e-6) & torch.isfinite(xy[:, 0]) & torch.isfinite(xy[:, 1]) & (z_src[c, 0] > 0)
-            yield direction, c, xy - grid, good
+            good = (z > 1e-6) & (z_src[c, 0] > 0)
+            xy = image[:, :2].div_(z[:, None])  # in place (the product is ours); meaningless where z <= 1e-6: not good
+            good &= torch.isfinite(xy[:, 0]) & torch.isfinite(xy[:, 1])
+            yield direction, c, xy.sub_(grid), good
 
 
 def rigid_flow(depth, intrinsics, extrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -231,11 +231,11 @@ def flow_residual_dynamic_masks(
     for direction, pairs, rigid, good in _rigid_chunks(depth, intrinsics, extrinsics):
         flow, valid = measured[direction]
         observed = torch.from_numpy(np.ascontiguousarray(flow[pairs], np.float32)).reshape(-1, h * w, 2)
-        difference = observed.transpose(1, 2) - rigid  # (n, 2, HW), planar as the rigid flow
-        residual = torch.hypot(difference[:, 0], difference[:, 1])
-        bound = threshold_px + relative * torch.hypot(rigid[:, 0], rigid[:, 1])
+        bound = (rigid[:, 0] * rigid[:, 0]).addcmul_(rigid[:, 1], rigid[:, 1]).sqrt_().mul_(relative).add_(threshold_px)
+        difference = rigid.sub_(observed.transpose(1, 2))  # rigid − measured, in place, planar (n, 2, HW)
+        squared = (difference[:, 0] * difference[:, 0]).addcmul_(difference[:, 1], difference[:, 1])
         ok = good & torch.from_numpy(np.ascontiguousarray(valid[pairs], bool)).reshape(good.shape)
-        exceeds = (ok & (residual > bound)).reshape(-1, h, w).numpy()
+        exceeds = (ok & (squared > bound.mul_(bound))).reshape(-1, h, w).numpy()  # |residual| > bound, squared
         if direction == "forward":  # on frames 0..T-2
             dynamic[pairs] |= exceeds
         else:  # on frames 1..T-1

@@ -30,7 +30,7 @@ the geometry (3, 4) decides.
 Resolution: at `level` > 0 (`match_level`) the dense DIS flow of step 1 runs on the images at pyramid
 level `level` (H / 2^level × W / 2^level, area-resized; the guide from surfaces averaged over 2^level
 blocks, `level_maps`), and only the matched points (keyframe j's stride grid of step 3) are then refined
-at the windows' resolution by pyramidal Lucas-Kanade started from that flow, both ways (the
+at the windows' resolution by Lucas-Kanade (one level) started from that flow, both ways (the
 forward-backward check of step 2 on the refined points). Dense full-resolution DIS (level 0) costs
 4^level times the pixels; the sparse refinement keeps the full-resolution accuracy (docs/conventions.md,
 clip refinement). Frame poses reuse the clip's own consecutive flows (the correspondence stage's
@@ -40,6 +40,7 @@ refined by the same sparse Lucas-Kanade (started from the clip's flow) as the ot
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -49,13 +50,11 @@ import torch
 from torch import Tensor
 
 from egomono4d.correspondence.consistency import forward_backward_valid
-from egomono4d.correspondence.sampling import bilinear_taps
+from egomono4d.correspondence.sampling import BilinearTaps, bilinear_taps
 from egomono4d.geometry import (
     all_finite,
     denormalize_intrinsics,
     pixel_grid,
-    project,
-    sample_bilinear,
     transform_points,
     weighted_procrustes,
     weighted_umeyama,
@@ -168,13 +167,20 @@ def loop_candidates(images: Sequence[np.ndarray], min_gap: int, per_window: int,
 
 def _predicted_flow(m_ij: Tensor, surface_j: Tensor, k_i: Tensor, grid: Tensor) -> tuple[np.ndarray, float]:
     """Flow (H, W, 2) float32 from keyframe j's pixels to where the estimate puts them in keyframe i,
-    and the share of j's pixels that land inside i's image in front of it."""
-    xy, z = project(transform_points(m_ij, surface_j), k_i, normalized=False)
+    and the share of j's pixels that land inside i's image in front of it. One (HW × 3)·(3 × 3) product per
+    matrix in float64 numpy (`project` ∘ `transform_points` without their per-call tensor overheads: at a
+    pyramid level of a few thousand pixels those, not the arithmetic, were the cost)."""
+    m = np.asarray(m_ij, np.float64)
+    k = np.asarray(k_i, np.float64)
     h, w = grid.shape[:2]
-    ok = (z > 0) & (xy[..., 0] >= 0) & (xy[..., 0] <= w) & (xy[..., 1] >= 0) & (xy[..., 1] <= h)
-    ok &= torch.isfinite(xy).all(-1)
-    flow = torch.where(ok[..., None], xy - grid, torch.zeros_like(grid))
-    return np.ascontiguousarray(flow.numpy().astype(np.float32)), float(ok.to(torch.float64).mean())
+    points = np.asarray(surface_j, np.float64).reshape(-1, 3)
+    image = points @ (k @ m[:3, :3]).T + k @ m[:3, 3]  # K (R p + t)
+    z = image[:, 2]
+    safe = np.where(np.abs(z) < 1e-8, 1e-8, z)
+    xy = image[:, :2] / safe[:, None]
+    ok = (z > 0) & (xy[:, 0] >= 0) & (xy[:, 0] <= w) & (xy[:, 1] >= 0) & (xy[:, 1] <= h) & np.isfinite(xy).all(-1)
+    flow = np.where(ok[:, None], xy - np.asarray(grid, np.float64).reshape(-1, 2), 0.0)
+    return np.ascontiguousarray(flow.reshape(h, w, 2), dtype=np.float32), float(ok.mean())
 
 
 def _guided_dis(dis, m_ab: Tensor, surface_a: Tensor, k_a: Tensor, image_a: np.ndarray, surface_b: Tensor,
@@ -206,34 +212,48 @@ def _dense_matches(flow_ji: np.ndarray, flow_ij: np.ndarray, grid: Tensor) -> tu
     return xy.reshape(-1, 2), consistent.reshape(-1)
 
 
-# 9×9 windows, one pyramid level, 10 iterations: at 288×384 the same RGB-D ATE as 13×13 / 20 iterations
-# (2.44e-5 of the extent on the 24-frame clip) at 0.6 of its cost
-_LK = dict(winSize=(9, 9), maxLevel=1, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.01),
+# 9×9 windows, 10 iterations: at 288×384 the same RGB-D ATE as 13×13 / 20 iterations (2.44e-5 of the extent
+# on the 24-frame clip) at 0.6 of its cost; at the full resolution only (no coarser LK level, also from a
+# coarse flow: the same ATE on the development clips at 96×128 to 288×384, ~0.6 of the cost; docs/conventions.md)
+_LK = dict(winSize=(9, 9), maxLevel=0, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 0.01),
            flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+
+
+@functools.lru_cache(maxsize=16)
+def _stride_taps(height: int, width: int, level: int) -> tuple[np.ndarray, BilinearTaps]:
+    """(start (N, 2) float32 OpenCV pixel coordinates (centres at integers) of the stride-grid pixels of an
+    height × width image, row-major; their bilinear taps in the image at pyramid level `level`): the same for
+    every pair of a clip, made once (read-only arrays)."""
+    stride = _stride(height, width)
+    yy, xx = np.mgrid[0:height:stride, 0:width:stride]
+    centres = np.stack([xx, yy], -1).reshape(-1, 2).astype(np.float64) + 0.5
+    taps = bilinear_taps(centres / 2**level, height // 2**level, width // 2**level)
+    for array in (*vars(taps).values(), centres):
+        array.flags.writeable = False
+    start = (centres - 0.5).astype(np.float32)
+    start.flags.writeable = False
+    return start, taps
 
 
 def _sparse_matches(flow_ji: np.ndarray, level: int, image_i: np.ndarray, image_j: np.ndarray, grid: Tensor
                     ) -> tuple[Tensor, Tensor]:
     """`_dense_matches` from a coarse flow j → i at pyramid level `level`: keyframe j's stride-grid pixels
-    (windows' resolution) start at the coarse flow (bilinear, × 2^level) and are refined by pyramidal
+    (windows' resolution) start at the coarse flow (bilinear, × 2^level) and are refined by
     Lucas-Kanade on the full-resolution grey images j → i, then tracked back i → j; consistent where both
     converge and |forward + backward|² < 0.01 (|forward|² + |backward|²) + 0.5 px²."""
     h, w = grid.shape[:2]
-    stride = _stride(h, w)
-    points = grid[::stride, ::stride].reshape(-1, 2)
-    coarse = torch.from_numpy(np.asarray(flow_ji, np.float64))
-    init, inside = sample_bilinear(coarse, points / 2**level)
-    start = points.numpy().astype(np.float32) - 0.5  # OpenCV: pixel centres at integers
-    guess = (start + init.numpy().astype(np.float32) * 2**level).reshape(-1, 1, 2)
+    start, taps = _stride_taps(h, w, level)
+    init = taps.gather(np.asarray(flow_ji))  # the coarse flow at the stride pixels (bilinear, edge-clamped)
+    inside = taps.inside
+    guess = (start + init.astype(np.float32) * 2**level).reshape(-1, 1, 2)
     src = start.reshape(-1, 1, 2)
-    lk = _LK if level > 0 else {**_LK, "maxLevel": 0}  # a full-resolution start needs no coarser LK level
-    fwd, ok_f, _ = cv2.calcOpticalFlowPyrLK(image_j, image_i, src, guess.copy(), **lk)
-    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(image_i, image_j, fwd, src.copy(), **lk)
+    fwd, ok_f, _ = cv2.calcOpticalFlowPyrLK(image_j, image_i, src, guess.copy(), **_LK)
+    back, ok_b, _ = cv2.calcOpticalFlowPyrLK(image_i, image_j, fwd, src.copy(), **_LK)
     fwd, back = fwd.reshape(-1, 2).astype(np.float64), back.reshape(-1, 2).astype(np.float64)
     f, b = fwd - start, back - fwd
     error = ((f + b) ** 2).sum(-1)
     consistent = (ok_f.reshape(-1) > 0) & (ok_b.reshape(-1) > 0) & (error < 0.01 * ((f**2).sum(-1) + (b**2).sum(-1)) + 0.5)
-    consistent &= inside.numpy() & np.isfinite(fwd).all(-1)
+    consistent &= inside & np.isfinite(fwd).all(-1)
     return torch.from_numpy(fwd + 0.5), torch.from_numpy(consistent)
 
 

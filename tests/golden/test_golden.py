@@ -107,7 +107,8 @@ _ISSUE19_COST = ("issue 19 (T): the refinement's cost — overlap edges fitted o
                  "4.38e-4); the 24-frame bench clips' ATE held or improved (docs/conventions.md, clip refinement)")
 _ISSUE19_MATCH = ("issue 19 (T, 3rd change): keyframe/frame matches on <= 512 stride-grid pixels (was 2048), overlap "
                   "edges on <= 1024 per shared frame (was 4096), each frame between keyframes matched to the nearer "
-                  "keyframe only (was both around it); the 24/400-frame bench clips' ATE stays within the issue's "
+                  "keyframe only (was both around it), Lucas-Kanade without its coarser pyramid level; the 24/400-frame "
+                  "bench clips' ATE stays within the issue's "
                   "bounds (docs/conventions.md, clip refinement)")
 MOVED: dict[tuple[str, str], tuple[float, str]] = {
     # against the fixture after the 3rd change: extrinsics 3.1e-3, points 5.9e-3, tracks 4.2e-3, sim3 1.1e-3,
