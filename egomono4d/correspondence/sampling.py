@@ -48,6 +48,16 @@ class BilinearTaps:
     def corners(self, image: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
         """The four neighbours' values in order 00, 10, 01, 11 (x, y): of an (H, W[, C]) image, or with
         `frames` (N,) int of a (T, H, W[, C]) stack, each position read from its own frame -> (N, 4[, C])."""
+        lead = 2 if frames is None else 3
+        if (isinstance(image, np.ndarray) and image.flags.c_contiguous and image.ndim >= lead
+                and (frames is None or np.size(frames) == 0 or np.min(frames) >= 0)):
+            # rows of the flattened image by np.take (as `gather`): the same values, faster than fancy indexing
+            h, w = image.shape[lead - 2], image.shape[lead - 1]
+            flat = image.reshape(-1, *image.shape[lead:])
+            base = 0 if frames is None else np.asarray(frames, np.int64) * (h * w)
+            r0, r1 = base + self.y0 * w, base + self.y1 * w
+            return np.stack([flat.take(r0 + self.x0, 0), flat.take(r0 + self.x1, 0), flat.take(r1 + self.x0, 0),
+                             flat.take(r1 + self.x1, 0)], axis=1)  # fmt: skip
         if frames is None:
             return np.stack([image[self.y0, self.x0], image[self.y0, self.x1], image[self.y1, self.x0],
                              image[self.y1, self.x1]], axis=1)  # fmt: skip
