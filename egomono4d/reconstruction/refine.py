@@ -249,7 +249,17 @@ def refine_clip(
     if len(outputs) != len(windows):
         raise ValueError(f"got {len(outputs)} window outputs for {len(windows)} windows")
     report = RefineReport(fixed_scale=stitch.fixed_scale)
-    if tracks is not None:
+    positions = visible = None
+    dense_tracks = config.enabled and (config.track_edges or config.track_poses)  # the steps that read (T, N) views
+    spans = getattr(tracks, "spans", None) if tracks is not None else None
+    if tracks is not None and spans is not None and not dense_tracks:
+        # a `Tracks2D` no step reads densely: checked on its spans, its (T, N) views (O(T · N), which grows as T²
+        # with seeded tracks) never made
+        if spans.num_frames != total:
+            raise ValueError(f"tracks: positions ({spans.num_frames}, {spans.num_tracks}, 2) / visible "
+                             f"({spans.num_frames}, {spans.num_tracks}) do not match a clip of {total} frames")
+        report.num_tracks = int(spans.num_tracks)
+    elif tracks is not None:
         positions, visible = np.asarray(tracks.positions), np.asarray(tracks.visible, bool)
         if visible.ndim != 2 or visible.shape[0] != total or positions.shape != (*visible.shape, 2):
             raise ValueError(

@@ -163,3 +163,30 @@ def test_each_frame_between_keyframes_is_matched_once_to_its_nearer_keyframe(rgb
         nearer = k + 1 if k + 1 < len(starts) and starts[k + 1] - f < f - starts[k] else k
         assert m == nearer, (f, m)
     assert recon.refinement.frame_posed_frames > 0
+
+
+def test_span_tracks_are_checked_without_their_dense_views_when_no_step_reads_them(rgbd):
+    """Refinement without track edges / track poses checks a `Tracks2D` on its spans: the (T, N) views (O(T·N),
+    T² with seeded tracks) are never made; a step that reads them still gets them; a wrong length is refused."""
+    from egomono4d.correspondence import TrackConfig, get_track_provider
+
+    clip, flows, outs, plan = rgbd
+    tracks = get_track_provider(TrackConfig(grid_size=8)).track(clip.frames, flows=flows)
+
+    class NoDenseViews:
+        spans = tracks.spans
+
+        @property
+        def positions(self):
+            raise AssertionError("dense positions made")
+
+        visible = positions
+
+    recon = refine_clip(outs, plan, tracks=NoDenseViews(), frames=clip.frames, stitch=STITCH, flows=flows)
+    assert recon.refinement.num_tracks == tracks.spans.num_tracks > 0
+    with pytest.raises(AssertionError, match="dense positions made"):
+        refine_clip(outs, plan, tracks=NoDenseViews(), frames=clip.frames, stitch=STITCH,
+                    config=RefineConfig(track_edges=True))
+    short = get_track_provider(TrackConfig(grid_size=8)).track(clip.frames[:-1], flows=None)
+    with pytest.raises(ValueError, match="do not match a clip of 16 frames"):
+        refine_clip(outs, plan, tracks=short, frames=clip.frames, stitch=STITCH)
