@@ -20,7 +20,9 @@ import torch
 import yaml
 
 REPO = Path(__file__).resolve().parents[2]
-STEPS, EVERY = 4, 2
+# 2 steps, a checkpoint after each: a kill at the second step resumes from the first checkpoint (the least
+# that exercises a restart; every run here costs a worker-group start plus ~2-4 s per step on 2 CPUs)
+STEPS, EVERY = 2, 1
 
 
 @pytest.fixture(scope="module")
@@ -59,21 +61,22 @@ def data(tmp_path_factory, ray_cluster):
     with ClipShardWriter(str(root / "train-000001.tar"), frame_format="png") as w:  # no depth: cannot be labelled
         w.write(Clip(key="nodepth", frames=frames, metadata=ClipMetadata(fps=30.0)))
     write_synthetic_shard(root / "val-000000.tar", [50], num_frames=8, height=48, width=64, prefix="va")
-    for part, shards in (("train", ["train-000000.tar", "train-000001.tar"]), ("val", ["val-000000.tar"])):
-        spec = load_pseudolabel_spec({
-            "inputs": {"shards": [str(root / s) for s in shards]}, "output": {"url": str(root / f"labels-{part}")},
-            "prior": {"source": "provided"}, "resolution": {"height": 48, "width": 64, "resize": "none"},
-        })  # fmt: skip
-        summary = run_pseudolabel_job(spec, progress=False)
-        assert summary.shards_committed == len(shards)
+    # one pseudo-label job (one set of actor starts) labels the training and the held-out shards into one store
+    shards = ["train-000000.tar", "train-000001.tar", "val-000000.tar"]
+    spec = load_pseudolabel_spec({
+        "inputs": {"shards": [str(root / s) for s in shards]}, "output": {"url": str(root / "labels")},
+        "prior": {"source": "provided"}, "resolution": {"height": 48, "width": 64, "resize": "none"},
+    })  # fmt: skip
+    summary = run_pseudolabel_job(spec, progress=False)
+    assert summary.shards_committed == len(shards)
     return root
 
 
 def _spec(root: Path, name: str, **faults) -> dict:
     return {
         "kind": "train", "name": name, "seed": 3,
-        "data": {"shards": [str(root / "train-00000{0..1}.tar")], "labels": str(root / "labels-train"),
-                 "val_shards": [str(root / "val-000000.tar")], "val_labels": str(root / "labels-val"),
+        "data": {"shards": [str(root / "train-00000{0..1}.tar")], "labels": str(root / "labels"),
+                 "val_shards": [str(root / "val-000000.tar")], "val_labels": str(root / "labels"),
                  "track_grid": 6, "max_interval": 2, "frames": 3},
         "model": {"preset": "tiny", "init": "random"},
         "optim": {"steps": STEPS, "batch_size": 1, "lr": 1e-3},
@@ -99,14 +102,14 @@ def test_pseudolabel_job_resumes_and_records_the_failed_clip(data, ray_cluster):
     from jobs.pseudolabel import load_pseudolabel_spec
     from service.pseudolabel.job import run_pseudolabel_job
 
-    manifests = sorted((data / "labels-train/manifests").glob("*.json"))
+    manifests = sorted((data / "labels/manifests").glob("*.json"))
     failed = {k: v for m in manifests for k, v in json.loads(m.read_text())["clips_failed"].items()}
     assert list(failed) == ["nodepth"] and "depth.npy" in failed["nodepth"]
-    spec = {"inputs": {"shards": [str(data / "train-000000.tar"), str(data / "train-000001.tar")]},
-            "output": {"url": str(data / "labels-train")}, "prior": {"source": "provided"},
-            "resolution": {"height": 48, "width": 64, "resize": "none"}}  # fmt: skip
+    shards = [str(data / s) for s in ("train-000000.tar", "train-000001.tar", "val-000000.tar")]
+    spec = {"inputs": {"shards": shards}, "output": {"url": str(data / "labels")}, "prior": {"source": "provided"},
+            "resolution": {"height": 48, "width": 64, "resize": "none"}}  # the fixture's job  # fmt: skip
     again = run_pseudolabel_job(load_pseudolabel_spec(spec), progress=False)
-    assert (again.shards_skipped, again.shards_committed) == (2, 0)  # committed shards are not redone
+    assert (again.shards_skipped, again.shards_committed) == (3, 0)  # committed shards are not redone
     with pytest.raises(SpecChangedError, match="refusing to mix"):  # the sink's spec-change policy
         run_pseudolabel_job(load_pseudolabel_spec({**spec, "static": {"quantile": 0.7}}), progress=False)
 
@@ -190,9 +193,9 @@ def test_killed_worker_restarts_from_the_last_checkpoint_with_identical_weights(
     from jobs.train import load_train_spec
     from service.train.driver import run_training
 
-    run_training(load_train_spec(_spec(data, "killed-worker", inject_kill_rank=1, inject_kill_at_step=3)))
+    run_training(load_train_spec(_spec(data, "killed-worker", inject_kill_rank=1, inject_kill_at_step=1)))
     run = data / "runs/killed-worker"
-    assert (run / "faults/killed-rank1-step3").is_file()  # the worker did die at step 3
+    assert (run / "faults/killed-rank1-step1").is_file()  # the worker did die at its second step
     state = json.loads((run / "final/state.json").read_text())
     assert state["step"] == STEPS and state["restarts"] == 1
     assert _same(_weights(run), _weights(uninterrupted[0]))
