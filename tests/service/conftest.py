@@ -71,6 +71,21 @@ def synthetic_shards(tmp_path_factory):
     return make
 
 
+@pytest.fixture(scope="session")
+def provided_reference(ray_cluster, synthetic_shards, tmp_path_factory):
+    """One fault-free provided-depth job over the 2x2 shards, run once for the session: test_pipeline's
+    end-to-end run (it asserts on this output) and test_faults' clean reference for the killed replica
+    (the same spec and shards). (spec dict, output folder, its JobSummary, {key: SyntheticClip})."""
+    from jobs.spec import load_spec
+    from service.runtime import run_job
+    from tests.service.test_pipeline import provided_spec
+
+    folder, clips = synthetic_shards(2, 2)
+    out_dir = tmp_path_factory.mktemp("provided_reference") / "out"
+    spec = provided_spec(f"{folder}/shard-{{000000..000001}}.tar", str(out_dir))
+    return spec, out_dir, run_job(load_spec(spec)), clips
+
+
 @pytest.fixture
 def copy_dir(tmp_path):
     def copy(src: Path) -> Path:

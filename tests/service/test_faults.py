@@ -81,10 +81,10 @@ def test_poison_inputs(ray_cluster, synthetic_shards, tmp_path):
 
 
 @pytest.mark.slow
-def test_killed_replica_gives_identical_outputs(ray_cluster, synthetic_shards, tmp_path):
+def test_killed_replica_gives_identical_outputs(ray_cluster, synthetic_shards, provided_reference, tmp_path):
     folder, clips = synthetic_shards(2, 2)
     pattern = f"{folder}/*.tar"
-    clean = run_job(load_spec(provided_spec(pattern, str(tmp_path / "clean"))))
+    _, clean_dir, clean, _ = provided_reference  # the same spec's fault-free run (test_pipeline's end-to-end job)
     assert clean.clips_ok == 4
 
     kill_replica, killed = replica_killer(ray_cluster)
@@ -97,7 +97,7 @@ def test_killed_replica_gives_identical_outputs(ray_cluster, synthetic_shards, t
     # whole shard was recomputed at once)
     assert summary.shard_retries == 0 and summary.clip_retries >= 1
     assert_exactly_once(tmp_path / "faulty", clips)
-    a, b = open_output(str(tmp_path / "clean")), open_output(str(tmp_path / "faulty"))
+    a, b = open_output(str(clean_dir)), open_output(str(tmp_path / "faulty"))
     assert a.keys() == b.keys()
     for key in a.keys():
         ca, cb = a.clip(key), b.clip(key)

@@ -43,13 +43,12 @@ def assert_exactly_once(out_dir, expected_keys):
 
 
 @pytest.mark.slow
-def test_provided_depth_end_to_end(ray_cluster, synthetic_shards, tmp_path):
+def test_provided_depth_end_to_end(provided_reference, synthetic_shards):
     from egomono4d.metrics.camera import camera_metrics
 
-    folder, clips = synthetic_shards(2, 2)
-    out_dir = tmp_path / "out"
-    spec = load_spec(provided_spec(f"{folder}/shard-{{000000..000001}}.tar", str(out_dir)))
-    summary = run_job(spec)
+    folder, _ = synthetic_shards(2, 2)
+    spec_dict, out_dir, summary, clips = provided_reference  # the job ran once (test_faults' clean run too)
+    spec = load_spec(spec_dict)
     assert summary.shards_committed == 2 and summary.shards_quarantined == 0
     assert summary.clips_ok == 4 and summary.frames == 4 * T
     assert_exactly_once(out_dir, clips)
