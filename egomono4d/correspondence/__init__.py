@@ -12,27 +12,34 @@ Units follow docs/conventions.md: flows and tracks in **pixels** (xy, pixel cent
 - Bench:  `egomono4d bench correspondence` (`service.bench.correspondence`)
 """
 
-from .flow import DISFlowProvider, FlowConfig, FlowProvider, GMFlowProvider, get_flow_provider
-from .flow_result import FlowResult, flow_to_normalized, flow_to_pixels
-from .lift import Tracks3D, lift_tracks_to_3d
-from .masks import (
-    DynamicMasks,
-    epipolar_dynamic_masks,
-    flow_residual_dynamic_masks,
-    flying_pixel_masks,
-    merge_segmenter_masks,
-    rigid_flow,
-)
-from .tracks import (
-    CoTrackerSlot,
-    FlowChainTracker,
-    KLTTracker,
-    TrackConfig,
-    TrackProvider,
-    Tracks2D,
-    get_track_provider,
-    query_grid,
-)
+import importlib
+
+# name -> submodule; each submodule is imported when one of its names is first read (PEP 562), so a reader of
+# `Tracks3D` / `TrackSpans` (egomono4d.io, the committers) does not import torch and OpenCV with the flow code
+_SUBMODULE = {
+    **dict.fromkeys(["DISFlowProvider", "FlowConfig", "FlowProvider", "GMFlowProvider", "get_flow_provider"], "flow"),
+    **dict.fromkeys(["FlowResult", "flow_to_normalized", "flow_to_pixels"], "flow_result"),
+    "lift_tracks_to_3d": "lift",
+    "Tracks3D": "tracks3d",
+    "TrackSpans": "spans",
+    **dict.fromkeys(["DynamicMasks", "epipolar_dynamic_masks", "flow_residual_dynamic_masks", "flying_pixel_masks",
+                     "merge_segmenter_masks", "rigid_flow"], "masks"),
+    **dict.fromkeys(["CoTrackerSlot", "FlowChainTracker", "KLTTracker", "TrackConfig", "TrackProvider", "Tracks2D",
+                     "get_track_provider", "query_grid"], "tracks"),
+}
+
+
+def __getattr__(name: str):
+    if name in _SUBMODULE:
+        value = getattr(importlib.import_module(f"{__name__}.{_SUBMODULE[name]}"), name)
+        globals()[name] = value  # read once
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
 
 __all__ = [
     "CoTrackerSlot",
@@ -46,6 +53,7 @@ __all__ = [
     "KLTTracker",
     "TrackConfig",
     "TrackProvider",
+    "TrackSpans",
     "Tracks2D",
     "Tracks3D",
     "epipolar_dynamic_masks",

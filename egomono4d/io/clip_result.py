@@ -17,11 +17,9 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
-import torch
 from jaxtyping import Bool, Float, UInt8
 
-from egomono4d.correspondence.lift import Tracks3D
-from egomono4d.geometry import transform_points, unproject
+from egomono4d.correspondence.tracks3d import Tracks3D
 
 
 @dataclass(kw_only=True)
@@ -192,8 +190,13 @@ class ClipResult:
 def unproject_to_world(depths: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
     """(T, H, W) z-depth, (T, 3, 3) pixel K, (T, 4, 4) camera-to-world → (T, H, W, 3) float32 world points.
 
-    Uses `egomono4d.geometry.unproject` (pixel centres at i + 0.5) so exports match training.
+    Uses `egomono4d.geometry.unproject` (pixel centres at i + 0.5) so exports match training. torch is imported
+    here, by a caller that recomputes points, not by every reader and writer of stored clips.
     """
+    import torch
+
+    from egomono4d.geometry import transform_points, unproject
+
     depth_t = torch.from_numpy(np.ascontiguousarray(depths, dtype=np.float64))
     cam = unproject(depth_t, torch.from_numpy(np.ascontiguousarray(intrinsics)), normalized=False)
     t, h, w, _ = cam.shape

@@ -22,8 +22,8 @@ import json
 import numpy as np
 import pyarrow as pa
 
-from egomono4d.correspondence.lift import Tracks3D  # the one 3D-track type (re-exported here)
 from egomono4d.correspondence.spans import TrackSpans
+from egomono4d.correspondence.tracks3d import Tracks3D  # the one 3D-track type (re-exported here)
 from egomono4d.io.annotation import ANNOTATION_COLUMNS, Annotation, annotation_row
 from egomono4d.io.clip_result import ClipResult  # the stored clip (re-exported here)
 

@@ -1,33 +1,50 @@
 """The `kind: reconstruct` job kind (`service.runtime.kinds.JobKind`): windows -> network (replica) ->
-stitched `ClipResult` -> Parquet tables. The stages themselves are `service.reconstruct.stages`."""
+stitched `ClipResult` -> Parquet tables. The stages themselves are `service.reconstruct.stages`.
+
+The spec, the stages and the model are imported when first used: a committer loads this kind only to open
+its writer and count frames, and so starts without torch, OpenCV's flow or the model (a test holds it)."""
 
 from __future__ import annotations
 
 from typing import ClassVar, Literal
 
 from egomono4d.io import ClipFailure
-from jobs.spec import ReconstructJob, provenance, spec_hash
-from service.reconstruct import stages
 from service.runtime.errors import describe_exception
 from service.runtime.kinds import JobKind
+
+
+def _spec():
+    import jobs.spec  # the spec's configs live beside their torch code (flow, tracks, refinement)
+
+    return jobs.spec
+
+
+def _stages():
+    from service.reconstruct import stages  # torch, OpenCV, the refinement: CPU tasks and replicas only
+
+    return stages
 
 
 class ReconstructKind(JobKind):
     """`kind: reconstruct`: windows -> network (replica) -> stitched `ClipResult` -> Parquet tables."""
 
     name: ClassVar[Literal["reconstruct"]] = "reconstruct"
-    spec_type: ClassVar[type] = ReconstructJob
+
+    @property
+    def spec_type(self) -> type:
+        return _spec().ReconstructJob
 
     def spec_hash(self, spec) -> str:
-        return spec_hash(spec)
+        return _spec().spec_hash(spec)
 
     def provenance(self, spec) -> dict:
-        return provenance(spec)
+        return _spec().provenance(spec)
 
     def scheduler_batch(self, spec) -> int:
         return spec.model.batch_windows
 
     def prepare(self, spec, shard_id, url, ref, correspond):
+        stages = _stages()
         out = stages.decode_stage(spec, shard_id, url, ref)
         return stages.correspond_stage(spec, out) if correspond else out
 
@@ -40,6 +57,7 @@ class ReconstructKind(JobKind):
         return ReconstructWorker(spec)
 
     def finish(self, spec, hash_, prepared, out):
+        stages = _stages()
         if isinstance(out, ClipFailure):
             return stages.failure_row(hash_, out, spec, shard_id=prepared.shard_id)
         try:
@@ -51,7 +69,7 @@ class ReconstructKind(JobKind):
             return stages.failure_row(hash_, failed, spec)
 
     def failure_row(self, hash_, failed, spec, shard_id=None) -> dict:
-        return stages.failure_row(hash_, failed, spec, shard_id=shard_id)
+        return _stages().failure_row(hash_, failed, spec, shard_id=shard_id)
 
     def writer_options(self, spec) -> dict:
         return {"depth_units": spec.depth_units, "include_points": spec.products.points}

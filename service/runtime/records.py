@@ -7,12 +7,14 @@ no stage speaks in status dicts. Kind-specific records stay with their kind
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from egomono4d.correspondence import FlowResult, Tracks2D
 from egomono4d.io.clip import Clip
+
+if TYPE_CHECKING:  # annotations only: the committers import these records and need no torch
+    from egomono4d.correspondence import FlowResult, Tracks2D
 
 
 @dataclass

@@ -1,0 +1,66 @@
+"""A committer needs no torch: the commit path (the committer's module, the reconstruct kind it loads to open its
+writer, the sink, the Parquet writer, a finished clip unpickled from the finish task) imports neither torch nor
+the flow code, the model or the reconstruct stages (OpenCV's image codecs, 0.3 s, stay: the io package reads images). Every job starts a few committers, each a fresh Ray worker process; torch alone was ~1.7 s of a
+committer's 2.1 s of imports (and its memory), so this is part of every job's start-up.
+
+Checked in a fresh interpreter that stores one clip through exactly those calls; the stored frames are then read
+back with pyarrow directly (not the project's reader) and compared with the clip that was pickled."""
+
+from __future__ import annotations
+
+import json
+import pickle
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from egomono4d.io import clip_row
+from tests.egomono4d.export.sample_clip import make_clip
+
+CHILD = textwrap.dedent(
+    """
+    import json, pickle, sys
+    import service.runtime.committer  # the actor's module, as a Ray worker imports it
+    from egomono4d.commit import open_sink
+    from service.runtime.kinds import kind_named
+
+    out, finished = sys.argv[1], sys.argv[2]
+    kind = kind_named("reconstruct")  # what ShardCommitter.begin does
+    with open(finished, "rb") as f:
+        result, row = pickle.load(f)  # a finish task's (ClipResult, row), as ray.get hands it over
+    sink = open_sink(out, spec_hash="h", spec={}, heartbeat=False)
+    writer = kind.open_writer(sink, "clips-000000", input_url="/in/clips-000000.tar", fingerprint="f",
+                              depth_units="metric", include_points=False)
+    assert writer.add_clip(result, row) is None
+    frames = kind.num_frames(result)
+    writer.commit()
+    sink.close()
+    print(json.dumps({"frames": frames, "heavy": sorted(m for m in sys.modules
+                      if m.split(".")[0] == "torch" or m.startswith("egomono4d.correspondence.flow")
+                      or m.startswith("egomono4d.model") or m == "service.reconstruct.stages")}))
+    """
+)
+
+
+def test_a_committer_stores_a_clip_without_importing_torch(tmp_path):
+    clip = make_clip(num_frames=4)
+    finished = tmp_path / "finished.pkl"
+    finished.write_bytes(pickle.dumps((clip, clip_row(clip.key, "clips-000000", "ok", num_frames=4,
+                                                          depth_units="metric"))))  # fmt: skip
+    out = tmp_path / "out"
+    repo = Path(__file__).resolve().parents[2]
+    done = subprocess.run([sys.executable, "-c", CHILD, str(out), str(finished)], capture_output=True, text=True,
+                          cwd=repo, timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report == {"frames": 4, "heavy": []}
+    (frames_file,) = (out / "frames").glob("*.parquet")
+    table = pq.read_table(frames_file).to_pydict()
+    assert table["clip_key"] == [clip.key] * 4
+    assert table["frame_index"] == [0, 1, 2, 3]
+    stored = np.stack([np.frombuffer(b, "<f2") for b in table["depth"]])  # docs/formats.md: float16 bytes, row-major
+    np.testing.assert_array_equal(stored.reshape(clip.depths.shape), clip.depths.astype(np.float16))
