@@ -18,6 +18,7 @@ from egomono4d.reconstruction import ClipReconstruction
 T, H, W = 16, 96, 128
 # bounds of the recovery test (the default FitConfig, K not supplied), with a margin over what it measures here:
 # MEASURED (track_weight 100, the default) ATE 0.18 % of the extent, AbsRel 0.222 (a constant depth: 0.388), focal 107.2 px vs 91.4 px (17.3 %); with track_weight 0: 0.16 %, 0.223, 107.7 px
+# (those at 2 torch threads; at 1, as the package runs now: ATE 0.17 %, AbsRel 0.221, focal 107.8 px (17.9 %))
 BOUND_ATE, BOUND_ABSREL, BOUND_FOCAL = 0.02, 0.27, 0.25
 
 
@@ -41,8 +42,8 @@ def _absrel(pred: np.ndarray, gt: np.ndarray) -> float:
 @pytest.fixture(scope="module")
 def fitted(scene):
     clip, flows, tracks = scene
-    torch.set_num_threads(2)
-    # the default FitConfig, intrinsics NOT supplied: depth, poses and the focal are all fitted
+    # the default FitConfig, intrinsics NOT supplied: depth, poses and the focal are all fitted (one torch
+    # thread, as the whole package: conftest.py)
     return fit_clip(clip.frames, flows, config=FitConfig(), tracks=tracks)
 
 
