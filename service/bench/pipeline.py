@@ -25,7 +25,9 @@ encoding, commits) is the measured window. `--cold` starts the actors inside eac
     `stage_throughput` with the process clock) at each `--stage-hw` size. With `--baseline-tree DIR` (a
     checkout of an earlier commit, e.g. `git worktree add /tmp/base 8ad2807`) the same clips are measured
     by the same script in a subprocess on each tree, interleaved (baseline, this tree, per size), so before
-    and after come from one run on one machine. `--stages-only`: only (e).
+    and after come from one run on one machine; each subprocess's peak RSS is printed too. Several
+    `--stage-frames` values measure each size at each clip length (cost and memory against length).
+    `--stages-only`: only (e).
 """
 
 from __future__ import annotations
@@ -67,7 +69,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-flow", action="store_true", help="flow and tracks off (CPU stages: decode, finish)")
     parser.add_argument("--stage-hw", type=int, nargs="+", default=[288, 384, 96, 128], metavar="H W",
                         help="(e) sizes, as H W pairs")
-    parser.add_argument("--stage-frames", type=int, default=24, help="(e) frames per RGB-D clip")
+    parser.add_argument("--stage-frames", type=int, nargs="+", default=[24],
+                        help="(e) frames per RGB-D clip; several values: each size at each length (cost vs length)")
     parser.add_argument("--stage-clips", type=int, default=2, help="(e) clips per size")
     parser.add_argument("--baseline-tree", default=None,
                         help="(e) also measure this checkout of an earlier commit (before/after in one run)")
@@ -198,12 +201,15 @@ bench.stage_throughput(spec, url, clips=1)  # warm-up: imports, the flow provide
 time.perf_counter = time.process_time  # the stages' own clock reads process CPU time from here on
 fps = bench.stage_throughput(spec, url, clips=clips)
 print("STAGES " + json.dumps({k: 1000.0 / v for k, v in fps.items()}))
+import resource
+print("PEAK_RSS_MB " + str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
 """
 
 
-def stage_cpu_ms(tree: str, shard: str, height: int, width: int, clips: int) -> dict[str, float]:
-    """CPU ms per frame of each CPU stage (decode, correspond, finish, encode_commit) on the RGB-D `shard`,
-    measured by `_STAGE_SCRIPT` in a fresh one-thread subprocess importing the code of `tree`."""
+def stage_cpu_ms(tree: str, shard: str, height: int, width: int, clips: int) -> tuple[dict[str, float], float]:
+    """(CPU ms per frame of each CPU stage (decode, correspond, finish, encode_commit) on the RGB-D `shard`,
+    peak RSS in MB of the measuring process), measured by `_STAGE_SCRIPT` in a fresh one-thread subprocess
+    importing the code of `tree` (the peak covers its imports, the warm-up clip and the measured clips)."""
     import subprocess
     import sys
 
@@ -214,35 +220,40 @@ def stage_cpu_ms(tree: str, shard: str, height: int, width: int, clips: int) -> 
     lines = [ln for ln in done.stdout.splitlines() if ln.startswith("STAGES ")]
     if done.returncode != 0 or not lines:
         raise RuntimeError(f"stage measurement on {tree} failed (exit {done.returncode}): {done.stderr[-2000:]}")
-    return json.loads(lines[-1][len("STAGES "):])
+    rss = [float(ln.split()[1]) for ln in done.stdout.splitlines() if ln.startswith("PEAK_RSS_MB ")]
+    return json.loads(lines[-1][len("STAGES "):]), (rss[-1] if rss else float("nan"))
 
 
 def stage_table(args: argparse.Namespace, work: Path) -> dict:
-    """(e): {"HxW": {"before"?: {stage: ms}, "after": {stage: ms}, "load": [...]}} and prints the table."""
+    """(e): {"HxW" (one length) or "HxW/Tfr": {"before"?: {stage: ms}, "after": {stage: ms}, "load_*": ...,
+    "peak_rss_mb_*": ...}} and prints the table."""
     here = str(Path(__file__).resolve().parents[2])
     sizes = list(zip(args.stage_hw[0::2], args.stage_hw[1::2]))
     trees = ([("before", str(Path(args.baseline_tree).resolve()))] if args.baseline_tree else []) + [("after", here)]
     table: dict = {}
+    lengths = list(args.stage_frames)
     for height, width in sizes:
-        shard = make_synthetic_rgbd_shard(work / f"rgbd-stages-{height}x{width}", args.stage_frames, height, width,
-                                          clips=args.stage_clips)
-        row: dict = {}
-        for name, tree in trees:
-            row[name] = stage_cpu_ms(tree, shard, height, width, args.stage_clips)
-            row[f"load_{name}"] = round(os.getloadavg()[0], 2)
-            row[name]["total"] = sum(row[name].values())
-        table[f"{height}x{width}"] = row
+        for frames in lengths:
+            folder = f"rgbd-stages-{height}x{width}" + (f"-{frames}fr" if frames != 24 else "")
+            shard = make_synthetic_rgbd_shard(work / folder, frames, height, width, clips=args.stage_clips)
+            row: dict = {}
+            for name, tree in trees:
+                row[name], row[f"peak_rss_mb_{name}"] = stage_cpu_ms(tree, shard, height, width, args.stage_clips)
+                row[f"load_{name}"] = round(os.getloadavg()[0], 2)
+                row[name]["total"] = sum(row[name].values())
+            table[f"{height}x{width}" if len(lengths) == 1 else f"{height}x{width}/{frames}fr"] = row
     stages = ["decode", "correspond", "finish", "encode_commit", "total"]
-    print(f"(e) CPU ms per frame, RGB-D clips of {args.stage_frames} frames, one thread, all stages on"
+    print(f"(e) CPU ms per frame, RGB-D clips of {'/'.join(map(str, lengths))} frames, one thread, all stages on"
           + (f" (before = {args.baseline_tree})" if args.baseline_tree else ""))
-    head = f"{'size':<10}{'stage':<15}" + "".join(f"{n:>10}" for n, _ in trees)
+    head = f"{'size':<15}{'stage':<15}" + "".join(f"{n:>10}" for n, _ in trees)
     print(head + ("     ratio" if len(trees) == 2 else ""))
     for size, row in table.items():
         for stage in stages:
             values = [row[n][stage] for n, _ in trees]
             ratio = f"{values[0] / values[1]:>10.2f}" if len(values) == 2 and values[1] > 0 else ""
-            print(f"{size:<10}{stage:<15}" + "".join(f"{v:>10.1f}" for v in values) + ratio)
-        print(f"{'':<10}{'load average':<15}" + "".join(f"{row[f'load_{n}']:>10.2f}" for n, _ in trees))
+            print(f"{size:<15}{stage:<15}" + "".join(f"{v:>10.1f}" for v in values) + ratio)
+        print(f"{'':<15}{'peak RSS MB':<15}" + "".join(f"{row[f'peak_rss_mb_{n}']:>10.0f}" for n, _ in trees))
+        print(f"{'':<15}{'load average':<15}" + "".join(f"{row[f'load_{n}']:>10.2f}" for n, _ in trees))
     return table
 
 
