@@ -146,7 +146,8 @@ def overlap_edges(
     *,
     fixed_scale: bool = False,
 ) -> list[PoseGraphEdge | None]:
-    """One edge per neighbouring pair (k-1, k) from all its shared frames (None where degenerate).
+    """One edge per neighbouring pair (k-1, k) from all its shared frames (None where even the uniform fit on the
+    finite shared pixels is degenerate).
 
     outputs: one WindowOutput (batch 1) per window; flying: (F, H, W) bool per window. The shared frames'
     pixels are taken on a regular stride grid of at most `_OVERLAP_POINTS` pixels per frame (every pixel
@@ -172,7 +173,12 @@ def overlap_edges(
         weight = torch.where(finite, weight, torch.zeros_like(weight))
         src = torch.where(finite[:, None], src, torch.zeros_like(src))
         dst = torch.where(finite[:, None], dst, torch.zeros_like(dst))
-        edges.append(_edge(k - 1, k, "overlap", src, dst, weight, fixed_scale))
+        edge = _edge(k - 1, k, "overlap", src, dst, weight, fixed_scale)
+        if edge is None:
+            # as stitch_windows: where the confidence / flying weights leave the fit degenerate (fewer than 3
+            # weighted pixels), every finite shared pixel is still a correspondence: fitted with uniform weights
+            edge = _edge(k - 1, k, "overlap", src, dst, finite.to(dst.dtype), fixed_scale)
+        edges.append(edge)
     return edges
 
 

@@ -153,6 +153,22 @@ def _frame_positions(outputs: Sequence[WindowOutput], windows: Sequence[tuple[in
     return centres
 
 
+def untied_windows(num_windows: int, edges: Sequence[Any]) -> list[int]:
+    """The windows no chain of edges (any kind) ties to window 0: the graph has no measurement that places them,
+    so its solution keeps their initial value (the identity where their overlap edge is missing)."""
+    parent = list(range(num_windows))
+
+    def root(k: int) -> int:
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    for e in edges:
+        parent[root(e.i)] = root(e.j)
+    return [k for k in range(num_windows) if root(k) != root(0)]
+
+
 def _rigid(sim: np.ndarray) -> np.ndarray:
     scale = float(np.cbrt(np.linalg.det(sim[:3, :3])))
     u, _, vt = np.linalg.svd(sim[:3, :3] / scale)
@@ -382,7 +398,12 @@ def refine_clip(
     unrefined = _frame_positions(work, windows, chain, total)
     refined = recon.extrinsics[:, :3, 3].to(torch.float64).numpy()
     report.deviation = float(np.sqrt(np.nanmean(((refined - unrefined) ** 2).sum(-1)))) / extent
-    if not (np.isfinite(refined).all() and np.isfinite(report.deviation)):
+    untied = untied_windows(len(windows), edges)
+    if untied:
+        report.rejected, report.reject_reason = True, (
+            f"windows {untied} are tied to no other window (no valid overlap, keyframe, loop or track edge): "
+            "the graph cannot place them")
+    elif not (np.isfinite(refined).all() and np.isfinite(report.deviation)):
         report.rejected, report.reject_reason = True, "non-finite refined poses"
     elif report.residual_after > report.residual_before * (1 + 1e-6) + 1e-12:
         report.rejected, report.reject_reason = True, (

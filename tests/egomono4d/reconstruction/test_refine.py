@@ -11,6 +11,7 @@ from egomono4d.correspondence import FlowResult, TrackConfig, get_track_provider
 from egomono4d.geometry import flying_pixel_mask, plan_windows, transform_points, unproject
 from egomono4d.model.output import WindowOutput
 from egomono4d.reconstruction import RefineConfig, StitchConfig, refine_clip, stitch_windows
+from egomono4d.reconstruction.pose_graph import PoseGraphEdge
 from egomono4d.reconstruction.simulate import simulated_windows
 from tests.tolerances import F64_ATOL
 
@@ -157,3 +158,44 @@ def test_bad_inputs(clip, tracks):
         TrackConfig(seed_every=0)
     off = refine_clip(outs, plan, config=RefineConfig(enabled=False))
     assert off.refinement is None
+
+
+def test_an_overlap_whose_weights_are_all_flying_still_ties_the_windows(clip):
+    """A window whose confidence / flying weights leave fewer than 3 shared pixels (a random-init network's depth
+    flagged flying almost everywhere) is still placed, as stitch_windows places it: by the uniform fit on the
+    finite shared pixels. Before, the edge was dropped and the window stayed at the identity, accepted."""
+    from egomono4d.reconstruction.pose_graph import overlap_edges
+
+    plan = plan_windows(7, 4, 1)  # (0, 4), (3, 7): one shared frame
+    outs, scales = simulated_windows(clip.depth, clip.intrinsics, clip.extrinsics, plan, scale_jitter=0.2, seed=4)
+    flying = [torch.ones_like(o.depths[0], dtype=torch.bool) for o in outs]
+    (edge,) = overlap_edges(outs, plan, flying)
+    assert edge is not None and edge.kind == "overlap"
+    # the truth, hand-composed: window k holds x_k = s_k · E_{start_k}⁻¹ X (simulate.py: depths and translations
+    # times s_k), so x_0 = M x_1 with M = [(s_0 / s_1) R_rel, s_0 t_rel], rel = E_0⁻¹ E_3
+    e = clip.extrinsics.astype(np.float64)
+    rel = np.linalg.inv(e[0]) @ e[3]
+    truth = np.eye(4)
+    truth[:3, :3] = rel[:3, :3] * scales[0] / scales[1]
+    truth[:3, 3] = rel[:3, 3] * scales[0]
+    np.testing.assert_allclose(edge.measurement, truth, atol=1e-6)
+
+
+def test_a_window_no_edge_ties_is_rejected_not_left_at_the_identity(clip):
+    """No finite shared pixel and no keyframe images: the graph has nothing that places window 1; the refinement
+    is rejected with the reason (the plain stitching's output), never accepted with window 1 at the identity."""
+    from egomono4d.reconstruction.refine import untied_windows
+
+    assert untied_windows(3, []) == [1, 2]
+    assert untied_windows(3, [PoseGraphEdge(0, 2, np.eye(4), np.ones(7), "loop", 3, np.zeros((0, 3)),
+                                            np.zeros((0, 3)))]) == [1]
+    plan = plan_windows(7, 4, 1)
+    outs, _ = simulated_windows(clip.depth, clip.intrinsics, clip.extrinsics, plan, scale_jitter=0.2, seed=4)
+    outs[1].depths[0, 0] = float("nan")  # window 1's shared frame has no finite point (nor its surfaces)
+    outs[1].surfaces[0, 0] = float("nan")
+    recon = refine_clip(outs, plan)
+    report = recon.refinement
+    assert report.num_overlap_edges == 0 and report.rejected
+    assert "windows [1] are tied to no other window" in report.reject_reason
+    plain = stitch_windows(outs, plan)
+    np.testing.assert_allclose(recon.extrinsics.numpy(), plain.extrinsics.numpy(), atol=F64_ATOL)
