@@ -20,9 +20,12 @@ setup: $(STAMP)
 demo: setup
 	$(VENV)/bin/egomono4d demo
 
+# two xdist workers, one module per worker at a time (`--dist loadfile`: module fixtures made once), one torch /
+# BLAS thread each (two 2-thread processes on 2 cores oversubscribe: small-op torch work cost 4-9x the CPU);
+# the longest modules are collected first (tests/conftest.py LONGEST_MODULES)
 test: setup
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist loadfile
 
 # the inner loop (<= 3 min on 2 cores): pure units, no Ray (ray.init fails under EGOMONO4D_TEST_FAST=1),
 # nothing marked slow, no full-network reference run (`parity`: the ViT-S/14 loss step alone is ~70 s);

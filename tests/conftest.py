@@ -68,6 +68,32 @@ def _no_ray_in_the_fast_tier():
     ray.init = original
 
 
+# The longest modules, longest first (wall seconds per module with `make test`'s two xdist workers on the 2-core
+# machine, 2026-12-22): they are collected first so that the workers (`--dist loadfile`: a module stays on one
+# worker, its module fixtures made once) start them early and the short modules fill the tail; collected last,
+# the training module alone ran ~4 min after the other worker had gone idle. Order only: nothing is skipped.
+LONGEST_MODULES: tuple[str, ...] = (
+    "tests/service/test_train.py",
+    "tests/egomono4d/losses/test_loss_parity.py",
+    "tests/service/test_multinode.py",
+    "tests/service/test_faults.py",
+    "tests/service/cli/test_live_head.py",
+    "tests/service/test_s3.py",
+    "tests/service/test_feeders.py",
+    "tests/service/test_demo.py",
+    "tests/egomono4d/fitting/test_fit.py",
+    "tests/service/cli/test_metrics_export.py",
+    "tests/golden/test_golden.py",
+    "tests/egomono4d/model/test_window_parity.py",
+    "tests/service/cli/test_progress.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {path: i for i, path in enumerate(LONGEST_MODULES)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))  # stable: the rest in order
+
+
 def _note_skip(report) -> None:
     reason = disallowed_skip(report)
     if reason is not None:
