@@ -10,10 +10,10 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from egomono4d.geometry import normalize_intrinsics
+# torch (and egomono4d.geometry, which is torch) are imported where a prior runs: this module is imported with
+# `PriorConfig` by the pseudo-label spec and job kind, which a committer process loads without torch
 
 
 class PriorConfig(BaseModel):
@@ -50,6 +50,8 @@ class ProvidedPrior:
     name = "provided"
 
     def predict(self, frames: np.ndarray, depth: np.ndarray | None, K_pixels: np.ndarray | None, key: str = "clip"):
+        from egomono4d.geometry import normalize_intrinsics
+
         t, h, w = frames.shape[:3]
         if depth is None:
             raise PriorError(f"{key}: prior.source='provided' but the clip has no {key}.depth.npy")
@@ -68,6 +70,8 @@ class UniDepthPrior:
     name = "unidepth"
 
     def __init__(self, weights: str, config: str | None = None, device: str = "auto", batch_frames: int = 8):
+        import torch
+
         from egomono4d.model.loading import load_unidepth
 
         if device == "auto":
@@ -76,15 +80,19 @@ class UniDepthPrior:
         self.batch_frames = int(batch_frames)
         self.model = load_unidepth(weights, config).to(device).eval()
 
-    @torch.inference_mode()
     def predict(self, frames: np.ndarray, depth=None, K_pixels=None, key: str = "clip"):
+        import torch
+
+        from egomono4d.geometry import normalize_intrinsics
+
         t, h, w = frames.shape[:3]
         depths, Ks = [], []
-        for start in range(0, t, self.batch_frames):
-            chunk = torch.from_numpy(np.ascontiguousarray(frames[start : start + self.batch_frames]))
-            out = self.model.infer(chunk.permute(0, 3, 1, 2).to(self.device))
-            depths.append(out["depth"][:, 0].float().cpu().numpy())
-            Ks.append(out["intrinsics"].double().cpu().numpy())
+        with torch.inference_mode():
+            for start in range(0, t, self.batch_frames):
+                chunk = torch.from_numpy(np.ascontiguousarray(frames[start : start + self.batch_frames]))
+                out = self.model.infer(chunk.permute(0, 3, 1, 2).to(self.device))
+                depths.append(out["depth"][:, 0].float().cpu().numpy())
+                Ks.append(out["intrinsics"].double().cpu().numpy())
         depth_all = np.concatenate(depths).astype(np.float32)
         if not np.isfinite(depth_all).all():
             raise PriorError(f"{key}: UniDepth gave non-finite depth")

@@ -12,12 +12,16 @@ from egomono4d.io import ClipFailure, ClipValidationError
 from egomono4d.io.preprocess import Preprocessing
 from egomono4d.io.shard_codec import load_sample
 from egomono4d.pseudolabel import LabelShardWriter, make_labels
-from jobs.pseudolabel import PseudoLabelJob, pseudolabel_hash, pseudolabel_provenance
 from service.runtime.errors import describe_exception
 from service.runtime.kinds import JobKind, limits_of
 from service.runtime.metrics import MetricSpec
-from service.runtime.providers import flow_provider
 from service.runtime.records import PreparedClip
+
+
+def _spec():
+    import jobs.pseudolabel  # the spec imports jobs.spec, whose configs live beside their torch code (flow)
+
+    return jobs.pseudolabel
 
 
 def _pseudolabel_row(key: str, status: str, error: str | None = None) -> dict:
@@ -33,13 +37,15 @@ class PseudoLabelKind(JobKind):
         "shards": MetricSpec("egomono4d_pseudolabel_shards", "counter", "pseudo-label shards", ("status", "job")),
     }
 
-    spec_type: ClassVar[type] = PseudoLabelJob
+    @property
+    def spec_type(self) -> type:
+        return _spec().PseudoLabelJob
 
     def spec_hash(self, spec) -> str:
-        return pseudolabel_hash(spec)
+        return _spec().pseudolabel_hash(spec)
 
     def provenance(self, spec) -> dict:
-        return pseudolabel_provenance(spec)
+        return _spec().pseudolabel_provenance(spec)
 
     def scheduler_batch(self, spec) -> int:
         return spec.prior.batch_frames  # frames of several clips per prior forward
@@ -51,6 +57,8 @@ class PseudoLabelKind(JobKind):
     def flow(spec):
         """The shared flow builder (`service.runtime.providers.flow_provider`): GMFlow from `flow.weights`, else
         from `model.checkpoint` (a released checkpoint), exactly as a reconstruct job builds it."""
+        from service.runtime.providers import flow_provider  # torch: not among a committer's imports
+
         return flow_provider(spec.flow, spec.model.checkpoint)
 
     def prepare(self, spec, shard_id, url, ref, correspond):

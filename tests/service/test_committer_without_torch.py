@@ -64,3 +64,58 @@ def test_a_committer_stores_a_clip_without_importing_torch(tmp_path):
     assert table["frame_index"] == [0, 1, 2, 3]
     stored = np.stack([np.frombuffer(b, "<f2") for b in table["depth"]])  # docs/formats.md: float16 bytes, row-major
     np.testing.assert_array_equal(stored.reshape(clip.depths.shape), clip.depths.astype(np.float16))
+
+
+PSEUDOLABEL_CHILD = textwrap.dedent(
+    """
+    import json, pickle, sys
+    import service.runtime.committer
+    from egomono4d.commit import open_sink
+    from service.runtime.kinds import kind_named
+
+    out, finished = sys.argv[1], sys.argv[2]
+    kind = kind_named("pseudolabel")
+    with open(finished, "rb") as f:
+        labels, row = pickle.load(f)  # a pseudo-label finish task's (PseudoLabels, row)
+    sink = open_sink(out, spec_hash="h", spec={}, heartbeat=False)
+    writer = kind.open_writer(sink, "clips-000000", input_url="/in/clips-000000.tar", fingerprint="f")
+    writer.add_clip(labels, row)
+    frames = kind.num_frames(labels)
+    writer.commit()
+    sink.close()
+    print(json.dumps({"frames": frames, "heavy": sorted(m for m in sys.modules
+                      if m.split(".")[0] == "torch" or m.startswith("egomono4d.correspondence.flow")
+                      or m.startswith("egomono4d.model") or m == "egomono4d.geometry")}))
+    """
+)
+
+
+def test_a_pseudolabel_committer_stores_labels_without_importing_torch(tmp_path):
+    """The same for `kind: pseudolabel` (its kind imports the spec, the flow provider and the priors' torch only
+    where they run); the label tar is read back with tarfile + numpy, not the project's label reader."""
+    import io
+    import tarfile
+
+    from egomono4d.pseudolabel import PseudoLabels
+
+    rng = np.random.default_rng(0)
+    labels = PseudoLabels(
+        prior_depth=rng.uniform(0.5, 3.0, (3, 6, 8)).astype(np.float16),
+        prior_intrinsics=np.broadcast_to(np.array([[1.0, 0, 0.5], [0, 1.3, 0.5], [0, 0, 1]], np.float32), (3, 3, 3)).copy(),
+        non_flying=rng.uniform(size=(3, 6, 8)) > 0.2, static=rng.uniform(size=(3, 6, 8)) > 0.3,
+        info={"height": 6, "width": 8},
+    )  # fmt: skip
+    finished = tmp_path / "finished.pkl"
+    finished.write_bytes(pickle.dumps((labels, {"key": "clip-a", "status": "ok", "error": None})))
+    out = tmp_path / "out"
+    repo = Path(__file__).resolve().parents[2]
+    done = subprocess.run([sys.executable, "-c", PSEUDOLABEL_CHILD, str(out), str(finished)], capture_output=True,
+                          text=True, cwd=repo, timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads(done.stdout.strip().splitlines()[-1]) == {"frames": 3, "heavy": []}
+    with tarfile.open(out / "labels/clips-000000.tar") as tar:
+        depth = np.load(io.BytesIO(tar.extractfile("clip-a.prior_depth.npy").read()))
+        static = np.load(io.BytesIO(tar.extractfile("clip-a.static.npy").read()))
+    np.testing.assert_array_equal(depth, labels.prior_depth)
+    np.testing.assert_array_equal(static, labels.static)
+    assert (out / "manifests/clips-000000.json").is_file()
