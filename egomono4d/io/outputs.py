@@ -140,6 +140,19 @@ def _pack_mask(mask: np.ndarray) -> bytes:
     return np.packbits(np.asarray(mask, dtype=bool).reshape(-1)).tobytes()
 
 
+def _frame_bytes(values: np.ndarray) -> pa.Array:
+    """A `binary` column of one row per frame of `values` (T, ...): each row the frame's bytes, row-major, as
+    `values[t].tobytes()` — but over the array's own buffer (no per-frame bytes objects, no copy of the clip)."""
+    values = np.ascontiguousarray(values)
+    rows = values.shape[0]
+    data = values.reshape(-1).view(np.uint8)
+    size = data.size // rows if rows else 0
+    if data.size >= 2**31:  # int32 offsets: one clip's column beyond 2 GiB goes frame by frame
+        return pa.array([values[t].tobytes() for t in range(rows)], pa.binary())
+    offsets = np.arange(0, (rows + 1) * size, size, dtype=np.int32) if rows else np.zeros(1, np.int32)
+    return pa.Array.from_buffers(pa.binary(), rows, [None, pa.py_buffer(offsets), pa.py_buffer(data)])
+
+
 def _unpack_mask(data: bytes, height: int, width: int) -> np.ndarray:
     bits = np.unpackbits(np.frombuffer(data, np.uint8), count=height * width)
     return bits.astype(bool).reshape(height, width)
@@ -168,13 +181,13 @@ def frames_batch(result: ClipResult, *, include_points: bool = False) -> pa.Reco
         "frame_index": list(range(T)),
         "height": [H] * T,
         "width": [W] * T,
-        "depth": [depth16[t].tobytes() for t in range(T)],
-        "confidence": [conf8[t].tobytes() for t in range(T)],
+        "depth": _frame_bytes(depth16),
+        "confidence": _frame_bytes(conf8),
         "intrinsics": [np.asarray(result.intrinsics[t], np.float64).reshape(9).tolist() for t in range(T)],
         "extrinsics": [np.asarray(result.extrinsics[t], np.float64).reshape(16).tolist() for t in range(T)],
         "flying_mask": [_pack_mask(result.flying[t]) for t in range(T)],
         "dynamic_mask": [None if result.dynamic is None else _pack_mask(result.dynamic[t]) for t in range(T)],
-        "points": [None if points is None else points[t].tobytes() for t in range(T)],
+        "points": pa.nulls(T, pa.binary()) if points is None else _frame_bytes(points),
     }
     return pa.RecordBatch.from_pydict(cols, schema=FRAMES_SCHEMA)
 

@@ -92,7 +92,7 @@ def validate_depth(depth: np.ndarray, member: str, *, required: bool = False) ->
 
 def check_float16_range(name: str, key: str, values: np.ndarray) -> None:
     """Raise `ClipValidationError` when a finite-or-inf value would not survive float16 storage."""
-    finite_big = np.abs(np.nan_to_num(values, nan=0.0, posinf=np.inf, neginf=np.inf)) > FLOAT16_MAX
+    finite_big = np.abs(values) > FLOAT16_MAX  # ±inf too; NaN compares False (one temporary, not three)
     if finite_big.any():
         worst = float(np.nanmax(np.abs(values[finite_big])))
         raise ClipValidationError(

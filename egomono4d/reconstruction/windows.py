@@ -129,10 +129,13 @@ class WindowBatch:
         """One batch of the windows of `batches` (e.g. of several clips), in order.
 
         All must share F, H, W and the same extras names; `windows` then repeats clip-local ranges,
-        so split the predictions back with `len(batch)` of each part.
+        so split the predictions back with `len(batch)` of each part. One batch is returned as it is (no copy
+        of a clip's windows).
         """
         if not batches:
             raise ValueError("WindowBatch.concatenate needs at least one batch")
+        if len(batches) == 1 and batches[0].targets is None:
+            return batches[0]
         if any(b.targets is not None for b in batches):
             raise ValueError("WindowBatch.concatenate joins inference windows; training batches come from collate")
         names = set(batches[0].extras)
@@ -262,11 +265,16 @@ def predict_windows(
     *,
     windows_per_batch: int = 8,
     device: torch.device | str | None = None,
+    compact: bool = False,
 ) -> WindowOutput:
     """Run `predictor.forward_window` over the batch, `windows_per_batch` windows per call (no grad).
 
-    Inputs are moved to `device` (default: left where they are); outputs are returned on the CPU,
-    concatenated over all windows (B = len(batch)).
+    Inputs are moved to `device` (default: left where they are) and converted to the model's float32 one
+    call's part at a time; outputs are returned on the CPU, concatenated over all windows (B = len(batch)).
+    compact: each part's output is made `WindowOutput.compact()` as it arrives (what a replica ships: float16
+    weights, surfaces derived), so a clip's full-precision outputs are never all held at once — the
+    result equals `predict_windows(...).compact()`. Memory then grows with the clip by 6 bytes per pixel
+    per window frame, plus one part's inputs and full outputs.
     """
     if not isinstance(windows_per_batch, int) or windows_per_batch < 1:
         raise ValueError(f"windows_per_batch must be an int >= 1, got {windows_per_batch!r}")
@@ -274,16 +282,14 @@ def predict_windows(
         raise TypeError(f"predictor {type(predictor).__name__} has no forward_window(videos, flows_forward, flows_backward)")
     results: list[WindowOutput] = []
     starts = range(0, len(batch), windows_per_batch)
-    # on the host, every part's videos are converted before the first forward (so no forward waits on
-    # a conversion); on an accelerator each part is moved as bytes and converted there, part by part
-    on_host = device is None or torch.device(device).type == "cpu"
-    host_videos = [model_videos(batch.videos[first : first + windows_per_batch]) for first in starts] if on_host else []
+    # each part's videos converted just before its call (on an accelerator: moved as bytes, converted there):
+    # converting every part first held the whole clip's float32 videos (12 bytes per pixel per window frame)
     with torch.no_grad():
-        for index, first in enumerate(starts):
+        for first in starts:
             part = batch.select(slice(first, first + windows_per_batch))
             move = (lambda x: x.to(device)) if device is not None else (lambda x: x)
             out = predictor.forward_window(
-                host_videos[index] if on_host else model_videos(part.videos, device),
+                model_videos(part.videos, device),
                 move(part.flows_forward),
                 move(part.flows_backward),
                 **{name: move(value) for name, value in part.extras.items()},
@@ -292,5 +298,6 @@ def predict_windows(
                 raise TypeError(f"{type(predictor).__name__}.forward_window returned {type(out).__name__}, not WindowOutput")
             if out.depths.shape[0] != len(part):
                 raise ValueError(f"predictor returned {out.depths.shape[0]} windows for a batch of {len(part)}")
-            results.append(out.to("cpu"))
+            results.append(out.compact() if compact else out.to("cpu"))
+            del out
     return WindowOutput.concatenate(results)

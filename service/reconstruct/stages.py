@@ -151,7 +151,9 @@ def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> lis
     per_clip: dict[int, object] = {}
     for members in groups.values():
         batches = [window_batch(clips[i], predictor) for i in members]
-        out = predict_windows(predictor, WindowBatch.concatenate(batches), windows_per_batch=batch_windows, device=device)
+        # compacted part by part: the clips' full-precision outputs are never all held at once
+        out = predict_windows(predictor, WindowBatch.concatenate(batches), windows_per_batch=batch_windows, device=device,
+                              compact=True)
         first = 0
         for i, b in zip(members, batches):
             per_clip[i] = out.select(slice(first, first + len(b)))

@@ -129,6 +129,36 @@ def test_predict_windows_batches_and_matches_one_at_a_time():
         predict_windows(object(), batch)
 
 
+def test_predict_windows_compact_part_by_part_equals_compacting_the_whole():
+    """compact=True (the replica's form) gives exactly `predict_windows(...).compact()`, and no earlier part's
+    full-precision output is still alive when the next part is predicted (weak references to its weights)."""
+    import weakref
+
+    frames, _, forward, backward = _sliding_plane_clip(11)
+    batch = make_windows(frames, forward, backward)
+
+    class Watching(_CountingPredictor):
+        def __init__(self):
+            super().__init__()
+            self.outputs: list = []
+            self.alive_at_call: list[int] = []
+
+        def forward_window(self, videos, flows_forward, flows_backward, **extras):
+            self.alive_at_call.append(sum(ref() is not None for ref in self.outputs))
+            out = super().forward_window(videos, flows_forward, flows_backward, **extras)
+            self.outputs.append(weakref.ref(out.weights))
+            return out
+
+    whole, parts = Watching(), Watching()
+    want = predict_windows(whole, batch, windows_per_batch=1).compact()
+    got = predict_windows(parts, batch, windows_per_batch=1, compact=True)
+    assert whole.alive_at_call == [0, 1, 2, 3]  # the full outputs pile up until the concatenation
+    assert parts.alive_at_call == [0, 0, 0, 0]
+    assert got.surfaces_derived and got.weights.dtype == torch.float16
+    for name in ("depths", "intrinsics", "extrinsics", "weights", "surfaces"):
+        assert torch.equal(getattr(got, name), getattr(want, name)), name
+
+
 def test_predict_windows_rejects_bad_predictor_output():
     frames, _, forward, backward = _sliding_plane_clip(5)
     batch = make_windows(frames, forward, backward)

@@ -174,3 +174,30 @@ def test_the_writer_refuses_a_clip_without_confidence_or_flying_by_name(tmp_path
                    extrinsics=np.tile(np.eye(4), (2, 1, 1)), tracks_2d=np.zeros((2, 5, 2)))
     with pytest.raises(TypeError):  # keyword-only: a positional call cannot mix up confidence and intrinsics
         ClipResult("c", np.ones((2, 3, 4)), np.eye(3), np.tile(np.eye(4), (2, 1, 1)))
+
+
+def test_frame_columns_are_each_frames_bytes_and_float16_range_is_checked_with_nan_and_inf():
+    """The binary columns are built over the clip's own buffer (no per-frame bytes): each row must still be the
+    frame's row-major bytes, as `tobytes()` gives them; the float16 range check refuses ±inf and 7e4 and lets NaN
+    (an unseen pixel) through."""
+    import pyarrow as pa
+
+    from egomono4d.io.outputs import _frame_bytes, frames_batch
+    from egomono4d.io.validate import ClipValidationError, check_float16_range
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 5.0, (3, 4, 5)).astype(np.float32)
+    column = _frame_bytes(depth.astype("<f2"))
+    assert column.type == pa.binary() and column.to_pylist() == [depth[t].astype("<f2").tobytes() for t in range(3)]
+    assert _frame_bytes(np.zeros((0, 4, 5), np.uint8)).to_pylist() == []
+    clip = ClipResult(key="k", depths=depth, confidence=np.full((3, 4, 5), 0.5, np.float32),
+                      intrinsics=np.broadcast_to(np.eye(3), (3, 3, 3)), extrinsics=np.broadcast_to(np.eye(4), (3, 4, 4)),
+                      flying=np.zeros((3, 4, 5), bool), world_points=rng.normal(size=(3, 4, 5, 3)).astype(np.float32))  # fmt: skip
+    batch = frames_batch(clip, include_points=True)
+    assert batch.schema.field("depth").type == pa.binary()
+    assert batch.column("points").to_pylist()[2] == clip.world_points[2].astype("<f2").tobytes()
+    assert frames_batch(clip).column("points").null_count == 3
+    check_float16_range("depth", "k", np.array([1.0, np.nan, 6.5e4], np.float32))  # NaN and the float16 max pass
+    for bad in (np.inf, -np.inf, 7e4, -7e4):
+        with pytest.raises(ClipValidationError, match="beyond float16 range"):
+            check_float16_range("depth", "k", np.array([1.0, bad], np.float32))
