@@ -78,8 +78,11 @@ class RefineConfig(BaseModel):
     window's chained poses) gets its rotation and translation sigmas times `overlap_sigma_factor`.
     `track_poses`: re-solve each frame's pose from tracks anchored at the windows' first frames (off: same
     drift). `huber`: Huber threshold on each edge's whitened error (sigmas); `max_iterations`: solver
-    iterations. `max_deviation`: a refinement whose cameras move more than this × the scene extent (RMS) from
-    the unrefined ones is rejected (as is one that fits its own edges worse than the greedy chain); the clip
+    iterations. `max_deviation`, `deviation_per_drift`: a refinement whose cameras move (RMS) more than
+    max(`max_deviation`, `deviation_per_drift` × the chain's measured drift) × the scene extent from the
+    unrefined ones is rejected (as is one that fits its own edges worse than the greedy chain); the chain's
+    drift is what its own keyframe / loop / track edges measure (`RefineReport.chain_drift`), so a long clip
+    whose chained cameras are measured to have drifted may be corrected by as much, and no more; the clip
     keeps the unrefined stitching and `clips.refine_json` records why. `bundle_adjustment`: `on`, `off`, or
     `auto` (clips of at least `ba_min_frames` frames) over at most `ba_max_tracks` static tracks seen in at
     least `ba_min_track_frames` frames (off by default: measured not to help, docs/conventions.md (clip refinement)).
@@ -119,6 +122,7 @@ class RefineConfig(BaseModel):
     loop_candidates: int = Field(default=2, ge=0, le=64)
     loop_min_similarity: float = Field(default=0.8, ge=-1.0, le=1.0)
     max_deviation: float = Field(default=0.05, gt=0.0)
+    deviation_per_drift: float = Field(default=2.0, ge=0.0)
     match_level: int | Literal["auto"] = "auto"
     match_min_height: int = Field(default=32, ge=16)
     reuse_flows: bool = True
@@ -398,6 +402,9 @@ def refine_clip(
     unrefined = _frame_positions(work, windows, chain, total)
     refined = recon.extrinsics[:, :3, 3].to(torch.float64).numpy()
     report.deviation = float(np.sqrt(np.nanmean(((refined - unrefined) ** 2).sum(-1)))) / extent
+    # the chain's drift as its own independent measurements see it: the overlap edges are the chain itself
+    independent = [r for e, r in zip(edges, before) if e.kind != "overlap"]
+    report.chain_drift = float(max(independent)) / extent if independent else 0.0
     untied = untied_windows(len(windows), edges)
     if untied:
         report.rejected, report.reject_reason = True, (
@@ -409,10 +416,11 @@ def refine_clip(
         report.rejected, report.reject_reason = True, (
             f"the refined graph fits its edges worse than the chain (median residual {report.residual_after:.3g} > "
             f"{report.residual_before:.3g} of the extent)")
-    elif report.deviation > config.max_deviation:
+    elif report.deviation > max(config.max_deviation, config.deviation_per_drift * report.chain_drift):
         report.rejected, report.reject_reason = True, (
-            f"the refined cameras move {report.deviation:.3g} of the extent from the unrefined ones "
-            f"(bound refine.max_deviation = {config.max_deviation})")
+            f"the refined cameras move {report.deviation:.3g} of the extent from the unrefined ones (bound: "
+            f"max(refine.max_deviation = {config.max_deviation}, refine.deviation_per_drift = "
+            f"{config.deviation_per_drift} x the chain's measured drift {report.chain_drift:.3g}))")
     if report.rejected:
         recon = stitch_windows(outputs, windows, config=stitch, num_frames=total, flying=flying)
     report.seconds = time.perf_counter() - t0

@@ -76,6 +76,9 @@ class RefineReport:
     bundle_adjustment:    bundle adjustment ran; ba_* its figures (see bundle_adjustment.py)
     deviation:            RMS distance between the refined and the unrefined (greedy chain) camera
                           positions over the scene extent
+    chain_drift:          the chain's own measured inconsistency: the largest RMS world distance, under the
+                          unrefined (chained) placement, between the corresponding points of an edge that is
+                          not the chain's (keyframe, loop, track), over the scene extent (0: no such edge)
     rejected:             the refinement was rejected (reject_reason says why) and the clip keeps the
                           unrefined stitching; the figures above are those of the rejected solution
     seconds:              wall time of the refinement
@@ -105,6 +108,7 @@ class RefineReport:
     ba_reprojection_before: float = 0.0
     ba_reprojection_after: float = 0.0
     deviation: float = 0.0
+    chain_drift: float = 0.0
     rejected: bool = False
     reject_reason: str = ""
     seconds: float = 0.0

@@ -57,6 +57,9 @@ SPEC_HASH_CHANGES: list[tuple[str, str]] = [
     ("6327c08cce4d8e32", "issue 23 (P): FitConfig gained the triangulation-restart fields (triangulate_at/_gap/"
      "_every/_focal/_prior/_sigma_px, refine_learning_rate; off, hashed with their defaults); the golden job does "
      "not fit, nothing else moved"),
+    ("d7173ec002f56d34", "issue 19 (lead): RefineConfig gained deviation_per_drift (the deviation bound follows the "
+     "chain's measured drift; hashed with its default); the golden clips' refinements were kept before and are "
+     "kept now: nothing moved by it (refine_json's new chain_drift key is named in MOVED_JSON_KEYS)"),
 ]
 
 
@@ -110,6 +113,8 @@ _ISSUE19_MATCH = ("issue 19 (T, 3rd change): keyframe/frame matches on <= 512 st
                   "keyframe only (was both around it), Lucas-Kanade without its coarser pyramid level; the 24/400-frame "
                   "bench clips' ATE stays within the issue's "
                   "bounds (docs/conventions.md, clip refinement)")
+_ISSUE19_DRIFT = ("issue 19 (lead): refine_json gains `chain_drift`, the chain's drift its own keyframe/loop/track "
+                  "edges measure, which the deviation bound now admits (a new key; no recorded value moved by it)")
 MOVED: dict[tuple[str, str], tuple[float, str]] = {
     # against the fixture after the 3rd change: extrinsics 3.1e-3, points 5.9e-3, tracks 4.2e-3, sim3 1.1e-3,
     # residual 1.8e-4 measured (T)
@@ -124,7 +129,8 @@ MOVED: dict[tuple[str, str], tuple[float, str]] = {
 }
 MOVED_JSON_KEYS: dict[tuple[str, str], tuple[tuple[str, ...], str]] = {
     ("clips", "refine_json"): (("frame_posed_frames", "deviation", "residual_before", "residual_after", "cost_before",
-                                "cost_after"), _ISSUE19 + "; " + _ISSUE19_COST + "; " + _ISSUE19_MATCH),  # 8 -> 3 frames posed per clip
+                                "cost_after", "chain_drift"),
+                               _ISSUE19 + "; " + _ISSUE19_COST + "; " + _ISSUE19_MATCH + "; " + _ISSUE19_DRIFT),  # 8 -> 3 frames posed per clip
 }
 TOLERANT_LABELS: dict[str, str] = {}  # "<clip key>/<field>" -> reason
 TOLERANT_WEIGHTS: dict[str, str] = {}  # state-dict name prefix -> reason (compared by sum and projections)

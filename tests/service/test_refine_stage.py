@@ -88,7 +88,7 @@ def test_rejected_refinement_is_recorded_and_keeps_the_stitching(shard, tmp_path
     """A refinement over its deviation bound is not applied: the clip gets the unrefined stitching (the same
     window placements and poses as `refine.enabled: false`) and refine_json says why."""
     url, _ = shard
-    (result, row), = _run(_spec(url, str(tmp_path), refine={"max_deviation": 1e-12}), url)
+    (result, row), = _run(_spec(url, str(tmp_path), refine={"max_deviation": 1e-12, "deviation_per_drift": 0.0}), url)
     report = json.loads(row["refine_json"])
     assert report["rejected"] and "max_deviation" in report["reject_reason"] and report["deviation"] > 1e-12
     (plain, plain_row), = _run(_spec(url, str(tmp_path / "off"), refine={"enabled": False}), url)

@@ -81,6 +81,27 @@ def test_long_clip_refinement_is_never_worse_and_meets_the_bound(loop_clip):
     assert all(abs(w.scale - 1.0) < F64_ATOL for w in refined.windows)  # metric windows: scale 1 by construction
 
 
+def test_a_correction_as_large_as_the_chains_measured_drift_is_kept(loop_clip):
+    """The deviation bound follows the drift the chain's own keyframe/loop edges measure: a refinement that moves
+    the cameras further than `max_deviation` is kept when that drift admits it (and it is right: closer to the
+    renderer's cameras than the chain), and rejected when the drift term is off. Before, the fixed 5 % bound
+    alone threw away correct refinements of long clips (1,600 frames, docs/conventions.md: ATE 5.5e-2 kept
+    instead of 1.9e-4)."""
+    outs, plan, frames = loop_clip["outs"], loop_clip["plan"], loop_clip["frames"]
+    free = refine_clip(outs, plan, frames=frames, stitch=STITCH).refinement
+    assert free.chain_drift > 0 and free.deviation > 0
+    tight = free.deviation / 2  # a fixed bound this refinement exceeds
+    kept = refine_clip(outs, plan, frames=frames, stitch=STITCH, config=RefineConfig(
+        max_deviation=tight, deviation_per_drift=free.deviation / free.chain_drift * 1.01))
+    assert not kept.refinement.rejected
+    greedy = stitch_windows(outs, plan, config=STITCH)
+    assert _ate(loop_clip, kept.extrinsics) < _ate(loop_clip, greedy.extrinsics)
+    fixed = refine_clip(outs, plan, frames=frames, stitch=STITCH,
+                        config=RefineConfig(max_deviation=tight, deviation_per_drift=0.0))
+    assert fixed.refinement.rejected and "deviation_per_drift" in fixed.refinement.reject_reason
+    torch.testing.assert_close(fixed.extrinsics, greedy.extrinsics, rtol=0, atol=0)
+
+
 def test_loop_edges_on_a_revisit_match_the_true_relative_poses(loop_clip):
     outs, plan = loop_clip["outs"], loop_clip["plan"]
     work = [o.to(dtype=torch.float64) for o in outs]
@@ -119,7 +140,8 @@ def test_rejected_refinement_is_recorded_and_not_applied(loop_clip, monkeypatch)
     outs, plan = loop_clip["outs"][:4], plan_windows(13, 4, 1)
     frames = loop_clip["frames"][:13]
     greedy = stitch_windows(outs, plan, config=STITCH)
-    tight = refine_clip(outs, plan, frames=frames, config=RefineConfig(max_deviation=1e-12), stitch=STITCH)
+    tight = refine_clip(outs, plan, frames=frames, config=RefineConfig(max_deviation=1e-12, deviation_per_drift=0.0),
+                        stitch=STITCH)
     report = tight.refinement
     assert report.rejected and "max_deviation" in report.reject_reason and report.deviation > 1e-12
     torch.testing.assert_close(tight.extrinsics, greedy.extrinsics, rtol=0, atol=0)
