@@ -28,35 +28,41 @@ CHILD = textwrap.dedent(
     from egomono4d.commit import open_sink
     from service.runtime.kinds import kind_named
 
-    out, finished = sys.argv[1], sys.argv[2]
-    kind = kind_named("reconstruct")  # what ShardCommitter.begin does
+    out, finished, kind_name, options = sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4])
+    kind = kind_named(kind_name)  # what ShardCommitter.begin does
     with open(finished, "rb") as f:
-        result, row = pickle.load(f)  # a finish task's (ClipResult, row), as ray.get hands it over
+        result, row = pickle.load(f)  # a finish task's (result, row), as ray.get hands it over
     sink = open_sink(out, spec_hash="h", spec={}, heartbeat=False)
-    writer = kind.open_writer(sink, "clips-000000", input_url="/in/clips-000000.tar", fingerprint="f",
-                              depth_units="metric", include_points=False)
+    writer = kind.open_writer(sink, "clips-000000", input_url="/in/clips-000000.tar", fingerprint="f", **options)
     assert writer.add_clip(result, row) is None
     frames = kind.num_frames(result)
     writer.commit()
     sink.close()
     print(json.dumps({"frames": frames, "heavy": sorted(m for m in sys.modules
                       if m.split(".")[0] == "torch" or m.startswith("egomono4d.correspondence.flow")
-                      or m.startswith("egomono4d.model") or m == "service.reconstruct.stages")}))
+                      or m.startswith("egomono4d.model") or m == "egomono4d.geometry"
+                      or m in ("service.reconstruct.stages", "service.runtime.providers"))}))
     """
 )
 
 
-def test_a_committer_stores_a_clip_without_importing_torch(tmp_path):
-    clip = make_clip(num_frames=4)
-    finished = tmp_path / "finished.pkl"
-    finished.write_bytes(pickle.dumps((clip, clip_row(clip.key, "clips-000000", "ok", num_frames=4,
-                                                          depth_units="metric"))))  # fmt: skip
+def store_in_a_fresh_interpreter(tmp_path: Path, kind: str, finished: tuple, **options) -> tuple[Path, dict]:
+    """(output folder, the child's report) after storing `finished` through the committer's calls of `kind`."""
+    path = tmp_path / "finished.pkl"
+    path.write_bytes(pickle.dumps(finished))
     out = tmp_path / "out"
     repo = Path(__file__).resolve().parents[2]
-    done = subprocess.run([sys.executable, "-c", CHILD, str(out), str(finished)], capture_output=True, text=True,
-                          cwd=repo, timeout=120)  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", CHILD, str(out), str(path), kind, json.dumps(options)],
+                          capture_output=True, text=True, cwd=repo, timeout=120)  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
-    report = json.loads(done.stdout.strip().splitlines()[-1])
+    return out, json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_a_committer_stores_a_clip_without_importing_torch(tmp_path):
+    clip = make_clip(num_frames=4)
+    row = clip_row(clip.key, "clips-000000", "ok", num_frames=4, depth_units="metric")
+    out, report = store_in_a_fresh_interpreter(tmp_path, "reconstruct", (clip, row), depth_units="metric",
+                                               include_points=False)  # fmt: skip
     assert report == {"frames": 4, "heavy": []}
     (frames_file,) = (out / "frames").glob("*.parquet")
     table = pq.read_table(frames_file).to_pydict()
@@ -64,30 +70,6 @@ def test_a_committer_stores_a_clip_without_importing_torch(tmp_path):
     assert table["frame_index"] == [0, 1, 2, 3]
     stored = np.stack([np.frombuffer(b, "<f2") for b in table["depth"]])  # docs/formats.md: float16 bytes, row-major
     np.testing.assert_array_equal(stored.reshape(clip.depths.shape), clip.depths.astype(np.float16))
-
-
-PSEUDOLABEL_CHILD = textwrap.dedent(
-    """
-    import json, pickle, sys
-    import service.runtime.committer
-    from egomono4d.commit import open_sink
-    from service.runtime.kinds import kind_named
-
-    out, finished = sys.argv[1], sys.argv[2]
-    kind = kind_named("pseudolabel")
-    with open(finished, "rb") as f:
-        labels, row = pickle.load(f)  # a pseudo-label finish task's (PseudoLabels, row)
-    sink = open_sink(out, spec_hash="h", spec={}, heartbeat=False)
-    writer = kind.open_writer(sink, "clips-000000", input_url="/in/clips-000000.tar", fingerprint="f")
-    writer.add_clip(labels, row)
-    frames = kind.num_frames(labels)
-    writer.commit()
-    sink.close()
-    print(json.dumps({"frames": frames, "heavy": sorted(m for m in sys.modules
-                      if m.split(".")[0] == "torch" or m.startswith("egomono4d.correspondence.flow")
-                      or m.startswith("egomono4d.model") or m == "egomono4d.geometry")}))
-    """
-)
 
 
 def test_a_pseudolabel_committer_stores_labels_without_importing_torch(tmp_path):
@@ -105,14 +87,9 @@ def test_a_pseudolabel_committer_stores_labels_without_importing_torch(tmp_path)
         non_flying=rng.uniform(size=(3, 6, 8)) > 0.2, static=rng.uniform(size=(3, 6, 8)) > 0.3,
         info={"height": 6, "width": 8},
     )  # fmt: skip
-    finished = tmp_path / "finished.pkl"
-    finished.write_bytes(pickle.dumps((labels, {"key": "clip-a", "status": "ok", "error": None})))
-    out = tmp_path / "out"
-    repo = Path(__file__).resolve().parents[2]
-    done = subprocess.run([sys.executable, "-c", PSEUDOLABEL_CHILD, str(out), str(finished)], capture_output=True,
-                          text=True, cwd=repo, timeout=120)  # fmt: skip
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert json.loads(done.stdout.strip().splitlines()[-1]) == {"frames": 3, "heavy": []}
+    out, report = store_in_a_fresh_interpreter(tmp_path, "pseudolabel", (labels, {"key": "clip-a", "status": "ok",
+                                                                                  "error": None}))  # fmt: skip
+    assert report == {"frames": 3, "heavy": []}
     with tarfile.open(out / "labels/clips-000000.tar") as tar:
         depth = np.load(io.BytesIO(tar.extractfile("clip-a.prior_depth.npy").read()))
         static = np.load(io.BytesIO(tar.extractfile("clip-a.static.npy").read()))
