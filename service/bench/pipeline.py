@@ -14,7 +14,9 @@ encoding, commits) is the measured window. `--cold` starts the actors inside eac
     at 100 ms per window; and at 20 ms per window against the slowest stage's own throughput,
     each stage measured ALONE (in this process, one clip after another, nothing else running:
     decode, correspond, finish, encode+commit; frames/s per CPU × n_cpus), not from the same
-    contended run. "steady state" = clips after the first, over the time since the first finished.
+    contended run. "steady state" = the middle half of the clips: those finished between the n//4-th and
+    the (n-1-n//4)-th clip event, over that time (from the first clip instead, a first clip that finished
+    late let the clips pipelined behind it arrive in a burst: 1.08x the stand-in's own rate was printed).
 (b) 2 replicas vs 1 at 100 ms per window.
 (c) peak RSS of the driver and all Ray worker processes for 10 vs 100 (small) shards.
 (d) output bytes per frame (frames + tracks3d + clips files) at 288×384 without points, on rendered
@@ -206,6 +208,16 @@ print("PEAK_RSS_MB " + str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 
 """
 
 
+def steady_fps(times: list[float], frames_per_clip: int) -> float:
+    """Frames/s over the middle half of a job's clip events (`times`, seconds, in order): clips finished between
+    event i = n//4 and event j = n-1-n//4, over times[j] - times[i] (NaN with fewer than 3 clips or no time)."""
+    n = len(times)
+    i, j = n // 4, n - 1 - n // 4
+    if n < 3 or j <= i or not times[j] > times[i]:
+        return float("nan")
+    return (j - i) * frames_per_clip / (times[j] - times[i])
+
+
 def stage_cpu_ms(tree: str, shard: str, height: int, width: int, clips: int) -> tuple[dict[str, float], float]:
     """(CPU ms per frame of each CPU stage (decode, correspond, finish, encode_commit) on the RGB-D `shard`,
     peak RSS in MB of the measuring process), measured by `_STAGE_SCRIPT` in a fresh one-thread subprocess
@@ -341,8 +353,7 @@ def run(args: argparse.Namespace) -> int:
                 pool.warm(spec)
             s = run_job(spec, warm_pool=None if args.cold else pool,
                         on_event=lambda kind, info: times.append(time.perf_counter()) if kind == "clip" else None)
-            # steady state: clips after the first one, over the time since the first clip finished
-            s.steady_fps = (len(times) - 1) * T / (times[-1] - times[0]) if len(times) > 1 else float("nan")
+            s.steady_fps = steady_fps(times, T)
             stand_in_fps = T / (windows_per_clip * latency) * replicas
             # CPU stages share the CPUs: their combined throughput is n_cpus / sum of per-frame seconds
             cpu_fps = args.num_cpus / sum(1.0 / v for v in alone.values())
