@@ -158,7 +158,6 @@ class ClipReconstruction:
         reads back), nothing recomputed: depths, confidence, world points float32; pixel K and
         camera-to-world poses float64; flying bool. What is not the reconstruction's (3D tracks, dynamic
         masks, the `clips` row: `windows`, `refinement`) the finish stage adds."""
-
         def arr(x: Tensor, dtype: Any) -> np.ndarray:  # a view of the tensor's memory where the dtype already fits
             return x.detach().to("cpu", torch.float64 if dtype == np.float64 else x.dtype).numpy().astype(dtype, copy=False)
 

@@ -97,7 +97,6 @@ def _metrics(clip, extrinsics, true_last_scale: float | None, recon) -> dict[str
 
 def _model_forward_seconds(preset: str, height: int, width: int) -> tuple[float, float]:
     """(wall, process CPU) seconds of one forward_window of a 4-frame window (random weights)."""
-
     model = build_model(preset)
     videos = torch.rand(1, 4, 3, height, width)
     flows = torch.zeros(1, 3, height, width, 2)
@@ -109,7 +108,6 @@ def _model_forward_seconds(preset: str, height: int, width: int) -> tuple[float,
 
 def _refine_cost(num_frames: int, seed: int) -> tuple[float, float, int]:
     """(wall, process CPU) seconds of refine_clip per window on a provided-depth clip at 288×384, windows."""
-
     clip = render_clip(SceneConfig(num_frames=num_frames, height=288, width=384), seed=seed)
     flows = DISFlowProvider(FlowConfig(name="dis")).compute(clip.frames)
     plan = plan_windows(num_frames, 4, 1)

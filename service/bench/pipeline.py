@@ -110,7 +110,6 @@ def make_shards(folder: Path, num_shards: int, clips_per_shard: int, T: int, H: 
 
 def _spec(inputs: str, output: str, latency: float, replicas: int, H: int, W: int, clips_in_flight: int = 6,
           flow: bool = True):
-
     return load_spec(
         {
             "inputs": {"shards": [inputs]},
@@ -155,7 +154,6 @@ def stage_throughput(spec, inputs: str, clips: int = 3) -> dict[str, float]:
     """Frames/s of ONE CPU for each CPU stage measured alone, in this process, one clip after another:
     decode, correspond, finish (stand-in windows), encode+commit (a local writer)."""
     import glob
-
 
     url = sorted(glob.glob(inputs))[0]
     refs = list_shard(url)[:clips]

@@ -43,7 +43,6 @@ def clip_failure(shard_id: str, key: str, reason: str, metadata: ClipMetadata | 
 
 def _preprocessing(spec: ReconstructJob, native_hw: tuple[int, int]):
     """`egomono4d.io.preprocess.Preprocessing` for the spec's `resolution` (one implementation)."""
-
     try:
         return Preprocessing.to_resolution(
             native_hw, (spec.resolution.height, spec.resolution.width), spec.resolution.resize
@@ -56,7 +55,6 @@ def decode_stage(spec: ReconstructJob, shard_id: str, url: str, ref: SampleRef) 
     """Read + validate one sample, decoded straight to model resolution (`egomono4d.io.load_sample`
     with `resize=`: sizes are checked from headers before anything is allocated). Bad input ->
     `ClipFailure` with the reason (every decoder error is the clip's own failure)."""
-
     t0 = time.perf_counter()
     try:
         clip = load_sample(url, ref, limits_of(spec), resize=lambda hw: _preprocessing(spec, hw),
@@ -119,7 +117,6 @@ def correspond_stage(spec: ReconstructJob, prepared: PreparedClip | ClipFailure)
 def window_batch(prepared: PreparedClip, predictor):
     """The clip's `WindowBatch` (egomono4d.reconstruction.make_windows) with the extras the predictor
     asks for (`predictor.window_extras(prepared)`: each predictor builds its own)."""
-
     T, H, W = prepared.clip.frames.shape[:3]
     f = prepared.flows
     if f is None:
@@ -142,7 +139,6 @@ def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> lis
     clips (`egomono4d.reconstruction.predict_windows`). Clips with different window lengths
     (clips shorter than a window) or different extras go in separate forwards. Raises on any
     failure (see `infer_isolated` for the per-clip version)."""
-
     t0 = time.perf_counter()
     device = getattr(predictor, "device", None)
     groups: dict[tuple, list[int]] = {}
@@ -201,7 +197,6 @@ def finish_stage(
 ) -> tuple[ClipResult, dict]:
     """Stitch the windows of one clip (the replica's `WindowOutput`, handed to `refine_clip` as it came), lift
     its tracks to 3D; returns (`ClipResult`, `clips` row)."""
-
     t0 = time.perf_counter()
     clip = prepared.clip
     if windows.flows is not None and prepared.flows is None:  # correspondence ran on the replica
@@ -282,7 +277,6 @@ def dynamic_masks(
     (`merge_segmenter_masks`, rule "prefer_segmenter"): "supplied>flow_residual". Without flow
     the supplied masks alone ("supplied"), else no mask (None, "none").
     """
-
     supplied = prepared.clip.dynamic
     if supplied is None and fitted is not None:
         return np.asarray(fitted, bool), "fit_irls"
@@ -299,7 +293,6 @@ def lift_tracks(prepared: PreparedClip, world: np.ndarray, c2w: np.ndarray, dept
                 flying: np.ndarray) -> Tracks3D:
     """2D tracks -> 3D tracks in the world and in the first camera's frame
     (`egomono4d.correspondence.lift_tracks_to_3d`, visibility-aware, never across depth edges)."""
-
     return lift_tracks_to_3d(prepared.tracks2d, world, c2w, depth=depths, flying=flying)
 
 
