@@ -35,34 +35,28 @@ class BilinearTaps:
 
     def gather(self, image: np.ndarray) -> np.ndarray:
         """Bilinear interpolation of `image` (H, W) or (H, W, C) -> (N,) or (N, C)."""
-        y0, y1, x0, x1 = self.y0, self.y1, self.x0, self.x1
-        if isinstance(image, np.ndarray) and image.flags.c_contiguous:
-            # rows of the flattened image by np.take: the same values, ~3x faster than 2D fancy indexing
-            w = image.shape[1]
-            flat = image.reshape(image.shape[0] * w, *image.shape[2:])
-            r0, r1 = y0 * w, y1 * w
-            return _blend(flat.take(r0 + x0, 0), flat.take(r0 + x1, 0), flat.take(r1 + x0, 0), flat.take(r1 + x1, 0),
-                          self.wx, self.wy)
-        return _blend(image[y0, x0], image[y0, x1], image[y1, x0], image[y1, x1], self.wx, self.wy)
+        return _blend(*self._neighbours(image), self.wx, self.wy)
 
     def corners(self, image: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
         """The four neighbours' values in order 00, 10, 01, 11 (x, y): of an (H, W[, C]) image, or with
         `frames` (N,) int of a (T, H, W[, C]) stack, each position read from its own frame -> (N, 4[, C])."""
+        return np.stack(self._neighbours(image, frames), axis=1)
+
+    def _neighbours(self, image: np.ndarray, frames: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """The four neighbours' values (00, 10, 01, 11), each (N[, C]), of an (H, W[, C]) image or, with `frames`,
+        of a (T, H, W[, C]) stack (`corners`)."""
         lead = 2 if frames is None else 3
         if (isinstance(image, np.ndarray) and image.flags.c_contiguous and image.ndim >= lead
                 and (frames is None or np.size(frames) == 0 or np.min(frames) >= 0)):
-            # rows of the flattened image by np.take (as `gather`): the same values, faster than fancy indexing
+            # rows of the flattened image by np.take: the same values, ~3x faster than 2D fancy indexing
             h, w = image.shape[lead - 2], image.shape[lead - 1]
             flat = image.reshape(-1, *image.shape[lead:])
             base = 0 if frames is None else np.asarray(frames, np.int64) * (h * w)
             r0, r1 = base + self.y0 * w, base + self.y1 * w
-            return np.stack([flat.take(r0 + self.x0, 0), flat.take(r0 + self.x1, 0), flat.take(r1 + self.x0, 0),
-                             flat.take(r1 + self.x1, 0)], axis=1)  # fmt: skip
-        if frames is None:
-            return np.stack([image[self.y0, self.x0], image[self.y0, self.x1], image[self.y1, self.x0],
-                             image[self.y1, self.x1]], axis=1)  # fmt: skip
-        return np.stack([image[frames, self.y0, self.x0], image[frames, self.y0, self.x1],
-                         image[frames, self.y1, self.x0], image[frames, self.y1, self.x1]], axis=1)  # fmt: skip
+            return tuple(flat.take(r + x, 0) for r, x in ((r0, self.x0), (r0, self.x1), (r1, self.x0), (r1, self.x1)))
+        lead_index = () if frames is None else (frames,)
+        pairs = ((self.y0, self.x0), (self.y0, self.x1), (self.y1, self.x0), (self.y1, self.x1))
+        return tuple(image[(*lead_index, y, x)] for y, x in pairs)
 
     def interpolate(self, corners: np.ndarray, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
         """Bilinear interpolation from values already read by `corners` ((M, 4[, C]) of the positions `rows`):
