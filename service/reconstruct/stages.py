@@ -152,13 +152,15 @@ def infer_clips(predictor, clips: list[PreparedClip], batch_windows: int) -> lis
                               compact=True)
         first = 0
         for i, b in zip(members, batches):
-            per_clip[i] = out.select(slice(first, first + len(b)))
+            # already the shipped form (`WindowOutput.compact`); a clip sharing the forward with others gets its
+            # own storage (a view would pickle the whole batch), a clip alone is the output itself (no copy)
+            per_clip[i] = out if len(members) == 1 else out.select(slice(first, first + len(b))).compact()
             first += len(b)
     elapsed = time.perf_counter() - t0
     total = max(1, sum(len(c.windows) for c in clips))
     return [
         ClipWindows(
-            output=per_clip[i].compact(),  # what ships to the finish stage (`WindowOutput.compact`)
+            output=per_clip[i],  # what ships to the finish stage
             model=predictor.name,
             checkpoint_hash=predictor.checkpoint_hash,
             infer_s=elapsed * len(c.windows) / total,
