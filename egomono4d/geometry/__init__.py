@@ -19,6 +19,7 @@ from .finite import all_finite
 from .flying import depth_gradient_magnitude, flying_pixel_mask
 from .sampling import sample_bilinear
 from .transforms import (
+    axis_angle_to_rotation,
     chain_relative_poses,
     decompose_sim3,
     invert_transform,
@@ -33,6 +34,7 @@ __all__ = [
     "RigidFit",
     "Sim3Fit",
     "all_finite",
+    "axis_angle_to_rotation",
     "chain_relative_poses",
     "crop_intrinsics",
     "decompose_sim3",

@@ -13,6 +13,7 @@ from torch import Tensor
 from .camera import _broadcast_shapes, _check_matrix, _expand_right, _linalg_dtype
 
 __all__ = [
+    "axis_angle_to_rotation",
     "chain_relative_poses",
     "decompose_sim3",
     "invert_transform",
@@ -86,6 +87,23 @@ def transform_points(T: Tensor, points: Tensor) -> Tensor:
     dtype = torch.promote_types(T.dtype, points.dtype)
     T = _expand_right(T.to(dtype), points.ndim - 1)
     return torch.einsum("...ij,...j->...i", T[..., :3, :3], points.to(dtype)) + T[..., :3, 3]
+
+
+def axis_angle_to_rotation(axis_angle: Tensor) -> Tensor:
+    """Rotation (..., 3, 3) of axis-angle vectors (..., 3) (direction = axis, norm = angle in radians; Rodrigues:
+    I + sin θ/θ [w]× + (1 − cos θ)/θ² [w]×²). Differentiable at 0 too (Taylor terms below θ = 1e-4 rad)."""
+    if axis_angle.shape[-1] != 3:
+        raise ValueError(f"axis_angle must have shape (..., 3), got {tuple(axis_angle.shape)}")
+    x, y, z = axis_angle.unbind(-1)
+    zero = torch.zeros_like(x)
+    cross = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*axis_angle.shape[:-1], 3, 3)
+    theta_sq = (axis_angle * axis_angle).sum(-1)[..., None, None]
+    small = theta_sq < 1e-8
+    theta = torch.where(small, torch.ones_like(theta_sq), theta_sq).sqrt()  # no NaN gradient through sqrt(0)
+    first = torch.where(small, 1 - theta_sq / 6, torch.sin(theta) / theta)
+    second = torch.where(small, 0.5 - theta_sq / 24, (1 - torch.cos(theta)) / theta.square())
+    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device)
+    return eye + first * cross + second * (cross @ cross)
 
 
 def orthonormalize_rotation(matrix: Tensor) -> Tensor:

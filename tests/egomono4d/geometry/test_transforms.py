@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from egomono4d.geometry import (
+    axis_angle_to_rotation,
     chain_relative_poses,
     decompose_sim3,
     invert_transform,
@@ -87,3 +88,35 @@ def test_make_transform_shape_errors():
         make_transform(torch.eye(3), torch.zeros(2))
     with pytest.raises(ValueError, match="T must have shape"):
         invert_transform(torch.eye(3))
+
+
+def test_axis_angle_to_rotation_hand_values_and_small_angles():
+    """Rodrigues against hand-written rotations (90° about z, 180° about x), and near 0 against I + [w]×."""
+    quarter = axis_angle_to_rotation(torch.tensor([0.0, 0.0, torch.pi / 2], dtype=torch.float64))
+    expected = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    assert torch.allclose(quarter, expected, atol=F64_SHORT)
+    half = axis_angle_to_rotation(torch.tensor([torch.pi, 0.0, 0.0], dtype=torch.float64))
+    assert torch.allclose(half, torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64)), atol=F64_SHORT)
+    w = torch.tensor([1e-6, -2e-6, 3e-6], dtype=torch.float64)
+    cross = torch.tensor([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], dtype=torch.float64)
+    assert torch.allclose(axis_angle_to_rotation(w), torch.eye(3, dtype=torch.float64) + cross, atol=1e-11)
+    # a batch is orthonormal with det +1, and the angle is the vector's norm
+    g = torch.Generator().manual_seed(3)
+    batch = torch.randn(6, 2, 3, generator=g, dtype=torch.float64)
+    R = axis_angle_to_rotation(batch)
+    assert torch.allclose(R.transpose(-1, -2) @ R, torch.eye(3, dtype=torch.float64).expand_as(R), atol=F64_SHORT)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(6, 2, dtype=torch.float64), atol=F64_SHORT)
+    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    theta = batch.norm(dim=-1) % (2 * torch.pi)
+    assert torch.allclose(torch.acos(cos), torch.minimum(theta, 2 * torch.pi - theta), atol=1e-6)
+    # the rotation leaves its axis fixed
+    axis = batch / batch.norm(dim=-1, keepdim=True)
+    assert torch.allclose((R @ axis[..., None])[..., 0], axis, atol=F64_SHORT)
+
+
+def test_axis_angle_to_rotation_has_finite_gradients_at_zero():
+    w = torch.zeros(2, 3, dtype=torch.float64, requires_grad=True)
+    axis_angle_to_rotation(w).sum().backward()
+    assert torch.isfinite(w.grad).all()
+    with pytest.raises(ValueError, match="axis_angle"):
+        axis_angle_to_rotation(torch.zeros(2, 4))
