@@ -105,7 +105,7 @@ def fit_clip(
         problems=[
             {"start": s, "stop": e, "residual_px": f.residual_px, "initial_residual_px": f.initial_residual_px,
              "steps": f.steps, "stopped_early": f.stopped_early, "focal_px": f.focal_px, "seconds": f.seconds,
-             "gaps": f.gaps, "levels": f.levels}
+             "gaps": f.gaps, "levels": f.levels, "bundle_steps": f.bundle_steps}
             for f, (s, e) in zip(fits, batch.windows)
         ],
     )

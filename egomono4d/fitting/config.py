@@ -73,8 +73,9 @@ class FitConfig:
     irls:                residual-based reweighting (`egomono4d.fitting.robust`): Cauchy weights
                          1 / (1 + (e / (irls_c σ))²), σ the robust scale of each term's residuals, on the
                          flow, gap-flow and 2D track terms and the pose fits, from step `irls_start`
-                         (None: when the focal search ends); pixels above irls_c σ at the end are the
-                         window's dynamic mask
+                         (None: with the bundle stage when `bundle_steps` > 0 — from the start it let the focal
+                         collapse, docs/fitting.md — else when the focal search ends); pixels above irls_c σ at
+                         the end are the window's dynamic mask
     triangulate_at:      restart the explicit depth from the closed-form triangulation of the adjacent flows
                          chained over ≤ `triangulate_gap` frames with the fit's current K and poses
                          (`egomono4d.fitting.triangulate`) at this step (None: never; not during the focal
@@ -83,6 +84,20 @@ class FitConfig:
                          information, and smoothed (`triangulate_sigma_px`); afterwards Adam restarts at
                          `refine_learning_rate`, the focal moving only with `triangulate_focal`. Off: with the
                          fit's camera it lowered the flow residual, not the depth error (docs/fitting.md)
+    bundle_steps:        steps of a second stage after `steps` (0: none): the camera-to-world poses become free
+                         parameters (`egomono4d.fitting.poses.FreePoses`, started at the closed-form chain,
+                         frame 0 fixed) optimised jointly with the depth and the focal on the same loss — a bundle
+                         adjustment of the 2D tracks and the flow with one consistent camera, instead of poses
+                         re-solved pair by pair from the depth (that chain shares the depth's compression,
+                         docs/fitting.md); each frame's scale (its grids' mean) is held; the final poses are the
+                         free ones. Off by default: `bench fit`'s "fit (tried + bundle)" (150 + 100 steps, the 3D
+                         track loss off, IRLS on) has AbsRel 0.172 against the defaults' 0.196 at 57 % of their
+                         cost on the reporting clips, but its 3D flow failed on one of the three (docs/fitting.md)
+    bundle_depth_levels: explicit depth: how many of the coarsest grids move in the bundle stage (None: all; 1 by
+                         default: with all of them the moving bodies' depth ran away); the finer ones keep the
+                         first stage's detail
+    bundle_learning_rate: Adam rate of that stage's pose corrections (radians, pose units) and log-focal; the depth
+                         keeps `learning_rate`
     seed:                seed of the random initialisation
     """
 
@@ -134,6 +149,9 @@ class FitConfig:
     triangulate_prior: float = 1.0
     triangulate_sigma_px: float = 2.0
     refine_learning_rate: float = 1e-3
+    bundle_steps: int = 0
+    bundle_depth_levels: int | None = 1
+    bundle_learning_rate: float = 1e-3
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -185,3 +203,7 @@ class FitConfig:
         need(self.triangulate_prior >= 0, "triangulate_prior", "must be >= 0")
         need(self.triangulate_sigma_px > 0, "triangulate_sigma_px", "must be > 0")
         need(self.refine_learning_rate > 0, "refine_learning_rate", "must be > 0")
+        need(isinstance(self.bundle_steps, int) and self.bundle_steps >= 0, "bundle_steps", "must be an int >= 0")
+        need(self.bundle_learning_rate > 0, "bundle_learning_rate", "must be > 0")
+        need(self.bundle_depth_levels is None or self.bundle_depth_levels >= 1, "bundle_depth_levels",
+             "must be >= 1 or None")  # fmt: skip

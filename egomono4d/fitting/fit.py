@@ -25,14 +25,20 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from egomono4d.geometry import chain_relative_poses, make_transform, normalize_intrinsics, unproject
+from egomono4d.geometry import (
+    chain_relative_poses,
+    invert_transform,
+    make_transform,
+    normalize_intrinsics,
+    unproject,
+)
 from egomono4d.model.output import WindowOutput
 
 from .config import FitConfig, FitError
 from .depth import ExplicitDepth, NetworkDepth
 from .focal import FocalModel
 from .gaps import GapFlows, choose_gaps, gap_flows
-from .poses import lift, move_project, pair_poses, sample_pixels
+from .poses import FreePoses, lift, move_project, pair_poses, sample_pixels
 from .prior import EdgeAwareSmoothness
 from .robust import cauchy_weights, robust_scale
 from .triangulate import smooth_inverse_depth, triangulate_depth
@@ -52,7 +58,8 @@ class FittedWindow:
     stopped_early: the residual stopped improving (or reached the target) before `steps`;
     focal_px: final fx (= fy) in pixels; focal_source: "supplied" | "softmin" | "regressed"; seconds: wall time;
     dynamic: (F, H, W) bool pixels the reweighting found no rigid explanation for (None without `irls`);
-    gaps: the frame gaps > 1 whose flow pairs were fitted; levels: explicit grids active at the end.
+    gaps: the frame gaps > 1 whose flow pairs were fitted; levels: explicit grids active at the end;
+    bundle_steps: steps of the bundle-adjustment stage (poses free; counted in `steps` too).
     """
 
     output: WindowOutput
@@ -69,6 +76,7 @@ class FittedWindow:
     gaps: list[int] = field(default_factory=list)
     levels: int = 0
     triangulated_at: int | None = None
+    bundle_steps: int = 0
 
 
 @dataclass
@@ -228,10 +236,14 @@ def fit_window(
         if isinstance(param, ExplicitDepth) and min(config.depth_strides) == config.smooth_stride:
             lattice = tuple(param.grids[config.depth_strides.index(config.smooth_stride)].shape[-2:])
         prior = EdgeAwareSmoothness(videos, config.smooth_stride, config.smooth_edge, config.smooth_order, lattice)
-    irls_start = config.focal_search_steps if config.irls_start is None else config.irls_start
+    irls_start = config.irls_start
+    if irls_start is None:  # with the bundle stage when there is one, else when the focal search ends
+        irls_start = config.steps if config.bundle_steps > 0 else config.focal_search_steps
     state: dict[str, Tensor] = {}  # the previous step's IRLS weights of the pose fits (fixed sample only)
 
-    def evaluate(step: int, xy: Tensor, final: bool = False) -> dict[str, Tensor]:
+    def evaluate(step: int, xy: Tensor, final: bool = False, poses: Tensor | None = None) -> dict[str, Tensor]:
+        """The step's loss and residuals at sample pixels xy (N, 2); poses (F, 4, 4) camera-to-world: the bundle
+        stage's free poses (None: every pair's pose in closed form from the depth, the first stage)."""
         ix, iy = xy[:, 0].long(), xy[:, 1].long()
         xy_p = xy.expand(num_pairs, -1, -1)
         fwd_s, bwd_s = _pair_index(forward, ix, iy), _pair_index(backward, ix, iy)
@@ -251,8 +263,12 @@ def fit_window(
             k = search_pairs
             scores = (xy_p[:k], z_later[:k], xy_partner[:k], z_partner[:k], weights[:k], bwd_s[:k])
         K = focal(step, scores)
-        later, earlier = lift(xy_p, z_later, K), lift(xy_partner, z_partner, K)
-        rotation, translation, _ = pair_poses(later, earlier, weights)
+        later = lift(xy_p, z_later, K)
+        if poses is None:
+            rotation, translation, _ = pair_poses(later, lift(xy_partner, z_partner, K), weights)
+        else:  # T_{t,t+1} = P_t⁻¹ P_{t+1}: camera t+1 -> camera t
+            between = invert_transform(poses[:-1]) @ poses[1:]
+            rotation, translation = between[:, :3, :3], between[:, :3, 3]
         err_b = (move_project(later, rotation, translation, K) - xy_p - bwd_s).norm(dim=-1)
         own = lift(xy_p, param.depth_at(pair_ids, xy_p), K)
         inverse_rotation = rotation.transpose(-1, -2)
@@ -271,7 +287,7 @@ def fit_window(
         residual = ((err_f * fv_s).sum() + (err_b * bv_s).sum()) / mass
         relative = make_transform(rotation, translation)
         loss = loss * config.flow_weight
-        poses_w = chain_relative_poses(relative)
+        poses_w = chain_relative_poses(relative) if poses is None else poses
         if gaps is not None and config.gap_weight > 0:
             n = xy.shape[0] if final or config.gap_points_per_pair is None else config.gap_points_per_pair
             loss = loss + config.gap_weight * _gap_loss(gaps, param, K, poses_w, xy[:n], ix[:n], iy[:n], delta,
@@ -283,7 +299,7 @@ def fit_window(
         if extra_terms is not None:
             # the 3D terms shape depth and poses; they would also pull the focal towards a degenerate
             # (very wide) camera, so the focal is learnt from the 2D flow loss only
-            loss = loss + extra_terms(param, K.detach(), chain_relative_poses(relative))
+            loss = loss + extra_terms(param, K.detach(), poses_w)
         per_pair = ((err_f * fv_s).sum(-1) + (err_b * bv_s).sum(-1)) / (fv_s.sum(-1) + bv_s.sum(-1)).clamp_min(1.0)
         out = {"loss": loss, "residual": residual, "K": K, "relative": relative, "per_pair": per_pair}
         if final:
@@ -347,9 +363,50 @@ def fit_window(
                 torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
         optimizer.step()
 
+    everything = sample_pixels(height, width, None)
+    bundle: FreePoses | None = None
+    bundle_steps = 0
+    if config.bundle_steps > 0:  # second stage: the poses become free parameters (bundle adjustment)
+        after_search = max(config.steps, config.focal_search_steps)
+        with torch.no_grad():
+            start = evaluate(after_search, everything, final=True)
+        bundle = FreePoses(chain_relative_poses(start["relative"].to(torch.float64)).to(torch.float32))
+        camera = [bundle.correction] + ([] if K_fixed is not None else [focal.log_focal])
+        moving = list(param.parameters())
+        if grids and config.bundle_depth_levels is not None:  # only the coarsest grids: no per-pixel drift
+            held = {id(g) for g in grids[config.bundle_depth_levels:]}
+            moving = [p for p in moving if id(p) not in held]
+        optimizer = torch.optim.Adam([{"params": moving, "lr": lr},
+                                      {"params": camera, "lr": config.bundle_learning_rate}])  # fmt: skip
+        # each frame's scale stays where the closed-form chain put it: the grids' per-frame mean is held (small
+        # baselines leave it weakly determined once the poses are free: on development seed 1 the first frames'
+        # log-scale drifted by 0.2 and the 3D flow aligned on frame 0 went from 5 % to 22 % of the extent)
+        held_grids = [g for g in grids if any(g is p for p in moving)]
+        frame_means = [g.detach().mean(dim=(1, 2, 3)) for g in held_grids]
+        for bundle_steps in range(1, config.bundle_steps + 1):
+            optimizer.zero_grad(set_to_none=True)
+            sample = fixed_points if fixed_points is not None else sample_pixels(height, width, config.points_per_pair, generator)
+            terms = evaluate(after_search + bundle_steps, sample, poses=bundle())
+            loss, value = terms["loss"], float(terms["residual"].detach())
+            if not (math.isfinite(float(loss.detach())) and math.isfinite(value)):
+                raise FitError(f"{what}: the bundle adjustment's objective became non-finite at its step "
+                               f"{bundle_steps} (degenerate geometry)")  # fmt: skip
+            if bundle_steps % 10 == 0:
+                history.append((step + 1 + bundle_steps, value))
+                if progress is not None:
+                    progress(step + 1 + bundle_steps, value)
+            loss.backward()
+            for p in [*moving, *camera]:
+                if p.grad is not None:
+                    torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
+            optimizer.step()
+            with torch.no_grad():
+                for g, mean in zip(held_grids, frame_means):
+                    g.sub_((g.mean(dim=(1, 2, 3)) - mean)[:, None, None, None])
+
     with torch.no_grad():
-        everything = sample_pixels(height, width, None)
-        final = evaluate(config.steps, everything, final=True)  # poses and residuals from every pixel
+        final_poses = None if bundle is None else bundle()
+        final = evaluate(config.steps, everything, final=True, poses=final_poses)  # poses and residuals from every pixel
         frame_ids = torch.arange(num_frames)
         depths = param.depth_at(frame_ids, everything.expand(num_frames, -1, -1)).reshape(num_frames, height, width)
         weights = param.weight_at(pair_ids, everything.expand(num_pairs, -1, -1)).reshape(pairs_shape)
@@ -357,7 +414,10 @@ def fit_window(
         if not math.isfinite(value) or not torch.isfinite(depths).all():
             raise FitError(f"{what}: the fitted depth or residual is non-finite (degenerate geometry)")
         K = final["K"].to(torch.float32)
-        extrinsics = chain_relative_poses(final["relative"].to(torch.float64)).to(torch.float32)
+        if final_poses is None:
+            extrinsics = chain_relative_poses(final["relative"].to(torch.float64)).to(torch.float32)
+        else:
+            extrinsics = (invert_transform(final_poses[:1].to(torch.float64)) @ final_poses.to(torch.float64)).to(torch.float32)
         K_norm = normalize_intrinsics(K, height, width).expand(num_frames, 3, 3)
         output = WindowOutput(
             depths=depths[None],
@@ -373,15 +433,17 @@ def fit_window(
             later = (final["err_b"] > scale) & (final["bv"] > 0.5)
             first = (final["err_f"][:1] > scale) & (final["fv"][:1] > 0.5)
             dynamic = torch.cat([first, later]).reshape(num_frames, height, width)
-    history.append((step + 1, value))
+    steps_run = (step + 1 if not stopped_early else step) + bundle_steps
+    history.append((steps_run, value))
     if progress is not None:
-        progress(step + 1, value)
+        progress(steps_run, value)
     return FittedWindow(
         output=output,
         residual_px=value,
         residual_per_pair=[float(r) for r in final["per_pair"]],
         initial_residual_px=initial,
-        steps=step + 1 if not stopped_early else step,
+        steps=steps_run,
+        bundle_steps=bundle_steps,
         stopped_early=stopped_early,
         focal_px=float(K[0, 0]),
         focal_source=focal.source,

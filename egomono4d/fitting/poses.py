@@ -14,11 +14,11 @@ project(K, T_{t,t+1} · P_{t+1}) − xy; forward[t] at xy of frame t is project(
 from __future__ import annotations
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-from egomono4d.geometry import weighted_procrustes
+from egomono4d.geometry import axis_angle_to_rotation, make_transform, weighted_procrustes
 
-__all__ = ["lift", "move_project", "pair_poses", "sample_pixels"]
+__all__ = ["FreePoses", "lift", "move_project", "pair_poses", "sample_pixels"]
 
 
 def sample_pixels(height: int, width: int, count: int | None, generator: torch.Generator | None = None) -> Tensor:
@@ -58,3 +58,21 @@ def pair_poses(later: Tensor, earlier: Tensor, weights: Tensor) -> tuple[Tensor,
     """(R (..., 3, 3), t (..., 3), valid (...)) of the weighted fit earlier ≈ R later + t, points (..., N, 3)."""
     fit = weighted_procrustes(later, earlier, weights)
     return fit.rotation, fit.translation, fit.valid
+
+
+class FreePoses(nn.Module):
+    """Camera-to-world poses (F, 4, 4) as parameters of a bundle adjustment, started at `start` (F, 4, 4).
+
+    P_t = P⁰_t · [R(ω_t) | τ_t] for t ≥ 1 (ω_t axis-angle in radians, τ_t in the start's units, both in camera
+    t's own frame); frame 0 stays at P⁰_0 (the gauge; the scale is the depth's, whose mean log is held at 0)."""
+
+    def __init__(self, start: Tensor) -> None:
+        super().__init__()
+        if start.ndim != 3 or tuple(start.shape[1:]) != (4, 4) or start.shape[0] < 2:
+            raise ValueError(f"start poses must have shape (F >= 2, 4, 4), got {tuple(start.shape)}")
+        self.register_buffer("start", start.detach().to(torch.float32).clone())
+        self.correction = nn.Parameter(torch.zeros(start.shape[0] - 1, 6))
+
+    def forward(self) -> Tensor:
+        delta = make_transform(axis_angle_to_rotation(self.correction[:, :3]), self.correction[:, 3:])
+        return torch.cat([self.start[:1], self.start[1:] @ delta])

@@ -16,6 +16,8 @@ then, in the same run and on the same flow and tracks, four reconstructions of t
   * `fit (previous)`: the same with the previous defaults (`PREVIOUS_DEFAULTS`; only when they differ);
   * `fit (tried)`:  the variant measured beside the defaults (`TRIED`: 150 steps, the 3D track loss off, the
                     2D track loss at 3);
+  * `fit (tried + bundle)`: `TRIED`, then the bundle-adjustment stage (`BUNDLE`: the poses free parameters for
+                    100 more steps, only the coarsest depth grid moving, IRLS from then on);
   * `fit (tried, from prior)`: with `--prior CHECKPOINT` — `TRIED` started from the depth of a bootstrapped
                     prior network (`egomono4d.fitting.bootstrap.prior_depth`, one forward pass over the clip,
                     counted in its CPU seconds) instead of a constant;
@@ -63,16 +65,21 @@ DEVELOPMENT_SEEDS = (0, 1, 2)
 #: clips the table is reported on: disjoint from DEVELOPMENT_SEEDS, never used while developing
 REPORTING_SEEDS = (7301, 7302, 7303)
 REPORTING_FOV_DEG = (60.0, 80.0)
-#: FitConfig fields whose defaults changed with issue 23, at their previous values (none: the variant below was
+#: FitConfig fields whose defaults changed with issue 23, at their previous values (none: the variants below were
 #: measured against the defaults and not adopted) — "fit (previous)" runs only when this differs from FitConfig()
 PREVIOUS_DEFAULTS: dict = {}
 #: the variant issue 23 measured beside the defaults: 150 steps, the 3D track loss off, the 2D track loss at 3
 #: (on development seed 0 better than the same cost at weight 1; 2.5x cheaper than the defaults)
 TRIED = {"steps": 150, "track_weight": 0.0, "track2d_weight": 3.0}
+#: TRIED followed by the bundle-adjustment stage (`FitConfig.bundle_steps`: the poses free for 100 more steps, only
+#: the coarsest depth grid moving, each frame's scale held, IRLS from then on); 22 December, not adopted: see
+#: docs/fitting.md, *The bundle-adjustment stage*
+BUNDLE = {**TRIED, "bundle_steps": 100, "bundle_depth_levels": 1, "irls": True}
+BUNDLE_METHOD = "fit (tried + bundle)"
 #: the bootstrapped prior's training clips (`--train-prior`): development side, never reporting seeds
 BOOTSTRAP_SEEDS = (0, 1, 2, 3)
 PRIOR_METHOD = "fit (tried, from prior)"
-METHODS = ("fit", "fit (previous)", "fit (tried)", PRIOR_METHOD, "provided", "constant")
+METHODS = ("fit", "fit (previous)", "fit (tried)", BUNDLE_METHOD, PRIOR_METHOD, "provided", "constant")
 
 assert not set(DEVELOPMENT_SEEDS) & set(REPORTING_SEEDS), "development and reporting seeds must be disjoint"
 assert not set(BOOTSTRAP_SEEDS) & set(REPORTING_SEEDS), "the prior never trains on a reporting seed"
@@ -87,9 +94,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=192)
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate of the rendered clip (motion per frame)")
     parser.add_argument("--steps", type=int, default=None, help="fit steps of both fits (default: FitConfig's)")
-    parser.add_argument("--fits", nargs="*", choices=("fit", "previous", "tried"), default=["fit", "previous", "tried"],
+    parser.add_argument("--fits", nargs="*", choices=("fit", "previous", "tried", "bundle"),
+                        default=["fit", "previous", "tried", "bundle"],
                         help="which fits to run: today's defaults, the previous defaults (when they differ), the "
-                             "tried variant (TRIED); none with --prior: only the prior's row")  # fmt: skip
+                             "tried variant (TRIED), TRIED + the bundle stage (BUNDLE); none with --prior: only the "
+                             "prior's row")  # fmt: skip
     parser.add_argument("--previous-json", type=str, default=None,
                         help="take the rows of the fits this run does not run (e.g. the previous defaults) from this "
                              "earlier --json of the same seeds and sizes (printed with that run's load)")  # fmt: skip
@@ -116,13 +125,14 @@ def scene_for(seed: int, frames: int, height: int, width: int, fps: float):
 
 def fit_configs(steps: int | None = None):
     """{"fit": today's FitConfig, "fit (previous)": the previous defaults (only when they differ from today's),
-    "fit (tried)": `TRIED`} (steps overridden when given)."""
+    "fit (tried)": `TRIED`, BUNDLE_METHOD: `BUNDLE`} (steps overridden when given)."""
     extra = {} if steps is None else {"steps": steps}
     configs = {"fit": FitConfig(**extra)}
     previous = FitConfig(**{**PREVIOUS_DEFAULTS, **extra})
     if previous != configs["fit"]:
         configs["fit (previous)"] = previous
     configs["fit (tried)"] = FitConfig(**{**TRIED, **extra})
+    configs[BUNDLE_METHOD] = FitConfig(**{**BUNDLE, **extra})
     return configs
 
 
@@ -224,6 +234,8 @@ def _bench_seed(job: tuple[argparse.Namespace, int]) -> list[dict]:
         configs.pop("fit (previous)", None)
     if "tried" not in args.fits:
         configs.pop("fit (tried)")
+    if "bundle" not in args.fits:
+        configs.pop(BUNDLE_METHOD)
     network = None
     if args.prior:
         network = load_checkpoint(args.prior)
@@ -312,6 +324,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"  fit (previous): the same with {PREVIOUS_DEFAULTS}" if "fit (previous)" in configs
           else "  fit (previous): not run (the previous defaults are today's)")
     print(f"  fit (tried): the same with {TRIED}")
+    print(f"  {BUNDLE_METHOD}: the same with {BUNDLE}")
     if args.prior:
         print(f"  {PRIOR_METHOD}: the same, started from the depth of the prior {args.prior}")
     rows: list[dict] = []

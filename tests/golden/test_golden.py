@@ -60,6 +60,9 @@ SPEC_HASH_CHANGES: list[tuple[str, str]] = [
     ("d7173ec002f56d34", "issue 19 (lead): RefineConfig gained deviation_per_drift (the deviation bound follows the "
      "chain's measured drift; hashed with its default); the golden clips' refinements were kept before and are "
      "kept now: nothing moved by it (refine_json's new chain_drift key is named in MOVED_JSON_KEYS)"),
+    ("22a01f6483576ccb", "issue 23 (lead, 22 December): FitConfig gained the bundle stage's fields (bundle_steps "
+     "0: off, bundle_depth_levels, bundle_learning_rate; hashed with their defaults); the golden job does not fit, "
+     "nothing else moved"),
 ]
 
 

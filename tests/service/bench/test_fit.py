@@ -35,13 +35,17 @@ def test_previous_rows_from_other_seeds_are_refused(tmp_path):
 
 def test_the_fit_rows_run_different_settings():
     """The table's fit rows compare different settings: today's defaults, the tried variant (its fields as
-    TRIED says), and the previous defaults only when they are not today's (else two identical rows)."""
+    TRIED says), TRIED with the bundle stage (BUNDLE), and the previous defaults only when they are not today's (else two identical rows)."""
     from egomono4d.fitting import FitConfig
 
     configs = bench.fit_configs()
     assert configs["fit"] == FitConfig()
     tried = configs["fit (tried)"]
     assert tried != configs["fit"] and all(getattr(tried, k) == v for k, v in bench.TRIED.items())
+    bundle = configs[bench.BUNDLE_METHOD]  # TRIED followed by the bundle stage
+    assert bundle.bundle_steps > 0 and configs["fit"].bundle_steps == 0 and tried.bundle_steps == 0
+    assert all(getattr(bundle, k) == v for k, v in bench.BUNDLE.items())
+    assert {k: bench.BUNDLE[k] for k in bench.TRIED} == bench.TRIED
     assert ("fit (previous)" in configs) == (FitConfig(**bench.PREVIOUS_DEFAULTS) != FitConfig())
     assert bench.fit_configs(steps=7)["fit (tried)"].steps == 7  # --steps overrides every fit
 
