@@ -370,7 +370,10 @@ def fit_window(
         after_search = max(config.steps, config.focal_search_steps)
         with torch.no_grad():
             start = evaluate(after_search, everything, final=True)
-        bundle = FreePoses(chain_relative_poses(start["relative"].to(torch.float64)).to(torch.float32))
+        # the gauge is the middle frame: with frame 0 held, frame 0 was left the worst frame of the clip
+        # (development seed 8: AbsRel 0.24 there against 0.12-0.16 elsewhere; 0.145 with the middle frame held)
+        bundle = FreePoses(chain_relative_poses(start["relative"].to(torch.float64)).to(torch.float32),
+                           anchor=num_frames // 2)  # fmt: skip
         camera = [bundle.correction] + ([] if K_fixed is not None else [focal.log_focal])
         moving = list(param.parameters())
         if grids and config.bundle_depth_levels is not None:  # only the coarsest grids: no per-pixel drift

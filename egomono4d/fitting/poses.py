@@ -63,16 +63,21 @@ def pair_poses(later: Tensor, earlier: Tensor, weights: Tensor) -> tuple[Tensor,
 class FreePoses(nn.Module):
     """Camera-to-world poses (F, 4, 4) as parameters of a bundle adjustment, started at `start` (F, 4, 4).
 
-    P_t = P⁰_t · [R(ω_t) | τ_t] for t ≥ 1 (ω_t axis-angle in radians, τ_t in the start's units, both in camera
-    t's own frame); frame 0 stays at P⁰_0 (the gauge; the scale is the depth's, whose mean log is held at 0)."""
+    P_t = P⁰_t · [R(ω_t) | τ_t] for t ≠ `anchor` (ω_t axis-angle in radians, τ_t in the start's units, both in
+    camera t's own frame); the anchor frame stays at P⁰ (the gauge; the scale is the depth's, whose mean log is
+    held at 0). `correction` (F-1, 6) holds the frames before the anchor, then those after it."""
 
-    def __init__(self, start: Tensor) -> None:
+    def __init__(self, start: Tensor, anchor: int = 0) -> None:
         super().__init__()
         if start.ndim != 3 or tuple(start.shape[1:]) != (4, 4) or start.shape[0] < 2:
             raise ValueError(f"start poses must have shape (F >= 2, 4, 4), got {tuple(start.shape)}")
+        if not 0 <= anchor < start.shape[0]:
+            raise ValueError(f"anchor frame {anchor} is outside the {start.shape[0]} frames")
+        self.anchor = anchor
         self.register_buffer("start", start.detach().to(torch.float32).clone())
         self.correction = nn.Parameter(torch.zeros(start.shape[0] - 1, 6))
 
     def forward(self) -> Tensor:
         delta = make_transform(axis_angle_to_rotation(self.correction[:, :3]), self.correction[:, 3:])
-        return torch.cat([self.start[:1], self.start[1:] @ delta])
+        k = self.anchor
+        return torch.cat([self.start[:k] @ delta[:k], self.start[k : k + 1], self.start[k + 1 :] @ delta[k:]])

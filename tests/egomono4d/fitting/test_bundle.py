@@ -18,12 +18,15 @@ from egomono4d.metrics import camera_metrics
 
 from .test_fit import H, W, scene  # noqa: F401  (the recovery test's static clip: 16 frames at 96x128)
 
-# MEASURED (one torch thread, 60 closed-form steps, then 40 bundle steps): ATE 0.524 -> 0.263 % of the extent
-# (ratio 0.50), flow residual 0.339 -> 0.226 px; the bound keeps a margin
+# MEASURED (one torch thread, 60 closed-form steps, then 40 bundle steps, the middle frame as the gauge): ATE
+# 0.524 -> 0.326 % of the extent (ratio 0.62; 0.50 with frame 0 as the gauge), flow residual 0.339 -> 0.246 px;
+# the bound keeps a margin
 BOUND_RATIO = 0.75
 
 
 def test_free_poses_start_where_they_are_put_and_compose_their_correction_on_the_right():
+    """Frame 0 is the anchor by default; the fit anchors the middle frame (its poses are then re-expressed
+    relative to frame 0)."""
     start = torch.eye(4).repeat(3, 1, 1)
     start[1, :3, 3] = torch.tensor([0.1, 0.0, 0.0])
     start[2, :3, 3] = torch.tensor([0.2, 0.0, 0.0])
@@ -39,6 +42,15 @@ def test_free_poses_start_where_they_are_put_and_compose_their_correction_on_the
     assert poses.correction.grad is not None and torch.isfinite(poses.correction.grad).all()
     with pytest.raises(ValueError, match="start poses"):
         FreePoses(torch.eye(4)[None])
+    # another anchor: that frame stays, the corrections shift past it (frame 0 now has the first one)
+    middle = FreePoses(start, anchor=1)
+    with torch.no_grad():
+        middle.correction[0] = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.3, 0.0])
+    moved = start.clone()
+    moved[0, 1, 3] = 0.3
+    torch.testing.assert_close(middle(), moved, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="anchor frame 3"):
+        FreePoses(start, anchor=3)
 
 
 @pytest.mark.timeout(1800)
