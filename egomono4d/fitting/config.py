@@ -85,15 +85,14 @@ class FitConfig:
                          `refine_learning_rate`, the focal moving only with `triangulate_focal`. Off: with the
                          fit's camera it lowered the flow residual, not the depth error (docs/fitting.md)
     bundle_steps:        steps of a second stage after `steps` (0: none): the camera-to-world poses become free
-                         parameters (`egomono4d.fitting.poses.FreePoses`, started at the closed-form chain,
-                         frame 0 fixed) optimised jointly with the depth and the focal on the same loss — a bundle
-                         adjustment of the 2D tracks and the flow with one consistent camera, instead of poses
+                         parameters (`egomono4d.fitting.poses.FreePoses`, started at the closed-form chain, the middle
+                         frame held as the gauge) optimised jointly with the depth and the focal on the same loss — a
+                         bundle adjustment of the 2D tracks and the flow with one consistent camera, instead of poses
                          re-solved pair by pair from the depth (that chain shares the depth's compression,
-                         docs/fitting.md); each frame's scale (its grids' mean) is held, the middle frame is the
-                         gauge; the final poses are the free ones. Off by default: `bench fit`'s "fit (tried +
-                         bundle)" (150 + 100 steps, the 3D track loss off, IRLS on) has AbsRel 0.175 against the
-                         defaults' 0.196 at 55 % of their cost on the reporting clips, but its 3D flow failed on one
-                         of the three (docs/fitting.md)
+                         docs/fitting.md); each frame's scale (its grids' mean) is held; the final poses are the free
+                         ones. Off by default: `bench fit`'s "fit (tried + bundle)" (150 + 100 steps, the 3D track loss
+                         off, IRLS on) has AbsRel 0.175 against the defaults' 0.196 at 55 % of their cost on the
+                         reporting clips, but its 3D flow failed on one of the three (docs/fitting.md)
     bundle_depth_levels: explicit depth: how many of the coarsest grids move in the bundle stage (None: all; 1 by
                          default: with all of them the moving bodies' depth ran away); the finer ones keep the
                          first stage's detail

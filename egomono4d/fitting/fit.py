@@ -27,9 +27,9 @@ from torch import Tensor
 
 from egomono4d.geometry import (
     chain_relative_poses,
-    invert_transform,
     make_transform,
     normalize_intrinsics,
+    relative_pose,
     unproject,
 )
 from egomono4d.model.output import WindowOutput
@@ -267,7 +267,7 @@ def fit_window(
         if poses is None:
             rotation, translation, _ = pair_poses(later, lift(xy_partner, z_partner, K), weights)
         else:  # T_{t,t+1} = P_t⁻¹ P_{t+1}: camera t+1 -> camera t
-            between = invert_transform(poses[:-1]) @ poses[1:]
+            between = relative_pose(poses[:-1], poses[1:])
             rotation, translation = between[:, :3, :3], between[:, :3, 3]
         err_b = (move_project(later, rotation, translation, K) - xy_p - bwd_s).norm(dim=-1)
         own = lift(xy_p, param.depth_at(pair_ids, xy_p), K)
@@ -310,6 +310,10 @@ def fit_window(
     best, since_best, stopped_early, step = math.inf, 0, False, 0
     initial = math.nan
     fixed_points = None if config.resample_points else sample_pixels(height, width, config.points_per_pair, generator)
+
+    def sample_for_step() -> Tensor:
+        """The step's sample pixels: the fit's fixed set, or a new draw (`resample_points`)."""
+        return fixed_points if fixed_points is not None else sample_pixels(height, width, config.points_per_pair, generator)
     grids = list(param.grids) if isinstance(param, ExplicitDepth) else []
     levels = 1 if (config.coarse_to_fine and grids) else len(grids)
     level_best, level_since = math.inf, 0
@@ -326,8 +330,7 @@ def fit_window(
             optimizer = torch.optim.Adam(moving, lr=config.refine_learning_rate)
             triangulated_at, best, since_best = step, math.inf, 0
         optimizer.zero_grad(set_to_none=True)
-        points = fixed_points if fixed_points is not None else sample_pixels(height, width, config.points_per_pair, generator)
-        terms = evaluate(step, points)
+        terms = evaluate(step, sample_for_step())
         loss, value = terms["loss"], float(terms["residual"].detach())
         if not (math.isfinite(float(loss.detach())) and math.isfinite(value)):
             raise FitError(f"{what}: the fit's objective became non-finite at step {step} (degenerate geometry)")
@@ -355,13 +358,7 @@ def fit_window(
             if since_best >= config.patience and not focal.searching and levels >= len(grids):
                 stopped_early = True
                 break
-        loss.backward()
-        for grid in grids[levels:]:
-            grid.grad = None
-        for p in parameters:
-            if p.grad is not None:
-                torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
-        optimizer.step()
+        _descend(optimizer, loss, parameters, frozen=grids[levels:])
 
     everything = sample_pixels(height, width, None)
     bundle: FreePoses | None = None
@@ -375,21 +372,19 @@ def fit_window(
         bundle = FreePoses(chain_relative_poses(start["relative"].to(torch.float64)).to(torch.float32),
                            anchor=num_frames // 2)  # fmt: skip
         camera = [bundle.correction] + ([] if K_fixed is not None else [focal.log_focal])
-        moving = list(param.parameters())
-        if grids and config.bundle_depth_levels is not None:  # only the coarsest grids: no per-pixel drift
-            held = {id(g) for g in grids[config.bundle_depth_levels:]}
-            moving = [p for p in moving if id(p) not in held]
+        # only the coarsest grids move (the finer ones keep the first stage's detail: no per-pixel drift)
+        frozen = {id(g) for g in grids[config.bundle_depth_levels:]} if config.bundle_depth_levels is not None else set()
+        moving = [p for p in param.parameters() if id(p) not in frozen]
         optimizer = torch.optim.Adam([{"params": moving, "lr": lr},
                                       {"params": camera, "lr": config.bundle_learning_rate}])  # fmt: skip
-        # each frame's scale stays where the closed-form chain put it: the grids' per-frame mean is held (small
-        # baselines leave it weakly determined once the poses are free: on development seed 1 the first frames'
-        # log-scale drifted by 0.2 and the 3D flow aligned on frame 0 went from 5 % to 22 % of the extent)
-        held_grids = [g for g in grids if any(g is p for p in moving)]
-        frame_means = [g.detach().mean(dim=(1, 2, 3)) for g in held_grids]
+        # each frame's scale stays where the closed-form chain put it: the moving grids' per-frame mean is held
+        # (small baselines leave it weakly determined once the poses are free: on development seed 1 the first
+        # frames' log-scale drifted by 0.2 and the 3D flow aligned on frame 0 went from 5 % to 22 % of the extent)
+        scaled = [g for g in grids if id(g) not in frozen]
+        frame_means = [g.detach().mean(dim=(1, 2, 3)) for g in scaled]
         for bundle_steps in range(1, config.bundle_steps + 1):
             optimizer.zero_grad(set_to_none=True)
-            sample = fixed_points if fixed_points is not None else sample_pixels(height, width, config.points_per_pair, generator)
-            terms = evaluate(after_search + bundle_steps, sample, poses=bundle())
+            terms = evaluate(after_search + bundle_steps, sample_for_step(), poses=bundle())
             loss, value = terms["loss"], float(terms["residual"].detach())
             if not (math.isfinite(float(loss.detach())) and math.isfinite(value)):
                 raise FitError(f"{what}: the bundle adjustment's objective became non-finite at its step "
@@ -398,13 +393,9 @@ def fit_window(
                 history.append((step + 1 + bundle_steps, value))
                 if progress is not None:
                     progress(step + 1 + bundle_steps, value)
-            loss.backward()
-            for p in [*moving, *camera]:
-                if p.grad is not None:
-                    torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
-            optimizer.step()
+            _descend(optimizer, loss, [*moving, *camera])
             with torch.no_grad():
-                for g, mean in zip(held_grids, frame_means):
+                for g, mean in zip(scaled, frame_means):
                     g.sub_((g.mean(dim=(1, 2, 3)) - mean)[:, None, None, None])
 
     with torch.no_grad():
@@ -420,7 +411,7 @@ def fit_window(
         if final_poses is None:
             extrinsics = chain_relative_poses(final["relative"].to(torch.float64)).to(torch.float32)
         else:
-            extrinsics = (invert_transform(final_poses[:1].to(torch.float64)) @ final_poses.to(torch.float64)).to(torch.float32)
+            extrinsics = relative_pose(final_poses[:1].to(torch.float64), final_poses.to(torch.float64)).to(torch.float32)
         K_norm = normalize_intrinsics(K, height, width).expand(num_frames, 3, 3)
         output = WindowOutput(
             depths=depths[None],
@@ -457,6 +448,17 @@ def fit_window(
         levels=levels,
         triangulated_at=triangulated_at,
     )
+
+
+def _descend(optimizer: torch.optim.Optimizer, loss: Tensor, parameters: list[Tensor], frozen: Any = ()) -> None:
+    """One Adam step on `loss`: gradients of the `frozen` parameters dropped, non-finite gradients zeroed."""
+    loss.backward()
+    for p in frozen:
+        p.grad = None
+    for p in parameters:
+        if p.grad is not None:
+            torch.nan_to_num_(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
+    optimizer.step()
 
 
 def _restart_from_triangulation(param: ExplicitDepth, current: dict[str, Tensor], forward: Tensor, backward: Tensor,
