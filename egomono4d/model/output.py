@@ -59,6 +59,15 @@ class WindowOutput:
             self._surfaces = unproject(self.depths, self.intrinsics, normalized=True)
         return self._surfaces
 
+    def frame_surfaces(self, frames: int | slice, window: int = 0) -> Tensor:
+        """Camera-space points of window `window`'s local `frames` ((H, W, 3) for an int, (n, H, W, 3) for a slice):
+        a slice of the stored or already-made surfaces, else unprojected for those frames only and **not kept**.
+        What a reader of a few frames calls (the clip refinement), so a clip's derived surfaces — 12 bytes per
+        pixel per window frame — are never all held at once."""
+        if self._surfaces is not None:
+            return self._surfaces[window, frames]
+        return unproject(self.depths[window, frames], self.intrinsics[window, frames], normalized=True)
+
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         if self.surfaces_derived:

@@ -3,7 +3,7 @@
 `clip_intrinsics(outputs)`: the per-entry median of fx, fy, cx, cy (normalized) over every frame of
 every window, and the spread = max over windows of |median_w(f) / median(f) − 1| for f in (fx, fy)
 (0 when all windows agree; a quality figure recorded per clip). `with_intrinsics(outputs, K)` gives the
-windows with that K: depths kept, surfaces re-unprojected (`unproject(depth, K)`), poses kept.
+windows with that K: depths kept, surfaces derived from the new K (unprojected where read), poses kept.
 """
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from egomono4d.geometry import unproject
 from egomono4d.model.output import WindowOutput
 
 __all__ = ["clip_intrinsics", "with_intrinsics"]
@@ -35,14 +34,15 @@ def clip_intrinsics(outputs: Sequence[WindowOutput]) -> tuple[Tensor, float]:
 
 
 def with_intrinsics(outputs: Sequence[WindowOutput], k_normalized: Tensor) -> list[WindowOutput]:
-    """The windows with every frame's normalized K set to `k_normalized` (3, 3) and surfaces recomputed."""
+    """The windows with every frame's normalized K set to `k_normalized` (3, 3), their surfaces derived from it
+    (`WindowOutput.surfaces` / `frame_surfaces`: unprojected where read, not held for the clip)."""
     out = []
     for o in outputs:
         k = k_normalized.to(o.depths.dtype).expand_as(o.intrinsics).contiguous()
         out.append(
             WindowOutput(
                 depths=o.depths,
-                surfaces=unproject(o.depths, k, normalized=True),
+                surfaces=None,
                 intrinsics=k,
                 extrinsics=o.extrinsics,
                 weights=o.weights,

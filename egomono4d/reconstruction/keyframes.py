@@ -419,7 +419,7 @@ def keyframe_edges(
     keys = {}
     for k in sorted({w for pair in todo for w in pair}):
         if (k, level) not in views:
-            views[(k, level)] = _View(k, outputs[k].surfaces[0, 0], flying[k][0], outputs[k].intrinsics[0, 0], images[k])
+            views[(k, level)] = _View(k, outputs[k].frame_surfaces(0), flying[k][0], outputs[k].intrinsics[0, 0], images[k])
         keys[k] = views[(k, level)]
     pending = []
     for i, j in todo:
@@ -488,7 +488,7 @@ def frame_poses(
     def key(m: int) -> _View:
         if (m, level) not in views:
             s = starts[m]
-            views[(m, level)] = _View(m, outputs[m].surfaces[0, 0], flying[m][0], outputs[m].intrinsics[0, 0],
+            views[(m, level)] = _View(m, outputs[m].frame_surfaces(0), flying[m][0], outputs[m].intrinsics[0, 0],
                                       images[s])
         return views[(m, level)]
 
@@ -498,7 +498,7 @@ def frame_poses(
         last = starts[k + 1] if k + 1 < len(windows) else stop
         for f in range(start + 1, last):
             local = f - start
-            frame = _View(f, outputs[k].surfaces[0, local], flying[k][local], outputs[k].intrinsics[0, local],
+            frame = _View(f, outputs[k].frame_surfaces(local), flying[k][local], outputs[k].intrinsics[0, local],
                           images[f])
             to_clip = np.diag([scales[k]] * 3 + [1.0])
             # the nearer keyframe (ties: window k's own): next to a keyframe, the clip's own flow is the pair

@@ -162,9 +162,9 @@ def overlap_edges(
         prev_local = slice(s1 - s0, e0 - s0)
         this_local = slice(0, e0 - s1)
         dst = transform_points(a.extrinsics[0, prev_local].to(torch.float64),
-                               a.surfaces[0, prev_local][:, grid[0], grid[1]].to(torch.float64)).reshape(-1, 3)
+                               a.frame_surfaces(prev_local)[:, grid[0], grid[1]].to(torch.float64)).reshape(-1, 3)
         src = transform_points(b.extrinsics[0, this_local].to(torch.float64),
-                               b.surfaces[0, this_local][:, grid[0], grid[1]].to(torch.float64)).reshape(-1, 3)
+                               b.frame_surfaces(this_local)[:, grid[0], grid[1]].to(torch.float64)).reshape(-1, 3)
         conf_a = torch.cat([torch.ones_like(a.depths[0, :1]), a.weights[0]])[prev_local][:, grid[0], grid[1]]
         conf_b = torch.cat([torch.ones_like(b.depths[0, :1]), b.weights[0]])[this_local][:, grid[0], grid[1]]
         fly = flying[k - 1][prev_local][:, grid[0], grid[1]] | flying[k][this_local][:, grid[0], grid[1]]
@@ -200,7 +200,7 @@ def track_edges(
     samples, valid = [], []
     for k, start in enumerate(starts):
         out = outputs[k]
-        surface = out.surfaces[0, 0].to(torch.float64)  # window frame 0: pose = identity
+        surface = out.frame_surfaces(0).to(torch.float64)  # window frame 0: pose = identity
         maps = torch.cat([surface, flying[k][0].to(torch.float64)[..., None]], dim=-1)
         xy = torch.from_numpy(np.asarray(positions[start], np.float64))
         sampled, inside = sample_bilinear(maps, xy)

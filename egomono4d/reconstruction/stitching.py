@@ -76,6 +76,7 @@ __all__ = ["StitchConfig", "composed_pose", "frame_owners", "scene_extent", "sti
            "window_flying"]
 
 _MAX_QUANTILE_POINTS = 200_000
+_EXTENT_CHUNK = 1 << 21  # points per pass of `scene_extent` over a clip's kept points
 _RESOLVE_CHUNK_POINTS = 1 << 18  # points per batch of the final per-frame pose fits (cache-sized)
 
 
@@ -142,25 +143,49 @@ def validate_windows(windows: Sequence[tuple[int, int]], num_frames: int | None 
 def scene_extent(points: Tensor, mask: Tensor | None = None) -> float:
     """Diagonal of the 1%–99% per-axis quantile box of points (..., 3) (finite, mask True); 0 if none.
 
-    Above `_MAX_QUANTILE_POINTS` kept points, every ceil(n / max)-th kept point (in memory order) is used.
+    Above `_MAX_QUANTILE_POINTS` kept points, every ceil(n / max)-th kept point (in memory order) is used. The
+    kept points are found `_EXTENT_CHUNK` points at a time, so a clip's extent needs no index of all its pixels
+    (8 bytes per pixel per frame: the stitching's largest transient before).
     """
     flat = points.reshape(-1, 3)
     keep = mask.reshape(-1) if mask is not None else None
-    if not all_finite(flat):
-        finite = torch.isfinite(flat).all(-1)
-        keep = finite if keep is None else keep & finite
-    if keep is None:
-        index = None
-    elif keep.device.type == "cpu":  # numpy's flatnonzero: the same indices, several times faster than torch's
-        index = torch.from_numpy(np.flatnonzero(keep.numpy()))
-    else:
-        index = keep.nonzero().squeeze(-1)
-    count = flat.shape[0] if index is None else index.shape[0]
+    check_finite = not all_finite(flat)
+    n = flat.shape[0]
+    if keep is None and not check_finite:
+        if n == 0:
+            return 0.0
+        step = -(-n // _MAX_QUANTILE_POINTS) if n > _MAX_QUANTILE_POINTS else 1
+        return _extent_of(flat[::step])
+    starts = range(0, n, _EXTENT_CHUNK)
+
+    def kept(a: int) -> Tensor:  # (≤ chunk,) bool: kept points a … a + chunk
+        k = None if keep is None else keep[a:a + _EXTENT_CHUNK]
+        if check_finite:
+            finite = torch.isfinite(flat[a:a + _EXTENT_CHUNK]).all(-1)
+            k = finite if k is None else k & finite
+        return k
+
+    counts = [int(kept(a).sum()) for a in starts]
+    count = sum(counts)
     if count == 0:
         return 0.0
     step = -(-count // _MAX_QUANTILE_POINTS) if count > _MAX_QUANTILE_POINTS else 1
-    flat = flat[::step] if index is None else flat[index[::step]]
-    high, low = _quantiles(flat.to(torch.float64), (0.99, 0.01))
+    picks, seen = [], 0  # kept points of global rank 0, step, 2·step, ...
+    for a, c in zip(starts, counts):
+        first = -seen % step  # the chunk's first local rank r with (seen + r) % step == 0
+        if c > first:
+            k = kept(a)
+            if k.device.type == "cpu":  # numpy's flatnonzero: the same indices, several times faster than torch's
+                index = torch.from_numpy(np.flatnonzero(k.numpy()))
+            else:
+                index = k.nonzero().squeeze(-1)
+            picks.append(index[first::step] + a)
+        seen += c
+    return _extent_of(flat[torch.cat(picks)])
+
+
+def _extent_of(sample: Tensor) -> float:
+    high, low = _quantiles(sample.to(torch.float64), (0.99, 0.01))
     return float(torch.linalg.norm(high - low))
 
 
@@ -218,6 +243,8 @@ def _check_output(k: int, out: WindowOutput, frames: int, hw: tuple[int, int] | 
         "extrinsics": (1, frames, 4, 4),
         "weights": (1, frames - 1, h, w),
     }
+    if out.surfaces_derived:  # derived from depths and K, so of their shape: not made just to be checked
+        del expected["surfaces"]
     for name, shape in expected.items():
         got = tuple(getattr(out, name).shape)
         if got != shape:
@@ -329,6 +356,7 @@ def stitch_windows(
         _check_output(k, out, frames, hw)
         o = out.to(device=device, dtype=dtype)  # itself when already there: derived surfaces are not made again
         depth = o.depths[0]
+        surfaces = o.frame_surfaces(slice(None))  # this window's only: released with the next window
         if flying is None:
             fly = flying_pixel_mask(depth, config.fly_threshold, relative=config.fly_relative)
         else:
@@ -346,7 +374,7 @@ def stitch_windows(
             overlap = windows[k - 1][1] - start
             shared = slice(start, start + overlap)
             # window frame-0 coordinates of the overlap frames: T_window(f) · surfaces(f)
-            src = _place(o.extrinsics[0, :overlap], o.surfaces[0, :overlap]).reshape(-1, 3)
+            src = _place(o.extrinsics[0, :overlap], surfaces[:overlap]).reshape(-1, 3)
             dst = (world_t[shared] if poses is None else torch.stack([placed[f] for f in range(start, start + overlap)])
                    ).reshape(-1, 3)
             weight = (conf_t[shared] * ~(fly_t[shared] | fly[:overlap])).reshape(-1)
@@ -381,14 +409,14 @@ def stitch_windows(
         # world points in one pass per frame: the surfaces mapped by the composed matrix (sim · T_window(f))
         placement = sim @ o.extrinsics[0, overlap:].to(f64)
         if poses is None:
-            world_t[new] = _place(placement.to(dtype), o.surfaces[0, overlap:])
+            world_t[new] = _place(placement.to(dtype), surfaces[overlap:])
         else:
             scaled = poses[new].clone()
             scaled[:, :3, :3] *= scale.to(f64)
-            world_t[new] = _place(scaled.to(dtype), o.surfaces[0, overlap:])
+            world_t[new] = _place(scaled.to(dtype), surfaces[overlap:])
             for f in range(start + overlap, stop):
                 if f in shared_later:
-                    placed[f] = _place(placement[f - start - overlap].to(dtype), o.surfaces[0, f - start])
+                    placed[f] = _place(placement[f - start - overlap].to(dtype), surfaces[f - start])
         records.append(
             {
                 "start": start,

@@ -14,7 +14,6 @@ import json
 import time
 
 import numpy as np
-import torch
 
 from egomono4d.correspondence import flow_residual_dynamic_masks, lift_tracks_to_3d, merge_segmenter_masks
 from egomono4d.io import ClipFailure, ClipResult, ClipValidationError, Tracks3D, clip_row
@@ -204,7 +203,7 @@ def finish_stage(
     if windows.flows is not None and prepared.flows is None:  # correspondence ran on the replica
         prepared.flows, prepared.tracks2d = windows.flows, windows.tracks2d
     recon = refine_clip(  # one camera, global pose graph (+ bundle adjustment); spec.refine.enabled=False: stitching
-        windows.output.to(dtype=torch.float32),  # the shipped float16 weights back to float32 (exact)
+        windows.output,  # as shipped: the stitching brings each window's float16 weights to float32 (exact)
         prepared.windows,
         tracks=prepared.tracks2d,
         frames=clip.frames,  # keyframe / loop / frame-pose edges (direct DIS flow between frames)
