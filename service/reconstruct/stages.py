@@ -218,6 +218,10 @@ def finish_stage(
         result.tracks = lift_tracks(prepared, result.world_points, result.extrinsics, result.depths, result.flying)
     result.dynamic, dynamic_source = dynamic_masks(prepared, result.depths, result.intrinsics, result.extrinsics,
                                                    fitted=windows_dynamic(windows, prepared.windows, prepared.num_frames))  # fmt: skip
+    if not spec.products.points:
+        # not stored (`products.points`), read by nothing after the lifting: the result travels to the committer
+        # without them (12 of its 22 bytes per pixel per frame); `ClipResult.world_point_cloud()` unprojects
+        result.world_points = None
     timings = dict(prepared.timings, infer_s=windows.infer_s, finish_s=time.perf_counter() - t0)
     win = recon.windows
     row = clip_row(

@@ -86,7 +86,7 @@ def test_supplied_intrinsics_are_used_by_the_network(shard, runs):
     assert not np.allclose(res_p.intrinsics, res_s.intrinsics, rtol=1e-3)
     # the network's poses and points follow the camera it was given
     assert np.abs(res_s.extrinsics - res_p.extrinsics).max() > 1e-4
-    assert np.abs(res_s.world_points - res_p.world_points).max() > 1e-3
+    assert np.abs(res_s.world_point_cloud() - res_p.world_point_cloud()).max() > 1e-3  # (not stored: from depth, K, pose)
     # per-window depths are the network's either way; the stitched scale, the overlap fit of surfaces made with the given K, follows it (measured 0.12 %)
     assert np.abs(res_s.depths - res_p.depths).max() > 1e-4 * np.abs(res_p.depths).max()
     assert row_s["intrinsics_source"] == "supplied" and row_p["intrinsics_source"] == "predicted"

@@ -124,3 +124,31 @@ def test_the_replica_ships_the_window_output_itself_and_it_finishes_the_same(sha
         return {**{k: v for k, v in row.items() if k not in ("timings_json", "refine_json")}, "refine": refine}
 
     assert timeless(row_shipped) == timeless(row_here)
+
+
+@pytest.mark.parametrize("points", [False, True])
+def test_finish_stage_ships_world_points_only_when_stored(shard, tmp_path, points):
+    """`products.points: false` (the default): the finished clip leaves without its world points (they are not
+    stored); the point cloud that viewers and exporters read is then the unprojection of the stored depth with the
+    stored K and pose, which agrees with the stitched points (the same frame poses, within float32 rounding)."""
+    import torch
+
+    from egomono4d.geometry import unproject
+
+    url, syn = shard
+    (result, _), = _run(_spec(url, str(tmp_path), products={"points": points}), url)
+    if points:
+        assert result.world_points is not None and result.world_points.shape == (*syn.depth.shape, 3)
+        stitched = result.world_points
+    else:
+        assert result.world_points is None
+        (stored, _), = _run(_spec(url, str(tmp_path), products={"points": True}), url)
+        stitched = stored.world_points
+    cloud = result.world_point_cloud()
+    # independent of `world_point_cloud`: x_world = R · unproject(depth, K_pixels) + t, frame by frame
+    cam = unproject(torch.from_numpy(result.depths).double(), torch.from_numpy(result.intrinsics).double(),
+                    normalized=False).numpy()
+    world = np.einsum("tij,thwj->thwi", result.extrinsics[:, :3, :3], cam) + result.extrinsics[:, None, None, :3, 3]
+    ok = ~result.flying
+    np.testing.assert_allclose(cloud[ok], world[ok], atol=1e-4 * syn.scene_extent)
+    np.testing.assert_allclose(stitched[ok], world[ok], atol=1e-4 * syn.scene_extent)
