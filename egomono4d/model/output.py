@@ -8,6 +8,9 @@ stored, confidences in float16.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
+
 import torch
 from jaxtyping import Float
 from torch import Tensor
@@ -17,6 +20,27 @@ from egomono4d.geometry import unproject
 INTRINSICS_SOURCES = ("predicted", "supplied")
 
 _STORED = ("depths", "intrinsics", "extrinsics", "weights")  # the tensors every output stores
+
+_RAYS: OrderedDict[tuple, Tensor] = OrderedDict()  # (dtypes, device, size, K's bytes) -> (H, W, 3) unit-depth rays
+_RAYS_KEEP = 8  # cameras remembered per process (a clip needs one, or one per window while it is refined)
+_RAYS_LOCK = threading.Lock()
+
+
+def _rays(K: Tensor, depth_dtype: torch.dtype, height: int, width: int) -> Tensor:
+    """(H, W, 3) points at unit z-depth of normalized K (3, 3): `unproject(ones, K, normalized=True)`, so
+    `_rays(K) * depth[..., None]` is `unproject(depth, K)` bit for bit. Cached for the last `_RAYS_KEEP` cameras."""
+    key = (K.dtype, depth_dtype, str(K.device), height, width, K.detach().cpu().numpy().tobytes())
+    with _RAYS_LOCK:
+        rays = _RAYS.get(key)
+        if rays is not None:
+            _RAYS.move_to_end(key)
+            return rays
+    rays = unproject(torch.ones(height, width, dtype=depth_dtype, device=K.device), K, normalized=True)
+    with _RAYS_LOCK:
+        _RAYS[key] = rays
+        while len(_RAYS) > _RAYS_KEEP:
+            _RAYS.popitem(last=False)
+    return rays
 
 
 class WindowOutput:
@@ -63,10 +87,18 @@ class WindowOutput:
         """Camera-space points of window `window`'s local `frames` ((H, W, 3) for an int, (n, H, W, 3) for a slice):
         a slice of the stored or already-made surfaces, else unprojected for those frames only and **not kept**.
         What a reader of a few frames calls (the clip refinement), so a clip's derived surfaces — 12 bytes per
-        pixel per window frame — are never all held at once."""
+        pixel per window frame — are never all held at once. The unit-depth rays of a camera are made once per
+        process (`_rays`: a clip has one camera, or one per window), so each call is one product, equal to
+        `unproject(depth, K)`'s own last step."""
         if self._surfaces is not None:
             return self._surfaces[window, frames]
-        return unproject(self.depths[window, frames], self.intrinsics[window, frames], normalized=True)
+        depth, K = self.depths[window, frames], self.intrinsics[window, frames]
+        if K.ndim == 3 and K.shape[0] > 0 and bool((K == K[:1]).all()):
+            K = K[0]  # one camera for the frames: one set of rays
+        if K.ndim == 3 or depth.requires_grad or K.requires_grad:
+            return unproject(depth, K, normalized=True)
+        dtype = torch.promote_types(depth.dtype, K.dtype)
+        return _rays(K, depth.dtype, *depth.shape[-2:]) * depth.to(dtype)[..., None]
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)

@@ -18,6 +18,8 @@ then, in the same run and on the same flow and tracks, four reconstructions of t
                     2D track loss at 3);
   * `fit (tried + bundle)`: `TRIED`, then the bundle-adjustment stage (`BUNDLE`: the poses free parameters for
                     100 more steps, only the coarsest depth grid moving, IRLS from then on);
+  * `fit (tried + bundle + 3D tracks)`: `BUNDLE` with the 3D track loss on as in the defaults
+                    (`BUNDLE_TRACKS`: `track_weight` 100, both stages);
   * `fit (tried, from prior)`: with `--prior CHECKPOINT` — `TRIED` started from the depth of a bootstrapped
                     prior network (`egomono4d.fitting.bootstrap.prior_depth`, one forward pass over the clip,
                     counted in its CPU seconds) instead of a constant;
@@ -76,10 +78,16 @@ TRIED = {"steps": 150, "track_weight": 0.0, "track2d_weight": 3.0}
 #: docs/fitting.md, *The bundle-adjustment stage*
 BUNDLE = {**TRIED, "bundle_steps": 100, "bundle_depth_levels": 1, "irls": True}
 BUNDLE_METHOD = "fit (tried + bundle)"
+#: BUNDLE with the defaults' 3D track loss (it ties each frame's depth to the others' through the tracks; TRIED has
+#: it off); 22 December, fifth session: on development-side seeds 0, 1, 2, 8, 13, 17 it lowers the mean 3D-flow ADE
+#: from 5.3 to 4.6 % (worst 6.5 -> 5.1) and raises the mean AbsRel from 0.149 to 0.158 (docs/fitting.md)
+BUNDLE_TRACKS = {**BUNDLE, "track_weight": 100.0}
+BUNDLE_TRACKS_METHOD = "fit (tried + bundle + 3D tracks)"
 #: the bootstrapped prior's training clips (`--train-prior`): development side, never reporting seeds
 BOOTSTRAP_SEEDS = (0, 1, 2, 3)
 PRIOR_METHOD = "fit (tried, from prior)"
-METHODS = ("fit", "fit (previous)", "fit (tried)", BUNDLE_METHOD, PRIOR_METHOD, "provided", "constant")
+METHODS = ("fit", "fit (previous)", "fit (tried)", BUNDLE_METHOD, BUNDLE_TRACKS_METHOD, PRIOR_METHOD, "provided",
+           "constant")
 
 assert not set(DEVELOPMENT_SEEDS) & set(REPORTING_SEEDS), "development and reporting seeds must be disjoint"
 assert not set(BOOTSTRAP_SEEDS) & set(REPORTING_SEEDS), "the prior never trains on a reporting seed"
@@ -94,10 +102,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=192)
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate of the rendered clip (motion per frame)")
     parser.add_argument("--steps", type=int, default=None, help="fit steps of both fits (default: FitConfig's)")
-    parser.add_argument("--fits", nargs="*", choices=("fit", "previous", "tried", "bundle"),
+    parser.add_argument("--fits", nargs="*", choices=("fit", "previous", "tried", "bundle", "bundle_tracks"),
                         default=["fit", "previous", "tried", "bundle"],
                         help="which fits to run: today's defaults, the previous defaults (when they differ), the "
-                             "tried variant (TRIED), TRIED + the bundle stage (BUNDLE); none with --prior: only the "
+                             "tried variant (TRIED), TRIED + the bundle stage (BUNDLE), BUNDLE + the 3D track loss "
+                             "(BUNDLE_TRACKS); none with --prior: only the "
                              "prior's row")  # fmt: skip
     parser.add_argument("--previous-json", type=str, default=None,
                         help="take the rows of the fits this run does not run (e.g. the previous defaults) from this "
@@ -133,6 +142,7 @@ def fit_configs(steps: int | None = None):
         configs["fit (previous)"] = previous
     configs["fit (tried)"] = FitConfig(**{**TRIED, **extra})
     configs[BUNDLE_METHOD] = FitConfig(**{**BUNDLE, **extra})
+    configs[BUNDLE_TRACKS_METHOD] = FitConfig(**{**BUNDLE_TRACKS, **extra})
     return configs
 
 
@@ -236,6 +246,8 @@ def _bench_seed(job: tuple[argparse.Namespace, int]) -> list[dict]:
         configs.pop("fit (tried)")
     if "bundle" not in args.fits:
         configs.pop(BUNDLE_METHOD)
+    if "bundle_tracks" not in args.fits:
+        configs.pop(BUNDLE_TRACKS_METHOD)
     network = None
     if args.prior:
         network = load_checkpoint(args.prior)
@@ -325,6 +337,7 @@ def run(args: argparse.Namespace) -> int:
           else "  fit (previous): not run (the previous defaults are today's)")
     print(f"  fit (tried): the same with {TRIED}")
     print(f"  {BUNDLE_METHOD}: the same with {BUNDLE}")
+    print(f"  {BUNDLE_TRACKS_METHOD}: the same with {BUNDLE_TRACKS}")
     if args.prior:
         print(f"  {PRIOR_METHOD}: the same, started from the depth of the prior {args.prior}")
     rows: list[dict] = []

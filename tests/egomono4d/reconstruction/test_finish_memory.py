@@ -110,3 +110,22 @@ def test_scene_extent_in_chunks_is_the_definition(monkeypatch, case):
         assert got == 0.0
     else:
         assert got > 1.0
+
+
+def test_frame_surfaces_cached_rays_are_the_unprojection_bit_for_bit():
+    """The unit-depth rays are cached per camera: a surface is then one product, and it equals unproject's own
+    result exactly; another camera (another K, or frames whose K differ) gets its own rays, never a stale one."""
+    g = torch.Generator().manual_seed(0)
+    depths = torch.rand(1, 3, 12, 16, generator=g) * 4 + 0.5
+    k = torch.tensor([[0.9, 0.0, 0.5], [0.0, 1.2, 0.5], [0.0, 0.0, 1.0]])
+    other = torch.tensor([[0.7, 0.0, 0.45], [0.0, 0.9, 0.55], [0.0, 0.0, 1.0]])
+    same = WindowOutput(depths, None, k.expand(1, 3, 3, 3).clone(), torch.eye(4).expand(1, 3, 4, 4).clone(),
+                        torch.ones(1, 2, 12, 16))
+    mixed_k = torch.stack([k, other, k])[None]
+    mixed = WindowOutput(depths, None, mixed_k, torch.eye(4).expand(1, 3, 4, 4).clone(), torch.ones(1, 2, 12, 16))
+    for out, ks in ((same, [k, k, k]), (mixed, [k, other, k])):
+        for f in range(3):
+            assert torch.equal(out.frame_surfaces(f), unproject(depths[0, f], ks[f], normalized=True))
+        assert torch.equal(out.frame_surfaces(slice(0, 3)), unproject(depths[0], torch.stack(ks), normalized=True))
+    assert not torch.equal(same.frame_surfaces(1), mixed.frame_surfaces(1))
+    assert same._surfaces is None and mixed._surfaces is None

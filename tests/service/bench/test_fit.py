@@ -35,7 +35,7 @@ def test_previous_rows_from_other_seeds_are_refused(tmp_path):
 
 def test_the_fit_rows_run_different_settings():
     """The table's fit rows compare different settings: today's defaults, the tried variant (its fields as
-    TRIED says), TRIED with the bundle stage (BUNDLE), and the previous defaults only when they are not today's (else two identical rows)."""
+    TRIED says), TRIED with the bundle stage (BUNDLE), BUNDLE with the 3D track loss, and the previous defaults only when they are not today's (else two identical rows)."""
     from egomono4d.fitting import FitConfig
 
     configs = bench.fit_configs()
@@ -46,6 +46,9 @@ def test_the_fit_rows_run_different_settings():
     assert bundle.bundle_steps > 0 and configs["fit"].bundle_steps == 0 and tried.bundle_steps == 0
     assert all(getattr(bundle, k) == v for k, v in bench.BUNDLE.items())
     assert {k: bench.BUNDLE[k] for k in bench.TRIED} == bench.TRIED
+    with_tracks = configs[bench.BUNDLE_TRACKS_METHOD]  # BUNDLE with the defaults' 3D track loss
+    assert with_tracks.track_weight == FitConfig().track_weight > 0 and bundle.track_weight == 0
+    assert with_tracks == FitConfig(**{**bench.BUNDLE, "track_weight": FitConfig().track_weight})
     assert ("fit (previous)" in configs) == (FitConfig(**bench.PREVIOUS_DEFAULTS) != FitConfig())
     assert bench.fit_configs(steps=7)["fit (tried)"].steps == 7  # --steps overrides every fit
 
