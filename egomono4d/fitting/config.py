@@ -98,6 +98,8 @@ class FitConfig:
                          first stage's detail
     bundle_learning_rate: Adam rate of that stage's pose corrections (radians, pose units) and log-focal; the depth
                          keeps `learning_rate`
+    bundle_track_weight: the 3D track loss's weight in the bundle stage (None: `track_weight`, as in the first stage);
+                         it ties each frame's depth to the others' through the tracks while the poses are free
     seed:                seed of the random initialisation
     """
 
@@ -152,6 +154,7 @@ class FitConfig:
     bundle_steps: int = 0
     bundle_depth_levels: int | None = 1
     bundle_learning_rate: float = 1e-3
+    bundle_track_weight: float | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -205,5 +208,7 @@ class FitConfig:
         need(self.refine_learning_rate > 0, "refine_learning_rate", "must be > 0")
         need(isinstance(self.bundle_steps, int) and self.bundle_steps >= 0, "bundle_steps", "must be an int >= 0")
         need(self.bundle_learning_rate > 0, "bundle_learning_rate", "must be > 0")
+        need(self.bundle_track_weight is None or self.bundle_track_weight >= 0, "bundle_track_weight",
+             "must be >= 0 or None")  # fmt: skip
         need(self.bundle_depth_levels is None or self.bundle_depth_levels >= 1, "bundle_depth_levels",
              "must be >= 1 or None")  # fmt: skip

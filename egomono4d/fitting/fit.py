@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import torch
@@ -223,6 +223,10 @@ def fit_window(
     lr = config.learning_rate if config.parametrization == "explicit" else min(config.learning_rate, 1e-4)
     optimizer = torch.optim.Adam(parameters, lr=lr)
     extra_terms = _extra_terms(config, forward, backward, fvalid, bvalid, track_xy, track_visible, height, width)
+    bundle_terms = extra_terms  # the bundle stage's, with its own 3D track weight when one is given
+    if config.bundle_steps > 0 and config.bundle_track_weight not in (None, config.track_weight):
+        bundle_terms = _extra_terms(replace(config, track_weight=config.bundle_track_weight), forward, backward, fvalid,
+                                    bvalid, track_xy, track_visible, height, width)  # fmt: skip
     reprojection = _track_reprojection(config, track_xy, track_visible)
     num_pairs = num_frames - 1
     pair_ids = torch.arange(num_pairs)
@@ -296,10 +300,11 @@ def fit_window(
             loss = loss + config.track2d_weight * reprojection(param, K, poses_w, reweight)
         if prior is not None:
             loss = loss + config.smooth_weight * prior(param)
-        if extra_terms is not None:
+        terms = extra_terms if poses is None else bundle_terms
+        if terms is not None:
             # the 3D terms shape depth and poses; they would also pull the focal towards a degenerate
             # (very wide) camera, so the focal is learnt from the 2D flow loss only
-            loss = loss + extra_terms(param, K.detach(), poses_w)
+            loss = loss + terms(param, K.detach(), poses_w)
         per_pair = ((err_f * fv_s).sum(-1) + (err_b * bv_s).sum(-1)) / (fv_s.sum(-1) + bv_s.sum(-1)).clamp_min(1.0)
         out = {"loss": loss, "residual": residual, "K": K, "relative": relative, "per_pair": per_pair}
         if final:

@@ -63,6 +63,8 @@ SPEC_HASH_CHANGES: list[tuple[str, str]] = [
     ("22a01f6483576ccb", "issue 23 (lead, 22 December): FitConfig gained the bundle stage's fields (bundle_steps "
      "0: off, bundle_depth_levels, bundle_learning_rate; hashed with their defaults); the golden job does not fit, "
      "nothing else moved"),
+    ("1335b6f75fe68720", "issue 23 (lead, 22 December, fifth session): FitConfig gained bundle_track_weight (None: "
+     "track_weight; hashed with its default); the golden job does not fit, nothing else moved"),
 ]
 
 

@@ -79,6 +79,25 @@ def test_bundle_config_is_checked():
         FitConfig(bundle_steps=-1)
     with pytest.raises(ValueError, match=r"FitConfig\.bundle_learning_rate"):
         FitConfig(bundle_learning_rate=0.0)
+    with pytest.raises(ValueError, match=r"FitConfig\.bundle_track_weight"):
+        FitConfig(bundle_track_weight=-1.0)
+
+
+def test_bundle_track_weight_acts_in_the_bundle_stage_only(scene):  # noqa: F811
+    """`bundle_track_weight` is the 3D track loss's weight while the poses are free: without a bundle stage it changes
+    nothing (bit for bit), equal to `track_weight` it is the default (None), and otherwise the bundle stage fits a
+    different objective (the first stage, without 3D tracks, is the same: its depth is where both start)."""
+    clip, flows, tracks = scene
+    base = dict(steps=3, focal_search_steps=0, track_weight=0.0, track2d_weight=1.0)
+
+    def depths(**over):
+        return fit_clip(clip.frames, flows, config=FitConfig(**base, **over), tracks=tracks).reconstruction.depths
+
+    assert torch.equal(depths(), depths(bundle_track_weight=100.0))  # no bundle stage: not read
+    plain = depths(bundle_steps=3)
+    assert torch.equal(plain, depths(bundle_steps=3, bundle_track_weight=0.0))  # = track_weight: the same loss
+    tied = depths(bundle_steps=3, bundle_track_weight=100.0)
+    assert not torch.allclose(plain, tied, rtol=1e-4, atol=0)
 
 
 
