@@ -1,7 +1,8 @@
 # The demo's RGB-only path on the real Epic-Kitchens / HOI4D frames (../shared/data) when no
 # checkpoint is given: every clip is fitted to its own DIS flow and flow-chain tracks
 # (egomono4d.fitting, EXPERIMENTAL; depth and poses up to scale, focal by FlowMap's search).
-# Low resolution and few steps keep it to about a CPU minute per clip on 2 CPUs.
+# Low resolution and few steps (120 closed-form steps, then the default 100 bundle-adjustment steps) keep it to a
+# few CPU minutes per clip on 2 CPUs.
 kind: reconstruct
 name: demo-real-fit
 inputs:

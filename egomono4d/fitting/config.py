@@ -16,7 +16,13 @@ class FitError(ValueError):
 class FitConfig:
     """Controls of a FlowMap-style per-clip fit (experimental).
 
-    steps:               maximum Adam steps per problem (a clip, or a chunk of it)
+    Defaults (issue 23, 22 December, fifth session; docs/fitting.md, *The defaults of 22 December*): 150 closed-form
+    steps with the 3D track loss (100) and the 2D track loss (3), then 100 bundle-adjustment steps with IRLS — on
+    the six reporting clips AbsRel 0.162 (before 0.180), 3D-flow ADE 5.06 % (5.19), ATE 0.05 % (0.22), focal 4.9 %
+    (4.5), 114 CPU s (138). The previous defaults: `steps` 300, `track2d_weight` 1, `bundle_steps` 0, `irls` off.
+
+    steps:               maximum Adam steps per problem (a clip, or a chunk of it) of the closed-form stage (the
+                         bundle stage's `bundle_steps` follow)
     init:                "random": the depth parametrization starts from scratch (constant depth for
                          `explicit`, random weights for `network`); "checkpoint": the given network's
                          weights (test-time refinement; needs `parametrization="network"` and a checkpoint)
@@ -40,9 +46,9 @@ class FitConfig:
     huber_delta_px:      Huber threshold of the induced-flow loss, pixels
     flow_weight, flow3d_weight, track_weight, shape_weight: loss weights; the 3D flow and track terms use
                          `egomono4d.losses` when installed and need tracks; shape only with a prior. The 3D
-                         track term costs 0.4 s CPU per step (~60 % of the fit); without it, with the 2D track
-                         term at 3 and 150 steps (`bench fit`'s "fit (tried)") a fit costs 2.5x less and is
-                         worse on the reporting clips (docs/fitting.md, issue 23)
+                         track term costs 0.4 s CPU per step (~60 % of the fit); without it (`bench fit`'s
+                         "fit (tried)", "fit (tried + bundle)") a fit is cheaper and its 3D flow worse on the
+                         reporting clips: it ties each frame's depth to the others' (docs/fitting.md, issue 23)
     track2d_weight:      weight of the 2D track reprojection loss (FlowMap-style: every track point lifted
                          with its frame's depth, moved by the chained poses into the other frames it is seen
                          in and compared with its tracked position there, Huber in pixels); needs tracks.
@@ -90,9 +96,8 @@ class FitConfig:
                          bundle adjustment of the 2D tracks and the flow with one consistent camera, instead of poses
                          re-solved pair by pair from the depth (that chain shares the depth's compression,
                          docs/fitting.md); each frame's scale (its grids' mean) is held; the final poses are the free
-                         ones. Off by default: `bench fit`'s "fit (tried + bundle)" (150 + 100 steps, the 3D track loss
-                         off, IRLS on) has AbsRel 0.175 against the defaults' 0.196 at 55 % of their cost on the
-                         reporting clips, but its 3D flow failed on one of the three (docs/fitting.md)
+                         ones. 100 by default (since 22 December); without the 3D track loss (`bench fit`'s "fit
+                         (tried + bundle)") its 3D flow failed on one reporting clip (ADE 15 %, docs/fitting.md)
     bundle_depth_levels: explicit depth: how many of the coarsest grids move in the bundle stage (None: all; 1 by
                          default: with all of them the moving bodies' depth ran away); the finer ones keep the
                          first stage's detail
@@ -104,7 +109,7 @@ class FitConfig:
     """
 
     name: Literal["fit"] = "fit"
-    steps: int = 300
+    steps: int = 150
     init: Literal["random", "checkpoint"] = "random"
     parametrization: Literal["explicit", "network"] = "explicit"
     network_preset: Literal["tiny", "vits14", "vitl14"] = "tiny"
@@ -119,9 +124,9 @@ class FitConfig:
     huber_delta_px: float = 1.0
     flow_weight: float = 1.0
     flow3d_weight: float = 0.0
-    track_weight: float = 100.0  # 0 with track2d_weight 3 and 150 steps: 2.5x cheaper, worse (docs/fitting.md)
+    track_weight: float = 100.0  # off (bench fit's 'tried' rows): cheaper, 3D flow worse (docs/fitting.md)
     shape_weight: float = 0.0
-    track2d_weight: float = 1.0
+    track2d_weight: float = 3.0
     track_max_gap: int | None = None
     patience: int = 100
     min_improvement: float = 1e-3
@@ -141,7 +146,7 @@ class FitConfig:
     gap_max_flow_px: float = 24.0
     gap_weight: float = 1.0
     gap_points_per_pair: int | None = 1024
-    irls: bool = False
+    irls: bool = True
     irls_c: float = 3.0
     irls_start: int | None = None
     triangulate_at: int | None = None
@@ -151,7 +156,7 @@ class FitConfig:
     triangulate_prior: float = 1.0
     triangulate_sigma_px: float = 2.0
     refine_learning_rate: float = 1e-3
-    bundle_steps: int = 0
+    bundle_steps: int = 100
     bundle_depth_levels: int | None = 1
     bundle_learning_rate: float = 1e-3
     bundle_track_weight: float | None = None

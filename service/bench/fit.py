@@ -18,8 +18,6 @@ then, in the same run and on the same flow and tracks, four reconstructions of t
                     2D track loss at 3);
   * `fit (tried + bundle)`: `TRIED`, then the bundle-adjustment stage (`BUNDLE`: the poses free parameters for
                     100 more steps, only the coarsest depth grid moving, IRLS from then on);
-  * `fit (tried + bundle + 3D tracks)`: `BUNDLE` with the 3D track loss on as in the defaults
-                    (`BUNDLE_TRACKS`: `track_weight` 100, both stages);
   * `fit (tried, from prior)`: with `--prior CHECKPOINT` — `TRIED` started from the depth of a bootstrapped
                     prior network (`egomono4d.fitting.bootstrap.prior_depth`, one forward pass over the clip,
                     counted in its CPU seconds) instead of a constant;
@@ -64,30 +62,26 @@ from jobs.spec import TracksSpec
 GOALS = {"ate_frac": 0.01, "absrel": 0.10, "focal_err": 0.05, "ade_frac": 0.03, "cpu_seconds": 60.0}
 #: clips every default of FitConfig was developed on (this and earlier sessions)
 DEVELOPMENT_SEEDS = (0, 1, 2)
-#: clips the table is reported on: disjoint from DEVELOPMENT_SEEDS, never used while developing
-REPORTING_SEEDS = (7301, 7302, 7303)
+#: clips the table is reported on: disjoint from DEVELOPMENT_SEEDS, never used while developing; 7304-7306 added on
+#: 22 December (fifth session) before any fit had been run on them, with the adoption rule of that day's defaults
+REPORTING_SEEDS = (7301, 7302, 7303, 7304, 7305, 7306)
 REPORTING_FOV_DEG = (60.0, 80.0)
-#: FitConfig fields whose defaults changed with issue 23, at their previous values (none: the variants below were
-#: measured against the defaults and not adopted) — "fit (previous)" runs only when this differs from FitConfig()
-PREVIOUS_DEFAULTS: dict = {}
-#: the variant issue 23 measured beside the defaults: 150 steps, the 3D track loss off, the 2D track loss at 3
-#: (on development seed 0 better than the same cost at weight 1; 2.5x cheaper than the defaults)
-TRIED = {"steps": 150, "track_weight": 0.0, "track2d_weight": 3.0}
+#: FitConfig fields whose defaults changed with issue 23, at their previous values (22 December, fifth session: the
+#: bundle stage with the 3D track loss became the default) — "fit (previous)" runs only when this differs from
+#: FitConfig()
+PREVIOUS_DEFAULTS: dict = {"steps": 300, "track2d_weight": 1.0, "bundle_steps": 0, "irls": False}
+#: the variant issue 23 measured beside the defaults: 150 steps, the 3D track loss off, the 2D track loss at 3, no
+#: bundle stage (on development seed 0 better than the same cost at weight 1; 2.5x cheaper than the previous defaults)
+TRIED = {"steps": 150, "track_weight": 0.0, "track2d_weight": 3.0, "bundle_steps": 0, "irls": False}
 #: TRIED followed by the bundle-adjustment stage (`FitConfig.bundle_steps`: the poses free for 100 more steps, only
-#: the coarsest depth grid moving, each frame's scale held, IRLS from then on); 22 December, not adopted: see
-#: docs/fitting.md, *The bundle-adjustment stage*
+#: the coarsest depth grid moving, each frame's scale held, IRLS from then on) — today's defaults without the 3D
+#: track loss; not adopted, its 3D flow failed on one reporting clip (docs/fitting.md, *The bundle-adjustment stage*)
 BUNDLE = {**TRIED, "bundle_steps": 100, "bundle_depth_levels": 1, "irls": True}
 BUNDLE_METHOD = "fit (tried + bundle)"
-#: BUNDLE with the defaults' 3D track loss (it ties each frame's depth to the others' through the tracks; TRIED has
-#: it off); 22 December, fifth session: on development-side seeds 0, 1, 2, 8, 13, 17 it lowers the mean 3D-flow ADE
-#: from 5.3 to 4.6 % (worst 6.5 -> 5.1) and raises the mean AbsRel from 0.149 to 0.158 (docs/fitting.md)
-BUNDLE_TRACKS = {**BUNDLE, "track_weight": 100.0}
-BUNDLE_TRACKS_METHOD = "fit (tried + bundle + 3D tracks)"
 #: the bootstrapped prior's training clips (`--train-prior`): development side, never reporting seeds
 BOOTSTRAP_SEEDS = (0, 1, 2, 3)
 PRIOR_METHOD = "fit (tried, from prior)"
-METHODS = ("fit", "fit (previous)", "fit (tried)", BUNDLE_METHOD, BUNDLE_TRACKS_METHOD, PRIOR_METHOD, "provided",
-           "constant")
+METHODS = ("fit", "fit (previous)", "fit (tried)", BUNDLE_METHOD, PRIOR_METHOD, "provided", "constant")
 
 assert not set(DEVELOPMENT_SEEDS) & set(REPORTING_SEEDS), "development and reporting seeds must be disjoint"
 assert not set(BOOTSTRAP_SEEDS) & set(REPORTING_SEEDS), "the prior never trains on a reporting seed"
@@ -102,11 +96,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=192)
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate of the rendered clip (motion per frame)")
     parser.add_argument("--steps", type=int, default=None, help="fit steps of both fits (default: FitConfig's)")
-    parser.add_argument("--fits", nargs="*", choices=("fit", "previous", "tried", "bundle", "bundle_tracks"),
+    parser.add_argument("--fits", nargs="*", choices=("fit", "previous", "tried", "bundle"),
                         default=["fit", "previous", "tried", "bundle"],
                         help="which fits to run: today's defaults, the previous defaults (when they differ), the "
-                             "tried variant (TRIED), TRIED + the bundle stage (BUNDLE), BUNDLE + the 3D track loss "
-                             "(BUNDLE_TRACKS); none with --prior: only the "
+                             "tried variant (TRIED), TRIED + the bundle stage (BUNDLE); none with --prior: only the "
                              "prior's row")  # fmt: skip
     parser.add_argument("--previous-json", type=str, default=None,
                         help="take the rows of the fits this run does not run (e.g. the previous defaults) from this "
@@ -142,7 +135,6 @@ def fit_configs(steps: int | None = None):
         configs["fit (previous)"] = previous
     configs["fit (tried)"] = FitConfig(**{**TRIED, **extra})
     configs[BUNDLE_METHOD] = FitConfig(**{**BUNDLE, **extra})
-    configs[BUNDLE_TRACKS_METHOD] = FitConfig(**{**BUNDLE_TRACKS, **extra})
     return configs
 
 
@@ -246,8 +238,6 @@ def _bench_seed(job: tuple[argparse.Namespace, int]) -> list[dict]:
         configs.pop("fit (tried)")
     if "bundle" not in args.fits:
         configs.pop(BUNDLE_METHOD)
-    if "bundle_tracks" not in args.fits:
-        configs.pop(BUNDLE_TRACKS_METHOD)
     network = None
     if args.prior:
         network = load_checkpoint(args.prior)
@@ -337,7 +327,6 @@ def run(args: argparse.Namespace) -> int:
           else "  fit (previous): not run (the previous defaults are today's)")
     print(f"  fit (tried): the same with {TRIED}")
     print(f"  {BUNDLE_METHOD}: the same with {BUNDLE}")
-    print(f"  {BUNDLE_TRACKS_METHOD}: the same with {BUNDLE_TRACKS}")
     if args.prior:
         print(f"  {PRIOR_METHOD}: the same, started from the depth of the prior {args.prior}")
     rows: list[dict] = []

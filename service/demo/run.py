@@ -244,7 +244,8 @@ def _fit_section(real_fit, real_ingest, pictures_dir: Path) -> str:
     shards = [str(Path(real_ingest.output) / s["name"]) for s in real_ingest.shards]
     lines = ["## Real frames — per-clip fit (experimental)", "",
              "Depth, focal length and poses of each clip fitted to its own DIS flow and flow-chain tracks "
-             "(`jobs/demo-fit.yaml`: 72×96, 120 steps per window of 16 frames; `egomono4d.fitting`, docs/fitting.md). "
+             "(`jobs/demo-fit.yaml`: 72×96, 120 closed-form steps then 100 bundle-adjustment steps per window of 16 "
+             "frames; `egomono4d.fitting`, docs/fitting.md). "
              "Up to scale; no ground truth exists for these frames. *Residual*: mean end-point error (px at 72×96) of "
              "the flow the fitted depth and camera motion induce against the observed DIS flow (forward-backward "
              "consistent pixels; hands and moving objects raise it) — *constant depth* is the same figure for a flat "

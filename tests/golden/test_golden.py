@@ -65,6 +65,9 @@ SPEC_HASH_CHANGES: list[tuple[str, str]] = [
      "nothing else moved"),
     ("1335b6f75fe68720", "issue 23 (lead, 22 December, fifth session): FitConfig gained bundle_track_weight (None: "
      "track_weight; hashed with its default); the golden job does not fit, nothing else moved"),
+    ("e412811cbc58e128", "issue 23 (lead, 22 December, fifth session): FitConfig's defaults changed (steps 300 -> "
+     "150, track2d_weight 1 -> 3, bundle_steps 0 -> 100, irls off -> on; hashed with their defaults); the golden job "
+     "does not fit, nothing else moved"),
 ]
 
 

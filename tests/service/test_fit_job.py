@@ -31,7 +31,7 @@ def _spec(url: str, out: str, **over) -> dict:
     spec = {
         "inputs": {"shards": [url]},
         "output": {"url": out},
-        "depth": {"source": "fit", "fit": {"steps": 15, "focal_search_steps": 5}},
+        "depth": {"source": "fit", "fit": {"steps": 15, "focal_search_steps": 5, "bundle_steps": 5}},
         "windows": {"size": 8, "overlap": 2},
         "resolution": {"height": H, "width": W, "resize": "none"},
         "tracks": {"grid_size": 6},

@@ -30,7 +30,7 @@ def test_fit_starts_from_the_given_depth():
     depth = torch.exp(0.02 * x + 0.01 * y)[None].repeat(frames, 1, 1) * torch.tensor([1.0, 1.1, 1.2])[:, None, None]
     zeros = torch.zeros(frames - 1, height, width, 2)
     config = FitConfig(steps=1, focal_search_steps=0, points_per_pair=64, learning_rate=1e-9, track2d_weight=0,
-                       track_weight=0)  # fmt: skip
+                       track_weight=0, bundle_steps=0)  # fmt: skip
     K = torch.tensor([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
     fitted = fit_window(_textured(frames, height, width), zeros, zeros, config=config, intrinsics_pixels=K,
                         initial_depth=depth).output.depths[0]  # fmt: skip
@@ -42,7 +42,7 @@ def test_fit_starts_from_the_given_depth():
 
 def test_initial_depth_is_checked():
     zeros = torch.zeros(1, 8, 8, 2)
-    config = FitConfig(steps=1, focal_search_steps=0, track2d_weight=0, track_weight=0)
+    config = FitConfig(steps=1, focal_search_steps=0, track2d_weight=0, track_weight=0, bundle_steps=0)
     video = _textured(2, 8, 8)
     with pytest.raises(ValueError, match="initial_depth must have shape"):
         fit_window(video, zeros, zeros, config=config, initial_depth=torch.ones(2, 8, 9))

@@ -56,9 +56,9 @@ def test_free_poses_start_where_they_are_put_and_compose_their_correction_on_the
 @pytest.mark.timeout(1800)
 def test_bundle_stage_frees_the_poses_and_improves_the_camera(scene):  # noqa: F811
     clip, flows, tracks = scene
-    base = dict(steps=60, track_weight=0.0, track2d_weight=3.0)
+    base = dict(steps=60, track_weight=0.0, track2d_weight=3.0, bundle_steps=0, irls=False)
     closed = fit_clip(clip.frames, flows, config=FitConfig(**base), tracks=tracks)
-    bundled = fit_clip(clip.frames, flows, config=FitConfig(**base, bundle_steps=40), tracks=tracks)
+    bundled = fit_clip(clip.frames, flows, config=FitConfig(**{**base, "bundle_steps": 40}), tracks=tracks)
     assert closed.problems[0]["bundle_steps"] == 0 and bundled.problems[0]["bundle_steps"] == 40
     assert bundled.steps == closed.steps + 40
 
@@ -88,10 +88,10 @@ def test_bundle_track_weight_acts_in_the_bundle_stage_only(scene):  # noqa: F811
     nothing (bit for bit), equal to `track_weight` it is the default (None), and otherwise the bundle stage fits a
     different objective (the first stage, without 3D tracks, is the same: its depth is where both start)."""
     clip, flows, tracks = scene
-    base = dict(steps=3, focal_search_steps=0, track_weight=0.0, track2d_weight=1.0)
+    base = dict(steps=3, focal_search_steps=0, track_weight=0.0, track2d_weight=1.0, bundle_steps=0)
 
     def depths(**over):
-        return fit_clip(clip.frames, flows, config=FitConfig(**base, **over), tracks=tracks).reconstruction.depths
+        return fit_clip(clip.frames, flows, config=FitConfig(**{**base, **over}), tracks=tracks).reconstruction.depths
 
     assert torch.equal(depths(), depths(bundle_track_weight=100.0))  # no bundle stage: not read
     plain = depths(bundle_steps=3)
@@ -108,11 +108,12 @@ def test_bundle_depth_levels_let_only_the_coarsest_grid_move(scene):  # noqa: F8
     scale is held: the change's node mean, the form's value at the centre of the node span, stays 0."""
     clip, flows, _ = scene
     frames, fl = clip.frames[:6], (flows.forward[:5], flows.backward[:5])
-    base = dict(steps=4, focal_search_steps=0, depth_strides=(256, 4), track_weight=0.0, track2d_weight=0.0)
+    base = dict(steps=4, focal_search_steps=0, depth_strides=(256, 4), track_weight=0.0, track2d_weight=0.0,
+                bundle_steps=0, irls=False)
     closed = fit_clip(frames, fl, config=FitConfig(**base)).reconstruction.depths.double()
 
     def misfit(levels):
-        bundled = fit_clip(frames, fl, config=FitConfig(**base, bundle_steps=4, bundle_depth_levels=levels))
+        bundled = fit_clip(frames, fl, config=FitConfig(**{**base, "bundle_steps": 4, "bundle_depth_levels": levels}))
         change = (bundled.reconstruction.depths.double().log() - closed.log()).reshape(6, -1)
         ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
         x, y = xs.reshape(-1) / W, ys.reshape(-1) / H

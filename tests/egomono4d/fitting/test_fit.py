@@ -17,9 +17,11 @@ from egomono4d.reconstruction import ClipReconstruction
 
 T, H, W = 16, 96, 128
 # bounds of the recovery test (the default FitConfig, K not supplied), with a margin over what it measures here:
-# MEASURED (track_weight 100, the default) ATE 0.18 % of the extent, AbsRel 0.222 (a constant depth: 0.388), focal 107.2 px vs 91.4 px (17.3 %); with track_weight 0: 0.16 %, 0.223, 107.7 px
-# (those at 2 torch threads; at 1, as the package runs now: ATE 0.17 %, AbsRel 0.221, focal 107.8 px (17.9 %))
-BOUND_ATE, BOUND_ABSREL, BOUND_FOCAL = 0.02, 0.27, 0.25
+# MEASURED with the defaults of 22 December (150 closed-form steps, then 100 bundle steps; one torch thread): ATE
+# 0.13 % of the extent, AbsRel 0.249 (a constant depth: 0.388), focal 111.2 px vs 91.4 px (21.7 %). The previous
+# defaults (300 closed-form steps) measured ATE 0.17 %, AbsRel 0.221, focal 107.8 px (17.9 %) on this static clip:
+# it is the one clip where the new defaults' depth and focal are worse (docs/fitting.md)
+BOUND_ATE, BOUND_ABSREL, BOUND_FOCAL = 0.01, 0.29, 0.27
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +75,7 @@ def test_fit_recovers_poses_depth_and_focal_of_a_synthetic_clip(scene, fitted):
 
 def test_supplied_intrinsics_are_held_fixed(scene):
     clip, flows, _ = scene
-    result = fit_clip(clip.frames[:6], flows.frames(0, 6), config=FitConfig(steps=5), intrinsics_pixels=clip.intrinsics)
+    result = fit_clip(clip.frames[:6], flows.frames(0, 6), config=FitConfig(steps=5, bundle_steps=0), intrinsics_pixels=clip.intrinsics)
     K = result.reconstruction.intrinsics_pixels.numpy()
     np.testing.assert_allclose(K, np.broadcast_to(clip.intrinsics, K.shape), rtol=1e-6)
     assert result.focal_source == "supplied"
@@ -81,7 +83,7 @@ def test_supplied_intrinsics_are_held_fixed(scene):
 
 def test_focal_search_runs_softmin_then_regresses(scene):
     clip, flows, _ = scene
-    cfg = FitConfig(steps=12, focal_search_steps=8, patience=100)
+    cfg = FitConfig(steps=12, focal_search_steps=8, patience=100, bundle_steps=0)
     result = fit_clip(clip.frames[:6], (flows.forward[:5], flows.backward[:5]), config=cfg)
     assert result.focal_source == "regressed"
     low, high = cfg.focal_range
@@ -106,7 +108,7 @@ def test_too_few_consistent_flow_pixels_fails():
 
 def test_chunked_clip_is_stitched_from_overlapping_fits(scene):
     clip, flows, _ = scene
-    cfg = FitConfig(steps=3, max_frames=6, chunk_overlap=2, focal_search_steps=0)
+    cfg = FitConfig(steps=3, max_frames=6, chunk_overlap=2, focal_search_steps=0, bundle_steps=2)
     result = fit_clip(clip.frames[:10], (flows.forward[:9], flows.backward[:9]), config=cfg)
     assert result.windows == [(0, 6), (4, 10)]
     assert result.reconstruction.num_frames == 10 and len(result.reconstruction.windows) == 2
@@ -127,12 +129,12 @@ def test_predictor_has_the_window_signature(scene):
     videos = torch.as_tensor(clip.frames[:4]).permute(0, 3, 1, 2)[None].float() / 255
     fwd = torch.as_tensor(flows.forward[:3])[None] / scale
     bwd = torch.as_tensor(flows.backward[:3])[None] / scale
-    predictor = FitPredictor(FitConfig(steps=3, focal_search_steps=0))
+    predictor = FitPredictor(FitConfig(steps=3, focal_search_steps=0, bundle_steps=2))
     with torch.no_grad():  # as predict_windows calls it
         out = predictor.forward_window(videos, fwd, bwd)
     assert out.depths.shape == (1, 4, H, W) and torch.isfinite(out.extrinsics).all()
     torch.testing.assert_close(out.extrinsics[0, 0], torch.eye(4))
-    assert len(predictor.fits) == 1 and predictor.fits[0].steps == 3
+    assert len(predictor.fits) == 1 and predictor.fits[0].steps == 3 + 2 and predictor.fits[0].bundle_steps == 2
 
 
 def test_track_reprojection_is_zero_for_the_true_geometry_and_grows_with_a_wrong_depth():

@@ -34,22 +34,23 @@ def test_previous_rows_from_other_seeds_are_refused(tmp_path):
 
 
 def test_the_fit_rows_run_different_settings():
-    """The table's fit rows compare different settings: today's defaults, the tried variant (its fields as
-    TRIED says), TRIED with the bundle stage (BUNDLE), BUNDLE with the 3D track loss, and the previous defaults only when they are not today's (else two identical rows)."""
+    """The table's fit rows compare different settings: today's defaults (the bundle stage with the 3D track loss),
+    the previous defaults (PREVIOUS_DEFAULTS: what they were before 22 December), the tried variant (its fields as
+    TRIED says: no 3D tracks, no bundle stage) and TRIED with the bundle stage (BUNDLE)."""
     from egomono4d.fitting import FitConfig
 
     configs = bench.fit_configs()
-    assert configs["fit"] == FitConfig()
+    today = configs["fit"]
+    assert today == FitConfig() and today.bundle_steps > 0 and today.track_weight > 0 and today.irls
+    previous = configs["fit (previous)"]
+    assert previous != today and all(getattr(previous, k) == v for k, v in bench.PREVIOUS_DEFAULTS.items())
+    assert previous.bundle_steps == 0 and previous.steps == 300  # the defaults until 22 December
     tried = configs["fit (tried)"]
-    assert tried != configs["fit"] and all(getattr(tried, k) == v for k, v in bench.TRIED.items())
-    bundle = configs[bench.BUNDLE_METHOD]  # TRIED followed by the bundle stage
-    assert bundle.bundle_steps > 0 and configs["fit"].bundle_steps == 0 and tried.bundle_steps == 0
-    assert all(getattr(bundle, k) == v for k, v in bench.BUNDLE.items())
-    assert {k: bench.BUNDLE[k] for k in bench.TRIED} == bench.TRIED
-    with_tracks = configs[bench.BUNDLE_TRACKS_METHOD]  # BUNDLE with the defaults' 3D track loss
-    assert with_tracks.track_weight == FitConfig().track_weight > 0 and bundle.track_weight == 0
-    assert with_tracks == FitConfig(**{**bench.BUNDLE, "track_weight": FitConfig().track_weight})
-    assert ("fit (previous)" in configs) == (FitConfig(**bench.PREVIOUS_DEFAULTS) != FitConfig())
+    assert tried != today and all(getattr(tried, k) == v for k, v in bench.TRIED.items())
+    assert tried.bundle_steps == 0 and tried.track_weight == 0
+    bundle = configs[bench.BUNDLE_METHOD]  # TRIED followed by the bundle stage: today's defaults less the 3D tracks
+    assert all(getattr(bundle, k) == v for k, v in bench.BUNDLE.items()) and bundle.bundle_steps > 0
+    assert bundle == FitConfig(track_weight=0.0)
     assert bench.fit_configs(steps=7)["fit (tried)"].steps == 7  # --steps overrides every fit
 
 
