@@ -83,22 +83,29 @@ class WindowOutput:
             self._surfaces = unproject(self.depths, self.intrinsics, normalized=True)
         return self._surfaces
 
-    def frame_surfaces(self, frames: int | slice, window: int = 0) -> Tensor:
+    def frame_surfaces(self, frames: int | slice, window: int = 0, pixels: tuple[slice, slice] | None = None) -> Tensor:
         """Camera-space points of window `window`'s local `frames` ((H, W, 3) for an int, (n, H, W, 3) for a slice):
         a slice of the stored or already-made surfaces, else unprojected for those frames only and **not kept**.
         What a reader of a few frames calls (the clip refinement), so a clip's derived surfaces — 12 bytes per
         pixel per window frame — are never all held at once. The unit-depth rays of a camera are made once per
         process (`_rays`: a clip has one camera, or one per window), so each call is one product, equal to
-        `unproject(depth, K)`'s own last step."""
+        `unproject(depth, K)`'s own last step. `pixels` (rows, columns), e.g. a stride grid: only those pixels
+        (..., h', w', 3), the same values as the full map's slice."""
+        rows, cols = pixels if pixels is not None else (slice(None), slice(None))
         if self._surfaces is not None:
-            return self._surfaces[window, frames]
+            return self._surfaces[window, frames][..., rows, cols, :]
         depth, K = self.depths[window, frames], self.intrinsics[window, frames]
         if K.ndim == 3 and K.shape[0] > 0 and bool((K == K[:1]).all()):
             K = K[0]  # one camera for the frames: one set of rays
         if K.ndim == 3 or depth.requires_grad or K.requires_grad:
-            return unproject(depth, K, normalized=True)
+            return unproject(depth, K, normalized=True)[..., rows, cols, :]
         dtype = torch.promote_types(depth.dtype, K.dtype)
-        return _rays(K, depth.dtype, *depth.shape[-2:]) * depth.to(dtype)[..., None]
+        rays = _rays(K, depth.dtype, *depth.shape[-2:])[rows, cols]
+        depth = depth[..., rows, cols].to(dtype)
+        # x, y and z planes, as `unproject` lays them out (its einsum's layout): `T @ points^T` over them is a
+        # contiguous product (the stitching's `_place`), ~3x faster than over interleaved xyz
+        out = torch.empty((3, *depth.shape), dtype=dtype, device=depth.device).movedim(0, -1)
+        return torch.mul(rays, depth[..., None], out=out)
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)

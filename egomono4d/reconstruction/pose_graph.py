@@ -162,9 +162,9 @@ def overlap_edges(
         prev_local = slice(s1 - s0, e0 - s0)
         this_local = slice(0, e0 - s1)
         dst = transform_points(a.extrinsics[0, prev_local].to(torch.float64),
-                               a.frame_surfaces(prev_local)[:, grid[0], grid[1]].to(torch.float64)).reshape(-1, 3)
+                               a.frame_surfaces(prev_local, pixels=grid).to(torch.float64)).reshape(-1, 3)
         src = transform_points(b.extrinsics[0, this_local].to(torch.float64),
-                               b.frame_surfaces(this_local)[:, grid[0], grid[1]].to(torch.float64)).reshape(-1, 3)
+                               b.frame_surfaces(this_local, pixels=grid).to(torch.float64)).reshape(-1, 3)
         conf_a = torch.cat([torch.ones_like(a.depths[0, :1]), a.weights[0]])[prev_local][:, grid[0], grid[1]]
         conf_b = torch.cat([torch.ones_like(b.depths[0, :1]), b.weights[0]])[this_local][:, grid[0], grid[1]]
         fly = flying[k - 1][prev_local][:, grid[0], grid[1]] | flying[k][this_local][:, grid[0], grid[1]]

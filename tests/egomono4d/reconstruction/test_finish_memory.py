@@ -127,5 +127,9 @@ def test_frame_surfaces_cached_rays_are_the_unprojection_bit_for_bit():
         for f in range(3):
             assert torch.equal(out.frame_surfaces(f), unproject(depths[0, f], ks[f], normalized=True))
         assert torch.equal(out.frame_surfaces(slice(0, 3)), unproject(depths[0], torch.stack(ks), normalized=True))
+    grid = (slice(None, None, 5), slice(1, None, 3))  # a stride grid: the full map's slice, bit for bit
+    for out in (same, mixed):
+        assert torch.equal(out.frame_surfaces(1, pixels=grid), out.frame_surfaces(1)[grid[0], grid[1]])
+        assert torch.equal(out.frame_surfaces(slice(0, 2), pixels=grid), out.frame_surfaces(slice(0, 2))[:, grid[0], grid[1]])
     assert not torch.equal(same.frame_surfaces(1), mixed.frame_surfaces(1))
     assert same._surfaces is None and mixed._surfaces is None
