@@ -149,42 +149,26 @@ def scene_extent(points: Tensor, mask: Tensor | None = None) -> float:
     """
     flat = points.reshape(-1, 3)
     keep = mask.reshape(-1) if mask is not None else None
-    check_finite = not all_finite(flat)
-    n = flat.shape[0]
-    if keep is None and not check_finite:
-        if n == 0:
-            return 0.0
-        step = -(-n // _MAX_QUANTILE_POINTS) if n > _MAX_QUANTILE_POINTS else 1
-        return _extent_of(flat[::step])
-    starts = range(0, n, _EXTENT_CHUNK)
-
-    def kept(a: int) -> Tensor:  # (≤ chunk,) bool: kept points a … a + chunk
-        k = None if keep is None else keep[a:a + _EXTENT_CHUNK]
-        if check_finite:
-            finite = torch.isfinite(flat[a:a + _EXTENT_CHUNK]).all(-1)
-            k = finite if k is None else k & finite
-        return k
-
-    counts = [int(kept(a).sum()) for a in starts]
-    count = sum(counts)
+    if not all_finite(flat):
+        finite = torch.isfinite(flat).all(-1)
+        keep = finite if keep is None else keep & finite
+    count = flat.shape[0] if keep is None else int(keep.sum())
     if count == 0:
         return 0.0
     step = -(-count // _MAX_QUANTILE_POINTS) if count > _MAX_QUANTILE_POINTS else 1
-    picks, seen = [], 0  # kept points of global rank 0, step, 2·step, ...
-    for a, c in zip(starts, counts):
-        first = -seen % step  # the chunk's first local rank r with (seen + r) % step == 0
-        if c > first:
-            k = kept(a)
-            if k.device.type == "cpu":  # numpy's flatnonzero: the same indices, several times faster than torch's
-                index = torch.from_numpy(np.flatnonzero(k.numpy()))
+    if keep is None:
+        sample = flat[::step]
+    else:
+        picks, seen = [], 0  # kept points of global rank 0, step, 2·step, ...
+        for a in range(0, flat.shape[0], _EXTENT_CHUNK):
+            chunk = keep[a:a + _EXTENT_CHUNK]
+            if chunk.device.type == "cpu":  # numpy's flatnonzero: the same indices, several times faster than torch's
+                index = torch.from_numpy(np.flatnonzero(chunk.numpy()))
             else:
-                index = k.nonzero().squeeze(-1)
-            picks.append(index[first::step] + a)
-        seen += c
-    return _extent_of(flat[torch.cat(picks)])
-
-
-def _extent_of(sample: Tensor) -> float:
+                index = chunk.nonzero().squeeze(-1)
+            picks.append(index[-seen % step::step] + a)  # from the chunk's first rank r with (seen + r) % step == 0
+            seen += index.shape[0]
+        sample = flat[torch.cat(picks)]
     high, low = _quantiles(sample.to(torch.float64), (0.99, 0.01))
     return float(torch.linalg.norm(high - low))
 
