@@ -244,14 +244,17 @@ def fit_window(
     if irls_start is None:  # with the bundle stage when there is one, else when the focal search ends
         irls_start = config.steps if config.bundle_steps > 0 else config.focal_search_steps
     state: dict[str, Tensor] = {}  # the previous step's IRLS weights of the pose fits (fixed sample only)
+    gathered: dict[str, Any] = {}  # the flows and validities at the last sample pixels evaluated
 
     def evaluate(step: int, xy: Tensor, final: bool = False, poses: Tensor | None = None) -> dict[str, Tensor]:
         """The step's loss and residuals at sample pixels xy (N, 2); poses (F, 4, 4) camera-to-world: the bundle
         stage's free poses (None: every pair's pose in closed form from the depth, the first stage)."""
         ix, iy = xy[:, 0].long(), xy[:, 1].long()
         xy_p = xy.expand(num_pairs, -1, -1)
-        fwd_s, bwd_s = _pair_index(forward, ix, iy), _pair_index(backward, ix, iy)
-        fv_s, bv_s = _pair_index(fvalid, ix, iy), _pair_index(bvalid, ix, iy)
+        if gathered.get("xy") is not xy:  # the flows at the sample: once for the fit's fixed sample, not every step
+            gathered.update(xy=xy, values=(_pair_index(forward, ix, iy), _pair_index(backward, ix, iy),
+                                           _pair_index(fvalid, ix, iy), _pair_index(bvalid, ix, iy)))  # fmt: skip
+        fwd_s, bwd_s, fv_s, bv_s = gathered["values"]
         reweight = config.irls and step >= irls_start
         param.refresh()
         z_later = param.depth_at(pair_ids + 1, xy_p)
@@ -534,21 +537,31 @@ def _track_reprojection(
     gap = (ids[:, None] - ids[None, :]).abs()
     max_gap = frames if config.track_max_gap is None else config.track_max_gap
     pair_ok = (gap > 0) & (gap <= max_gap)  # (b, a)
-    mask = (vis[:, None, :] & vis[None, :, :] & pair_ok[..., None]).to(torch.float32)  # (b, a, N)
-    if float(mask.sum()) < 1:
+    # the (b, a, track) triples where the track is seen in both frames, b-major (tracks live over spans: on the
+    # bench's clips 43 % of the F x F x N triples), evaluated alone instead of the dense F x F x N block, with
+    # x/y/z as planes (3, M) so the per-frame rotations are wide products: 4x cheaper than the dense block
+    b_idx, a_idx, n_idx = (vis[:, None, :] & vis[None, :, :] & pair_ok[..., None]).nonzero(as_tuple=True)
+    if b_idx.numel() == 0:
         return None
+    num_tracks = txy.shape[1]
+    target = txy[b_idx, n_idx].T.contiguous()  # (2, M) the tracked position in frame b
+    source = a_idx * num_tracks + n_idx  # column of (a, n) in the (3, F·N) world points
+    per_b = torch.bincount(b_idx, minlength=frames).tolist()  # the triples of each frame b, contiguous
+    pixels = txy.permute(2, 0, 1).reshape(2, -1)  # (2, F·N) x / y planes, frame-major
 
     def term(param: Any, K: Tensor, poses: Tensor, reweight: bool = False) -> Tensor:
-        z = param.depth_at(ids, txy)  # (F, N)
+        z = param.depth_at(ids, txy).reshape(-1)  # (F·N,)
         rot, trans = poses[:, :3, :3], poses[:, :3, 3]
-        world = lift(txy, z, K) @ rot.transpose(-1, -2) + trans[:, None]  # (a, N, 3)
-        in_b = (world[None] - trans[:, None, None]) @ rot[:, None]  # (b, a, N, 3): R_b^T (X - t_b)
-        depth_b = in_b[..., 2:3]
-        focal = torch.stack([K[0, 0], K[1, 1]])
-        centre = torch.stack([K[0, 2], K[1, 2]])
-        projected = in_b[..., :2] / depth_b.clamp_min(1e-6) * focal + centre
-        error = (projected - txy[:, None]).norm(dim=-1)
-        weight = mask * (depth_b[..., 0] > 1e-6).to(torch.float32)
+        camera = torch.stack([(pixels[0] - K[0, 2]) / K[0, 0] * z, (pixels[1] - K[1, 2]) / K[1, 1] * z, z])
+        world = torch.einsum("aij,jan->ian", rot, camera.reshape(3, frames, num_tracks)) + trans.T[:, :, None]
+        chunks = world.reshape(3, -1).index_select(1, source).split(per_b, dim=1)  # (3, M) X, grouped by b
+        in_b = torch.cat([rot[b].T @ (c - trans[b][:, None]) for b, c in enumerate(chunks) if c.shape[1]], 1)
+        depth_b = in_b[2]  # R_b^T (X - t_b): the point in camera b
+        clamped = depth_b.clamp_min(1e-6)
+        dx = in_b[0] / clamped * K[0, 0] + K[0, 2] - target[0]
+        dy = in_b[1] / clamped * K[1, 1] + K[1, 2] - target[1]
+        error = torch.sqrt(dx * dx + dy * dy)  # (M,) pixels
+        weight = (depth_b > 1e-6).to(torch.float32)
         if reweight:  # IRLS: tracks on moving bodies stop pulling the depth
             weight = weight * cauchy_weights(error, config.irls_c * robust_scale(error, weight))
         return (_huber(error, config.huber_delta_px) * weight).sum() / weight.sum().clamp_min(1.0)

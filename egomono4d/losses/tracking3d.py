@@ -77,19 +77,29 @@ def tracking_3d_loss(
 
         dropped = touched_by_mask(points, masked_copy(points, masks), xy)  # (B, N)
         sampled = sample_points(points, xy)  # (B, F, N, 3)
-        relative = torch.linalg.inv(poses)[:, None, :, :, :] @ poses[:, :, None]  # [b, s, t] = inv(E_t) E_s
-        moved = torch.einsum("bstij,bspj->bstpi", relative[..., :3, :3], sampled) + relative[:, :, :, None, :3, 3]
-        source_scale = scale[:, :, None, None, None]
-        residual = ((moved / source_scale - sampled[:, None] / source_scale) ** 2).sum(-1)  # (B, s, t, N)
-
         visible = track_visibility.bool() & finite_xy
         in_frame = ((xy >= 0) & (xy < 1)).all(-1)  # source position in [0, 1)²
         sampled_masks = _sample_masks(masks, xy)
-        weight = (
-            sampled_masks[:, :, None] * sampled_masks[:, None, :]
-            * (visible[:, :, None] & visible[:, None, :] & in_frame[:, :, None]).to(dtype)
-            * (~dropped)[:, None, None, :].to(dtype)
-            * (1 - torch.eye(f, dtype=dtype, device=xy.device))[None, :, :, None]
-            * (ok[:, :, None] & ok[:, None, :])[..., None].to(dtype)
-        )  # fmt: skip
+        # the (b, t, s, n) terms whose 0/1 factors are all 1 (a track lives over a span: on the fitting bench's
+        # clips 43 % of the s x t x N block), target-major so that each (b, t) is one contiguous group
+        distinct = ~torch.eye(f, dtype=torch.bool, device=xy.device)
+        usable = (
+            visible[:, :, None] & visible[:, None, :] & in_frame[:, None, :] & ~dropped[:, None, None, :]
+            & (distinct & ok[:, :, None] & ok[:, None, :])[..., None]
+        )  # (B, t, s, N)  # fmt: skip
+        bi, ti, si, ni = usable.nonzero(as_tuple=True)
+        if bi.numel() == 0:
+            return (sampled * 0).sum()  # no usable pair: 0, still a function of the surfaces
+        # source X_s carried into camera t as inv(E_t) (E_s X_s): the world points once, then one product per
+        # (b, t) over x/y/z planes (3, M) — wide products, not M small ones
+        n = xy.shape[2]
+        world = sampled @ poses[..., :3, :3].transpose(-1, -2) + poses[:, :, None, :3, 3]  # (B, F, N, 3)
+        world_planes = world.reshape(-1, 3).T  # (3, B·F·N)
+        to_camera = torch.linalg.inv(poses).reshape(b * f, 4, 4)
+        groups = torch.bincount(bi * f + ti, minlength=b * f).tolist()
+        carried = world_planes.index_select(1, (bi * f + si) * n + ni).split(groups, dim=1)
+        moved = torch.cat([to_camera[g, :3, :3] @ c + to_camera[g, :3, 3:] for g, c in enumerate(carried) if c.shape[1]], 1)
+        target = sampled.reshape(-1, 3).T.index_select(1, (bi * f + ti) * n + ni)  # X_t, (3, M)
+        residual = ((moved - target) / scale[bi, si]).square().sum(0)  # (M,) both divided by the source's scale
+        weight = sampled_masks[bi, si, ni] * sampled_masks[bi, ti, ni]
         return safe_ratio((residual * weight).sum(), weight.sum())

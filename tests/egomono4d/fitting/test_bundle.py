@@ -18,10 +18,12 @@ from egomono4d.metrics import camera_metrics
 
 from .test_fit import H, W, scene  # noqa: F401  (the recovery test's static clip: 16 frames at 96x128)
 
-# MEASURED (one torch thread, 60 closed-form steps, then 40 bundle steps, the middle frame as the gauge): ATE
-# 0.524 -> 0.326 % of the extent (ratio 0.62; 0.50 with frame 0 as the gauge), flow residual 0.339 -> 0.246 px;
-# the bound keeps a margin
-BOUND_RATIO = 0.75
+# MEASURED (one torch thread, 150 closed-form steps as in the defaults, then 40 bundle steps, the middle frame as the
+# gauge): ATE 0.295 -> 0.188 % of the extent (ratio 0.63), flow residual 0.234 -> 0.193 px. Rounding-level changes of
+# the objective (Huber delta 1 ± 1e-6, 1 + 3e-6) gave ratios 0.52-0.71. With 60 closed-form steps (the test until
+# 22 December) that stage is not converged and its outcome is chaotic: the same perturbations moved its ATE from
+# 0.52 to 2.0 % and the ratio from 0.62 to 0.87, so a 60-step test measured rounding, not the bundle stage
+BOUND_RATIO = 0.85
 
 
 def test_free_poses_start_where_they_are_put_and_compose_their_correction_on_the_right():
@@ -56,7 +58,7 @@ def test_free_poses_start_where_they_are_put_and_compose_their_correction_on_the
 @pytest.mark.timeout(1800)
 def test_bundle_stage_frees_the_poses_and_improves_the_camera(scene):  # noqa: F811
     clip, flows, tracks = scene
-    base = dict(steps=60, track_weight=0.0, track2d_weight=3.0, bundle_steps=0, irls=False)
+    base = dict(steps=150, track_weight=0.0, track2d_weight=3.0, bundle_steps=0, irls=False)
     closed = fit_clip(clip.frames, flows, config=FitConfig(**base), tracks=tracks)
     bundled = fit_clip(clip.frames, flows, config=FitConfig(**{**base, "bundle_steps": 40}), tracks=tracks)
     assert closed.problems[0]["bundle_steps"] == 0 and bundled.problems[0]["bundle_steps"] == 40

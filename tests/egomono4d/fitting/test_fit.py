@@ -6,6 +6,8 @@ ATE is measured by `egomono4d.metrics.camera_metrics` (Sim(3) on positions), Abs
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -165,3 +167,63 @@ def test_track_reprojection_is_zero_for_the_true_geometry_and_grows_with_a_wrong
     assert _track_reprojection(FitConfig(track2d_weight=0.0), track_xy, visible) is None
     with pytest.raises(ValueError, match=r"FitConfig\.track_max_gap"):
         FitConfig(track_max_gap=0)
+
+
+@pytest.mark.parametrize("reweight", [False, True])
+def test_track_reprojection_over_visible_pairs_equals_the_triple_by_triple_definition(reweight):
+    """The term is evaluated over the (b, a, track) triples seen in both frames only: its value and its gradients
+    (depth and poses) are those of the definition written triple by triple here (float64), with tracks that live
+    over spans, a gap limit, a point behind a camera and the IRLS weights."""
+    from egomono4d.fitting.fit import _huber, _track_reprojection
+
+    frames, n = 5, 9
+    rng = np.random.default_rng(4)
+    K = torch.tensor([[60.0, 0, 30], [0, 55.0, 22], [0, 0, 1]], dtype=torch.float64)
+    angles = rng.uniform(-0.1, 0.1, (frames, 3))
+    poses = torch.eye(4, dtype=torch.float64).repeat(frames, 1, 1)
+    for f, (ax, ay, az) in enumerate(angles):
+        rx = torch.tensor([[1, 0, 0], [0, math.cos(ax), -math.sin(ax)], [0, math.sin(ax), math.cos(ax)]])
+        ry = torch.tensor([[math.cos(ay), 0, math.sin(ay)], [0, 1, 0], [-math.sin(ay), 0, math.cos(ay)]])
+        rz = torch.tensor([[math.cos(az), -math.sin(az), 0], [math.sin(az), math.cos(az), 0], [0, 0, 1]])
+        poses[f, :3, :3] = (rz @ ry @ rx).to(torch.float64)
+        poses[f, :3, 3] = torch.as_tensor(rng.uniform(-0.3, 0.3, 3))
+    poses[3, :3, 3] = torch.tensor([0.0, 0.0, 4.0])  # frame 3 sits 4 m ahead: some points fall behind it
+    poses.requires_grad_(True)
+    track_xy = torch.as_tensor(rng.uniform([2, 2], [58, 42], (frames, n, 2)), dtype=torch.float32)
+    start, length = rng.integers(0, 3, n), rng.integers(1, 5, n)
+    visible = torch.as_tensor([[start[k] <= f < start[k] + length[k] for k in range(n)] for f in range(frames)])
+    z = torch.as_tensor(rng.uniform(1.0, 5.0, (frames, n)), dtype=torch.float64).requires_grad_(True)
+
+    class Depth:
+        def depth_at(self, ids, xy):
+            assert xy.shape[:2] == (frames, n)
+            return z[ids]
+
+    config = FitConfig(track2d_weight=1.0, track_max_gap=2, irls_c=2.0)
+    got = _track_reprojection(config, track_xy, visible)(Depth(), K, poses, reweight)
+    got_grads = torch.autograd.grad(got, [z, poses])
+
+    errors, weights = [], []
+    xy = track_xy.to(torch.float64)
+    for b in range(frames):
+        for a in range(frames):
+            for k in range(n):
+                if a == b or abs(a - b) > 2 or not (visible[a, k] and visible[b, k]):
+                    continue
+                camera_a = torch.stack([(xy[a, k, 0] - K[0, 2]) / K[0, 0] * z[a, k], (xy[a, k, 1] - K[1, 2]) / K[1, 1] * z[a, k], z[a, k]])
+                world = poses[a, :3, :3] @ camera_a + poses[a, :3, 3]
+                in_b = poses[b, :3, :3].T @ (world - poses[b, :3, 3])
+                pixel = in_b[:2] / in_b[2].clamp_min(1e-6) * torch.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
+                errors.append((pixel - xy[b, k]).norm())
+                weights.append(float(in_b[2] > 1e-6))
+    error, weight = torch.stack(errors), torch.tensor(weights, dtype=torch.float64)
+    assert 0 < weight.sum() < len(weights), "the clip should have points behind a camera and in front"
+    if reweight:  # Cauchy weights at c · 1.4826 · (lower) median of the valid errors
+        valid = np.sort(error.detach().numpy()[weight.numpy() > 0.5])
+        scale = config.irls_c * max(1.4826 * valid[(len(valid) - 1) // 2], 0.05)
+        weight = weight / (1 + (error.detach() / scale) ** 2)
+    want = (_huber(error, config.huber_delta_px) * weight).sum() / weight.sum()
+    want_grads = torch.autograd.grad(want, [z, poses])
+    assert float(got.detach()) == pytest.approx(float(want.detach()), rel=1e-6)
+    for g, w in zip(got_grads, want_grads):
+        torch.testing.assert_close(g.to(torch.float64), w, rtol=1e-5, atol=1e-9)
