@@ -19,7 +19,8 @@ class FitConfig:
     Defaults (issue 23, 22 December, fifth session; docs/fitting.md, *The defaults of 22 December*): 150 closed-form
     steps with the 3D track loss (100) and the 2D track loss (3), then 100 bundle-adjustment steps with IRLS — on
     the six reporting clips AbsRel 0.162 (before 0.180), 3D-flow ADE 5.06 % (5.19), ATE 0.05 % (0.22), focal 4.9 %
-    (4.5), 116 CPU s (142). The previous defaults: `steps` 300, `track2d_weight` 1, `bundle_steps` 0, `irls` off.
+    (4.5); 59.4 CPU s per clip (previous defaults 71.4) since the track terms are evaluated over visible pairs only
+    (sixth session; 121.3 before that, same session). The previous defaults: `steps` 300, `track2d_weight` 1, `bundle_steps` 0, `irls` off.
 
     steps:               maximum Adam steps per problem (a clip, or a chunk of it) of the closed-form stage (the
                          bundle stage's `bundle_steps` follow)
@@ -46,7 +47,7 @@ class FitConfig:
     huber_delta_px:      Huber threshold of the induced-flow loss, pixels
     flow_weight, flow3d_weight, track_weight, shape_weight: loss weights; the 3D flow and track terms use
                          `egomono4d.losses` when installed and need tracks; shape only with a prior. The 3D
-                         track term costs 0.4 s CPU per step (~60 % of the fit); without it (`bench fit`'s
+                         track term costs ~0.1 s CPU per step (~a third of a step); without it (`bench fit`'s
                          "fit (tried)", "fit (tried + bundle)") a fit is cheaper and its 3D flow worse on the
                          reporting clips: it ties each frame's depth to the others' (docs/fitting.md, issue 23)
     track2d_weight:      weight of the 2D track reprojection loss (FlowMap-style: every track point lifted
