@@ -7,6 +7,9 @@ Recorded once from the base commit of issue 18 (8ad2807):
 
 Rerun it only for a change of outputs that is meant (and say so in the commit): the test compares against
 these files. Writes reconstruct/<table>.parquet, labels.npz, train.json.
+
+train.json was re-recorded alone at a154234 (the base's is kept as train-8ad2807.json; test_golden's
+RERECORDED_TRAIN says why): run the three jobs as `main` does and write only `train_steps(work)`.
 """
 
 from __future__ import annotations

@@ -13,6 +13,9 @@ A change of outputs that is meant is written HERE, by name, with its reason — 
     TOLERANT         {(table, column): reason}  removing a round trip changed float rounding: equal within
                      1e-6 relative (REL) instead of exactly
     TOLERANT_LABELS / TOLERANT_WEIGHTS / TOLERANT_TRAIN  the same for label arrays, weight tensors, train scalars
+    RERECORDED_TRAIN  [(commit, reason)]  train.json re-recorded (`record.py`'s train part) for a meant change that
+                     three Adam steps amplify beyond any tolerance; the base record stays (train-8ad2807.json) and
+                     the first step's losses (before any update) must still equal it within REL
 
 Run-dependent values (clock, temporary paths) are removed on both sides by `golden_jobs.normalize`.
 """
@@ -147,6 +150,12 @@ TOLERANT_TRAIN: dict[str, str] = {  # "losses" / "validation" -> reason
     "takes its normalized view by division, instead of a float32 copy normalized by x (1/W) at load: chamfer_mm "
     "moved by 8e-9 relative (the losses and every other metric are bitwise equal)",
 }
+RERECORDED_TRAIN: list[tuple[str, str]] = [
+    ("a154234", "issue 23 (lead, 22 December, sixth session): egomono4d.losses.tracking_3d_loss sums over the usable "
+     "(s, t, track) terms only, in another order: the first step's losses moved by <= 1.2e-7 relative "
+     "(loss_tracking_3d 1.9262017 -> 1.9262019), and after three Adam steps some weights by more (a near-zero "
+     "weight sum by 0.48 relative, the validation's loss_flow_3d by 2.2e-4): re-recorded from this code"),
+]
 # schema-metadata keys whose value may change on purpose, with the reason
 CHANGED_METADATA: dict[tuple[str, str], str] = {
     **{(table, "egomono4d.schema_version"): "issue 21: 1.3 -> 1.4, the clips annotation columns; issue 19 (S): "
@@ -272,6 +281,16 @@ def test_pseudolabel_arrays_equal_the_recorded(outputs):
             np.testing.assert_allclose(got, want, rtol=REL, atol=0, err_msg=key)
         else:
             assert np.array_equal(got, want, equal_nan=True), f"{key}: differs from the recorded labels"
+
+
+def test_first_training_step_losses_equal_the_base_record(outputs):
+    """The losses of the first step (before any update) against the base commit's record (train-8ad2807.json):
+    what a re-recording (RERECORDED_TRAIN) may not hide — every loss within REL relative."""
+    _, _, train = outputs
+    base = json.loads((FIXTURES / "train-8ad2807.json").read_text())
+    assert sorted(train["losses"][0]) == sorted(base["losses"][0])
+    for name, want in base["losses"][0].items():
+        assert train["losses"][0][name] == pytest.approx(want, rel=REL), name
 
 
 def test_three_training_steps_give_the_recorded_weights(outputs):
