@@ -13,6 +13,9 @@ service's defaults (`jobs.spec.TracksSpec`: grid 35, new queries every 8 frames 
 then, in the same run and on the same flow and tracks, four reconstructions of the same clip:
   * `fit`:          `egomono4d.fitting.fit_clip` with today's `FitConfig()` (RGB + flow + tracks only,
                     intrinsics not supplied: FlowMap's focal search);
+  * `fit (rounding twin)`: today's defaults with the Huber delta 1 + 1e-6 times as large (`ROUNDING_EPS`): the
+                    same fit up to float rounding. How far it lands from `fit` is the noise floor of every
+                    comparison in the table; a line under the table prints it per clip and for the mean;
   * `fit (previous)`: the same with the previous defaults (`PREVIOUS_DEFAULTS`; only when they differ);
   * `fit (tried)`:  the variant measured beside the defaults (`TRIED`: 150 steps, the 3D track loss off, the
                     2D track loss at 3);
@@ -45,6 +48,7 @@ import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -78,10 +82,15 @@ TRIED = {"steps": 150, "track_weight": 0.0, "track2d_weight": 3.0, "bundle_steps
 #: track loss; not adopted, its 3D flow failed on one reporting clip (docs/fitting.md, *The bundle-adjustment stage*)
 BUNDLE = {**TRIED, "bundle_steps": 100, "bundle_depth_levels": 1, "irls": True}
 BUNDLE_METHOD = "fit (tried + bundle)"
+#: the rounding twin: a change of the objective at float32 rounding level. A 250-step Adam fit lands elsewhere by
+#: up to ±0.01 AbsRel and ±0.7 ADE points per clip (22 December, sixth session), so a difference between two
+#: rows smaller than the twin's is not a result
+ROUNDING_METHOD = "fit (rounding twin)"
+ROUNDING_EPS = 1e-6
 #: the bootstrapped prior's training clips (`--train-prior`): development side, never reporting seeds
 BOOTSTRAP_SEEDS = (0, 1, 2, 3)
 PRIOR_METHOD = "fit (tried, from prior)"
-METHODS = ("fit", "fit (previous)", "fit (tried)", BUNDLE_METHOD, PRIOR_METHOD, "provided", "constant")
+METHODS = ("fit", ROUNDING_METHOD, "fit (previous)", "fit (tried)", BUNDLE_METHOD, PRIOR_METHOD, "provided", "constant")
 
 assert not set(DEVELOPMENT_SEEDS) & set(REPORTING_SEEDS), "development and reporting seeds must be disjoint"
 assert not set(BOOTSTRAP_SEEDS) & set(REPORTING_SEEDS), "the prior never trains on a reporting seed"
@@ -96,11 +105,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=192)
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate of the rendered clip (motion per frame)")
     parser.add_argument("--steps", type=int, default=None, help="fit steps of both fits (default: FitConfig's)")
-    parser.add_argument("--fits", nargs="*", choices=("fit", "previous", "tried", "bundle"),
-                        default=["fit", "previous", "tried", "bundle"],
-                        help="which fits to run: today's defaults, the previous defaults (when they differ), the "
-                             "tried variant (TRIED), TRIED + the bundle stage (BUNDLE); none with --prior: only the "
-                             "prior's row")  # fmt: skip
+    parser.add_argument("--fits", nargs="*", choices=("fit", "rounding", "previous", "tried", "bundle"),
+                        default=["fit", "rounding", "previous", "tried", "bundle"],
+                        help="which fits to run: today's defaults, their rounding twin (the noise floor), the "
+                             "previous defaults (when they differ), the tried variant (TRIED), TRIED + the bundle "
+                             "stage (BUNDLE); none with --prior: only the prior's row")  # fmt: skip
     parser.add_argument("--previous-json", type=str, default=None,
                         help="take the rows of the fits this run does not run (e.g. the previous defaults) from this "
                              "earlier --json of the same seeds and sizes (printed with that run's load)")  # fmt: skip
@@ -126,10 +135,12 @@ def scene_for(seed: int, frames: int, height: int, width: int, fps: float):
 
 
 def fit_configs(steps: int | None = None):
-    """{"fit": today's FitConfig, "fit (previous)": the previous defaults (only when they differ from today's),
-    "fit (tried)": `TRIED`, BUNDLE_METHOD: `BUNDLE`} (steps overridden when given)."""
+    """{"fit": today's FitConfig, ROUNDING_METHOD: the same with the Huber delta × (1 + ROUNDING_EPS), "fit
+    (previous)": the previous defaults (only when they differ from today's), "fit (tried)": `TRIED`, BUNDLE_METHOD:
+    `BUNDLE`} (steps overridden when given)."""
     extra = {} if steps is None else {"steps": steps}
     configs = {"fit": FitConfig(**extra)}
+    configs[ROUNDING_METHOD] = replace(configs["fit"], huber_delta_px=configs["fit"].huber_delta_px * (1 + ROUNDING_EPS))
     previous = FitConfig(**{**PREVIOUS_DEFAULTS, **extra})
     if previous != configs["fit"]:
         configs["fit (previous)"] = previous
@@ -232,6 +243,8 @@ def _bench_seed(job: tuple[argparse.Namespace, int]) -> list[dict]:
     configs = fit_configs(args.steps)
     if "fit" not in args.fits:
         configs.pop("fit")
+    if "rounding" not in args.fits:
+        configs.pop(ROUNDING_METHOD)
     if "previous" not in args.fits or args.previous_json:
         configs.pop("fit (previous)", None)
     if "tried" not in args.fits:
@@ -304,6 +317,29 @@ def table(rows: list[dict]) -> list[str]:
     return lines
 
 
+def rounding_noise(rows: list[dict]) -> list[str]:
+    """The line(s) under the table: how far the rounding twin lands from `fit`, on the seeds that have both.
+
+    Per clip: mean and largest |difference| of AbsRel, of the ADE, ATE and focal error (percentage points); and the
+    |difference| of the means over those clips (what a row-against-row comparison of the table sees)."""
+    fits = {r["seed"]: r for r in rows if r["method"] == "fit"}
+    twins = {r["seed"]: r for r in rows if r["method"] == ROUNDING_METHOD}
+    seeds = sorted(set(fits) & set(twins))
+    if not seeds:
+        return []
+    parts = []
+    for key, name, scale, digits in (("absrel", "AbsRel", 1.0, 3), ("ade_frac", "ADE", 100.0, 2),
+                                     ("ate_frac", "ATE", 100.0, 2), ("focal_err", "focal", 100.0, 2)):  # fmt: skip
+        a = np.array([fits[s][key] for s in seeds]) * scale
+        b = np.array([twins[s][key] for s in seeds]) * scale
+        d = np.abs(a - b)
+        unit = "" if scale == 1.0 else " points"
+        parts.append(f"{name} {d.mean():.{digits}f} (largest {d.max():.{digits}f}; of the mean "
+                     f"{abs(a.mean() - b.mean()):.{digits}f}){unit}")
+    return [f"rounding noise, `fit` against its twin (Huber delta × (1 + {ROUNDING_EPS:g})) on {len(seeds)} clips, "
+            f"|difference| per clip: " + "; ".join(parts) + ". Row differences below these are not results."]
+
+
 def run(args: argparse.Namespace) -> int:
     # the CLI's namespace carries its handler and parser; the clips' processes get the plain options only
     args = argparse.Namespace(**{k: v for k, v in vars(args).items() if isinstance(v, (str, int, float, list, type(None)))})
@@ -323,6 +359,7 @@ def run(args: argparse.Namespace) -> int:
           f"reporting seeds {list(REPORTING_SEEDS)}), {args.frames} frames at {args.height}x{args.width}, {args.fps:g} fps, "
           f"torch threads {args.threads}, processes {args.processes}; load average {load_start[0]:.1f}")  # fmt: skip
     print(f"  fit: {configs['fit']}")
+    print(f"  {ROUNDING_METHOD}: the same with huber_delta_px × (1 + {ROUNDING_EPS:g}) (the noise floor)")
     print(f"  fit (previous): the same with {PREVIOUS_DEFAULTS}" if "fit (previous)" in configs
           else "  fit (previous): not run (the previous defaults are today's)")
     print(f"  fit (tried): the same with {TRIED}")
@@ -358,6 +395,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"(mean over the {split} seeds {seeds}, worst in brackets; seconds include flow + tracks; intrinsics not "
           "supplied to the fits, the provided/constant rows use the GT K; CPU s = process CPU time, all threads; "
           f"load average {load_start[0]:.1f} at the start, {load_end[0]:.1f} at the end{note})")  # fmt: skip
+    for line in rounding_noise(rows):
+        print(line)
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"split": split, "seeds": seeds, "development_seeds": list(DEVELOPMENT_SEEDS),

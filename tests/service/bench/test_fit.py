@@ -52,6 +52,28 @@ def test_the_fit_rows_run_different_settings():
     assert all(getattr(bundle, k) == v for k, v in bench.BUNDLE.items()) and bundle.bundle_steps > 0
     assert bundle == FitConfig(track_weight=0.0)
     assert bench.fit_configs(steps=7)["fit (tried)"].steps == 7  # --steps overrides every fit
+    twin = configs[bench.ROUNDING_METHOD]  # today's fit up to rounding: only the Huber delta, by 1e-6 relative
+    assert twin != today and twin.huber_delta_px == pytest.approx(today.huber_delta_px * (1 + 1e-6), rel=1e-12)
+    assert FitConfig(huber_delta_px=today.huber_delta_px * (1 + 1e-6)) == twin
+    assert bench.fit_configs(steps=7)[bench.ROUNDING_METHOD].steps == 7
+
+
+def test_rounding_noise_line_reports_the_twins_differences_per_clip_and_of_the_mean():
+    """Hand-made rows: seed 1 fit 0.150 / twin 0.160, seed 2 fit 0.200 / twin 0.196 (AbsRel); ADE 5 % / 4 % and
+    4 % / 4.5 %: per clip |d| AbsRel 0.010 and 0.004 (mean 0.007), mean of the clips 0.175 vs 0.178 (0.003); ADE
+    1.0 and 0.5 points (mean 0.75, of the mean 0.25). A seed without a twin is left out."""
+    def row(seed, method, absrel, ade):
+        return {"seed": seed, "method": method, "absrel": absrel, "ade_frac": ade, "ate_frac": 0.001, "focal_err": 0.05}
+
+    rows = [row(1, "fit", 0.150, 0.05), row(1, bench.ROUNDING_METHOD, 0.160, 0.04),
+            row(2, "fit", 0.200, 0.04), row(2, bench.ROUNDING_METHOD, 0.196, 0.045),
+            row(3, "fit", 0.9, 0.9), row(1, "fit (previous)", 0.5, 0.5)]  # fmt: skip
+    (line,) = bench.rounding_noise(rows)
+    assert "on 2 clips" in line
+    assert "AbsRel 0.007 (largest 0.010; of the mean 0.003)" in line
+    assert "ADE 0.75 (largest 1.00; of the mean 0.25) points" in line
+    assert "ATE 0.00 (largest 0.00; of the mean 0.00) points" in line
+    assert bench.rounding_noise([row(1, "fit", 0.1, 0.1)]) == []
 
 
 def test_the_prior_trains_on_development_side_clips_only():
