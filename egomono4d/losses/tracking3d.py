@@ -13,9 +13,10 @@ Reference (`loss/loss_tracking_3d.py`), tracks queried at frame 0 (one `Tracks` 
 Guards: pairs with a degenerate frame (`common`) get zero weight.
 
 The sum runs over the (s, t, track) terms whose 0/1 factors (visible in both, source in frame, not dropped, s ≠ t,
-both frames usable) are all 1, not over the dense s × t × N block: the same loss and gradients with respect to the
-surfaces and the poses' rigid part (E_t⁻¹ is applied to E_s X_s; a pose's bottom row gets no gradient), and a
-track seen over a span costs its span's pairs only (43 % of the block on the fitting bench's clips).
+both frames usable) are all 1, not over the dense s × t × N block: the same loss, and the same gradients with
+respect to the surfaces and the poses' rigid part (E_t⁻¹ is applied to E_s X_s, so only the gradient on a pose's
+bottom row, which carries no degree of freedom, differs from the reference's), and a track seen over a span costs
+its span's pairs only (43 % of the block on the fitting bench's clips). On CUDA the gather is one host sync a call.
 """
 
 from __future__ import annotations
