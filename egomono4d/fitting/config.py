@@ -20,7 +20,8 @@ class FitConfig:
     steps with the 3D track loss (100) and the 2D track loss (3), then 100 bundle-adjustment steps with IRLS — on
     the six reporting clips AbsRel 0.162 (before 0.180), 3D-flow ADE 5.06 % (5.19), ATE 0.05 % (0.22), focal 4.9 %
     (4.5); 58-62 CPU s per clip in three runs (previous defaults 71.4) since the track terms are evaluated over
-    visible pairs only (sixth session; 121.3 before that, same session). The previous defaults: `steps` 300, `track2d_weight` 1, `bundle_steps` 0, `irls` off.
+    visible pairs only (sixth session; 121.3 before that, same session). The previous defaults: `steps` 300,
+    `track2d_weight` 1, `bundle_steps` 0, `irls` off.
 
     steps:               maximum Adam steps per problem (a clip, or a chunk of it) of the closed-form stage (the
                          bundle stage's `bundle_steps` follow)
